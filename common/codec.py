@@ -1,0 +1,206 @@
+"""The wire codec: one datagram per tick per direction (SPEC §3).
+
+Layout (version 1, little-endian), documented byte by byte in
+docs/protocol.md:
+
+    header   24 bytes  version u8, kind u8, flags u8, count u8,
+                       session u32, seq u64, send_time_ns i64
+    samples  count * width float64, newest first (sample seq, seq-1, ...)
+    extra    16 bytes  actual (theta, omega), only if FLAG_ACTUAL
+    crc      4 bytes   CRC-32 of everything before it
+    tag      16 bytes  truncated HMAC-SHA256 of everything before it,
+                       only if FLAG_TAG
+
+A control sample is one float (u in A); a feedback sample is two
+(theta in rad, omega in rad/s).
+
+`decode` never raises: bad input comes back as a `Rejection` with a reason,
+so the receive path can count it and drop it.
+"""
+
+from __future__ import annotations
+
+import enum
+import hashlib
+import hmac
+import math
+import struct
+import zlib
+from dataclasses import dataclass
+from typing import NamedTuple, Sequence
+
+VERSION = 1
+MAX_SAMPLES = 32
+MAX_DATAGRAM_BYTES = 1400
+TAG_BYTES = 16
+
+FLAG_ACTUAL = 0x01
+FLAG_TAG = 0x02
+_KNOWN_FLAGS = FLAG_ACTUAL | FLAG_TAG
+
+HEADER = struct.Struct("<BBBBIQq")
+CRC = struct.Struct("<I")
+EXTRA = struct.Struct("<2d")
+
+
+class Kind(enum.IntEnum):
+    CONTROL = 1
+    FEEDBACK = 2
+
+
+SAMPLE_WIDTH = {Kind.CONTROL: 1, Kind.FEEDBACK: 2}
+_KINDS = {int(k): k for k in Kind}
+
+
+class Reason(enum.Enum):
+    """Why a datagram was rejected; each is counted separately."""
+
+    OVERSIZE = "oversize"
+    TRUNCATED = "truncated"
+    BAD_VERSION = "bad_version"
+    BAD_KIND = "bad_kind"
+    BAD_FLAGS = "bad_flags"
+    BAD_COUNT = "bad_count"
+    BAD_LENGTH = "bad_length"
+    BAD_CRC = "bad_crc"
+    BAD_TAG = "bad_tag"
+    MISSING_TAG = "missing_tag"
+    NON_FINITE = "non_finite"
+
+
+@dataclass(frozen=True, slots=True)
+class Rejection:
+    reason: Reason
+
+
+class Datagram(NamedTuple):
+    kind: Kind
+    session: int
+    """Sender's random id, new at every process start."""
+    seq: int
+    """Sender's tick index k; samples[0] is the sample of tick k."""
+    send_time_ns: int
+    """Sender's clock at send, ns since the run's epoch."""
+    samples: tuple[float, ...]
+    """Flat, newest first: u's for control, (theta, omega) pairs for feedback."""
+    actual: tuple[float, float] | None = None
+    """Slave's actual (theta, omega) at seq; telemetry only."""
+
+    @property
+    def count(self) -> int:
+        return len(self.samples) // SAMPLE_WIDTH[self.kind]
+
+
+_SAMPLE_STRUCTS = {n: struct.Struct(f"<{n}d") for n in range(1, 2 * MAX_SAMPLES + 1)}
+
+
+def encode(
+    kind: Kind,
+    session: int,
+    seq: int,
+    send_time_ns: int,
+    samples: Sequence[float],
+    actual: tuple[float, float] | None = None,
+    key: bytes | None = None,
+) -> bytes:
+    """Encode one datagram. `samples` is flat and newest first."""
+    width = SAMPLE_WIDTH[kind]
+    n_values = len(samples)
+    count = n_values // width
+    if count * width != n_values or not 1 <= count <= MAX_SAMPLES:
+        raise ValueError(f"{n_values} values is not 1..{MAX_SAMPLES} samples of width {width}")
+    flags = (FLAG_ACTUAL if actual is not None else 0) | (FLAG_TAG if key else 0)
+    body = HEADER.pack(VERSION, kind, flags, count, session, seq, send_time_ns)
+    body += _SAMPLE_STRUCTS[n_values].pack(*samples)
+    if actual is not None:
+        body += EXTRA.pack(*actual)
+    body += CRC.pack(zlib.crc32(body))
+    if key:
+        body += _tag(key, body)
+    return body
+
+
+def decode(data: bytes, key: bytes | None = None) -> Datagram | Rejection:
+    """Decode one datagram, or say why not. Never raises on any input.
+
+    With `key`, a datagram must carry a valid tag; without it, a tagged
+    datagram is accepted on its CRC alone (the tag is not checked).
+    """
+    size = len(data)
+    if size > MAX_DATAGRAM_BYTES:
+        return Rejection(Reason.OVERSIZE)
+    if size < HEADER.size + CRC.size:
+        return Rejection(Reason.TRUNCATED)
+    version, kind, flags, count, session, seq, send_time_ns = HEADER.unpack_from(data)
+    layout = _LAYOUTS.get((version, kind, flags, count))
+    if layout is None:
+        return Rejection(_header_fault(version, kind, flags, count))
+    kind, values, crc_at, expected, has_actual = layout
+    if size != expected:
+        return Rejection(Reason.BAD_LENGTH)
+    if CRC.unpack_from(data, crc_at)[0] != zlib.crc32(memoryview(data)[:crc_at]):
+        return Rejection(Reason.BAD_CRC)
+    if key:
+        if not flags & FLAG_TAG:
+            return Rejection(Reason.MISSING_TAG)
+        signed = crc_at + CRC.size
+        if not hmac.compare_digest(data[signed:], _tag(key, data[:signed])):
+            return Rejection(Reason.BAD_TAG)
+    samples = values.unpack_from(data, HEADER.size)
+    actual = EXTRA.unpack_from(data, crc_at - EXTRA.size) if has_actual else None
+    if not _all_finite(samples) or (actual is not None and not _all_finite(actual)):
+        return Rejection(Reason.NON_FINITE)
+    return Datagram(kind, session, seq, send_time_ns, samples, actual)
+
+
+def _make_layouts() -> dict[tuple[int, int, int, int], tuple]:
+    """Every valid (version, kind, flags, count): what follows the header, and where."""
+    layouts = {}
+    for kind in Kind:
+        for flags in range(_KNOWN_FLAGS + 1):
+            has_actual = bool(flags & FLAG_ACTUAL)
+            if has_actual and kind != Kind.FEEDBACK:
+                continue
+            for count in range(1, MAX_SAMPLES + 1):
+                n_values = count * SAMPLE_WIDTH[kind]
+                crc_at = HEADER.size + 8 * n_values + (EXTRA.size if has_actual else 0)
+                size = crc_at + CRC.size + (TAG_BYTES if flags & FLAG_TAG else 0)
+                layouts[(VERSION, int(kind), flags, count)] = (
+                    kind, _SAMPLE_STRUCTS[n_values], crc_at, size, has_actual)
+    return layouts
+
+
+def _header_fault(version: int, kind: int, flags: int, count: int) -> Reason:
+    if version != VERSION:
+        return Reason.BAD_VERSION
+    if kind not in _KINDS:
+        return Reason.BAD_KIND
+    if flags & ~_KNOWN_FLAGS or (flags & FLAG_ACTUAL and kind != Kind.FEEDBACK):
+        return Reason.BAD_FLAGS
+    return Reason.BAD_COUNT
+
+
+_LAYOUTS = _make_layouts()
+
+
+def peek_seq(data: bytes) -> int:
+    """The sequence id of a datagram, without validating it; -1 if too short.
+
+    netem uses this only to label its fate log.
+    """
+    if len(data) < HEADER.size:
+        return -1
+    return HEADER.unpack_from(data)[5]
+
+
+def _all_finite(values: tuple[float, ...]) -> bool:
+    # A finite sum means every term is finite (inf and NaN propagate); only an
+    # overflowing sum of finite terms needs the term-by-term check.
+    total = sum(values)
+    if total - total == 0.0:
+        return True
+    return all(math.isfinite(v) for v in values)
+
+
+def _tag(key: bytes, signed: bytes) -> bytes:
+    return hmac.new(key, signed, hashlib.sha256).digest()[:TAG_BYTES]

@@ -1,0 +1,98 @@
+"""Load torques T_L(t, theta) on the actual arm (SPEC §5), in N m.
+
+Each load is a small frozen dataclass, registered by `kind`, that is both
+its config and its behaviour.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass
+from typing import ClassVar
+
+from common.schema import Tagged, require
+
+
+class Load(Tagged):
+    registry: ClassVar[dict[str, type]] = {}
+
+    def torque(self, t: float, theta: float) -> float:
+        """Load torque (N m) at time t (s) and angle theta (rad)."""
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class NoLoad(Load):
+    kind: ClassVar[str] = "none"
+
+    def torque(self, t: float, theta: float) -> float:
+        return 0.0
+
+
+@dataclass(frozen=True)
+class GravityLoad(Load):
+    """T_L = A sin(theta): the paper's Table 1 load, with A = 10 N m."""
+
+    kind: ClassVar[str] = "gravity"
+    amplitude_Nm: float = 10.0
+
+    def torque(self, t: float, theta: float) -> float:
+        return self.amplitude_Nm * math.sin(theta)
+
+
+@dataclass(frozen=True)
+class SineLoad(Load):
+    """T_L = offset + A sin(2 pi f t + phase): a load varying in time."""
+
+    kind: ClassVar[str] = "sine"
+    amplitude_Nm: float = 1.0
+    frequency_hz: float = 0.5
+    phase_rad: float = 0.0
+    offset_Nm: float = 0.0
+
+    def check(self) -> None:
+        require(self.frequency_hz >= 0, "frequency_hz", "must be >= 0")
+
+    def torque(self, t: float, theta: float) -> float:
+        return self.offset_Nm + self.amplitude_Nm * math.sin(
+            2.0 * math.pi * self.frequency_hz * t + self.phase_rad)
+
+
+@dataclass(frozen=True)
+class StepLoad(Load):
+    """T_L jumps from 0 to `torque_Nm` at `time_s`."""
+
+    kind: ClassVar[str] = "step"
+    time_s: float = 1.0
+    torque_Nm: float = 1.0
+
+    def torque(self, t: float, theta: float) -> float:
+        return self.torque_Nm if t >= self.time_s else 0.0
+
+
+@dataclass(frozen=True)
+class TableLoad(Load):
+    """Piecewise-linear in time through `points` = [[t_s, torque_Nm], ...], held at the ends."""
+
+    kind: ClassVar[str] = "table"
+    points: tuple[tuple[float, float], ...] = ((0.0, 0.0),)
+
+    def check(self) -> None:
+        require(len(self.points) >= 1, "points", "needs at least one [t, torque] point")
+        times = [p[0] for p in self.points]
+        require(all(a < b for a, b in zip(times, times[1:])), "points", "times must increase")
+
+    def torque(self, t: float, theta: float) -> float:
+        return interpolate(self.points, t)
+
+
+def interpolate(points: tuple[tuple[float, float], ...], t: float) -> float:
+    """Piecewise-linear through (x, y) points, held constant outside them."""
+    if t <= points[0][0]:
+        return points[0][1]
+    if t >= points[-1][0]:
+        return points[-1][1]
+    i = bisect.bisect_right([p[0] for p in points], t)
+    (t0, y0), (t1, y1) = points[i - 1], points[i]
+    return y0 + (y1 - y0) * (t - t0) / (t1 - t0)

@@ -1,0 +1,193 @@
+"""The delay regulator (paper §3, SPEC §4): random network delay in, constant delay out.
+
+Each datagram carries its sender's sample of tick `seq` and the 31 before
+it. The receiver keeps `cells` cells indexed by sample sequence and, at its
+own tick k, plays sample k - L ("fixed" mode). A sample is therefore always
+exactly L ticks old when played, unless it is missing (an underrun), in
+which case the last played value is held.
+
+"threshold" mode is the paper's own start-up rule: nothing plays until the
+buffer spans `L` samples, then one sample plays per tick. It needs no
+shared epoch, but the resulting delay depends on when the first packets
+arrived (see docs/paper-notes.md).
+
+The regulator is sans-I/O: ticks and samples come in as arguments.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+EMPTY = -1
+
+
+@dataclass
+class RegulatorStats:
+    """Counts since the last reset; sample counts unless named packets."""
+
+    packets: int = 0
+    """Packets stored (accepted by the codec and the session check)."""
+    duplicate_packets: int = 0
+    """Packets whose sequence id had already been stored."""
+    stored: int = 0
+    """Samples stored before their playout tick."""
+    played: int = 0
+    """Samples played on time."""
+    rescued: int = 0
+    """Samples played on time although their own packet had not arrived."""
+    underruns: int = 0
+    """Playout ticks whose sample was missing; the last value was held."""
+    late: int = 0
+    """Samples that first arrived after their playout tick (they underran)."""
+    stale: int = 0
+    """Redundant copies of samples that had already been played."""
+    ahead: int = 0
+    """Samples dropped for being further ahead than the buffer holds."""
+    occupancy: int = 0
+    """Samples stored and not yet played, now."""
+    max_occupancy: int = 0
+
+
+@dataclass
+class Playout:
+    """What one playout tick produced."""
+
+    value: float | tuple[float, ...]
+    seq: int
+    """Sequence played, or -1 if the value is held (underrun or not started)."""
+    underrun: bool
+
+
+@dataclass
+class DelayRegulator:
+    delay_ticks: int
+    """L: regulated delay in ticks (fixed mode) or start threshold (threshold mode)."""
+    initial: float | tuple[float, ...]
+    """The value 'played' before any sample exists (the sender's initial state)."""
+    cells: int = 1024
+    mode: str = "fixed"
+    stats: RegulatorStats = field(default_factory=RegulatorStats)
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.delay_ticks < self.cells:
+            raise ValueError(f"delay of {self.delay_ticks} ticks needs 0 <= L < cells={self.cells}")
+        if self.mode not in ("fixed", "threshold"):
+            raise ValueError(f"unknown regulator mode {self.mode!r}")
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every sample and count; used when the sender's session changes."""
+        n = self.cells
+        self._cell_seq = [EMPTY] * n
+        self._cell_value: list[float | tuple[float, ...]] = [self.initial] * n
+        self._own_arrived = [EMPTY] * n
+        self._missed: set[int] = set()
+        """Sequences that underran, until they arrive late or leave the window."""
+        self._known = -1
+        self._packet_seen = [EMPTY] * n
+        self._held = self.initial
+        # The next sample to play. In threshold mode it is None until playout starts.
+        self._next: int | None = 0 if self.mode == "fixed" else None
+        self._lowest_seen: int | None = None
+        self._newest_seen = -1
+        self.stats = RegulatorStats()
+
+    @property
+    def started(self) -> bool:
+        return self._next is not None
+
+    def store(self, seq: int, flat: Sequence[float], width: int = 1) -> None:
+        """Store a packet carrying the samples of seq, seq-1, ... newest first.
+
+        `flat` holds `width` floats per sample; a sample is played as a float
+        when width is 1 and as a tuple otherwise.
+        """
+        st = self.stats
+        n = self.cells
+        slot = seq % n
+        if self._packet_seen[slot] == seq:
+            st.duplicate_packets += 1
+            return
+        self._packet_seen[slot] = seq
+        st.packets += 1
+        count = len(flat) // width
+        oldest = max(seq - count + 1, 0)
+        nxt = self._next
+        if nxt is None and (self._lowest_seen is None or oldest < self._lowest_seen):
+            self._lowest_seen = oldest
+        floor = nxt if nxt is not None else self._lowest_seen
+        if seq >= floor:
+            self._own_arrived[slot] = seq
+        else:
+            self._count_past(oldest, seq)
+            return
+        if oldest < floor:
+            self._count_past(oldest, floor - 1)
+        top = seq
+        if seq >= floor + n:
+            st.ahead += seq - (floor + n) + 1
+            top = floor + n - 1
+        # Every sample up to `known` is stored or past already: only newer ones can be new.
+        known = max(self._known, floor - 1)
+        cell_seq, cell_value = self._cell_seq, self._cell_value
+        for s in range(top, max(known, oldest - 1), -1):
+            c = s % n
+            if cell_seq[c] != s:
+                cell_seq[c] = s
+                i = seq - s
+                cell_value[c] = flat[i] if width == 1 else flat[i * width:(i + 1) * width]
+                st.stored += 1
+                st.occupancy += 1
+        while known < top and cell_seq[(known + 1) % n] == known + 1:
+            known += 1
+        self._known = known
+        if st.occupancy > st.max_occupancy:
+            st.max_occupancy = st.occupancy
+        if seq > self._newest_seen:
+            self._newest_seen = seq
+
+    def _count_past(self, lo: int, hi: int) -> None:
+        """Samples lo..hi arrived after their playout: late if they underran, else stale."""
+        late = 0
+        missed = self._missed
+        if missed:
+            for s in [s for s in missed if lo <= s <= hi]:
+                missed.discard(s)
+                late += 1
+        self.stats.late += late
+        self.stats.stale += hi - lo + 1 - late
+
+    def play(self, tick: int) -> Playout:
+        """Play the sample due at receiver tick `tick`."""
+        nxt = self._next
+        if nxt is None:
+            # Threshold mode: start once the buffer spans L samples.
+            low = self._lowest_seen
+            if low is None or self._newest_seen - low + 1 < self.delay_ticks:
+                return Playout(self._held, -1, False)
+            nxt = self._next = low
+        else:
+            due = tick - self.delay_ticks if self.mode == "fixed" else nxt
+            if due < 0:
+                # Before the sender's first tick: its initial state, not an underrun.
+                return Playout(self._held, -1, False)
+            nxt = due
+        self._next = nxt + 1
+        st = self.stats
+        c = nxt % self.cells
+        if self._cell_seq[c] == nxt:
+            self._cell_seq[c] = EMPTY
+            value = self._held = self._cell_value[c]
+            st.played += 1
+            st.occupancy -= 1
+            if self._own_arrived[c] != nxt:
+                st.rescued += 1
+            return Playout(value, nxt, False)
+        missed = self._missed
+        missed.add(nxt)
+        if len(missed) > self.cells:
+            oldest_kept = nxt - self.cells
+            self._missed = {s for s in missed if s > oldest_kept}
+        st.underruns += 1
+        return Playout(self._held, -1, True)

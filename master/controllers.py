@@ -1,0 +1,132 @@
+"""Master configurations (paper §4, SPEC §6): what turns r and the regulated feedback into u.
+
+Each takes the reference r(k) and the feedback played at master tick k,
+which is the slave-model state of L_rt ticks earlier in master time
+(L_rt = L_c + L_f), and returns u(k) in A. `theta_hat` is the master's
+estimate of the slave model's angle now.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+from common.plant import ArmParams, LinearModel, saturate
+from master.pid import PID
+
+
+class _Delayed:
+    """x(k - n) from a stream of x(k), with x(j < 0) = initial."""
+
+    __slots__ = ("_buf",)
+
+    def __init__(self, n: int, initial):
+        self._buf = deque([initial] * (n + 1), maxlen=n + 1)
+
+    def push(self, x):
+        """Append x(k); returns x(k - n)."""
+        self._buf.append(x)
+        return self._buf[0]
+
+
+class PidOnFeedback:
+    """`pid`: C on the raw delayed feedback; a baseline, unstable at the paper's delays."""
+
+    def __init__(self, pid: PID):
+        self.pid = pid
+        self.theta_hat = 0.0
+
+    def update(self, r: float, theta_fb: float, omega_fb: float) -> float:
+        self.theta_hat = theta_fb
+        return self.pid.update(r - theta_fb)
+
+
+class SmithPredictor:
+    """`sp`: the classic Smith predictor; C acts on y_m(k) + theta_fb - y_m(k - L_rt)."""
+
+    def __init__(self, pid: PID, nominal: ArmParams, T: float, round_trip_ticks: int):
+        self.pid = pid
+        self.model = LinearModel(nominal, T)
+        self._delayed = _Delayed(round_trip_ticks, 0.0)
+        self.theta_hat = 0.0
+        self.epsilon = 0.0
+
+    def update(self, r: float, theta_fb: float, omega_fb: float) -> float:
+        y = self.model.theta
+        self.epsilon = theta_fb - self._delayed.push(y)
+        self.theta_hat = y + self.epsilon
+        u = self.pid.update(r - self.theta_hat)
+        self.model.step(u)
+        return u
+
+
+class AstromSmithPredictor:
+    """`asp`: Astrom, Hang and Lim (1994), paper §4.1.
+
+    The set-point loop runs on the delay-free model only: u_r = C(r - y_m),
+    with y_m driven by u_r. The disturbance loop is a PD, M, on
+    eps = theta_fb - y_m(k - L_rt): u = sat(u_r - M(eps)). With the model
+    exact, eps is zero and the two responses are decoupled.
+    """
+
+    def __init__(self, pid: PID, nominal: ArmParams, T: float, round_trip_ticks: int,
+                 kpm: float, kdm: float, limit: float):
+        self.pid = pid
+        self.model = LinearModel(nominal, T)
+        self._delayed = _Delayed(round_trip_ticks, 0.0)
+        self.kpm, self.kdm, self.T, self.limit = kpm, kdm, T, limit
+        self._last_eps: float | None = None
+        self.theta_hat = 0.0
+        self.epsilon = 0.0
+        self.u_r = 0.0
+
+    def update(self, r: float, theta_fb: float, omega_fb: float) -> float:
+        y = self.model.theta
+        eps = self.epsilon = theta_fb - self._delayed.push(y)
+        self.theta_hat = y + eps
+        u_r = self.u_r = self.pid.update(r - y)
+        last = self._last_eps
+        m = self.kpm * eps + (0.0 if last is None else self.kdm * (eps - last) / self.T)
+        self._last_eps = eps
+        self.model.step(u_r)
+        return saturate(u_r - m, self.limit)
+
+
+class SlidingModeObserver:
+    """`smo`: paper §4.2 with the time alignment of SPEC §6.
+
+    The observer x_d estimates the slave-model state at the measurement's
+    own time, driven by u(k - L_rt) (eq. 15, 17) and by the sliding-mode
+    input u_o of eq. 30 on the manifold sigma = c e + e' (eq. 18-19).
+    C acts on x_hat = x_m(k) + Phi^L_rt (x_d - x_m(k - L_rt)): the estimate
+    carried forward to now by the delay-free model x_m.
+    """
+
+    def __init__(self, pid: PID, nominal: ArmParams, T: float, round_trip_ticks: int,
+                 c: float, d: float, initial_offset_rad: float = 0.0):
+        self.pid = pid
+        self.T, self.c, self.d = T, c, d
+        self.model = LinearModel(nominal, T)
+        self.observer = LinearModel(nominal, T, theta=initial_offset_rad)
+        # u_o is an acceleration (rad/s^2): the observer's input gain divided out.
+        self._accel_per_amp = nominal.Kt / nominal.J
+        self._n = round_trip_ticks
+        self._delayed_state = _Delayed(round_trip_ticks, (0.0, 0.0))
+        self._delayed_u = _Delayed(round_trip_ticks, 0.0)
+        self._sigma_prev = 0.0
+        self.u_o = 0.0
+        self.sigma = 0.0
+        self.theta_hat = 0.0
+
+    def update(self, r: float, theta_fb: float, omega_fb: float) -> float:
+        obs, model = self.observer, self.model
+        e = theta_fb - obs.theta                                 # eq. 19
+        sigma = self.sigma = self.c * e + (omega_fb - obs.omega)  # eq. 18
+        self.u_o += ((1.0 + self.d * self.T) * sigma - self._sigma_prev) / self.T  # eq. 30
+        self._sigma_prev = sigma
+        th_then, om_then = self._delayed_state.push((model.theta, model.omega))
+        d_theta, _ = model.propagate(obs.theta - th_then, obs.omega - om_then, self._n)
+        self.theta_hat = model.theta + d_theta
+        u = self.pid.update(r - self.theta_hat)
+        obs.step(self._delayed_u.push(u) + self.u_o / self._accel_per_amp)
+        model.step(u)
+        return u

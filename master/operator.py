@@ -1,0 +1,170 @@
+"""Operator references r(t) in rad (SPEC §6), each a small frozen dataclass by `kind`."""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import ClassVar
+
+from common.loads import interpolate
+from common.schema import Tagged, require
+
+
+class Reference(Tagged):
+    registry: ClassVar[dict[str, type]] = {}
+
+    def value(self, t: float) -> float:
+        """Reference angle (rad) at time t (s) since the epoch."""
+        raise NotImplementedError
+
+
+def _check_points(points: tuple[tuple[float, float], ...], field: str) -> None:
+    require(len(points) >= 1, field, "needs at least one [t, theta] point")
+    times = [p[0] for p in points]
+    require(all(a < b for a, b in zip(times, times[1:])), field, "times must increase")
+
+
+@dataclass(frozen=True)
+class StepSequence(Reference):
+    """r jumps to theta at each [t_s, theta_rad] in `steps`; 0 before the first."""
+
+    kind: ClassVar[str] = "steps"
+    steps: tuple[tuple[float, float], ...] = ((1.0, 1.0),)
+
+    def check(self) -> None:
+        _check_points(self.steps, "steps")
+
+    def value(self, t: float) -> float:
+        r = 0.0
+        for t_step, theta in self.steps:
+            if t < t_step:
+                break
+            r = theta
+        return r
+
+
+@dataclass(frozen=True)
+class Trapezoid(Reference):
+    """Bidirectional trapezoid: 0 -> +A -> -A -> 0, ramps of `ramp_s`, holds of `hold_s`, then
+    `rest_s` at 0, repeated. Each ramp between +A and -A takes 2 ramp_s."""
+
+    kind: ClassVar[str] = "trapezoid"
+    amplitude_rad: float = 1.0
+    ramp_s: float = 1.0
+    hold_s: float = 2.0
+    rest_s: float = 2.0
+    start_s: float = 1.0
+
+    def check(self) -> None:
+        require(self.ramp_s > 0, "ramp_s", "must be > 0")
+        require(self.hold_s >= 0, "hold_s", "must be >= 0")
+        require(self.rest_s >= 0, "rest_s", "must be >= 0")
+        require(self.start_s >= 0, "start_s", "must be >= 0")
+
+    @cached_property
+    def _cycle(self) -> tuple[tuple[float, float], ...]:
+        a, ramp, hold = self.amplitude_rad, self.ramp_s, self.hold_s
+        t, pts = 0.0, [(0.0, 0.0)]
+        for dt, theta in ((ramp, a), (hold, a), (2 * ramp, -a), (hold, -a), (ramp, 0.0),
+                          (self.rest_s, 0.0)):
+            if dt > 0:
+                t += dt
+                pts.append((t, theta))
+        return tuple(pts)
+
+    def value(self, t: float) -> float:
+        if t < self.start_s:
+            return 0.0
+        cycle = self._cycle
+        return interpolate(cycle, (t - self.start_s) % cycle[-1][0])
+
+
+@dataclass(frozen=True)
+class Sine(Reference):
+    kind: ClassVar[str] = "sine"
+    amplitude_rad: float = 1.0
+    frequency_hz: float = 0.1
+    phase_rad: float = 0.0
+    offset_rad: float = 0.0
+
+    def check(self) -> None:
+        require(self.frequency_hz >= 0, "frequency_hz", "must be >= 0")
+
+    def value(self, t: float) -> float:
+        return self.offset_rad + self.amplitude_rad * math.sin(
+            2 * math.pi * self.frequency_hz * t + self.phase_rad)
+
+
+@dataclass(frozen=True)
+class Chirp(Reference):
+    """Linear chirp from f0 to f1 over `sweep_s`, then steady at f1, phase-continuous."""
+
+    kind: ClassVar[str] = "chirp"
+    amplitude_rad: float = 0.5
+    f0_hz: float = 0.05
+    f1_hz: float = 1.0
+    sweep_s: float = 20.0
+
+    def check(self) -> None:
+        require(self.f0_hz >= 0, "f0_hz", "must be >= 0")
+        require(self.f1_hz >= 0, "f1_hz", "must be >= 0")
+        require(self.sweep_s > 0, "sweep_s", "must be > 0")
+
+    def value(self, t: float) -> float:
+        d = self.sweep_s
+        if t <= d:
+            cycles = self.f0_hz * t + (self.f1_hz - self.f0_hz) * t * t / (2 * d)
+        else:
+            cycles = (self.f0_hz + self.f1_hz) * d / 2 + self.f1_hz * (t - d)
+        return self.amplitude_rad * math.sin(2 * math.pi * cycles)
+
+
+@dataclass(frozen=True)
+class Waypoints(Reference):
+    """Piecewise-linear through `points` = [[t_s, theta_rad], ...], held at the ends."""
+
+    kind: ClassVar[str] = "waypoints"
+    points: tuple[tuple[float, float], ...] = ((0.0, 0.0),)
+
+    def check(self) -> None:
+        _check_points(self.points, "points")
+
+    def value(self, t: float) -> float:
+        return interpolate(self.points, t)
+
+
+@dataclass(frozen=True)
+class CsvReference(Reference):
+    """Piecewise-linear through a CSV file of `t, theta` rows (s, rad); a header is allowed."""
+
+    kind: ClassVar[str] = "csv"
+    path: str = ""
+
+    def check(self) -> None:
+        try:
+            points = self._points
+        except (OSError, ValueError) as e:
+            raise_field = f"cannot read {self.path!r}: {e}"
+            require(False, "path", raise_field)
+        _check_points(points, "path")
+
+    @cached_property
+    def _points(self) -> tuple[tuple[float, float], ...]:
+        rows = []
+        with open(Path(self.path)) as f:
+            for i, row in enumerate(csv.reader(f)):
+                if not row or row[0].strip().startswith("#"):
+                    continue
+                try:
+                    rows.append((float(row[0]), float(row[1])))
+                except (ValueError, IndexError):
+                    if i == 0:
+                        continue  # a header line
+                    raise ValueError(f"line {i + 1} is not 't, theta': {row!r}") from None
+        return tuple(rows)
+
+    def value(self, t: float) -> float:
+        return interpolate(self._points, t)

@@ -1,0 +1,119 @@
+"""The `telemu` command: sim, report and plot (and, with the real-time shells, run)."""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import sys
+from pathlib import Path
+
+from common.config import ConfigError, load_config, resolve_path
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("config", nargs="?", default=None,
+                   help="a TOML file or a preset name from configs/ (default: paper-asp-noload)")
+    p.add_argument("--duration", type=float, metavar="S", help="run for S seconds")
+    p.add_argument("--seed", type=int, metavar="N", help="run seed (netem fates derive from it)")
+    p.add_argument("--out", type=Path, metavar="DIR", help="run directory (default: runs/<name>-<time>)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="override a config value, e.g. --set master.configuration='\"smo\"'; repeatable")
+
+
+def _load(args: argparse.Namespace):
+    overrides = list(args.overrides)
+    if args.duration is not None:
+        overrides.append(f"run.duration_s={args.duration!r}")
+    if args.seed is not None:
+        overrides.append(f"run.seed={args.seed}")
+    return load_config(args.config, overrides)
+
+
+def _default_out(args: argparse.Namespace, mode: str) -> Path:
+    name = resolve_path(args.config).stem
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{name}-{mode}-{stamp}"
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from common.recording import CONFIG_TOML
+    from telemu import sim
+    from telemu.report import print_summary
+
+    if args.replay is not None:
+        config = load_config(args.replay / CONFIG_TOML, args.overrides)
+        (result, gap), elapsed = sim.timed(sim.replay, args.replay, config)
+        out = args.out or args.replay.parent / f"{args.replay.name}-replay"
+        summary = sim.write_run(result, out, mode="replay")
+        print(f"replayed {args.replay} in {elapsed:.2f} s: "
+              f"max |theta_act - recorded| = {gap:.3e} rad")
+        print(f"run directory: {out}")
+        return 0
+    config = _load(args)
+    result, elapsed = sim.timed(sim.simulate, config)
+    out = args.out or _default_out(args, "sim")
+    summary = sim.write_run(result, out)
+    print_summary(summary, title=f"telemu sim: {config.master.configuration}, "
+                                 f"{config.run.duration_s:g} s in {elapsed:.2f} s "
+                                 f"({config.run.duration_s / elapsed:.0f}x real time)")
+    print(f"run directory: {out}")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from telemu.report import load_summary, print_summary
+
+    summary = load_summary(args.run_dir)
+    if args.json:
+        print(json.dumps(summary, indent=2, sort_keys=True))
+    else:
+        print_summary(summary, title=f"telemu report: {args.run_dir}")
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from telemu.plot import plot_run
+
+    for path in plot_run(args.run_dir, zoom=args.zoom):
+        print(path)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="telemu", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("sim", help="run in virtual time (deterministic, fast)")
+    _add_config_args(p)
+    p.add_argument("--replay", type=Path, metavar="RUN_DIR",
+                   help="re-run a recorded run from its per-packet delivery ticks")
+    p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("report", help="a run's metrics as a table or JSON")
+    p.add_argument("run_dir", type=Path)
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("plot", help="PNG figures of a run, in the manner of the paper's figs. 9-12")
+    p.add_argument("run_dir", type=Path)
+    p.add_argument("--zoom", type=float, nargs=2, metavar=("T0", "T1"),
+                   help="the zoom window in s (default: around the first reference change)")
+    p.set_defaults(func=cmd_plot)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as e:
+        print(f"telemu: {e}", file=sys.stderr)
+        return 2
+    except FileNotFoundError as e:
+        print(f"telemu: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

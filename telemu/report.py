@@ -1,0 +1,71 @@
+"""`telemu report`: a run's metrics, recomputed from its CSVs, with its counts."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from common import recording as rec
+from common.config import load_config
+from telemu.metrics import trajectory_metrics
+
+
+def load_summary(run_dir: Path) -> dict[str, Any]:
+    """The trajectory metrics recomputed from the run's CSVs, merged over summary.json.
+
+    Recomputing means a run cut short (no summary.json) still gets a report.
+    """
+    if not (run_dir / rec.SLAVE_CSV).is_file():
+        raise FileNotFoundError(f"{run_dir} is not a run directory (no {rec.SLAVE_CSV})")
+    config = load_config(run_dir / rec.CONFIG_TOML)
+    summary_path = run_dir / rec.SUMMARY_JSON
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+    summary.update(trajectory_metrics(config, rec.read_csv_columns(run_dir / rec.MASTER_CSV),
+                                      rec.read_csv_columns(run_dir / rec.SLAVE_CSV)))
+    summary.setdefault("configuration", config.master.configuration)
+    return summary
+
+
+def print_summary(summary: dict[str, Any], title: str = "", console: Console | None = None) -> None:
+    console = console or Console()
+    errors = Table(title=title or None, title_justify="left")
+    errors.add_column("error (after settle)")
+    errors.add_column("RMS", justify="right")
+    errors.add_column("max", justify="right")
+    for name, label in (("transparency", "transparency  θ_act − θ_ideal(k−L_c)"),
+                        ("tracking", "tracking      θ_act − r(k−L_c)"),
+                        ("mtc", "MTC           θ_act − θ_model")):
+        errors.add_row(label, _rad(summary[f"{name}_rms_rad"]), _rad(summary[f"{name}_max_rad"]))
+    console.print(errors)
+
+    directions = summary.get("directions", {})
+    if directions:
+        net = Table()
+        net.add_column("count")
+        names = list(directions)
+        for d in names:
+            net.add_column(d.replace("_", " "), justify="right")
+        for key in ("sent", "lost", "reordered", "duplicates", "underruns", "late", "rescued",
+                    "stale", "max_occupancy"):
+            net.add_row(key, *(str(directions[d].get(key, "")) for d in names))
+        net.add_row("rejected", *(str(sum(directions[d].get("rejected", {}).values())) for d in names))
+        if all("delay_ms" in directions[d] for d in names):
+            net.add_row("delay min/mean/max ms",
+                        *("{min:.0f}/{mean:.0f}/{max:.0f}".format(**directions[d]["delay_ms"])
+                          for d in names))
+        console.print(net)
+    states = (f"slave SAFE_HOLD ticks: {summary.get('slave_safe_hold_ticks', 0)}   "
+              f"master DEGRADED ticks: {summary.get('master_degraded_ticks', 0)}")
+    lateness = summary.get("lateness_us")
+    if lateness:
+        states += "\n" + "   ".join(f"{p} tick lateness p50 {v['p50']:.0f} µs, p99 {v['p99']:.0f} µs"
+                                    for p, v in lateness.items())
+    console.print(states)
+
+
+def _rad(x: float) -> str:
+    return f"{x:.3e} rad"
