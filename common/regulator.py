@@ -126,7 +126,7 @@ class DelayRegulator:
             self._count_past(oldest, floor - 1)
         top = seq
         if seq >= floor + n:
-            st.ahead += seq - (floor + n) + 1
+            st.ahead += min(seq - (floor + n) + 1, seq - oldest + 1)
             top = floor + n - 1
         # Every sample up to `known` is stored or past already: only newer ones can be new.
         known = max(self._known, floor - 1)

@@ -1,0 +1,17 @@
+"""Shared helpers: configs built in code from the presets, with overrides."""
+
+from __future__ import annotations
+
+import pytest
+
+from common.config import load_config
+
+
+def preset(name: str, *overrides: str):
+    return load_config(name, list(overrides))
+
+
+@pytest.fixture
+def p1_config():
+    """P1 conditions: nominal plant, no load, U[100, 400] ms both ways regulated to 400 ms, no loss."""
+    return preset("paper-asp-noload", "run.duration_s=20.0")
