@@ -139,3 +139,22 @@ def test_replaying_a_recorded_run_reproduces_it(tmp_path):
     assert gap == 0.0
     # Heavy loss did cause underruns, and the replay saw the same ones.
     assert result.master.regulator.stats.underruns > 0
+
+
+def _window_rms(config):
+    result = simulate(config)
+    m, s = trajectories(result)
+    L = config.control_ticks
+    e = s["theta_act"][L:] - ideal_trajectory(config, m["r"])[:-L]
+    windows = [e[i:i + 10_000] for i in range(0, len(e) - 9_999, 10_000)]
+    return [float(np.sqrt(np.mean(w * w))) for w in windows], summarize(result)
+
+
+def test_paper_asp_m_gains_grow_once_underruns_excite_the_disturbance_loop():
+    lossy = ["run.duration_s=60.0", "netem.master_to_slave.loss.p=0.9"]
+    paper, summary = _window_rms(preset("paper-asp-noload", *lossy))
+    assert summary["directions"]["master_to_slave"]["underruns"] > 1000
+    tuned, _ = _window_rms(preset("tuned-asp-noload", *lossy))
+    # |M P e^{-s L_rt}| = 1.14 at -180 degrees: the error grows window after window.
+    assert paper[-1] > 3 * paper[0]
+    assert max(tuned) < 0.05 and max(tuned) < paper[-1] / 20

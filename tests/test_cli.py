@@ -1,0 +1,76 @@
+"""The `telemu` command as a user runs it: sim, report, plot, replay, and bad configs."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+
+def telemu(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "telemu.cli", *args], capture_output=True,
+                          text=True, cwd=cwd, timeout=120)
+
+
+@pytest.fixture(scope="module")
+def sim_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "asp"
+    done = telemu("sim", "paper-asp-gravity", "--duration", "4", "--seed", "3", "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    assert "transparency" in done.stdout
+    return out
+
+
+def test_sim_writes_the_whole_run_directory(sim_run: Path):
+    for name in ("config.toml", "meta.json", "master.csv", "slave.csv", "netem.csv",
+                 "arrivals.csv", "summary.json"):
+        assert (sim_run / name).is_file(), name
+    header = (sim_run / "master.csv").read_text().splitlines()[0].split(",")
+    assert header[:7] == ["k", "t", "r", "y_fb", "theta_hat", "u", "state"]
+    header = (sim_run / "slave.csv").read_text().splitlines()[0].split(",")
+    assert header[:10] == ["k", "t", "u_slv", "theta_model", "omega_model", "theta_act",
+                           "omega_act", "u_aux", "load", "state"]
+    rows = (sim_run / "slave.csv").read_text().splitlines()
+    assert len(rows) == 1 + 4000
+    meta = json.loads((sim_run / "meta.json").read_text())
+    assert meta["run_seed"] == 3 and set(meta["seeds"]) == {"master_to_slave", "slave_to_master"}
+    summary = json.loads((sim_run / "summary.json").read_text())
+    for key in ("transparency_rms_rad", "transparency_max_rad", "tracking_rms_rad", "mtc_rms_rad"):
+        assert key in summary
+    for d in summary["directions"].values():
+        assert {"sent", "lost", "underruns", "late"} <= set(d)
+
+
+def test_report_prints_a_table_and_json(sim_run: Path):
+    table = telemu("report", str(sim_run))
+    assert table.returncode == 0 and "MTC" in table.stdout and "underruns" in table.stdout
+    as_json = telemu("report", str(sim_run), "--json")
+    summary = json.loads(as_json.stdout)
+    stored = json.loads((sim_run / "summary.json").read_text())
+    assert summary["mtc_rms_rad"] == stored["mtc_rms_rad"]
+
+
+def test_plot_draws_the_figures(sim_run: Path):
+    done = telemu("plot", str(sim_run))
+    assert done.returncode == 0, done.stderr
+    for name in ("tracking.png", "errors.png", "network.png"):
+        png = sim_run / name
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+
+
+def test_replay_of_a_run_reproduces_it(sim_run: Path, tmp_path: Path):
+    done = telemu("sim", "--replay", str(sim_run), "--out", str(tmp_path / "replay"))
+    assert done.returncode == 0, done.stderr
+    assert "max |theta_act - recorded| = 0.000e+00 rad" in done.stdout
+
+
+def test_a_bad_config_names_its_key_and_runs_nothing(tmp_path: Path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('base = "paper-asp-noload"\n[netem.master_to_slave.loss]\nkind = "bernoulli"\np = 2\n')
+    done = telemu("sim", str(bad), "--out", str(tmp_path / "never"))
+    assert done.returncode == 2
+    assert "netem.master_to_slave.loss.p" in done.stderr
+    assert not (tmp_path / "never").exists()
+    done = telemu("sim", "--set", "run.tick_ms=0", "--out", str(tmp_path / "never"))
+    assert done.returncode == 2 and "run.tick_ms" in done.stderr

@@ -1,0 +1,91 @@
+"""Master and slave cores driven by hand: bad input, watchdog states, session resync."""
+
+import numpy as np
+
+from common import codec
+from common.codec import Kind
+from common.states import State
+from master.core import MasterCore
+from slave.core import SlaveCore
+from tests.conftest import preset
+
+T_NS = 1_000_000
+
+
+def control(session, seq, u=0.5):
+    return codec.encode(Kind.CONTROL, session, seq, seq * T_NS, [u] * min(seq + 1, 32))
+
+
+def test_junk_never_raises_and_is_counted_by_reason():
+    slave = SlaveCore(preset("paper-asp-noload"), session=1)
+    junk = [b"", b"\x01" * 10, b"\x00" * 100, b"\xff" * 1500,
+            codec.encode(Kind.FEEDBACK, 5, 1, 0, [0.0, 0.0]),  # the wrong direction
+            control(5, 3)[:-1] + b"\x00"]
+    for data in junk:
+        slave.receive(data, 0)
+    for k in range(10):
+        slave.tick(k, k * T_NS)
+    assert dict(slave.inbox.rejected) == {"truncated": 2, "bad_version": 1, "oversize": 1,
+                                          "wrong_kind": 1, "bad_crc": 1}
+    assert slave.regulator.stats.packets == 0
+
+
+def test_slave_enters_safe_hold_after_the_watchdog_and_holds_the_arm_against_gravity():
+    config = preset("paper-asp-gravity", "slave.theta0_rad=0.0")
+    slave = SlaveCore(config, session=1)
+    L, watchdog = config.control_ticks, 50
+    states = []
+    for k in range(L + 4000):
+        if k < 300:  # the master sends 0.3 A for 0.3 s, then goes silent
+            slave.receive(control(7, k, u=0.3), k * T_NS)
+        elif k < 600:
+            slave.receive(control(7, k, u=0.0), k * T_NS)
+        _, row = slave.tick(k, k * T_NS)
+        states.append(row[9])
+    # Samples 0..599 play at ticks L..L+599; then 50 missing ticks trip the watchdog.
+    first_hold = states.index("SAFE_HOLD")
+    assert first_hold == L + 600 + watchdog - 1
+    assert set(states[first_hold:]) == {"SAFE_HOLD"}
+    model, arm = slave.model, slave.arm
+    assert abs(model.omega) < 1e-6  # u_slv = 0: the model came to rest...
+    assert abs(arm.theta - model.theta) < 1e-4  # ...and the MTC holds the arm there against gravity
+    assert abs(arm.load.torque(0, arm.theta)) > 5.0
+
+
+def test_slave_leaves_safe_hold_when_samples_flow_again_and_resyncs_on_a_new_session():
+    config = preset("paper-asp-noload")
+    slave = SlaveCore(config, session=1)
+    L = config.control_ticks
+    for k in range(L + 100):
+        _, row = slave.tick(k, k * T_NS)
+    assert slave.state is State.SAFE_HOLD
+    # A restarted master: new session, sequence ids on the shared tick grid.
+    for k in range(L + 100, L + 400):
+        slave.receive(control(9, k - L + 5), k * T_NS)  # 5 ticks ahead of playout
+        slave.tick(k, k * T_NS)
+    assert slave.state is State.RUNNING
+    # The old master's stragglers are dropped, and do not reset the regulator again.
+    slave.receive(control(7, 10), 0)
+    slave.receive(control(9, 10), 0)
+    slave.receive(control(7, 20), 0)
+    assert slave.inbox.resyncs == 1
+    assert slave.inbox.rejected["old_session"] == 1
+
+
+def test_master_is_degraded_without_feedback_and_keeps_running_on_its_model():
+    config = preset("paper-smo-noload")
+    master = MasterCore(config, session=2)
+    us = []
+    for k in range(3000):
+        _, row = master.tick(k, k * T_NS)
+        us.append(row[5])
+    assert master.state is State.DEGRADED
+    assert np.ptp(us) > 0.1  # still controlling: u keeps following the reference
+
+
+def test_ticks_must_come_in_order():
+    import pytest
+    slave = SlaveCore(preset("paper-asp-noload"), session=1)
+    slave.tick(0, 0)
+    with pytest.raises(ValueError):
+        slave.tick(2, 0)
