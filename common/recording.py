@@ -22,13 +22,14 @@ from common.config import Config, as_table, to_toml
 MASTER_CSV = "master.csv"
 SLAVE_CSV = "slave.csv"
 NETEM_CSV = "netem.csv"
-ARRIVALS_CSV = "arrivals.csv"
+ARRIVALS_CSV = {"master": "master_arrivals.csv", "slave": "slave_arrivals.csv"}
+"""Per receiver: every datagram handed to its core (the replay record)."""
 CONFIG_TOML = "config.toml"
 META_JSON = "meta.json"
 SUMMARY_JSON = "summary.json"
 
 NETEM_COLUMNS = ("direction", "index", "seq", "arrival_ns", "scheduled_ns", "released_ns", "outcome")
-ARRIVAL_COLUMNS = ("receiver", "tick", "seq", "session", "status", "delay_ns")
+ARRIVAL_COLUMNS = ("tick", "seq", "session", "status", "delay_ns")
 
 
 class CsvLog:

@@ -10,6 +10,7 @@ import numpy as np
 
 from common import recording as rec
 from common.config import Config
+from common.endpoint import Arrival
 from master.core import COLUMNS as MASTER_COLUMNS
 from slave.core import COLUMNS as SLAVE_COLUMNS
 from telemu.engine import DIRECTIONS, SimResult, simulate
@@ -62,24 +63,26 @@ def write_run(result: SimResult, run_dir: Path, mode: str = "sim") -> dict[str, 
     for d, fates in result.fates.items():
         log.write_many((d,) + f for f in fates)
     log.close()
-    log = rec.CsvLog(run_dir / rec.ARRIVALS_CSV, rec.ARRIVAL_COLUMNS)
     for receiver, arrivals in result.arrivals.items():
-        log.write_many((receiver, a.tick, a.seq, a.session, a.status, a.delay_ns) for a in arrivals)
-    log.close()
+        log = rec.CsvLog(run_dir / rec.ARRIVALS_CSV[receiver], rec.ARRIVAL_COLUMNS)
+        log.write_many(arrival_row(a) for a in arrivals)
+        log.close()
     summary = summarize(result)
     rec.write_json(run_dir / rec.SUMMARY_JSON, summary)
     return summary
 
 
+def arrival_row(a: Arrival) -> tuple:
+    return (a.tick, a.seq, a.session, a.status, a.delay_ns)
+
+
 def recorded_deliveries(run_dir: Path) -> dict[str, list[tuple[int, int]]]:
     """The (tick, seq) of every datagram each receiver stored in a recorded run."""
-    cols = rec.read_csv_columns(run_dir / rec.ARRIVALS_CSV)
-    out: dict[str, list[tuple[int, int]]] = {"slave": [], "master": []}
-    if len(cols.get("receiver", ())) == 0:
-        return out
-    for receiver, tick, seq, status in zip(cols["receiver"], cols["tick"], cols["seq"], cols["status"]):
-        if status in ("ok", "dup"):
-            out[str(receiver)].append((int(tick), int(seq)))
+    out: dict[str, list[tuple[int, int]]] = {}
+    for receiver, name in rec.ARRIVALS_CSV.items():
+        cols = rec.read_csv_columns(run_dir / name)
+        out[receiver] = [(int(tick), int(seq)) for tick, seq, status in
+                         zip(cols["tick"], cols["seq"], cols["status"]) if status in ("ok", "dup")]
     return out
 
 

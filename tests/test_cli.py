@@ -24,7 +24,7 @@ def sim_run(tmp_path_factory):
 
 def test_sim_writes_the_whole_run_directory(sim_run: Path):
     for name in ("config.toml", "meta.json", "master.csv", "slave.csv", "netem.csv",
-                 "arrivals.csv", "summary.json"):
+                 "master_arrivals.csv", "slave_arrivals.csv", "summary.json"):
         assert (sim_run / name).is_file(), name
     header = (sim_run / "master.csv").read_text().splitlines()[0].split(",")
     assert header[:7] == ["k", "t", "r", "y_fb", "theta_hat", "u", "state"]

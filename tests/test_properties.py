@@ -116,7 +116,8 @@ def test_same_seed_same_run_to_the_last_bit(tmp_path):
     config = preset("paper-smo-gravity", "run.duration_s=5.0", "netem.master_to_slave.loss.p=0.2")
     write_run(simulate(config), tmp_path / "a")
     write_run(simulate(config), tmp_path / "b")
-    for name in ("master.csv", "slave.csv", "netem.csv", "arrivals.csv", "summary.json",
+    for name in ("master.csv", "slave.csv", "netem.csv", "master_arrivals.csv",
+                 "slave_arrivals.csv", "summary.json",
                  "config.toml"):
         assert filecmp.cmp(tmp_path / "a" / name, tmp_path / "b" / name, shallow=False), name
 
