@@ -35,24 +35,25 @@ ARRIVAL_COLUMNS = ("tick", "seq", "session", "status", "delay_ns")
 class CsvLog:
     """One CSV file with a header, written row by row and flushed on a schedule."""
 
-    def __init__(self, path: Path, columns: Sequence[str], flush_s: float = 1.0):
+    def __init__(self, path: Path, columns: Sequence[str], flush_s: float = 0.5):
         self.path = path
         self._file = open(path, "w", newline="")
         self._writer = csv.writer(self._file)
         self._writer.writerow(columns)
+        self._file.flush()
         self.rows = 0
         self._flush_s = flush_s
-        self._last_flush = None
+        self._next_flush = flush_s
 
-    def write(self, row: Sequence[Any], now_s: float | None = None) -> None:
+    def write(self, row: Sequence[Any]) -> None:
         self._writer.writerow(row)
         self.rows += 1
-        if now_s is not None:
-            if self._last_flush is None:
-                self._last_flush = now_s
-            elif now_s - self._last_flush >= self._flush_s:
-                self._file.flush()
-                self._last_flush = now_s
+
+    def maybe_flush(self, now_s: float) -> None:
+        """Flush if `flush_s` of the caller's clock has passed since the last flush."""
+        if now_s >= self._next_flush:
+            self._file.flush()
+            self._next_flush = now_s + self._flush_s
 
     def write_many(self, rows: Iterable[Sequence[Any]]) -> None:
         rows = list(rows)
@@ -63,6 +64,11 @@ class CsvLog:
         if not self._file.closed:
             self._file.flush()
             self._file.close()
+
+
+def arrival_row(a: Any) -> tuple:
+    """An `Arrival` as a row of ARRIVAL_COLUMNS."""
+    return (a.tick, a.seq, a.session, a.status, a.delay_ns)
 
 
 def write_config(run_dir: Path, config: Config) -> None:

@@ -50,6 +50,8 @@ class LinkStats:
 
 DELIVERED = "delivered"
 LOST = "lost"
+UNDELIVERED = "undelivered"
+"""Still queued when netem stopped."""
 
 Fate = tuple[int, int, int, int, int, str]
 """(packet index, packet seq, arrival ns, scheduled release ns, actual release ns, outcome);
@@ -115,3 +117,10 @@ class Link:
             self.fates.append((n, seq, arrival, release, now_ns, DELIVERED))
         st.queued = len(queue)
         return out
+
+    def abandon_queued(self) -> None:
+        """Record every packet still queued as undelivered, and forget it (netem is stopping)."""
+        for release, n, seq, arrival, _ in sorted(self._queue):
+            self.fates.append((n, seq, arrival, release, -1, UNDELIVERED))
+        self._queue.clear()
+        self.stats.queued = 0

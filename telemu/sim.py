@@ -10,7 +10,6 @@ import numpy as np
 
 from common import recording as rec
 from common.config import Config
-from common.endpoint import Arrival
 from master.core import COLUMNS as MASTER_COLUMNS
 from slave.core import COLUMNS as SLAVE_COLUMNS
 from telemu.engine import DIRECTIONS, SimResult, simulate
@@ -65,15 +64,11 @@ def write_run(result: SimResult, run_dir: Path, mode: str = "sim") -> dict[str, 
     log.close()
     for receiver, arrivals in result.arrivals.items():
         log = rec.CsvLog(run_dir / rec.ARRIVALS_CSV[receiver], rec.ARRIVAL_COLUMNS)
-        log.write_many(arrival_row(a) for a in arrivals)
+        log.write_many(rec.arrival_row(a) for a in arrivals)
         log.close()
     summary = summarize(result)
     rec.write_json(run_dir / rec.SUMMARY_JSON, summary)
     return summary
-
-
-def arrival_row(a: Arrival) -> tuple:
-    return (a.tick, a.seq, a.session, a.status, a.delay_ns)
 
 
 def recorded_deliveries(run_dir: Path) -> dict[str, list[tuple[int, int]]]:

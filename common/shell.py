@@ -1,0 +1,249 @@
+"""The process shell shared by master and slave: sockets, ticks, files, telemetry, signals.
+
+This is the thin asyncio layer around a core (`MasterCore` or `SlaveCore`):
+it reads datagrams from a real UDP socket and hands them to the core with
+the clock, runs `core.tick(k)` at absolute deadlines t0 + k T, sends what
+the core returns, and writes the rows. The core never sees a socket or a
+clock.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import os
+import signal
+import socket
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import msgpack
+
+from common import recording as rec
+from common.config import Config, load_config
+from common.ticker import DeadlineWaiter, Lateness, die_with_parent, set_timer_slack
+
+TELEMETRY_HZ = 15
+MAX_DATAGRAM = 2048
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
+    return host, int(port)
+
+
+def udp_socket(bind: tuple[str, int]) -> socket.socket:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+    sock.bind(bind)
+    sock.setblocking(False)
+    return sock
+
+
+def resolve(address: tuple[str, int]) -> tuple[str, int]:
+    """The address as recvfrom reports it (an IP, not a name)."""
+    return socket.gethostbyname(address[0]), address[1]
+
+
+class Telemetry:
+    """Fire-and-forget msgpack datagrams to the launcher; never blocks, never raises."""
+
+    def __init__(self, address: tuple[str, int] | None):
+        self.address = address
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM) if address else None
+        if self._sock:
+            self._sock.setblocking(False)
+        self.dropped = 0
+
+    def send(self, message: dict[str, Any]) -> None:
+        if self._sock is None:
+            return
+        try:
+            self._sock.sendto(msgpack.packb(message, use_bin_type=True), self.address)
+        except OSError:
+            self.dropped += 1
+
+
+def clock_for(name: str) -> Callable[[], int]:
+    """The shared clock: monotonic on one host, the (user-synchronised) wall clock across hosts."""
+    return time.monotonic_ns if name == "monotonic" else time.time_ns
+
+
+def process_arguments(prog: str, description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=description)
+    p.add_argument("--config", default=None, help="a TOML file or preset name (default: paper-asp-noload)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides")
+    p.add_argument("--bind", type=parse_address, required=True, metavar="HOST:PORT",
+                   help="the local UDP address to receive on")
+    p.add_argument("--peer", type=parse_address, required=True, metavar="HOST:PORT",
+                   help="where to send, and the only address datagrams are accepted from")
+    p.add_argument("--clock", choices=("monotonic", "wall"), default="wall",
+                   help="monotonic on one host (the launcher's choice); wall across hosts (NTP/PTP)")
+    p.add_argument("--epoch-ns", type=int, default=None,
+                   help="t0 on --clock, shared by master and slave (default: the next whole second + 2 s)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="run for S seconds (default: the config's run.duration_s)")
+    p.add_argument("--out", type=Path, default=Path("."), metavar="DIR", help="where to write files")
+    p.add_argument("--telemetry", type=parse_address, default=None, metavar="HOST:PORT")
+    p.add_argument("--parent-pid", type=int, default=None,
+                   help="exit when this process (the launcher) is gone")
+    return p
+
+
+def default_epoch(clock: Callable[[], int]) -> int:
+    now = clock()
+    return (now // 1_000_000_000 + 3) * 1_000_000_000
+
+
+def load_process_config(args: argparse.Namespace) -> Config:
+    overrides = list(args.overrides)
+    if args.duration is not None:
+        overrides.append(f"run.duration_s={args.duration!r}")
+    return load_config(args.config, overrides)
+
+
+class Shutdown:
+    """Set by SIGINT/SIGTERM, or when the parent has gone."""
+
+    def __init__(self, parent_pid: int | None):
+        self.requested = False
+        self.reason = ""
+        self.parent_pid = parent_pid
+        if parent_pid is not None:
+            die_with_parent(signal.SIGTERM)
+
+    def install(self, loop: asyncio.AbstractEventLoop) -> None:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, self.request, signal.Signals(sig).name)
+
+    def request(self, reason: str) -> None:
+        self.requested = True
+        self.reason = self.reason or reason
+
+    def check_parent(self) -> None:
+        if self.parent_pid is not None and os.getppid() != self.parent_pid:
+            self.request("parent gone")
+
+
+def run(main_coro) -> int:
+    """Run a shell's main coroutine on uvloop; returns its exit status."""
+    import uvloop
+
+    set_timer_slack(1)
+    return uvloop.run(main_coro)
+
+
+async def run_endpoint(name: str, core: Any, columns: tuple[str, ...], args: argparse.Namespace,
+                       config: Config, telemetry_fields: Callable[[Any], dict[str, Any]]) -> int:
+    """Tick a master or slave core in real time until the duration ends or a signal arrives."""
+    shutdown = Shutdown(args.parent_pid)
+    loop = asyncio.get_running_loop()
+    shutdown.install(loop)
+    clock = clock_for(args.clock)
+    t0 = args.epoch_ns if args.epoch_ns is not None else default_epoch(clock)
+    period = config.T_ns
+    n_ticks = config.ticks
+    sock = udp_socket(args.bind)
+    peer = resolve(args.peer)
+    telemetry = Telemetry(args.telemetry)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    rows = rec.CsvLog(out / f"{name}.csv", columns + ("lateness_us",))
+    arrivals = rec.CsvLog(out / rec.ARRIVALS_CSV[name], rec.ARRIVAL_COLUMNS)
+    lateness = Lateness(period)
+    waiter = DeadlineWaiter(clock)
+    counts = {"foreign": 0, "send_errors": 0}
+    telemetry_every = max(1, round(1e9 / TELEMETRY_HZ / period))
+    started_wall = time.monotonic()
+    started_cpu = time.process_time()
+
+    def drain(s: socket.socket) -> None:
+        while True:
+            try:
+                data, addr = s.recvfrom(MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                counts["recv_errors"] = counts.get("recv_errors", 0) + 1
+                return
+            if addr != peer:
+                counts["foreign"] += 1  # SPEC §11: only the configured peer is heard
+                continue
+            arrivals.write(rec.arrival_row(core.receive(data, clock() - t0)))
+
+    telemetry.send({"p": name, "event": "ready", "pid": os.getpid()})
+    k = 0
+    try:
+        while k < n_ticks and not shutdown.requested:
+            late = await waiter.wait(t0 + k * period, (sock,), drain)
+            drain(sock)
+            datagram, row = core.tick(k, clock() - t0)
+            try:
+                sock.sendto(datagram, peer)
+            except OSError:
+                counts["send_errors"] += 1
+            lateness.add(late)
+            rows.write(row + (late / 1e3,))
+            if k % telemetry_every == 0:
+                now_s = k * period / 1e9
+                rows.maybe_flush(now_s)
+                arrivals.maybe_flush(now_s)
+                telemetry.send({"p": name, "k": k, "t": now_s, "late_p99_us":
+                                lateness.recent_p99_us(), "overruns": lateness.overruns,
+                                "state": core.state.value, **telemetry_fields(core)})
+            if k % 1000 == 0:
+                shutdown.check_parent()
+            k += 1
+    finally:
+        rows.close()
+        arrivals.close()
+        wall = time.monotonic() - started_wall
+        stats = {
+            "name": name, "ticks": k, "rows": rows.rows, "session": core.outbox.session,
+            "stopped_by": shutdown.reason or "duration", "epoch_ns": t0, "clock": args.clock,
+            "lateness_us": lateness.summary_us(), "overruns": lateness.overruns,
+            "cpu_s": time.process_time() - started_cpu, "wall_s": wall,
+            "sent": core.outbox.sent, "regulator": dataclasses.asdict(core.regulator.stats),
+            "rejected": dict(core.inbox.rejected), "resyncs": core.inbox.resyncs,
+            "state_changes": core.machine.transitions, **counts,
+        }
+        rec.write_json(out / f"{name}_stats.json", stats)
+        telemetry.send({"p": name, "event": "done", "ticks": k})
+        sock.close()
+    return 0
+
+
+def endpoint_main(name: str, description: str, make_core: Callable[[Config, int], Any],
+                  columns: tuple[str, ...], fields: tuple[str, ...], argv: list[str] | None) -> int:
+    """`python -m master|slave`: parse, validate the config, and run the core in real time.
+
+    `fields` names the row columns that go out as telemetry.
+    """
+    import secrets
+
+    from common.schema import ConfigError
+
+    args = process_arguments(f"telemu {name}", description).parse_args(argv)
+    try:
+        config = load_process_config(args)
+    except ConfigError as e:
+        print(f"telemu {name}: {e}", file=sys.stderr)
+        return 2
+    core = make_core(config, secrets.randbits(32))
+    index = [columns.index(f) for f in fields]
+
+    def telemetry_fields(c: Any) -> dict[str, Any]:
+        row = c.last
+        st = c.regulator.stats
+        return {**{f: row[i] for f, i in zip(fields, index)}, "occupancy": st.occupancy,
+                "underruns": st.underruns, "late": st.late, "received": st.packets,
+                "duplicates": st.duplicate_packets, "rescued": st.rescued,
+                "rejected": sum(c.inbox.rejected.values()), "delay_ms": c.inbox.last_delay_ns / 1e6,
+                "sent": c.outbox.sent}
+
+    return run(run_endpoint(name, core, columns, args, config, telemetry_fields))

@@ -1,0 +1,110 @@
+"""Soft real-time waiting for the process shells (SPEC §2, §12).
+
+asyncio's `call_at` wakes ~0.5 ms late and uvloop's 1 ms timers fire early,
+so a shell waits for a deadline in three stages:
+
+1. coarse: `await asyncio.sleep` until `coarse_ns` before the deadline, so
+   the event loop runs signals and anything else it has (at 1 kHz this is
+   just one `sleep(0)` per tick);
+2. fine: `select` on the process's sockets until `spin_ns` before the
+   deadline, handing every datagram that arrives to the caller at once, so
+   arrivals are never held back by the wait;
+3. spin: a brief busy-wait to the deadline itself.
+
+With the kernel's timer slack set to 1 ns (`set_timer_slack`) the fine
+stage wakes within a few µs of its timeout; the spin covers the rest.
+Lateness is measured, never hidden: a late deadline returns at once.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import ctypes
+import ctypes.util
+import select
+import socket
+import time
+from typing import Callable, Sequence
+
+import numpy as np
+
+PR_SET_TIMERSLACK = 29
+PR_SET_PDEATHSIG = 1
+
+
+def _prctl(option: int, value: int) -> bool:
+    """Linux prctl(2); False where it is not available."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        return libc.prctl(option, value, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def set_timer_slack(ns: int = 1) -> bool:
+    """Ask the kernel to fire this process's timers within `ns` (default slack is 50 µs)."""
+    return _prctl(PR_SET_TIMERSLACK, ns)
+
+
+def die_with_parent(signum: int) -> bool:
+    """Have the kernel send `signum` to this process when its parent dies."""
+    return _prctl(PR_SET_PDEATHSIG, signum)
+
+
+class DeadlineWaiter:
+    def __init__(self, clock: Callable[[], int] = time.monotonic_ns, spin_ns: int = 40_000,
+                 coarse_ns: int = 2_000_000):
+        self.clock = clock
+        self.spin_ns = spin_ns
+        self.coarse_ns = coarse_ns
+
+    async def wait(self, deadline_ns: int, sockets: Sequence[socket.socket],
+                   on_readable: Callable[[socket.socket], None]) -> int:
+        """Wait until deadline_ns, serving readable sockets meanwhile; returns the lateness, ns."""
+        clock = self.clock
+        remaining = deadline_ns - clock()
+        if remaining > self.coarse_ns:
+            await asyncio.sleep((remaining - self.coarse_ns) / 1e9)
+        else:
+            await asyncio.sleep(0)
+        spin = self.spin_ns
+        while True:
+            remaining = deadline_ns - clock()
+            if remaining <= spin:
+                break
+            readable, _, _ = select.select(sockets, (), (), (remaining - spin) / 1e9)
+            for sock in readable:
+                on_readable(sock)
+        while clock() < deadline_ns:
+            pass
+        return clock() - deadline_ns
+
+
+class Lateness:
+    """Per-event lateness in ns, with recent and whole-run percentiles."""
+
+    def __init__(self, period_ns: int):
+        self.period_ns = period_ns
+        self._values: list[int] = []
+        self.overruns = 0
+        """Events that started a whole period or more late."""
+
+    def add(self, lateness_ns: int) -> None:
+        self._values.append(lateness_ns)
+        if lateness_ns >= self.period_ns:
+            self.overruns += 1
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+    def recent_p99_us(self, n: int = 1000) -> float:
+        recent = self._values[-n:]
+        return float(np.percentile(recent, 99)) / 1e3 if recent else 0.0
+
+    def summary_us(self) -> dict[str, float]:
+        if not self._values:
+            return {"p50": 0.0, "p99": 0.0, "p999": 0.0, "max": 0.0, "mean": 0.0, "count": 0}
+        v = np.asarray(self._values, dtype=float) / 1e3
+        return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)),
+                "p999": float(np.percentile(v, 99.9)), "max": float(v.max()),
+                "mean": float(v.mean()), "count": int(len(v))}

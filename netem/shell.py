@@ -1,0 +1,171 @@
+"""The netem process: two real UDP sockets around two `Link` cores (SPEC §8).
+
+    master --> [bind]  netem  [slave-bind] --> slave
+    master <-- [bind]  netem  [slave-bind] <-- slave
+
+Datagrams from the master arrive on `bind` and leave towards the slave from
+`slave-bind`, and the reverse; so each endpoint has exactly one peer, netem.
+A datagram is handed to its link the moment it arrives and released when
+the clock reaches its scheduled time, never before.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import os
+import socket
+import sys
+import time
+from pathlib import Path
+
+from common import recording as rec
+from common.config import load_config
+from common.schema import ConfigError
+from common.shell import (MAX_DATAGRAM, Shutdown, Telemetry, clock_for, default_epoch,
+                          parse_address, resolve, run, udp_socket)
+from common.ticker import DeadlineWaiter, Lateness
+from netem.core import DELIVERED, Link
+
+TELEMETRY_PERIOD_NS = 1_000_000_000 // 15
+IDLE_WAIT_NS = 5_000_000
+
+
+def arguments() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="telemu netem", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default=None, help="a TOML file or preset name")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides")
+    p.add_argument("--bind", type=parse_address, required=True, metavar="HOST:PORT",
+                   help="where the master sends")
+    p.add_argument("--peer", type=parse_address, required=True, metavar="HOST:PORT",
+                   help="the master's address")
+    p.add_argument("--slave-bind", type=parse_address, required=True, metavar="HOST:PORT",
+                   help="where the slave sends")
+    p.add_argument("--slave-peer", type=parse_address, required=True, metavar="HOST:PORT",
+                   help="the slave's address")
+    p.add_argument("--clock", choices=("monotonic", "wall"), default="wall")
+    p.add_argument("--epoch-ns", type=int, default=None, help="t0 for the fate log's timestamps")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after S s past the epoch (default: run until a signal)")
+    p.add_argument("--out", default=".", help="where to write netem.csv and netem_stats.json")
+    p.add_argument("--telemetry", type=parse_address, default=None, metavar="HOST:PORT")
+    p.add_argument("--parent-pid", type=int, default=None)
+    return p
+
+
+async def serve(args: argparse.Namespace) -> int:
+    config = load_config(args.config, args.overrides)
+    shutdown = Shutdown(args.parent_pid)
+    shutdown.install(asyncio.get_running_loop())
+    clock = clock_for(args.clock)
+    t0 = args.epoch_ns if args.epoch_ns is not None else default_epoch(clock)
+    stop_at = t0 + round(args.duration * 1e9) if args.duration is not None else None
+    master_side = udp_socket(args.bind)
+    slave_side = udp_socket(args.slave_bind)
+    master_addr, slave_addr = resolve(args.peer), resolve(args.slave_peer)
+    links = {d: Link(getattr(config.netem, d), config.link_seed(d))
+             for d in ("master_to_slave", "slave_to_master")}
+    m2s, s2m = links["master_to_slave"], links["slave_to_master"]
+    # Where each direction's packets come from, and where they go, from which socket.
+    routes = {master_side: (master_addr, m2s), slave_side: (slave_addr, s2m)}
+    exits = {"master_to_slave": (slave_side, slave_addr), "slave_to_master": (master_side, master_addr)}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    fates = rec.CsvLog(out / rec.NETEM_CSV, rec.NETEM_COLUMNS)
+    release_lateness = Lateness(config.T_ns)
+    counts = {"foreign": 0, "send_errors": 0, "early": 0}
+    telemetry = Telemetry(args.telemetry)
+    waiter = DeadlineWaiter(clock)
+    started_cpu = time.process_time()
+    started_wall = time.monotonic()
+
+    def drain(sock: socket.socket) -> None:
+        source, link = routes[sock]
+        while True:
+            try:
+                data, addr = sock.recvfrom(MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            if addr != source:
+                counts["foreign"] += 1
+                continue
+            link.submit(data, clock() - t0)
+
+    def release() -> None:
+        now = clock() - t0
+        for direction, link in links.items():
+            due = link.next_release_ns()
+            if due is None or due > now:
+                continue
+            sock, addr = exits[direction]
+            for data in link.release_due(now):
+                try:
+                    sock.sendto(data, addr)
+                except OSError:
+                    counts["send_errors"] += 1
+
+    def record_fates() -> None:
+        for direction, link in links.items():
+            for fate in link.fates:
+                fates.write((direction,) + fate)
+                if fate[5] == DELIVERED:
+                    if fate[4] < fate[3]:
+                        counts["early"] += 1
+                    release_lateness.add(fate[4] - fate[3])
+            link.fates.clear()
+
+    telemetry.send({"p": "netem", "event": "ready", "pid": os.getpid()})
+    next_telemetry = clock()
+    sockets = (master_side, slave_side)
+    try:
+        while not shutdown.requested and (stop_at is None or clock() < stop_at):
+            pending = [t for t in (m2s.next_release_ns(), s2m.next_release_ns()) if t is not None]
+            now = clock()
+            target = min([t0 + t for t in pending] + [now + IDLE_WAIT_NS, next_telemetry])
+            await waiter.wait(target, sockets, drain)
+            drain(master_side)
+            drain(slave_side)
+            release()
+            record_fates()
+            now = clock()
+            if now >= next_telemetry:
+                next_telemetry = now + TELEMETRY_PERIOD_NS
+                fates.maybe_flush((now - t0) / 1e9)
+                shutdown.check_parent()
+                telemetry.send({"p": "netem", "t": (now - t0) / 1e9,
+                                "release_p99_us": release_lateness.recent_p99_us(),
+                                "early": counts["early"], "foreign": counts["foreign"],
+                                "links": {d: {"seed": l.seed, **dataclasses.asdict(l.stats),
+                                              "mean_delay_ms": l.stats.mean_delay_ms}
+                                          for d, l in links.items()}})
+    finally:
+        for link in links.values():
+            link.abandon_queued()
+        record_fates()
+        fates.close()
+        rec.write_json(out / "netem_stats.json", {
+            "name": "netem", "stopped_by": shutdown.reason or "duration", "epoch_ns": t0,
+            "seeds": {d: l.seed for d, l in links.items()},
+            "links": {d: {**dataclasses.asdict(l.stats), "mean_delay_ms": l.stats.mean_delay_ms,
+                          "queued_at_exit": l.stats.queued} for d, l in links.items()},
+            "release_lateness_us": release_lateness.summary_us(),
+            "cpu_s": time.process_time() - started_cpu, "wall_s": time.monotonic() - started_wall,
+            **counts})
+        telemetry.send({"p": "netem", "event": "done"})
+        master_side.close()
+        slave_side.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = arguments().parse_args(argv)
+    try:
+        load_config(args.config, args.overrides)
+    except ConfigError as e:
+        print(f"telemu netem: {e}", file=sys.stderr)
+        return 2
+    return run(serve(args))
