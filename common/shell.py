@@ -176,6 +176,7 @@ async def run_endpoint(name: str, core: Any, columns: tuple[str, ...], args: arg
                 continue
             arrivals.write(rec.arrival_row(core.receive(data, clock() - t0)))
 
+    lateness.warm_up()
     telemetry.send({"p": name, "event": "ready", "pid": os.getpid()})
     k = 0
     try:

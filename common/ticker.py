@@ -89,6 +89,13 @@ class Lateness:
         self.overruns = 0
         """Events that started a whole period or more late."""
 
+    def warm_up(self) -> None:
+        """Run the percentile code once before the epoch: its first call costs milliseconds."""
+        self._values.append(0)
+        self.recent_p99_us()
+        self.summary_us()
+        self._values.clear()
+
     def add(self, lateness_ns: int) -> None:
         self._values.append(lateness_ns)
         if lateness_ns >= self.period_ns:

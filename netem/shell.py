@@ -118,6 +118,7 @@ async def serve(args: argparse.Namespace) -> int:
                     release_lateness.add(fate[4] - fate[3])
             link.fates.clear()
 
+    release_lateness.warm_up()
     telemetry.send({"p": "netem", "event": "ready", "pid": os.getpid()})
     next_telemetry = clock()
     sockets = (master_side, slave_side)

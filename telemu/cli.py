@@ -1,4 +1,4 @@
-"""The `telemu` command: sim, report and plot (and, with the real-time shells, run)."""
+"""The `telemu` command: run, sim, report, plot, and the master, slave and netem processes."""
 
 from __future__ import annotations
 
@@ -61,6 +61,24 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    from telemu import launcher
+    from telemu.report import print_summary
+
+    config = _load(args)
+    out = args.out or _default_out(args, "run")
+    summary = launcher.run(config, out, args.headless, sys.argv)
+    print_summary(summary, title=f"telemu run: {config.master.configuration}, "
+                                 f"{summary['duration_s']:.1f} s in real time "
+                                 f"(stopped by {summary['stopped_by']})")
+    print(f"run directory: {out}")
+    failed = {n: c for n, c in summary["exit_codes"].items() if c != 0}
+    if failed:
+        print(f"telemu: processes exited abnormally: {failed}; see {out}/*.log", file=sys.stderr)
+        return 1
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from telemu.report import load_summary, print_summary
 
@@ -84,6 +102,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="telemu", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
+    p = sub.add_parser("run", help="run master, slave and netem as three processes, with a dashboard")
+    _add_config_args(p)
+    p.add_argument("--headless", action="store_true", help="no dashboard: plain lines once a second")
+    p.set_defaults(func=cmd_run)
+
+    for name in PROCESS_COMMANDS:
+        sub.add_parser(name, help=f"run the {name} process alone (see telemu {name} --help)",
+                       add_help=False)
+
     p = sub.add_parser("sim", help="run in virtual time (deterministic, fast)")
     _add_config_args(p)
     p.add_argument("--replay", type=Path, metavar="RUN_DIR",
@@ -103,7 +130,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+PROCESS_COMMANDS = ("master", "slave", "netem")
+
+
+def run_process(name: str, argv: list[str]) -> int:
+    """`telemu master|slave|netem ...`: the same as `python -m master|slave|netem ...`."""
+    import runpy
+
+    sys.argv = [f"telemu {name}", *argv]
+    try:
+        runpy.run_module(name, run_name="__main__")
+    except SystemExit as e:
+        return e.code if isinstance(e.code, int) else 0
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] in PROCESS_COMMANDS:
+        return run_process(argv[0], argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
