@@ -1,0 +1,212 @@
+"""End-to-end: real processes on loopback UDP, launched by `telemu run` (SPEC §9, §10).
+
+Timing is only bounded loosely; what is asserted is behaviour: exact regulated
+delays, the P1 trajectory, replay, complete files and no orphans.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rich.cells import cell_len
+
+from common.config import load_config
+from common.recording import read_csv_columns
+from master.ideal import ideal_trajectory
+
+DURATION_S = 6.0
+
+
+def launch(out: Path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "telemu.cli", "run", "--headless", "--out",
+                             str(out), *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+@pytest.fixture(scope="module")
+def p1_run(tmp_path_factory):
+    """One real-time run under P1 conditions: U[100, 400] ms both ways, no loss, no load."""
+    out = tmp_path_factory.mktemp("rt") / "p1"
+    proc = launch(out, "paper-asp-noload", "--duration", str(DURATION_S))
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 0, stderr + stdout
+    return out, stdout
+
+
+def columns(run: Path):
+    return read_csv_columns(run / "master.csv"), read_csv_columns(run / "slave.csv")
+
+
+def test_every_played_sample_is_exactly_L_ticks_old(p1_run):
+    run, _ = p1_run
+    m, s = columns(run)
+    config = load_config(run / "config.toml")
+    L_c, L_f = config.control_ticks, config.feedback_ticks
+    n = len(s["k"])
+    assert n == len(m["k"]) == round(DURATION_S * 1000)
+    # Slave: u_slv(k) is the master's u(k - L_c), bit for bit, at every tick.
+    assert np.array_equal(s["u_seq"][L_c:], np.arange(n - L_c))
+    assert np.array_equal(s["u_slv"][L_c:], m["u"][:-L_c])
+    # Master: the feedback played at k is the slave model's state at k - L_f.
+    assert np.array_equal(m["fb_seq"][L_f:], np.arange(n - L_f))
+    assert np.array_equal(m["y_fb"][L_f:], s["theta_model"][:-L_f])
+    summary = json.loads((run / "summary.json").read_text())
+    for d in summary["directions"].values():
+        assert d["underruns"] == 0 and d["lost"] == 0 and d["sent"] == n
+    # The network really was random: delays spread over 100-400 ms, packets overtook.
+    fates = read_csv_columns(run / "netem.csv")
+    delivered = fates["outcome"] == "delivered"
+    assert set(fates["outcome"]) <= {"delivered", "undelivered"}  # in flight at the end
+    delay_ms = (fates["released_ns"] - fates["arrival_ns"])[delivered] / 1e6
+    assert delay_ms.min() >= 100 and np.percentile(delay_ms, 90) > 330
+    assert summary["directions"]["master_to_slave"]["reordered"] > n / 2
+
+
+def test_real_time_trajectory_is_the_delayed_ideal_loop(p1_run):
+    run, _ = p1_run
+    m, s = columns(run)
+    config = load_config(run / "config.toml")
+    L = config.control_ticks
+    ideal = ideal_trajectory(config, m["r"])
+    assert np.ptp(ideal) > 0.5
+    assert np.max(np.abs(s["theta_act"][L:] - ideal[:-L])) < 1e-6
+
+
+def test_replay_reproduces_the_real_time_run(p1_run, tmp_path):
+    run, _ = p1_run
+    done = subprocess.run([sys.executable, "-m", "telemu.cli", "sim", "--replay", str(run),
+                           "--out", str(tmp_path / "replay")], capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 0, done.stderr
+    gap = float(done.stdout.split("recorded| = ")[1].split()[0])
+    assert gap < 1e-9
+    replayed = read_csv_columns(tmp_path / "replay" / "slave.csv")
+    recorded = read_csv_columns(run / "slave.csv")
+    assert len(replayed["k"]) == len(recorded["k"])
+
+
+def test_headless_prints_plain_lines_and_a_summary(p1_run):
+    _, stdout = p1_run
+    lines = [l for l in stdout.splitlines() if l.startswith("t=")]
+    assert len(lines) >= DURATION_S - 1
+    assert any("master=RUNNING slave=RUNNING" in l for l in lines)
+    assert "transparency" in stdout and "run directory" in stdout
+
+
+def test_the_files_say_what_ran(p1_run):
+    run, _ = p1_run
+    meta = json.loads((run / "meta.json").read_text())
+    assert meta["mode"] == "realtime" and meta["epoch"]["kind"] == "monotonic"
+    assert set(meta["seeds"]) == {"master_to_slave", "slave_to_master"}
+    assert all(isinstance(meta["sessions"][n], int) for n in ("master", "slave"))
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["stopped_by"] == "duration" and set(summary["exit_codes"].values()) == {0}
+    for name in ("master", "slave"):
+        # Loose sanity only; the figures belong to scripts/bench_realtime.py.
+        assert 0 <= summary["lateness_us"][name]["p50"] < 5000
+    assert summary["netem_early_releases"] == 0
+
+
+def test_dashboard_frame_fits_80x24_with_every_panel_and_live_numbers(p1_run):
+    run, _ = p1_run
+    frame = (run / "dashboard.txt").read_text().rstrip("\n").splitlines()
+    assert len(frame) <= 24 and max(cell_len(l) for l in frame) <= 80
+    text = "\n".join(frame)
+    for needed in ("processes", "angles", "currents", "network and regulators", "seeds",
+                   "master", "slave", "netem", "rate Hz", "p99 µs", "overruns", "RUNNING",
+                   "r ", "x̂", "θ_model", "θ_act", "u (A)", "u_aux (A)", "load (N m)",
+                   "m→s", "s→m", "loss", "dup", "reord", "delay now/min/mean/max", "occ",
+                   "under", "late"):
+        assert needed in text, needed
+    master_row = next(l for l in frame if l.startswith("│ master"))
+    rate = float(master_row.split()[2])
+    assert 800 < rate < 1200  # a live tick rate, not a placeholder
+    assert "—" not in next(l for l in frame if "m→s" in l and "%" in l)
+
+
+def _wait_for_ticks(run: Path, name: str, ticks: int, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    path = run / f"{name}.csv"
+    while time.monotonic() < deadline:
+        if path.is_file() and path.stat().st_size > ticks * 60:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"{name} did not reach {ticks} ticks")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_ends_the_run_with_complete_files(tmp_path, sig):
+    run = tmp_path / "run"
+    proc = launch(run, "paper-smo-gravity", "--duration", "60")
+    _wait_for_ticks(run, "slave", 1500)
+    proc.send_signal(sig)
+    stdout, stderr = proc.communicate(timeout=30)
+    assert proc.returncode == 0, stderr
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["stopped_by"] == signal.Signals(sig).name
+    assert set(summary["exit_codes"].values()) == {0}
+    for name in ("master", "slave"):
+        stats = json.loads((run / f"{name}_stats.json").read_text())
+        assert stats["stopped_by"] == "SIGTERM"
+        rows = (run / f"{name}.csv").read_text().splitlines()
+        # Complete: a header, one row per tick executed, and no torn last line.
+        assert len(rows) - 1 == stats["ticks"] == stats["rows"] > 1000
+        assert len(rows[-1].split(",")) == len(rows[0].split(","))
+    assert 1000 < summary["ticks"] < 60_000
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return "\nState:\tZ" not in f.read()
+    except FileNotFoundError:
+        return False
+
+
+def test_killing_the_launcher_leaves_no_orphans(tmp_path):
+    run = tmp_path / "run"
+    proc = launch(run, "paper-asp-noload", "--duration", "60")
+    _wait_for_ticks(run, "slave", 500)
+    pids = json.loads((run / "processes.json").read_text())
+    children = [pids[n] for n in ("master", "slave", "netem")]
+    assert all(_alive(p) for p in children)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    killed_at = time.monotonic()
+    while any(_alive(p) for p in children) and time.monotonic() - killed_at < 5:
+        time.sleep(0.05)
+    assert not any(_alive(p) for p in children)
+    assert time.monotonic() - killed_at < 2.0
+    # Each child still finished its files on the way out.
+    for name in ("master", "slave"):
+        stats = json.loads((run / f"{name}_stats.json").read_text())
+        assert stats["stopped_by"] in ("SIGTERM", "parent gone")
+
+
+@pytest.mark.skipif(shutil.which("tmux") is None, reason="tmux is not installed")
+def test_the_dashboard_in_an_80x24_terminal(tmp_path):
+    """The dashboard as a user sees it: `telemu run` in a real 80x24 tmux pane."""
+    session = f"telemu-test-{os.getpid()}"
+    run = tmp_path / "run"
+    command = f"{sys.executable} -m telemu.cli run paper-asp-noload --duration 6 --out {run}"
+    subprocess.run(["tmux", "new-session", "-d", "-s", session, "-x", "80", "-y", "24",
+                    f"cd {os.getcwd()} && {command}; sleep 30"], check=True)
+    try:
+        _wait_for_ticks(run, "slave", 3000)
+        screen = subprocess.run(["tmux", "capture-pane", "-p", "-t", session], check=True,
+                                capture_output=True, text=True).stdout
+    finally:
+        subprocess.run(["tmux", "kill-session", "-t", session], check=False)
+    lines = screen.rstrip("\n").splitlines()
+    assert len(lines) <= 24 and max(cell_len(l) for l in lines) <= 80
+    for needed in ("processes", "angles", "currents", "network and regulators", "RUNNING", "m→s"):
+        assert needed in screen, screen
