@@ -159,8 +159,8 @@ async def run_endpoint(name: str, core: Any, columns: tuple[str, ...], args: arg
     waiter = DeadlineWaiter(clock)
     counts = {"foreign": 0, "send_errors": 0}
     telemetry_every = max(1, round(1e9 / TELEMETRY_HZ / period))
-    started_wall = time.monotonic()
-    started_cpu = time.process_time()
+    # CPU and wall time are counted from the first tick: start-up is not the 1 kHz load.
+    started_wall = started_cpu = None
 
     def drain(s: socket.socket) -> None:
         while True:
@@ -181,7 +181,9 @@ async def run_endpoint(name: str, core: Any, columns: tuple[str, ...], args: arg
     k = 0
     try:
         while k < n_ticks and not shutdown.requested:
-            late = await waiter.wait(t0 + k * period, (sock,), drain)
+            # Arrivals wait in the socket and are all handed in just before the tick's
+            # playout, so waking for each one would change nothing but the CPU load.
+            late = await waiter.wait(t0 + k * period, (), drain)
             drain(sock)
             datagram, row = core.tick(k, clock() - t0)
             try:
@@ -190,6 +192,8 @@ async def run_endpoint(name: str, core: Any, columns: tuple[str, ...], args: arg
                 counts["send_errors"] += 1
             lateness.add(late)
             rows.write(row + (late / 1e3,))
+            if started_wall is None:
+                started_wall, started_cpu = time.monotonic(), time.process_time()
             if k % telemetry_every == 0:
                 now_s = k * period / 1e9
                 rows.maybe_flush(now_s)
@@ -203,12 +207,13 @@ async def run_endpoint(name: str, core: Any, columns: tuple[str, ...], args: arg
     finally:
         rows.close()
         arrivals.close()
-        wall = time.monotonic() - started_wall
+        wall = time.monotonic() - started_wall if started_wall is not None else 0.0
+        cpu = time.process_time() - started_cpu if started_cpu is not None else 0.0
         stats = {
             "name": name, "ticks": k, "rows": rows.rows, "session": core.outbox.session,
             "stopped_by": shutdown.reason or "duration", "epoch_ns": t0, "clock": args.clock,
             "lateness_us": lateness.summary_us(), "overruns": lateness.overruns,
-            "cpu_s": time.process_time() - started_cpu, "wall_s": wall,
+            "cpu_s": cpu, "wall_s": wall,
             "sent": core.outbox.sent, "regulator": dataclasses.asdict(core.regulator.stats),
             "rejected": dict(core.inbox.rejected), "resyncs": core.inbox.resyncs,
             "state_changes": core.machine.transitions, **counts,

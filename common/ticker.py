@@ -4,11 +4,12 @@ asyncio's `call_at` wakes ~0.5 ms late and uvloop's 1 ms timers fire early,
 so a shell waits for a deadline in three stages:
 
 1. coarse: `await asyncio.sleep` until `coarse_ns` before the deadline, so
-   the event loop runs signals and anything else it has (at 1 kHz this is
-   just one `sleep(0)` per tick);
-2. fine: `select` on the process's sockets until `spin_ns` before the
-   deadline, handing every datagram that arrives to the caller at once, so
-   arrivals are never held back by the wait;
+   the event loop runs signals and anything else it has (at 1 kHz the wait
+   is shorter than that, and the loop just gets a turn every `yield_every`
+   waits);
+2. fine: `select` on the given sockets until `spin_ns` before the deadline,
+   handing every datagram that arrives to the caller at once (netem needs
+   its arrival times); with no sockets this is a plain precise sleep;
 3. spin: a brief busy-wait to the deadline itself.
 
 With the kernel's timer slack set to 1 ns (`set_timer_slack`) the fine
@@ -53,19 +54,22 @@ def die_with_parent(signum: int) -> bool:
 
 class DeadlineWaiter:
     def __init__(self, clock: Callable[[], int] = time.monotonic_ns, spin_ns: int = 40_000,
-                 coarse_ns: int = 2_000_000):
+                 coarse_ns: int = 2_000_000, yield_every: int = 10):
         self.clock = clock
         self.spin_ns = spin_ns
         self.coarse_ns = coarse_ns
+        self.yield_every = yield_every
+        self._waits = 0
 
     async def wait(self, deadline_ns: int, sockets: Sequence[socket.socket],
                    on_readable: Callable[[socket.socket], None]) -> int:
         """Wait until deadline_ns, serving readable sockets meanwhile; returns the lateness, ns."""
         clock = self.clock
         remaining = deadline_ns - clock()
+        self._waits += 1
         if remaining > self.coarse_ns:
             await asyncio.sleep((remaining - self.coarse_ns) / 1e9)
-        else:
+        elif self._waits % self.yield_every == 0:
             await asyncio.sleep(0)
         spin = self.spin_ns
         while True:

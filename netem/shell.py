@@ -77,9 +77,9 @@ async def serve(args: argparse.Namespace) -> int:
     release_lateness = Lateness(config.T_ns)
     counts = {"foreign": 0, "send_errors": 0, "early": 0}
     telemetry = Telemetry(args.telemetry)
-    waiter = DeadlineWaiter(clock)
-    started_cpu = time.process_time()
-    started_wall = time.monotonic()
+    # A shorter spin than the endpoints': netem waits once per packet, not once per tick.
+    waiter = DeadlineWaiter(clock, spin_ns=15_000)
+    started_wall = started_cpu = None
 
     def drain(sock: socket.socket) -> None:
         source, link = routes[sock]
@@ -133,6 +133,8 @@ async def serve(args: argparse.Namespace) -> int:
             release()
             record_fates()
             now = clock()
+            if started_wall is None and now >= t0:
+                started_wall, started_cpu = time.monotonic(), time.process_time()
             if now >= next_telemetry:
                 next_telemetry = now + TELEMETRY_PERIOD_NS
                 fates.maybe_flush((now - t0) / 1e9)
@@ -154,7 +156,8 @@ async def serve(args: argparse.Namespace) -> int:
             "links": {d: {**dataclasses.asdict(l.stats), "mean_delay_ms": l.stats.mean_delay_ms,
                           "queued_at_exit": l.stats.queued} for d, l in links.items()},
             "release_lateness_us": release_lateness.summary_us(),
-            "cpu_s": time.process_time() - started_cpu, "wall_s": time.monotonic() - started_wall,
+            "cpu_s": time.process_time() - started_cpu if started_cpu is not None else 0.0,
+            "wall_s": time.monotonic() - started_wall if started_wall is not None else 0.0,
             **counts})
         telemetry.send({"p": "netem", "event": "done"})
         master_side.close()

@@ -1,0 +1,101 @@
+"""Real-time figures of `telemu run` against reference tickers measured in the same run (SPEC §12).
+
+Starts a headless `telemu run` and, on the same epoch and for the same time,
+three reference tickers in their own processes (scripts/tickers.py): the
+blocking time.sleep floor, asyncio's call_at, and uvloop's call_at. Prints
+for master and slave the tick lateness p50/p99/p99.9/max and overruns, CPU
+per process, netem's release lateness and early releases, each beside the
+references, with ratios.
+
+    python scripts/bench_realtime.py [--duration 30] [--preset paper-asp-noload] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+REFERENCES = ("floor", "naive", "uvloop")
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--duration", type=float, default=30.0)
+    p.add_argument("--preset", default="paper-asp-noload")
+    p.add_argument("--json", type=Path)
+    args = p.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        run = Path(tmp) / "run"
+        launcher = subprocess.Popen([sys.executable, "-m", "telemu.cli", "run", args.preset,
+                                     "--headless", "--duration", str(args.duration), "--out", str(run)],
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=ROOT)
+        while not (run / "processes.json").is_file():
+            if launcher.poll() is not None:
+                raise SystemExit(f"telemu run failed: {launcher.stderr.read()}")
+            time.sleep(0.02)
+        time.sleep(0.05)
+        commands = json.loads((run / "processes.json").read_text())["commands"]["master"]
+        epoch = int(commands[commands.index("--epoch-ns") + 1])
+        refs = {kind: subprocess.Popen([sys.executable, str(ROOT / "scripts" / "tickers.py"), kind,
+                                        "--epoch-ns", str(epoch), "--duration", str(args.duration),
+                                        "--json", str(Path(tmp) / f"{kind}.json")])
+                for kind in REFERENCES}
+        launcher.wait()
+        for proc in refs.values():
+            proc.wait()
+        if launcher.returncode != 0:
+            raise SystemExit(f"telemu run failed: {launcher.stderr.read()}")
+        ref = {k: json.loads((Path(tmp) / f"{k}.json").read_text()) for k in REFERENCES}
+        summary = json.loads((run / "summary.json").read_text())
+
+    floor, naive = ref["floor"], ref["naive"]
+    report = {"duration_s": args.duration, "preset": args.preset, "references": ref,
+              "project": {}, "ratios": {}}
+    print(f"telemu run {args.preset}, {args.duration:g} s at 1 kHz, headless; references in the same run\n")
+    print(f"{'tick lateness (µs)':28s} {'p50':>8s} {'p99':>8s} {'p99.9':>8s} {'max':>8s} {'overruns':>8s} {'CPU':>6s}")
+
+    def line(label: str, f: dict, overruns, cpu) -> None:
+        over = f"{overruns}" if overruns is not None else "—"
+        print(f"{label:28s} {f['p50']:8.1f} {f['p99']:8.1f} {f['p999']:8.1f} {f['max']:8.1f} "
+              f"{over:>8s} {100 * cpu:5.1f}%")
+
+    for name in ("master", "slave"):
+        f = summary["lateness_us"][name]
+        cpu = summary["cpu_fraction"][name]
+        line(f"telemu {name}", f, summary["overruns"][name], cpu)
+        report["project"][name] = {**f, "overruns": summary["overruns"][name], "cpu_fraction": cpu}
+        report["ratios"][name] = {
+            "p50_vs_floor": f["p50"] / floor["p50"], "p99_vs_floor": f["p99"] / floor["p99"],
+            "naive_p50_vs_ours": naive["p50"] / f["p50"]}
+    for kind, label in (("floor", "floor: time.sleep"), ("naive", "naive: asyncio call_at"),
+                        ("uvloop", "uvloop call_at")):
+        line(label, ref[kind], None, ref[kind]["cpu_fraction"])
+
+    nf = summary["netem_release_lateness_us"]
+    cpu = summary["cpu_fraction"]["netem"]
+    print(f"\n{'netem release lateness (µs)':28s} {nf['p50']:8.1f} {nf['p99']:8.1f} {nf['p999']:8.1f} "
+          f"{nf['max']:8.1f}   early {summary['netem_early_releases']}  CPU {100 * cpu:.1f}%")
+    report["project"]["netem"] = {**nf, "early": summary["netem_early_releases"], "cpu_fraction": cpu}
+    report["ratios"]["netem"] = {"p50_vs_floor": nf["p50"] / floor["p50"],
+                                 "p99_vs_floor": nf["p99"] / floor["p99"]}
+
+    print("\nratios (target: within 1.3x of the floor at p50 and p99; naive/ours >= 5 at p50)")
+    for name, r in report["ratios"].items():
+        extra = f"   naive/ours p50 {r['naive_p50_vs_ours']:5.1f}x" if "naive_p50_vs_ours" in r else ""
+        print(f"  {name:7s} p50 {r['p50_vs_floor']:5.2f}x floor   p99 {r['p99_vs_floor']:5.2f}x floor{extra}")
+    d = summary["directions"]
+    print(f"\nunderruns m→s {d['master_to_slave']['underruns']}, s→m {d['slave_to_master']['underruns']}; "
+          f"transparency max {summary['transparency_max_rad']:.2e} rad")
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

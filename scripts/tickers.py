@@ -1,0 +1,90 @@
+"""Reference tickers for scripts/bench_realtime.py, each run in its own process at 1 kHz.
+
+    floor   a plain blocking time.sleep to each absolute deadline: what the OS gives Python
+    naive   asyncio's default loop, loop.call_at for each deadline
+    uvloop  the same call_at ticker on uvloop
+
+    python scripts/tickers.py floor|naive|uvloop --epoch-ns N --duration S --json FILE
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+import time
+
+import numpy as np
+
+
+def summarize(lateness_ns: list[int], cpu_s: float, wall_s: float) -> dict:
+    v = np.asarray(lateness_ns, dtype=float) / 1e3
+    return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)),
+            "p999": float(np.percentile(v, 99.9)), "max": float(v.max()), "count": len(v),
+            "early": int(np.sum(v < 0)), "cpu_fraction": cpu_s / wall_s if wall_s else 0.0}
+
+
+def floor(t0: int, period: int, n: int) -> list[int]:
+    out = []
+    for k in range(n):
+        deadline = t0 + k * period
+        remaining = deadline - time.monotonic_ns()
+        if remaining > 0:
+            time.sleep(remaining / 1e9)
+        out.append(time.monotonic_ns() - deadline)
+    return out
+
+
+def call_at_ticker(t0: int, period: int, n: int) -> tuple[asyncio.Future, list[int]]:
+    """loop.call_at on the loop's own clock (time.monotonic), as a naive user would write it."""
+    loop = asyncio.get_running_loop()
+    done = loop.create_future()
+    out: list[int] = []
+
+    def tick(k: int) -> None:
+        deadline = t0 + k * period
+        out.append(time.monotonic_ns() - deadline)
+        if k + 1 == n:
+            done.set_result(None)
+            return
+        loop.call_at((t0 + (k + 1) * period) / 1e9, tick, k + 1)
+
+    loop.call_at(t0 / 1e9, tick, 0)
+    return done, out
+
+
+async def run_call_at(t0: int, period: int, n: int) -> list[int]:
+    done, out = call_at_ticker(t0, period, n)
+    await done
+    return out
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("kind", choices=("floor", "naive", "uvloop"))
+    p.add_argument("--epoch-ns", type=int, required=True)
+    p.add_argument("--duration", type=float, required=True)
+    p.add_argument("--period-ns", type=int, default=1_000_000)
+    p.add_argument("--json", required=True)
+    args = p.parse_args()
+    n = round(args.duration * 1e9 / args.period_ns)
+    while time.monotonic_ns() < args.epoch_ns - 50_000_000:
+        time.sleep(0.01)
+    cpu0, wall0 = time.process_time(), time.monotonic()
+    if args.kind == "floor":
+        lateness = floor(args.epoch_ns, args.period_ns, n)
+    elif args.kind == "naive":
+        lateness = asyncio.run(run_call_at(args.epoch_ns, args.period_ns, n))
+    else:
+        import uvloop
+
+        lateness = uvloop.run(run_call_at(args.epoch_ns, args.period_ns, n))
+    result = summarize(lateness, time.process_time() - cpu0, time.monotonic() - wall0)
+    with open(args.json, "w") as f:
+        json.dump(result, f)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
