@@ -13,7 +13,8 @@ from dataclasses import dataclass
 
 from common import codec
 from common.codec import Datagram, Kind, Rejection
-from common.regulator import DelayRegulator
+from common.regulator import DelayRegulator, Playout
+from common.states import State, StateMachine, Watchdog
 
 ACCEPTED = "ok"
 DUPLICATE = "dup"
@@ -103,3 +104,40 @@ class Inbox:
         self.last_delay_ns = now_ns - d.send_time_ns
         status = DUPLICATE if reg.stats.duplicate_packets != before else ACCEPTED
         return Arrival(tick, d.seq, d.session, status, self.last_delay_ns)
+
+
+class EndpointCore:
+    """What master and slave cores share: a regulated stream in, a stream out, a state machine.
+
+    A subclass's `tick(k, now_ns)` starts with `self._play(k)` and returns the
+    datagram to send and the CSV row.
+    """
+
+    def __init__(self, config, inbound: Kind, delay_ticks: int, initial, transitions,
+                 watchdog_ms: float, session: int, key: bytes | None):
+        self.regulator = DelayRegulator(delay_ticks, initial, config.regulator.cells,
+                                        config.regulator.mode)
+        self.inbox = Inbox(inbound, self.regulator, key)
+        outbound = Kind.FEEDBACK if inbound == Kind.CONTROL else Kind.CONTROL
+        self.outbox = Outbox(outbound, session, key)
+        self.machine = StateMachine(transitions)
+        self.watchdog = Watchdog(max(1, round(watchdog_ms / config.run.tick_ms)))
+        self.next_tick = 0
+        self.last: tuple = ()
+        """The last row, for telemetry."""
+
+    @property
+    def state(self) -> State:
+        return self.machine.state
+
+    def receive(self, data: bytes, now_ns: int) -> Arrival:
+        """A datagram arrived at now_ns (ns since the epoch), before tick `next_tick`."""
+        return self.inbox.receive(data, self.next_tick, now_ns)
+
+    def _play(self, k: int) -> tuple[Playout, State]:
+        """Start tick k: play the regulator and let the watchdog judge the result."""
+        if k != self.next_tick:
+            raise ValueError(f"tick {k} out of order; expected {self.next_tick}")
+        self.next_tick = k + 1
+        played = self.regulator.play(k)
+        return played, self.machine.fire(self.watchdog.observe(not played.underrun))

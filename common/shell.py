@@ -74,24 +74,29 @@ def clock_for(name: str) -> Callable[[], int]:
     return time.monotonic_ns if name == "monotonic" else time.time_ns
 
 
-def process_arguments(prog: str, description: str) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description=description)
+def add_common_arguments(p: argparse.ArgumentParser) -> None:
+    """The options every process takes, besides its addresses."""
     p.add_argument("--config", default=None, help="a TOML file or preset name (default: paper-asp-noload)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides")
-    p.add_argument("--bind", type=parse_address, required=True, metavar="HOST:PORT",
-                   help="the local UDP address to receive on")
-    p.add_argument("--peer", type=parse_address, required=True, metavar="HOST:PORT",
-                   help="where to send, and the only address datagrams are accepted from")
     p.add_argument("--clock", choices=("monotonic", "wall"), default="wall",
                    help="monotonic on one host (the launcher's choice); wall across hosts (NTP/PTP)")
     p.add_argument("--epoch-ns", type=int, default=None,
-                   help="t0 on --clock, shared by master and slave (default: the next whole second + 2 s)")
+                   help="t0 on --clock, shared by all processes (default: the next whole second + 2 s)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="run for S seconds (default: the config's run.duration_s)")
+                   help="run for S seconds (default: the config's run.duration_s; netem: until a signal)")
     p.add_argument("--out", type=Path, default=Path("."), metavar="DIR", help="where to write files")
     p.add_argument("--telemetry", type=parse_address, default=None, metavar="HOST:PORT")
     p.add_argument("--parent-pid", type=int, default=None,
                    help="exit when this process (the launcher) is gone")
+
+
+def process_arguments(prog: str, description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=description)
+    p.add_argument("--bind", type=parse_address, required=True, metavar="HOST:PORT",
+                   help="the local UDP address to receive on")
+    p.add_argument("--peer", type=parse_address, required=True, metavar="HOST:PORT",
+                   help="where to send, and the only address datagrams are accepted from")
+    add_common_arguments(p)
     return p
 
 

@@ -10,9 +10,8 @@ from __future__ import annotations
 
 from common.codec import Kind
 from common.config import Config
-from common.endpoint import Arrival, Inbox, Outbox
-from common.regulator import DelayRegulator
-from common.states import MASTER_TRANSITIONS, State, StateMachine, Watchdog
+from common.endpoint import EndpointCore
+from common.states import MASTER_TRANSITIONS
 from master.controllers import (AstromSmithPredictor, PidOnFeedback, SlidingModeObserver,
                                 SmithPredictor)
 from master.pid import PID
@@ -35,45 +34,23 @@ def make_controller(config: Config):
     return SlidingModeObserver(pid, nominal, T, n, m.smo.c, m.smo.d, m.smo.initial_offset_rad)
 
 
-class MasterCore:
+class MasterCore(EndpointCore):
     def __init__(self, config: Config, session: int, key: bytes | None = None):
-        self.config = config
+        super().__init__(config, Kind.FEEDBACK, config.feedback_ticks, (0.0, 0.0),
+                         MASTER_TRANSITIONS, config.master.degraded_ms, session, key)
         self.T = config.T
         self.reference = config.master.reference
         self.controller = make_controller(config)
-        self.regulator = DelayRegulator(config.feedback_ticks, (0.0, 0.0), config.regulator.cells,
-                                        config.regulator.mode)
-        self.inbox = Inbox(Kind.FEEDBACK, self.regulator, key)
-        self.outbox = Outbox(Kind.CONTROL, session, key)
-        self.machine = StateMachine(MASTER_TRANSITIONS)
-        self.watchdog = Watchdog(max(1, round(config.master.degraded_ms / config.run.tick_ms)))
-        self.next_tick = 0
-        self.reference_override: float | None = None
-        """Set by the shell for keyboard control; replaces r while not None."""
-        self.last: tuple = ()
-
-    @property
-    def state(self) -> State:
-        return self.machine.state
-
-    def receive(self, data: bytes, now_ns: int) -> Arrival:
-        """A feedback datagram arrived at now_ns (ns since the epoch)."""
-        return self.inbox.receive(data, self.next_tick, now_ns)
 
     def tick(self, k: int, now_ns: int) -> tuple[bytes, tuple]:
         """Run tick k; returns the control datagram to send and the CSV row."""
-        if k != self.next_tick:
-            raise ValueError(f"tick {k} out of order; expected {self.next_tick}")
-        self.next_tick = k + 1
-        t = k * self.T
-        played = self.regulator.play(k)
-        state = self.machine.fire(self.watchdog.observe(not played.underrun))
+        played, state = self._play(k)
         theta_fb, omega_fb = played.value
-        r = self.reference.value(t) if self.reference_override is None else self.reference_override
+        r = self.reference.value(k * self.T)
         c = self.controller
         u = c.update(r, theta_fb, omega_fb)
         datagram = self.outbox.datagram(k, now_ns, (u,))
         st = self.regulator.stats
-        row = self.last = (k, t, r, theta_fb, c.theta_hat, u, state.value, omega_fb, played.seq,
-                           st.occupancy, st.underruns)
+        row = self.last = (k, k * self.T, r, theta_fb, c.theta_hat, u, state.value, omega_fb,
+                           played.seq, st.occupancy, st.underruns)
         return datagram, row

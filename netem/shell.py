@@ -18,13 +18,12 @@ import os
 import socket
 import sys
 import time
-from pathlib import Path
 
 from common import recording as rec
 from common.config import load_config
 from common.schema import ConfigError
-from common.shell import (MAX_DATAGRAM, Shutdown, Telemetry, clock_for, default_epoch,
-                          parse_address, resolve, run, udp_socket)
+from common.shell import (MAX_DATAGRAM, Shutdown, Telemetry, add_common_arguments, clock_for,
+                          default_epoch, parse_address, resolve, run, udp_socket)
 from common.ticker import DeadlineWaiter, Lateness
 from netem.core import DELIVERED, Link
 
@@ -35,8 +34,6 @@ IDLE_WAIT_NS = 5_000_000
 def arguments() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="telemu netem", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", default=None, help="a TOML file or preset name")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides")
     p.add_argument("--bind", type=parse_address, required=True, metavar="HOST:PORT",
                    help="where the master sends")
     p.add_argument("--peer", type=parse_address, required=True, metavar="HOST:PORT",
@@ -45,13 +42,7 @@ def arguments() -> argparse.ArgumentParser:
                    help="where the slave sends")
     p.add_argument("--slave-peer", type=parse_address, required=True, metavar="HOST:PORT",
                    help="the slave's address")
-    p.add_argument("--clock", choices=("monotonic", "wall"), default="wall")
-    p.add_argument("--epoch-ns", type=int, default=None, help="t0 for the fate log's timestamps")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="stop after S s past the epoch (default: run until a signal)")
-    p.add_argument("--out", default=".", help="where to write netem.csv and netem_stats.json")
-    p.add_argument("--telemetry", type=parse_address, default=None, metavar="HOST:PORT")
-    p.add_argument("--parent-pid", type=int, default=None)
+    add_common_arguments(p)
     return p
 
 
@@ -71,7 +62,7 @@ async def serve(args: argparse.Namespace) -> int:
     # Where each direction's packets come from, and where they go, from which socket.
     routes = {master_side: (master_addr, m2s), slave_side: (slave_addr, s2m)}
     exits = {"master_to_slave": (slave_side, slave_addr), "slave_to_master": (master_side, master_addr)}
-    out = Path(args.out)
+    out = args.out
     out.mkdir(parents=True, exist_ok=True)
     fates = rec.CsvLog(out / rec.NETEM_CSV, rec.NETEM_COLUMNS)
     release_lateness = Lateness(config.T_ns)

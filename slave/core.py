@@ -13,54 +13,32 @@ from __future__ import annotations
 
 from common.codec import Kind
 from common.config import Config
-from common.endpoint import Arrival, Inbox, Outbox
+from common.endpoint import EndpointCore
 from common.plant import Arm, LinearModel, saturate
-from common.regulator import DelayRegulator
-from common.states import SLAVE_TRANSITIONS, State, StateMachine, Watchdog
+from common.states import SLAVE_TRANSITIONS, State
 from slave.mtc import ModelTrackingControl
 
 COLUMNS = ("k", "t", "u_slv", "theta_model", "omega_model", "theta_act", "omega_act",
            "u_aux", "load", "state", "u_arm", "u_seq", "occupancy", "underruns")
 
 
-class SlaveCore:
+class SlaveCore(EndpointCore):
     def __init__(self, config: Config, session: int, key: bytes | None = None):
-        self.config = config
-        T = self.T = config.T
-        self._T_ns = config.T_ns
+        super().__init__(config, Kind.CONTROL, config.control_ticks, 0.0, SLAVE_TRANSITIONS,
+                         config.slave.watchdog_ms, session, key)
+        self.T = config.T
         nominal = config.plant.params
         self.i_max = config.plant.i_max_A
-        self.model = LinearModel(nominal, T)
-        self.arm = Arm(config.actual_params, config.slave.load, T, config.slave.rk4_substeps,
+        self.model = LinearModel(nominal, self.T)
+        self.arm = Arm(config.actual_params, config.slave.load, self.T, config.slave.rk4_substeps,
                        theta=config.slave.theta0_rad)
-        self.mtc = ModelTrackingControl(nominal, config.slave.mtc.k, T, config.slave.mtc.law)
-        self.regulator = DelayRegulator(config.control_ticks, 0.0, config.regulator.cells,
-                                        config.regulator.mode)
-        self.inbox = Inbox(Kind.CONTROL, self.regulator, key)
-        self.outbox = Outbox(Kind.FEEDBACK, session, key)
-        self.machine = StateMachine(SLAVE_TRANSITIONS)
-        self.watchdog = Watchdog(max(1, round(config.slave.watchdog_ms / config.run.tick_ms)))
+        self.mtc = ModelTrackingControl(nominal, config.slave.mtc.k, self.T, config.slave.mtc.law)
         self.send_actual = config.slave.feedback == "actual"
-        self.next_tick = 0
-        self.last: tuple = ()
-        """The last row, for telemetry."""
-
-    @property
-    def state(self) -> State:
-        return self.machine.state
-
-    def receive(self, data: bytes, now_ns: int) -> Arrival:
-        """A control datagram arrived at now_ns (ns since the epoch)."""
-        return self.inbox.receive(data, self.next_tick, now_ns)
 
     def tick(self, k: int, now_ns: int) -> tuple[bytes, tuple]:
         """Run tick k; returns the feedback datagram to send and the CSV row."""
-        if k != self.next_tick:
-            raise ValueError(f"tick {k} out of order; expected {self.next_tick}")
-        self.next_tick = k + 1
+        played, state = self._play(k)
         t = k * self.T
-        played = self.regulator.play(k)
-        state = self.machine.fire(self.watchdog.observe(not played.underrun))
         u_slv = 0.0 if state is State.SAFE_HOLD else played.value
         model, arm = self.model, self.arm
         theta_m, omega_m = model.theta, model.omega

@@ -62,8 +62,8 @@ def print_summary(summary: dict[str, Any], title: str = "", console: Console | N
               f"master DEGRADED ticks: {summary.get('master_degraded_ticks', 0)}")
     lateness = summary.get("lateness_us")
     if lateness:
-        states += "\n" + "   ".join(f"{p} tick lateness p50 {v['p50']:.0f} µs, p99 {v['p99']:.0f} µs"
-                                    for p, v in lateness.items())
+        states += "".join(f"\n{p} tick lateness p50 {v['p50']:.0f} µs, p99 {v['p99']:.0f} µs, "
+                          f"max {v['max']:.0f} µs" for p, v in lateness.items())
     console.print(states)
 
 
