@@ -18,7 +18,7 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, metavar="N", help="run seed (netem fates derive from it)")
     p.add_argument("--out", type=Path, metavar="DIR", help="run directory (default: runs/<name>-<time>)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
-                   help="override a config value, e.g. --set master.configuration='\"smo\"'; repeatable")
+                   help="override a config value, e.g. --set master.smo.c=5; repeatable")
 
 
 def _load(args: argparse.Namespace):
@@ -45,7 +45,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         config = load_config(args.replay / CONFIG_TOML, args.overrides)
         (result, gap), elapsed = sim.timed(sim.replay, args.replay, config)
         out = args.out or args.replay.parent / f"{args.replay.name}-replay"
-        summary = sim.write_run(result, out, mode="replay")
+        sim.write_run(result, out, mode="replay")
         print(f"replayed {args.replay} in {elapsed:.2f} s: "
               f"max |theta_act - recorded| = {gap:.3e} rad")
         print(f"run directory: {out}")
