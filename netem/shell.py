@@ -68,8 +68,9 @@ async def serve(args: argparse.Namespace) -> int:
     release_lateness = Lateness(config.T_ns)
     counts = {"foreign": 0, "send_errors": 0, "early": 0}
     telemetry = Telemetry(args.telemetry)
-    # A shorter spin than the endpoints': netem waits once per packet, not once per tick.
-    waiter = DeadlineWaiter(clock, spin_ns=15_000)
+    # No spin: netem waits once per packet, not once per tick, and the VM's ~50 µs
+    # wake-up latency already keeps its p50 well under the floor's (docs/performance.md).
+    waiter = DeadlineWaiter(clock, spin_ns=0)
     started_wall = started_cpu = None
 
     def drain(sock: socket.socket) -> None:
@@ -115,12 +116,14 @@ async def serve(args: argparse.Namespace) -> int:
     sockets = (master_side, slave_side)
     try:
         while not shutdown.requested and (stop_at is None or clock() < stop_at):
-            pending = [t for t in (m2s.next_release_ns(), s2m.next_release_ns()) if t is not None]
-            now = clock()
-            target = min([t0 + t for t in pending] + [now + IDLE_WAIT_NS, next_telemetry])
+            target = min(clock() + IDLE_WAIT_NS, next_telemetry)
+            for link in (m2s, s2m):
+                due = link.next_release_ns()
+                if due is not None and t0 + due < target:
+                    target = t0 + due
+            # The wait hands in every datagram select reports; one that lands during the
+            # final spin is reported by the next wait, microseconds later.
             await waiter.wait(target, sockets, drain)
-            drain(master_side)
-            drain(slave_side)
             release()
             record_fates()
             now = clock()
