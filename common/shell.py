@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import dataclasses
+import math
 import os
 import signal
 import socket
@@ -27,6 +28,8 @@ from common.config import Config, load_config
 from common.ticker import DeadlineWaiter, Lateness, die_with_parent, set_timer_slack
 
 TELEMETRY_HZ = 15
+MAX_OPERATOR_RAD = 100.0
+"""Operator references beyond this many rad are refused."""
 MAX_DATAGRAM = 2048
 
 
@@ -90,8 +93,11 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
                    help="exit when this process (the launcher) is gone")
 
 
-def process_arguments(prog: str, description: str) -> argparse.ArgumentParser:
+def process_arguments(prog: str, description: str, operator: bool = False) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description=description)
+    if operator:
+        p.add_argument("--operator", type=parse_address, default=None, metavar="HOST:PORT",
+                       help="a local UDP address for operator commands (telemu run's keyboard)")
     p.add_argument("--bind", type=parse_address, required=True, metavar="HOST:PORT",
                    help="the local UDP address to receive on")
     p.add_argument("--peer", type=parse_address, required=True, metavar="HOST:PORT",
@@ -156,13 +162,14 @@ async def run_endpoint(name: str, core: Any, columns: tuple[str, ...], args: arg
     sock = udp_socket(args.bind)
     peer = resolve(args.peer)
     telemetry = Telemetry(args.telemetry)
+    operator = udp_socket(args.operator) if getattr(args, "operator", None) else None
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     rows = rec.CsvLog(out / f"{name}.csv", columns + ("lateness_us",))
     arrivals = rec.CsvLog(out / rec.ARRIVALS_CSV[name], rec.ARRIVAL_COLUMNS)
     lateness = Lateness(period)
     waiter = DeadlineWaiter(clock)
-    counts = {"foreign": 0, "send_errors": 0}
+    counts = {"foreign": 0, "send_errors": 0, "operator_commands": 0, "operator_rejected": 0}
     telemetry_every = max(1, round(1e9 / TELEMETRY_HZ / period))
     # CPU and wall time are counted from the first tick: start-up is not the 1 kHz load.
     started_wall = started_cpu = None
@@ -181,6 +188,30 @@ async def run_endpoint(name: str, core: Any, columns: tuple[str, ...], args: arg
                 continue
             arrivals.write(rec.arrival_row(core.receive(data, clock() - t0)))
 
+    def read_operator(s: socket.socket) -> None:
+        """Operator commands, msgpack {"r": rad, "hold", or None}; anything else is counted
+        and dropped."""
+        while True:
+            try:
+                data = s.recv(MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                return
+            try:
+                r = msgpack.unpackb(data, raw=False)["r"]
+                valid = r is None or r == "hold" or (
+                    isinstance(r, (int, float)) and not isinstance(r, bool)
+                    and math.isfinite(r) and abs(r) <= MAX_OPERATOR_RAD)
+            except Exception:  # junk from a local process: count it, never crash the tick loop
+                valid = False
+            if not valid:
+                counts["operator_rejected"] += 1
+                continue
+            counts["operator_commands"] += 1
+            if r == "hold":
+                core.hold_operator_reference()
+            else:
+                core.set_operator_reference(None if r is None else float(r))
+
     lateness.warm_up()
     telemetry.send({"p": name, "event": "ready", "pid": os.getpid()})
     k = 0
@@ -190,6 +221,8 @@ async def run_endpoint(name: str, core: Any, columns: tuple[str, ...], args: arg
             # playout, so waking for each one would change nothing but the CPU load.
             late = await waiter.wait(t0 + k * period, (), drain)
             drain(sock)
+            if operator is not None:
+                read_operator(operator)
             datagram, row = core.tick(k, clock() - t0)
             try:
                 sock.sendto(datagram, peer)
@@ -226,20 +259,24 @@ async def run_endpoint(name: str, core: Any, columns: tuple[str, ...], args: arg
         rec.write_json(out / f"{name}_stats.json", stats)
         telemetry.send({"p": name, "event": "done", "ticks": k})
         sock.close()
+        if operator is not None:
+            operator.close()
     return 0
 
 
 def endpoint_main(name: str, description: str, make_core: Callable[[Config, int], Any],
-                  columns: tuple[str, ...], fields: tuple[str, ...], argv: list[str] | None) -> int:
+                  columns: tuple[str, ...], fields: tuple[str, ...], argv: list[str] | None,
+                  operator: bool = False) -> int:
     """`python -m master|slave`: parse, validate the config, and run the core in real time.
 
-    `fields` names the row columns that go out as telemetry.
+    `fields` names the row columns that go out as telemetry; `operator` adds the
+    --operator command socket (the master's).
     """
     import secrets
 
     from common.schema import ConfigError
 
-    args = process_arguments(f"telemu {name}", description).parse_args(argv)
+    args = process_arguments(f"telemu {name}", description, operator).parse_args(argv)
     try:
         config = load_process_config(args)
     except ConfigError as e:
@@ -255,6 +292,6 @@ def endpoint_main(name: str, description: str, make_core: Callable[[Config, int]
                 "underruns": st.underruns, "late": st.late, "received": st.packets,
                 "duplicates": st.duplicate_packets, "rescued": st.rescued,
                 "rejected": sum(c.inbox.rejected.values()), "delay_ms": c.inbox.last_delay_ns / 1e6,
-                "sent": c.outbox.sent}
+                "sent": c.outbox.sent, "operator": getattr(c, "operator_override", None)}
 
     return run(run_endpoint(name, core, columns, args, config, telemetry_fields))

@@ -41,12 +41,22 @@ class MasterCore(EndpointCore):
         self.T = config.T
         self.reference = config.master.reference
         self.controller = make_controller(config)
+        self.operator_override: float | None = None
+        """r (rad) set by the operator at the keyboard; replaces the reference while not None."""
+
+    def set_operator_reference(self, r: float | None) -> None:
+        """The keyboard operator sets r (rad), or hands it back to the reference with None."""
+        self.operator_override = r
+
+    def hold_operator_reference(self) -> None:
+        """The keyboard operator takes r over where it is now, without a jump."""
+        self.operator_override = self.last[2] if self.last else 0.0
 
     def tick(self, k: int, now_ns: int) -> tuple[bytes, tuple]:
         """Run tick k; returns the control datagram to send and the CSV row."""
         played, state = self._play(k)
         theta_fb, omega_fb = played.value
-        r = self.reference.value(k * self.T)
+        r = self.reference.value(k * self.T) if self.operator_override is None else self.operator_override
         c = self.controller
         u = c.update(r, theta_fb, omega_fb)
         datagram = self.outbox.datagram(k, now_ns, (u,))

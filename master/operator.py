@@ -168,3 +168,16 @@ class CsvReference(Reference):
 
     def value(self, t: float) -> float:
         return interpolate(self._points, t)
+
+
+class RecordedReference(Reference):
+    """r(k) as a run recorded it, tick by tick; held after the last tick. Used by replay,
+    so a run driven from the keyboard replays too. Not a config kind."""
+
+    def __init__(self, values, T: float):
+        self._values = [float(v) for v in values]  # plain floats: the CSV writer repr()s them
+        self._T = T
+
+    def value(self, t: float) -> float:
+        k = min(round(t / self._T), len(self._values) - 1)
+        return self._values[k]

@@ -35,6 +35,10 @@ class Board:
     history: dict[str, deque] = field(default_factory=lambda: {
         name: deque(maxlen=HISTORY) for name in ("r", "theta_hat", "theta_model", "theta_act")})
     _last_tick: dict[str, tuple[float, int]] = field(default_factory=dict)
+    operator: float | None = None
+    """r set at the keyboard, or None while the preset's reference runs."""
+    keys: str = ""
+    """The key help line, when keys are read."""
 
     def update(self, message: dict[str, Any], now: float | None = None) -> None:
         now = time.monotonic() if now is None else now
@@ -138,8 +142,13 @@ def render(board: Board) -> Group:
                     _num(rx.get("duplicates"), "d"), reord, delay, _num(rx.get("occupancy"), "d"),
                     _num(rx.get("underruns"), "d"), _num(rx.get("late"), "d"))
 
-    return Group(head, Panel(procs, title="processes", padding=(0, 1)), middle,
-                 Panel(net, title="network and regulators", padding=(0, 1)))
+    parts = [head, Panel(procs, title="processes", padding=(0, 1)), middle,
+             Panel(net, title="network and regulators", padding=(0, 1))]
+    if board.keys:
+        mode = ("reference: preset" if board.operator is None
+                else f"reference: KEYBOARD r = {board.operator:+.2f} rad")
+        parts.append(Text(f" {mode}   {board.keys}", no_wrap=True, overflow="ellipsis"))
+    return Group(*parts)
 
 
 def plain_line(board: Board) -> str:

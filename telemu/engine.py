@@ -21,6 +21,7 @@ import numpy as np
 from common.config import Config
 from common.endpoint import Arrival
 from master.core import MasterCore
+from master.operator import Reference
 from netem.core import Fate, Link
 from slave.core import SlaveCore
 
@@ -49,15 +50,19 @@ def sessions_for(seed: int) -> dict[str, int]:
 
 
 def simulate(config: Config, replay: dict[str, list[tuple[int, int]]] | None = None,
-             sessions: dict[str, int] | None = None, ticks: int | None = None) -> SimResult:
+             sessions: dict[str, int] | None = None, ticks: int | None = None,
+             reference: Reference | None = None) -> SimResult:
     """Run `config` for its duration in virtual time.
 
     `replay` maps a receiver ('slave', 'master') to its recorded (tick, seq)
     deliveries; when given, netem is not used and each recorded packet is
-    delivered before that tick's playout. `ticks` overrides the duration.
+    delivered before that tick's playout. `ticks` overrides the duration and
+    `reference` the config's reference (replay passes the recorded r).
     """
     sessions = sessions or sessions_for(config.run.seed)
     master = MasterCore(config, sessions["master"])
+    if reference is not None:
+        master.reference = reference
     slave = SlaveCore(config, sessions["slave"])
     T_ns = config.T_ns
     n_ticks = config.ticks if ticks is None else ticks

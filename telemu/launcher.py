@@ -11,6 +11,7 @@ itself, so no process outlives a run.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import io
 import json
 import os
@@ -18,7 +19,9 @@ import signal
 import socket
 import subprocess
 import sys
+import termios
 import time
+import tty
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -64,7 +67,8 @@ def commands(run_dir: Path, ports: dict[str, int], epoch_ns: int, telemetry_port
         "netem": py + ["netem", "--bind", at("netem_master"), "--peer", at("master"),
                        "--slave-bind", at("netem_slave"), "--slave-peer", at("slave")] + common,
         "slave": py + ["slave", "--bind", at("slave"), "--peer", at("netem_slave")] + common,
-        "master": py + ["master", "--bind", at("master"), "--peer", at("netem_master")] + common,
+        "master": py + ["master", "--bind", at("master"), "--peer", at("netem_master"),
+                        "--operator", at("operator")] + common,
     }
 
 
@@ -83,6 +87,78 @@ class _TelemetryProtocol(asyncio.DatagramProtocol):
             self.board.update(message)
 
 
+class Keyboard:
+    """The operator at the dashboard (SPEC §6): k takes r over from the preset's reference
+    where it is, or hands it back; up/down or +/- move it by STEP_RAD; q ends the run.
+
+    Commands go to the master's --operator socket as msgpack {"r": ...}: "hold" (take over
+    at the master's current r), a value in rad, or None (hand back). The value the master
+    holds comes back in its telemetry, and every step is taken from that, so the command
+    can be repeated a few times a second and a lost datagram heals."""
+
+    STEP_RAD = 0.1
+
+    def __init__(self, board: Board, master_operator: tuple[str, int], stop):
+        self.board = board
+        self.address = master_operator
+        self.stop = stop
+        self.r: float | str | None = None
+        """What the master should hold: None, "hold" (until it reports a value), or rad."""
+        self._used = False
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.setblocking(False)
+
+    @contextlib.contextmanager
+    def attached(self, loop: asyncio.AbstractEventLoop):
+        """Read keys from the terminal (cbreak mode) for the duration of the block."""
+        fd = sys.stdin.fileno() if sys.stdin is not None else -1
+        if fd < 0 or not os.isatty(fd):
+            yield
+            return
+        saved = termios.tcgetattr(fd)
+        tty.setcbreak(fd)
+        loop.add_reader(fd, self._on_input, fd)
+        self.board.keys = "keys: k keyboard r, ↑/↓ ±0.1 rad, q quit"
+        try:
+            yield
+        finally:
+            loop.remove_reader(fd)
+            termios.tcsetattr(fd, termios.TCSADRAIN, saved)
+
+    def _on_input(self, fd: int) -> None:
+        data = os.read(fd, 64)
+        for key in data.replace(b"\x1b[A", b"+").replace(b"\x1b[B", b"-").decode(errors="ignore"):
+            self.press(key)
+
+    def press(self, key: str) -> None:
+        if key == "q":
+            self.stop("keyboard")
+        elif key == "k":
+            self._used = True
+            self.r = None if self.r is not None else "hold"
+        elif key in "+-" and isinstance(self._held(), float):
+            self.r = self._held() + (self.STEP_RAD if key == "+" else -self.STEP_RAD)
+        self.resend()
+
+    def _held(self) -> float | str | None:
+        """The value in force: ours once the master has confirmed taking over."""
+        if self.r == "hold":
+            reported = self.board.processes.get("master", {}).get("operator")
+            return reported if isinstance(reported, float) else "hold"
+        return self.r
+
+    def resend(self) -> None:
+        """Send the current command; repeated a few times a second, so a lost datagram heals."""
+        if not self._used:
+            return
+        self.r = self._held()
+        self.board.operator = self.r if isinstance(self.r, float) else None
+        try:
+            self._sock.sendto(msgpack.packb({"r": self.r}), self.address)
+        except OSError:
+            pass
+
+
 def dashboard_text(board: Board, width: int = 80, height: int = 24) -> str:
     """One frame of the dashboard as a user's 80x24 terminal shows it."""
     console = Console(file=io.StringIO(), width=width, height=height, force_terminal=True,
@@ -99,7 +175,7 @@ async def launch(config: Config, run_dir: Path, headless: bool, argv: list[str])
     transport, protocol = await loop.create_datagram_endpoint(
         lambda: _TelemetryProtocol(board), local_addr=("127.0.0.1", 0))
     telemetry_port = transport.get_extra_info("sockname")[1]
-    names = ("master", "slave", "netem_master", "netem_slave")
+    names = ("master", "slave", "netem_master", "netem_slave", "operator")
     ports = dict(zip(names, free_udp_ports(len(names))))
     epoch_ns = time.monotonic_ns() + round(STARTUP_S * 1e9)
     cmds = commands(run_dir, ports, epoch_ns, telemetry_port)
@@ -125,6 +201,7 @@ async def launch(config: Config, run_dir: Path, headless: bool, argv: list[str])
 
     interactive = not headless and sys.stdout.isatty()
     console = Console()
+    keyboard = Keyboard(board, ("127.0.0.1", ports["operator"]), request_stop)
     endpoints = (procs["master"], procs["slave"])
 
     async def watch() -> None:
@@ -139,9 +216,11 @@ async def launch(config: Config, run_dir: Path, headless: bool, argv: list[str])
 
     try:
         if interactive:
-            with Live(render(board), console=console, refresh_per_second=4, transient=False) as live:
+            with Live(render(board), console=console, refresh_per_second=4, transient=False) as live, \
+                    keyboard.attached(loop):
                 task = asyncio.ensure_future(watch())
                 while not task.done():
+                    keyboard.resend()
                     live.update(render(board))
                     await asyncio.sleep(0.25)
                 live.update(render(board))

@@ -11,6 +11,7 @@ import numpy as np
 from common import recording as rec
 from common.config import Config
 from master.core import COLUMNS as MASTER_COLUMNS
+from master.operator import RecordedReference
 from slave.core import COLUMNS as SLAVE_COLUMNS
 from telemu.engine import DIRECTIONS, SimResult, simulate
 from telemu.metrics import direction_counts, trajectory_metrics
@@ -85,8 +86,9 @@ def replay(run_dir: Path, config: Config) -> tuple[SimResult, float]:
     """Re-run a recorded run from its delivery ticks; returns it and the largest
     |theta_act| difference from the recording (rad) over the common ticks."""
     recorded = rec.read_csv_columns(run_dir / rec.SLAVE_CSV)
+    reference = RecordedReference(rec.read_csv_columns(run_dir / rec.MASTER_CSV)["r"], config.T)
     n = len(recorded["k"])
-    result = simulate(config, replay=recorded_deliveries(run_dir), ticks=n)
+    result = simulate(config, replay=recorded_deliveries(run_dir), ticks=n, reference=reference)
     mine = np.array([r[5] for r in result.slave_rows])
     m = min(n, len(mine))
     gap = float(np.max(np.abs(mine[:m] - recorded["theta_act"][:m]))) if m else 0.0

@@ -210,3 +210,47 @@ def test_the_dashboard_in_an_80x24_terminal(tmp_path):
     assert len(lines) <= 24 and max(cell_len(l) for l in lines) <= 80
     for needed in ("processes", "angles", "currents", "network and regulators", "RUNNING", "m→s"):
         assert needed in screen, screen
+
+
+@pytest.mark.skipif(shutil.which("tmux") is None, reason="tmux is not installed")
+def test_the_operator_at_the_keyboard_drives_r_and_the_run_still_replays(tmp_path):
+    session = f"telemu-keys-{os.getpid()}"
+    run = tmp_path / "run"
+    command = f"{sys.executable} -m telemu.cli run paper-asp-noload --duration 60 --out {run}"
+    subprocess.run(["tmux", "new-session", "-d", "-s", session, "-x", "80", "-y", "24",
+                    f"cd {os.getcwd()} && {command}; sleep 30"], check=True)
+
+    def keys(*k):
+        subprocess.run(["tmux", "send-keys", "-t", session, *k], check=True)
+
+    try:
+        _wait_for_ticks(run, "master", 1500)
+        keys("k")
+        time.sleep(0.3)
+        for _ in range(5):
+            keys("Up")
+            time.sleep(0.05)
+        time.sleep(1.0)
+        screen = subprocess.run(["tmux", "capture-pane", "-p", "-t", session], check=True,
+                                capture_output=True, text=True).stdout
+        keys("q")
+        deadline = time.monotonic() + 20
+        while not (run / "summary.json").is_file() and time.monotonic() < deadline:
+            time.sleep(0.1)
+    finally:
+        subprocess.run(["tmux", "kill-session", "-t", session], check=False)
+    assert "reference: KEYBOARD" in screen
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["stopped_by"] == "keyboard" and set(summary["exit_codes"].values()) == {0}
+    m = read_csv_columns(run / "master.csv")
+    # The operator took r over where it was and moved it up by 5 x 0.1 rad, then held it.
+    held = m["r"][-200:]
+    assert np.all(held == held[0])
+    taken_over = m["r"][np.argmax(np.abs(np.diff(m["r"])) > 0.05)]
+    assert held[0] - taken_over == pytest.approx(0.5, abs=1e-9)
+    stats = json.loads((run / "master_stats.json").read_text())
+    assert stats["operator_commands"] >= 6 and stats["operator_rejected"] == 0
+    done = subprocess.run([sys.executable, "-m", "telemu.cli", "sim", "--replay", str(run),
+                           "--out", str(tmp_path / "replay")], capture_output=True, text=True,
+                          timeout=60)
+    assert float(done.stdout.split("recorded| = ")[1].split()[0]) < 1e-9
