@@ -254,3 +254,25 @@ def test_the_operator_at_the_keyboard_drives_r_and_the_run_still_replays(tmp_pat
                            "--out", str(tmp_path / "replay")], capture_output=True, text=True,
                           timeout=60)
     assert float(done.stdout.split("recorded| = ")[1].split()[0]) < 1e-9
+
+
+def test_killing_netem_mid_run_puts_the_slave_in_safe_hold_and_both_keep_ticking(tmp_path):
+    run = tmp_path / "run"
+    proc = launch(run, "paper-asp-gravity", "--duration", "5")
+    _wait_for_ticks(run, "slave", 1500)
+    netem = json.loads((run / "processes.json").read_text())["netem"]
+    os.kill(netem, signal.SIGKILL)
+    stdout, stderr = proc.communicate(timeout=60)
+    m, s = columns(run)
+    # Both ran to the end of the duration, and ended cleanly.
+    assert len(s["k"]) == len(m["k"]) == 5000
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["exit_codes"]["master"] == summary["exit_codes"]["slave"] == 0
+    # Without netem nothing arrives: the slave holds, the master runs DEGRADED on its model.
+    assert s["state"][-1] == "SAFE_HOLD" and m["state"][-1] == "DEGRADED"
+    assert summary["slave_safe_hold_ticks"] > 1000 and summary["master_degraded_ticks"] > 1000
+    hold = s["state"] == "SAFE_HOLD"
+    assert np.all(s["u_slv"][hold] == 0.0)
+    # ... and the MTC keeps the arm on the resting model against gravity.
+    assert abs(s["omega_model"][-1]) < 1e-3
+    assert abs(s["theta_act"][-1] - s["theta_model"][-1]) < 0.05
