@@ -141,6 +141,23 @@ class Shutdown:
             self.request("parent gone")
 
 
+INVALID = object()
+
+
+def parse_operator_command(data: bytes) -> Any:
+    """An operator command, msgpack {"r": rad | "hold" | None}, or INVALID; never raises."""
+    try:
+        r = msgpack.unpackb(data, raw=False)["r"]
+    except Exception:  # junk from a local process is refused, never crashes the tick loop
+        return INVALID
+    if r is None or r == "hold":
+        return r
+    if isinstance(r, (int, float)) and not isinstance(r, bool) and math.isfinite(r) \
+            and abs(r) <= MAX_OPERATOR_RAD:
+        return float(r)
+    return INVALID
+
+
 def run(main_coro) -> int:
     """Run a shell's main coroutine on uvloop; returns its exit status."""
     import uvloop
@@ -169,7 +186,8 @@ async def run_endpoint(name: str, core: Any, columns: tuple[str, ...], args: arg
     arrivals = rec.CsvLog(out / rec.ARRIVALS_CSV[name], rec.ARRIVAL_COLUMNS)
     lateness = Lateness(period)
     waiter = DeadlineWaiter(clock)
-    counts = {"foreign": 0, "send_errors": 0, "operator_commands": 0, "operator_rejected": 0}
+    counts = {"foreign": 0, "send_errors": 0, "recv_errors": 0, "operator_commands": 0,
+              "operator_rejected": 0}
     telemetry_every = max(1, round(1e9 / TELEMETRY_HZ / period))
     # CPU and wall time are counted from the first tick: start-up is not the 1 kHz load.
     started_wall = started_cpu = None
@@ -181,7 +199,7 @@ async def run_endpoint(name: str, core: Any, columns: tuple[str, ...], args: arg
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
-                counts["recv_errors"] = counts.get("recv_errors", 0) + 1
+                counts["recv_errors"] += 1
                 return
             if addr != peer:
                 counts["foreign"] += 1  # SPEC §11: only the configured peer is heard
@@ -189,28 +207,20 @@ async def run_endpoint(name: str, core: Any, columns: tuple[str, ...], args: arg
             arrivals.write(rec.arrival_row(core.receive(data, clock() - t0)))
 
     def read_operator(s: socket.socket) -> None:
-        """Operator commands, msgpack {"r": rad, "hold", or None}; anything else is counted
-        and dropped."""
         while True:
             try:
                 data = s.recv(MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
                 return
-            try:
-                r = msgpack.unpackb(data, raw=False)["r"]
-                valid = r is None or r == "hold" or (
-                    isinstance(r, (int, float)) and not isinstance(r, bool)
-                    and math.isfinite(r) and abs(r) <= MAX_OPERATOR_RAD)
-            except Exception:  # junk from a local process: count it, never crash the tick loop
-                valid = False
-            if not valid:
+            command = parse_operator_command(data)
+            if command is INVALID:
                 counts["operator_rejected"] += 1
-                continue
-            counts["operator_commands"] += 1
-            if r == "hold":
+            elif command == "hold":
+                counts["operator_commands"] += 1
                 core.hold_operator_reference()
             else:
-                core.set_operator_reference(None if r is None else float(r))
+                counts["operator_commands"] += 1
+                core.set_operator_reference(command)
 
     lateness.warm_up()
     telemetry.send({"p": name, "event": "ready", "pid": os.getpid()})

@@ -66,7 +66,7 @@ async def serve(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     fates = rec.CsvLog(out / rec.NETEM_CSV, rec.NETEM_COLUMNS)
     release_lateness = Lateness(config.T_ns)
-    counts = {"foreign": 0, "send_errors": 0, "early": 0}
+    counts = {"foreign": 0, "send_errors": 0, "recv_errors": 0, "early": 0}
     telemetry = Telemetry(args.telemetry)
     # No spin: netem waits once per packet, not once per tick, and the VM's ~50 µs
     # wake-up latency already keeps its p50 well under the floor's (docs/performance.md).
@@ -81,6 +81,7 @@ async def serve(args: argparse.Namespace) -> int:
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
+                counts["recv_errors"] += 1
                 return
             if addr != source:
                 counts["foreign"] += 1
