@@ -76,6 +76,7 @@ class _TelemetryProtocol(asyncio.DatagramProtocol):
     def __init__(self, board: Board):
         self.board = board
         self.bad = 0
+        """Datagrams on the telemetry port that were not telemetry."""
 
     def datagram_received(self, data: bytes, addr: Any) -> None:
         try:
@@ -241,6 +242,7 @@ async def launch(config: Config, run_dir: Path, headless: bool, argv: list[str])
     summary = realtime_summary(config, run_dir)
     summary["stopped_by"] = stop_reason["why"]
     summary["exit_codes"] = exit_codes
+    summary["telemetry_rejected"] = protocol.bad
     rec.write_json(run_dir / rec.SUMMARY_JSON, summary)
     stats = _stats(run_dir)
     rec.write_json(run_dir / rec.META_JSON, rec.meta(
