@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import ClassVar
 
 from common.loads import interpolate
-from common.schema import Tagged, require
+from common.schema import FieldError, Tagged, require
 
 
 class Reference(Tagged):
@@ -147,8 +147,7 @@ class CsvReference(Reference):
         try:
             points = self._points
         except (OSError, ValueError) as e:
-            raise_field = f"cannot read {self.path!r}: {e}"
-            require(False, "path", raise_field)
+            raise FieldError("path", f"cannot read {self.path!r}: {e}") from None
         _check_points(points, "path")
 
     @cached_property
