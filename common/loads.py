@@ -79,12 +79,17 @@ class TableLoad(Load):
     points: tuple[tuple[float, float], ...] = ((0.0, 0.0),)
 
     def check(self) -> None:
-        require(len(self.points) >= 1, "points", "needs at least one [t, torque] point")
-        times = [p[0] for p in self.points]
-        require(all(a < b for a, b in zip(times, times[1:])), "points", "times must increase")
+        check_points(self.points, "points")
 
     def torque(self, t: float, theta: float) -> float:
         return interpolate(self.points, t)
+
+
+def check_points(points: tuple[tuple[float, float], ...], field: str) -> None:
+    """A piecewise-linear table: at least one [t, value] point, times increasing."""
+    require(len(points) >= 1, field, "needs at least one [t, value] point")
+    times = [p[0] for p in points]
+    require(all(a < b for a, b in zip(times, times[1:])), field, "times must increase")
 
 
 def interpolate(points: tuple[tuple[float, float], ...], t: float) -> float:

@@ -19,7 +19,7 @@ import socket
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import msgpack
 
@@ -141,6 +141,23 @@ class Shutdown:
             self.request("parent gone")
 
 
+def datagrams_from(sock: socket.socket, peer: tuple[str, int], counts: dict[str, int]) -> Iterator[bytes]:
+    """Every datagram waiting on `sock` from `peer`. Others are counted as `foreign` and
+    dropped (SPEC §11: a process hears only its configured peer)."""
+    while True:
+        try:
+            data, addr = sock.recvfrom(MAX_DATAGRAM)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            counts["recv_errors"] += 1
+            return
+        if addr != peer:
+            counts["foreign"] += 1
+            continue
+        yield data
+
+
 INVALID = object()
 
 
@@ -193,17 +210,7 @@ async def run_endpoint(name: str, core: Any, columns: tuple[str, ...], args: arg
     started_wall = started_cpu = None
 
     def drain(s: socket.socket) -> None:
-        while True:
-            try:
-                data, addr = s.recvfrom(MAX_DATAGRAM)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:
-                counts["recv_errors"] += 1
-                return
-            if addr != peer:
-                counts["foreign"] += 1  # SPEC §11: only the configured peer is heard
-                continue
+        for data in datagrams_from(s, peer, counts):
             arrivals.write(rec.arrival_row(core.receive(data, clock() - t0)))
 
     def read_operator(s: socket.socket) -> None:

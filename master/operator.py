@@ -9,7 +9,7 @@ from functools import cached_property
 from pathlib import Path
 from typing import ClassVar
 
-from common.loads import interpolate
+from common.loads import check_points, interpolate
 from common.schema import FieldError, Tagged, require
 
 
@@ -21,12 +21,6 @@ class Reference(Tagged):
         raise NotImplementedError
 
 
-def _check_points(points: tuple[tuple[float, float], ...], field: str) -> None:
-    require(len(points) >= 1, field, "needs at least one [t, theta] point")
-    times = [p[0] for p in points]
-    require(all(a < b for a, b in zip(times, times[1:])), field, "times must increase")
-
-
 @dataclass(frozen=True)
 class StepSequence(Reference):
     """r jumps to theta at each [t_s, theta_rad] in `steps`; 0 before the first."""
@@ -35,7 +29,7 @@ class StepSequence(Reference):
     steps: tuple[tuple[float, float], ...] = ((1.0, 1.0),)
 
     def check(self) -> None:
-        _check_points(self.steps, "steps")
+        check_points(self.steps, "steps")
 
     def value(self, t: float) -> float:
         r = 0.0
@@ -130,7 +124,7 @@ class Waypoints(Reference):
     points: tuple[tuple[float, float], ...] = ((0.0, 0.0),)
 
     def check(self) -> None:
-        _check_points(self.points, "points")
+        check_points(self.points, "points")
 
     def value(self, t: float) -> float:
         return interpolate(self.points, t)
@@ -148,7 +142,7 @@ class CsvReference(Reference):
             points = self._points
         except (OSError, ValueError) as e:
             raise FieldError("path", f"cannot read {self.path!r}: {e}") from None
-        _check_points(points, "path")
+        check_points(points, "path")
 
     @cached_property
     def _points(self) -> tuple[tuple[float, float], ...]:

@@ -22,7 +22,7 @@ import time
 from common import recording as rec
 from common.config import load_config
 from common.schema import ConfigError
-from common.shell import (MAX_DATAGRAM, Shutdown, Telemetry, add_common_arguments, clock_for,
+from common.shell import (Shutdown, Telemetry, add_common_arguments, clock_for, datagrams_from,
                           default_epoch, parse_address, resolve, run, udp_socket)
 from common.ticker import DeadlineWaiter, Lateness
 from netem.core import DELIVERED, Link
@@ -75,17 +75,7 @@ async def serve(args: argparse.Namespace) -> int:
 
     def drain(sock: socket.socket) -> None:
         source, link = routes[sock]
-        while True:
-            try:
-                data, addr = sock.recvfrom(MAX_DATAGRAM)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:
-                counts["recv_errors"] += 1
-                return
-            if addr != source:
-                counts["foreign"] += 1
-                continue
+        for data in datagrams_from(sock, source, counts):
             link.submit(data, clock() - t0)
 
     def release() -> None:
