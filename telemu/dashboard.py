@@ -19,6 +19,8 @@ from rich.text import Text
 
 SPARK = "▁▂▃▄▅▆▇█"
 HISTORY = 16
+RATE_WINDOW = 16
+"""Telemetry datagrams (about a second's worth) over which tick rates are measured."""
 DIRECTIONS = (("master_to_slave", "m→s", "slave"), ("slave_to_master", "s→m", "master"))
 
 
@@ -34,7 +36,8 @@ class Board:
     """Ticks per second, from successive telemetry."""
     history: dict[str, deque] = field(default_factory=lambda: {
         name: deque(maxlen=HISTORY) for name in ("r", "theta_hat", "theta_model", "theta_act")})
-    _last_tick: dict[str, tuple[float, int]] = field(default_factory=dict)
+    _ticks_seen: dict[str, deque] = field(default_factory=dict)
+    """(arrival time, tick) of each process's recent telemetry, for its tick rate."""
     operator: float | None = None
     """r set at the keyboard, or None while the preset's reference runs."""
     keys: str = ""
@@ -48,10 +51,12 @@ class Board:
         self.processes[name] = message
         self.seen_at[name] = now
         if "k" in message:
-            last = self._last_tick.get(name)
-            if last is not None and now > last[0] and message["k"] > last[1]:
-                self.rates[name] = (message["k"] - last[1]) / (now - last[0])
-            self._last_tick[name] = (now, message["k"])
+            # Over about a second of telemetry, so one late datagram does not swing it.
+            seen = self._ticks_seen.setdefault(name, deque(maxlen=RATE_WINDOW))
+            seen.append((now, message["k"]))
+            (t_first, k_first), (t_last, k_last) = seen[0], seen[-1]
+            if t_last > t_first:
+                self.rates[name] = (k_last - k_first) / (t_last - t_first)
         m, s = self.processes.get("master", {}), self.processes.get("slave", {})
         source = {"r": m, "theta_hat": m, "theta_model": s, "theta_act": s}
         if name in ("master", "slave"):

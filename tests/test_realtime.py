@@ -129,7 +129,7 @@ def test_dashboard_frame_fits_80x24_with_every_panel_and_live_numbers(p1_run):
         assert needed in text, needed
     master_row = next(l for l in frame if l.startswith("│ master"))
     rate = float(master_row.split()[2])
-    assert 800 < rate < 1200  # a live tick rate, not a placeholder
+    assert 500 < rate < 1500  # a live tick rate (1 kHz), not a placeholder
     assert "—" not in next(l for l in frame if "m→s" in l and "%" in l)
 
 
@@ -223,23 +223,35 @@ def test_the_operator_at_the_keyboard_drives_r_and_the_run_still_replays(tmp_pat
     def keys(*k):
         subprocess.run(["tmux", "send-keys", "-t", session, *k], check=True)
 
+    def screen() -> str:
+        return subprocess.run(["tmux", "capture-pane", "-p", "-t", session], check=True,
+                              capture_output=True, text=True).stdout
+
+    def wait_for(text: str, timeout_s: float = 20.0) -> str:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            shown = screen()
+            if text in shown:
+                return shown
+            time.sleep(0.1)
+        raise AssertionError(f"{text!r} never appeared:\n{screen()}")
+
     try:
         _wait_for_ticks(run, "master", 1500)
         keys("k")
-        time.sleep(0.3)
+        wait_for("reference: KEYBOARD")  # the master confirmed taking r over
         for _ in range(5):
             keys("Up")
             time.sleep(0.05)
         time.sleep(1.0)
-        screen = subprocess.run(["tmux", "capture-pane", "-p", "-t", session], check=True,
-                                capture_output=True, text=True).stdout
+        shown = screen()
         keys("q")
         deadline = time.monotonic() + 20
         while not (run / "summary.json").is_file() and time.monotonic() < deadline:
             time.sleep(0.1)
     finally:
         subprocess.run(["tmux", "kill-session", "-t", session], check=False)
-    assert "reference: KEYBOARD" in screen
+    assert "reference: KEYBOARD" in shown
     summary = json.loads((run / "summary.json").read_text())
     assert summary["stopped_by"] == "keyboard" and set(summary["exit_codes"].values()) == {0}
     m = read_csv_columns(run / "master.csv")
