@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import bisect
 import math
+from operator import itemgetter
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -98,6 +99,6 @@ def interpolate(points: tuple[tuple[float, float], ...], t: float) -> float:
         return points[0][1]
     if t >= points[-1][0]:
         return points[-1][1]
-    i = bisect.bisect_right([p[0] for p in points], t)
+    i = bisect.bisect_right(points, t, key=itemgetter(0))
     (t0, y0), (t1, y1) = points[i - 1], points[i]
     return y0 + (y1 - y0) * (t - t0) / (t1 - t0)
