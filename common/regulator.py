@@ -115,7 +115,9 @@ class DelayRegulator:
         oldest = max(seq - count + 1, 0)
         nxt = self._next
         if nxt is None and (self._lowest_seen is None or oldest < self._lowest_seen):
+            # Not started yet and an older packet came in: the window now begins lower.
             self._lowest_seen = oldest
+            self._known = min(self._known, oldest - 1)
         floor = nxt if nxt is not None else self._lowest_seen
         if seq >= floor:
             self._own_arrived[slot] = seq

@@ -161,6 +161,17 @@ def test_threshold_mode_starts_once_the_buffer_spans_L_then_plays_one_per_tick()
     assert reg.stats.underruns == 0
 
 
+def test_threshold_mode_takes_the_oldest_samples_even_when_they_arrive_last():
+    # The first packets overtake the very first ones: 40..60 arrive before 0..20.
+    arrivals = {100 + i: [seq] for i, seq in enumerate(list(range(40, 61)) + list(range(0, 40)))}
+    for seq in range(61, 400):
+        arrivals.setdefault(seq + 100, []).append(seq)
+    reg, played = run(arrivals, 600, delay=100, mode="threshold")
+    seqs = [p.seq for p in played if p.seq >= 0]
+    assert seqs[0] == 0 and seqs == list(range(len(seqs)))
+    assert reg.stats.underruns == 0
+
+
 def test_bad_parameters_are_refused():
     with pytest.raises(ValueError):
         DelayRegulator(1024, 0.0, cells=1024)
