@@ -166,7 +166,7 @@ def test_threshold_mode_takes_the_oldest_samples_even_when_they_arrive_last():
     arrivals = {100 + i: [seq] for i, seq in enumerate(list(range(40, 61)) + list(range(0, 40)))}
     for seq in range(61, 400):
         arrivals.setdefault(seq + 100, []).append(seq)
-    reg, played = run(arrivals, 600, delay=100, mode="threshold")
+    reg, played = run(arrivals, 599, delay=100, mode="threshold")  # the sender stops at 399
     seqs = [p.seq for p in played if p.seq >= 0]
     assert seqs[0] == 0 and seqs == list(range(len(seqs)))
     assert reg.stats.underruns == 0
