@@ -74,3 +74,18 @@ def test_a_bad_config_names_its_key_and_runs_nothing(tmp_path: Path):
     assert not (tmp_path / "never").exists()
     done = telemu("sim", "--set", "run.tick_ms=0", "--out", str(tmp_path / "never"))
     assert done.returncode == 2 and "run.tick_ms" in done.stderr
+
+
+def test_sweep_tabulates_every_combination_and_refuses_a_bad_key():
+    script = Path(__file__).resolve().parent.parent / "scripts" / "sweep.py"
+    done = subprocess.run([sys.executable, str(script), "paper-asp-gravity", "--duration", "2",
+                           "--vary", "slave.mtc.k=200,1000", "--vary", "master.configuration=sp,asp"],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    rows = [l for l in done.stdout.splitlines() if l.startswith("| ") and "slave.mtc.k" not in l]
+    assert len(rows) == 4
+    mtc_max = {tuple(c.strip() for c in r.split("|")[1:3]): float(r.split("|")[6]) for r in rows}
+    assert mtc_max[("1000", "asp")] < mtc_max[("200", "asp")]
+    bad = subprocess.run([sys.executable, str(script), "paper-asp-gravity", "--vary",
+                          "slave.mtc.kk=1,2"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "slave.mtc.kk" in bad.stderr
