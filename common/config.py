@@ -118,16 +118,26 @@ class SmoGains:
 
 @dataclass(frozen=True)
 class MasterConfig:
-    configuration: Literal["asp", "smo", "sp", "pid"] = "asp"
+    configuration: Literal["asp", "smo", "sp", "pid", "plugin"] = "asp"
+    """The paper's configurations and baselines, or "plugin": your own (docs/controllers.md)."""
     pid: PidGains = PidGains()
     asp: AspGains = AspGains()
     smo: SmoGains = SmoGains()
     reference: Reference = Trapezoid()
     degraded_ms: float = 50.0
     """Missing feedback for this long makes the master DEGRADED."""
+    plugin: str = ""
+    """For configuration "plugin": "module.path:factory", called with the Config."""
+    plugin_args: dict[str, float] = field(default_factory=dict)
+    """Free numeric parameters handed to the plugin, as master.plugin_args."""
 
     def check(self) -> None:
         require(self.degraded_ms > 0, "degraded_ms", "must be > 0")
+        if self.configuration == "plugin":
+            try:
+                load_plugin(self.plugin)
+            except (ImportError, AttributeError, ValueError) as e:
+                require(False, "plugin", f"cannot load {self.plugin!r}: {e}")
 
 
 @dataclass(frozen=True)
@@ -238,6 +248,19 @@ class Config:
             return link.seed
         index = ("master_to_slave", "slave_to_master").index(direction)
         return int(np.random.SeedSequence([self.run.seed, index]).generate_state(1)[0])
+
+
+def load_plugin(spec: str):
+    """The factory named by "module.path:name"."""
+    import importlib
+
+    module, sep, name = spec.partition(":")
+    if not sep or not module or not name:
+        raise ValueError('expected "module.path:factory"')
+    factory = getattr(importlib.import_module(module), name)
+    if not callable(factory):
+        raise ValueError(f"{name} is not callable")
+    return factory
 
 
 def resolve_path(name_or_path: str | Path | None) -> Path:

@@ -122,6 +122,11 @@ def _convert(tp: Any, value: Any, key: str) -> Any:
         if value not in choices:
             raise ConfigError(key, f"must be one of {list(choices)}, got {_show(value)}")
         return value
+    if origin is dict:
+        key_type, value_type = typing.get_args(tp)
+        if not isinstance(value, dict):
+            raise ConfigError(key, f"expected a table, got {_show(value)}")
+        return {_convert(key_type, k, key): _convert(value_type, v, f"{key}.{k}") for k, v in value.items()}
     if origin in (tuple, list):
         args = typing.get_args(tp)
         if not isinstance(value, (list, tuple)):

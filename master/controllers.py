@@ -8,9 +8,11 @@ estimate of the slave model's angle now.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 
 from common.plant import ArmParams, LinearModel, saturate
+from common.schema import ConfigError
 from master.pid import PID
 
 
@@ -130,3 +132,28 @@ class SlidingModeObserver:
         obs.step(self._delayed_u.push(u) + self.u_o / self._accel_per_amp)
         model.step(u)
         return u
+
+
+class PluginController:
+    """`plugin`: a user's controller (docs/controllers.md), held to the same contract.
+
+    Its u is saturated to +-i_max like the built-ins'; a non-finite u is sent
+    as 0 A and counted, so a bug in a plugin cannot put NaN on the wire.
+    """
+
+    def __init__(self, inner, limit: float):
+        if not callable(getattr(inner, "update", None)):
+            raise ConfigError("master.plugin", f"{type(inner).__name__} has no "
+                                               "update(r, theta_fb, omega_fb) method")
+        self.inner = inner
+        self.limit = limit
+        self.nonfinite = 0
+        self.theta_hat = 0.0
+
+    def update(self, r: float, theta_fb: float, omega_fb: float) -> float:
+        u = float(self.inner.update(r, theta_fb, omega_fb))
+        self.theta_hat = float(getattr(self.inner, "theta_hat", theta_fb))
+        if not math.isfinite(u):
+            self.nonfinite += 1
+            return 0.0
+        return saturate(u, self.limit)

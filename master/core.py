@@ -9,11 +9,11 @@ master is DEGRADED and keeps running on its model.
 from __future__ import annotations
 
 from common.codec import Kind
-from common.config import Config
+from common.config import Config, load_plugin
 from common.endpoint import EndpointCore
 from common.states import MASTER_TRANSITIONS
-from master.controllers import (AstromSmithPredictor, PidOnFeedback, SlidingModeObserver,
-                                SmithPredictor)
+from master.controllers import (AstromSmithPredictor, PidOnFeedback, PluginController,
+                                SlidingModeObserver, SmithPredictor)
 from master.pid import PID
 
 COLUMNS = ("k", "t", "r", "y_fb", "theta_hat", "u", "state", "omega_fb", "fb_seq",
@@ -31,6 +31,8 @@ def make_controller(config: Config):
         return SmithPredictor(pid, nominal, T, n)
     if m.configuration == "asp":
         return AstromSmithPredictor(pid, nominal, T, n, m.asp.kpm, m.asp.kdm, config.plant.i_max_A)
+    if m.configuration == "plugin":
+        return PluginController(load_plugin(m.plugin)(config), config.plant.i_max_A)
     return SlidingModeObserver(pid, nominal, T, n, m.smo.c, m.smo.d, m.smo.initial_offset_rad)
 
 

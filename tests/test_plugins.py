@@ -1,0 +1,64 @@
+"""Controller plugins: the user's own controller, held to the built-ins' contract."""
+
+import math
+
+import numpy as np
+import pytest
+
+from common.schema import ConfigError
+from master.ideal import ideal_trajectory
+from telemu.engine import simulate
+from tests.conftest import preset
+
+EXAMPLE = ["master.configuration='plugin'", "master.plugin='master.example_plugin:SmithPD'",
+           "master.plugin_args={kp = 8.0, kd = 0.6}"]
+
+
+def test_the_example_plugin_runs_and_tracks_its_own_ideal_loop_exactly():
+    config = preset("paper-asp-noload", "run.duration_s=10.0", *EXAMPLE)
+    result = simulate(config)
+    r = np.array([row[2] for row in result.master_rows])
+    theta = np.array([row[5] for row in result.slave_rows])
+    L = config.control_ticks
+    ideal = ideal_trajectory(config, r)
+    assert np.ptp(ideal) > 1.0
+    # A Smith predictor over the regulated delay: the delay-free loop, delayed (P1).
+    assert np.max(np.abs(theta[L:] - ideal[:-L])) < 1e-6
+
+
+class NaNAfterAWhile:
+    def __init__(self, config):
+        self.k = 0
+
+    def update(self, r, theta_fb, omega_fb):
+        self.k += 1
+        return math.nan if self.k > 100 else 50.0
+
+
+def test_a_plugin_cannot_put_nan_or_too_much_current_on_the_wire():
+    config = preset("paper-asp-noload", "run.duration_s=1.0", "master.configuration='plugin'",
+                    "master.plugin='tests.test_plugins:NaNAfterAWhile'")
+    result = simulate(config)
+    u = [row[5] for row in result.master_rows]
+    assert u[:100] == [7.5] * 100 and set(u[100:]) == {0.0}
+    assert result.master.controller.nonfinite == len(u) - 100
+    assert result.slave.inbox.rejected == {}  # every datagram was valid
+
+
+@pytest.mark.parametrize("spec", ["nope:X", "master.example_plugin:Nope", "no-colon", ":X"])
+def test_a_bad_plugin_name_is_a_config_error_naming_the_key(spec):
+    with pytest.raises(ConfigError) as info:
+        preset("paper-asp-noload", "master.configuration='plugin'", f"master.plugin='{spec}'")
+    assert info.value.key == "master.plugin"
+
+
+class NoUpdate:
+    def __init__(self, config):
+        pass
+
+
+def test_a_plugin_without_update_is_refused():
+    config = preset("paper-asp-noload", "master.configuration='plugin'",
+                    "master.plugin='tests.test_plugins:NoUpdate'")
+    with pytest.raises(ConfigError, match="update"):
+        simulate(config)
