@@ -93,8 +93,29 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
                    help="exit when this process (the launcher) is gone")
 
 
+KEY_ENV = "TELEMU_KEY"
+
+
+def read_key(path: Path | None) -> bytes | None:
+    """The shared authentication key: the file's bytes (one trailing newline dropped), else
+    $TELEMU_KEY, else None (no authentication). An empty key is refused."""
+    if path is not None:
+        key = path.read_bytes()
+        key = key[:-1] if key.endswith(b"\n") else key
+    elif os.environ.get(KEY_ENV):
+        key = os.environ[KEY_ENV].encode()
+    else:
+        return None
+    if not key:
+        raise ValueError(f"the key in {path or KEY_ENV} is empty")
+    return key
+
+
 def process_arguments(prog: str, description: str, operator: bool = False) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description=description)
+    p.add_argument("--key-file", type=Path, default=None, metavar="PATH",
+                   help=f"authenticate every datagram with this shared key (or set ${KEY_ENV}); "
+                        "datagrams without a valid tag are counted and dropped")
     if operator:
         p.add_argument("--operator", type=parse_address, default=None, metavar="HOST:PORT",
                        help="a local UDP address for operator commands (telemu run's keyboard)")
@@ -299,7 +320,12 @@ def endpoint_main(name: str, description: str, make_core: Callable[[Config, int]
     except ConfigError as e:
         print(f"telemu {name}: {e}", file=sys.stderr)
         return 2
-    core = make_core(config, secrets.randbits(32))
+    try:
+        key = read_key(args.key_file)
+    except (OSError, ValueError) as e:
+        print(f"telemu {name}: --key-file: {e}", file=sys.stderr)
+        return 2
+    core = make_core(config, secrets.randbits(32), key)
     index = [columns.index(f) for f in fields]
 
     def telemetry_fields(c: Any) -> dict[str, Any]:

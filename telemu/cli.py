@@ -66,8 +66,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     from telemu.report import print_summary
 
     config = _load(args)
+    if args.key_file is not None and not args.key_file.is_file():
+        print(f"telemu: --key-file: no file {args.key_file}", file=sys.stderr)
+        return 2
     out = args.out or _default_out(args, "run")
-    summary = launcher.run(config, out, args.headless, sys.argv)
+    summary = launcher.run(config, out, args.headless, sys.argv, args.key_file)
     print_summary(summary, title=f"telemu run: {config.master.configuration}, "
                                  f"{summary['duration_s']:.1f} s in real time "
                                  f"(stopped by {summary['stopped_by']})")
@@ -105,6 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run master, slave and netem as three processes, with a dashboard")
     _add_config_args(p)
     p.add_argument("--headless", action="store_true", help="no dashboard: plain lines once a second")
+    p.add_argument("--key-file", type=Path, metavar="PATH",
+                   help="authenticate master-slave datagrams with this shared key (HMAC-SHA256)")
     p.set_defaults(func=cmd_run)
 
     for name in PROCESS_COMMANDS:

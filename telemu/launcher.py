@@ -55,7 +55,8 @@ def free_udp_ports(n: int) -> list[int]:
             s.close()
 
 
-def commands(run_dir: Path, ports: dict[str, int], epoch_ns: int, telemetry_port: int) -> dict[str, list[str]]:
+def commands(run_dir: Path, ports: dict[str, int], epoch_ns: int, telemetry_port: int,
+             key_file: Path | None = None) -> dict[str, list[str]]:
     def at(name: str) -> str:
         return f"127.0.0.1:{ports[name]}"
 
@@ -63,12 +64,14 @@ def commands(run_dir: Path, ports: dict[str, int], epoch_ns: int, telemetry_port
               "--epoch-ns", str(epoch_ns), "--out", str(run_dir),
               "--telemetry", f"127.0.0.1:{telemetry_port}", "--parent-pid", str(os.getpid())]
     py = [sys.executable, "-m"]
+    # netem forwards bytes it need not understand: only the endpoints hold the key.
+    keyed = ["--key-file", str(key_file.resolve())] if key_file is not None else []
     return {
         "netem": py + ["netem", "--bind", at("netem_master"), "--peer", at("master"),
                        "--slave-bind", at("netem_slave"), "--slave-peer", at("slave")] + common,
-        "slave": py + ["slave", "--bind", at("slave"), "--peer", at("netem_slave")] + common,
+        "slave": py + ["slave", "--bind", at("slave"), "--peer", at("netem_slave")] + keyed + common,
         "master": py + ["master", "--bind", at("master"), "--peer", at("netem_master"),
-                        "--operator", at("operator")] + common,
+                        "--operator", at("operator")] + keyed + common,
     }
 
 
@@ -168,7 +171,8 @@ def dashboard_text(board: Board, width: int = 80, height: int = 24) -> str:
     return console.export_text()
 
 
-async def launch(config: Config, run_dir: Path, headless: bool, argv: list[str]) -> dict[str, Any]:
+async def launch(config: Config, run_dir: Path, headless: bool, argv: list[str],
+                 key_file: Path | None = None) -> dict[str, Any]:
     run_dir.mkdir(parents=True, exist_ok=True)
     rec.write_config(run_dir, config)
     loop = asyncio.get_running_loop()
@@ -179,7 +183,7 @@ async def launch(config: Config, run_dir: Path, headless: bool, argv: list[str])
     names = ("master", "slave", "netem_master", "netem_slave", "operator")
     ports = dict(zip(names, free_udp_ports(len(names))))
     epoch_ns = time.monotonic_ns() + round(STARTUP_S * 1e9)
-    cmds = commands(run_dir, ports, epoch_ns, telemetry_port)
+    cmds = commands(run_dir, ports, epoch_ns, telemetry_port, key_file)
     stop = asyncio.Event()
     stop_reason = {"why": "duration"}
 
@@ -311,7 +315,8 @@ def _empty_regulator() -> SimpleNamespace:
     return SimpleNamespace(**RegulatorStats().__dict__)
 
 
-def run(config: Config, run_dir: Path, headless: bool, argv: list[str]) -> dict[str, Any]:
+def run(config: Config, run_dir: Path, headless: bool, argv: list[str],
+        key_file: Path | None = None) -> dict[str, Any]:
     import uvloop
 
-    return uvloop.run(launch(config, run_dir, headless, argv))
+    return uvloop.run(launch(config, run_dir, headless, argv, key_file))

@@ -89,3 +89,23 @@ def test_ticks_must_come_in_order():
     slave.tick(0, 0)
     with pytest.raises(ValueError):
         slave.tick(2, 0)
+
+
+def test_with_a_key_only_authenticated_datagrams_move_the_arm():
+    config = preset("paper-asp-noload")
+    key = b"shared secret"
+    slave = SlaveCore(config, session=1, key=key)
+    L = config.control_ticks
+    spoofed = [codec.encode(Kind.CONTROL, 7, seq, 0, [5.0]) for seq in range(50)]
+    forged = [codec.encode(Kind.CONTROL, 7, seq, 0, [5.0], key=b"guess") for seq in range(50)]
+    for data in spoofed + forged:
+        slave.receive(data, 0)
+    for k in range(L + 50):
+        slave.tick(k, k * T_NS)
+    assert slave.arm.theta == 0.0 and slave.regulator.stats.packets == 0
+    assert slave.inbox.rejected == {"missing_tag": 50, "bad_tag": 50}
+    genuine = codec.encode(Kind.CONTROL, 7, 60, 0, [5.0], key=key)  # plays at tick L + 60
+    slave.receive(genuine, 0)
+    for k in range(L + 50, L + 70):
+        slave.tick(k, k * T_NS)
+    assert slave.regulator.stats.packets == 1 and slave.arm.theta != 0.0

@@ -288,3 +288,19 @@ def test_killing_netem_mid_run_puts_the_slave_in_safe_hold_and_both_keep_ticking
     # ... and the MTC keeps the arm on the resting model against gravity.
     assert abs(s["omega_model"][-1]) < 1e-3
     assert abs(s["theta_act"][-1] - s["theta_model"][-1]) < 0.05
+
+
+def test_an_authenticated_run_is_still_exact(tmp_path):
+    key = tmp_path / "key"
+    key.write_bytes(b"a shared secret for this test\n")
+    run = tmp_path / "run"
+    proc = launch(run, "paper-asp-noload", "--duration", "3", "--key-file", str(key))
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 0, stderr
+    m, s = columns(run)
+    L = load_config(run / "config.toml").control_ticks
+    assert np.array_equal(s["u_slv"][L:], m["u"][:-L])
+    summary = json.loads((run / "summary.json").read_text())
+    for d in summary["directions"].values():
+        assert d["underruns"] == 0 and d["rejected"] == {}
+    assert "--key-file" in json.loads((run / "processes.json").read_text())["commands"]["slave"]

@@ -31,3 +31,18 @@ def test_addresses():
     for bad in ("9000", "host:", ":1", "h:99999", "h:x"):
         with pytest.raises(argparse.ArgumentTypeError):
             parse_address(bad)
+
+
+def test_keys_come_from_a_file_or_the_environment(tmp_path, monkeypatch):
+    from common.shell import KEY_ENV, read_key
+
+    monkeypatch.delenv(KEY_ENV, raising=False)
+    assert read_key(None) is None
+    monkeypatch.setenv(KEY_ENV, "from env")
+    assert read_key(None) == b"from env"
+    path = tmp_path / "key"
+    path.write_bytes(b"from file\n")
+    assert read_key(path) == b"from file"
+    path.write_bytes(b"\n")
+    with pytest.raises(ValueError):
+        read_key(path)
