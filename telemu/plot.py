@@ -2,7 +2,8 @@
 
 - tracking.png: (a) reference against slave with the delay visible, (b) a zoom;
 - errors.png: transparency, tracking and MTC errors;
-- network.png: per-packet delay of both directions, and the regulators' occupancy.
+- network.png: per-packet delay of both directions, and the regulators' occupancy;
+- lateness.png (real-time runs): master and slave tick lateness, and netem's release lateness.
 """
 
 from __future__ import annotations
@@ -110,7 +111,40 @@ def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Pat
     axes[1].grid(alpha=0.3)
     fig.suptitle(title, fontsize=10)
     out.append(_save(fig, run_dir / "network.png"))
+    if "lateness_us" in slave:
+        out.append(_lateness_figure(run_dir, master, slave, fates, title))
     return out
+
+
+def _lateness_figure(run_dir: Path, master, slave, fates, title: str) -> Path:
+    fig, axes = plt.subplots(2, 1, figsize=(10, 7))
+    series = [("master tick", master["t"], master["lateness_us"]),
+              ("slave tick", slave["t"], slave["lateness_us"])]
+    if len(fates.get("outcome", ())):
+        ok = fates["outcome"] == "delivered"
+        series.append(("netem release", fates["released_ns"][ok] / 1e9,
+                       (fates["released_ns"][ok] - fates["scheduled_ns"][ok]) / 1e3))
+    for label, t, late in series:
+        axes[0].plot(t, np.maximum(late, 0.1), ".", ms=1.0, alpha=0.5, label=label)
+        p50, p99 = np.percentile(late, [50, 99])
+        values = np.sort(np.maximum(late, 0.1))
+        axes[1].plot(values, 1.0 - np.arange(len(values)) / len(values),
+                     label=f"{label}: p50 {p50:.0f} µs, p99 {p99:.0f} µs")
+    axes[0].set_yscale("log")
+    axes[0].set_ylabel("lateness (µs)")
+    axes[0].set_xlabel("time (s)")
+    axes[0].set_title("lateness against the deadline (log scale)", fontsize=10, loc="left")
+    axes[0].legend(fontsize=8, markerscale=5, loc="upper right")
+    axes[1].set_xscale("log")
+    axes[1].set_yscale("log")
+    axes[1].set_xlabel("lateness (µs)")
+    axes[1].set_ylabel("fraction later than")
+    axes[1].set_title("tail of the lateness distribution", fontsize=10, loc="left")
+    axes[1].legend(fontsize=8, loc="lower left")
+    for ax in axes:
+        ax.grid(alpha=0.3, which="both")
+    fig.suptitle(title, fontsize=10)
+    return _save(fig, run_dir / "lateness.png")
 
 
 def _save(fig, path: Path) -> Path:

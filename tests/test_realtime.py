@@ -304,3 +304,12 @@ def test_an_authenticated_run_is_still_exact(tmp_path):
     for d in summary["directions"].values():
         assert d["underruns"] == 0 and d["rejected"] == {}
     assert "--key-file" in json.loads((run / "processes.json").read_text())["commands"]["slave"]
+
+
+def test_plot_of_a_real_time_run_adds_the_lateness_figure(p1_run):
+    run, _ = p1_run
+    done = subprocess.run([sys.executable, "-m", "telemu.cli", "plot", str(run)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    for name in ("tracking.png", "errors.png", "network.png", "lateness.png"):
+        assert (run / name).read_bytes()[:4] == b"\x89PNG"
