@@ -39,7 +39,8 @@ class LinkStats:
     """Packets released after a packet that arrived later."""
     queued: int = 0
     last_delay_ms: float = 0.0
-    min_delay_ms: float = float("inf")
+    min_delay_ms: float = 0.0
+    """Over delivered packets; 0 until the first delivery."""
     max_delay_ms: float = 0.0
     sum_delay_ms: float = 0.0
 
@@ -110,7 +111,7 @@ class Link:
             st.delivered += 1
             st.last_delay_ms = delay_ms
             st.sum_delay_ms += delay_ms
-            if delay_ms < st.min_delay_ms:
+            if st.delivered == 1 or delay_ms < st.min_delay_ms:
                 st.min_delay_ms = delay_ms
             if delay_ms > st.max_delay_ms:
                 st.max_delay_ms = delay_ms

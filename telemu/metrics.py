@@ -75,8 +75,8 @@ def direction_counts(sent: int, link_stats: Any | None, regulator_stats: Any,
     if link_stats is not None:
         ls = link_stats
         out.update(lost=ls.lost, reordered=ls.reordered, delivered=ls.delivered,
-                   delay_ms={"min": ls.min_delay_ms if ls.delivered else 0.0,
-                             "mean": ls.mean_delay_ms, "max": ls.max_delay_ms})
+                   delay_ms={"min": ls.min_delay_ms, "mean": ls.mean_delay_ms,
+                             "max": ls.max_delay_ms})
     else:
         out["lost"] = sent - out["received"]
     return out
