@@ -87,7 +87,7 @@ class Datagram(NamedTuple):
     """Slave's actual (theta, omega) at seq; telemetry only."""
 
     @property
-    def count(self) -> int:
+    def n_samples(self) -> int:
         return len(self.samples) // SAMPLE_WIDTH[self.kind]
 
 

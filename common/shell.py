@@ -302,7 +302,7 @@ async def run_endpoint(name: str, core: Any, columns: tuple[str, ...], args: arg
     return 0
 
 
-def endpoint_main(name: str, description: str, make_core: Callable[[Config, int], Any],
+def endpoint_main(name: str, description: str, make_core: Callable[[Config, int, bytes | None], Any],
                   columns: tuple[str, ...], fields: tuple[str, ...], argv: list[str] | None,
                   operator: bool = False) -> int:
     """`python -m master|slave`: parse, validate the config, and run the core in real time.

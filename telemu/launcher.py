@@ -140,8 +140,10 @@ class Keyboard:
         elif key == "k":
             self._used = True
             self.r = None if self.r is not None else "hold"
-        elif key in "+-" and isinstance(self._held(), float):
-            self.r = self._held() + (self.STEP_RAD if key == "+" else -self.STEP_RAD)
+        elif key in "+-":
+            held = self._held()
+            if isinstance(held, float):  # once the master has confirmed taking over
+                self.r = held + (self.STEP_RAD if key == "+" else -self.STEP_RAD)
         self.resend()
 
     def _held(self) -> float | str | None:

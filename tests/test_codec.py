@@ -33,7 +33,7 @@ def test_golden_vector_encodes_byte_for_byte():
 def test_golden_vector_decodes():
     d = codec.decode(GOLDEN_FEEDBACK)
     assert d == Datagram(Kind.FEEDBACK, 0x01020304, 5, 123, (1.0, 2.0, 3.0, 4.0), (0.5, 0.25))
-    assert d.count == 2
+    assert d.n_samples == 2
 
 
 def test_header_layout_matches_the_documented_offsets():
