@@ -10,31 +10,57 @@ sends whatever `release_due` returns; nothing here reads a clock.
 from __future__ import annotations
 
 import heapq
+from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 
 from common.codec import peek_seq
+from common.schema import require
 from netem.models import BernoulliLoss, DelayModel, LossModel, UniformDelay
 
 
 @dataclass(frozen=True)
 class LinkConfig:
-    """One direction's impairments."""
+    """One direction's impairments, applied to each packet in this order: loss, duplication,
+    corruption, the rate-limited bottleneck, delay."""
 
     delay: DelayModel = UniformDelay()
     loss: LossModel = BernoulliLoss()
     reorder: Literal["allow", "fifo"] = "allow"
+    delay_correlation: float = 0.0
+    """rho in [0, 1): each delay is rho * previous + (1 - rho) * a fresh draw, as netem's
+    correlation does (it narrows the spread of the model's distribution)."""
+    duplicate: float = 0.0
+    """Probability that a packet is sent twice; the copy draws its own delay."""
+    corrupt: float = 0.0
+    """Probability that one random bit of a packet is flipped."""
+    rate_kbps: float = 0.0
+    """Bottleneck rate, kbit/s, before the delay; 0 for none."""
+    queue_limit: int = 1000
+    """Packets waiting at the bottleneck beyond this are dropped (tail drop)."""
     seed: int | None = None
     """Generator seed; derived from the run seed when not given."""
+
+    def check(self) -> None:
+        require(0.0 <= self.delay_correlation < 1.0, "delay_correlation", "must be in [0, 1)")
+        for name in ("duplicate", "corrupt"):
+            require(0.0 <= getattr(self, name) <= 1.0, name, "must be in [0, 1]")
+        require(self.rate_kbps >= 0, "rate_kbps", "must be >= 0 (0: no limit)")
+        require(self.queue_limit >= 1, "queue_limit", "must be >= 1")
 
 
 @dataclass
 class LinkStats:
     received: int = 0
     delivered: int = 0
+    """Packets released, copies included."""
     lost: int = 0
+    duplicated: int = 0
+    corrupted: int = 0
+    dropped: int = 0
+    """Tail drops at the rate-limited bottleneck."""
     reordered: int = 0
     """Packets released after a packet that arrived later."""
     queued: int = 0
@@ -50,13 +76,28 @@ class LinkStats:
 
 
 DELIVERED = "delivered"
+DUPLICATE = "duplicate"
+"""The extra copy of a duplicated packet, delivered."""
+CORRUPTED = "corrupted"
+"""Delivered with one bit flipped."""
 LOST = "lost"
+DROPPED = "dropped"
+"""Dropped at the full bottleneck queue."""
 UNDELIVERED = "undelivered"
 """Still queued when netem stopped."""
+RELEASED = (DELIVERED, DUPLICATE, CORRUPTED)
 
 Fate = tuple[int, int, int, int, int, str]
 """(packet index, packet seq, arrival ns, scheduled release ns, actual release ns, outcome);
-release times are -1 for a lost packet."""
+release times are -1 for a packet that was not released."""
+
+
+def flip_bit(data: bytes, rng: np.random.Generator) -> bytes:
+    """`data` with one uniformly chosen bit flipped."""
+    bit = int(rng.integers(len(data) * 8))
+    out = bytearray(data)
+    out[bit // 8] ^= 1 << (bit % 8)
+    return bytes(out)
 
 
 class Link:
@@ -65,10 +106,16 @@ class Link:
         self.seed = seed
         self.rng = np.random.default_rng(seed)
         self._loss = config.loss.start()
-        self._queue: list[tuple[int, int, int, int, bytes]] = []
+        self._delay = config.delay.start()
+        self._last_delay_s: float | None = None
+        self._queue: list[tuple[int, int, int, int, int, bytes, str]] = []
         self._count = 0
+        self._order = 0
         self._last_scheduled = -(1 << 62)
         self._newest_released = -1
+        self._bottleneck_free_ns = 0
+        self._bottleneck: deque[int] = deque()
+        """When each packet at the bottleneck finishes transmission, ns."""
         self.stats = LinkStats()
         self.fates: list[Fate] = []
         """Every packet's fate, in decision order; the owner drains it."""
@@ -81,16 +128,52 @@ class Link:
         st.received += 1
         seq = peek_seq(datagram)
         rng = self.rng
+        cfg = self.config
         if self._loss.lost(rng):
             st.lost += 1
             self.fates.append((n, seq, now_ns, -1, -1, LOST))
             return
-        release = now_ns + round(self.config.delay.sample(rng) * 1e9)
-        if self.config.reorder == "fifo" and release < self._last_scheduled:
-            release = self._last_scheduled
-        self._last_scheduled = max(self._last_scheduled, release)
-        heapq.heappush(self._queue, (release, n, seq, now_ns, datagram))
+        copies = (DELIVERED, DUPLICATE) if cfg.duplicate and rng.random() < cfg.duplicate else (DELIVERED,)
+        for outcome in copies:
+            if outcome is DUPLICATE:
+                st.duplicated += 1
+            data = datagram
+            if cfg.corrupt and rng.random() < cfg.corrupt:
+                data = flip_bit(datagram, rng)
+                outcome = CORRUPTED
+                st.corrupted += 1
+            departs = self._through_bottleneck(len(data), now_ns) if cfg.rate_kbps else now_ns
+            if departs is None:
+                st.dropped += 1
+                self.fates.append((n, seq, now_ns, -1, -1, DROPPED))
+                continue
+            release = departs + round(self._next_delay_s(rng) * 1e9)
+            if cfg.reorder == "fifo" and release < self._last_scheduled:
+                release = self._last_scheduled
+            self._last_scheduled = max(self._last_scheduled, release)
+            self._order += 1
+            heapq.heappush(self._queue, (release, self._order, n, seq, now_ns, data, outcome))
         st.queued = len(self._queue)
+
+    def _next_delay_s(self, rng: np.random.Generator) -> float:
+        d = self._delay.sample(rng)
+        rho = self.config.delay_correlation
+        if rho and self._last_delay_s is not None:
+            d = rho * self._last_delay_s + (1.0 - rho) * d
+        self._last_delay_s = d
+        return d
+
+    def _through_bottleneck(self, size: int, now_ns: int) -> int | None:
+        """When a packet of `size` bytes leaves the bottleneck, or None if its queue is full."""
+        waiting = self._bottleneck
+        while waiting and waiting[0] <= now_ns:
+            waiting.popleft()
+        if len(waiting) >= self.config.queue_limit:
+            return None
+        start = max(now_ns, self._bottleneck_free_ns)
+        self._bottleneck_free_ns = start + round(size * 8 / (self.config.rate_kbps * 1e3) * 1e9)
+        waiting.append(self._bottleneck_free_ns)
+        return self._bottleneck_free_ns
 
     def next_release_ns(self) -> int | None:
         return self._queue[0][0] if self._queue else None
@@ -101,7 +184,7 @@ class Link:
         out = []
         st = self.stats
         while queue and queue[0][0] <= now_ns:
-            release, n, seq, arrival, datagram = heapq.heappop(queue)
+            release, _, n, seq, arrival, datagram, outcome = heapq.heappop(queue)
             out.append(datagram)
             if n < self._newest_released:
                 st.reordered += 1
@@ -115,13 +198,13 @@ class Link:
                 st.min_delay_ms = delay_ms
             if delay_ms > st.max_delay_ms:
                 st.max_delay_ms = delay_ms
-            self.fates.append((n, seq, arrival, release, now_ns, DELIVERED))
+            self.fates.append((n, seq, arrival, release, now_ns, outcome))
         st.queued = len(queue)
         return out
 
     def abandon_queued(self) -> None:
         """Record every packet still queued as undelivered, and forget it (netem is stopping)."""
-        for release, n, seq, arrival, _ in sorted(self._queue):
+        for release, _, n, seq, arrival, _, _ in sorted(self._queue):
             self.fates.append((n, seq, arrival, release, -1, UNDELIVERED))
         self._queue.clear()
         self.stats.queued = 0

@@ -1,36 +1,41 @@
 """Impairment models (SPEC §8): small classes, registered by `kind`, one job each.
 
 A delay model draws one packet's delay in seconds; a loss model says whether
-one packet is lost. Both take the direction's seeded numpy Generator as an
-argument, so the same seed gives the same fates. Adding a model is adding a
-class here.
+one packet is lost. Each is a frozen config dataclass whose `start()` gives
+the per-direction process that draws: stateless models are their own
+process, stateful ones (a trace's position, Gilbert-Elliott's state) return
+a fresh object. Every draw takes the direction's seeded numpy Generator, so
+the same seed gives the same fates. Adding a model is adding a class here.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
 
-from common.schema import Tagged, require
+from common.schema import FieldError, Tagged, require
+
+
+class DelayProcess:
+    def sample(self, rng: np.random.Generator) -> float:
+        """One packet's delay, s."""
+        raise NotImplementedError
 
 
 class DelayModel(Tagged):
     registry: ClassVar[dict[str, type]] = {}
 
-    def sample(self, rng: np.random.Generator) -> float:
-        """One packet's delay, s."""
-        raise NotImplementedError
-
-    @property
-    def max_s(self) -> float:
-        """An upper bound on the delay (s), or inf."""
-        return float("inf")
+    def start(self) -> DelayProcess:
+        """A fresh process drawing this model's delays, for one direction."""
+        return self  # type: ignore[return-value]  # stateless models draw themselves
 
 
 @dataclass(frozen=True)
-class ConstantDelay(DelayModel):
+class ConstantDelay(DelayModel, DelayProcess):
     kind: ClassVar[str] = "constant"
     delay_ms: float = 100.0
 
@@ -40,13 +45,9 @@ class ConstantDelay(DelayModel):
     def sample(self, rng: np.random.Generator) -> float:
         return self.delay_ms / 1000.0
 
-    @property
-    def max_s(self) -> float:
-        return self.delay_ms / 1000.0
-
 
 @dataclass(frozen=True)
-class UniformDelay(DelayModel):
+class UniformDelay(DelayModel, DelayProcess):
     """U[min_ms, max_ms]: the paper's 100-400 ms by default."""
 
     kind: ClassVar[str] = "uniform"
@@ -60,17 +61,91 @@ class UniformDelay(DelayModel):
     def sample(self, rng: np.random.Generator) -> float:
         return (self.min_ms + (self.max_ms - self.min_ms) * rng.random()) / 1000.0
 
-    @property
-    def max_s(self) -> float:
-        return self.max_ms / 1000.0
+
+@dataclass(frozen=True)
+class NormalDelay(DelayModel, DelayProcess):
+    """N(mean_ms, std_ms) truncated at 0: negative draws are drawn again."""
+
+    kind: ClassVar[str] = "normal"
+    mean_ms: float = 250.0
+    std_ms: float = 50.0
+
+    def check(self) -> None:
+        require(self.std_ms >= 0, "std_ms", "must be >= 0")
+        # Truncation by redrawing needs a fair chance of a positive draw.
+        require(self.mean_ms > -2 * self.std_ms, "mean_ms", "must be > -2 std_ms")
+
+    def sample(self, rng: np.random.Generator) -> float:
+        while True:
+            d = rng.normal(self.mean_ms, self.std_ms)
+            if d >= 0:
+                return d / 1000.0
 
 
-class LossModel(Tagged):
-    registry: ClassVar[dict[str, type]] = {}
+@dataclass(frozen=True)
+class ParetoDelay(DelayModel, DelayProcess):
+    """Pareto with minimum `scale_ms` and tail index `shape`: heavy-tailed spikes.
+    P(d > x) = (scale_ms / x)^shape for x >= scale_ms; capped at `max_ms` when set."""
 
-    def start(self) -> "LossProcess":
-        """A fresh process with this model's state, for one direction."""
-        raise NotImplementedError
+    kind: ClassVar[str] = "pareto"
+    scale_ms: float = 100.0
+    shape: float = 2.0
+    max_ms: float = 0.0
+    """0: no cap."""
+
+    def check(self) -> None:
+        require(self.scale_ms > 0, "scale_ms", "must be > 0")
+        require(self.shape > 0, "shape", "must be > 0")
+        require(self.max_ms == 0 or self.max_ms >= self.scale_ms, "max_ms", "must be 0 or >= scale_ms")
+
+    def sample(self, rng: np.random.Generator) -> float:
+        d = self.scale_ms * (1.0 - rng.random()) ** (-1.0 / self.shape)
+        return (min(d, self.max_ms) if self.max_ms else d) / 1000.0
+
+
+@dataclass(frozen=True)
+class TraceDelay(DelayModel):
+    """Delays replayed from a file, one per packet in order, cycling: one value in ms per
+    line (or the first column of a CSV; lines starting with # and a header are skipped)."""
+
+    kind: ClassVar[str] = "trace"
+    path: str = ""
+
+    def check(self) -> None:
+        try:
+            values = self.values_ms
+        except (OSError, ValueError) as e:
+            raise FieldError("path", f"cannot read {self.path!r}: {e}") from None
+        require(len(values) > 0, "path", "holds no delays")
+        require(min(values) >= 0, "path", "holds a negative delay")
+
+    @cached_property
+    def values_ms(self) -> tuple[float, ...]:
+        out = []
+        for i, line in enumerate(Path(self.path).read_text().splitlines()):
+            text = line.split(",")[0].strip()
+            if not text or text.startswith("#"):
+                continue
+            try:
+                out.append(float(text))
+            except ValueError:
+                if out or i > 0:
+                    raise ValueError(f"line {i + 1} is not a delay in ms: {line!r}") from None
+        return tuple(out)
+
+    def start(self) -> DelayProcess:
+        return _TraceProcess(self.values_ms)
+
+
+class _TraceProcess(DelayProcess):
+    def __init__(self, values_ms: tuple[float, ...]):
+        self._values = values_ms
+        self._next = 0
+
+    def sample(self, rng: np.random.Generator) -> float:
+        d = self._values[self._next]
+        self._next = (self._next + 1) % len(self._values)
+        return d / 1000.0
 
 
 class LossProcess:
@@ -78,9 +153,17 @@ class LossProcess:
         raise NotImplementedError
 
 
+class LossModel(Tagged):
+    registry: ClassVar[dict[str, type]] = {}
+
+    def start(self) -> LossProcess:
+        """A fresh process with this model's state, for one direction."""
+        return self  # type: ignore[return-value]  # stateless models decide themselves
+
+
 @dataclass(frozen=True)
 class BernoulliLoss(LossModel, LossProcess):
-    """Each packet lost independently with probability p; stateless, so its own process."""
+    """Each packet lost independently with probability p."""
 
     kind: ClassVar[str] = "bernoulli"
     p: float = 0.0
@@ -88,8 +171,46 @@ class BernoulliLoss(LossModel, LossProcess):
     def check(self) -> None:
         require(0.0 <= self.p <= 1.0, "p", "must be in [0, 1]")
 
-    def start(self) -> "BernoulliLoss":
-        return self
-
     def lost(self, rng: np.random.Generator) -> bool:
         return rng.random() < self.p
+
+
+@dataclass(frozen=True)
+class GilbertElliottLoss(LossModel):
+    """Bursty loss from a two-state chain, with netem's `gemodel` parameters.
+
+    p = P(good -> bad) and r = P(bad -> good) per packet; a packet gets through
+    with probability h in the bad state and k in the good one. The defaults
+    (h = 0, k = 1) are Gilbert's model: every packet in the bad state is lost,
+    in bursts of mean length 1/r. Mean loss = (p (1 - h) + r (1 - k)) / (p + r).
+    """
+
+    kind: ClassVar[str] = "gilbert_elliott"
+    p: float = 0.01
+    r: float = 0.3
+    h: float = 0.0
+    k: float = 1.0
+
+    def check(self) -> None:
+        for name in ("p", "r", "h", "k"):
+            require(0.0 <= getattr(self, name) <= 1.0, name, "must be in [0, 1]")
+        require(self.p + self.r > 0, "r", "p and r cannot both be 0")
+
+    @property
+    def mean_loss(self) -> float:
+        return (self.p * (1 - self.h) + self.r * (1 - self.k)) / (self.p + self.r)
+
+    def start(self) -> LossProcess:
+        return _GilbertElliottProcess(self)
+
+
+class _GilbertElliottProcess(LossProcess):
+    def __init__(self, model: GilbertElliottLoss):
+        self.model = model
+        self.bad = False
+
+    def lost(self, rng: np.random.Generator) -> bool:
+        m = self.model
+        # Move first, then let the new state decide this packet.
+        self.bad = (rng.random() >= m.r) if self.bad else (rng.random() < m.p)
+        return rng.random() >= (m.h if self.bad else m.k)

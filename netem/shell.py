@@ -25,7 +25,7 @@ from common.schema import ConfigError
 from common.shell import (Shutdown, Telemetry, add_common_arguments, clock_for, datagrams_from,
                           default_epoch, parse_address, resolve, run, udp_socket)
 from common.ticker import DeadlineWaiter, Lateness
-from netem.core import DELIVERED, Link
+from netem.core import Link
 
 TELEMETRY_PERIOD_NS = 1_000_000_000 // 15
 IDLE_WAIT_NS = 5_000_000
@@ -95,7 +95,7 @@ async def serve(args: argparse.Namespace) -> int:
         for direction, link in links.items():
             for fate in link.fates:
                 fates.write((direction,) + fate)
-                if fate[5] == DELIVERED:
+                if fate[4] >= 0:  # released: delivered, a duplicate, or corrupted
                     if fate[4] < fate[3]:
                         counts["early"] += 1
                     release_lateness.add(fate[4] - fate[3])

@@ -75,6 +75,7 @@ def direction_counts(sent: int, link_stats: Any | None, regulator_stats: Any,
     if link_stats is not None:
         ls = link_stats
         out.update(lost=ls.lost, reordered=ls.reordered, delivered=ls.delivered,
+                   duplicated=ls.duplicated, corrupted=ls.corrupted, dropped=ls.dropped,
                    delay_ms={"min": ls.min_delay_ms, "mean": ls.mean_delay_ms,
                              "max": ls.max_delay_ms})
     else:

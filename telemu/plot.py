@@ -18,6 +18,7 @@ import numpy as np  # noqa: E402
 
 from common import recording as rec  # noqa: E402
 from common.config import load_config  # noqa: E402
+from netem.core import RELEASED  # noqa: E402
 from telemu.metrics import error_series  # noqa: E402
 
 
@@ -85,8 +86,8 @@ def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Pat
     if len(fates.get("direction", ())):
         for direction, color in (("master_to_slave", "tab:blue"), ("slave_to_master", "tab:red")):
             sel = fates["direction"] == direction
-            ok = sel & (fates["outcome"] == "delivered")
-            lost = sel & (fates["outcome"] == "lost")
+            ok = sel & np.isin(fates["outcome"], RELEASED)
+            lost = sel & np.isin(fates["outcome"], ("lost", "dropped"))
             axes[0].plot(fates["arrival_ns"][ok] / 1e9,
                          (fates["released_ns"][ok] - fates["arrival_ns"][ok]) / 1e6,
                          ".", ms=1.0, color=color, alpha=0.5, label=f"{direction} delay")
@@ -121,7 +122,7 @@ def _lateness_figure(run_dir: Path, master, slave, fates, title: str) -> Path:
     series = [("master tick", master["t"], master["lateness_us"]),
               ("slave tick", slave["t"], slave["lateness_us"])]
     if len(fates.get("outcome", ())):
-        ok = fates["outcome"] == "delivered"
+        ok = np.isin(fates["outcome"], RELEASED)
         series.append(("netem release", fates["released_ns"][ok] / 1e9,
                        (fates["released_ns"][ok] - fates["scheduled_ns"][ok]) / 1e3))
     for label, t, late in series:

@@ -53,6 +53,9 @@ def print_summary(summary: dict[str, Any], title: str = "", console: Console | N
                     "stale", "max_occupancy"):
             net.add_row(key, *(str(directions[d].get(key, "")) for d in names))
         net.add_row("rejected", *(str(sum(directions[d].get("rejected", {}).values())) for d in names))
+        if all("duplicated" in directions[d] for d in names):
+            net.add_row("netem dup/corrupt/drop", *(
+                "{duplicated}/{corrupted}/{dropped}".format(**directions[d]) for d in names))
         if all("delay_ms" in directions[d] for d in names):
             net.add_row("delay min/mean/max ms",
                         *("{min:.0f}/{mean:.0f}/{max:.0f}".format(**directions[d]["delay_ms"])

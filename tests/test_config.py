@@ -61,6 +61,18 @@ def bad(table):
      "netem.slave_to_master.loss.p"),
     ({"netem": {"slave_to_master": {"reorder": "sometimes"}}}, "netem.slave_to_master.reorder"),
     ({"run": {"tick_ms": float("nan")}}, "run.tick_ms"),
+    ({"netem": {"master_to_slave": {"delay_correlation": 1.0}}}, "netem.master_to_slave.delay_correlation"),
+    ({"netem": {"master_to_slave": {"duplicate": -0.1}}}, "netem.master_to_slave.duplicate"),
+    ({"netem": {"master_to_slave": {"rate_kbps": -1.0}}}, "netem.master_to_slave.rate_kbps"),
+    ({"netem": {"master_to_slave": {"queue_limit": 0}}}, "netem.master_to_slave.queue_limit"),
+    ({"netem": {"master_to_slave": {"loss": {"kind": "gilbert_elliott", "p": 2.0}}}},
+     "netem.master_to_slave.loss.p"),
+    ({"netem": {"master_to_slave": {"delay": {"kind": "pareto", "shape": 0.0}}}},
+     "netem.master_to_slave.delay.shape"),
+    ({"netem": {"master_to_slave": {"delay": {"kind": "normal", "std_ms": -1.0}}}},
+     "netem.master_to_slave.delay.std_ms"),
+    ({"netem": {"master_to_slave": {"delay": {"kind": "trace", "path": "/no/such"}}}},
+     "netem.master_to_slave.delay.path"),
 ])
 def test_a_bad_value_names_its_key(table, key):
     error = bad(table)

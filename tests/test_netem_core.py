@@ -80,3 +80,79 @@ def test_same_seed_same_fates_and_another_seed_other_fates():
     b, _ = run_link(LinkConfig(loss=BernoulliLoss(0.1)), n=1000, seed=11)
     c, _ = run_link(LinkConfig(loss=BernoulliLoss(0.1)), n=1000, seed=12)
     assert a.fates == b.fates and a.fates != c.fates
+
+
+# --- the rest of SPEC §8's impairments --------------------------------------------------
+
+from netem.models import GilbertElliottLoss, NormalDelay, ParetoDelay, TraceDelay  # noqa: E402
+from netem.core import CORRUPTED, DROPPED, DUPLICATE  # noqa: E402
+
+
+def test_normal_delay_follows_its_truncated_cdf():
+    link, _ = run_link(LinkConfig(delay=NormalDelay(mean_ms=50.0, std_ms=40.0)), n=5000)
+    d = delays_ms(link)
+    truth = stats.truncnorm(a=(0 - 50) / 40, b=np.inf, loc=50, scale=40)
+    assert d.min() >= 0 and stats.kstest(d, truth.cdf).pvalue > 1e-3
+
+
+def test_pareto_delay_follows_its_cdf_and_its_cap():
+    link, _ = run_link(LinkConfig(delay=ParetoDelay(scale_ms=100.0, shape=2.5)), n=5000)
+    d = delays_ms(link)
+    assert stats.kstest(d, stats.pareto(b=2.5, scale=100).cdf).pvalue > 1e-3
+    capped, _ = run_link(LinkConfig(delay=ParetoDelay(scale_ms=100.0, shape=1.0, max_ms=300.0)), n=2000)
+    assert delays_ms(capped).max() == 300.0
+
+
+def test_trace_delay_replays_the_file_in_order_and_cycles(tmp_path):
+    path = tmp_path / "delays.csv"
+    path.write_text("delay_ms\n# from a capture\n120\n380.5\n0\n")
+    link, _ = run_link(LinkConfig(delay=TraceDelay(str(path))), n=7)
+    in_arrival_order = [(f[3] - f[2]) / MS for f in sorted(link.fates)]
+    assert in_arrival_order == [120.0, 380.5, 0.0, 120.0, 380.5, 0.0, 120.0]
+
+
+def test_delay_correlation_is_the_lag_one_autocorrelation():
+    link, _ = run_link(LinkConfig(delay=UniformDelay(100.0, 400.0), delay_correlation=0.8), n=20000)
+    d = np.array([(f[3] - f[2]) / MS for f in sorted(link.fates)])
+    assert np.corrcoef(d[:-1], d[1:])[0, 1] == pytest.approx(0.8, abs=0.02)
+    assert d.mean() == pytest.approx(250.0, abs=5.0)
+
+
+def test_gilbert_elliott_loss_has_its_mean_and_its_bursts():
+    model = GilbertElliottLoss(p=0.02, r=0.25)
+    link, _ = run_link(LinkConfig(loss=model), n=100_000)
+    lost = np.array([f[5] == LOST for f in sorted(link.fates)])
+    assert lost.mean() == pytest.approx(model.mean_loss, rel=0.1)  # 0.074
+    starts = np.flatnonzero(lost[1:] & ~lost[:-1])
+    ends = np.flatnonzero(~lost[1:] & lost[:-1])
+    bursts = ends[ends > starts[0]][:len(starts) - 1] - starts[:len(starts) - 1]
+    assert bursts.mean() == pytest.approx(1 / model.r, rel=0.1)  # Gilbert: mean burst 1/r
+    bernoulli, _ = run_link(LinkConfig(loss=BernoulliLoss(model.mean_loss)), n=100_000)
+    b_lost = np.array([f[5] == LOST for f in sorted(bernoulli.fates)])
+    assert np.mean(b_lost[1:] & b_lost[:-1]) < np.mean(lost[1:] & lost[:-1]) / 5
+
+
+def test_duplicates_get_their_own_delay_and_corruption_flips_one_bit():
+    link, released = run_link(LinkConfig(duplicate=0.2, corrupt=0.1), n=5000)
+    outcomes = [f[5] for f in link.fates]
+    assert stats.binomtest(link.stats.duplicated, 5000, 0.2).pvalue > 1e-3
+    # A copy that was also corrupted is logged as corrupted.
+    assert outcomes.count(DUPLICATE) <= link.stats.duplicated
+    assert len(released) == 5000 + link.stats.duplicated
+    originals = {codec.peek_seq(p): p for p in packets(5000)}
+    corrupted = [p for p in released if p != originals.get(codec.peek_seq(p))]
+    assert len(corrupted) == link.stats.corrupted == outcomes.count(CORRUPTED) > 300
+    for p in corrupted:  # the codec's CRC catches every one
+        assert isinstance(codec.decode(p), codec.Rejection)
+
+
+def test_rate_limit_serialises_packets_and_drops_at_the_queue_limit():
+    size = len(packets(1)[0])  # 36 bytes
+    rate_kbps = size * 8 / 2.0  # two milliseconds per packet
+    config = LinkConfig(delay=ConstantDelay(10.0), rate_kbps=rate_kbps, queue_limit=50)
+    link, _ = run_link(config, n=1000)  # one packet per ms: twice the rate
+    released = sorted(f[3] for f in link.fates if f[5] == DELIVERED)
+    assert np.all(np.diff(released) == 2_000_000)
+    dropped = sum(f[5] == DROPPED for f in link.fates)
+    assert dropped == link.stats.dropped and 400 < dropped < 550
+    assert len(released) + dropped == 1000

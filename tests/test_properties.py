@@ -159,3 +159,21 @@ def test_paper_asp_m_gains_grow_once_underruns_excite_the_disturbance_loop():
     # |M P e^{-s L_rt}| = 1.14 at -180 degrees: the error grows window after window.
     assert paper[-1] > 3 * paper[0]
     assert max(tuned) < 0.05 and max(tuned) < paper[-1] / 20
+
+
+def test_p1_survives_duplication_corruption_and_bursty_loss():
+    impair = [f"netem.{d}.{k}" for d in ("master_to_slave", "slave_to_master")
+              for k in ("duplicate=0.2", "corrupt=0.1",
+                        "loss={kind='gilbert_elliott', p=0.02, r=0.25}")]
+    config = preset("paper-asp-noload", "run.duration_s=10.0", *impair)
+    result = simulate(config)
+    m, s = trajectories(result)
+    L = config.control_ticks
+    ideal = ideal_trajectory(config, m["r"])
+    assert np.max(np.abs(s["theta_act"][L:] - ideal[:-L])) < 1e-6
+    d = summarize(result)["directions"]["master_to_slave"]
+    assert d["underruns"] == 0 and d["lost"] > 500 and d["rescued"] > 500
+    # Every flipped bit is caught (by the CRC, or as a bad header field); the few corrupted
+    # packets still in flight at the end were never decoded.
+    assert d["corrupted"] > 500 and 0.9 * d["corrupted"] < sum(d["rejected"].values()) <= d["corrupted"]
+    assert d["duplicates"] > 1000
