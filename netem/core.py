@@ -208,3 +208,17 @@ class Link:
             self.fates.append((n, seq, arrival, release, -1, UNDELIVERED))
         self._queue.clear()
         self.stats.queued = 0
+
+    def reconfigure(self, config: LinkConfig) -> None:
+        """Apply a new, already validated config to packets arriving from now on.
+
+        Packets already queued keep their scheduled times; the generator and
+        its seed carry on. A model whose config did not change keeps its
+        state (a trace's position, Gilbert-Elliott's state).
+        """
+        if config.loss != self.config.loss:
+            self._loss = config.loss.start()
+        if config.delay != self.config.delay:
+            self._delay = config.delay.start()
+            self._last_delay_s = None
+        self.config = config

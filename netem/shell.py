@@ -25,6 +25,8 @@ from common.schema import ConfigError
 from common.shell import (Shutdown, Telemetry, add_common_arguments, clock_for, datagrams_from,
                           default_epoch, parse_address, resolve, run, udp_socket)
 from common.ticker import DeadlineWaiter, Lateness
+from netem import control as netem_control
+from netem.control import MAX_REQUEST_BYTES
 from netem.core import Link
 
 TELEMETRY_PERIOD_NS = 1_000_000_000 // 15
@@ -42,6 +44,9 @@ def arguments() -> argparse.ArgumentParser:
                    help="where the slave sends")
     p.add_argument("--slave-peer", type=parse_address, required=True, metavar="HOST:PORT",
                    help="the slave's address")
+    p.add_argument("--control", type=parse_address, default=None, metavar="HOST:PORT",
+                   help="a local UDP address for live control: read stats, change impairments "
+                        "(netem/control.py; `telemu ctl`)")
     add_common_arguments(p)
     return p
 
@@ -55,6 +60,7 @@ async def serve(args: argparse.Namespace) -> int:
     stop_at = t0 + round(args.duration * 1e9) if args.duration is not None else None
     master_side = udp_socket(args.bind)
     slave_side = udp_socket(args.slave_bind)
+    control = udp_socket(args.control) if args.control else None
     master_addr, slave_addr = resolve(args.peer), resolve(args.slave_peer)
     links = {d: Link(getattr(config.netem, d), config.link_seed(d))
              for d in ("master_to_slave", "slave_to_master")}
@@ -66,7 +72,7 @@ async def serve(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     fates = rec.CsvLog(out / rec.NETEM_CSV, rec.NETEM_COLUMNS)
     release_lateness = Lateness(config.T_ns)
-    counts = {"foreign": 0, "send_errors": 0, "recv_errors": 0, "early": 0}
+    counts = {"foreign": 0, "send_errors": 0, "recv_errors": 0, "early": 0, "control_requests": 0}
     telemetry = Telemetry(args.telemetry)
     # No spin: netem waits once per packet, not once per tick, and the VM's ~50 µs
     # wake-up latency already keeps its p50 well under the floor's (docs/performance.md).
@@ -74,9 +80,27 @@ async def serve(args: argparse.Namespace) -> int:
     started_wall = started_cpu = None
 
     def drain(sock: socket.socket) -> None:
+        if sock is control:
+            serve_control(sock)
+            return
         source, link = routes[sock]
         for data in datagrams_from(sock, source, counts):
             link.submit(data, clock() - t0)
+
+    def serve_control(sock: socket.socket) -> None:
+        while True:
+            try:
+                request, addr = sock.recvfrom(MAX_REQUEST_BYTES + 1)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                counts["recv_errors"] += 1
+                return
+            counts["control_requests"] += 1
+            try:
+                sock.sendto(netem_control.handle(request, links), addr)
+            except OSError:
+                counts["send_errors"] += 1
 
     def release() -> None:
         now = clock() - t0
@@ -104,7 +128,7 @@ async def serve(args: argparse.Namespace) -> int:
     release_lateness.warm_up()
     telemetry.send({"p": "netem", "event": "ready", "pid": os.getpid()})
     next_telemetry = clock()
-    sockets = (master_side, slave_side)
+    sockets = (master_side, slave_side) + ((control,) if control else ())
     try:
         while not shutdown.requested and (stop_at is None or clock() < stop_at):
             target = min(clock() + IDLE_WAIT_NS, next_telemetry)
@@ -127,6 +151,7 @@ async def serve(args: argparse.Namespace) -> int:
                 telemetry.send({"p": "netem", "t": (now - t0) / 1e9,
                                 "release_p99_us": release_lateness.recent_p99_us(),
                                 "early": counts["early"], "foreign": counts["foreign"],
+                                "control": counts["control_requests"],
                                 "links": {d: {"seed": l.seed, **dataclasses.asdict(l.stats),
                                               "mean_delay_ms": l.stats.mean_delay_ms}
                                           for d, l in links.items()}})
@@ -147,6 +172,8 @@ async def serve(args: argparse.Namespace) -> int:
         telemetry.send({"p": "netem", "event": "done"})
         master_side.close()
         slave_side.close()
+        if control:
+            control.close()
     return 0
 
 

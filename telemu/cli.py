@@ -101,6 +101,34 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_ctl(args: argparse.Namespace) -> int:
+    """Talk to a running netem's control endpoint."""
+    import socket
+
+    from common.config import apply_overrides
+    from common.shell import parse_address
+
+    if args.op == "stats":
+        request = {"op": "stats"}
+    else:
+        if not args.direction or not args.changes:
+            print("telemu ctl: set needs a direction and KEY=VALUE changes", file=sys.stderr)
+            return 2
+        request = {"op": "set", "direction": args.direction,
+                   "config": apply_overrides({}, args.changes)}
+    address = parse_address(args.address)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.settimeout(args.timeout)
+        sock.sendto(json.dumps(request).encode(), address)
+        try:
+            reply = json.loads(sock.recv(65536))
+        except socket.timeout:
+            print(f"telemu ctl: no reply from {args.address} in {args.timeout} s", file=sys.stderr)
+            return 1
+    print(json.dumps(reply, indent=2, sort_keys=True))
+    return 0 if reply.get("ok") else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="telemu", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -121,6 +149,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--replay", type=Path, metavar="RUN_DIR",
                    help="re-run a recorded run from its per-packet delivery ticks")
     p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("ctl", help="read a running netem's stats, or change its impairments live")
+    p.add_argument("address", metavar="HOST:PORT", help="netem's --control address (telemu run shows it)")
+    p.add_argument("op", choices=("stats", "set"))
+    p.add_argument("direction", nargs="?", choices=("master_to_slave", "slave_to_master"))
+    p.add_argument("changes", nargs="*", metavar="KEY=VALUE",
+                   help="e.g. loss.p=0.3  'delay={kind=\"constant\", delay_ms=200}'")
+    p.add_argument("--timeout", type=float, default=2.0)
+    p.set_defaults(func=cmd_ctl)
 
     p = sub.add_parser("report", help="a run's metrics as a table or JSON")
     p.add_argument("run_dir", type=Path)

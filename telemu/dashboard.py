@@ -42,6 +42,8 @@ class Board:
     """r set at the keyboard, or None while the preset's reference runs."""
     keys: str = ""
     """The key help line, when keys are read."""
+    control: str = ""
+    """netem's live control address, for `telemu ctl`."""
 
     def update(self, message: dict[str, Any], now: float | None = None) -> None:
         now = time.monotonic() if now is None else now
@@ -91,7 +93,8 @@ def render(board: Board) -> Group:
                          f"  t {board.elapsed_s:5.1f} / {board.duration_s:g} s  ", board.title,
                          no_wrap=True, overflow="ellipsis")
     head.append("\n netem seeds  " + "   ".join(
-        f"{label} {links.get(d, {}).get('seed', '—')}" for d, label, _ in DIRECTIONS), style="dim")
+        f"{label} {links.get(d, {}).get('seed', '—')}" for d, label, _ in DIRECTIONS)
+        + (f"   control {board.control}" if board.control else ""), style="dim")
 
     procs = Table(box=None, pad_edge=False, expand=True, show_edge=False)
     for col, just in (("process", "left"), ("rate Hz", "right"), ("p99 µs", "right"),

@@ -68,7 +68,8 @@ def commands(run_dir: Path, ports: dict[str, int], epoch_ns: int, telemetry_port
     keyed = ["--key-file", str(key_file.resolve())] if key_file is not None else []
     return {
         "netem": py + ["netem", "--bind", at("netem_master"), "--peer", at("master"),
-                       "--slave-bind", at("netem_slave"), "--slave-peer", at("slave")] + common,
+                       "--slave-bind", at("netem_slave"), "--slave-peer", at("slave"),
+                       "--control", at("netem_control")] + common,
         "slave": py + ["slave", "--bind", at("slave"), "--peer", at("netem_slave")] + keyed + common,
         "master": py + ["master", "--bind", at("master"), "--peer", at("netem_master"),
                         "--operator", at("operator")] + keyed + common,
@@ -182,9 +183,10 @@ async def launch(config: Config, run_dir: Path, headless: bool, argv: list[str],
     transport, protocol = await loop.create_datagram_endpoint(
         lambda: _TelemetryProtocol(board), local_addr=("127.0.0.1", 0))
     telemetry_port = transport.get_extra_info("sockname")[1]
-    names = ("master", "slave", "netem_master", "netem_slave", "operator")
+    names = ("master", "slave", "netem_master", "netem_slave", "operator", "netem_control")
     ports = dict(zip(names, free_udp_ports(len(names))))
     epoch_ns = time.monotonic_ns() + round(STARTUP_S * 1e9)
+    board.control = f"127.0.0.1:{ports['netem_control']}"
     cmds = commands(run_dir, ports, epoch_ns, telemetry_port, key_file)
     stop = asyncio.Event()
     stop_reason = {"why": "duration"}

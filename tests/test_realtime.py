@@ -313,3 +313,32 @@ def test_plot_of_a_real_time_run_adds_the_lateness_figure(p1_run):
     assert done.returncode == 0, done.stderr
     for name in ("tracking.png", "errors.png", "network.png", "lateness.png"):
         assert (run / name).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_netem_impairments_change_live_through_the_control_endpoint(tmp_path):
+    run = tmp_path / "run"
+    proc = launch(run, "paper-asp-noload", "--duration", "7")
+    _wait_for_ticks(run, "slave", 1500)
+    commands = json.loads((run / "processes.json").read_text())["commands"]["netem"]
+    address = commands[commands.index("--control") + 1]
+
+    def ctl(*args):
+        done = subprocess.run([sys.executable, "-m", "telemu.cli", "ctl", address, *args],
+                              capture_output=True, text=True, timeout=30)
+        return done.returncode, json.loads(done.stdout)
+
+    code, stats = ctl("stats")
+    assert code == 0 and stats["links"]["master_to_slave"]["stats"]["received"] > 1000
+    code, reply = ctl("set", "master_to_slave", "loss.p=1.0")  # cut the control path
+    assert code == 0 and reply["config"]["loss"] == {"kind": "bernoulli", "p": 1.0}
+    time.sleep(1.5)
+    code, reply = ctl("set", "master_to_slave", "loss.p=7")  # refused, nothing changes
+    assert code == 1 and "netem.master_to_slave.loss.p" in reply["error"]
+    code, _ = ctl("set", "master_to_slave", "loss.p=0.0")  # and restore it
+    assert code == 0
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 0, stderr
+    states = read_csv_columns(run / "slave.csv")["state"]
+    changes = [s for i, s in enumerate(states) if i == 0 or s != states[i - 1]]
+    # Running, then held while nothing arrived, then running again once samples flowed.
+    assert changes == ["RUNNING", "SAFE_HOLD", "RUNNING"]
