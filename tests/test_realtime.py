@@ -10,6 +10,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -342,3 +343,53 @@ def test_netem_impairments_change_live_through_the_control_endpoint(tmp_path):
     changes = [s for i, s in enumerate(states) if i == 0 or s != states[i - 1]]
     # Running, then held while nothing arrived, then running again once samples flowed.
     assert changes == ["RUNNING", "SAFE_HOLD", "RUNNING"]
+
+
+def test_restarting_netem_mid_run_resumes_the_run(tmp_path):
+    run = tmp_path / "run"
+    proc = launch(run, "paper-asp-noload", "--duration", "8")
+    _wait_for_ticks(run, "slave", 1500)
+    info = json.loads((run / "processes.json").read_text())
+    os.kill(info["netem"], signal.SIGKILL)
+    time.sleep(1.0)
+    command = info["commands"]["netem"]
+    at = command.index("--parent-pid")
+    command = command[:at] + command[at + 2:]  # the new netem is the test's child
+    command[command.index("--out") + 1] = str(tmp_path / "netem2")
+    netem = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        netem.terminate()
+        netem.wait(timeout=10)
+    # The launcher reports the netem it lost; master and slave ended cleanly.
+    assert proc.returncode == 1 and "netem" in stderr
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["exit_codes"]["master"] == summary["exit_codes"]["slave"] == 0
+    m, s = columns(run)
+    changes = [x for i, x in enumerate(s["state"]) if i == 0 or x != s["state"][i - 1]]
+    assert changes == ["RUNNING", "SAFE_HOLD", "RUNNING"]
+    assert m["state"][-1] == "RUNNING" and len(s["k"]) == 8000
+
+
+def test_a_flood_of_junk_changes_nothing(tmp_path):
+    run = tmp_path / "run"
+    proc = launch(run, "paper-asp-noload", "--duration", "6")
+    _wait_for_ticks(run, "slave", 1000)
+    ports = json.loads((run / "processes.json").read_text())["ports"]
+    flood = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sent = 0
+    until = time.monotonic() + 2.0
+    while time.monotonic() < until:  # bounded: 2 s, loopback only
+        for port in (ports["slave"], ports["master"], ports["netem_master"], ports["netem_slave"]):
+            flood.sendto(os.urandom(64), ("127.0.0.1", port))
+            sent += 1
+    flood.close()
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 0, stderr
+    m, s = columns(run)
+    L = load_config(run / "config.toml").control_ticks
+    assert len(s["k"]) == 6000 and np.array_equal(s["u_slv"][L:], m["u"][:-L])
+    foreign = sum(json.loads((run / f"{n}_stats.json").read_text())["foreign"]
+                  for n in ("master", "slave", "netem"))
+    assert sent > 10_000 and foreign > 0.5 * sent  # counted and dropped (the rest overflowed)
