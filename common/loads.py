@@ -6,13 +6,12 @@ its config and its behaviour.
 
 from __future__ import annotations
 
-import bisect
 import math
-from operator import itemgetter
 from dataclasses import dataclass
 from typing import ClassVar
 
 from common.schema import Tagged, require
+from common.tables import check_points, interpolate
 
 
 class Load(Tagged):
@@ -84,21 +83,3 @@ class TableLoad(Load):
 
     def torque(self, t: float, theta: float) -> float:
         return interpolate(self.points, t)
-
-
-def check_points(points: tuple[tuple[float, float], ...], field: str) -> None:
-    """A piecewise-linear table: at least one [t, value] point, times increasing."""
-    require(len(points) >= 1, field, "needs at least one [t, value] point")
-    times = [p[0] for p in points]
-    require(all(a < b for a, b in zip(times, times[1:])), field, "times must increase")
-
-
-def interpolate(points: tuple[tuple[float, float], ...], t: float) -> float:
-    """Piecewise-linear through (x, y) points, held constant outside them."""
-    if t <= points[0][0]:
-        return points[0][1]
-    if t >= points[-1][0]:
-        return points[-1][1]
-    i = bisect.bisect_right(points, t, key=itemgetter(0))
-    (t0, y0), (t1, y1) = points[i - 1], points[i]
-    return y0 + (y1 - y0) * (t - t0) / (t1 - t0)

@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import csv
 import math
 from dataclasses import dataclass
 from functools import cached_property
-from pathlib import Path
 from typing import ClassVar
 
-from common.loads import check_points, interpolate
+from common.tables import check_points, interpolate, read_numbers
 from common.schema import FieldError, Tagged, require
 
 
@@ -146,18 +144,7 @@ class CsvReference(Reference):
 
     @cached_property
     def _points(self) -> tuple[tuple[float, float], ...]:
-        rows = []
-        with open(Path(self.path)) as f:
-            for i, row in enumerate(csv.reader(f)):
-                if not row or row[0].strip().startswith("#"):
-                    continue
-                try:
-                    rows.append((float(row[0]), float(row[1])))
-                except (ValueError, IndexError):
-                    if i == 0:
-                        continue  # a header line
-                    raise ValueError(f"line {i + 1} is not 't, theta': {row!r}") from None
-        return tuple(rows)
+        return tuple(read_numbers(self.path, 2))  # type: ignore[arg-type]
 
     def value(self, t: float) -> float:
         return interpolate(self._points, t)

@@ -12,12 +12,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
-from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
 
 from common.schema import FieldError, Tagged, require
+from common.tables import read_numbers
 
 
 class DelayProcess:
@@ -121,17 +121,7 @@ class TraceDelay(DelayModel):
 
     @cached_property
     def values_ms(self) -> tuple[float, ...]:
-        out = []
-        for i, line in enumerate(Path(self.path).read_text().splitlines()):
-            text = line.split(",")[0].strip()
-            if not text or text.startswith("#"):
-                continue
-            try:
-                out.append(float(text))
-            except ValueError:
-                if out or i > 0:
-                    raise ValueError(f"line {i + 1} is not a delay in ms: {line!r}") from None
-        return tuple(out)
+        return tuple(row[0] for row in read_numbers(self.path, 1))
 
     def start(self) -> DelayProcess:
         return _TraceProcess(self.values_ms)
