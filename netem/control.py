@@ -16,7 +16,6 @@ sans-I/O: bytes and links in, bytes out.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from typing import Any
 
@@ -65,4 +64,4 @@ def _handle(request: bytes, links: dict[str, Link]) -> dict[str, Any]:
 
 def describe(link: Link) -> dict[str, Any]:
     return {"seed": link.seed, "config": to_table(link.config),
-            "stats": {**dataclasses.asdict(link.stats), "mean_delay_ms": link.stats.mean_delay_ms}}
+            "stats": link.stats.as_dict()}

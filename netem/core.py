@@ -9,6 +9,7 @@ sends whatever `release_due` returns; nothing here reads a clock.
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 from collections import deque
 from dataclasses import dataclass
@@ -73,6 +74,10 @@ class LinkStats:
     @property
     def mean_delay_ms(self) -> float:
         return self.sum_delay_ms / self.delivered if self.delivered else 0.0
+
+    def as_dict(self) -> dict[str, float]:
+        """Every count, and the mean delay, for JSON and telemetry."""
+        return {**dataclasses.asdict(self), "mean_delay_ms": self.mean_delay_ms}
 
 
 DELIVERED = "delivered"

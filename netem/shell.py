@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import dataclasses
 import os
 import socket
 import sys
@@ -49,6 +48,11 @@ def arguments() -> argparse.ArgumentParser:
                         "(netem/control.py; `telemu ctl`)")
     add_common_arguments(p)
     return p
+
+
+def link_counts(link: Link) -> dict:
+    """One direction's seed and counts, as telemetry and netem_stats.json carry them."""
+    return {"seed": link.seed, **link.stats.as_dict()}
 
 
 async def serve(args: argparse.Namespace) -> int:
@@ -136,8 +140,8 @@ async def serve(args: argparse.Namespace) -> int:
                 due = link.next_release_ns()
                 if due is not None and t0 + due < target:
                     target = t0 + due
-            # The wait hands in every datagram select reports; one that lands during the
-            # final spin is reported by the next wait, microseconds later.
+            # The wait hands in every datagram select reports; one that arrives after its
+            # last select is reported by the next wait, microseconds later.
             await waiter.wait(target, sockets, drain)
             release()
             record_fates()
@@ -152,9 +156,7 @@ async def serve(args: argparse.Namespace) -> int:
                                 "release_p99_us": release_lateness.recent_p99_us(),
                                 "early": counts["early"], "foreign": counts["foreign"],
                                 "control": counts["control_requests"],
-                                "links": {d: {"seed": l.seed, **dataclasses.asdict(l.stats),
-                                              "mean_delay_ms": l.stats.mean_delay_ms}
-                                          for d, l in links.items()}})
+                                "links": {d: link_counts(l) for d, l in links.items()}})
     finally:
         for link in links.values():
             link.abandon_queued()
@@ -163,8 +165,7 @@ async def serve(args: argparse.Namespace) -> int:
         rec.write_json(out / "netem_stats.json", {
             "name": "netem", "stopped_by": shutdown.reason or "duration", "epoch_ns": t0,
             "seeds": {d: l.seed for d, l in links.items()},
-            "links": {d: {**dataclasses.asdict(l.stats), "mean_delay_ms": l.stats.mean_delay_ms,
-                          "queued_at_exit": l.stats.queued} for d, l in links.items()},
+            "links": {d: link_counts(l) for d, l in links.items()},
             "release_lateness_us": release_lateness.summary_us(),
             "cpu_s": time.process_time() - started_cpu if started_cpu is not None else 0.0,
             "wall_s": time.monotonic() - started_wall if started_wall is not None else 0.0,
