@@ -393,3 +393,29 @@ def test_a_flood_of_junk_changes_nothing(tmp_path):
     foreign = sum(json.loads((run / f"{n}_stats.json").read_text())["foreign"]
                   for n in ("master", "slave", "netem"))
     assert sent > 10_000 and foreign > 0.5 * sent  # counted and dropped (the rest overflowed)
+
+
+def test_a_killed_master_leaves_the_slave_holding_and_a_restarted_one_is_followed(tmp_path):
+    run = tmp_path / "run"
+    proc = launch(run, "paper-asp-gravity", "--duration", "8")
+    _wait_for_ticks(run, "slave", 1500)
+    info = json.loads((run / "processes.json").read_text())
+    os.kill(info["master"], signal.SIGKILL)
+    time.sleep(1.5)
+    command = info["commands"]["master"]
+    at = command.index("--parent-pid")
+    command = command[:at] + command[at + 2:]
+    command[command.index("--out") + 1] = str(tmp_path / "master2")
+    master = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        proc.communicate(timeout=60)
+        master.wait(timeout=30)
+    finally:
+        if master.poll() is None:
+            master.kill()
+    states = read_csv_columns(run / "slave.csv")["state"]
+    changes = [x for i, x in enumerate(states) if i == 0 or x != states[i - 1]]
+    assert changes == ["RUNNING", "SAFE_HOLD", "RUNNING"]
+    stats = json.loads((run / "slave_stats.json").read_text())
+    assert stats["resyncs"] == 1 and stats["ticks"] == 8000  # a new master session, followed
+    assert master.returncode == 0
