@@ -9,7 +9,7 @@ logs each arrival against the receiver's next tick (the replay record).
 from __future__ import annotations
 
 from collections import Counter, deque
-from dataclasses import dataclass
+from typing import NamedTuple
 
 from common import codec
 from common.codec import Datagram, Kind, Rejection
@@ -43,9 +43,9 @@ class Outbox:
         return codec.encode(self.kind, self.session, seq, now_ns, values, actual, self.key)
 
 
-@dataclass(frozen=True)
-class Arrival:
-    """One datagram handed to a core: the replay record (docs/recording.md)."""
+class Arrival(NamedTuple):
+    """One datagram handed to a core: the replay record (docs/recording.md).
+    A NamedTuple: one is made for every datagram, and these are cheap."""
 
     tick: int
     """The receiver tick before whose playout the datagram was stored."""

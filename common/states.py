@@ -59,22 +59,25 @@ class IllegalTransition(RuntimeError):
 
 
 class StateMachine:
-    __slots__ = ("table", "state", "transitions")
+    __slots__ = ("table", "state", "transitions", "_moves")
 
     def __init__(self, table: dict[State, dict[Event, State]], initial: State = State.RUNNING):
         self.table = table
         self.state = initial
         self.transitions = 0
         """How many times the state has changed."""
+        self._moves = table.get(initial, {})
+        """The current state's row of the table (fire runs every tick)."""
 
     def fire(self, event: Event) -> State:
         try:
-            new = self.table[self.state][event]
+            new = self._moves[event]
         except KeyError:
             raise IllegalTransition(f"{event.name} is not allowed in {self.state.name}") from None
         if new is not self.state:
             self.transitions += 1
             self.state = new
+            self._moves = self.table[new]
         return new
 
 
