@@ -85,11 +85,16 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from telemu.report import load_summary, print_summary
 
-    summary = load_summary(args.run_dir)
+    from telemu.report import print_comparison
+
+    summaries = [load_summary(d) for d in args.run_dirs]
     if args.json:
-        print(json.dumps(summary, indent=2, sort_keys=True))
+        print(json.dumps(summaries[0] if len(summaries) == 1 else
+                         {str(d): s for d, s in zip(args.run_dirs, summaries)}, indent=2, sort_keys=True))
+    elif len(summaries) == 1:
+        print_summary(summaries[0], title=f"telemu report: {args.run_dirs[0]}")
     else:
-        print_summary(summary, title=f"telemu report: {args.run_dir}")
+        print_comparison(args.run_dirs, summaries)
     return 0
 
 
@@ -159,8 +164,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=float, default=2.0)
     p.set_defaults(func=cmd_ctl)
 
-    p = sub.add_parser("report", help="a run's metrics as a table or JSON")
-    p.add_argument("run_dir", type=Path)
+    p = sub.add_parser("report", help="a run's metrics as a table or JSON; several runs side by side")
+    p.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=cmd_report)
 

@@ -70,5 +70,20 @@ def print_summary(summary: dict[str, Any], title: str = "", console: Console | N
     console.print(states)
 
 
+def print_comparison(run_dirs: list[Path], summaries: list[dict[str, Any]],
+                     console: Console | None = None) -> None:
+    """Several runs, one row each: the figures to compare controllers or networks by."""
+    console = console or Console()
+    table = Table(title="telemu report (rad)", title_justify="left")
+    for col in ("run", "config", "transparency RMS", "tracking RMS", "MTC max", "underruns m→s/s→m"):
+        table.add_column(col, justify="left" if col in ("run", "config") else "right")
+    for run_dir, s in zip(run_dirs, summaries):
+        d = s.get("directions", {})
+        under = "/".join(str(d.get(k, {}).get("underruns", "—")) for k in ("master_to_slave", "slave_to_master"))
+        table.add_row(run_dir.name, s.get("configuration", "?"), f"{s['transparency_rms_rad']:.3e}",
+                      f"{s['tracking_rms_rad']:.3e}", f"{s['mtc_max_rad']:.3e}", under)
+    console.print(table)
+
+
 def _rad(x: float) -> str:
     return f"{x:.3e} rad"

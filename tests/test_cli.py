@@ -89,3 +89,13 @@ def test_sweep_tabulates_every_combination_and_refuses_a_bad_key():
     bad = subprocess.run([sys.executable, str(script), "paper-asp-gravity", "--vary",
                           "slave.mtc.kk=1,2"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "slave.mtc.kk" in bad.stderr
+
+
+def test_report_compares_several_runs(sim_run: Path, tmp_path: Path):
+    other = tmp_path / "smo"
+    assert telemu("sim", "paper-smo-noload", "--duration", "3", "--out", str(other)).returncode == 0
+    table = telemu("report", str(sim_run), str(other))
+    assert table.returncode == 0
+    assert "asp" in table.stdout and "smo" in table.stdout and "transparency" in table.stdout
+    both = json.loads(telemu("report", str(sim_run), str(other), "--json").stdout)
+    assert set(both) == {str(sim_run), str(other)}
