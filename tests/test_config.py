@@ -98,7 +98,8 @@ def test_unknown_preset_lists_the_presets():
 
 
 def test_resolved_config_round_trips_through_toml(tmp_path: Path):
-    original = load_config("paper-smo-gravity")
+    original = load_config("paper-smo-gravity", ['description="say \\"hi\\"\\nθ \\\\ end"'])
+    assert "\n" in original.description and '"' in original.description
     path = tmp_path / "config.toml"
     path.write_text(to_toml(as_table(original)))
     assert load_config(path) == original
