@@ -7,7 +7,7 @@ import csv
 from operator import itemgetter
 from pathlib import Path
 
-from common.schema import require
+from common.schema import FieldError, require
 
 
 def check_points(points: tuple[tuple[float, float], ...], field: str) -> None:
@@ -48,3 +48,11 @@ def read_numbers(path: str | Path, columns: int) -> list[tuple[float, ...]]:
                     raise ValueError(f"line {i + 1} is not {columns} number(s): {row!r}") from None
             header_allowed = False
     return rows
+
+
+def read_numbers_for(field: str, path: str | Path, columns: int) -> list[tuple[float, ...]]:
+    """`read_numbers` for a config value: an unreadable file is a FieldError on `field`."""
+    try:
+        return read_numbers(path, columns)
+    except (OSError, ValueError) as e:
+        raise FieldError(field, f"cannot read {str(path)!r}: {e}") from None

@@ -7,8 +7,8 @@ from dataclasses import dataclass
 from functools import cached_property
 from typing import ClassVar
 
-from common.tables import check_points, interpolate, read_numbers
-from common.schema import FieldError, Tagged, require
+from common.tables import check_points, interpolate, read_numbers_for
+from common.schema import Tagged, require
 
 
 class Reference(Tagged):
@@ -136,15 +136,11 @@ class CsvReference(Reference):
     path: str = ""
 
     def check(self) -> None:
-        try:
-            points = self._points
-        except (OSError, ValueError) as e:
-            raise FieldError("path", f"cannot read {self.path!r}: {e}") from None
-        check_points(points, "path")
+        check_points(self._points, "path")
 
     @cached_property
     def _points(self) -> tuple[tuple[float, float], ...]:
-        return tuple(read_numbers(self.path, 2))  # type: ignore[arg-type]
+        return tuple(read_numbers_for("path", self.path, 2))  # type: ignore[arg-type]
 
     def value(self, t: float) -> float:
         return interpolate(self._points, t)

@@ -16,8 +16,8 @@ from typing import ClassVar
 
 import numpy as np
 
-from common.schema import FieldError, Tagged, require
-from common.tables import read_numbers
+from common.schema import Tagged, require
+from common.tables import read_numbers_for
 
 
 class DelayProcess:
@@ -112,16 +112,12 @@ class TraceDelay(DelayModel):
     path: str = ""
 
     def check(self) -> None:
-        try:
-            values = self.values_ms
-        except (OSError, ValueError) as e:
-            raise FieldError("path", f"cannot read {self.path!r}: {e}") from None
-        require(len(values) > 0, "path", "holds no delays")
-        require(min(values) >= 0, "path", "holds a negative delay")
+        require(len(self.values_ms) > 0, "path", "holds no delays")
+        require(min(self.values_ms) >= 0, "path", "holds a negative delay")
 
     @cached_property
     def values_ms(self) -> tuple[float, ...]:
-        return tuple(row[0] for row in read_numbers(self.path, 1))
+        return tuple(row[0] for row in read_numbers_for("path", self.path, 1))
 
     def start(self) -> DelayProcess:
         return _TraceProcess(self.values_ms)

@@ -165,6 +165,24 @@ def test_a_signal_ends_the_run_with_complete_files(tmp_path, sig):
     assert 1000 < summary["ticks"] < 60_000
 
 
+def state_changes(states) -> list[str]:
+    """The sequence of states a run went through, each once per stay."""
+    return [x for i, x in enumerate(states) if i == 0 or x != states[i - 1]]
+
+
+def kill_and_restart(run: Path, name: str, pause_s: float, out: Path) -> subprocess.Popen:
+    """SIGKILL one of a run's processes, wait, and start it again with the same command line
+    (but writing to `out`, and without --parent-pid: the new one is the test's child)."""
+    info = json.loads((run / "processes.json").read_text())
+    os.kill(info[name], signal.SIGKILL)
+    time.sleep(pause_s)
+    command = info["commands"][name]
+    at = command.index("--parent-pid")
+    command = command[:at] + command[at + 2:]
+    command[command.index("--out") + 1] = str(out)
+    return subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
 def _alive(pid: int) -> bool:
     try:
         with open(f"/proc/{pid}/status") as f:
@@ -193,65 +211,70 @@ def test_killing_the_launcher_leaves_no_orphans(tmp_path):
         assert stats["stopped_by"] in ("SIGTERM", "parent gone")
 
 
-@pytest.mark.skipif(shutil.which("tmux") is None, reason="tmux is not installed")
+class Terminal:
+    """`telemu run` in a real 80x24 tmux pane: what a user sees, and the keys they press."""
+
+    def __init__(self, run: Path, *args: str):
+        self.session = f"telemu-test-{os.getpid()}-{run.parent.name}"
+        command = f"{sys.executable} -m telemu.cli run {' '.join(args)} --out {run}"
+        subprocess.run(["tmux", "new-session", "-d", "-s", self.session, "-x", "80", "-y", "24",
+                        f"cd {os.getcwd()} && {command}; sleep 30"], check=True)
+
+    def __enter__(self) -> "Terminal":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        subprocess.run(["tmux", "kill-session", "-t", self.session], check=False)
+
+    def screen(self) -> str:
+        return subprocess.run(["tmux", "capture-pane", "-p", "-t", self.session], check=True,
+                              capture_output=True, text=True).stdout
+
+    def keys(self, *keys: str) -> None:
+        subprocess.run(["tmux", "send-keys", "-t", self.session, *keys], check=True)
+
+    def wait_for(self, text: str, timeout_s: float = 20.0) -> str:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            shown = self.screen()
+            if text in shown:
+                return shown
+            time.sleep(0.1)
+        raise AssertionError(f"{text!r} never appeared:\n{self.screen()}")
+
+
+needs_tmux = pytest.mark.skipif(shutil.which("tmux") is None, reason="tmux is not installed")
+
+
+@needs_tmux
 def test_the_dashboard_in_an_80x24_terminal(tmp_path):
     """The dashboard as a user sees it: `telemu run` in a real 80x24 tmux pane."""
-    session = f"telemu-test-{os.getpid()}"
     run = tmp_path / "run"
-    command = f"{sys.executable} -m telemu.cli run paper-asp-noload --duration 6 --out {run}"
-    subprocess.run(["tmux", "new-session", "-d", "-s", session, "-x", "80", "-y", "24",
-                    f"cd {os.getcwd()} && {command}; sleep 30"], check=True)
-    try:
+    with Terminal(run, "paper-asp-noload", "--duration", "6") as terminal:
         _wait_for_ticks(run, "slave", 3000)
-        screen = subprocess.run(["tmux", "capture-pane", "-p", "-t", session], check=True,
-                                capture_output=True, text=True).stdout
-    finally:
-        subprocess.run(["tmux", "kill-session", "-t", session], check=False)
+        screen = terminal.screen()
     lines = screen.rstrip("\n").splitlines()
     assert len(lines) <= 24 and max(cell_len(l) for l in lines) <= 80
     for needed in ("processes", "angles", "currents", "network and regulators", "RUNNING", "m→s"):
         assert needed in screen, screen
 
 
-@pytest.mark.skipif(shutil.which("tmux") is None, reason="tmux is not installed")
+@needs_tmux
 def test_the_operator_at_the_keyboard_drives_r_and_the_run_still_replays(tmp_path):
-    session = f"telemu-keys-{os.getpid()}"
     run = tmp_path / "run"
-    command = f"{sys.executable} -m telemu.cli run paper-asp-noload --duration 60 --out {run}"
-    subprocess.run(["tmux", "new-session", "-d", "-s", session, "-x", "80", "-y", "24",
-                    f"cd {os.getcwd()} && {command}; sleep 30"], check=True)
-
-    def keys(*k):
-        subprocess.run(["tmux", "send-keys", "-t", session, *k], check=True)
-
-    def screen() -> str:
-        return subprocess.run(["tmux", "capture-pane", "-p", "-t", session], check=True,
-                              capture_output=True, text=True).stdout
-
-    def wait_for(text: str, timeout_s: float = 20.0) -> str:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            shown = screen()
-            if text in shown:
-                return shown
-            time.sleep(0.1)
-        raise AssertionError(f"{text!r} never appeared:\n{screen()}")
-
-    try:
+    with Terminal(run, "paper-asp-noload", "--duration", "60") as terminal:
         _wait_for_ticks(run, "master", 1500)
-        keys("k")
-        wait_for("reference: KEYBOARD")  # the master confirmed taking r over
+        terminal.keys("k")
+        terminal.wait_for("reference: KEYBOARD")  # the master confirmed taking r over
         for _ in range(5):
-            keys("Up")
+            terminal.keys("Up")
             time.sleep(0.05)
         time.sleep(1.0)
-        shown = screen()
-        keys("q")
+        shown = terminal.screen()
+        terminal.keys("q")
         deadline = time.monotonic() + 20
         while not (run / "summary.json").is_file() and time.monotonic() < deadline:
             time.sleep(0.1)
-    finally:
-        subprocess.run(["tmux", "kill-session", "-t", session], check=False)
     assert "reference: KEYBOARD" in shown
     summary = json.loads((run / "summary.json").read_text())
     assert summary["stopped_by"] == "keyboard" and set(summary["exit_codes"].values()) == {0}
@@ -340,23 +363,15 @@ def test_netem_impairments_change_live_through_the_control_endpoint(tmp_path):
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 0, stderr
     states = read_csv_columns(run / "slave.csv")["state"]
-    changes = [s for i, s in enumerate(states) if i == 0 or s != states[i - 1]]
     # Running, then held while nothing arrived, then running again once samples flowed.
-    assert changes == ["RUNNING", "SAFE_HOLD", "RUNNING"]
+    assert state_changes(states) == ["RUNNING", "SAFE_HOLD", "RUNNING"]
 
 
 def test_restarting_netem_mid_run_resumes_the_run(tmp_path):
     run = tmp_path / "run"
     proc = launch(run, "paper-asp-noload", "--duration", "8")
     _wait_for_ticks(run, "slave", 1500)
-    info = json.loads((run / "processes.json").read_text())
-    os.kill(info["netem"], signal.SIGKILL)
-    time.sleep(1.0)
-    command = info["commands"]["netem"]
-    at = command.index("--parent-pid")
-    command = command[:at] + command[at + 2:]  # the new netem is the test's child
-    command[command.index("--out") + 1] = str(tmp_path / "netem2")
-    netem = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    netem = kill_and_restart(run, "netem", 1.0, tmp_path / "netem2")
     try:
         _, stderr = proc.communicate(timeout=60)
     finally:
@@ -367,8 +382,7 @@ def test_restarting_netem_mid_run_resumes_the_run(tmp_path):
     summary = json.loads((run / "summary.json").read_text())
     assert summary["exit_codes"]["master"] == summary["exit_codes"]["slave"] == 0
     m, s = columns(run)
-    changes = [x for i, x in enumerate(s["state"]) if i == 0 or x != s["state"][i - 1]]
-    assert changes == ["RUNNING", "SAFE_HOLD", "RUNNING"]
+    assert state_changes(s["state"]) == ["RUNNING", "SAFE_HOLD", "RUNNING"]
     assert m["state"][-1] == "RUNNING" and len(s["k"]) == 8000
 
 
@@ -399,14 +413,7 @@ def test_a_killed_master_leaves_the_slave_holding_and_a_restarted_one_is_followe
     run = tmp_path / "run"
     proc = launch(run, "paper-asp-gravity", "--duration", "8")
     _wait_for_ticks(run, "slave", 1500)
-    info = json.loads((run / "processes.json").read_text())
-    os.kill(info["master"], signal.SIGKILL)
-    time.sleep(1.5)
-    command = info["commands"]["master"]
-    at = command.index("--parent-pid")
-    command = command[:at] + command[at + 2:]
-    command[command.index("--out") + 1] = str(tmp_path / "master2")
-    master = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    master = kill_and_restart(run, "master", 1.5, tmp_path / "master2")
     try:
         proc.communicate(timeout=60)
         master.wait(timeout=30)
@@ -414,8 +421,7 @@ def test_a_killed_master_leaves_the_slave_holding_and_a_restarted_one_is_followe
         if master.poll() is None:
             master.kill()
     states = read_csv_columns(run / "slave.csv")["state"]
-    changes = [x for i, x in enumerate(states) if i == 0 or x != states[i - 1]]
-    assert changes == ["RUNNING", "SAFE_HOLD", "RUNNING"]
+    assert state_changes(states) == ["RUNNING", "SAFE_HOLD", "RUNNING"]
     stats = json.loads((run / "slave_stats.json").read_text())
     assert stats["resyncs"] == 1 and stats["ticks"] == 8000  # a new master session, followed
     assert master.returncode == 0
