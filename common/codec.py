@@ -1,12 +1,11 @@
-"""The wire codec: one datagram per tick per direction (SPEC §3).
+"""The wire codec: one datagram per tick per direction (docs/protocol.md).
 
-Layout (version 1, little-endian), documented byte by byte in
+Layout (version 2, little-endian), documented byte by byte in
 docs/protocol.md:
 
     header   24 bytes  version u8, kind u8, flags u8, count u8,
                        session u32, seq u64, send_time_ns i64
     samples  count * width float64, newest first (sample seq, seq-1, ...)
-    extra    16 bytes  actual (theta, omega), only if FLAG_ACTUAL
     crc      4 bytes   CRC-32 of everything before it
     tag      16 bytes  truncated HMAC-SHA256 of everything before it,
                        only if FLAG_TAG
@@ -29,18 +28,17 @@ import zlib
 from dataclasses import dataclass
 from typing import NamedTuple, Sequence
 
-VERSION = 1
+VERSION = 2
 MAX_SAMPLES = 32
 MAX_DATAGRAM_BYTES = 1400
 TAG_BYTES = 16
 
-FLAG_ACTUAL = 0x01
 FLAG_TAG = 0x02
-_KNOWN_FLAGS = FLAG_ACTUAL | FLAG_TAG
+"""Bit 0 carried the slave's actual state in version 1; it is now refused."""
+_KNOWN_FLAGS = FLAG_TAG
 
 HEADER = struct.Struct("<BBBBIQq")
 CRC = struct.Struct("<I")
-EXTRA = struct.Struct("<2d")
 
 
 class Kind(enum.IntEnum):
@@ -83,8 +81,6 @@ class Datagram(NamedTuple):
     """Sender's clock at send, ns since the run's epoch."""
     samples: tuple[float, ...]
     """Flat, newest first: u's for control, (theta, omega) pairs for feedback."""
-    actual: tuple[float, float] | None = None
-    """Slave's actual (theta, omega) at seq; telemetry only."""
 
     @property
     def n_samples(self) -> int:
@@ -100,7 +96,6 @@ def encode(
     seq: int,
     send_time_ns: int,
     samples: Sequence[float],
-    actual: tuple[float, float] | None = None,
     key: bytes | None = None,
 ) -> bytes:
     """Encode one datagram. `samples` is flat and newest first."""
@@ -109,11 +104,9 @@ def encode(
     count = n_values // width
     if count * width != n_values or not 1 <= count <= MAX_SAMPLES:
         raise ValueError(f"{n_values} values is not 1..{MAX_SAMPLES} samples of width {width}")
-    flags = (FLAG_ACTUAL if actual is not None else 0) | (FLAG_TAG if key else 0)
+    flags = FLAG_TAG if key else 0
     body = HEADER.pack(VERSION, kind, flags, count, session, seq, send_time_ns)
     body += _SAMPLE_STRUCTS[n_values].pack(*samples)
-    if actual is not None:
-        body += EXTRA.pack(*actual)
     body += CRC.pack(zlib.crc32(body))
     if key:
         body += _tag(key, body)
@@ -135,7 +128,7 @@ def decode(data: bytes, key: bytes | None = None) -> Datagram | Rejection:
     layout = _LAYOUTS.get((version, kind, flags, count))
     if layout is None:
         return Rejection(_header_fault(version, kind, flags, count))
-    kind, values, crc_at, expected, has_actual = layout
+    kind, values, crc_at, expected = layout
     if size != expected:
         return Rejection(Reason.BAD_LENGTH)
     if CRC.unpack_from(data, crc_at)[0] != zlib.crc32(memoryview(data)[:crc_at]):
@@ -147,26 +140,22 @@ def decode(data: bytes, key: bytes | None = None) -> Datagram | Rejection:
         if not hmac.compare_digest(data[signed:], _tag(key, data[:signed])):
             return Rejection(Reason.BAD_TAG)
     samples = values.unpack_from(data, HEADER.size)
-    actual = EXTRA.unpack_from(data, crc_at - EXTRA.size) if has_actual else None
-    if not _all_finite(samples) or (actual is not None and not _all_finite(actual)):
+    if not _all_finite(samples):
         return Rejection(Reason.NON_FINITE)
-    return Datagram(kind, session, seq, send_time_ns, samples, actual)
+    return Datagram(kind, session, seq, send_time_ns, samples)
 
 
 def _make_layouts() -> dict[tuple[int, int, int, int], tuple]:
     """Every valid (version, kind, flags, count): what follows the header, and where."""
     layouts = {}
     for kind in Kind:
-        for flags in range(_KNOWN_FLAGS + 1):
-            has_actual = bool(flags & FLAG_ACTUAL)
-            if has_actual and kind != Kind.FEEDBACK:
-                continue
+        for flags in (0, FLAG_TAG):
             for count in range(1, MAX_SAMPLES + 1):
                 n_values = count * SAMPLE_WIDTH[kind]
-                crc_at = HEADER.size + 8 * n_values + (EXTRA.size if has_actual else 0)
+                crc_at = HEADER.size + 8 * n_values
                 size = crc_at + CRC.size + (TAG_BYTES if flags & FLAG_TAG else 0)
                 layouts[(VERSION, int(kind), flags, count)] = (
-                    kind, _SAMPLE_STRUCTS[n_values], crc_at, size, has_actual)
+                    kind, _SAMPLE_STRUCTS[n_values], crc_at, size)
     return layouts
 
 
@@ -175,7 +164,7 @@ def _header_fault(version: int, kind: int, flags: int, count: int) -> Reason:
         return Reason.BAD_VERSION
     if kind not in _KINDS:
         return Reason.BAD_KIND
-    if flags & ~_KNOWN_FLAGS or (flags & FLAG_ACTUAL and kind != Kind.FEEDBACK):
+    if flags & ~_KNOWN_FLAGS:
         return Reason.BAD_FLAGS
     return Reason.BAD_COUNT
 
@@ -184,9 +173,9 @@ _LAYOUTS = _make_layouts()
 
 
 def peek_seq(data: bytes) -> int:
-    """The sequence id of a datagram, without validating it; -1 if too short.
+    """The sequence id in a datagram's header, without validating anything; -1 if too short.
 
-    netem uses this only to label its fate log.
+    For labels only: netem's fate log, and the arrival log of a rejected datagram.
     """
     if len(data) < HEADER.size:
         return -1

@@ -1,25 +1,96 @@
-"""What master and slave cores share: sending the last 32 samples, and receiving into a regulator.
+"""What master and slave cores share, and the contract both drivers hold them to.
 
-`Outbox` keeps the sender's newest samples and encodes one datagram per
-tick. `Inbox` decodes what arrives, counts and drops anything bad by reason,
-resynchronises the regulator on a new peer session, stores the rest, and
-logs each arrival against the receiver's next tick (the replay record).
+`Endpoint` is that contract: the only methods the real-time driver
+(common/realtime_driver.py) and the virtual-time driver
+(telemu/virtual_driver.py) call. `EndpointCore` implements it over:
+
+- `Outbox`: the sender's newest samples, one datagram per tick;
+- `Inbox`: every datagram that arrives is checked before it may touch the
+  regulator (docs/security.md). The checks are, in order: the codec (size,
+  CRC, tag, finite values), the kind, physical plausibility, and the
+  session. A datagram may start a new sender session only if it is fresh;
+  without a key, a live session is never retired. Each datagram's fate is
+  logged as an `Arrival`, against the receiver's next tick: the replay
+  record.
 """
 
 from __future__ import annotations
 
+import enum
 from collections import Counter, deque
-from typing import NamedTuple
+from typing import Any, NamedTuple, Protocol, Sequence
 
 from common import codec
-from common.codec import Datagram, Kind, Rejection
+from common.auth import ReplayWindow
+from common.codec import Kind, Rejection
+from common.config import Inbound
 from common.regulator import DelayRegulator, Playout
-from common.states import State, StateMachine, Watchdog
+from common.states import Event, State, StateMachine, Watchdog
 
-ACCEPTED = "ok"
-DUPLICATE = "dup"
-WRONG_KIND = "wrong_kind"
-OLD_SESSION = "old_session"
+
+class Status(enum.StrEnum):
+    """What became of one arriving datagram, besides the codec's own rejections."""
+
+    OK = "ok"
+    """Stored into the regulator."""
+    DUPLICATE = "dup"
+    """A sequence id this session had already delivered (a netem copy, or a replay)."""
+    WRONG_KIND = "wrong_kind"
+    IMPLAUSIBLE = "implausible"
+    """A sample outside the configured physical range (plant.i_max_A, max_angle_rad, max_speed_rad_s)."""
+    OLD_SESSION = "old_session"
+    """From a sender session this receiver has retired."""
+    NOT_FRESH = "not_fresh"
+    """It would start a new session, but was sent longer than regulator.fresh_ms ago."""
+    LIVE_SESSION = "live_session"
+    """Without a key: from a new session while the current one is alive."""
+    PENDING = "pending"
+    """Without a key: from a new session, not yet confirmed by TAKEOVER_DATAGRAMS in order."""
+    TOO_OLD = "too_old"
+    """With a key: below the anti-replay window."""
+
+
+DELIVERED = frozenset({Status.OK.value, Status.DUPLICATE.value})
+"""The statuses of datagrams that reached the regulator, which replay delivers again."""
+TAKEOVER_DATAGRAMS = 8
+"""Without a key, a new session replaces a silent one after this many in-order datagrams."""
+
+
+class Arrival(NamedTuple):
+    """One datagram handed to a core: the replay record (docs/recording.md)."""
+
+    tick: int
+    """The receiver tick before whose playout the datagram was handed in."""
+    seq: int
+    session: int
+    status: str
+    """A `Status`, or a codec rejection reason."""
+    delay_ns: int
+    """Arrival time minus the sender's timestamp (one clock on one host); 0 if rejected."""
+
+
+class Endpoint(Protocol):
+    """A master or slave core, as both drivers see it."""
+
+    name: str
+    """"master" or "slave": its files, telemetry and stats are named after it."""
+    Row: type
+    """The NamedTuple of its per-tick rows; the CSV columns are its fields."""
+
+    @property
+    def state(self) -> State: ...
+
+    def receive(self, datagram: bytes, now_ns: int) -> Arrival:
+        """A datagram arrived at now_ns (ns since the epoch); never raises."""
+
+    def tick(self, k: int, now_ns: int) -> tuple[bytes, Any]:
+        """Run tick k at now_ns: the datagram to send and the row."""
+
+    def stats(self) -> dict[str, Any]:
+        """Every count so far, JSON-ready (written to <name>_stats.json)."""
+
+    def telemetry(self) -> dict[str, Any]:
+        """The live readouts for the dashboard, JSON-ready."""
 
 
 class Outbox:
@@ -29,101 +100,145 @@ class Outbox:
         self.kind = kind
         self.session = session
         self.key = key
-        self.width = codec.SAMPLE_WIDTH[kind]
-        self._values: deque[float] = deque(maxlen=codec.MAX_SAMPLES * self.width)
+        self._values: deque[float] = deque(maxlen=codec.MAX_SAMPLES * codec.SAMPLE_WIDTH[kind])
         self.sent = 0
 
-    def datagram(self, seq: int, now_ns: int, sample: tuple[float, ...],
-                 actual: tuple[float, float] | None = None) -> bytes:
+    def datagram(self, seq: int, now_ns: int, sample: tuple[float, ...]) -> bytes:
         """Push the sample of tick `seq` and encode the datagram to send."""
         values = self._values
         for v in reversed(sample):
             values.appendleft(v)
         self.sent += 1
-        return codec.encode(self.kind, self.session, seq, now_ns, values, actual, self.key)
-
-
-class Arrival(NamedTuple):
-    """One datagram handed to a core: the replay record (docs/recording.md).
-    A NamedTuple: one is made for every datagram, and these are cheap."""
-
-    tick: int
-    """The receiver tick before whose playout the datagram was stored."""
-    seq: int
-    session: int
-    status: str
-    """ok, dup, wrong_kind, old_session, or a codec rejection reason."""
-    delay_ns: int
-    """Arrival time minus the sender's timestamp (one clock on one host)."""
+        return codec.encode(self.kind, self.session, seq, now_ns, values, self.key)
 
 
 class Inbox:
-    """The receiver's side: decode, check, store into the regulator."""
+    """The receiver's side: decode, check, and store into the regulator."""
 
-    def __init__(self, kind: Kind, regulator: DelayRegulator, key: bytes | None = None):
+    def __init__(self, kind: Kind, regulator: DelayRegulator, inbound: Inbound,
+                 limits: Sequence[float], key: bytes | None = None):
         self.kind = kind
         self.regulator = regulator
         self.key = key
         self.width = codec.SAMPLE_WIDTH[kind]
+        self._limits = tuple(limits)
+        """The largest plausible |value| of each of a sample's `width` components."""
+        self._fresh_ns = inbound.fresh_ns
+        self._takeover_ns = inbound.takeover_ns
+        self._window_size = inbound.cells
         self.peer_session: int | None = None
-        self.rejected: Counter[str] = Counter()
-        """Dropped datagrams by reason."""
-        self.resyncs = 0
+        self._window: ReplayWindow | None = None
+        self._last_accepted_ns = 0
+        self._candidate: int | None = None
+        self._candidate_seq = -1
+        self._candidate_count = 0
         self._retired: deque[int] = deque(maxlen=16)
-        self.last_actual: tuple[float, float] | None = None
+        self.counts: Counter[str] = Counter()
+        """Datagrams by status (and by codec rejection reason)."""
+        self.resyncs = 0
         self.last_delay_ns = 0
 
     def receive(self, data: bytes, tick: int, now_ns: int) -> Arrival:
         """Handle one datagram arriving before receiver tick `tick`; never raises."""
         d = codec.decode(data, self.key)
         if isinstance(d, Rejection):
-            self.rejected[d.reason.value] += 1
-            return Arrival(tick, codec.peek_seq(data), -1, d.reason.value, 0)
+            return self._refuse(Arrival(tick, codec.peek_seq(data), -1, d.reason.value, 0))
         if d.kind != self.kind:
-            self.rejected[WRONG_KIND] += 1
-            return Arrival(tick, d.seq, d.session, WRONG_KIND, 0)
-        return self.accept(d, tick, now_ns)
-
-    def accept(self, d: Datagram, tick: int, now_ns: int) -> Arrival:
+            return self._refuse(Arrival(tick, d.seq, d.session, Status.WRONG_KIND, 0))
+        if not self._plausible(d.samples):
+            return self._refuse(Arrival(tick, d.seq, d.session, Status.IMPLAUSIBLE, 0))
         if d.session != self.peer_session:
-            if d.session in self._retired:
-                # A straggler from a sender that has since restarted.
-                self.rejected[OLD_SESSION] += 1
-                return Arrival(tick, d.seq, d.session, OLD_SESSION, 0)
-            if self.peer_session is not None:
-                # A new sender process: its samples are a new stream (SPEC §7).
-                self._retired.append(self.peer_session)
-                self.regulator.reset()
-                self.resyncs += 1
-            self.peer_session = d.session
+            verdict = self._new_session(d, now_ns)
+            if verdict is not None:
+                return self._refuse(Arrival(tick, d.seq, d.session, verdict, 0))
+        if self._window is not None:
+            seen = self._window.check(d.seq)
+            if seen != ReplayWindow.NEW:
+                status = Status.DUPLICATE if seen == ReplayWindow.DUPLICATE else Status.TOO_OLD
+                return self._refuse(Arrival(tick, d.seq, d.session, status, 0))
         reg = self.regulator
         before = reg.stats.duplicate_packets
         reg.store(d.seq, d.samples, self.width)
-        if d.actual is not None:
-            self.last_actual = d.actual
+        self._last_accepted_ns = now_ns
         self.last_delay_ns = now_ns - d.send_time_ns
-        status = DUPLICATE if reg.stats.duplicate_packets != before else ACCEPTED
+        status = Status.DUPLICATE if reg.stats.duplicate_packets != before else Status.OK
+        self.counts[status] += 1
         return Arrival(tick, d.seq, d.session, status, self.last_delay_ns)
+
+    def _refuse(self, arrival: Arrival) -> Arrival:
+        self.counts[arrival.status] += 1
+        return arrival
+
+    def _plausible(self, samples: tuple[float, ...]) -> bool:
+        if self.width == 1:
+            limit = self._limits[0]
+            return -limit <= min(samples) and max(samples) <= limit
+        for component, limit in enumerate(self._limits):
+            values = samples[component::self.width]
+            if not (-limit <= min(values) and max(values) <= limit):
+                return False
+        return True
+
+    def _new_session(self, d: codec.Datagram, now_ns: int) -> Status | None:
+        """Adopt d's session, or say why not (docs/security.md: sessions)."""
+        if d.session in self._retired:
+            return Status.OLD_SESSION  # a straggler from a sender that has since restarted
+        if abs(now_ns - d.send_time_ns) > self._fresh_ns:
+            return Status.NOT_FRESH
+        if self.peer_session is not None and self.key is None:
+            if now_ns - self._last_accepted_ns < self._takeover_ns:
+                return Status.LIVE_SESSION
+            # The current sender has gone silent: a new one must show itself in order.
+            if d.session != self._candidate:
+                self._candidate, self._candidate_seq, self._candidate_count = d.session, d.seq, 1
+            elif d.seq > self._candidate_seq:
+                self._candidate_seq = d.seq
+                self._candidate_count += 1
+            if self._candidate_count < TAKEOVER_DATAGRAMS:
+                return Status.PENDING
+        if self.peer_session is not None:
+            # A new sender process: its samples are a new stream.
+            self._retired.append(self.peer_session)
+            self.regulator.reset()
+            self.resyncs += 1
+        self.peer_session = d.session
+        self._candidate = None
+        self._window = ReplayWindow(self._window_size) if self.key is not None else None
+        return None
+
+    @property
+    def delivered(self) -> int:
+        return self.counts[Status.OK] + self.counts[Status.DUPLICATE]
+
+    def rejected(self) -> dict[str, int]:
+        """Datagrams refused, by reason."""
+        return {s: n for s, n in sorted(self.counts.items()) if s not in DELIVERED}
+
+
+def watchdog_ticks(ms: float, tick_ms: float) -> int:
+    """A watchdog of `ms`, in ticks (at least one)."""
+    return max(1, round(ms / tick_ms))
 
 
 class EndpointCore:
-    """What master and slave cores share: a regulated stream in, a stream out, a state machine.
+    """The shared half of a master or slave core: a regulated stream in, a stream out, a state.
 
     A subclass's `tick(k, now_ns)` starts with `self._play(k)` and returns the
-    datagram to send and the CSV row.
+    datagram to send and its row.
     """
 
-    def __init__(self, config, inbound: Kind, delay_ticks: int, initial, transitions,
-                 watchdog_ms: float, session: int, key: bytes | None):
-        self.regulator = DelayRegulator(delay_ticks, initial, config.regulator.cells,
-                                        config.regulator.mode)
-        self.inbox = Inbox(inbound, self.regulator, key)
-        outbound = Kind.FEEDBACK if inbound == Kind.CONTROL else Kind.CONTROL
+    name = "endpoint"
+
+    def __init__(self, inbound_kind: Kind, inbound: Inbound, initial: Any, limits: Sequence[float],
+                 transitions: dict, watchdog: int, session: int, key: bytes | None):
+        self.regulator = DelayRegulator(inbound.delay_ticks, initial, inbound.cells, inbound.mode)
+        self.inbox = Inbox(inbound_kind, self.regulator, inbound, limits, key)
+        outbound = Kind.FEEDBACK if inbound_kind == Kind.CONTROL else Kind.CONTROL
         self.outbox = Outbox(outbound, session, key)
         self.machine = StateMachine(transitions)
-        self.watchdog = Watchdog(max(1, round(watchdog_ms / config.run.tick_ms)))
+        self.watchdog = Watchdog(watchdog)
         self.next_tick = 0
-        self.last: tuple = ()
+        self.last: Any = None
         """The last row, for telemetry."""
 
     @property
@@ -131,13 +246,36 @@ class EndpointCore:
         return self.machine.state
 
     def receive(self, data: bytes, now_ns: int) -> Arrival:
-        """A datagram arrived at now_ns (ns since the epoch), before tick `next_tick`."""
         return self.inbox.receive(data, self.next_tick, now_ns)
 
-    def _play(self, k: int) -> tuple[Playout, State]:
-        """Start tick k: play the regulator and let the watchdog judge the result."""
+    def _play(self, k: int, valid: bool = True) -> tuple[Playout, State]:
+        """Start tick k: play the regulator, and let the watchdog (or an invalid state) judge."""
         if k != self.next_tick:
             raise ValueError(f"tick {k} out of order; expected {self.next_tick}")
         self.next_tick = k + 1
         played = self.regulator.play(k)
-        return played, self.machine.fire(self.watchdog.observe(not played.underrun))
+        event = self.watchdog.observe(not played.underrun)
+        return played, self.machine.fire(event if valid else Event.STATE_INVALID)
+
+    def stats(self) -> dict[str, Any]:
+        reg = self.regulator.stats
+        inbox = self.inbox
+        return {
+            "session": self.outbox.session, "peer_session": inbox.peer_session,
+            "sent": self.outbox.sent, "received": inbox.delivered,
+            "duplicates": inbox.counts[Status.DUPLICATE], "rejected": inbox.rejected(),
+            "resyncs": inbox.resyncs, "state_changes": self.machine.transitions,
+            "regulator": {f: getattr(reg, f) for f in reg.__dataclass_fields__},
+        }
+
+    def telemetry(self) -> dict[str, Any]:
+        reg = self.regulator.stats
+        inbox = self.inbox
+        return {
+            "state": self.state.value, "L_ticks": self.regulator.delay_ticks,
+            "occupancy": reg.occupancy, "underruns": reg.underruns, "late": reg.late,
+            "rescued": reg.rescued, "received": inbox.delivered,
+            "duplicates": inbox.counts[Status.DUPLICATE],
+            "rejected": sum(inbox.rejected().values()), "delay_ms": inbox.last_delay_ns / 1e6,
+            "sent": self.outbox.sent,
+        }

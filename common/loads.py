@@ -1,7 +1,7 @@
-"""Load torques T_L(t, theta) on the actual arm (SPEC §5), in N m.
+"""Load torques T_L(t, theta) on the actual arm (paper eq. 2, Table 1), in N m.
 
 Each load is a small frozen dataclass, registered by `kind`, that is both
-its config and its behaviour.
+its config and its behaviour. Torques are bounded by MAX_TORQUE_NM.
 """
 
 from __future__ import annotations
@@ -10,8 +10,11 @@ import math
 from dataclasses import dataclass
 from typing import ClassVar
 
-from common.schema import Tagged, require
+from common.schema import Tagged, require_in
 from common.tables import check_points, interpolate
+
+MAX_TORQUE_NM = 1e4
+MAX_TIME_S = 1e6
 
 
 class Load(Tagged):
@@ -37,6 +40,9 @@ class GravityLoad(Load):
     kind: ClassVar[str] = "gravity"
     amplitude_Nm: float = 10.0
 
+    def check(self) -> None:
+        require_in(self, "amplitude_Nm", -MAX_TORQUE_NM, MAX_TORQUE_NM, "N m")
+
     def torque(self, t: float, theta: float) -> float:
         return self.amplitude_Nm * math.sin(theta)
 
@@ -52,7 +58,10 @@ class SineLoad(Load):
     offset_Nm: float = 0.0
 
     def check(self) -> None:
-        require(self.frequency_hz >= 0, "frequency_hz", "must be >= 0")
+        for name in ("amplitude_Nm", "offset_Nm"):
+            require_in(self, name, -MAX_TORQUE_NM, MAX_TORQUE_NM, "N m")
+        require_in(self, "phase_rad", -1e3, 1e3, "rad")
+        require_in(self, "frequency_hz", 0, 1e3, "Hz")
 
     def torque(self, t: float, theta: float) -> float:
         return self.offset_Nm + self.amplitude_Nm * math.sin(
@@ -67,6 +76,10 @@ class StepLoad(Load):
     time_s: float = 1.0
     torque_Nm: float = 1.0
 
+    def check(self) -> None:
+        require_in(self, "time_s", 0, MAX_TIME_S, "s")
+        require_in(self, "torque_Nm", -MAX_TORQUE_NM, MAX_TORQUE_NM, "N m")
+
     def torque(self, t: float, theta: float) -> float:
         return self.torque_Nm if t >= self.time_s else 0.0
 
@@ -79,7 +92,7 @@ class TableLoad(Load):
     points: tuple[tuple[float, float], ...] = ((0.0, 0.0),)
 
     def check(self) -> None:
-        check_points(self.points, "points")
+        check_points(self.points, "points", MAX_TIME_S, MAX_TORQUE_NM)
 
     def torque(self, t: float, theta: float) -> float:
         return interpolate(self.points, t)

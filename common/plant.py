@@ -1,4 +1,4 @@
-"""The single-link arm (paper eq. 1-2, SPEC §5) and its nominal linear model.
+"""The single-link arm (paper eq. 1-2, Table 1) and its nominal linear model.
 
     theta' = omega
     omega' = (Kt u - B omega - T_L(t, theta)) / J

@@ -1,23 +1,25 @@
-"""The run directory (SPEC §9, docs/recording.md): config, meta, per-tick CSVs, fates, summary.
+"""The run directory's files (docs/recording.md): per-tick and per-packet CSVs, and JSON.
 
-Files are written incrementally: `CsvLog.write` buffers rows and flushes
-at least every `flush_s` seconds of the caller's clock, so a run killed
-by a signal leaves complete files up to the last flush, and `close`
+Rows are named records (NamedTuples: `MasterRow`, `SlaveRow`, `Arrival`,
+`Fate`); a file's columns are its record's fields, derived here in one
+place. Files are written incrementally: `CsvLog.write` buffers rows and
+flushes at least every `flush_s` seconds of the caller's clock, so a run
+killed by a signal leaves complete files up to the last flush, and `close`
 completes them.
+
+Reading back streams the file and keeps only the columns asked for, so a
+long run can be summarised, plotted and replayed in bounded memory.
 """
 
 from __future__ import annotations
 
 import csv
 import json
-import platform
-import sys
+from array import array
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 import numpy as np
-
-from common.config import Config, as_table, to_toml
 
 MASTER_CSV = "master.csv"
 SLAVE_CSV = "slave.csv"
@@ -27,13 +29,21 @@ ARRIVALS_CSV = {"master": "master_arrivals.csv", "slave": "slave_arrivals.csv"}
 CONFIG_TOML = "config.toml"
 META_JSON = "meta.json"
 SUMMARY_JSON = "summary.json"
+LATENESS_COLUMN = "lateness_us"
+"""Added to master.csv and slave.csv in real time: how late each tick started."""
 
-NETEM_COLUMNS = ("direction", "index", "seq", "arrival_ns", "scheduled_ns", "released_ns", "outcome")
-ARRIVAL_COLUMNS = ("tick", "seq", "session", "status", "delay_ns")
+
+def columns_of(record: type, extra: Sequence[str] = ()) -> tuple[str, ...]:
+    """A record's CSV columns: its fields, then any the driver adds."""
+    return tuple(record._fields) + tuple(extra)  # type: ignore[attr-defined]
 
 
 class CsvLog:
-    """One CSV file with a header, written row by row and flushed on a schedule."""
+    """One CSV file with a header, written row by row and flushed on a schedule.
+
+    A full disk shows as an OSError from `write`, `maybe_flush` or `close`;
+    the caller decides what that ends.
+    """
 
     def __init__(self, path: Path, columns: Sequence[str], flush_s: float = 0.5):
         self.path = path
@@ -49,30 +59,23 @@ class CsvLog:
         self._writer.writerow(row)
         self.rows += 1
 
+    def write_many(self, rows: Iterable[Sequence[Any]]) -> None:
+        rows = list(rows)
+        self._writer.writerows(rows)
+        self.rows += len(rows)
+
     def maybe_flush(self, now_s: float) -> None:
         """Flush if `flush_s` of the caller's clock has passed since the last flush."""
         if now_s >= self._next_flush:
             self._file.flush()
             self._next_flush = now_s + self._flush_s
 
-    def write_many(self, rows: Iterable[Sequence[Any]]) -> None:
-        rows = list(rows)
-        self._writer.writerows(rows)
-        self.rows += len(rows)
-
     def close(self) -> None:
         if not self._file.closed:
-            self._file.flush()
-            self._file.close()
-
-
-def arrival_row(a: Any) -> tuple:
-    """An `Arrival` as a row of ARRIVAL_COLUMNS."""
-    return (a.tick, a.seq, a.session, a.status, a.delay_ns)
-
-
-def write_config(run_dir: Path, config: Config) -> None:
-    (run_dir / CONFIG_TOML).write_text(to_toml(as_table(config)))
+            try:
+                self._file.flush()
+            finally:
+                self._file.close()
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:
@@ -87,38 +90,63 @@ def _jsonable(value: Any) -> Any:
     raise TypeError(f"cannot write {type(value).__name__} as JSON")
 
 
-def meta(config: Config, mode: str, seeds: dict[str, int], sessions: dict[str, int],
-         epoch: dict[str, Any], argv: list[str] | None = None) -> dict[str, Any]:
-    from telemu import __version__
-
-    return {
-        "mode": mode,
-        "telemu_version": __version__,
-        "python": sys.version.split()[0],
-        "numpy": np.__version__,
-        "platform": platform.platform(),
-        "argv": argv if argv is not None else sys.argv,
-        "run_seed": config.run.seed,
-        "seeds": seeds,
-        "sessions": sessions,
-        "epoch": epoch,
-        "tick_ms": config.run.tick_ms,
-        "control_ticks": config.control_ticks,
-        "feedback_ticks": config.feedback_ticks,
-    }
+class BadRunFile(ValueError):
+    """A run directory's file is missing, or not what telemu writes; the message says where."""
 
 
-def read_csv_columns(path: Path) -> dict[str, np.ndarray]:
-    """A CSV as numpy columns: numbers as float64 (exact: written with repr), text as str."""
-    with open(path, newline="") as f:
-        reader = csv.reader(f)
-        header = next(reader)
-        rows = list(reader)
+def read_columns(path: Path, names: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+    """Columns of a CSV written by telemu, streamed: numbers as float64 (exact, written with
+    repr), text as object arrays of a few shared strings. Only `names` are kept (all when None).
+    """
+    try:
+        with open(path, newline="") as f:
+            reader = csv.reader(f)
+            header = next(reader, None)
+            if header is None:
+                raise BadRunFile(f"{path} is empty")
+            wanted = list(header) if names is None else list(names)
+            missing = [n for n in wanted if n not in header]
+            if missing:
+                raise BadRunFile(f"{path} has no column {', '.join(missing)}")
+            where = [header.index(n) for n in wanted]
+            numeric: list[bool | None] = [None] * len(wanted)
+            values: list[Any] = [None] * len(wanted)
+            texts: list[dict[str, str]] = [{} for _ in wanted]
+            for line, row in enumerate(reader, start=2):
+                if len(row) != len(header):
+                    raise BadRunFile(f"{path}, line {line}: {len(row)} fields, expected {len(header)}")
+                for i, at in enumerate(where):
+                    cell = row[at]
+                    if numeric[i] is None:
+                        numeric[i] = _is_number(cell)
+                        values[i] = array("d") if numeric[i] else []
+                    if numeric[i]:
+                        try:
+                            values[i].append(float(cell))
+                        except ValueError:
+                            raise BadRunFile(f"{path}, line {line}: {wanted[i]} is not a number") from None
+                    else:
+                        values[i].append(texts[i].setdefault(cell, cell))
+    except OSError as e:
+        raise BadRunFile(f"cannot read {path}: {e.strerror or e}") from None
+    except (csv.Error, UnicodeDecodeError) as e:
+        raise BadRunFile(f"{path} is not a CSV file telemu wrote: {e}") from None
     out: dict[str, np.ndarray] = {}
-    for i, name in enumerate(header):
-        values = [r[i] for r in rows]
-        try:
-            out[name] = np.array(values, dtype=float)
-        except ValueError:
-            out[name] = np.array(values, dtype=str)
+    for i, name in enumerate(wanted):
+        if values[i] is None:
+            out[name] = np.zeros(0)
+        elif numeric[i]:
+            out[name] = np.frombuffer(values[i], dtype=float) if len(values[i]) else np.zeros(0)
+        else:
+            column = np.empty(len(values[i]), dtype=object)
+            column[:] = values[i]
+            out[name] = column
     return out
+
+
+def _is_number(cell: str) -> bool:
+    try:
+        float(cell)
+    except ValueError:
+        return False
+    return True

@@ -1,4 +1,4 @@
-"""The delay regulator (paper §3, SPEC §4): random network delay in, constant delay out.
+"""The delay regulator (paper §3): random network delay in, constant delay out.
 
 Each datagram carries its sender's sample of tick `seq` and the 31 before
 it. The receiver keeps `cells` cells indexed by sample sequence and, at its
@@ -7,9 +7,11 @@ exactly L ticks old when played, unless it is missing (an underrun), in
 which case the last played value is held.
 
 "threshold" mode is the paper's own start-up rule: nothing plays until the
-buffer spans `L` samples, then one sample plays per tick. It needs no
-shared epoch, but the resulting delay depends on when the first packets
-arrived (see docs/paper-notes.md).
+buffer holds `L` consecutive samples from the oldest one seen, then one
+sample plays per tick. It needs no shared epoch, but the resulting delay
+depends on when the first packets arrived (see docs/paper-notes.md).
+Counting consecutive samples, not the span up to the newest sequence id,
+means one far-future id cannot start playout early (docs/security.md).
 
 The regulator is sans-I/O: ticks and samples come in as arguments.
 """
@@ -77,7 +79,11 @@ class DelayRegulator:
         self.reset()
 
     def reset(self) -> None:
-        """Forget every sample and count; used when the sender's session changes."""
+        """Forget every sample; used when the sender's session changes.
+
+        The counts go on: they are the run's, not the session's. Only the
+        occupancy, which describes the samples, goes back to 0.
+        """
         n = self.cells
         self._cell_seq = [EMPTY] * n
         self._cell_value: list[float | tuple[float, ...]] = [self.initial] * n
@@ -90,12 +96,7 @@ class DelayRegulator:
         # The next sample to play. In threshold mode it is None until playout starts.
         self._next: int | None = 0 if self.mode == "fixed" else None
         self._lowest_seen: int | None = None
-        self._newest_seen = -1
-        self.stats = RegulatorStats()
-
-    @property
-    def started(self) -> bool:
-        return self._next is not None
+        self.stats.occupancy = 0
 
     def store(self, seq: int, flat: Sequence[float], width: int = 1) -> None:
         """Store a packet carrying the samples of seq, seq-1, ... newest first.
@@ -146,8 +147,6 @@ class DelayRegulator:
         self._known = known
         if st.occupancy > st.max_occupancy:
             st.max_occupancy = st.occupancy
-        if seq > self._newest_seen:
-            self._newest_seen = seq
 
     def _count_past(self, lo: int, hi: int) -> None:
         """Samples lo..hi arrived after their playout: late if they underran, else stale."""
@@ -166,7 +165,7 @@ class DelayRegulator:
         if nxt is None:
             # Threshold mode: start once the buffer spans L samples.
             low = self._lowest_seen
-            if low is None or self._newest_seen - low + 1 < self.delay_ticks:
+            if low is None or self._known - low + 1 < self.delay_ticks:
                 return Playout(self._held, -1, False)
             nxt = self._next = low
         else:

@@ -36,6 +36,13 @@ def require(condition: bool, field: str, message: str) -> None:
         raise FieldError(field, message)
 
 
+def require_in(obj: Any, field: str, lo: float, hi: float, unit: str = "") -> None:
+    """obj.field must lie in [lo, hi]."""
+    value = getattr(obj, field)
+    unit = f" {unit}" if unit else ""
+    require(lo <= value <= hi, field, f"must be in [{lo:g}, {hi:g}]{unit}, got {value:g}")
+
+
 class Tagged:
     """Base of a tagged union; subclasses register under `kind`."""
 

@@ -1,6 +1,6 @@
 """Operating states as data (the h11 way): an Enum, one transition table, nothing else.
 
-Slave:  RUNNING --watchdog expired--> SAFE_HOLD --fresh sample--> RUNNING
+Slave:  RUNNING --watchdog expired, or state invalid--> SAFE_HOLD --fresh sample--> RUNNING
 Master: RUNNING --feedback lost--> DEGRADED --fresh feedback--> RUNNING
 
 An event with no entry in the table for the current state is a bug in the
@@ -25,6 +25,8 @@ class Event(enum.Enum):
     """The regulator underran, but not for long enough to matter."""
     WATCHDOG_EXPIRED = "watchdog_expired"
     """Samples have been missing for longer than the watchdog allows."""
+    STATE_INVALID = "state_invalid"
+    """The slave's model or arm left the finite, plausible range (docs/security.md)."""
 
 
 SLAVE_TRANSITIONS: dict[State, dict[Event, State]] = {
@@ -32,11 +34,13 @@ SLAVE_TRANSITIONS: dict[State, dict[Event, State]] = {
         Event.SAMPLE_FRESH: State.RUNNING,
         Event.SAMPLE_MISSING: State.RUNNING,
         Event.WATCHDOG_EXPIRED: State.SAFE_HOLD,
+        Event.STATE_INVALID: State.SAFE_HOLD,
     },
     State.SAFE_HOLD: {
         Event.SAMPLE_FRESH: State.RUNNING,
         Event.SAMPLE_MISSING: State.SAFE_HOLD,
         Event.WATCHDOG_EXPIRED: State.SAFE_HOLD,
+        Event.STATE_INVALID: State.SAFE_HOLD,
     },
 }
 

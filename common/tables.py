@@ -1,20 +1,34 @@
-"""Small numeric tables from configs and files: piecewise-linear points and CSV columns."""
+"""Small numeric tables from configs and files: piecewise-linear points and CSV columns.
+
+Files named in a config (a CSV reference, a delay trace) are untrusted: only
+a regular file of at most MAX_FILE_BYTES is read, once, and an error names
+the line but never echoes what is on it.
+"""
 
 from __future__ import annotations
 
 import bisect
 import csv
+import io
+import os
+import stat
 from operator import itemgetter
 from pathlib import Path
 
 from common.schema import FieldError, require
 
+MAX_POINTS = 1_000_000
+MAX_FILE_BYTES = 64 << 20
 
-def check_points(points: tuple[tuple[float, float], ...], field: str) -> None:
-    """A piecewise-linear table: at least one [t, value] point, times increasing."""
-    require(len(points) >= 1, field, "needs at least one [t, value] point")
+
+def check_points(points: tuple[tuple[float, float], ...], field: str, max_t: float,
+                 max_value: float) -> None:
+    """A piecewise-linear table: 1 to MAX_POINTS [t, value] points, times increasing, each bounded."""
+    require(1 <= len(points) <= MAX_POINTS, field, f"needs 1 to {MAX_POINTS} [t, value] points")
     times = [p[0] for p in points]
     require(all(a < b for a, b in zip(times, times[1:])), field, "times must increase")
+    require(all(abs(t) <= max_t for t in times), field, f"times must be within +-{max_t:g} s")
+    require(all(abs(p[1]) <= max_value for p in points), field, f"values must be within +-{max_value:g}")
 
 
 def interpolate(points: tuple[tuple[float, float], ...], t: float) -> float:
@@ -28,25 +42,49 @@ def interpolate(points: tuple[tuple[float, float], ...], t: float) -> float:
     return y0 + (y1 - y0) * (t - t0) / (t1 - t0)
 
 
+def read_regular_file(path: str | Path, limit: int = MAX_FILE_BYTES) -> bytes:
+    """The bytes of a regular file of at most `limit` bytes; anything else is an OSError or a
+    ValueError. Opened non-blocking, so a FIFO put in its place cannot stall the reader."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    try:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            raise ValueError("not a regular file")
+        if info.st_size > limit:
+            raise ValueError(f"over {limit} bytes")
+        with os.fdopen(fd, "rb", closefd=False) as f:
+            data = f.read(limit + 1)
+    finally:
+        os.close(fd)
+    if len(data) > limit:
+        raise ValueError(f"over {limit} bytes")
+    return data
+
+
 def read_numbers(path: str | Path, columns: int) -> list[tuple[float, ...]]:
     """The first `columns` numbers of each row of a CSV file.
 
     Blank lines and lines starting with # are skipped, and so is one header
     line before the first row of numbers; any other row that is not numeric
-    is a ValueError naming its line.
+    is a ValueError naming its line (and not its content).
     """
+    try:
+        text = read_regular_file(path).decode()
+    except UnicodeDecodeError:
+        raise ValueError("not a text file") from None
     rows: list[tuple[float, ...]] = []
     header_allowed = True
-    with open(path, newline="") as f:
-        for i, row in enumerate(csv.reader(f)):
-            if not row or not row[0].strip() or row[0].strip().startswith("#"):
-                continue
-            try:
-                rows.append(tuple(float(row[c]) for c in range(columns)))
-            except (ValueError, IndexError):
-                if not header_allowed:
-                    raise ValueError(f"line {i + 1} is not {columns} number(s): {row!r}") from None
-            header_allowed = False
+    for i, row in enumerate(csv.reader(io.StringIO(text, newline=""))):
+        if not row or not row[0].strip() or row[0].strip().startswith("#"):
+            continue
+        try:
+            rows.append(tuple(float(row[c]) for c in range(columns)))
+        except (ValueError, IndexError):
+            if not header_allowed:
+                raise ValueError(f"line {i + 1} is not {columns} number(s)") from None
+        header_allowed = False
+        if len(rows) > MAX_POINTS:
+            raise ValueError(f"more than {MAX_POINTS} rows")
     return rows
 
 
@@ -54,5 +92,7 @@ def read_numbers_for(field: str, path: str | Path, columns: int) -> list[tuple[f
     """`read_numbers` for a config value: an unreadable file is a FieldError on `field`."""
     try:
         return read_numbers(path, columns)
-    except (OSError, ValueError) as e:
+    except OSError as e:
+        raise FieldError(field, f"cannot read {str(path)!r}: {e.strerror or e}") from None
+    except (ValueError, csv.Error) as e:
         raise FieldError(field, f"cannot read {str(path)!r}: {e}") from None

@@ -1,4 +1,4 @@
-"""Soft real-time waiting for the process shells (SPEC §2, §12).
+"""Soft real-time waiting for the process shells (docs/realtime.md, docs/performance.md).
 
 asyncio's `call_at` wakes ~0.5 ms late and uvloop's 1 ms timers fire early,
 so a shell waits for a deadline in three stages:
@@ -28,6 +28,8 @@ import time
 from typing import Callable, Sequence
 
 import numpy as np
+
+from common.histogram import LogHistogram
 
 PR_SET_TIMERSLACK = 29
 PR_SET_PDEATHSIG = 1
@@ -85,37 +87,43 @@ class DeadlineWaiter:
 
 
 class Lateness:
-    """Per-event lateness in ns, with recent and whole-run percentiles."""
+    """Per-event lateness in ns: whole-run percentiles from a fixed-size histogram, and the
+    exact p99 of the most recent events. Memory stays flat however long the run."""
 
-    def __init__(self, period_ns: int):
+    def __init__(self, period_ns: int, recent: int = 1000):
         self.period_ns = period_ns
-        self._values: list[int] = []
+        self.histogram = LogHistogram()
+        self._recent = [0] * recent
+        self._next = 0
         self.overruns = 0
         """Events that started a whole period or more late."""
 
     def warm_up(self) -> None:
         """Run the percentile code once before the epoch: its first call costs milliseconds."""
-        self._values.append(0)
+        self._recent[0] = 0
+        self._next = 1
         self.recent_p99_us()
-        self.summary_us()
-        self._values.clear()
+        self._next = 0
 
     def add(self, lateness_ns: int) -> None:
-        self._values.append(lateness_ns)
+        self.histogram.add(lateness_ns)
+        recent = self._recent
+        recent[self._next % len(recent)] = lateness_ns
+        self._next += 1
         if lateness_ns >= self.period_ns:
             self.overruns += 1
 
     def __len__(self) -> int:
-        return len(self._values)
+        return self.histogram.count
 
-    def recent_p99_us(self, n: int = 1000) -> float:
-        recent = self._values[-n:]
-        return float(np.percentile(recent, 99)) / 1e3 if recent else 0.0
+    def recent_p99_us(self) -> float:
+        """The p99 of the last `recent` events (exact), in µs."""
+        n = min(self._next, len(self._recent))
+        return float(np.percentile(self._recent[:n], 99)) / 1e3 if n else 0.0
 
     def summary_us(self) -> dict[str, float]:
-        if not self._values:
-            return {"p50": 0.0, "p99": 0.0, "p999": 0.0, "max": 0.0, "mean": 0.0, "count": 0}
-        v = np.asarray(self._values, dtype=float) / 1e3
-        return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)),
-                "p999": float(np.percentile(v, 99.9)), "max": float(v.max()),
-                "mean": float(v.mean()), "count": int(len(v))}
+        """Whole-run percentiles in µs, each within 0.8 % above the true value (common/histogram.py)."""
+        h = self.histogram
+        return {"p50": h.percentile(50) / 1e3, "p99": h.percentile(99) / 1e3,
+                "p999": h.percentile(99.9) / 1e3, "max": h.max / 1e3, "mean": h.mean / 1e3,
+                "count": h.count}

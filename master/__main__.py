@@ -1,11 +1,7 @@
-"""`python -m master`: the master process (SPEC §9)."""
+"""`python -m master`: the master process (docs/realtime.md)."""
 
 import sys
 
-from common.shell import endpoint_main
-from master.core import COLUMNS, MasterCore
+from master.shell import main
 
-if __name__ == "__main__":
-    sys.exit(endpoint_main("master", "The master: operator, controller C and predictor, at 1 kHz.",
-                           MasterCore, COLUMNS, ("r", "y_fb", "theta_hat", "u"), sys.argv[1:],
-                           operator=True))
+sys.exit(main(sys.argv[1:]))

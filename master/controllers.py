@@ -1,4 +1,4 @@
-"""Master configurations (paper §4, SPEC §6): what turns r and the regulated feedback into u.
+"""Master configurations (paper §4): what turns r and the regulated feedback into u.
 
 Each takes the reference r(k) and the feedback played at master tick k,
 which is the slave-model state of L_rt ticks earlier in master time
@@ -12,8 +12,9 @@ import math
 from collections import deque
 
 from common.plant import ArmParams, LinearModel, saturate
-from common.schema import ConfigError
+from master.config import MasterSetup
 from master.pid import PID
+from master.plugins import build_plugin
 
 
 class _Delayed:
@@ -43,7 +44,11 @@ class PidOnFeedback:
 
 
 class SmithPredictor:
-    """`sp`: the classic Smith predictor; C acts on y_m(k) + theta_fb - y_m(k - L_rt)."""
+    """`sp`: the classic Smith predictor (Smith 1959, the paper's [19]; its §4.1).
+
+    C acts on y_m(k) + theta_fb - y_m(k - L_rt): the delay-free model's output,
+    corrected by how far the delayed feedback is from the model delayed alike.
+    """
 
     def __init__(self, pid: PID, nominal: ArmParams, T: float, round_trip_ticks: int):
         self.pid = pid
@@ -62,12 +67,13 @@ class SmithPredictor:
 
 
 class AstromSmithPredictor:
-    """`asp`: Astrom, Hang and Lim (1994), paper §4.1.
+    """`asp`: Astrom, Hang and Lim (1994), the paper's [20], §4.1 and Fig. 3.
 
     The set-point loop runs on the delay-free model only: u_r = C(r - y_m),
-    with y_m driven by u_r. The disturbance loop is a PD, M, on
-    eps = theta_fb - y_m(k - L_rt): u = sat(u_r - M(eps)). With the model
-    exact, eps is zero and the two responses are decoupled.
+    with y_m driven by u_r. The disturbance loop is M_asp, a PD (its gains by
+    eq. 11-13), on eps = theta_fb - y_m(k - L_rt): u = sat(u_r - M(eps)).
+    Eqs. 3-10 are missing from the paper's text; docs/paper-notes.md has this reading.
+    With the model exact, eps is zero and the two responses are decoupled.
     """
 
     def __init__(self, pid: PID, nominal: ArmParams, T: float, round_trip_ticks: int,
@@ -87,6 +93,7 @@ class AstromSmithPredictor:
         self.theta_hat = y + eps
         u_r = self.u_r = self.pid.update(r - y)
         last = self._last_eps
+        # M_asp(s) = kPM + kDM s, its derivative a backward difference.
         m = self.kpm * eps + (0.0 if last is None else self.kdm * (eps - last) / self.T)
         self._last_eps = eps
         self.model.step(u_r)
@@ -94,7 +101,7 @@ class AstromSmithPredictor:
 
 
 class SlidingModeObserver:
-    """`smo`: paper §4.2 with the time alignment of SPEC §6.
+    """`smo`: paper §4.2, with the time alignment of docs/paper-notes.md.
 
     The observer x_d estimates the slave-model state at the measurement's
     own time, driven by u(k - L_rt) (eq. 15, 17) and by the sliding-mode
@@ -137,23 +144,39 @@ class SlidingModeObserver:
 class PluginController:
     """`plugin`: a user's controller (docs/controllers.md), held to the same contract.
 
-    Its u is saturated to +-i_max like the built-ins'; a non-finite u is sent
-    as 0 A and counted, so a bug in a plugin cannot put NaN on the wire.
+    Its u is saturated to +-i_max like the built-ins'; the master core sends a
+    non-finite u as 0 A and counts it, so a bug in a plugin cannot put NaN on
+    the wire.
     """
 
     def __init__(self, inner, limit: float):
-        if not callable(getattr(inner, "update", None)):
-            raise ConfigError("master.plugin", f"{type(inner).__name__} has no "
-                                               "update(r, theta_fb, omega_fb) method")
         self.inner = inner
         self.limit = limit
-        self.nonfinite = 0
         self.theta_hat = 0.0
 
     def update(self, r: float, theta_fb: float, omega_fb: float) -> float:
         u = float(self.inner.update(r, theta_fb, omega_fb))
         self.theta_hat = float(getattr(self.inner, "theta_hat", theta_fb))
-        if not math.isfinite(u):
-            self.nonfinite += 1
-            return 0.0
-        return saturate(u, self.limit)
+        return saturate(u, self.limit) if math.isfinite(u) else u
+
+
+def make_pid(setup: MasterSetup) -> PID:
+    """C, the paper's PID, with the setup's gains and the current limit."""
+    g = setup.master.pid
+    return PID(g.kp, g.ki, g.kd, setup.T, setup.plant.i_max_A)
+
+
+def make_controller(setup: MasterSetup):
+    """The configuration named by master.configuration, with its gains."""
+    m, T, limit = setup.master, setup.T, setup.plant.i_max_A
+    nominal, n = setup.plant.params, setup.round_trip_ticks
+    if m.configuration == "plugin":
+        return PluginController(build_plugin(setup), limit)
+    pid = make_pid(setup)
+    if m.configuration == "pid":
+        return PidOnFeedback(pid)
+    if m.configuration == "sp":
+        return SmithPredictor(pid, nominal, T, n)
+    if m.configuration == "asp":
+        return AstromSmithPredictor(pid, nominal, T, n, m.asp.kpm, m.asp.kdm, limit)
+    return SlidingModeObserver(pid, nominal, T, n, m.smo.c, m.smo.d, m.smo.initial_offset_rad)

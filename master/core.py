@@ -1,4 +1,4 @@
-"""The master core (paper §4, SPEC §6): sans-I/O, driven by `receive` and `tick`.
+"""The master core (paper §4): sans-I/O, driven by `receive` and `tick` (common/endpoint.py).
 
 Each tick k: the feedback regulator plays the slave's sample of k - L_f,
 the configuration computes u(k) from r(k) and that feedback, and u goes
@@ -8,43 +8,48 @@ master is DEGRADED and keeps running on its model.
 
 from __future__ import annotations
 
+import math
+from typing import Any, NamedTuple
+
 from common.codec import Kind
-from common.config import Config, load_plugin
-from common.endpoint import EndpointCore
+from common.endpoint import EndpointCore, watchdog_ticks
 from common.states import MASTER_TRANSITIONS
-from master.controllers import (AstromSmithPredictor, PidOnFeedback, PluginController,
-                                SlidingModeObserver, SmithPredictor)
-from master.pid import PID
-
-COLUMNS = ("k", "t", "r", "y_fb", "theta_hat", "u", "state", "omega_fb", "fb_seq",
-           "occupancy", "underruns")
+from master.config import MasterSetup
+from master.controllers import make_controller
 
 
-def make_controller(config: Config):
-    """The configuration named by master.configuration, with its gains."""
-    m, T = config.master, config.T
-    pid = PID(m.pid.kp, m.pid.ki, m.pid.kd, T, config.plant.i_max_A)
-    nominal, n = config.plant.params, config.round_trip_ticks
-    if m.configuration == "pid":
-        return PidOnFeedback(pid)
-    if m.configuration == "sp":
-        return SmithPredictor(pid, nominal, T, n)
-    if m.configuration == "asp":
-        return AstromSmithPredictor(pid, nominal, T, n, m.asp.kpm, m.asp.kdm, config.plant.i_max_A)
-    if m.configuration == "plugin":
-        return PluginController(load_plugin(m.plugin)(config), config.plant.i_max_A)
-    return SlidingModeObserver(pid, nominal, T, n, m.smo.c, m.smo.d, m.smo.initial_offset_rad)
+class MasterRow(NamedTuple):
+    """One master tick; the columns of master.csv (docs/recording.md)."""
+
+    k: int
+    t: float
+    r: float
+    y_fb: float
+    theta_hat: float
+    u: float
+    state: str
+    omega_fb: float
+    fb_seq: int
+    occupancy: int
+    underruns: int
 
 
 class MasterCore(EndpointCore):
-    def __init__(self, config: Config, session: int, key: bytes | None = None):
-        super().__init__(config, Kind.FEEDBACK, config.feedback_ticks, (0.0, 0.0),
-                         MASTER_TRANSITIONS, config.master.degraded_ms, session, key)
-        self.T = config.T
-        self.reference = config.master.reference
-        self.controller = make_controller(config)
+    name = "master"
+    Row = MasterRow
+
+    def __init__(self, setup: MasterSetup, session: int, key: bytes | None = None):
+        timing, plant = setup.timing, setup.plant
+        super().__init__(Kind.FEEDBACK, timing.inbound(timing.feedback_ticks), (0.0, 0.0),
+                         (plant.max_angle_rad, plant.max_speed_rad_s), MASTER_TRANSITIONS,
+                         watchdog_ticks(setup.master.degraded_ms, timing.tick_ms), session, key)
+        self.T = setup.T
+        self.reference = setup.master.reference
+        self.controller = make_controller(setup)
         self.operator_override: float | None = None
         """r (rad) set by the operator at the keyboard; replaces the reference while not None."""
+        self.nonfinite = 0
+        """Ticks whose u was not finite (a plugin's bug), sent as 0 A instead."""
 
     def set_operator_reference(self, r: float | None) -> None:
         """The keyboard operator sets r (rad), or hands it back to the reference with None."""
@@ -52,17 +57,31 @@ class MasterCore(EndpointCore):
 
     def hold_operator_reference(self) -> None:
         """The keyboard operator takes r over where it is now, without a jump."""
-        self.operator_override = self.last[2] if self.last else 0.0
+        self.operator_override = self.last.r if self.last is not None else 0.0
 
-    def tick(self, k: int, now_ns: int) -> tuple[bytes, tuple]:
-        """Run tick k; returns the control datagram to send and the CSV row."""
+    def tick(self, k: int, now_ns: int) -> tuple[bytes, MasterRow]:
+        """Run tick k; returns the control datagram to send and the row."""
         played, state = self._play(k)
         theta_fb, omega_fb = played.value
         r = self.reference.value(k * self.T) if self.operator_override is None else self.operator_override
         c = self.controller
         u = c.update(r, theta_fb, omega_fb)
+        if not math.isfinite(u):
+            self.nonfinite += 1
+            u = 0.0
         datagram = self.outbox.datagram(k, now_ns, (u,))
         st = self.regulator.stats
-        row = self.last = (k, k * self.T, r, theta_fb, c.theta_hat, u, state.value, omega_fb,
-                           played.seq, st.occupancy, st.underruns)
+        row = self.last = MasterRow(k, k * self.T, r, theta_fb, c.theta_hat, u, state.value,
+                                    omega_fb, played.seq, st.occupancy, st.underruns)
         return datagram, row
+
+    def stats(self) -> dict[str, Any]:
+        return {**super().stats(), "nonfinite_u": self.nonfinite}
+
+    def telemetry(self) -> dict[str, Any]:
+        row = self.last
+        out = super().telemetry()
+        if row is not None:
+            out.update(r=row.r, y_fb=row.y_fb, theta_hat=row.theta_hat, u=row.u)
+        out["operator"] = self.operator_override
+        return out

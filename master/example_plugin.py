@@ -5,7 +5,7 @@
     plugin = "master.example_plugin:SmithPD"
     plugin_args = { kp = 8.0, kd = 0.6 }
 
-A plugin is any callable that takes the run's `Config` and returns an object
+A plugin is any callable that takes the master's `MasterSetup` and returns an object
 with `update(r, theta_fb, omega_fb) -> u` (rad, rad, rad/s -> A) called once
 per master tick, and optionally a `theta_hat` attribute for the records.
 theta_fb and omega_fb are the slave model's state L_rt ticks ago.
@@ -13,19 +13,19 @@ theta_fb and omega_fb are the slave model's state L_rt ticks ago.
 
 from __future__ import annotations
 
-from common.config import Config
 from common.plant import LinearModel
+from master.config import MasterSetup
 
 
 class SmithPD:
-    def __init__(self, config: Config):
-        args = config.master.plugin_args
+    def __init__(self, setup: MasterSetup):
+        args = setup.master.plugin_args
         self.kp = args.get("kp", 8.0)
         """A/rad."""
         self.kd = args.get("kd", 0.6)
         """A s/rad."""
-        self.model = LinearModel(config.plant.params, config.T)
-        self.history = [0.0] * config.round_trip_ticks
+        self.model = LinearModel(setup.plant.params, setup.T)
+        self.history = [0.0] * setup.round_trip_ticks
         """y_m of the last L_rt ticks, oldest first: y_m(k - L_rt) .. y_m(k - 1)."""
         self.theta_hat = 0.0
 

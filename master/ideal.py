@@ -1,4 +1,4 @@
-"""The delay-free nominal closed loop: the yardstick of transparency (SPEC §9).
+"""The delay-free nominal closed loop: the yardstick of transparency (docs/recording.md, metrics).
 
 theta_ideal is what the nominal arm would do under the same reference with
 the same controller and no network at all. For the paper's configurations
@@ -10,36 +10,40 @@ actually used, so keyboard runs have an ideal too.
 
 from __future__ import annotations
 
-import dataclasses
-from typing import Iterable
+from typing import Callable, Iterable
 
 import numpy as np
 
-from common.config import Config, load_plugin
 from common.plant import LinearModel
-from master.pid import PID
+from master.config import MasterSetup
+from master.controllers import PluginController, make_pid
+from master.plugins import build_plugin
 
 
-def ideal_trajectory(config: Config, reference: Iterable[float]) -> np.ndarray:
+def ideal_trajectory(setup: MasterSetup, reference: Iterable[float]) -> np.ndarray:
     """theta_ideal(k) for each r(k), rad."""
-    model = LinearModel(config.plant.params, config.T)
-    update = _ideal_controller(config)
-    out = []
-    for r in reference:
+    loop = IdealLoop(setup)
+    return np.array([loop.step(float(r)) for r in reference])
+
+
+class IdealLoop:
+    """The delay-free nominal loop, one tick at a time."""
+
+    def __init__(self, setup: MasterSetup):
+        self.model = LinearModel(setup.plant.params, setup.T)
+        self._update = _ideal_controller(setup)
+
+    def step(self, r: float) -> float:
+        """theta_ideal at this tick (before r acts on it), then advance one tick."""
+        model = self.model
         theta = model.theta
-        out.append(theta)
-        model.step(update(float(r), theta, model.omega))
-    return np.array(out)
+        model.step(self._update(r, theta, model.omega))
+        return theta
 
 
-def _ideal_controller(config: Config):
-    if config.master.configuration == "plugin":
-        from master.controllers import PluginController
-
-        undelayed = dataclasses.replace(config, regulator=dataclasses.replace(
-            config.regulator, control_delay_ms=0.0, feedback_delay_ms=0.0))
-        return PluginController(load_plugin(config.master.plugin)(undelayed),
-                                config.plant.i_max_A).update
-    m = config.master.pid
-    pid = PID(m.kp, m.ki, m.kd, config.T, config.plant.i_max_A)
+def _ideal_controller(setup: MasterSetup) -> Callable[[float, float, float], float]:
+    if setup.master.configuration == "plugin":
+        undelayed = setup.undelayed()
+        return PluginController(build_plugin(undelayed), setup.plant.i_max_A).update
+    pid = make_pid(setup)
     return lambda r, theta, omega: pid.update(r - theta)

@@ -1,159 +1,72 @@
-"""Operator references r(t) in rad (SPEC §6), each a small frozen dataclass by `kind`."""
+"""The operator at the keyboard of `telemu run` (docs/realtime.md): commands in, r out. Sans-I/O.
+
+A command is msgpack {"n": counter, "r": rad | "hold" | None}, sealed with
+the run's local key when keyed (common/auth.py). "hold" takes r over where
+it is, a number sets it, None hands it back to the preset's reference. The
+counter must grow from one command to the next, so a recorded command
+replayed later is refused. Anything else is counted and refused; nothing
+here raises.
+"""
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from functools import cached_property
-from typing import ClassVar
+from typing import Any
 
-from common.tables import check_points, interpolate, read_numbers_for
-from common.schema import Tagged, require
+import msgpack
 
+from common import auth
 
-class Reference(Tagged):
-    registry: ClassVar[dict[str, type]] = {}
-
-    def value(self, t: float) -> float:
-        """Reference angle (rad) at time t (s) since the epoch."""
-        raise NotImplementedError
+MAX_OPERATOR_RAD = 100.0
+"""Operator references beyond this many rad are refused."""
+MAX_COMMAND_BYTES = 256
+HOLD = "hold"
+INVALID = object()
+"""What `OperatorCommands.decode` returns for anything that is not a fresh, valid command."""
 
 
-@dataclass(frozen=True)
-class StepSequence(Reference):
-    """r jumps to theta at each [t_s, theta_rad] in `steps`; 0 before the first."""
+class OperatorCommands:
+    def __init__(self, key: bytes | None = None):
+        self.key = key
+        self._last_n = -1
+        self.accepted = 0
+        self.rejected = 0
 
-    kind: ClassVar[str] = "steps"
-    steps: tuple[tuple[float, float], ...] = ((1.0, 1.0),)
-
-    def check(self) -> None:
-        check_points(self.steps, "steps")
-
-    def value(self, t: float) -> float:
-        r = 0.0
-        for t_step, theta in self.steps:
-            if t < t_step:
-                break
-            r = theta
-        return r
-
-
-@dataclass(frozen=True)
-class Trapezoid(Reference):
-    """Bidirectional trapezoid: 0 -> +A -> -A -> 0, ramps of `ramp_s`, holds of `hold_s`, then
-    `rest_s` at 0, repeated. Each ramp between +A and -A takes 2 ramp_s."""
-
-    kind: ClassVar[str] = "trapezoid"
-    amplitude_rad: float = 1.0
-    ramp_s: float = 1.0
-    hold_s: float = 2.0
-    rest_s: float = 2.0
-    start_s: float = 1.0
-
-    def check(self) -> None:
-        require(self.ramp_s > 0, "ramp_s", "must be > 0")
-        require(self.hold_s >= 0, "hold_s", "must be >= 0")
-        require(self.rest_s >= 0, "rest_s", "must be >= 0")
-        require(self.start_s >= 0, "start_s", "must be >= 0")
-
-    @cached_property
-    def _cycle(self) -> tuple[tuple[float, float], ...]:
-        a, ramp, hold = self.amplitude_rad, self.ramp_s, self.hold_s
-        t, pts = 0.0, [(0.0, 0.0)]
-        for dt, theta in ((ramp, a), (hold, a), (2 * ramp, -a), (hold, -a), (ramp, 0.0),
-                          (self.rest_s, 0.0)):
-            if dt > 0:
-                t += dt
-                pts.append((t, theta))
-        return tuple(pts)
-
-    def value(self, t: float) -> float:
-        if t < self.start_s:
-            return 0.0
-        cycle = self._cycle
-        return interpolate(cycle, (t - self.start_s) % cycle[-1][0])
-
-
-@dataclass(frozen=True)
-class Sine(Reference):
-    kind: ClassVar[str] = "sine"
-    amplitude_rad: float = 1.0
-    frequency_hz: float = 0.1
-    phase_rad: float = 0.0
-    offset_rad: float = 0.0
-
-    def check(self) -> None:
-        require(self.frequency_hz >= 0, "frequency_hz", "must be >= 0")
-
-    def value(self, t: float) -> float:
-        return self.offset_rad + self.amplitude_rad * math.sin(
-            2 * math.pi * self.frequency_hz * t + self.phase_rad)
-
-
-@dataclass(frozen=True)
-class Chirp(Reference):
-    """Linear chirp from f0 to f1 over `sweep_s`, then steady at f1, phase-continuous."""
-
-    kind: ClassVar[str] = "chirp"
-    amplitude_rad: float = 0.5
-    f0_hz: float = 0.05
-    f1_hz: float = 1.0
-    sweep_s: float = 20.0
-
-    def check(self) -> None:
-        require(self.f0_hz >= 0, "f0_hz", "must be >= 0")
-        require(self.f1_hz >= 0, "f1_hz", "must be >= 0")
-        require(self.sweep_s > 0, "sweep_s", "must be > 0")
-
-    def value(self, t: float) -> float:
-        d = self.sweep_s
-        if t <= d:
-            cycles = self.f0_hz * t + (self.f1_hz - self.f0_hz) * t * t / (2 * d)
+    def decode(self, data: bytes) -> Any:
+        """The command in `data`: a float (rad), HOLD, None (hand back), or INVALID."""
+        command = self._decode(data)
+        if command is INVALID:
+            self.rejected += 1
         else:
-            cycles = (self.f0_hz + self.f1_hz) * d / 2 + self.f1_hz * (t - d)
-        return self.amplitude_rad * math.sin(2 * math.pi * cycles)
+            self.accepted += 1
+        return command
+
+    def _decode(self, data: bytes) -> Any:
+        if len(data) > MAX_COMMAND_BYTES:
+            return INVALID
+        body = auth.unseal(self.key, data)
+        if body is None:
+            return INVALID
+        try:
+            message = msgpack.unpackb(body, raw=False, strict_map_key=True)
+        except Exception:  # junk from a local process is refused, never crashes the tick loop
+            return INVALID
+        if not isinstance(message, dict) or set(message) != {"n", "r"}:
+            return INVALID
+        n, r = message["n"], message["r"]
+        if not isinstance(n, int) or isinstance(n, bool) or n <= self._last_n:
+            return INVALID
+        if r is None or r == HOLD:
+            command = r
+        elif isinstance(r, (int, float)) and not isinstance(r, bool) and math.isfinite(r) \
+                and abs(r) <= MAX_OPERATOR_RAD:
+            command = float(r)
+        else:
+            return INVALID
+        self._last_n = n
+        return command
 
 
-@dataclass(frozen=True)
-class Waypoints(Reference):
-    """Piecewise-linear through `points` = [[t_s, theta_rad], ...], held at the ends."""
-
-    kind: ClassVar[str] = "waypoints"
-    points: tuple[tuple[float, float], ...] = ((0.0, 0.0),)
-
-    def check(self) -> None:
-        check_points(self.points, "points")
-
-    def value(self, t: float) -> float:
-        return interpolate(self.points, t)
-
-
-@dataclass(frozen=True)
-class CsvReference(Reference):
-    """Piecewise-linear through a CSV file of `t, theta` rows (s, rad); a header is allowed."""
-
-    kind: ClassVar[str] = "csv"
-    path: str = ""
-
-    def check(self) -> None:
-        check_points(self._points, "path")
-
-    @cached_property
-    def _points(self) -> tuple[tuple[float, float], ...]:
-        return tuple(read_numbers_for("path", self.path, 2))  # type: ignore[arg-type]
-
-    def value(self, t: float) -> float:
-        return interpolate(self._points, t)
-
-
-class RecordedReference(Reference):
-    """r(k) as a run recorded it, tick by tick; held after the last tick. Used by replay,
-    so a run driven from the keyboard replays too. Not a config kind."""
-
-    def __init__(self, values, T: float):
-        self._values = [float(v) for v in values]  # plain floats: the CSV writer repr()s them
-        self._T = T
-
-    def value(self, t: float) -> float:
-        k = min(round(t / self._T), len(self._values) - 1)
-        return self._values[k]
+def encode(n: int, r: float | str | None, key: bytes | None = None) -> bytes:
+    """The datagram of command number n (the keyboard's side)."""
+    return auth.seal(key, msgpack.packb({"n": n, "r": r}, use_bin_type=True))

@@ -1,6 +1,9 @@
-"""The main controller C: a discrete PID with output limits and anti-windup (SPEC §6)."""
+"""The main controller C of both paper configurations: a discrete PID with output limits and
+anti-windup (paper §4, gains kPC, kIC, kDC of §6)."""
 
 from __future__ import annotations
+
+from common.plant import saturate
 
 
 class PID:
@@ -45,4 +48,4 @@ class PID:
         else:
             self.integral = candidate
         self.i = self.ki * self.integral
-        return limit if u > limit else -limit if u < -limit else u
+        return saturate(u, limit)

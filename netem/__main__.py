@@ -1,8 +1,7 @@
-"""`python -m netem`: the impairment proxy process (SPEC §8)."""
+"""`python -m netem`: the impairment proxy process (docs/realtime.md, docs/netem.md)."""
 
 import sys
 
 from netem.shell import main
 
-if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+sys.exit(main(sys.argv[1:]))

@@ -1,4 +1,4 @@
-"""Impairment models (SPEC §8): small classes, registered by `kind`, one job each.
+"""Impairment models (docs/netem.md): small classes, registered by `kind`, one job each.
 
 A delay model draws one packet's delay in seconds; a loss model says whether
 one packet is lost. Each is a frozen config dataclass whose `start()` gives
@@ -6,6 +6,9 @@ the per-direction process that draws: stateless models are their own
 process, stateful ones (a trace's position, Gilbert-Elliott's state) return
 a fresh object. Every draw takes the direction's seeded numpy Generator, so
 the same seed gives the same fates. Adding a model is adding a class here.
+
+Every accepted value is one netem can run: delays are bounded by
+MAX_DELAY_MS, and a heavy-tailed draw beyond it is clamped to it.
 """
 
 from __future__ import annotations
@@ -16,8 +19,12 @@ from typing import ClassVar
 
 import numpy as np
 
-from common.schema import Tagged, require
+from common.schema import Tagged, require, require_in
 from common.tables import read_numbers_for
+
+MAX_DELAY_MS = 600_000.0
+"""Ten minutes: no delay, drawn or configured, is longer."""
+MAX_DELAY_S = MAX_DELAY_MS / 1000.0
 
 
 class DelayProcess:
@@ -40,7 +47,7 @@ class ConstantDelay(DelayModel, DelayProcess):
     delay_ms: float = 100.0
 
     def check(self) -> None:
-        require(self.delay_ms >= 0, "delay_ms", "must be >= 0")
+        require_in(self, "delay_ms", 0, MAX_DELAY_MS, "ms")
 
     def sample(self, rng: np.random.Generator) -> float:
         return self.delay_ms / 1000.0
@@ -55,8 +62,8 @@ class UniformDelay(DelayModel, DelayProcess):
     max_ms: float = 400.0
 
     def check(self) -> None:
-        require(self.min_ms >= 0, "min_ms", "must be >= 0")
-        require(self.max_ms >= self.min_ms, "max_ms", f"must be >= min_ms ({self.min_ms})")
+        require_in(self, "min_ms", 0, MAX_DELAY_MS, "ms")
+        require_in(self, "max_ms", self.min_ms, MAX_DELAY_MS, "ms (from min_ms)")
 
     def sample(self, rng: np.random.Generator) -> float:
         return (self.min_ms + (self.max_ms - self.min_ms) * rng.random()) / 1000.0
@@ -71,7 +78,8 @@ class NormalDelay(DelayModel, DelayProcess):
     std_ms: float = 50.0
 
     def check(self) -> None:
-        require(self.std_ms >= 0, "std_ms", "must be >= 0")
+        require_in(self, "std_ms", 0, MAX_DELAY_MS, "ms")
+        require(self.mean_ms <= MAX_DELAY_MS, "mean_ms", f"must be <= {MAX_DELAY_MS:g} ms")
         # Truncation by redrawing needs a fair chance of a positive draw.
         require(self.mean_ms > -2 * self.std_ms, "mean_ms", "must be > -2 std_ms")
 
@@ -79,13 +87,14 @@ class NormalDelay(DelayModel, DelayProcess):
         while True:
             d = rng.normal(self.mean_ms, self.std_ms)
             if d >= 0:
-                return d / 1000.0
+                return min(d, MAX_DELAY_MS) / 1000.0
 
 
 @dataclass(frozen=True)
 class ParetoDelay(DelayModel, DelayProcess):
     """Pareto with minimum `scale_ms` and tail index `shape`: heavy-tailed spikes.
-    P(d > x) = (scale_ms / x)^shape for x >= scale_ms; capped at `max_ms` when set."""
+    P(d > x) = (scale_ms / x)^shape for x >= scale_ms; capped at `max_ms` when set, and always
+    at MAX_DELAY_MS."""
 
     kind: ClassVar[str] = "pareto"
     scale_ms: float = 100.0
@@ -94,13 +103,15 @@ class ParetoDelay(DelayModel, DelayProcess):
     """0: no cap."""
 
     def check(self) -> None:
-        require(self.scale_ms > 0, "scale_ms", "must be > 0")
-        require(self.shape > 0, "shape", "must be > 0")
-        require(self.max_ms == 0 or self.max_ms >= self.scale_ms, "max_ms", "must be 0 or >= scale_ms")
+        require(0 < self.scale_ms <= MAX_DELAY_MS, "scale_ms", f"must be in (0, {MAX_DELAY_MS:g}] ms")
+        require_in(self, "shape", 0.1, 100)
+        require(self.max_ms == 0 or self.scale_ms <= self.max_ms <= MAX_DELAY_MS, "max_ms",
+                f"must be 0 (no cap) or in [scale_ms, {MAX_DELAY_MS:g}] ms")
 
     def sample(self, rng: np.random.Generator) -> float:
-        d = self.scale_ms * (1.0 - rng.random()) ** (-1.0 / self.shape)
-        return (min(d, self.max_ms) if self.max_ms else d) / 1000.0
+        # (1 - U)^(-1/shape) can overflow for a small shape: cap it before it can.
+        d = self.scale_ms * min((1.0 - rng.random()) ** (-1.0 / self.shape), MAX_DELAY_MS / self.scale_ms)
+        return min(d, self.max_ms or MAX_DELAY_MS) / 1000.0
 
 
 @dataclass(frozen=True)
@@ -113,7 +124,8 @@ class TraceDelay(DelayModel):
 
     def check(self) -> None:
         require(len(self.values_ms) > 0, "path", "holds no delays")
-        require(min(self.values_ms) >= 0, "path", "holds a negative delay")
+        require(0 <= min(self.values_ms) and max(self.values_ms) <= MAX_DELAY_MS, "path",
+                f"holds a delay outside [0, {MAX_DELAY_MS:g}] ms")
 
     @cached_property
     def values_ms(self) -> tuple[float, ...]:

@@ -1,12 +1,15 @@
-"""The netem process: two real UDP sockets around two `Link` cores (SPEC §8).
+"""The netem process, `python -m netem` or `telemu netem`: real UDP around the netem core.
 
     master --> [bind]  netem  [slave-bind] --> slave
     master <-- [bind]  netem  [slave-bind] <-- slave
 
 Datagrams from the master arrive on `bind` and leave towards the slave from
 `slave-bind`, and the reverse; so each endpoint has exactly one peer, netem.
-A datagram is handed to its link the moment it arrives and released when
-the clock reaches its scheduled time, never before.
+A datagram is handed to the core (netem/pair.py) the moment it arrives and
+released when the clock reaches its scheduled time, never before.
+
+The live control endpoint (netem/control.py) is served between releases,
+rate-limited. Without a key it must be on a loopback address.
 """
 
 from __future__ import annotations
@@ -17,132 +20,137 @@ import os
 import socket
 import sys
 import time
+from pathlib import Path
 
+from common import auth
 from common import recording as rec
-from common.config import load_config
+from common.config_files import load_table, overrides_from
+from common.directions import DIRECTIONS, MASTER_TO_SLAVE, SLAVE_TO_MASTER
+from common.process import (EXIT_USAGE, MAX_DATAGRAM, Address, Shutdown, StartupError, Telemetry,
+                            add_common_arguments, clock_for, datagrams_from, default_epoch,
+                            is_loopback, parse_address, parse_bind, resolve, run,
+                            say, udp_socket)
+from common.realtime_driver import check_writable
 from common.schema import ConfigError
-from common.shell import (Shutdown, Telemetry, add_common_arguments, clock_for, datagrams_from,
-                          default_epoch, parse_address, resolve, run, udp_socket)
 from common.ticker import DeadlineWaiter, Lateness
-from netem import control as netem_control
-from netem.control import MAX_REQUEST_BYTES
-from netem.core import Link
+from netem.config import setup_from_table
+from netem.control import MAX_REQUEST_BYTES, ControlEndpoint
+from netem.link import Fate
+from netem.pair import NetemPair
 
 TELEMETRY_PERIOD_NS = 1_000_000_000 // 15
 IDLE_WAIT_NS = 5_000_000
+CONTROL_PER_WAKE = 8
+"""Control requests read per readable event; the token bucket bounds how many are served."""
 
 
-def arguments() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="telemu netem", description=__doc__,
+def arguments(prog: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--bind", type=parse_address, required=True, metavar="HOST:PORT",
-                   help="where the master sends")
+    p.add_argument("--bind", type=parse_bind, required=True, metavar="HOST:PORT",
+                   help="where the master sends (or fd:N, a socket handed down)")
     p.add_argument("--peer", type=parse_address, required=True, metavar="HOST:PORT",
-                   help="the master's address")
-    p.add_argument("--slave-bind", type=parse_address, required=True, metavar="HOST:PORT",
-                   help="where the slave sends")
+                   help="the master's address: the only one heard on --bind")
+    p.add_argument("--slave-bind", type=parse_bind, required=True, metavar="HOST:PORT",
+                   help="where the slave sends (or fd:N)")
     p.add_argument("--slave-peer", type=parse_address, required=True, metavar="HOST:PORT",
-                   help="the slave's address")
-    p.add_argument("--control", type=parse_address, default=None, metavar="HOST:PORT",
-                   help="a local UDP address for live control: read stats, change impairments "
-                        "(netem/control.py; `telemu ctl`)")
-    add_common_arguments(p)
+                   help="the slave's address: the only one heard on --slave-bind")
+    p.add_argument("--control", type=parse_bind, default=None, metavar="HOST:PORT",
+                   help="a UDP address for live control (`telemu ctl`, docs/netem.md), or fd:N; "
+                        "loopback only unless keyed")
+    add_common_arguments(p, runs_until="a signal")
     return p
 
 
-def link_counts(link: Link) -> dict:
-    """One direction's seed and counts, as telemetry and netem_stats.json carry them."""
-    return {"seed": link.seed, **link.stats.as_dict()}
+class Wires:
+    """netem's sockets, the peers they hear, and where each direction leaves."""
+
+    def __init__(self, args: argparse.Namespace):
+        self.master_side = udp_socket(args.bind, "--bind")
+        self.slave_side = udp_socket(args.slave_bind, "--slave-bind")
+        self.master: Address = resolve(args.peer, "--peer")
+        self.slave: Address = resolve(args.slave_peer, "--slave-peer")
+        self.control = udp_socket(args.control, "--control") if args.control is not None else None
+        # Where each direction's packets come from, and where they go, from which socket.
+        self.sources = {self.master_side: ("master", self.master), self.slave_side: ("slave", self.slave)}
+        self.exits = {"slave": (self.slave_side, self.slave), "master": (self.master_side, self.master)}
+
+    def close(self) -> None:
+        for s in (self.master_side, self.slave_side, self.control):
+            if s is not None:
+                s.close()
 
 
-async def serve(args: argparse.Namespace) -> int:
-    config = load_config(args.config, args.overrides)
+async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wires,
+                control: ControlEndpoint, telemetry: Telemetry, t0: int, T_ns: int) -> int:
     shutdown = Shutdown(args.parent_pid)
     shutdown.install(asyncio.get_running_loop())
     clock = clock_for(args.clock)
-    t0 = args.epoch_ns if args.epoch_ns is not None else default_epoch(clock)
     stop_at = t0 + round(args.duration * 1e9) if args.duration is not None else None
-    master_side = udp_socket(args.bind)
-    slave_side = udp_socket(args.slave_bind)
-    control = udp_socket(args.control) if args.control else None
-    master_addr, slave_addr = resolve(args.peer), resolve(args.slave_peer)
-    links = {d: Link(getattr(config.netem, d), config.link_seed(d))
-             for d in ("master_to_slave", "slave_to_master")}
-    m2s, s2m = links["master_to_slave"], links["slave_to_master"]
-    # Where each direction's packets come from, and where they go, from which socket.
-    routes = {master_side: (master_addr, m2s), slave_side: (slave_addr, s2m)}
-    exits = {"master_to_slave": (slave_side, slave_addr), "slave_to_master": (master_side, master_addr)}
-    out = args.out
-    out.mkdir(parents=True, exist_ok=True)
-    fates = rec.CsvLog(out / rec.NETEM_CSV, rec.NETEM_COLUMNS)
-    release_lateness = Lateness(config.T_ns)
+    out: Path = args.out
+    fates = rec.CsvLog(out / rec.NETEM_CSV, rec.columns_of(Fate))
+    release_lateness = Lateness(T_ns)
     counts = {"foreign": 0, "send_errors": 0, "recv_errors": 0, "early": 0, "control_requests": 0}
-    telemetry = Telemetry(args.telemetry)
     # No spin: netem waits once per packet, not once per tick, and the VM's ~50 µs
     # wake-up latency already keeps its p50 well under the floor's (docs/performance.md).
     waiter = DeadlineWaiter(clock, spin_ns=0)
     started_wall = started_cpu = None
+    failure = ""
 
-    def drain(sock: socket.socket) -> None:
-        if sock is control:
+    def on_readable(sock: socket.socket) -> None:
+        if sock is wires.control:
             serve_control(sock)
             return
-        source, link = routes[sock]
+        sender, source = wires.sources[sock]
         for data in datagrams_from(sock, source, counts):
-            link.submit(data, clock() - t0)
+            pair.submit(sender, data, clock() - t0)
 
     def serve_control(sock: socket.socket) -> None:
-        while True:
+        for _ in range(CONTROL_PER_WAKE):
             try:
-                request, addr = sock.recvfrom(MAX_REQUEST_BYTES + 1)
+                request, addr = sock.recvfrom(MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
                 counts["recv_errors"] += 1
                 return
             counts["control_requests"] += 1
-            try:
-                sock.sendto(netem_control.handle(request, links), addr)
-            except OSError:
-                counts["send_errors"] += 1
-
-    def release() -> None:
-        now = clock() - t0
-        for direction, link in links.items():
-            due = link.next_release_ns()
-            if due is None or due > now:
-                continue
-            sock, addr = exits[direction]
-            for data in link.release_due(now):
+            reply = control.handle(request[:MAX_REQUEST_BYTES + 1], clock(), time.time_ns())
+            if reply is not None:
                 try:
-                    sock.sendto(data, addr)
+                    sock.sendto(reply, addr)
                 except OSError:
                     counts["send_errors"] += 1
 
+    def release() -> None:
+        for receiver, data in pair.release_due(clock() - t0):
+            sock, addr = wires.exits[receiver]
+            try:
+                sock.sendto(data, addr)
+            except OSError:
+                counts["send_errors"] += 1
+
     def record_fates() -> None:
-        for direction, link in links.items():
-            for fate in link.fates:
-                fates.write((direction,) + fate)
-                if fate[4] >= 0:  # released: delivered, a duplicate, or corrupted
-                    if fate[4] < fate[3]:
-                        counts["early"] += 1
-                    release_lateness.add(fate[4] - fate[3])
-            link.fates.clear()
+        for fate in pair.take_fates():
+            fates.write(fate)
+            if fate.released_ns >= 0:  # released: delivered, a copy, or corrupted
+                if fate.released_ns < fate.scheduled_ns:
+                    counts["early"] += 1
+                release_lateness.add(fate.released_ns - fate.scheduled_ns)
 
     release_lateness.warm_up()
     telemetry.send({"p": "netem", "event": "ready", "pid": os.getpid()})
     next_telemetry = clock()
-    sockets = (master_side, slave_side) + ((control,) if control else ())
+    sockets = (wires.master_side, wires.slave_side) + ((wires.control,) if wires.control else ())
     try:
         while not shutdown.requested and (stop_at is None or clock() < stop_at):
             target = min(clock() + IDLE_WAIT_NS, next_telemetry)
-            for link in (m2s, s2m):
-                due = link.next_release_ns()
-                if due is not None and t0 + due < target:
-                    target = t0 + due
+            due = pair.next_release_ns()
+            if due is not None and t0 + due < target:
+                target = t0 + due
             # The wait hands in every datagram select reports; one that arrives after its
             # last select is reported by the next wait, microseconds later.
-            await waiter.wait(target, sockets, drain)
+            await waiter.wait(target, sockets, on_readable)
             release()
             record_fates()
             now = clock()
@@ -155,34 +163,62 @@ async def serve(args: argparse.Namespace) -> int:
                 telemetry.send({"p": "netem", "t": (now - t0) / 1e9,
                                 "release_p99_us": release_lateness.recent_p99_us(),
                                 "early": counts["early"], "foreign": counts["foreign"],
-                                "control": counts["control_requests"],
-                                "links": {d: link_counts(l) for d, l in links.items()}})
+                                "control": counts["control_requests"], "links": pair.stats()})
+    except OSError as e:  # the run directory's disk is full or failing
+        failure = f"cannot write the run directory: {e.strerror or e}"
+        say(prog, failure)
+    except Exception as e:  # a bug: say so in the stats, not "duration"
+        failure = f"internal error: {type(e).__name__}: {e}"
+        say(prog, failure)
+        raise
     finally:
-        for link in links.values():
-            link.abandon_queued()
-        record_fates()
-        fates.close()
-        rec.write_json(out / "netem_stats.json", {
-            "name": "netem", "stopped_by": shutdown.reason or "duration", "epoch_ns": t0,
-            "seeds": {d: l.seed for d, l in links.items()},
-            "links": {d: link_counts(l) for d, l in links.items()},
-            "release_lateness_us": release_lateness.summary_us(),
+        pair.abandon_queued()
+        try:
+            record_fates()
+            fates.close()
+        except OSError as e:
+            failure = failure or f"cannot write {rec.NETEM_CSV}: {e.strerror or e}"
+        stats = {
+            "name": "netem", "stopped_by": "failure" if failure else shutdown.reason or "duration",
+            "failure": failure, "epoch_ns": t0, "seeds": {d: pair.links[d].seed for d in DIRECTIONS},
+            "links": pair.stats(), "release_lateness_us": release_lateness.summary_us(),
             "cpu_s": time.process_time() - started_cpu if started_cpu is not None else 0.0,
             "wall_s": time.monotonic() - started_wall if started_wall is not None else 0.0,
-            **counts})
+            "control": control.counts, **counts}
+        try:
+            rec.write_json(out / "netem_stats.json", stats)
+        except OSError as e:
+            failure = failure or f"cannot write netem_stats.json: {e.strerror or e}"
+            say(prog, failure)
         telemetry.send({"p": "netem", "event": "done"})
-        master_side.close()
-        slave_side.close()
-        if control:
-            control.close()
-    return 0
+        telemetry.close()
+        wires.close()
+    return 1 if failure else 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = arguments().parse_args(argv)
+def main(argv: list[str] | None = None, prog: str = "python -m netem") -> int:
+    args = arguments(prog).parse_args(argv)
     try:
-        load_config(args.config, args.overrides)
-    except ConfigError as e:
-        print(f"telemu netem: {e}", file=sys.stderr)
-        return 2
-    return run(serve(args))
+        secret = auth.read_key(args.key_file)
+    except ValueError as e:
+        say(prog, f"--key-file: {e}")
+        return EXIT_USAGE
+    try:
+        setup = setup_from_table(load_table(args.config, overrides_from(args)))
+        clock = clock_for(args.clock)
+        t0 = args.epoch_ns if args.epoch_ns is not None else default_epoch(clock)
+        check_writable(args.out)
+        wires = Wires(args)
+        if wires.control is not None and secret is None and not is_loopback(wires.control):
+            raise StartupError("--control", "without a key, live control is only offered on a "
+                                            "loopback address (docs/security.md)")
+        telemetry = Telemetry(
+            resolve(args.telemetry, "--telemetry") if args.telemetry else None,
+            auth.derive(secret, "local", t0),
+            udp_socket(args.telemetry_from, "--telemetry-from") if args.telemetry_from is not None else None)
+    except (ConfigError, StartupError) as e:
+        say(prog, str(e))
+        return EXIT_USAGE
+    pair = NetemPair(setup)
+    control = ControlEndpoint(pair, auth.derive(secret, "control"))
+    return run(serve(prog, args, pair, wires, control, telemetry, t0, setup.T_ns))

@@ -1,11 +1,7 @@
-"""`python -m slave`: the slave process (SPEC §9)."""
+"""`python -m slave`: the slave process (docs/realtime.md)."""
 
 import sys
 
-from common.shell import endpoint_main
-from slave.core import COLUMNS, SlaveCore
+from slave.shell import main
 
-if __name__ == "__main__":
-    sys.exit(endpoint_main("slave", "The slave: regulated u, slave model, MTC and the arm, at 1 kHz.",
-                           SlaveCore, COLUMNS, ("u_slv", "theta_model", "theta_act", "u_aux", "load"),
-                           sys.argv[1:]))
+sys.exit(main(sys.argv[1:]))

@@ -1,43 +1,92 @@
-"""The slave core (paper §5, SPEC §7): sans-I/O, driven by `receive` and `tick`.
+"""The slave core (paper §5): sans-I/O, driven by `receive` and `tick` (common/endpoint.py).
 
 Each tick k, in this order:
- 1. the regulated u_slv(k) = u(k - L_c) drives the slave model (nominal parameters);
+ 1. the regulated u_slv(k) = u(k - L_c) drives the slave model (nominal parameters, eq. 14);
  2. the MTC computes u_aux from e = theta_act - theta_model;
  3. the actual arm receives sat(u_slv + u_aux) for one tick;
  4. the model state at k (or the arm's, for the ablation) goes back to the master.
 After `watchdog_ms` of missing samples the slave is in SAFE_HOLD: u_slv = 0,
-the model comes to rest and the MTC holds the arm on it.
+the model comes to rest and the MTC holds the arm on it. It is also in
+SAFE_HOLD while its model or arm is outside the finite, plausible range
+(plant.max_angle_rad, plant.max_speed_rad_s); an invalid model is put back
+at rest where the arm is (docs/security.md).
 """
 
 from __future__ import annotations
 
+from typing import Any, NamedTuple
+
 from common.codec import Kind
-from common.config import Config
-from common.endpoint import EndpointCore
+from common.endpoint import EndpointCore, watchdog_ticks
 from common.plant import Arm, LinearModel, saturate
 from common.states import SLAVE_TRANSITIONS, State
+from slave.config import SlaveSetup
 from slave.mtc import ModelTrackingControl
 
-COLUMNS = ("k", "t", "u_slv", "theta_model", "omega_model", "theta_act", "omega_act",
-           "u_aux", "load", "state", "u_arm", "u_seq", "occupancy", "underruns")
+
+class SlaveRow(NamedTuple):
+    """One slave tick; the columns of slave.csv (docs/recording.md)."""
+
+    k: int
+    t: float
+    u_slv: float
+    theta_model: float
+    omega_model: float
+    theta_act: float
+    omega_act: float
+    u_aux: float
+    load: float
+    state: str
+    u_arm: float
+    u_seq: int
+    occupancy: int
+    underruns: int
 
 
 class SlaveCore(EndpointCore):
-    def __init__(self, config: Config, session: int, key: bytes | None = None):
-        super().__init__(config, Kind.CONTROL, config.control_ticks, 0.0, SLAVE_TRANSITIONS,
-                         config.slave.watchdog_ms, session, key)
-        self.T = config.T
-        nominal = config.plant.params
-        self.i_max = config.plant.i_max_A
-        self.model = LinearModel(nominal, self.T)
-        self.arm = Arm(config.actual_params, config.slave.load, self.T, config.slave.rk4_substeps,
-                       theta=config.slave.theta0_rad)
-        self.mtc = ModelTrackingControl(nominal, config.slave.mtc.k, self.T, config.slave.mtc.law)
-        self.send_actual = config.slave.feedback == "actual"
+    name = "slave"
+    Row = SlaveRow
 
-    def tick(self, k: int, now_ns: int) -> tuple[bytes, tuple]:
-        """Run tick k; returns the feedback datagram to send and the CSV row."""
-        played, state = self._play(k)
+    def __init__(self, setup: SlaveSetup, session: int, key: bytes | None = None):
+        timing, plant, slave = setup.timing, setup.plant, setup.slave
+        super().__init__(Kind.CONTROL, timing.inbound(timing.control_ticks), 0.0, (plant.i_max_A,),
+                         SLAVE_TRANSITIONS, watchdog_ticks(slave.watchdog_ms, timing.tick_ms),
+                         session, key)
+        self.T = setup.T
+        nominal = plant.params
+        self.i_max = plant.i_max_A
+        self.max_angle = plant.max_angle_rad
+        self.max_speed = plant.max_speed_rad_s
+        self.model = LinearModel(nominal, self.T)
+        self.arm = Arm(setup.actual_params, slave.load, self.T, slave.rk4_substeps,
+                       theta=slave.theta0_rad)
+        self.mtc = ModelTrackingControl(nominal, slave.mtc.k, self.T, slave.mtc.law)
+        self.send_actual = slave.feedback == "actual"
+        self.invalid_ticks = 0
+        """Ticks that began with the model or the arm outside the plausible range."""
+
+    def _valid(self) -> bool:
+        """Model and arm finite and plausible (a NaN fails every comparison)."""
+        m, a = self.model, self.arm
+        lim, spd = self.max_angle, self.max_speed
+        return (abs(m.theta) <= lim and abs(m.omega) <= spd
+                and abs(a.theta) <= lim and abs(a.omega) <= spd)
+
+    def _recover(self) -> None:
+        """Put an invalid model back at rest where the arm is (or at 0), and restart the MTC."""
+        self.invalid_ticks += 1
+        m, a = self.model, self.arm
+        if not (abs(m.theta) <= self.max_angle and abs(m.omega) <= self.max_speed):
+            m.theta = a.theta if abs(a.theta) <= self.max_angle else 0.0
+            m.omega = 0.0
+            self.mtc.reset()
+
+    def tick(self, k: int, now_ns: int) -> tuple[bytes, SlaveRow]:
+        """Run tick k; returns the feedback datagram to send and the row."""
+        valid = self._valid()
+        if not valid:
+            self._recover()
+        played, state = self._play(k, valid)
         t = k * self.T
         u_slv = 0.0 if state is State.SAFE_HOLD else played.value
         model, arm = self.model, self.arm
@@ -48,13 +97,23 @@ class SlaveCore(EndpointCore):
         u_arm = saturate(u_slv + u_aux, self.i_max)
         self.mtc.advance(e, u_arm != u_slv + u_aux)
         load = arm.load.torque(t, theta_a)
-        if self.send_actual:
-            datagram = self.outbox.datagram(k, now_ns, (theta_a, omega_a))
-        else:
-            datagram = self.outbox.datagram(k, now_ns, (theta_m, omega_m), (theta_a, omega_a))
+        sample = (theta_a, omega_a) if self.send_actual else (theta_m, omega_m)
+        datagram = self.outbox.datagram(k, now_ns, sample)
         model.step(u_slv)
         arm.step(u_arm, t)
         st = self.regulator.stats
-        row = self.last = (k, t, u_slv, theta_m, omega_m, theta_a, omega_a, u_aux, load,
-                           state.value, u_arm, played.seq, st.occupancy, st.underruns)
+        row = self.last = SlaveRow(k, t, u_slv, theta_m, omega_m, theta_a, omega_a, u_aux, load,
+                                   state.value, u_arm, played.seq, st.occupancy, st.underruns)
         return datagram, row
+
+    def stats(self) -> dict[str, Any]:
+        return {**super().stats(), "invalid_ticks": self.invalid_ticks}
+
+    def telemetry(self) -> dict[str, Any]:
+        row = self.last
+        out = super().telemetry()
+        if row is not None:
+            out.update(u_slv=row.u_slv, theta_model=row.theta_model, theta_act=row.theta_act,
+                       u_aux=row.u_aux, load=row.load)
+        out["invalid_ticks"] = self.invalid_ticks
+        return out

@@ -1,4 +1,4 @@
-"""Model tracking control (paper §5, SPEC §7): drive the actual arm onto the slave model.
+"""Model tracking control (paper §5, eq. 44-57): drive the actual arm onto the slave model.
 
 With e = theta_act - theta_model, a = B_n/J_n and k = k_mtc, the corrected law is
 

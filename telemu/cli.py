@@ -1,75 +1,82 @@
-"""The `telemu` command: run, sim, report, plot, and the master, slave and netem processes."""
+"""The `telemu` command: run, sim, report, plot, ctl, and the master, slave and netem processes."""
 
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import sys
 from pathlib import Path
 
-from common.config import ConfigError, load_config, resolve_path
+from common.config_files import overrides_from
+from common.process import StartupError
+from common.recording import BadRunFile
+from common.schema import ConfigError
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("config", nargs="?", default=None,
-                   help="a TOML file or a preset name from configs/ (default: paper-asp-noload)")
+                   help="a TOML file or a preset name (default: paper-asp-noload; presets: "
+                        "`telemu sim --help` lists none, see README)")
     p.add_argument("--duration", type=float, metavar="S", help="run for S seconds")
     p.add_argument("--seed", type=int, metavar="N", help="run seed (netem fates derive from it)")
     p.add_argument("--out", type=Path, metavar="DIR", help="run directory (default: runs/<name>-<time>)")
+    p.add_argument("--force", action="store_true", help="replace the run already in --out")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="override a config value, e.g. --set master.smo.c=5; repeatable")
 
 
-def _load(args: argparse.Namespace):
-    overrides = list(args.overrides)
-    if args.duration is not None:
-        overrides.append(f"run.duration_s={args.duration!r}")
-    if args.seed is not None:
-        overrides.append(f"run.seed={args.seed}")
-    return load_config(args.config, overrides)
-
-
-def _default_out(args: argparse.Namespace, mode: str) -> Path:
-    name = resolve_path(args.config).stem
-    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    return Path("runs") / f"{name}-{mode}-{stamp}"
-
-
 def cmd_sim(args: argparse.Namespace) -> int:
     from common.recording import CONFIG_TOML
-    from telemu import sim
+    from telemu import rundir
+    from telemu.config import load_config
     from telemu.report import print_summary
+    from telemu.virtual_driver import simulate
 
     if args.replay is not None:
-        config = load_config(args.replay / CONFIG_TOML, args.overrides)
-        (result, gap), elapsed = sim.timed(sim.replay, args.replay, config)
-        out = args.out or args.replay.parent / f"{args.replay.name}-replay"
-        sim.write_run(result, out, mode="replay")
-        print(f"replayed {args.replay} in {elapsed:.2f} s: "
-              f"max |theta_act - recorded| = {gap:.3e} rad")
+        from telemu.replay import replay_run
+
+        run_dir = args.replay
+        if not (run_dir / CONFIG_TOML).is_file():
+            raise BadRunFile(f"{run_dir} is not a run directory (no {CONFIG_TOML})")
+        config = load_config(run_dir / CONFIG_TOML, args.overrides)
+        out = args.out or run_dir.parent / f"{run_dir.name}-replay"
+        rundir.prepare(out, args.force)
+        replayed, elapsed = _timed(replay_run, run_dir, config)
+        rundir.write_virtual_run(replayed.run, out, mode="replay")
+        print(f"replayed {run_dir} in {elapsed:.2f} s: "
+              f"max |theta_act - recorded| = {replayed.gap_rad:.3e} rad")
+        if replayed.mismatch_count:
+            print(f"but {replayed.mismatch_count} datagram(s) met another fate than recorded, e.g. "
+                  + "; ".join(replayed.mismatches))
         print(f"run directory: {out}")
-        return 0
-    config = _load(args)
-    result, elapsed = sim.timed(sim.simulate, config)
-    out = args.out or _default_out(args, "sim")
-    summary = sim.write_run(result, out)
+        return EXIT_OK if not replayed.mismatch_count else EXIT_FAILED
+    config = load_config(args.config, overrides_from(args))
+    out = args.out or rundir.default_out(str(args.config or "paper-asp-noload"), "sim")
+    rundir.prepare(out, args.force)
+    run, elapsed = _timed(simulate, config)
+    summary = rundir.write_virtual_run(run, out)
     print_summary(summary, title=f"telemu sim: {config.master.configuration}, "
                                  f"{config.run.duration_s:g} s in {elapsed:.2f} s "
                                  f"({config.run.duration_s / elapsed:.0f}x real time)")
     print(f"run directory: {out}")
-    return 0
+    return EXIT_OK
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from telemu import launcher
+    from common import auth
+    from telemu import launcher, rundir
+    from telemu.config import load_config
     from telemu.report import print_summary
 
-    config = _load(args)
-    if args.key_file is not None and not args.key_file.is_file():
-        print(f"telemu: --key-file: no file {args.key_file}", file=sys.stderr)
-        return 2
-    out = args.out or _default_out(args, "run")
+    config = load_config(args.config, overrides_from(args))
+    try:
+        auth.read_key(args.key_file)
+    except ValueError as e:
+        raise StartupError("--key-file", str(e)) from None
+    out = args.out or rundir.default_out(str(args.config or "paper-asp-noload"), "run")
+    rundir.prepare(out, args.force)
     summary = launcher.run(config, out, args.headless, sys.argv, args.key_file)
     print_summary(summary, title=f"telemu run: {config.master.configuration}, "
                                  f"{summary['duration_s']:.1f} s in real time "
@@ -78,14 +85,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     failed = {n: c for n, c in summary["exit_codes"].items() if c != 0}
     if failed:
         print(f"telemu: processes exited abnormally: {failed}; see {out}/*.log", file=sys.stderr)
-        return 1
-    return 0
+        return EXIT_FAILED
+    return EXIT_OK
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from telemu.report import load_summary, print_summary
-
-    from telemu.report import print_comparison
+    from telemu.report import load_summary, print_comparison, print_summary
 
     summaries = [load_summary(d) for d in args.run_dirs]
     if args.json:
@@ -95,7 +100,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         print_summary(summaries[0], title=f"telemu report: {args.run_dirs[0]}")
     else:
         print_comparison(args.run_dirs, summaries)
-    return 0
+    return EXIT_OK
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
@@ -103,35 +108,14 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
     for path in plot_run(args.run_dir, zoom=args.zoom):
         print(path)
-    return 0
+    return EXIT_OK
 
 
 def cmd_ctl(args: argparse.Namespace) -> int:
     """Talk to a running netem's control endpoint."""
-    import socket
+    from telemu.ctl import ctl
 
-    from common.config import apply_overrides
-    from common.shell import parse_address
-
-    if args.op == "stats":
-        request = {"op": "stats"}
-    else:
-        if not args.direction or not args.changes:
-            print("telemu ctl: set needs a direction and KEY=VALUE changes", file=sys.stderr)
-            return 2
-        request = {"op": "set", "direction": args.direction,
-                   "config": apply_overrides({}, args.changes)}
-    address = parse_address(args.address)
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.settimeout(args.timeout)
-        sock.sendto(json.dumps(request).encode(), address)
-        try:
-            reply = json.loads(sock.recv(65536))
-        except socket.timeout:
-            print(f"telemu ctl: no reply from {args.address} in {args.timeout} s", file=sys.stderr)
-            return 1
-    print(json.dumps(reply, indent=2, sort_keys=True))
-    return 0 if reply.get("ok") else 1
+    return ctl(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -142,7 +126,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(p)
     p.add_argument("--headless", action="store_true", help="no dashboard: plain lines once a second")
     p.add_argument("--key-file", type=Path, metavar="PATH",
-                   help="authenticate master-slave datagrams with this shared key (HMAC-SHA256)")
+                   help="authenticate every port with this shared secret (or set $TELEMU_KEY); "
+                        "docs/security.md")
     p.set_defaults(func=cmd_run)
 
     for name in PROCESS_COMMANDS:
@@ -155,13 +140,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="re-run a recorded run from its per-packet delivery ticks")
     p.set_defaults(func=cmd_sim)
 
+    from telemu.ctl import add_arguments
     p = sub.add_parser("ctl", help="read a running netem's stats, or change its impairments live")
-    p.add_argument("address", metavar="HOST:PORT", help="netem's --control address (telemu run shows it)")
-    p.add_argument("op", choices=("stats", "set"))
-    p.add_argument("direction", nargs="?", choices=("master_to_slave", "slave_to_master"))
-    p.add_argument("changes", nargs="*", metavar="KEY=VALUE",
-                   help="e.g. loss.p=0.3  'delay={kind=\"constant\", delay_ms=200}'")
-    p.add_argument("--timeout", type=float, default=2.0)
+    add_arguments(p)
     p.set_defaults(func=cmd_ctl)
 
     p = sub.add_parser("report", help="a run's metrics as a table or JSON; several runs side by side")
@@ -182,14 +163,18 @@ PROCESS_COMMANDS = ("master", "slave", "netem")
 
 def run_process(name: str, argv: list[str]) -> int:
     """`telemu master|slave|netem ...`: the same as `python -m master|slave|netem ...`."""
-    import runpy
+    import importlib
 
-    sys.argv = [f"telemu {name}", *argv]
-    try:
-        runpy.run_module(name, run_name="__main__")
-    except SystemExit as e:
-        return e.code if isinstance(e.code, int) else 0
-    return 0
+    shell = importlib.import_module(f"{name}.shell")
+    return shell.main(argv, prog=f"telemu {name}")
+
+
+def _timed(fn, *args, **kwargs):
+    import time
+
+    start = time.perf_counter()
+    out = fn(*args, **kwargs)
+    return out, time.perf_counter() - start
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -197,14 +182,16 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] in PROCESS_COMMANDS:
         return run_process(argv[0], argv[1:])
     args = build_parser().parse_args(argv)
+    from telemu.virtual_driver import NotReplayable
+
     try:
         return args.func(args)
-    except ConfigError as e:
+    except (ConfigError, StartupError) as e:
         print(f"telemu: {e}", file=sys.stderr)
-        return 2
-    except FileNotFoundError as e:
+        return EXIT_USAGE
+    except (BadRunFile, NotReplayable) as e:
         print(f"telemu: {e}", file=sys.stderr)
-        return 2
+        return EXIT_FAILED
 
 
 if __name__ == "__main__":

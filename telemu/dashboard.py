@@ -1,4 +1,4 @@
-"""The live dashboard of `telemu run` (SPEC §9): what the telemetry says, in 80x24.
+"""The live dashboard of `telemu run` (docs/realtime.md): what the telemetry says, in 80x24.
 
 `Board` holds the newest telemetry of each process and a short history of
 the angles; `render` turns it into a rich renderable; `plain_line` into
@@ -7,6 +7,7 @@ one line for logs and pipes. Neither touches a process or a socket.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -31,7 +32,6 @@ class Board:
     duration_s: float
     processes: dict[str, dict[str, Any]] = field(default_factory=dict)
     """Newest telemetry per process: master, slave, netem."""
-    seen_at: dict[str, float] = field(default_factory=dict)
     rates: dict[str, float] = field(default_factory=dict)
     """Ticks per second, from successive telemetry."""
     history: dict[str, deque] = field(default_factory=lambda: {
@@ -51,7 +51,6 @@ class Board:
         if name not in ("master", "slave", "netem") or "event" in message:
             return
         self.processes[name] = message
-        self.seen_at[name] = now
         if "k" in message:
             # Over about a second of telemetry, so one late datagram does not swing it.
             seen = self._ticks_seen.setdefault(name, deque(maxlen=RATE_WINDOW))
@@ -72,10 +71,16 @@ class Board:
 
 
 def _num(value: Any, fmt: str = "+.3f") -> str:
-    return format(value, fmt) if isinstance(value, (int, float)) else "—"
+    """A number as text, or a dash for anything else (absent, NaN, inf, the wrong type)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        return "—"
+    if fmt.endswith("d") and not isinstance(value, int):
+        return "—"
+    return format(value, fmt)
 
 
 def _spark(values: deque) -> str:
+    values = [v for v in values if isinstance(v, (int, float)) and math.isfinite(v)]
     if len(values) < 2:
         return ""
     lo, hi = min(values), max(values)

@@ -1,4 +1,4 @@
-"""The operator at the dashboard's keyboard (SPEC §6): keys in, operator commands out."""
+"""The operator at the dashboard's keyboard (docs/realtime.md): keys in, operator commands out."""
 
 from __future__ import annotations
 
@@ -11,30 +11,33 @@ import termios
 import tty
 from typing import Callable
 
-import msgpack
-
+from master import operator
 from telemu.dashboard import Board
 
 
 class Keyboard:
-    """The operator at the dashboard (SPEC §6): k takes r over from the preset's reference
+    """The operator at the dashboard: k takes r over from the preset's reference
     where it is, or hands it back; up/down or +/- move it by STEP_RAD; q ends the run.
 
-    Commands go to the master's --operator socket as msgpack {"r": ...}: "hold" (take over
-    at the master's current r), a value in rad, or None (hand back). The value the master
-    holds comes back in its telemetry, and every step is taken from that, so the command
-    can be repeated a few times a second and a lost datagram heals."""
+    Commands go to the master's --operator socket (master/operator.py): "hold" (take over
+    at the master's current r), a value in rad, or None (hand back), each with a growing
+    counter and sealed when keyed. The value the master holds comes back in its telemetry,
+    and every step is taken from that, so the command can be repeated a few times a second
+    and a lost datagram heals."""
 
     STEP_RAD = 0.1
 
-    def __init__(self, board: Board, master_operator: tuple[str, int], stop: Callable[[str], None]):
+    def __init__(self, board: Board, sock: socket.socket, master_operator: tuple[str, int],
+                 stop: Callable[[str], None], key: bytes | None = None):
         self.board = board
         self.address = master_operator
         self.stop = stop
+        self.key = key
         self.r: float | str | None = None
         """What the master should hold: None, "hold" (until it reports a value), or rad."""
         self._used = False
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sent = 0
+        self._sock = sock
         self._sock.setblocking(False)
 
     @contextlib.contextmanager
@@ -84,7 +87,8 @@ class Keyboard:
             return
         self.r = self._held()
         self.board.operator = self.r if isinstance(self.r, float) else None
+        self._sent += 1
         try:
-            self._sock.sendto(msgpack.packb({"r": self.r}), self.address)
+            self._sock.sendto(operator.encode(self._sent, self.r, self.key), self.address)
         except OSError:
             pass

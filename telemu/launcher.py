@@ -1,11 +1,17 @@
-"""`telemu run`: netem, slave and master as three OS processes on 127.0.0.1 (SPEC §9).
+"""`telemu run`: netem, slave and master as three OS processes on 127.0.0.1 (docs/realtime.md).
 
-The launcher picks free ports and a shared monotonic epoch, starts the three
-processes with the resolved config of the run directory, shows the live
-dashboard from their telemetry, and when the run ends (its duration,
-Ctrl-C or SIGTERM) stops them cleanly and writes the summary. Each child
-asks the kernel for SIGTERM if the launcher dies, and also checks for it
-itself, so no process outlives a run.
+The launcher binds every socket of the run itself and hands each child its
+own (as `fd:N`), so no other local process can take a port in between, and
+it knows every address it must hear from: telemetry is accepted only from
+the three sockets it gave its children (docs/security.md). It picks a shared
+monotonic epoch, starts the processes with the resolved config of the run
+directory, shows the live dashboard, and when the run ends (its duration,
+`q`, Ctrl-C or SIGTERM) stops them cleanly and writes the summary.
+
+Each child's output goes to `<name>.log` and through the launcher, which
+keeps the last lines: if a child dies, even on a full disk, its last words
+are printed. Each child asks the kernel for SIGTERM if the launcher dies,
+and also checks for it itself, so no process outlives a run.
 """
 
 from __future__ import annotations
@@ -19,75 +25,152 @@ import socket
 import subprocess
 import sys
 import time
+from collections import deque
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
-import msgpack
 from rich.console import Console
 from rich.live import Live
 
+from common import auth
 from common import recording as rec
-from common.config import Config
+from common.directions import DIRECTIONS
+from telemu.config import Config
 from telemu.dashboard import Board, plain_line, render
 from telemu.keyboard import Keyboard
-from telemu.metrics import direction_counts, trajectory_metrics
+from telemu.rundir import meta, write_config
+from telemu.summary import summarize
+from telemu.metrics import MASTER_COLUMNS, SLAVE_COLUMNS
+from telemu.telemetry import decode as decode_telemetry
 
 STARTUP_S = 2.0
 """Time from launch to the epoch: three interpreters import numpy on two cores meanwhile."""
 STOP_GRACE_S = 5.0
 PROCESSES = ("netem", "slave", "master")
+OVERRUN_LIMIT = 0.05
+"""A run whose master or slave started more than this fraction of its ticks a whole tick late
+did not run in real time: the summary says so and `telemu run` exits 1 (docs/realtime.md)."""
+TAIL_LINES = 20
 
 
-def free_udp_ports(n: int) -> list[int]:
-    """n distinct free UDP ports on 127.0.0.1 (held open together so none repeats)."""
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
+def _udp(host: str = "127.0.0.1") -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+    s.bind((host, 0))
+    return s
+
+
+class Sockets:
+    """Every socket of a run, bound by the launcher: the children's, handed down, and its own."""
+
+    CHILD = ("master", "slave", "netem_master", "netem_slave", "netem_control", "operator",
+             "telemetry_master", "telemetry_slave", "telemetry_netem")
+
+    def __init__(self) -> None:
+        self.child = {name: _udp() for name in self.CHILD}
+        self.keyboard = _udp()
+        self.port = {name: s.getsockname()[1] for name, s in self.child.items()}
+        self.port["keyboard"] = self.keyboard.getsockname()[1]
+
+    def at(self, name: str) -> str:
+        return f"127.0.0.1:{self.port[name]}"
+
+    def fd(self, name: str) -> str:
+        return f"fd:{self.child[name].fileno()}"
+
+    def fds(self, *names: str) -> tuple[int, ...]:
+        return tuple(self.child[n].fileno() for n in names)
+
+    def close_children(self) -> None:
+        """The launcher's copies of what it handed down."""
+        for s in self.child.values():
             s.close()
 
 
-def commands(run_dir: Path, ports: dict[str, int], epoch_ns: int, telemetry_port: int,
-             key_file: Path | None = None) -> dict[str, list[str]]:
-    def at(name: str) -> str:
-        return f"127.0.0.1:{ports[name]}"
+def commands(run_dir: Path, s: Sockets, epoch_ns: int, telemetry_port: int,
+             key_file: Path | None = None) -> dict[str, tuple[list[str], tuple[int, ...]]]:
+    """Each child's command line, and the fds it inherits."""
+    def common(name: str) -> list[str]:
+        return ["--config", str(run_dir / rec.CONFIG_TOML), "--clock", "monotonic",
+                "--epoch-ns", str(epoch_ns), "--out", str(run_dir),
+                "--telemetry", f"127.0.0.1:{telemetry_port}", "--telemetry-from", s.fd(f"telemetry_{name}"),
+                "--parent-pid", str(os.getpid())]
 
-    common = ["--config", str(run_dir / rec.CONFIG_TOML), "--clock", "monotonic",
-              "--epoch-ns", str(epoch_ns), "--out", str(run_dir),
-              "--telemetry", f"127.0.0.1:{telemetry_port}", "--parent-pid", str(os.getpid())]
     py = [sys.executable, "-m"]
-    # netem forwards bytes it need not understand: only the endpoints hold the key.
     keyed = ["--key-file", str(key_file.resolve())] if key_file is not None else []
     return {
-        "netem": py + ["netem", "--bind", at("netem_master"), "--peer", at("master"),
-                       "--slave-bind", at("netem_slave"), "--slave-peer", at("slave"),
-                       "--control", at("netem_control")] + common,
-        "slave": py + ["slave", "--bind", at("slave"), "--peer", at("netem_slave")] + keyed + common,
-        "master": py + ["master", "--bind", at("master"), "--peer", at("netem_master"),
-                        "--operator", at("operator")] + keyed + common,
+        "netem": (py + ["netem", "--bind", s.fd("netem_master"), "--peer", s.at("master"),
+                        "--slave-bind", s.fd("netem_slave"), "--slave-peer", s.at("slave"),
+                        "--control", s.fd("netem_control")] + keyed + common("netem"),
+                  s.fds("netem_master", "netem_slave", "netem_control", "telemetry_netem")),
+        "slave": (py + ["slave", "--bind", s.fd("slave"), "--peer", s.at("netem_slave")]
+                  + keyed + common("slave"), s.fds("slave", "telemetry_slave")),
+        "master": (py + ["master", "--bind", s.fd("master"), "--peer", s.at("netem_master"),
+                         "--operator", s.fd("operator"), "--operator-peer", s.at("keyboard")]
+                   + keyed + common("master"), s.fds("master", "operator", "telemetry_master")),
     }
 
 
 class _TelemetryProtocol(asyncio.DatagramProtocol):
-    def __init__(self, board: Board):
+    def __init__(self, board: Board, sources: dict[tuple[str, int], str], key: bytes | None):
         self.board = board
+        self.sources = sources
+        """The children's telemetry addresses, and whose each is."""
+        self.key = key
         self.bad = 0
-        """Datagrams on the telemetry port that were not telemetry."""
+        """Datagrams on the telemetry port that were not telemetry from a child."""
 
     def datagram_received(self, data: bytes, addr: Any) -> None:
-        try:
-            message = msgpack.unpackb(data, raw=False)
-        except Exception:  # telemetry is advisory: junk is counted, never fatal
+        sender = self.sources.get(addr)
+        message = decode_telemetry(data, self.key) if sender is not None else None
+        if message is None or message["p"] != sender:
             self.bad += 1
             return
-        if isinstance(message, dict):
-            self.board.update(message)
+        self.board.update(message)
+
+
+class ChildOutput:
+    """A child's stdout and stderr: copied to its log, its last lines kept in memory."""
+
+    def __init__(self, name: str, pipe: Any, log_path: Path):
+        self.name = name
+        self.pipe = pipe
+        self.tail: deque[str] = deque(maxlen=TAIL_LINES)
+        self._partial = b""
+        try:
+            self._log: Any = open(log_path, "ab")
+        except OSError:
+            self._log = None
+        os.set_blocking(pipe.fileno(), False)
+
+    def read(self) -> None:
+        try:
+            data = os.read(self.pipe.fileno(), 65536)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            data = b""
+        if not data:
+            asyncio.get_running_loop().remove_reader(self.pipe.fileno())
+            return
+        if self._log is not None:
+            try:
+                self._log.write(data)
+                self._log.flush()
+            except OSError:  # a full disk: the lines are still kept here
+                self._log = None
+        *lines, self._partial = (self._partial + data).split(b"\n")
+        self.tail.extend(line.decode(errors="replace") for line in lines if line.strip())
+
+    def close(self) -> None:
+        if self._partial.strip():
+            self.tail.append(self._partial.decode(errors="replace"))
+            self._partial = b""
+        if self._log is not None:
+            try:
+                self._log.close()
+            except OSError:
+                pass
 
 
 def dashboard_text(board: Board, width: int = 80, height: int = 24) -> str:
@@ -100,41 +183,47 @@ def dashboard_text(board: Board, width: int = 80, height: int = 24) -> str:
 
 async def launch(config: Config, run_dir: Path, headless: bool, argv: list[str],
                  key_file: Path | None = None) -> dict[str, Any]:
-    run_dir.mkdir(parents=True, exist_ok=True)
-    rec.write_config(run_dir, config)
+    write_config(run_dir, config)
     loop = asyncio.get_running_loop()
-    board = Board(config.description or "run", config.master.configuration, config.run.duration_s)
-    transport, protocol = await loop.create_datagram_endpoint(
-        lambda: _TelemetryProtocol(board), local_addr=("127.0.0.1", 0))
-    telemetry_port = transport.get_extra_info("sockname")[1]
-    names = ("master", "slave", "netem_master", "netem_slave", "operator", "netem_control")
-    ports = dict(zip(names, free_udp_ports(len(names))))
+    secret = auth.read_key(key_file)
     epoch_ns = time.monotonic_ns() + round(STARTUP_S * 1e9)
-    board.control = f"127.0.0.1:{ports['netem_control']}"
-    cmds = commands(run_dir, ports, epoch_ns, telemetry_port, key_file)
+    local_key = auth.derive(secret, "local", epoch_ns)
+    board = Board(config.description or "run", config.master.configuration, config.run.duration_s)
+    sockets = Sockets()
+    sources = {("127.0.0.1", sockets.port[f"telemetry_{n}"]): n for n in PROCESSES}
+    transport, protocol = await loop.create_datagram_endpoint(
+        lambda: _TelemetryProtocol(board, sources, local_key), local_addr=("127.0.0.1", 0))
+    telemetry_port = transport.get_extra_info("sockname")[1]
+    board.control = sockets.at("netem_control")
+    cmds = commands(run_dir, sockets, epoch_ns, telemetry_port, key_file)
     stop = asyncio.Event()
     stop_reason = {"why": "duration"}
 
     def request_stop(why: str) -> None:
-        stop_reason["why"] = why
+        stop_reason["why"] = stop_reason["why"] if stop.is_set() else why
         stop.set()
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, request_stop, signal.Signals(sig).name)
 
     procs: dict[str, subprocess.Popen] = {}
+    outputs: dict[str, ChildOutput] = {}
     for name in PROCESSES:
-        log = open(run_dir / f"{name}.log", "w")
-        procs[name] = subprocess.Popen(cmds[name], stdout=log, stderr=subprocess.STDOUT,
-                                       stdin=subprocess.DEVNULL, cwd=os.getcwd())
-        log.close()
+        command, fds = cmds[name]
+        procs[name] = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                       stdin=subprocess.DEVNULL, cwd=os.getcwd(), pass_fds=fds)
+        outputs[name] = ChildOutput(name, procs[name].stdout, run_dir / f"{name}.log")
+        loop.add_reader(procs[name].stdout.fileno(), outputs[name].read)
+    sockets.close_children()
     rec.write_json(run_dir / "processes.json", {
         "launcher": os.getpid(), **{n: p.pid for n, p in procs.items()},
-        "ports": ports, "telemetry_port": telemetry_port, "commands": cmds})
+        "ports": sockets.port, "telemetry_port": telemetry_port,
+        "commands": {n: c for n, (c, _) in cmds.items()}})
 
     interactive = not headless and sys.stdout.isatty()
     console = Console()
-    keyboard = Keyboard(board, ("127.0.0.1", ports["operator"]), request_stop)
+    keyboard = Keyboard(board, sockets.keyboard, ("127.0.0.1", sockets.port["operator"]),
+                        request_stop, local_key)
     endpoints = (procs["master"], procs["slave"])
 
     async def watch() -> None:
@@ -165,22 +254,35 @@ async def launch(config: Config, run_dir: Path, headless: bool, argv: list[str],
                 if p.poll() is None:
                     p.send_signal(signal.SIGTERM)
         await _wait_all(endpoints, STOP_GRACE_S + (0 if stop.is_set() else 2 * STARTUP_S))
-        procs["netem"].send_signal(signal.SIGTERM)
+        if procs["netem"].poll() is None:
+            procs["netem"].send_signal(signal.SIGTERM)
         await _wait_all((procs["netem"],), STOP_GRACE_S)
+        for out in outputs.values():
+            out.read()
+            out.close()
         transport.close()
+        sockets.keyboard.close()
 
-    (run_dir / "dashboard.txt").write_text(dashboard_text(board))
     exit_codes = {n: p.returncode for n, p in procs.items()}
-    summary = realtime_summary(config, run_dir)
+    summary = realtime_summary(config, run_dir, exit_codes)
     summary["stopped_by"] = stop_reason["why"]
-    summary["exit_codes"] = exit_codes
     summary["telemetry_rejected"] = protocol.bad
-    rec.write_json(run_dir / rec.SUMMARY_JSON, summary)
-    stats = _stats(run_dir)
-    rec.write_json(run_dir / rec.META_JSON, rec.meta(
-        config, "realtime", stats.get("netem", {}).get("seeds", {}),
-        {n: stats.get(n, {}).get("session") for n in ("master", "slave")},
-        {"kind": "monotonic", "t0_ns": epoch_ns, "startup_s": STARTUP_S}, argv))
+    summary["dashboard"] = dashboard_text(board)
+    for name, code in exit_codes.items():
+        if code != 0 and outputs[name].tail:
+            print(f"telemu: {name} exited with {code}; its last words:\n  "
+                  + "\n  ".join(outputs[name].tail), file=sys.stderr)
+    try:
+        (run_dir / "dashboard.txt").write_text(summary.pop("dashboard"))
+        rec.write_json(run_dir / rec.SUMMARY_JSON, summary)
+        stats = _stats(run_dir)
+        rec.write_json(run_dir / rec.META_JSON, meta(
+            config, "realtime", stats.get("netem", {}).get("seeds", {}),
+            {n: stats.get(n, {}).get("session") for n in ("master", "slave")},
+            {"kind": "monotonic", "t0_ns": epoch_ns, "startup_s": STARTUP_S}, argv))
+    except OSError as e:
+        summary.setdefault("warnings", []).append(
+            f"cannot write the summary into {run_dir}: {e.strerror or e}")
     return summary
 
 
@@ -195,52 +297,67 @@ async def _wait_all(procs, timeout_s: float) -> None:
 
 
 def _stats(run_dir: Path) -> dict[str, dict[str, Any]]:
+    """Each process's own account of the run (<name>_stats.json), where it could write one."""
     out = {}
     for name in PROCESSES:
         path = run_dir / f"{name}_stats.json"
-        if path.is_file():
+        try:
             out[name] = json.loads(path.read_text())
+        except (OSError, ValueError):
+            pass
     return out
 
 
-def realtime_summary(config: Config, run_dir: Path) -> dict[str, Any]:
+def _rows(path: Path) -> int:
+    """Complete rows on disk (for a process that could not say how many ticks it ran)."""
+    try:
+        with open(path, "rb") as f:
+            return max(0, sum(1 for line in f if line.endswith(b"\n")) - 1)
+    except OSError:
+        return 0
+
+
+def realtime_summary(config: Config, run_dir: Path, exit_codes: dict[str, int]) -> dict[str, Any]:
     """summary.json of a real-time run: metrics from the CSVs, counts from each process's stats."""
-    summary = trajectory_metrics(config, rec.read_csv_columns(run_dir / rec.MASTER_CSV),
-                                 rec.read_csv_columns(run_dir / rec.SLAVE_CSV))
     stats = _stats(run_dir)
-    netem = stats.get("netem", {})
-    links = netem.get("links", {})
-    directions = {}
-    for d, sender, receiver in (("master_to_slave", "master", "slave"),
-                                ("slave_to_master", "slave", "master")):
-        tx, rx = stats.get(sender, {}), stats.get(receiver, {})
-        link = links.get(d)
-        link_ns = None
-        if link is not None:
-            link_ns = SimpleNamespace(**link)
-        directions[d] = direction_counts(tx.get("sent", 0), link_ns,
-                                         SimpleNamespace(**rx.get("regulator", {})) if rx else
-                                         _empty_regulator(), rx.get("rejected", {}))
-        directions[d]["foreign"] = rx.get("foreign", 0)
-    summary["directions"] = directions
+    netem = stats.get("netem")
+    master = rec.read_columns(run_dir / rec.MASTER_CSV, MASTER_COLUMNS)
+    slave = rec.read_columns(run_dir / rec.SLAVE_CSV, SLAVE_COLUMNS)
+    ticks = {n: stats[n]["ticks"] if n in stats else _rows(run_dir / f"{n}.csv") for n in ("master", "slave")}
+    summary = summarize(config, master, slave, stats, netem.get("links") if netem else None, ticks["slave"])
+    for d in DIRECTIONS:
+        receiver = "slave" if d == "master_to_slave" else "master"
+        summary["directions"][d]["foreign"] = stats.get(receiver, {}).get("foreign", 0)
+    summary["processes"] = {
+        n: {"exit_code": exit_codes.get(n),
+            "stopped_by": stats[n]["stopped_by"] if n in stats else _killed(exit_codes.get(n)),
+            **({"ticks": ticks[n]} if n in ticks else {}),
+            **({"failure": stats[n]["failure"]} if stats.get(n, {}).get("failure") else {})}
+        for n in PROCESSES}
+    summary["exit_codes"] = exit_codes
     summary["lateness_us"] = {n: stats[n]["lateness_us"] for n in ("master", "slave") if n in stats}
     summary["overruns"] = {n: stats[n]["overruns"] for n in ("master", "slave") if n in stats}
-    summary["ticks_executed"] = {n: stats[n]["ticks"] for n in ("master", "slave") if n in stats}
+    summary["ticks_executed"] = ticks
     summary["cpu_fraction"] = {n: s["cpu_s"] / s["wall_s"] for n, s in stats.items() if s.get("wall_s")}
     if netem:
         summary["netem_release_lateness_us"] = netem["release_lateness_us"]
         summary["netem_early_releases"] = netem["early"]
-    summary["configuration"] = config.master.configuration
-    summary["ticks"] = summary["ticks_executed"].get("slave", 0)
-    summary["duration_s"] = summary["ticks"] * config.T
-    summary["settle_s"] = config.run.settle_s
+    warnings = []
+    for n in ("master", "slave"):
+        done, over = ticks[n], summary["overruns"].get(n, 0)
+        if done and over > OVERRUN_LIMIT * done:
+            warnings.append(f"{n}: {over} of {done} ticks ({100 * over / done:.1f} %) started a whole "
+                            f"tick late: this machine could not hold tick_ms = {config.run.tick_ms:g}, "
+                            "so the run was not real time")
+    summary["realtime_ok"] = not warnings
+    summary["warnings"] = warnings
     return summary
 
 
-def _empty_regulator() -> SimpleNamespace:
-    from common.regulator import RegulatorStats
-
-    return SimpleNamespace(**RegulatorStats().__dict__)
+def _killed(code: int | None) -> str:
+    if code is None:
+        return "unknown"
+    return f"killed by {signal.Signals(-code).name}" if code < 0 else f"exited {code} without stats"
 
 
 def run(config: Config, run_dir: Path, headless: bool, argv: list[str],

@@ -17,9 +17,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from common import recording as rec  # noqa: E402
-from common.config import load_config  # noqa: E402
-from netem.core import RELEASED  # noqa: E402
+from netem.link import RELEASED  # noqa: E402
 from telemu.metrics import error_series  # noqa: E402
+from telemu.report import run_config  # noqa: E402
 
 
 def _zoom_window(t: np.ndarray, r: np.ndarray, delay_s: float) -> tuple[float, float]:
@@ -31,9 +31,9 @@ def _zoom_window(t: np.ndarray, r: np.ndarray, delay_s: float) -> tuple[float, f
 
 
 def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Path]:
-    config = load_config(run_dir / rec.CONFIG_TOML)
-    master = rec.read_csv_columns(run_dir / rec.MASTER_CSV)
-    slave = rec.read_csv_columns(run_dir / rec.SLAVE_CSV)
+    config = run_config(run_dir)
+    master = rec.read_columns(run_dir / rec.MASTER_CSV)
+    slave = rec.read_columns(run_dir / rec.SLAVE_CSV)
     errors = error_series(config, master, slave)
     n = min(len(master["r"]), len(slave["theta_act"]))
     t = slave["t"][:n]
@@ -82,7 +82,7 @@ def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Pat
     out.append(_save(fig, run_dir / "errors.png"))
 
     fig, axes = plt.subplots(2, 1, figsize=(10, 7), sharex=True)
-    fates = rec.read_csv_columns(run_dir / rec.NETEM_CSV)
+    fates = rec.read_columns(run_dir / rec.NETEM_CSV)
     if len(fates.get("direction", ())):
         for direction, color in (("master_to_slave", "tab:blue"), ("slave_to_master", "tab:red")):
             sel = fates["direction"] == direction

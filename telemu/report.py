@@ -10,8 +10,8 @@ from rich.console import Console
 from rich.table import Table
 
 from common import recording as rec
-from common.config import load_config
-from telemu.metrics import trajectory_metrics
+from telemu.config import load_config
+from telemu.metrics import MASTER_COLUMNS, SLAVE_COLUMNS, trajectory_metrics
 
 
 def load_summary(run_dir: Path) -> dict[str, Any]:
@@ -19,15 +19,26 @@ def load_summary(run_dir: Path) -> dict[str, Any]:
 
     Recomputing means a run cut short (no summary.json) still gets a report.
     """
-    if not (run_dir / rec.SLAVE_CSV).is_file():
-        raise FileNotFoundError(f"{run_dir} is not a run directory (no {rec.SLAVE_CSV})")
-    config = load_config(run_dir / rec.CONFIG_TOML)
+    config = run_config(run_dir)
     summary_path = run_dir / rec.SUMMARY_JSON
-    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
-    summary.update(trajectory_metrics(config, rec.read_csv_columns(run_dir / rec.MASTER_CSV),
-                                      rec.read_csv_columns(run_dir / rec.SLAVE_CSV)))
+    try:
+        summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+    except (OSError, ValueError):
+        summary = {}
+    if not isinstance(summary, dict):
+        summary = {}
+    summary.update(trajectory_metrics(config, rec.read_columns(run_dir / rec.MASTER_CSV, MASTER_COLUMNS),
+                                      rec.read_columns(run_dir / rec.SLAVE_CSV, SLAVE_COLUMNS)))
     summary.setdefault("configuration", config.master.configuration)
     return summary
+
+
+def run_config(run_dir: Path):
+    """The config a run directory was made with; one clear error if it is not a run directory."""
+    for name in (rec.CONFIG_TOML, rec.MASTER_CSV, rec.SLAVE_CSV):
+        if not (run_dir / name).is_file():
+            raise rec.BadRunFile(f"{run_dir} is not a run directory (no {name})")
+    return load_config(run_dir / rec.CONFIG_TOML)
 
 
 def print_summary(summary: dict[str, Any], title: str = "", console: Console | None = None) -> None:
@@ -80,10 +91,10 @@ def print_comparison(run_dirs: list[Path], summaries: list[dict[str, Any]],
     for run_dir, s in zip(run_dirs, summaries):
         d = s.get("directions", {})
         under = "/".join(str(d.get(k, {}).get("underruns", "—")) for k in ("master_to_slave", "slave_to_master"))
-        table.add_row(run_dir.name, s.get("configuration", "?"), f"{s['transparency_rms_rad']:.3e}",
-                      f"{s['tracking_rms_rad']:.3e}", f"{s['mtc_max_rad']:.3e}", under)
+        table.add_row(run_dir.name, s.get("configuration", "?"), _rad(s["transparency_rms_rad"]),
+                      _rad(s["tracking_rms_rad"]), _rad(s["mtc_max_rad"]), under)
     console.print(table)
 
 
-def _rad(x: float) -> str:
-    return f"{x:.3e} rad"
+def _rad(x: float | None) -> str:
+    return f"{x:.3e} rad" if isinstance(x, (int, float)) else "not measured"

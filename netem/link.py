@@ -1,55 +1,29 @@
-"""The netem core: one impaired direction, sans-I/O (SPEC §8).
+"""One impaired direction of netem, sans-I/O (docs/netem.md).
 
 As in Linux netem, each packet is timestamped on the way in
 (release = arrival + delay) and kept in a queue ordered by release time.
 `allow` lets packets overtake one another; `fifo` holds a packet until
 every earlier one has been released. The caller passes the clock in and
-sends whatever `release_due` returns; nothing here reads a clock.
+sends whatever `release_due` returns; nothing here reads a clock. The
+pair of directions and their routing is `netem.pair.NetemPair`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import enum
 import heapq
 from collections import deque
 from dataclasses import dataclass
-from typing import Literal
+from typing import NamedTuple
 
 import numpy as np
 
 from common.codec import peek_seq
-from common.schema import require
-from netem.models import BernoulliLoss, DelayModel, LossModel, UniformDelay
+from netem.config import LinkConfig
 
-
-@dataclass(frozen=True)
-class LinkConfig:
-    """One direction's impairments, applied to each packet in this order: loss, duplication,
-    corruption, the rate-limited bottleneck, delay."""
-
-    delay: DelayModel = UniformDelay()
-    loss: LossModel = BernoulliLoss()
-    reorder: Literal["allow", "fifo"] = "allow"
-    delay_correlation: float = 0.0
-    """rho in [0, 1): each delay is rho * previous + (1 - rho) * a fresh draw, as netem's
-    correlation does (it narrows the spread of the model's distribution)."""
-    duplicate: float = 0.0
-    """Probability that a packet is sent twice; the copy draws its own delay."""
-    corrupt: float = 0.0
-    """Probability that one random bit of a packet is flipped."""
-    rate_kbps: float = 0.0
-    """Bottleneck rate, kbit/s, before the delay; 0 for none."""
-    queue_limit: int = 1000
-    """Packets waiting at the bottleneck beyond this are dropped (tail drop)."""
-    seed: int | None = None
-    """Generator seed; derived from the run seed when not given."""
-
-    def check(self) -> None:
-        require(0.0 <= self.delay_correlation < 1.0, "delay_correlation", "must be in [0, 1)")
-        for name in ("duplicate", "corrupt"):
-            require(0.0 <= getattr(self, name) <= 1.0, name, "must be in [0, 1]")
-        require(self.rate_kbps >= 0, "rate_kbps", "must be >= 0 (0: no limit)")
-        require(self.queue_limit >= 1, "queue_limit", "must be >= 1")
+MAX_IN_FLIGHT = 100_000
+"""Packets held per direction at most (bottleneck and delay queue together); more are dropped."""
 
 
 @dataclass
@@ -80,21 +54,39 @@ class LinkStats:
         return {**dataclasses.asdict(self), "mean_delay_ms": self.mean_delay_ms}
 
 
-DELIVERED = "delivered"
-DUPLICATE = "duplicate"
-"""The extra copy of a duplicated packet, delivered."""
-CORRUPTED = "corrupted"
-"""Delivered with one bit flipped."""
-LOST = "lost"
-DROPPED = "dropped"
-"""Dropped at the full bottleneck queue."""
-UNDELIVERED = "undelivered"
-"""Still queued when netem stopped."""
-RELEASED = (DELIVERED, DUPLICATE, CORRUPTED)
+class Outcome(enum.StrEnum):
+    """What became of one packet in netem (the outcome column of netem.csv)."""
 
-Fate = tuple[int, int, int, int, int, str]
-"""(packet index, packet seq, arrival ns, scheduled release ns, actual release ns, outcome);
-release times are -1 for a packet that was not released."""
+    DELIVERED = "delivered"
+    EXTRA_COPY = "duplicate"
+    """The extra copy of a duplicated packet, delivered."""
+    CORRUPTED = "corrupted"
+    """Delivered with one bit flipped."""
+    LOST = "lost"
+    DROPPED = "dropped"
+    """Dropped at the full bottleneck queue, or beyond MAX_IN_FLIGHT."""
+    UNDELIVERED = "undelivered"
+    """Still queued when netem stopped."""
+
+
+RELEASED = (Outcome.DELIVERED.value, Outcome.EXTRA_COPY.value, Outcome.CORRUPTED.value)
+"""The outcomes of packets that netem sent on."""
+
+
+class Fate(NamedTuple):
+    """One packet's fate; the columns of netem.csv (docs/recording.md)."""
+
+    direction: str
+    index: int
+    """netem's own count of packets in this direction, from 0."""
+    seq: int
+    """The packet's sequence id, read from its header (-1 if too short)."""
+    arrival_ns: int
+    scheduled_ns: int
+    """arrival + drawn delay; -1 if it was not scheduled."""
+    released_ns: int
+    """When it was sent on; -1 if it was not released."""
+    outcome: str
 
 
 def flip_bit(data: bytes, rng: np.random.Generator) -> bytes:
@@ -106,7 +98,8 @@ def flip_bit(data: bytes, rng: np.random.Generator) -> bytes:
 
 
 class Link:
-    def __init__(self, config: LinkConfig, seed: int):
+    def __init__(self, direction: str, config: LinkConfig, seed: int):
+        self.direction = direction
         self.config = config
         self.seed = seed
         self.rng = np.random.default_rng(seed)
@@ -134,23 +127,28 @@ class Link:
         seq = peek_seq(datagram)
         rng = self.rng
         cfg = self.config
+        d = self.direction
         if self._loss.lost(rng):
             st.lost += 1
-            self.fates.append((n, seq, now_ns, -1, -1, LOST))
+            self.fates.append(Fate(d, n, seq, now_ns, -1, -1, Outcome.LOST))
             return
-        copies = (DELIVERED, DUPLICATE) if cfg.duplicate and rng.random() < cfg.duplicate else (DELIVERED,)
+        copies = ((Outcome.DELIVERED, Outcome.EXTRA_COPY) if cfg.duplicate and rng.random() < cfg.duplicate
+                  else (Outcome.DELIVERED,))
         for outcome in copies:
-            if outcome is DUPLICATE:
+            if outcome is Outcome.EXTRA_COPY:
                 st.duplicated += 1
             data = datagram
             if cfg.corrupt and rng.random() < cfg.corrupt:
                 data = flip_bit(datagram, rng)
-                outcome = CORRUPTED
+                outcome = Outcome.CORRUPTED
                 st.corrupted += 1
-            departs = self._through_bottleneck(len(data), now_ns) if cfg.rate_kbps else now_ns
+            if len(self._queue) >= MAX_IN_FLIGHT:
+                departs = None
+            else:
+                departs = self._through_bottleneck(len(data), now_ns) if cfg.rate_kbps else now_ns
             if departs is None:
                 st.dropped += 1
-                self.fates.append((n, seq, now_ns, -1, -1, DROPPED))
+                self.fates.append(Fate(d, n, seq, now_ns, -1, -1, Outcome.DROPPED))
                 continue
             release = departs + round(self._next_delay_s(rng) * 1e9)
             if cfg.reorder == "fifo" and release < self._last_scheduled:
@@ -203,14 +201,14 @@ class Link:
                 st.min_delay_ms = delay_ms
             if delay_ms > st.max_delay_ms:
                 st.max_delay_ms = delay_ms
-            self.fates.append((n, seq, arrival, release, now_ns, outcome))
+            self.fates.append(Fate(self.direction, n, seq, arrival, release, now_ns, outcome))
         st.queued = len(queue)
         return out
 
     def abandon_queued(self) -> None:
         """Record every packet still queued as undelivered, and forget it (netem is stopping)."""
         for release, _, n, seq, arrival, _, _ in sorted(self._queue):
-            self.fates.append((n, seq, arrival, release, -1, UNDELIVERED))
+            self.fates.append(Fate(self.direction, n, seq, arrival, release, -1, Outcome.UNDELIVERED))
         self._queue.clear()
         self.stats.queued = 0
 

@@ -1,0 +1,214 @@
+"""What the three process shells share: arguments, sockets, the clock, telemetry, signals.
+
+This is I/O: the cores never import it. Addresses are `HOST:PORT`, or
+`fd:N` for a UDP socket the launcher has bound already and handed down.
+Handing sockets down means no other local process can take a port between
+the launcher choosing it and the child binding it (docs/security.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import errno
+import ipaddress
+import os
+import signal
+import socket
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Iterator, Union
+
+import msgpack
+
+from common import auth
+from common.ticker import die_with_parent, set_timer_slack
+
+TELEMETRY_HZ = 15
+"""How often each process tells the launcher what it is doing (docs/realtime.md)."""
+MAX_DATAGRAM = 2048
+"""Receive buffer per datagram: larger than any valid one (1400 bytes), so oversize is seen."""
+DRAIN_LIMIT = 256
+"""Datagrams read from one socket per wake-up: a flood cannot hold the loop."""
+EXIT_USAGE = 2
+
+Address = tuple[str, int]
+Inherited = int
+Where = Union[Address, Inherited]
+"""Where to bind: an address, or the fd of a socket handed down by the launcher."""
+
+
+def parse_address(text: str) -> Address:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
+    return host, int(port)
+
+
+def parse_bind(text: str) -> Where:
+    """HOST:PORT, or fd:N for a socket handed down by the launcher."""
+    if text.startswith("fd:"):
+        fd = text[3:]
+        if not fd.isdigit():
+            raise argparse.ArgumentTypeError(f"expected fd:N, got {text!r}")
+        return int(fd)
+    return parse_address(text)
+
+
+class StartupError(Exception):
+    """Something outside the process (a port, a file, a key) stops it from starting; one line."""
+
+    def __init__(self, flag: str, message: str):
+        super().__init__(f"{flag}: {message}")
+
+
+def udp_socket(where: Where, flag: str) -> socket.socket:
+    """A non-blocking UDP socket bound where asked, or the inherited one."""
+    try:
+        if isinstance(where, int):
+            sock = socket.socket(fileno=where)
+            if sock.type != socket.SOCK_DGRAM:
+                raise StartupError(flag, f"fd {where} is not a UDP socket")
+        else:
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            sock.bind(where)
+    except OSError as e:
+        shown = f"fd {where}" if isinstance(where, int) else f"{where[0]}:{where[1]}"
+        reason = "the address is already in use" if e.errno == errno.EADDRINUSE else e.strerror
+        raise StartupError(flag, f"cannot use {shown}: {reason}") from None
+    sock.setblocking(False)
+    return sock
+
+
+def resolve(address: Address, flag: str) -> Address:
+    """The address as recvfrom reports it (an IP, not a name)."""
+    try:
+        return socket.gethostbyname(address[0]), address[1]
+    except OSError:
+        raise StartupError(flag, f"cannot resolve {address[0]!r}") from None
+
+
+def is_loopback(sock: socket.socket) -> bool:
+    return ipaddress.ip_address(sock.getsockname()[0]).is_loopback
+
+
+def datagrams_from(sock: socket.socket, peer: Address, counts: dict[str, int]) -> Iterator[bytes]:
+    """The datagrams waiting on `sock` from `peer`, at most DRAIN_LIMIT of them. Others are
+    counted as `foreign` and dropped: a process hears only its configured peer."""
+    for _ in range(DRAIN_LIMIT):
+        try:
+            data, addr = sock.recvfrom(MAX_DATAGRAM)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            counts["recv_errors"] += 1
+            return
+        if addr != peer:
+            counts["foreign"] += 1
+            continue
+        yield data
+
+
+class Telemetry:
+    """Fire-and-forget msgpack datagrams to the launcher, sealed when keyed; never blocks or raises."""
+
+    def __init__(self, address: Address | None, key: bytes | None, sock: socket.socket | None = None):
+        self.address = address
+        self.key = key
+        self._sock = None
+        if address is not None:
+            self._sock = sock or socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self._sock.setblocking(False)
+        self.dropped = 0
+
+    def send(self, message: dict[str, Any]) -> None:
+        if self._sock is None:
+            return
+        try:
+            self._sock.sendto(auth.seal(self.key, msgpack.packb(message, use_bin_type=True)),
+                              self.address)
+        except (OSError, ValueError, TypeError):
+            self.dropped += 1
+
+    def close(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+
+
+def clock_for(name: str) -> Callable[[], int]:
+    """The shared clock: monotonic on one host, the (user-synchronised) wall clock across hosts."""
+    return time.monotonic_ns if name == "monotonic" else time.time_ns
+
+
+def default_epoch(clock: Callable[[], int]) -> int:
+    """The next whole second plus 2 s, for a process started alone without --epoch-ns."""
+    now = clock()
+    return (now // 1_000_000_000 + 3) * 1_000_000_000
+
+
+def add_common_arguments(p: argparse.ArgumentParser, runs_until: str) -> None:
+    """The options every process takes, besides its addresses."""
+    p.add_argument("--config", default=None, metavar="CONFIG",
+                   help="a TOML file or preset name (default: paper-asp-noload)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="override a config value, e.g. --set run.tick_ms=2; repeatable")
+    p.add_argument("--key-file", type=Path, default=None, metavar="PATH",
+                   help=f"the shared secret for keyed authentication (or set ${auth.KEY_ENV}); "
+                        "docs/security.md")
+    p.add_argument("--clock", choices=("monotonic", "wall"), default="wall",
+                   help="monotonic on one host (telemu run's choice); wall across hosts, "
+                        "synchronised by NTP or PTP (default: wall)")
+    p.add_argument("--epoch-ns", type=int, default=None, metavar="NS",
+                   help="t0 on --clock, in ns, shared by all processes "
+                        "(default: the next whole second + 2 s)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help=f"run for S seconds (default: {runs_until})")
+    p.add_argument("--out", type=Path, default=Path("."), metavar="DIR",
+                   help="where to write this process's files (default: the current directory)")
+    p.add_argument("--telemetry", type=parse_address, default=None, metavar="HOST:PORT",
+                   help=f"send telemetry to the launcher here, {TELEMETRY_HZ} times a second")
+    p.add_argument("--telemetry-from", type=parse_bind, default=None, metavar="fd:N",
+                   help="send telemetry from this socket (the launcher's, handed down)")
+    p.add_argument("--parent-pid", type=int, default=None, metavar="PID",
+                   help="exit when this process (the launcher) is gone")
+
+
+class Shutdown:
+    """Set by SIGINT/SIGTERM, or when the parent has gone."""
+
+    def __init__(self, parent_pid: int | None):
+        self.requested = False
+        self.reason = ""
+        self.parent_pid = parent_pid
+        if parent_pid is not None:
+            die_with_parent(signal.SIGTERM)
+
+    def install(self, loop: asyncio.AbstractEventLoop) -> None:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, self.request, signal.Signals(sig).name)
+
+    def request(self, reason: str) -> None:
+        self.requested = True
+        self.reason = self.reason or reason
+
+    def check_parent(self) -> None:
+        if self.parent_pid is not None and os.getppid() != self.parent_pid:
+            self.request("parent gone")
+
+
+def say(prog: str, message: str) -> None:
+    """One line on stderr; quiet if stderr is gone (the launcher died)."""
+    try:
+        print(f"{prog}: {message}", file=sys.stderr, flush=True)
+    except (OSError, ValueError):
+        pass
+
+
+def run(main_coro) -> int:
+    """Run a shell's main coroutine on uvloop; returns its exit status."""
+    import uvloop
+
+    set_timer_slack(1)
+    return uvloop.run(main_coro)

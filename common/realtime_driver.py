@@ -1,0 +1,210 @@
+"""The real-time driver of an endpoint core (master or slave): sockets, deadlines, files.
+
+It feeds the core the datagrams from its UDP socket with the clock, runs
+`core.tick(k)` at absolute deadlines t0 + k T, sends what the core returns
+and writes the rows. It calls nothing but the `Endpoint` contract
+(common/endpoint.py); the virtual-time driver (telemu/virtual_driver.py)
+calls the same methods on the same objects.
+
+A full or failing disk ends the run cleanly: the loop stops, whatever could
+be written is kept, and the process says why on stderr and exits 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import secrets
+import socket
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Protocol
+
+from common import auth
+from common import recording as rec
+from common.config import LoopTiming
+from common.config_files import load_table, overrides_from
+from common.endpoint import Arrival, Endpoint
+from common.process import (EXIT_USAGE, TELEMETRY_HZ, Address, Shutdown, StartupError, Telemetry,
+                            add_common_arguments, clock_for, datagrams_from, default_epoch,
+                            parse_address, parse_bind, resolve, run, say,
+                            udp_socket)
+from common.schema import ConfigError
+from common.ticker import DeadlineWaiter, Lateness
+
+EXIT_OK, EXIT_FAILED = 0, 1
+
+MakeCore = Callable[[dict[str, Any], int, "bytes | None"], "tuple[Endpoint, LoopTiming]"]
+"""(config table, session id, data key) -> the core and its loop timing."""
+MakeSide = Callable[[Endpoint, "bytes | None"], "list[SideInput]"]
+"""(core, local key) -> the side inputs the process reads before each tick."""
+
+
+class SideInput(Protocol):
+    """A local socket read just before each tick (the master's operator port)."""
+
+    sock: socket.socket
+
+    def poll(self) -> None: ...
+
+    def stats(self) -> dict[str, int]: ...
+
+
+@dataclass
+class Wiring:
+    """Where an endpoint process talks and writes; built and checked by its shell before the run."""
+
+    prog: str
+    sock: socket.socket
+    peer: Address
+    clock: Callable[[], int]
+    clock_name: str
+    t0: int
+    out: Path
+    telemetry: Telemetry
+    parent_pid: int | None
+    side: list[SideInput] = field(default_factory=list)
+
+
+async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
+                telemetry_phase: int = 0) -> int:
+    """Tick `core` in real time until the duration ends or a signal arrives; the exit status.
+
+    Telemetry goes out on ticks k with (k - telemetry_phase) % every == 0, so the
+    launcher can pair the slave's tick k with the master's tick k - L_c.
+    """
+    name = core.name
+    shutdown = Shutdown(wire.parent_pid)
+    shutdown.install(asyncio.get_running_loop())
+    clock, t0, sock, peer, telemetry = wire.clock, wire.t0, wire.sock, wire.peer, wire.telemetry
+    rows = rec.CsvLog(wire.out / f"{name}.csv", rec.columns_of(core.Row, (rec.LATENESS_COLUMN,)))
+    arrivals = rec.CsvLog(wire.out / rec.ARRIVALS_CSV[name], rec.columns_of(Arrival))
+    lateness = Lateness(period_ns)
+    waiter = DeadlineWaiter(clock)
+    counts = {"foreign": 0, "send_errors": 0, "recv_errors": 0}
+    every = max(1, round(1e9 / TELEMETRY_HZ / period_ns))
+    failure = ""
+    # CPU and wall time are counted from the first tick: start-up is not the 1 kHz load.
+    started_wall = started_cpu = None
+
+    def drain(s: socket.socket) -> None:
+        for data in datagrams_from(s, peer, counts):
+            arrivals.write(core.receive(data, clock() - t0))
+
+    lateness.warm_up()
+    telemetry.send({"p": name, "event": "ready", "pid": os.getpid()})
+    k = 0
+    try:
+        while k < n_ticks and not shutdown.requested:
+            # Arrivals wait in the socket and are all handed in just before the tick's
+            # playout, so waking for each one would change nothing but the CPU load.
+            late = await waiter.wait(t0 + k * period_ns, (), drain)
+            drain(sock)
+            for side in wire.side:
+                side.poll()
+            datagram, row = core.tick(k, clock() - t0)
+            try:
+                sock.sendto(datagram, peer)
+            except OSError:
+                counts["send_errors"] += 1
+            lateness.add(late)
+            rows.write(row + (late / 1e3,))
+            if started_wall is None:
+                started_wall, started_cpu = time.monotonic(), time.process_time()
+            if (k - telemetry_phase) % every == 0:
+                now_s = k * period_ns / 1e9
+                rows.maybe_flush(now_s)
+                arrivals.maybe_flush(now_s)
+                telemetry.send({"p": name, "k": k, "t": now_s, "late_p99_us": lateness.recent_p99_us(),
+                                "overruns": lateness.overruns, **core.telemetry()})
+            if k % 1000 == 0:
+                shutdown.check_parent()
+            k += 1
+    except OSError as e:  # the run directory's disk is full or failing
+        failure = f"cannot write the run directory: {e.strerror or e} ({getattr(e, 'filename', '') or wire.out})"
+        say(wire.prog, failure)
+    finally:
+        for log in (rows, arrivals):
+            try:
+                log.close()
+            except OSError as e:
+                failure = failure or f"cannot write {log.path}: {e.strerror or e}"
+        wall = time.monotonic() - started_wall if started_wall is not None else 0.0
+        cpu = time.process_time() - started_cpu if started_cpu is not None else 0.0
+        side_counts: dict[str, int] = {}
+        for side in wire.side:
+            side_counts.update(side.stats())
+        stats = {
+            **core.stats(), "name": name, "ticks": k, "rows": rows.rows,
+            "stopped_by": failure and "disk" or shutdown.reason or "duration", "failure": failure,
+            "epoch_ns": t0, "clock": wire.clock_name, "lateness_us": lateness.summary_us(),
+            "overruns": lateness.overruns, "cpu_s": cpu, "wall_s": wall, **counts, **side_counts,
+        }
+        try:
+            rec.write_json(wire.out / f"{name}_stats.json", stats)
+        except OSError as e:
+            failure = failure or f"cannot write {name}_stats.json: {e.strerror or e}"
+            say(wire.prog, failure)
+        telemetry.send({"p": name, "event": "done", "ticks": k})
+        telemetry.close()
+        sock.close()
+        for side in wire.side:
+            side.sock.close()
+    return EXIT_FAILED if failure else EXIT_OK
+
+
+def endpoint_arguments(prog: str, description: str) -> argparse.ArgumentParser:
+    """The command line of `telemu master` and `telemu slave`."""
+    p = argparse.ArgumentParser(prog=prog, description=description)
+    p.add_argument("--bind", type=parse_bind, required=True, metavar="HOST:PORT",
+                   help="the local UDP address to receive on (or fd:N, a socket handed down)")
+    p.add_argument("--peer", type=parse_address, required=True, metavar="HOST:PORT",
+                   help="where to send, and the only address datagrams are accepted from")
+    add_common_arguments(p, runs_until="the config's run.duration_s")
+    return p
+
+
+def check_writable(out: Path, flag: str = "--out") -> None:
+    """Make `out` and prove it takes a file, or raise StartupError with the reason."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".telemu-probe-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise StartupError(flag, f"cannot write to {out}: {e.strerror or e}") from None
+
+
+def launch_endpoint(prog: str, args: argparse.Namespace, make_core: MakeCore,
+                    make_side: MakeSide | None = None,
+                    telemetry_phase: Callable[[LoopTiming], int] = lambda timing: 0) -> int:
+    """Everything an endpoint process does: check what it was given, then drive its core.
+
+    A bad config, key, directory or address is one line on stderr and exit 2,
+    before anything runs.
+    """
+    try:
+        secret = auth.read_key(args.key_file)
+    except ValueError as e:
+        say(prog, f"--key-file: {e}")
+        return EXIT_USAGE
+    try:
+        table = load_table(args.config, overrides_from(args))
+        clock = clock_for(args.clock)
+        t0 = args.epoch_ns if args.epoch_ns is not None else default_epoch(clock)
+        core, timing = make_core(table, secrets.randbits(32), auth.derive(secret, "data", t0))
+        check_writable(args.out)
+        sock = udp_socket(args.bind, "--bind")
+        peer = resolve(args.peer, "--peer")
+        telemetry = Telemetry(
+            resolve(args.telemetry, "--telemetry") if args.telemetry else None,
+            auth.derive(secret, "local", t0),
+            udp_socket(args.telemetry_from, "--telemetry-from") if args.telemetry_from is not None else None)
+        side = make_side(core, auth.derive(secret, "local", t0)) if make_side else []
+    except (ConfigError, StartupError) as e:
+        say(prog, str(e))
+        return EXIT_USAGE
+    wiring = Wiring(prog, sock, peer, clock, args.clock, t0, args.out, telemetry, args.parent_pid, side)
+    return run(drive(core, wiring, timing.ticks, timing.T_ns, telemetry_phase(timing)))

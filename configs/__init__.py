@@ -1,0 +1,1 @@
+"""The shipped presets (`*.toml`) and the bases they share (`bases/`), read as package data."""

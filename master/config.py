@@ -1,0 +1,129 @@
+"""The master's config slice (the [master] table) and its setup: everything its core reads."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal
+
+from common.config import LoopTiming, PlantConfig, RegulatorConfig, RunConfig, loop_timing
+from common.config_files import section
+from common.schema import build, require
+from master.references import Reference, Trapezoid
+
+MAX_GAIN = 1e6
+
+
+def _check_gains(obj: Any, names: tuple[str, ...]) -> None:
+    for name in names:
+        require(0 <= getattr(obj, name) <= MAX_GAIN, name, f"must be in [0, {MAX_GAIN:g}]")
+
+
+@dataclass(frozen=True)
+class PidGains:
+    """Main controller C; the paper's gains (§6)."""
+
+    kp: float = 0.92
+    """A/rad."""
+    ki: float = 0.1
+    """A/(rad s)."""
+    kd: float = 2.0
+    """A s/rad."""
+
+    def check(self) -> None:
+        _check_gains(self, ("kp", "ki", "kd"))
+
+
+@dataclass(frozen=True)
+class AspGains:
+    """ASP disturbance controller M, a PD; the paper's gains."""
+
+    kpm: float = 0.03
+    """A/rad."""
+    kdm: float = 0.12
+    """A s/rad."""
+
+    def check(self) -> None:
+        _check_gains(self, ("kpm", "kdm"))
+
+
+@dataclass(frozen=True)
+class SmoGains:
+    """Sliding-mode observer, eq. 18 and 30; the paper's c and d."""
+
+    c: float = 1e-4
+    """Sliding manifold slope, 1/s."""
+    d: float = 1e-3
+    """Reaching rate, 1/s."""
+    initial_offset_rad: float = 0.0
+    """The observer's initial angle error, for P3."""
+
+    def check(self) -> None:
+        _check_gains(self, ("c", "d"))
+        require(abs(self.initial_offset_rad) <= 1e3, "initial_offset_rad", "must be in [-1000, 1000]")
+
+
+@dataclass(frozen=True)
+class MasterConfig:
+    configuration: Literal["asp", "smo", "sp", "pid", "plugin"] = "asp"
+    """The paper's configurations and baselines, or "plugin": your own (docs/controllers.md)."""
+    pid: PidGains = PidGains()
+    asp: AspGains = AspGains()
+    smo: SmoGains = SmoGains()
+    reference: Reference = Trapezoid()
+    degraded_ms: float = 50.0
+    """Missing feedback for this long makes the master DEGRADED."""
+    plugin: str = ""
+    """For configuration "plugin": "module.path:factory", called with the master's setup."""
+    plugin_args: dict[str, float] = field(default_factory=dict)
+    """Free numeric parameters handed to the plugin, as setup.master.plugin_args."""
+
+    def check(self) -> None:
+        require(0 < self.degraded_ms <= 60_000, "degraded_ms", "must be in (0, 60000] ms")
+        require(len(self.plugin_args) <= 64, "plugin_args", "at most 64 values")
+
+
+@dataclass(frozen=True)
+class MasterSetup:
+    """Everything the master core reads: its own table, the nominal arm, the loop's timing."""
+
+    master: MasterConfig
+    plant: PlantConfig
+    timing: LoopTiming
+
+    @property
+    def T(self) -> float:
+        """The tick, s."""
+        return self.timing.T
+
+    @property
+    def round_trip_ticks(self) -> int:
+        """L_rt = L_c + L_f: how old the feedback is when the master plays it, plus L_c."""
+        return self.timing.round_trip_ticks
+
+    def undelayed(self) -> "MasterSetup":
+        """The same master with no regulated delay: the ideal loop's controller."""
+        return replace(self, timing=replace(self.timing, control_ticks=0, feedback_ticks=0))
+
+
+SECTIONS = ("run", "plant", "regulator", "master")
+"""The tables the master process reads from a run's config."""
+
+
+def master_setup(run: RunConfig, plant: PlantConfig, regulator: RegulatorConfig,
+                 master: MasterConfig) -> MasterSetup:
+    """The setup, validated as a whole (a plugin is built once here, so a broken one is a
+    config error before anything runs)."""
+    setup = MasterSetup(master, plant, loop_timing(run, regulator))
+    if master.configuration == "plugin":
+        from master.plugins import build_plugin
+
+        build_plugin(setup)
+    return setup
+
+
+def setup_from_table(table: dict[str, Any]) -> MasterSetup:
+    """The master's setup from a run's config table (its own sections only)."""
+    return master_setup(build(RunConfig, section(table, "run"), "run"),
+                        build(PlantConfig, section(table, "plant"), "plant"),
+                        build(RegulatorConfig, section(table, "regulator"), "regulator"),
+                        build(MasterConfig, section(table, "master"), "master"))
