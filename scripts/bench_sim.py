@@ -26,9 +26,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from common.config import load_config  # noqa: E402
-from telemu.engine import simulate  # noqa: E402
-from telemu.sim import write_run  # noqa: E402
+from telemu.config import load_config  # noqa: E402
+from telemu.virtual_driver import simulate  # noqa: E402
+from telemu.rundir import write_virtual_run  # noqa: E402
 
 
 def main() -> int:
@@ -47,7 +47,8 @@ def main() -> int:
             start = time.perf_counter()
             result = simulate(config)
             engine.append(time.perf_counter() - start)
-            write_run(result, Path(tmp) / f"run{i}")
+            (Path(tmp) / f"run{i}").mkdir()
+            write_virtual_run(result, Path(tmp) / f"run{i}")
             total.append(time.perf_counter() - start)
             start = time.perf_counter()
             subprocess.run([sys.executable, "-m", "telemu.cli", "sim", args.preset, "--duration",

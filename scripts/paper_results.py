@@ -14,9 +14,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from common.config import load_config  # noqa: E402
-from telemu.engine import simulate  # noqa: E402
-from telemu.sim import summarize  # noqa: E402
+from telemu.config import load_config  # noqa: E402
+from telemu.virtual_driver import simulate  # noqa: E402
 
 CASES = [
     ("P1 asp, no load", "paper-asp-noload", []),
@@ -61,7 +60,7 @@ def main() -> int:
     for label, name, overrides in CASES:
         config = load_config(name, [f"run.duration_s={args.duration}", *overrides])
         start = time.perf_counter()
-        s = summarize(simulate(config))
+        s = simulate(config).summary()
         elapsed = time.perf_counter() - start
         d = s["directions"]
         rows.append({"case": label, "preset": name, "overrides": overrides, "elapsed_s": elapsed, **s})

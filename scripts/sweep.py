@@ -19,16 +19,15 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from common.config import load_config  # noqa: E402
+from telemu.config import load_config  # noqa: E402
 from common.schema import ConfigError  # noqa: E402
-from telemu.engine import simulate  # noqa: E402
-from telemu.sim import summarize  # noqa: E402
+from telemu.virtual_driver import simulate  # noqa: E402
 
 COLUMNS = ("transparency_rms_rad", "transparency_max_rad", "tracking_rms_rad", "mtc_max_rad")
 
 
 def run_one(preset: str, overrides: list[str]) -> dict:
-    s = summarize(simulate(load_config(preset, overrides)))
+    s = simulate(load_config(preset, overrides)).summary()
     d = s["directions"]
     return {**{c: s[c] for c in COLUMNS},
             "underruns": d["master_to_slave"]["underruns"] + d["slave_to_master"]["underruns"]}

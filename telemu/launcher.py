@@ -71,15 +71,17 @@ class Sockets:
         self.keyboard = _udp()
         self.port = {name: s.getsockname()[1] for name, s in self.child.items()}
         self.port["keyboard"] = self.keyboard.getsockname()[1]
+        self._fd = {name: s.fileno() for name, s in self.child.items()}
+        """Each child socket's fd, as its child inherits it (kept after the launcher closes its copy)."""
 
     def at(self, name: str) -> str:
         return f"127.0.0.1:{self.port[name]}"
 
     def fd(self, name: str) -> str:
-        return f"fd:{self.child[name].fileno()}"
+        return f"fd:{self._fd[name]}"
 
     def fds(self, *names: str) -> tuple[int, ...]:
-        return tuple(self.child[n].fileno() for n in names)
+        return tuple(self._fd[n] for n in names)
 
     def close_children(self) -> None:
         """The launcher's copies of what it handed down."""
@@ -109,6 +111,22 @@ def commands(run_dir: Path, s: Sockets, epoch_ns: int, telemetry_port: int,
                          "--operator", s.fd("operator"), "--operator-peer", s.at("keyboard")]
                    + keyed + common("master"), s.fds("master", "operator", "telemetry_master")),
     }
+
+
+def restart_command(command: list[str], s: Sockets) -> list[str]:
+    """A child's command line to start it again by hand after it died: its sockets by address
+    (the launcher's handed-down ones are gone with it), and not tied to the launcher."""
+    by_fd = {s.fd(name): s.at(name) for name in Sockets.CHILD}
+    out, skip = [], False
+    for i, arg in enumerate(command):
+        if skip:
+            skip = False
+            continue
+        if arg in ("--parent-pid", "--telemetry-from", "--telemetry"):
+            skip = True
+            continue
+        out.append(by_fd.get(arg, arg))
+    return out
 
 
 class _TelemetryProtocol(asyncio.DatagramProtocol):
@@ -218,7 +236,8 @@ async def launch(config: Config, run_dir: Path, headless: bool, argv: list[str],
     rec.write_json(run_dir / "processes.json", {
         "launcher": os.getpid(), **{n: p.pid for n, p in procs.items()},
         "ports": sockets.port, "telemetry_port": telemetry_port,
-        "commands": {n: c for n, (c, _) in cmds.items()}})
+        "commands": {n: c for n, (c, _) in cmds.items()},
+        "restart_commands": {n: restart_command(c, sockets) for n, (c, _) in cmds.items()}})
 
     interactive = not headless and sys.stdout.isatty()
     console = Console()

@@ -70,7 +70,7 @@ def decode(data: bytes, key: bytes | None = None) -> dict[str, Any] | None:
         body = auth.unseal(key, data)
         if body is None:
             return None
-        message = msgpack.unpackb(body, raw=False, strict_map_key=True, max_buffer_size=MAX_BYTES)
+        message = msgpack.unpackb(body, raw=False, strict_map_key=True)
         if not isinstance(message, dict) or message.get("p") not in PROCESSES:
             return None
         for name, value in message.items():

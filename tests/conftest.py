@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from common.config import load_config
+from telemu.config import load_config
 
 
 def preset(name: str, *overrides: str):

@@ -10,20 +10,19 @@ from hypothesis import strategies as st
 from common import codec
 from common.codec import Datagram, Kind, Reason, Rejection
 
-# A feedback datagram: session 0x01020304, seq 5, sent at 123 ns, samples of
-# ticks 5 and 4 as (theta, omega), and the actual state (0.5, 0.25).
+# A feedback datagram (docs/protocol.md): session 0x01020304, seq 5, sent at 123 ns,
+# the samples of ticks 5 and 4 as (theta, omega).
 GOLDEN_FEEDBACK = bytes.fromhex(
-    "01" "02" "01" "02" "04030201" "0500000000000000" "7b00000000000000"
+    "02" "02" "00" "02" "04030201" "0500000000000000" "7b00000000000000"
     "000000000000f03f" "0000000000000040" "0000000000000840" "0000000000001040"
-    "000000000000e03f" "000000000000d03f"
-    "2054eb86"  # CRC-32 of all the bytes above, little-endian
+    "102217d9"  # CRC-32 of all the bytes above, little-endian
 )
 GOLDEN_KEY = b"telemu-test-key"
 
 
 def golden_fields():
     return dict(kind=Kind.FEEDBACK, session=0x01020304, seq=5, send_time_ns=123,
-                samples=[1.0, 2.0, 3.0, 4.0], actual=(0.5, 0.25))
+                samples=[1.0, 2.0, 3.0, 4.0])
 
 
 def test_golden_vector_encodes_byte_for_byte():
@@ -32,13 +31,13 @@ def test_golden_vector_encodes_byte_for_byte():
 
 def test_golden_vector_decodes():
     d = codec.decode(GOLDEN_FEEDBACK)
-    assert d == Datagram(Kind.FEEDBACK, 0x01020304, 5, 123, (1.0, 2.0, 3.0, 4.0), (0.5, 0.25))
+    assert d == Datagram(Kind.FEEDBACK, 0x01020304, 5, 123, (1.0, 2.0, 3.0, 4.0))
     assert d.n_samples == 2
 
 
 def test_header_layout_matches_the_documented_offsets():
     version, kind, flags, count, session, seq, t = struct.unpack_from("<BBBBIQq", GOLDEN_FEEDBACK)
-    assert (version, kind, flags, count, session, seq, t) == (1, 2, 1, 2, 0x01020304, 5, 123)
+    assert (version, kind, flags, count, session, seq, t) == (2, 2, 0, 2, 0x01020304, 5, 123)
     crc, = struct.unpack_from("<I", GOLDEN_FEEDBACK, len(GOLDEN_FEEDBACK) - 4)
     import zlib
     assert crc == zlib.crc32(GOLDEN_FEEDBACK[:-4])
@@ -53,13 +52,13 @@ def test_full_control_datagram_round_trips_and_fits():
 
 
 def test_largest_datagram_is_under_the_limit():
-    data = codec.encode(Kind.FEEDBACK, 1, 1, 1, [0.0] * 64, (0.0, 0.0), key=b"k")
+    data = codec.encode(Kind.FEEDBACK, 1, 1, 1, [0.0] * 64, key=b"k")
     assert len(data) <= codec.MAX_DATAGRAM_BYTES
     assert isinstance(codec.decode(data, key=b"k"), Datagram)
 
 
 @pytest.mark.parametrize("mutate, reason", [
-    (lambda b: b"\x02" + b[1:], Reason.BAD_VERSION),
+    (lambda b: b"\x01" + b[1:], Reason.BAD_VERSION),
     (lambda b: b[:1] + b"\x07" + b[2:], Reason.BAD_KIND),
     (lambda b: b[:2] + b"\x80" + b[3:], Reason.BAD_FLAGS),
     (lambda b: b[:3] + b"\x00" + b[4:], Reason.BAD_COUNT),
@@ -74,9 +73,9 @@ def test_each_fault_is_rejected_with_its_reason(mutate, reason):
     assert codec.decode(mutate(GOLDEN_FEEDBACK)) == Rejection(reason)
 
 
-def test_control_datagram_may_not_carry_an_actual_state():
-    data = bytearray(codec.encode(Kind.CONTROL, 1, 1, 1, [1.0]))
-    data[2] = codec.FLAG_ACTUAL
+def test_version_1s_actual_state_flag_is_refused():
+    data = bytearray(codec.encode(Kind.FEEDBACK, 1, 1, 1, [1.0, 2.0]))
+    data[2] = 0x01
     assert codec.decode(bytes(data)) == Rejection(Reason.BAD_FLAGS)
 
 
@@ -84,7 +83,7 @@ def test_control_datagram_may_not_carry_an_actual_state():
 def test_non_finite_samples_are_rejected(bad):
     data = codec.encode(Kind.CONTROL, 1, 1, 1, [1.0, bad, 2.0])
     assert codec.decode(data) == Rejection(Reason.NON_FINITE)
-    data = codec.encode(Kind.FEEDBACK, 1, 1, 1, [1.0, 2.0], actual=(bad, 0.0))
+    data = codec.encode(Kind.FEEDBACK, 1, 1, 1, [1.0, 2.0, bad, 0.0])
     assert codec.decode(data) == Rejection(Reason.NON_FINITE)
 
 
@@ -115,12 +114,10 @@ def _valid_datagrams():
     kinds = st.sampled_from([Kind.CONTROL, Kind.FEEDBACK])
     finite = st.floats(allow_nan=False, allow_infinity=False)
     return kinds.flatmap(lambda kind: st.builds(
-        lambda session, seq, t, samples, actual: codec.encode(
-            kind, session, seq, t, samples, actual if kind == Kind.FEEDBACK else None),
+        lambda session, seq, t, samples: codec.encode(kind, session, seq, t, samples),
         st.integers(0, 2**32 - 1), st.integers(0, 2**64 - 1), st.integers(-2**63, 2**63 - 1),
         st.integers(1, 32).flatmap(lambda n: st.lists(finite, min_size=n * codec.SAMPLE_WIDTH[kind],
-                                                      max_size=n * codec.SAMPLE_WIDTH[kind])),
-        st.none() | st.tuples(finite, finite)))
+                                                      max_size=n * codec.SAMPLE_WIDTH[kind]))))
 
 
 @settings(max_examples=500)
@@ -135,7 +132,7 @@ def test_random_bytes_are_rejected_with_a_reason_and_never_raise(data):
 def test_valid_datagrams_round_trip(data):
     d = codec.decode(data)
     assert isinstance(d, Datagram)
-    assert codec.encode(d.kind, d.session, d.seq, d.send_time_ns, d.samples, d.actual) == data
+    assert codec.encode(d.kind, d.session, d.seq, d.send_time_ns, d.samples) == data
 
 
 @settings(max_examples=500)

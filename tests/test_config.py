@@ -4,10 +4,11 @@ from pathlib import Path
 
 import pytest
 
-from common.config import CONFIG_DIR, Config, as_table, load_config, read_table, to_toml
+from common.config_files import preset_names, read_table, to_toml
 from common.schema import ConfigError, build
+from telemu.config import Config, load_config
 
-PRESETS = sorted(p.stem for p in CONFIG_DIR.glob("*.toml") if p.stem != "paper-base")
+PRESETS = preset_names()
 
 
 @pytest.mark.parametrize("name", PRESETS)
@@ -73,6 +74,24 @@ def bad(table):
      "netem.master_to_slave.delay.std_ms"),
     ({"netem": {"master_to_slave": {"delay": {"kind": "trace", "path": "/no/such"}}}},
      "netem.master_to_slave.delay.path"),
+    # Upper bounds the machine can honour (docs/security.md).
+    ({"regulator": {"cells": 1_000_000_000}}, "regulator.cells"),
+    ({"run": {"tick_ms": 0.05}}, "run.tick_ms"),
+    ({"run": {"duration_s": 1e9}}, "run.duration_s"),
+    ({"netem": {"master_to_slave": {"delay": {"kind": "constant", "delay_ms": 1e308}}}},
+     "netem.master_to_slave.delay.delay_ms"),
+    ({"netem": {"master_to_slave": {"delay": {"kind": "pareto", "shape": 0.001}}}},
+     "netem.master_to_slave.delay.shape"),
+    ({"netem": {"master_to_slave": {"rate_kbps": 1e-300}}}, "netem.master_to_slave.rate_kbps"),
+    ({"netem": {"master_to_slave": {"queue_limit": 10**12}}}, "netem.master_to_slave.queue_limit"),
+    ({"master": {"pid": {"kp": 1e300}}}, "master.pid.kp"),
+    ({"slave": {"mtc": {"k": 1e300}}}, "slave.mtc.k"),
+    ({"slave": {"load": {"kind": "gravity", "amplitude_Nm": 1e300}}}, "slave.load.amplitude_Nm"),
+    ({"master": {"reference": {"kind": "sine", "amplitude_rad": 1e300}}},
+     "master.reference.amplitude_rad"),
+    ({"plant": {"J": 1e-9}}, "plant.J"),
+    ({"plant": {"J": 1e-5}, "slave": {"rk4_substeps": 1}}, "slave.rk4_substeps"),
+    ({"run": {"seed": 2**64}}, "run.seed"),
 ])
 def test_a_bad_value_names_its_key(table, key):
     error = bad(table)
@@ -97,10 +116,57 @@ def test_unknown_preset_lists_the_presets():
         load_config("no-such-preset")
 
 
+def test_the_shared_base_is_not_a_preset():
+    assert "paper-base" not in PRESETS
+    with pytest.raises(ConfigError, match="is a base"):
+        load_config("paper-base")
+
+
+@pytest.mark.parametrize("text", ["a = " + "[" * 5000 + "]" * 5000,
+                                  "a = " + "[" * 40 + "]" * 40,
+                                  "[" + ".".join(["t"] * 40) + "]\nx = 1"])
+def test_deep_nesting_is_one_config_error_not_a_recursion_error(tmp_path, text):
+    path = tmp_path / "deep.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match="deep"):
+        load_config(path)
+
+
+def test_only_regular_files_of_a_sane_size_are_read(tmp_path):
+    import os
+
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo)
+    with pytest.raises(ConfigError, match="not a regular file"):
+        load_config(fifo)
+    big = tmp_path / "big.toml"
+    big.write_text("# " + "x" * (2 << 20))
+    with pytest.raises(ConfigError, match="over"):
+        load_config(big)
+
+
+def test_a_base_chain_is_bounded(tmp_path):
+    for i in range(20):
+        (tmp_path / f"c{i}.toml").write_text(f'base = "c{i + 1}.toml"\n')
+    (tmp_path / "c20.toml").write_text("")
+    with pytest.raises(ConfigError, match="base files"):
+        load_config(tmp_path / "c0.toml")
+    (tmp_path / "loop.toml").write_text('base = "loop.toml"\n')
+    with pytest.raises(ConfigError, match="includes itself"):
+        load_config(tmp_path / "loop.toml")
+
+
+def test_a_file_that_cannot_be_parsed_is_never_echoed(tmp_path):
+    secret = tmp_path / "secret.csv"
+    secret.write_text("t,theta\n0,0\nhunter2:x:0:0:hunter2:/home:/bin/bash\n")
+    with pytest.raises(ConfigError) as info:
+        load_config("paper-asp-noload", ['master.reference={kind="csv", path="%s"}' % secret])
+    assert info.value.key == "master.reference.path" and "hunter2" not in str(info.value)
+
 def test_resolved_config_round_trips_through_toml(tmp_path: Path):
     original = load_config("paper-smo-gravity", ['description="say \\"hi\\"\\nθ \\\\ end"'])
     assert "\n" in original.description and '"' in original.description
     path = tmp_path / "config.toml"
-    path.write_text(to_toml(as_table(original)))
+    path.write_text(to_toml(original.table()))
     assert load_config(path) == original
     assert "base" not in read_table(path)

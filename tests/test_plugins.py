@@ -7,7 +7,7 @@ import pytest
 
 from common.schema import ConfigError
 from master.ideal import ideal_trajectory
-from telemu.engine import simulate
+from telemu.virtual_driver import simulate
 from tests.conftest import preset
 
 EXAMPLE = ["master.configuration='plugin'", "master.plugin='master.example_plugin:SmithPD'",
@@ -17,10 +17,10 @@ EXAMPLE = ["master.configuration='plugin'", "master.plugin='master.example_plugi
 def test_the_example_plugin_runs_and_tracks_its_own_ideal_loop_exactly():
     config = preset("paper-asp-noload", "run.duration_s=10.0", *EXAMPLE)
     result = simulate(config)
-    r = np.array([row[2] for row in result.master_rows])
-    theta = np.array([row[5] for row in result.slave_rows])
+    r = np.array([row.r for row in result.master_rows])
+    theta = np.array([row.theta_act for row in result.slave_rows])
     L = config.control_ticks
-    ideal = ideal_trajectory(config, r)
+    ideal = ideal_trajectory(config.master_setup, r)
     assert np.ptp(ideal) > 1.0
     # A Smith predictor over the regulated delay: the delay-free loop, delayed (P1).
     assert np.max(np.abs(theta[L:] - ideal[:-L])) < 1e-6
@@ -39,10 +39,10 @@ def test_a_plugin_cannot_put_nan_or_too_much_current_on_the_wire():
     config = preset("paper-asp-noload", "run.duration_s=1.0", "master.configuration='plugin'",
                     "master.plugin='tests.test_plugins:NaNAfterAWhile'")
     result = simulate(config)
-    u = [row[5] for row in result.master_rows]
+    u = [row.u for row in result.master_rows]
     assert u[:100] == [7.5] * 100 and set(u[100:]) == {0.0}
-    assert result.master.controller.nonfinite == len(u) - 100
-    assert result.slave.inbox.rejected == {}  # every datagram was valid
+    assert result.master.stats()["nonfinite_u"] == len(u) - 100
+    assert result.slave.inbox.rejected() == {}  # every datagram was valid
 
 
 @pytest.mark.parametrize("spec", ["nope:X", "master.example_plugin:Nope", "no-colon", ":X"])
@@ -57,8 +57,20 @@ class NoUpdate:
         pass
 
 
-def test_a_plugin_without_update_is_refused():
-    config = preset("paper-asp-noload", "master.configuration='plugin'",
-                    "master.plugin='tests.test_plugins:NoUpdate'")
-    with pytest.raises(ConfigError, match="update"):
-        simulate(config)
+def test_a_plugin_without_update_is_refused_before_anything_runs():
+    with pytest.raises(ConfigError, match="update") as info:
+        preset("paper-asp-noload", "master.configuration='plugin'",
+               "master.plugin='tests.test_plugins:NoUpdate'")
+    assert info.value.key == "master.plugin"
+
+
+class FailsToBuild:
+    def __init__(self, setup):
+        raise RuntimeError("the plugin's own bug")
+
+
+def test_a_plugin_that_fails_to_build_is_a_config_error_naming_the_key():
+    with pytest.raises(ConfigError, match="the plugin's own bug") as info:
+        preset("paper-asp-noload", "master.configuration='plugin'",
+               "master.plugin='tests.test_plugins:FailsToBuild'")
+    assert info.value.key == "master.plugin"

@@ -1,4 +1,4 @@
-"""The paper's properties P1-P4 in virtual time (SPEC §7), and determinism (SPEC §10)."""
+"""The paper's properties P1-P4 in virtual time, and determinism and replay."""
 
 import filecmp
 
@@ -6,17 +6,18 @@ import numpy as np
 import pytest
 
 from master.ideal import ideal_trajectory
-from telemu.engine import simulate
-from telemu.sim import columns, replay, summarize, write_run
-from master.core import COLUMNS as MASTER_COLUMNS
-from slave.core import COLUMNS as SLAVE_COLUMNS
+from telemu.replay import replay_run
+from telemu.rundir import write_virtual_run
+from telemu.virtual_driver import simulate
 from tests.conftest import preset
 
 
 def trajectories(result):
-    m = columns(result.master_rows, MASTER_COLUMNS)
-    s = columns(result.slave_rows, SLAVE_COLUMNS)
-    return m, s
+    return result.columns("master"), result.columns("slave")
+
+
+def summarize(result):
+    return result.summary()
 
 
 @pytest.mark.parametrize("configuration", ["asp", "smo", "sp"])
@@ -26,7 +27,7 @@ def test_p1_perfect_tracking_of_the_delayed_ideal_loop(configuration):
     result = simulate(config)
     m, s = trajectories(result)
     L = config.control_ticks
-    ideal = ideal_trajectory(config, m["r"])
+    ideal = ideal_trajectory(config.master_setup, m["r"])
     assert np.ptp(ideal) > 1.5  # the reference really moves the arm both ways
     error = s["theta_act"][L:] - ideal[:-L]
     assert np.max(np.abs(error)) < 1e-6
@@ -72,7 +73,7 @@ def _smo_offset(c):
     result = simulate(config)
     m, s = trajectories(result)
     L = config.control_ticks
-    ideal = ideal_trajectory(config, m["r"])
+    ideal = ideal_trajectory(config.master_setup, m["r"])
     observer = result.master.controller.observer
     observer_error = abs(m["y_fb"][-1] - observer.theta)
     return s["theta_act"][L:] - ideal[:-L], observer_error
@@ -114,8 +115,9 @@ def test_actual_state_feedback_is_available_to_every_configuration():
 
 def test_same_seed_same_run_to_the_last_bit(tmp_path):
     config = preset("paper-smo-gravity", "run.duration_s=5.0", "netem.master_to_slave.loss.p=0.2")
-    write_run(simulate(config), tmp_path / "a")
-    write_run(simulate(config), tmp_path / "b")
+    for name in ("a", "b"):
+        (tmp_path / name).mkdir()
+        write_virtual_run(simulate(config), tmp_path / name)
     for name in ("master.csv", "slave.csv", "netem.csv", "master_arrivals.csv",
                  "slave_arrivals.csv", "summary.json",
                  "config.toml"):
@@ -126,27 +128,28 @@ def test_other_seeds_other_fates_same_trajectory_under_p1():
     runs = [simulate(preset("paper-asp-noload", "run.duration_s=5.0", f"run.seed={seed}"))
             for seed in (1, 2)]
     assert runs[0].fates != runs[1].fates
-    theta = [np.array([r[5] for r in run.slave_rows]) for run in runs]
+    theta = [np.array([r.theta_act for r in run.slave_rows]) for run in runs]
     assert np.array_equal(theta[0], theta[1])
 
 
 def test_replaying_a_recorded_run_reproduces_it(tmp_path):
-    from common.config import load_config
+    from telemu.config import load_config
 
     config = preset("paper-asp-gravity", "run.duration_s=5.0", "netem.master_to_slave.loss.p=0.3",
                     "netem.slave_to_master.loss.p=0.85")
-    write_run(simulate(config), tmp_path / "run")
-    result, gap = replay(tmp_path / "run", load_config(tmp_path / "run" / "config.toml"))
-    assert gap == 0.0
+    (tmp_path / "run").mkdir()
+    write_virtual_run(simulate(config), tmp_path / "run")
+    replayed = replay_run(tmp_path / "run", load_config(tmp_path / "run" / "config.toml"))
+    assert replayed.gap_rad == 0.0 and replayed.mismatch_count == 0
     # Heavy loss did cause underruns, and the replay saw the same ones.
-    assert result.master.regulator.stats.underruns > 0
+    assert replayed.run.master.regulator.stats.underruns > 0
 
 
 def _window_rms(config):
     result = simulate(config)
     m, s = trajectories(result)
     L = config.control_ticks
-    e = s["theta_act"][L:] - ideal_trajectory(config, m["r"])[:-L]
+    e = s["theta_act"][L:] - ideal_trajectory(config.master_setup, m["r"])[:-L]
     windows = [e[i:i + 10_000] for i in range(0, len(e) - 9_999, 10_000)]
     return [float(np.sqrt(np.mean(w * w))) for w in windows], summarize(result)
 
@@ -169,7 +172,7 @@ def test_p1_survives_duplication_corruption_and_bursty_loss():
     result = simulate(config)
     m, s = trajectories(result)
     L = config.control_ticks
-    ideal = ideal_trajectory(config, m["r"])
+    ideal = ideal_trajectory(config.master_setup, m["r"])
     assert np.max(np.abs(s["theta_act"][L:] - ideal[:-L])) < 1e-6
     d = summarize(result)["directions"]["master_to_slave"]
     assert d["underruns"] == 0 and d["lost"] > 500 and d["rescued"] > 500

@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 from rich.cells import cell_len
 
-from common.config import load_config
-from common.recording import read_csv_columns
+from common.recording import read_columns
+from telemu.config import load_config
 from master.ideal import ideal_trajectory
 
 DURATION_S = 6.0
@@ -44,7 +44,7 @@ def p1_run(tmp_path_factory):
 
 
 def columns(run: Path):
-    return read_csv_columns(run / "master.csv"), read_csv_columns(run / "slave.csv")
+    return read_columns(run / "master.csv"), read_columns(run / "slave.csv")
 
 
 def test_every_played_sample_is_exactly_L_ticks_old(p1_run):
@@ -64,7 +64,7 @@ def test_every_played_sample_is_exactly_L_ticks_old(p1_run):
     for d in summary["directions"].values():
         assert d["underruns"] == 0 and d["lost"] == 0 and d["sent"] == n
     # The network really was random: delays spread over 100-400 ms, packets overtook.
-    fates = read_csv_columns(run / "netem.csv")
+    fates = read_columns(run / "netem.csv")
     delivered = fates["outcome"] == "delivered"
     assert set(fates["outcome"]) <= {"delivered", "undelivered"}  # in flight at the end
     delay_ms = (fates["released_ns"] - fates["arrival_ns"])[delivered] / 1e6
@@ -77,7 +77,7 @@ def test_real_time_trajectory_is_the_delayed_ideal_loop(p1_run):
     m, s = columns(run)
     config = load_config(run / "config.toml")
     L = config.control_ticks
-    ideal = ideal_trajectory(config, m["r"])
+    ideal = ideal_trajectory(config.master_setup, m["r"])
     assert np.ptp(ideal) > 0.5
     assert np.max(np.abs(s["theta_act"][L:] - ideal[:-L])) < 1e-6
 
@@ -90,8 +90,8 @@ def test_replay_reproduces_the_real_time_run(p1_run, tmp_path):
     assert done.returncode == 0, done.stderr
     gap = float(done.stdout.split("recorded| = ")[1].split()[0])
     assert gap < 1e-9
-    replayed = read_csv_columns(tmp_path / "replay" / "slave.csv")
-    recorded = read_csv_columns(run / "slave.csv")
+    replayed = read_columns(tmp_path / "replay" / "slave.csv")
+    recorded = read_columns(run / "slave.csv")
     assert len(replayed["k"]) == len(recorded["k"])
 
 
@@ -176,9 +176,7 @@ def kill_and_restart(run: Path, name: str, pause_s: float, out: Path) -> subproc
     info = json.loads((run / "processes.json").read_text())
     os.kill(info[name], signal.SIGKILL)
     time.sleep(pause_s)
-    command = info["commands"][name]
-    at = command.index("--parent-pid")
-    command = command[:at] + command[at + 2:]
+    command = info["restart_commands"][name]
     command[command.index("--out") + 1] = str(out)
     return subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
@@ -278,7 +276,7 @@ def test_the_operator_at_the_keyboard_drives_r_and_the_run_still_replays(tmp_pat
     assert "reference: KEYBOARD" in shown
     summary = json.loads((run / "summary.json").read_text())
     assert summary["stopped_by"] == "keyboard" and set(summary["exit_codes"].values()) == {0}
-    m = read_csv_columns(run / "master.csv")
+    m = read_columns(run / "master.csv")
     # The operator took r over where it was and moved it up by 5 x 0.1 rad, then held it.
     held = m["r"][-200:]
     assert np.all(held == held[0])
@@ -343,8 +341,7 @@ def test_netem_impairments_change_live_through_the_control_endpoint(tmp_path):
     run = tmp_path / "run"
     proc = launch(run, "paper-asp-noload", "--duration", "7")
     _wait_for_ticks(run, "slave", 1500)
-    commands = json.loads((run / "processes.json").read_text())["commands"]["netem"]
-    address = commands[commands.index("--control") + 1]
+    address = f"127.0.0.1:{json.loads((run / 'processes.json').read_text())['ports']['netem_control']}"
 
     def ctl(*args):
         done = subprocess.run([sys.executable, "-m", "telemu.cli", "ctl", address, *args],
@@ -362,7 +359,7 @@ def test_netem_impairments_change_live_through_the_control_endpoint(tmp_path):
     assert code == 0
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 0, stderr
-    states = read_csv_columns(run / "slave.csv")["state"]
+    states = read_columns(run / "slave.csv")["state"]
     # Running, then held while nothing arrived, then running again once samples flowed.
     assert state_changes(states) == ["RUNNING", "SAFE_HOLD", "RUNNING"]
 
@@ -420,7 +417,7 @@ def test_a_killed_master_leaves_the_slave_holding_and_a_restarted_one_is_followe
     finally:
         if master.poll() is None:
             master.kill()
-    states = read_csv_columns(run / "slave.csv")["state"]
+    states = read_columns(run / "slave.csv")["state"]
     assert state_changes(states) == ["RUNNING", "SAFE_HOLD", "RUNNING"]
     stats = json.loads((run / "slave_stats.json").read_text())
     assert stats["resyncs"] == 1 and stats["ticks"] == 8000  # a new master session, followed

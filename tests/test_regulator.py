@@ -144,10 +144,11 @@ def test_occupancy_counts_samples_waiting():
     assert reg.stats.occupancy == 9
 
 
-def test_reset_forgets_everything():
+def test_reset_forgets_every_sample_but_keeps_the_run_s_counts():
     reg, _ = run(constant_delay(600, 10), 600)
+    played = reg.stats.played
     reg.reset()
-    assert reg.stats.played == 0 and reg.stats.occupancy == 0
+    assert reg.stats.occupancy == 0 and reg.stats.played == played > 0
     assert reg.play(L + 1).underrun  # nothing stored for sample 1 any more
 
 

@@ -69,4 +69,18 @@ def test_lateness_counts_overruns_and_summarises():
         stats.add(v)
     assert stats.overruns == 1 and len(stats) == 4
     summary = stats.summary_us()
-    assert summary["max"] == 1500.0 and summary["p50"] == 2.5 and summary["count"] == 4
+    # Percentiles come from the fixed-size histogram: never below the truth, at most 0.8 % above.
+    assert summary["max"] == 1500.0 and summary["count"] == 4
+    assert 2.0 <= summary["p50"] <= 2.0 * 1.008 and 1500.0 * 0.992 <= summary["p99"] <= 1500.0
+    assert summary["mean"] == pytest.approx((1 + 2 + 3 + 1500) / 4)
+
+
+def test_lateness_memory_is_flat_however_many_events():
+    import sys
+
+    stats = Lateness(period_ns=1_000_000)
+    for v in range(200_000):
+        stats.add(v * 37 % 5_000_000)
+    assert len(stats.histogram.counts) == len(Lateness(1).histogram.counts)
+    assert len(stats._recent) == 1000 and stats.histogram.count == 200_000
+    assert sys.getsizeof(stats.histogram.counts) < 100_000

@@ -1,4 +1,4 @@
-"""Operator references against their closed forms (SPEC §6)."""
+"""Operator references (master/references.py) against their closed forms."""
 
 import math
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from common.schema import ConfigError, build
-from master.operator import (Chirp, CsvReference, RecordedReference, Reference, Sine, StepSequence,
+from master.references import (Chirp, CsvReference, RecordedReference, Reference, Sine, StepSequence,
                              Trapezoid, Waypoints)
 
 

@@ -1,12 +1,14 @@
-"""The netem core: fates against their distributions, ordering policies, seeds (SPEC §8)."""
+"""One netem direction (netem/link.py): fates against their distributions, ordering, seeds."""
 
 import numpy as np
 import pytest
 from scipy import stats
 
 from common import codec
-from netem.core import DELIVERED, LOST, Link, LinkConfig
-from netem.models import BernoulliLoss, ConstantDelay, UniformDelay
+from netem.config import LinkConfig
+from netem.link import Link, Outcome
+from netem.models import (BernoulliLoss, ConstantDelay, GilbertElliottLoss, NormalDelay, ParetoDelay,
+                          TraceDelay, UniformDelay)
 
 MS = 1_000_000
 
@@ -16,7 +18,7 @@ def packets(n):
 
 
 def run_link(config, n=5000, seed=7, spacing_ns=MS):
-    link = Link(config, seed)
+    link = Link("master_to_slave", config, seed)
     released = []
     for i, p in enumerate(packets(n)):
         now = i * spacing_ns
@@ -28,7 +30,7 @@ def run_link(config, n=5000, seed=7, spacing_ns=MS):
 
 def delays_ms(link):
     """The drawn delays: scheduled release minus arrival."""
-    return np.array([(f[3] - f[2]) / MS for f in link.fates if f[5] == DELIVERED])
+    return np.array([(f.scheduled_ns - f.arrival_ns) / MS for f in link.fates if f.outcome == Outcome.DELIVERED])
 
 
 def test_uniform_delay_follows_its_cdf():
@@ -47,7 +49,7 @@ def test_constant_delay_is_exact():
 def test_bernoulli_loss_rate_is_binomial(p):
     n = 4000
     link, released = run_link(LinkConfig(loss=BernoulliLoss(p)), n=n)
-    lost = sum(f[5] == LOST for f in link.fates)
+    lost = sum(f.outcome == Outcome.LOST for f in link.fates)
     assert lost + len(released) == n and link.stats.lost == lost
     if 0 < p < 1:
         assert stats.binomtest(lost, n, p).pvalue > 1e-3
@@ -65,14 +67,14 @@ def test_allow_lets_packets_overtake_and_fifo_does_not():
 
 
 def test_never_released_before_its_scheduled_time():
-    link = Link(LinkConfig(), 3)
+    link = Link("master_to_slave", LinkConfig(), 3)
     for i, p in enumerate(packets(500)):
         link.submit(p, i * MS)
     now = 0
     while link.next_release_ns() is not None:
         now += 137_000  # polled at odd times
         link.release_due(now)
-    assert all(f[4] >= f[3] for f in link.fates)
+    assert all(f.released_ns >= f.scheduled_ns for f in link.fates)
 
 
 def test_same_seed_same_fates_and_another_seed_other_fates():
@@ -82,10 +84,7 @@ def test_same_seed_same_fates_and_another_seed_other_fates():
     assert a.fates == b.fates and a.fates != c.fates
 
 
-# --- the rest of SPEC §8's impairments --------------------------------------------------
-
-from netem.models import GilbertElliottLoss, NormalDelay, ParetoDelay, TraceDelay  # noqa: E402
-from netem.core import CORRUPTED, DROPPED, DUPLICATE  # noqa: E402
+# --- the other impairments ------------------------------------------------------------------
 
 
 def test_normal_delay_follows_its_truncated_cdf():
@@ -107,13 +106,13 @@ def test_trace_delay_replays_the_file_in_order_and_cycles(tmp_path):
     path = tmp_path / "delays.csv"
     path.write_text("delay_ms\n# from a capture\n120\n380.5\n0\n")
     link, _ = run_link(LinkConfig(delay=TraceDelay(str(path))), n=7)
-    in_arrival_order = [(f[3] - f[2]) / MS for f in sorted(link.fates)]
+    in_arrival_order = [(f.scheduled_ns - f.arrival_ns) / MS for f in sorted(link.fates)]
     assert in_arrival_order == [120.0, 380.5, 0.0, 120.0, 380.5, 0.0, 120.0]
 
 
 def test_delay_correlation_is_the_lag_one_autocorrelation():
     link, _ = run_link(LinkConfig(delay=UniformDelay(100.0, 400.0), delay_correlation=0.8), n=20000)
-    d = np.array([(f[3] - f[2]) / MS for f in sorted(link.fates)])
+    d = np.array([(f.scheduled_ns - f.arrival_ns) / MS for f in sorted(link.fates)])
     assert np.corrcoef(d[:-1], d[1:])[0, 1] == pytest.approx(0.8, abs=0.02)
     assert d.mean() == pytest.approx(250.0, abs=5.0)
 
@@ -121,27 +120,27 @@ def test_delay_correlation_is_the_lag_one_autocorrelation():
 def test_gilbert_elliott_loss_has_its_mean_and_its_bursts():
     model = GilbertElliottLoss(p=0.02, r=0.25)
     link, _ = run_link(LinkConfig(loss=model), n=100_000)
-    lost = np.array([f[5] == LOST for f in sorted(link.fates)])
+    lost = np.array([f.outcome == Outcome.LOST for f in sorted(link.fates)])
     assert lost.mean() == pytest.approx(model.mean_loss, rel=0.1)  # 0.074
     starts = np.flatnonzero(lost[1:] & ~lost[:-1])
     ends = np.flatnonzero(~lost[1:] & lost[:-1])
     bursts = ends[ends > starts[0]][:len(starts) - 1] - starts[:len(starts) - 1]
     assert bursts.mean() == pytest.approx(1 / model.r, rel=0.1)  # Gilbert: mean burst 1/r
     bernoulli, _ = run_link(LinkConfig(loss=BernoulliLoss(model.mean_loss)), n=100_000)
-    b_lost = np.array([f[5] == LOST for f in sorted(bernoulli.fates)])
+    b_lost = np.array([f.outcome == Outcome.LOST for f in sorted(bernoulli.fates)])
     assert np.mean(b_lost[1:] & b_lost[:-1]) < np.mean(lost[1:] & lost[:-1]) / 5
 
 
 def test_duplicates_get_their_own_delay_and_corruption_flips_one_bit():
     link, released = run_link(LinkConfig(duplicate=0.2, corrupt=0.1), n=5000)
-    outcomes = [f[5] for f in link.fates]
+    outcomes = [f.outcome for f in link.fates]
     assert stats.binomtest(link.stats.duplicated, 5000, 0.2).pvalue > 1e-3
     # A copy that was also corrupted is logged as corrupted.
-    assert outcomes.count(DUPLICATE) <= link.stats.duplicated
+    assert outcomes.count(Outcome.EXTRA_COPY) <= link.stats.duplicated
     assert len(released) == 5000 + link.stats.duplicated
     originals = {codec.peek_seq(p): p for p in packets(5000)}
     corrupted = [p for p in released if p != originals.get(codec.peek_seq(p))]
-    assert len(corrupted) == link.stats.corrupted == outcomes.count(CORRUPTED) > 300
+    assert len(corrupted) == link.stats.corrupted == outcomes.count(Outcome.CORRUPTED) > 300
     for p in corrupted:  # the codec's CRC catches every one
         assert isinstance(codec.decode(p), codec.Rejection)
 
@@ -151,8 +150,8 @@ def test_rate_limit_serialises_packets_and_drops_at_the_queue_limit():
     rate_kbps = size * 8 / 2.0  # two milliseconds per packet
     config = LinkConfig(delay=ConstantDelay(10.0), rate_kbps=rate_kbps, queue_limit=50)
     link, _ = run_link(config, n=1000)  # one packet per ms: twice the rate
-    released = sorted(f[3] for f in link.fates if f[5] == DELIVERED)
+    released = sorted(f.scheduled_ns for f in link.fates if f.outcome == Outcome.DELIVERED)
     assert np.all(np.diff(released) == 2_000_000)
-    dropped = sum(f[5] == DROPPED for f in link.fates)
+    dropped = sum(f.outcome == Outcome.DROPPED for f in link.fates)
     assert dropped == link.stats.dropped and 400 < dropped < 550
     assert len(released) + dropped == 1000
