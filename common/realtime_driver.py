@@ -138,15 +138,16 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
             side_counts.update(side.stats())
         stats = {
             **core.stats(), "name": name, "ticks": k, "rows": rows.rows,
-            "stopped_by": failure and "disk" or shutdown.reason or "duration", "failure": failure,
+            "stopped_by": "failure" if failure else shutdown.reason or "duration", "failure": failure,
             "epoch_ns": t0, "clock": wire.clock_name, "lateness_us": lateness.summary_us(),
             "overruns": lateness.overruns, "cpu_s": cpu, "wall_s": wall, **counts, **side_counts,
         }
         try:
             rec.write_json(wire.out / f"{name}_stats.json", stats)
         except OSError as e:
-            failure = failure or f"cannot write {name}_stats.json: {e.strerror or e}"
-            say(wire.prog, failure)
+            if not failure:
+                failure = f"cannot write {name}_stats.json: {e.strerror or e}"
+                say(wire.prog, failure)
         telemetry.send({"p": name, "event": "done", "ticks": k})
         telemetry.close()
         sock.close()

@@ -97,6 +97,7 @@ class BadRunFile(ValueError):
 def read_columns(path: Path, names: Sequence[str] | None = None) -> dict[str, np.ndarray]:
     """Columns of a CSV written by telemu, streamed: numbers as float64 (exact, written with
     repr), text as object arrays of a few shared strings. Only `names` are kept (all when None).
+    A torn last row, as a full disk leaves, is left out; a torn row anywhere else is an error.
     """
     try:
         with open(path, newline="") as f:
@@ -112,9 +113,13 @@ def read_columns(path: Path, names: Sequence[str] | None = None) -> dict[str, np
             numeric: list[bool | None] = [None] * len(wanted)
             values: list[Any] = [None] * len(wanted)
             texts: list[dict[str, str]] = [{} for _ in wanted]
+            torn = None
             for line, row in enumerate(reader, start=2):
+                if torn is not None:
+                    raise BadRunFile(f"{path}, line {torn}: {len(row)} fields, expected {len(header)}")
                 if len(row) != len(header):
-                    raise BadRunFile(f"{path}, line {line}: {len(row)} fields, expected {len(header)}")
+                    torn = line  # fine only as the last line: a run stopped mid-row (a full disk)
+                    continue
                 for i, at in enumerate(where):
                     cell = row[at]
                     if numeric[i] is None:

@@ -188,8 +188,9 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
         try:
             rec.write_json(out / "netem_stats.json", stats)
         except OSError as e:
-            failure = failure or f"cannot write netem_stats.json: {e.strerror or e}"
-            say(prog, failure)
+            if not failure:
+                failure = f"cannot write netem_stats.json: {e.strerror or e}"
+                say(prog, failure)
         telemetry.send({"p": "netem", "event": "done"})
         telemetry.close()
         wires.close()

@@ -12,7 +12,10 @@ from common.process import StartupError
 from common.recording import BadRunFile
 from common.schema import ConfigError
 
-EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+EXIT_STOPPED = {"SIGINT": 128 + 2, "SIGTERM": 128 + 15}
+"""A run ended by a signal exits as shells expect of a command the signal stopped (docs/realtime.md);
+its files are complete all the same."""
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
@@ -82,11 +85,15 @@ def cmd_run(args: argparse.Namespace) -> int:
                                  f"{summary['duration_s']:.1f} s in real time "
                                  f"(stopped by {summary['stopped_by']})")
     print(f"run directory: {out}")
+    for warning in summary.get("warnings", []):
+        print(f"telemu: {warning}", file=sys.stderr)
     failed = {n: c for n, c in summary["exit_codes"].items() if c != 0}
     if failed:
         print(f"telemu: processes exited abnormally: {failed}; see {out}/*.log", file=sys.stderr)
         return EXIT_FAILED
-    return EXIT_OK
+    if summary.get("warnings"):
+        return EXIT_FAILED
+    return EXIT_STOPPED.get(summary["stopped_by"], EXIT_OK)
 
 
 def cmd_report(args: argparse.Namespace) -> int:

@@ -29,6 +29,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from rich.console import Console
 from rich.live import Live
 
@@ -283,14 +284,15 @@ async def launch(config: Config, run_dir: Path, headless: bool, argv: list[str],
         sockets.keyboard.close()
 
     exit_codes = {n: p.returncode for n, p in procs.items()}
-    summary = realtime_summary(config, run_dir, exit_codes)
-    summary["stopped_by"] = stop_reason["why"]
-    summary["telemetry_rejected"] = protocol.bad
-    summary["dashboard"] = dashboard_text(board)
     for name, code in exit_codes.items():
         if code != 0 and outputs[name].tail:
             print(f"telemu: {name} exited with {code}; its last words:\n  "
                   + "\n  ".join(outputs[name].tail), file=sys.stderr)
+    summary = realtime_summary(config, run_dir, exit_codes)
+    ended_early = any(exit_codes[n] != 0 for n in ("master", "slave"))
+    summary["stopped_by"] = stop_reason["why"] if stop.is_set() or not ended_early else "process failure"
+    summary["telemetry_rejected"] = protocol.bad
+    summary["dashboard"] = dashboard_text(board)
     try:
         (run_dir / "dashboard.txt").write_text(summary.pop("dashboard"))
         rec.write_json(run_dir / rec.SUMMARY_JSON, summary)
@@ -340,8 +342,14 @@ def realtime_summary(config: Config, run_dir: Path, exit_codes: dict[str, int]) 
     """summary.json of a real-time run: metrics from the CSVs, counts from each process's stats."""
     stats = _stats(run_dir)
     netem = stats.get("netem")
-    master = rec.read_columns(run_dir / rec.MASTER_CSV, MASTER_COLUMNS)
-    slave = rec.read_columns(run_dir / rec.SLAVE_CSV, SLAVE_COLUMNS)
+    warnings = []
+    try:
+        master = rec.read_columns(run_dir / rec.MASTER_CSV, MASTER_COLUMNS)
+        slave = rec.read_columns(run_dir / rec.SLAVE_CSV, SLAVE_COLUMNS)
+    except rec.BadRunFile as e:  # e.g. a process died before writing its header
+        warnings.append(f"no trajectory metrics: {e}")
+        master = {"r": np.zeros(0), "state": np.zeros(0, dtype=object)}
+        slave = {"theta_act": np.zeros(0), "theta_model": np.zeros(0), "state": np.zeros(0, dtype=object)}
     ticks = {n: stats[n]["ticks"] if n in stats else _rows(run_dir / f"{n}.csv") for n in ("master", "slave")}
     summary = summarize(config, master, slave, stats, netem.get("links") if netem else None, ticks["slave"])
     for d in DIRECTIONS:
@@ -361,15 +369,19 @@ def realtime_summary(config: Config, run_dir: Path, exit_codes: dict[str, int]) 
     if netem:
         summary["netem_release_lateness_us"] = netem["release_lateness_us"]
         summary["netem_early_releases"] = netem["early"]
-    warnings = []
+    for n in PROCESSES:
+        if n not in stats:
+            warnings.append(f"{n} left no stats ({summary['processes'][n]['stopped_by']}): "
+                            "its counts are missing from this summary")
+    late = []
     for n in ("master", "slave"):
         done, over = ticks[n], summary["overruns"].get(n, 0)
         if done and over > OVERRUN_LIMIT * done:
-            warnings.append(f"{n}: {over} of {done} ticks ({100 * over / done:.1f} %) started a whole "
-                            f"tick late: this machine could not hold tick_ms = {config.run.tick_ms:g}, "
-                            "so the run was not real time")
-    summary["realtime_ok"] = not warnings
-    summary["warnings"] = warnings
+            late.append(f"{n}: {over} of {done} ticks ({100 * over / done:.1f} %) started a whole "
+                        f"tick late: this machine could not hold tick_ms = {config.run.tick_ms:g}, "
+                        "so the run was not real time")
+    summary["realtime_ok"] = not late
+    summary["warnings"] = warnings + late
     return summary
 
 

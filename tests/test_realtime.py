@@ -151,7 +151,7 @@ def test_a_signal_ends_the_run_with_complete_files(tmp_path, sig):
     _wait_for_ticks(run, "slave", 1500)
     proc.send_signal(sig)
     stdout, stderr = proc.communicate(timeout=30)
-    assert proc.returncode == 0, stderr
+    assert proc.returncode == 128 + sig, stderr  # 130 for Ctrl-C, as shells report it
     summary = json.loads((run / "summary.json").read_text())
     assert summary["stopped_by"] == signal.Signals(sig).name
     assert set(summary["exit_codes"].values()) == {0}
