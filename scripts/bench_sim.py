@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from telemu.config import load_config  # noqa: E402
 from telemu.virtual_driver import simulate  # noqa: E402
-from telemu.rundir import write_virtual_run  # noqa: E402
+from telemu.rundir import simulate_into  # noqa: E402
 
 
 def main() -> int:
@@ -45,10 +45,11 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.repeat):
             start = time.perf_counter()
-            result = simulate(config)
+            simulate(config)
             engine.append(time.perf_counter() - start)
             (Path(tmp) / f"run{i}").mkdir()
-            write_virtual_run(result, Path(tmp) / f"run{i}")
+            start = time.perf_counter()
+            simulate_into(Path(tmp) / f"run{i}", config)
             total.append(time.perf_counter() - start)
             start = time.perf_counter()
             subprocess.run([sys.executable, "-m", "telemu.cli", "sim", args.preset, "--duration",

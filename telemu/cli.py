@@ -35,7 +35,6 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from telemu import rundir
     from telemu.config import load_config
     from telemu.report import print_summary
-    from telemu.virtual_driver import simulate
 
     if args.replay is not None:
         from telemu.replay import replay_run
@@ -46,8 +45,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         config = load_config(run_dir / CONFIG_TOML, args.overrides)
         out = args.out or run_dir.parent / f"{run_dir.name}-replay"
         rundir.prepare(out, args.force)
-        replayed, elapsed = _timed(replay_run, run_dir, config)
-        rundir.write_virtual_run(replayed.run, out, mode="replay")
+        replayed, elapsed = _timed(replay_run, run_dir, config, out)
         print(f"replayed {run_dir} in {elapsed:.2f} s: "
               f"max |theta_act - recorded| = {replayed.gap_rad:.3e} rad")
         if replayed.mismatch_count:
@@ -58,8 +56,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     config = load_config(args.config, overrides_from(args))
     out = args.out or rundir.default_out(str(args.config or "paper-asp-noload"), "sim")
     rundir.prepare(out, args.force)
-    run, elapsed = _timed(simulate, config)
-    summary = rundir.write_virtual_run(run, out)
+    (_, summary), elapsed = _timed(rundir.simulate_into, out, config)
     print_summary(summary, title=f"telemu sim: {config.master.configuration}, "
                                  f"{config.run.duration_s:g} s in {elapsed:.2f} s "
                                  f"({config.run.duration_s / elapsed:.0f}x real time)")

@@ -13,7 +13,7 @@ directory), or a replayed datagram whose fate differs from the recorded one.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -34,51 +34,65 @@ class Replayed:
     """The largest |theta_act| difference from the recording over the common ticks."""
     ticks: dict[str, int]
     """Ticks replayed per side: those recorded."""
-    mismatches: list[str] = field(default_factory=list)
-    """Arrivals whose replayed fate differs from the recorded one (the first few)."""
-    mismatch_count: int = 0
+
+    @property
+    def mismatch_count(self) -> int:
+        """Arrivals whose replayed fate differs from the recorded one."""
+        return self.run.mismatch_count
+
+    @property
+    def mismatches(self) -> list[str]:
+        return self.run.mismatches
 
 
-def _sessions(run_dir: Path) -> dict[str, int]:
+def _recorded_sessions(run_dir: Path) -> dict[str, int | None]:
+    """The master's and slave's sessions as meta.json has them (None where a process left no stats)."""
     try:
-        meta = json.loads((run_dir / rec.META_JSON).read_text())
-        sessions = meta["sessions"]
-        return {n: int(sessions[n]) for n in ("master", "slave")}
-    except (OSError, ValueError, KeyError, TypeError):
-        raise NotReplayable(f"{run_dir / rec.META_JSON} has no master and slave sessions") from None
+        sessions = json.loads((run_dir / rec.META_JSON).read_text())["sessions"]
+        return {n: int(sessions[n]) if isinstance(sessions.get(n), int) else None
+                for n in ("master", "slave")}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {"master": None, "slave": None}
 
 
-def replay_run(run_dir: Path, config: Config) -> Replayed:
-    """Replay `run_dir` under `config` (its own config.toml)."""
-    sessions = _sessions(run_dir)
-    master = rec.read_columns(run_dir / rec.MASTER_CSV, ("r",))
-    slave = rec.read_columns(run_dir / rec.SLAVE_CSV, ("theta_act",))
-    ticks = {"master": len(master["r"]), "slave": len(slave["theta_act"])}
-    recorded: dict[str, dict[str, np.ndarray]] = {}
-    deliveries = {}
+def load_deliveries(run_dir: Path) -> tuple[dict[str, Deliveries], dict[str, int]]:
+    """Per receiver, the datagrams that reached its regulator, from the arrival logs; and each
+    sender's session (from meta.json, else from the first datagram the other side accepted)."""
+    sessions = _recorded_sessions(run_dir)
+    out = {}
     for receiver, sender in (("slave", "master"), ("master", "slave")):
         log = rec.read_columns(run_dir / rec.ARRIVALS_CSV[receiver], ARRIVAL_COLUMNS)
-        recorded[receiver] = log
         delivered = np.isin(log["status"], list(DELIVERED))
-        foreign = set(log["session"][delivered].astype(np.int64).tolist()) - {sessions[sender]}
+        seen = log["session"][delivered].astype(np.int64)
+        if sessions[sender] is None:
+            sessions[sender] = int(seen[0]) if len(seen) else 0
+        foreign = set(seen.tolist()) - {sessions[sender]}
         if foreign:
             raise NotReplayable(
                 f"the {sender} restarted during the run (its datagrams came from sessions "
                 f"{sorted({sessions[sender], *foreign})}); the new {sender}'s rows are not in "
                 f"this run directory, so the run cannot be replayed exactly")
-        deliveries[receiver] = Deliveries(log["tick"][delivered].astype(np.int64).tolist(),
-                                          log["seq"][delivered].astype(np.int64).tolist())
-    result = replay(config, deliveries, ticks, sessions, RecordedReference(master["r"], config.T))
-    mine = np.array([row.theta_act for row in result.slave_rows])
-    n = min(len(mine), ticks["slave"])
-    gap = float(np.max(np.abs(mine[:n] - slave["theta_act"][:n]))) if n else 0.0
-    out = Replayed(result, gap, ticks)
-    for receiver, log in recorded.items():
-        statuses = log["status"][np.isin(log["status"], list(DELIVERED))]
-        for arrival, status in zip(result.arrivals[receiver], statuses):
-            if arrival.status != status:
-                out.mismatch_count += 1
-                if len(out.mismatches) < 5:
-                    out.mismatches.append(f"{receiver} tick {arrival.tick}, seq {arrival.seq}: "
-                                          f"recorded {status}, replayed {arrival.status}")
-    return out
+        out[receiver] = Deliveries(log["tick"][delivered].astype(np.int64),
+                                   log["seq"][delivered].astype(np.int64), log["status"][delivered])
+    return out, sessions  # type: ignore[return-value]
+
+
+def replay_run(run_dir: Path, config: Config, out: Path | None = None) -> Replayed:
+    """Replay `run_dir` under `config` (its own config.toml), into run directory `out` if given."""
+    from telemu.rundir import simulate_into
+
+    deliveries, sessions = load_deliveries(run_dir)
+    master = rec.read_columns(run_dir / rec.MASTER_CSV, ("r",))
+    ticks = {"master": len(master["r"]), "slave": len(rec.read_columns(run_dir / rec.SLAVE_CSV, ("k",))["k"])}
+    reference = RecordedReference(master["r"], config.T)
+    del master
+    kwargs = dict(deliveries=deliveries, ticks=ticks, sessions=sessions, reference=reference)
+    if out is None:
+        result = replay(config, **kwargs)
+    else:
+        result, _ = simulate_into(out, config, mode="replay", run=replay, **kwargs)
+    mine = result.columns("slave")["theta_act"]
+    recorded = rec.read_columns(run_dir / rec.SLAVE_CSV, ("theta_act",))["theta_act"]
+    n = min(len(mine), len(recorded))
+    gap = float(np.max(np.abs(mine[:n] - recorded[:n]))) if n else 0.0
+    return Replayed(result, gap, ticks)

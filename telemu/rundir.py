@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import datetime
 import platform
+import shutil
 import sys
+from array import array
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +23,7 @@ from netem.link import Fate
 from slave.core import SlaveRow
 from telemu import __version__
 from telemu.config import Config
-from telemu.virtual_driver import VirtualRun
+from telemu.virtual_driver import simulate
 
 WRITTEN = ("*.csv", "*.json", "*.log", "*.png", "config.toml", "dashboard.txt")
 """What telemu writes into a run directory: what --force clears first."""
@@ -76,28 +78,71 @@ def meta(config: Config, mode: str, seeds: dict[str, int], sessions: dict[str, A
     }
 
 
-def write_virtual_run(run: VirtualRun, run_dir: Path, mode: str = "sim") -> dict[str, Any]:
-    """Write the whole run directory of a finished virtual-time run; returns the summary."""
-    config = run.config
+class RunDirSink:
+    """A virtual run's records, written into its run directory as they come.
+
+    Only the columns the metrics read are kept in memory (compactly), so a long
+    run is written in bounded memory. netem.csv lists one direction, then the
+    other, as a whole: the second goes to a side file until `close`.
+    """
+
+    METRICS = {"master": ("r", "state"), "slave": ("theta_act", "theta_model", "state")}
+
+    def __init__(self, run_dir: Path):
+        self.run_dir = run_dir
+        self._logs = {"master": rec.CsvLog(run_dir / rec.MASTER_CSV, rec.columns_of(MasterRow)),
+                      "slave": rec.CsvLog(run_dir / rec.SLAVE_CSV, rec.columns_of(SlaveRow))}
+        self._arrivals = {r: rec.CsvLog(run_dir / rec.ARRIVALS_CSV[r], rec.columns_of(Arrival))
+                          for r in ("master", "slave")}
+        self._fates = {DIRECTIONS[0]: rec.CsvLog(run_dir / rec.NETEM_CSV, rec.columns_of(Fate)),
+                       DIRECTIONS[1]: rec.CsvLog(run_dir / f"{rec.NETEM_CSV}.part", ())}
+        self._kept: dict[str, dict[str, Any]] = {
+            name: {c: ([] if c == "state" else array("d")) for c in columns}
+            for name, columns in self.METRICS.items()}
+
+    def rows(self, name: str, rows: list) -> None:
+        self._logs[name].write_many(rows)
+        for column, values in self._kept[name].items():
+            values.extend(getattr(row, column) for row in rows)
+
+    def fates(self, direction: str, fates: list[Fate]) -> None:
+        self._fates[direction].write_many(fates)
+
+    def arrivals(self, receiver: str, arrivals: list[Arrival]) -> None:
+        self._arrivals[receiver].write_many(arrivals)
+
+    def columns(self, name: str) -> dict[str, np.ndarray]:
+        out = {}
+        for column, values in self._kept[name].items():
+            if column == "state":
+                out[column] = np.empty(len(values), dtype=object)
+                out[column][:] = values
+            else:
+                out[column] = np.frombuffer(values, dtype=float) if len(values) else np.zeros(0)
+        return out
+
+    def close(self) -> None:
+        for log in (*self._logs.values(), *self._arrivals.values(), *self._fates.values()):
+            log.close()
+        part = self._fates[DIRECTIONS[1]].path
+        with open(self._fates[DIRECTIONS[0]].path, "ab") as whole, open(part, "rb") as rest:
+            rest.readline()  # its empty header line
+            shutil.copyfileobj(rest, whole)
+        part.unlink()
+
+
+def simulate_into(run_dir: Path, config: Config, mode: str = "sim", run=None, **kwargs) -> tuple[Any, dict]:
+    """Run `config` in virtual time (or `run(config, sink=...)`, e.g. a replay) straight into
+    `run_dir`; returns the run and its summary."""
+    sink = RunDirSink(run_dir)
+    try:
+        result = (run or simulate)(config, sink=sink, **kwargs)
+    finally:
+        sink.close()
     write_config(run_dir, config)
-    seeds = {d: run.netem.links[d].seed for d in DIRECTIONS} if run.netem is not None else {}
+    seeds = {d: result.netem.links[d].seed for d in DIRECTIONS} if result.netem is not None else {}
     rec.write_json(run_dir / rec.META_JSON,
-                   meta(config, mode, seeds, run.sessions, {"kind": "virtual", "t0_ns": 0}))
-    for name, record, rows in ((rec.MASTER_CSV, MasterRow, run.master_rows),
-                               (rec.SLAVE_CSV, SlaveRow, run.slave_rows)):
-        _write(run_dir / name, rec.columns_of(record), rows)
-    log = rec.CsvLog(run_dir / rec.NETEM_CSV, rec.columns_of(Fate))
-    for d in DIRECTIONS:
-        log.write_many(run.fates.get(d, ()))
-    log.close()
-    for receiver, arrivals in run.arrivals.items():
-        _write(run_dir / rec.ARRIVALS_CSV[receiver], rec.columns_of(Arrival), arrivals)
-    summary = run.summary()
+                   meta(config, mode, seeds, result.sessions, {"kind": "virtual", "t0_ns": 0}))
+    summary = result.summary()
     rec.write_json(run_dir / rec.SUMMARY_JSON, summary)
-    return summary
-
-
-def _write(path: Path, columns: tuple[str, ...], rows: Any) -> None:
-    log = rec.CsvLog(path, columns)
-    log.write_many(rows)
-    log.close()
+    return result, summary

@@ -16,9 +16,8 @@ been sent, so a run in which one side stalled and caught up replays exactly.
 
 from __future__ import annotations
 
-from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -33,20 +32,43 @@ from telemu.config import Config
 from telemu.summary import summarize
 
 
-@dataclass
-class VirtualRun:
-    config: Config
-    master: MasterCore
-    slave: SlaveCore
-    netem: NetemPair | None
-    """None in a replay."""
-    master_rows: list[MasterRow] = field(default_factory=list)
-    slave_rows: list[SlaveRow] = field(default_factory=list)
-    fates: dict[str, list[Fate]] = field(default_factory=dict)
-    """By direction, in decision order."""
-    arrivals: dict[str, list[Arrival]] = field(default_factory=dict)
-    """By receiver: 'slave' (control datagrams) and 'master' (feedback)."""
-    sessions: dict[str, int] = field(default_factory=dict)
+CHUNK_TICKS = 4096
+"""Rows go to the sink this many ticks at a time: memory stays bounded however long the run."""
+
+
+class Sink(Protocol):
+    """Where a virtual run's records go: memory (`MemorySink`), or a run directory (telemu/rundir.py)."""
+
+    def rows(self, name: str, rows: list) -> None:
+        """More rows of "master" or "slave", in tick order."""
+
+    def fates(self, direction: str, fates: list[Fate]) -> None:
+        """More of one direction's packet fates, in decision order."""
+
+    def arrivals(self, receiver: str, arrivals: list[Arrival]) -> None:
+        """More of one receiver's arrivals, in order."""
+
+    def columns(self, name: str) -> dict[str, np.ndarray]:
+        """An endpoint's columns, at least those the metrics read (telemu/metrics.py)."""
+
+
+class MemorySink:
+    """Every record kept in memory, as lists of named records: for tests and sweeps."""
+
+    def __init__(self) -> None:
+        self.master_rows: list[MasterRow] = []
+        self.slave_rows: list[SlaveRow] = []
+        self.fate_rows: dict[str, list[Fate]] = {d: [] for d in DIRECTIONS}
+        self.arrival_rows: dict[str, list[Arrival]] = {"slave": [], "master": []}
+
+    def rows(self, name: str, rows: list) -> None:
+        (self.master_rows if name == "master" else self.slave_rows).extend(rows)
+
+    def fates(self, direction: str, fates: list[Fate]) -> None:
+        self.fate_rows[direction].extend(fates)
+
+    def arrivals(self, receiver: str, arrivals: list[Arrival]) -> None:
+        self.arrival_rows[receiver].extend(arrivals)
 
     def columns(self, name: str) -> dict[str, np.ndarray]:
         """One endpoint's rows as named numpy columns (text columns as object arrays)."""
@@ -59,11 +81,47 @@ class VirtualRun:
             out[f] = np.array(values, dtype=kind)
         return out
 
+
+@dataclass
+class VirtualRun:
+    config: Config
+    master: MasterCore
+    slave: SlaveCore
+    netem: NetemPair | None
+    """None in a replay."""
+    sink: Any
+    sessions: dict[str, int] = field(default_factory=dict)
+    ticks: int = 0
+    """Slave ticks run."""
+    mismatches: list[str] = field(default_factory=list)
+    """Replay only: the first few arrivals whose fate differs from the recorded one."""
+    mismatch_count: int = 0
+
+    # With a MemorySink (the default), every record by name:
+    @property
+    def master_rows(self) -> list[MasterRow]:
+        return self.sink.master_rows
+
+    @property
+    def slave_rows(self) -> list[SlaveRow]:
+        return self.sink.slave_rows
+
+    @property
+    def fates(self) -> dict[str, list[Fate]]:
+        return self.sink.fate_rows
+
+    @property
+    def arrivals(self) -> dict[str, list[Arrival]]:
+        return self.sink.arrival_rows
+
+    def columns(self, name: str) -> dict[str, np.ndarray]:
+        return self.sink.columns(name)
+
     def summary(self) -> dict[str, Any]:
         stats = {"master": self.master.stats(), "slave": self.slave.stats()}
         links = self.netem.stats() if self.netem is not None else None
         return summarize(self.config, self.columns("master"), self.columns("slave"), stats, links,
-                         len(self.slave_rows))
+                         self.ticks)
 
 
 def sessions_for(seed: int) -> dict[str, int]:
@@ -80,21 +138,37 @@ def _cores(config: Config, sessions: dict[str, int], reference: Reference | None
 
 
 def simulate(config: Config, sessions: dict[str, int] | None = None, ticks: int | None = None,
-             reference: Reference | None = None) -> VirtualRun:
+             reference: Reference | None = None, sink: Any = None) -> VirtualRun:
     """Run `config` for its duration (or `ticks`) in virtual time, through netem.
 
-    `reference` replaces the config's reference (replay passes the recorded r).
+    `reference` replaces the config's reference (replay passes the recorded r);
+    records go to `sink` (a MemorySink when None).
     """
     sessions = sessions or sessions_for(config.run.seed)
     master, slave = _cores(config, sessions, reference)
     netem = NetemPair(config.netem_setup)
-    run = VirtualRun(config, master, slave, netem, sessions=sessions,
-                     arrivals={"slave": [], "master": []})
+    run = VirtualRun(config, master, slave, netem, sink if sink is not None else MemorySink(), sessions)
+    sink = run.sink
     receivers: dict[str, Endpoint] = {"slave": slave, "master": master}
-    arrivals = run.arrivals
-    master_rows, slave_rows = run.master_rows, run.slave_rows
+    arrivals: dict[str, list[Arrival]] = {"slave": [], "master": []}
+    master_rows: list[MasterRow] = []
+    slave_rows: list[SlaveRow] = []
+
+    def flush() -> None:
+        sink.rows("master", master_rows)
+        sink.rows("slave", slave_rows)
+        master_rows.clear()
+        slave_rows.clear()
+        for receiver, got in arrivals.items():
+            sink.arrivals(receiver, got)
+            got.clear()
+        for d, link in netem.links.items():
+            sink.fates(d, link.fates)
+            link.fates.clear()
+
     T_ns = config.T_ns
-    for k in range(config.ticks if ticks is None else ticks):
+    n = config.ticks if ticks is None else ticks
+    for k in range(n):
         now = k * T_ns
         for receiver, datagram in netem.release_due(now):
             arrivals[receiver].append(receivers[receiver].receive(datagram, now))
@@ -104,7 +178,10 @@ def simulate(config: Config, sessions: dict[str, int] | None = None, ticks: int 
         ctl, row = master.tick(k, now)
         master_rows.append(row)
         netem.submit("master", ctl, now)
-    run.fates = {d: netem.links[d].fates for d in DIRECTIONS}
+        if k % CHUNK_TICKS == CHUNK_TICKS - 1:
+            flush()
+    flush()
+    run.ticks = n
     return run
 
 
@@ -114,41 +191,59 @@ class NotReplayable(Exception):
 
 @dataclass
 class Deliveries:
-    """What one receiver was handed, in order: the tick before which, and the sender's seq."""
+    """What one receiver was handed, in order: the tick before which, the sender's seq, and the
+    status the receiver gave it then."""
 
-    ticks: Sequence[int]
-    seqs: Sequence[int]
+    ticks: np.ndarray
+    seqs: np.ndarray
+    statuses: np.ndarray
 
 
 def replay(config: Config, deliveries: dict[str, Deliveries], ticks: dict[str, int],
-           sessions: dict[str, int], reference: Reference | None = None) -> VirtualRun:
+           sessions: dict[str, int], reference: Reference | None = None, sink: Any = None) -> VirtualRun:
     """Re-run a recording: `deliveries` by receiver ('slave', 'master'), `ticks` each side ran.
 
     Each side ticks as soon as every datagram it was handed before that tick has
     been sent by the other; at equal ticks the slave goes first, as in `simulate`.
+    A replayed arrival whose status differs from the recorded one is counted.
     """
     master, slave = _cores(config, sessions, reference)
-    run = VirtualRun(config, master, slave, None, sessions=sessions,
-                     arrivals={"slave": [], "master": []})
+    run = VirtualRun(config, master, slave, None, sink if sink is not None else MemorySink(), sessions)
+    sink = run.sink
     T_ns = config.T_ns
-    sides = {"slave": (slave, run.slave_rows, "master"), "master": (master, run.master_rows, "slave")}
-    """Each side's core, its rows, and the side it receives from."""
+    sides = {"slave": (slave, "master"), "master": (master, "slave")}
+    """Each side's core, and the side it receives from."""
     at = {"slave": 0, "master": 0}
     """Each receiver's next entry in its deliveries."""
+    last_use = {}
+    """By receiver: for each sender seq, the index of its last delivery (-1: never delivered)."""
+    for name, d in deliveries.items():
+        uses = np.full(ticks[sides[name][1]] + 1, -1, dtype=np.int64)
+        inside = (d.seqs >= 0) & (d.seqs < len(uses))
+        uses[d.seqs[inside]] = np.nonzero(inside)[0]  # later entries win: the last use
+        last_use[name] = uses
     sent: dict[str, dict[int, bytes]] = {"slave": {}, "master": {}}
     """Datagrams a side has sent that the other is still to be handed, by seq."""
-    wanted = {name: Counter(d.seqs) for name, d in deliveries.items()}
     done = {"slave": 0, "master": 0}
+    rows: dict[str, list] = {"slave": [], "master": []}
+    arrivals: dict[str, list[Arrival]] = {"slave": [], "master": []}
 
     def ready(name: str) -> bool:
         """Whether `name` may run its next tick: all it is handed before it has been sent."""
         k, d, i = done[name], deliveries[name], at[name]
-        other = sides[name][2]
+        other = sides[name][1]
         while i < len(d.ticks) and d.ticks[i] == k:
             if d.seqs[i] >= done[other]:
                 return False
             i += 1
         return True
+
+    def flush() -> None:
+        for name in ("master", "slave"):
+            sink.rows(name, rows[name])
+            rows[name].clear()
+            sink.arrivals(name, arrivals[name])
+            arrivals[name].clear()
 
     while done["slave"] < ticks["slave"] or done["master"] < ticks["master"]:
         can = [n for n in ("slave", "master") if done[n] < ticks[n] and ready(n)]
@@ -156,20 +251,30 @@ def replay(config: Config, deliveries: dict[str, Deliveries], ticks: dict[str, i
             raise NotReplayable(f"the recorded deliveries are not causal at slave tick {done['slave']}, "
                                 f"master tick {done['master']}")
         name = min(can, key=lambda n: (done[n], n != "slave"))
-        core, rows, other = sides[name]
+        core, other = sides[name]
         k, d = done[name], deliveries[name]
         now = k * T_ns
         while at[name] < len(d.ticks) and d.ticks[at[name]] == k:
-            seq = d.seqs[at[name]]
+            i = at[name]
             at[name] += 1
+            seq = int(d.seqs[i])
             datagram = sent[other][seq]
-            wanted[name][seq] -= 1
-            if not wanted[name][seq]:
-                del sent[other][seq], wanted[name][seq]
-            run.arrivals[name].append(core.receive(datagram, now))
+            if last_use[name][seq] == i:
+                del sent[other][seq]
+            arrival = core.receive(datagram, now)
+            arrivals[name].append(arrival)
+            if arrival.status != d.statuses[i]:
+                run.mismatch_count += 1
+                if len(run.mismatches) < 5:
+                    run.mismatches.append(f"{name} tick {k}, seq {seq}: recorded {d.statuses[i]}, "
+                                          f"replayed {arrival.status}")
         datagram, row = core.tick(k, now)
-        rows.append(row)
-        if wanted[other].get(k):  # the other side will be handed this one: keep it until then
+        rows[name].append(row)
+        if last_use[other][k] >= 0:  # the other side will be handed this one: keep it until then
             sent[name][k] = datagram
         done[name] = k + 1
+        if k % CHUNK_TICKS == CHUNK_TICKS - 1 and name == "master":
+            flush()
+    flush()
+    run.ticks = ticks["slave"]
     return run

@@ -3,6 +3,8 @@
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from common.config_files import preset_names, read_table, to_toml
 from common.schema import ConfigError, build
@@ -170,3 +172,27 @@ def test_resolved_config_round_trips_through_toml(tmp_path: Path):
     path.write_text(to_toml(original.table()))
     assert load_config(path) == original
     assert "base" not in read_table(path)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.text(max_size=300) | st.recursive(
+    st.none() | st.booleans() | st.floats() | st.integers(-2**70, 2**70) | st.text(max_size=10),
+    lambda children: st.lists(children, max_size=3) | st.dictionaries(
+        st.sampled_from(["run", "plant", "master", "slave", "regulator", "netem", "kind", "p",
+                         "duration_s", "tick_ms", "cells", "delay", "loss", "master_to_slave",
+                         "reference", "points", "base", "load", "mtc", "k", "J"]) | st.text(max_size=5),
+        children, max_size=4), max_leaves=25))
+def test_the_loader_fuzzed_raises_nothing_but_a_config_error(tmp_path_factory, value):
+    """Random TOML text, and random tables written as TOML: a Config, or one ConfigError."""
+    path = tmp_path_factory.mktemp("fuzz") / "c.toml"
+    if isinstance(value, str):
+        path.write_text(value)
+    else:
+        try:
+            path.write_text(to_toml(value if isinstance(value, dict) else {"v": value}))
+        except (TypeError, ValueError):  # not representable as TOML (None, a bare list, ...)
+            return
+    try:
+        load_config(path)
+    except ConfigError:
+        pass

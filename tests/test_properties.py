@@ -7,7 +7,7 @@ import pytest
 
 from master.ideal import ideal_trajectory
 from telemu.replay import replay_run
-from telemu.rundir import write_virtual_run
+from telemu.rundir import simulate_into
 from telemu.virtual_driver import simulate
 from tests.conftest import preset
 
@@ -117,7 +117,7 @@ def test_same_seed_same_run_to_the_last_bit(tmp_path):
     config = preset("paper-smo-gravity", "run.duration_s=5.0", "netem.master_to_slave.loss.p=0.2")
     for name in ("a", "b"):
         (tmp_path / name).mkdir()
-        write_virtual_run(simulate(config), tmp_path / name)
+        simulate_into(tmp_path / name, config)
     for name in ("master.csv", "slave.csv", "netem.csv", "master_arrivals.csv",
                  "slave_arrivals.csv", "summary.json",
                  "config.toml"):
@@ -138,7 +138,7 @@ def test_replaying_a_recorded_run_reproduces_it(tmp_path):
     config = preset("paper-asp-gravity", "run.duration_s=5.0", "netem.master_to_slave.loss.p=0.3",
                     "netem.slave_to_master.loss.p=0.85")
     (tmp_path / "run").mkdir()
-    write_virtual_run(simulate(config), tmp_path / "run")
+    simulate_into(tmp_path / "run", config)
     replayed = replay_run(tmp_path / "run", load_config(tmp_path / "run" / "config.toml"))
     assert replayed.gap_rad == 0.0 and replayed.mismatch_count == 0
     # Heavy loss did cause underruns, and the replay saw the same ones.

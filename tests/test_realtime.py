@@ -422,3 +422,8 @@ def test_a_killed_master_leaves_the_slave_holding_and_a_restarted_one_is_followe
     stats = json.loads((run / "slave_stats.json").read_text())
     assert stats["resyncs"] == 1 and stats["ticks"] == 8000  # a new master session, followed
     assert master.returncode == 0
+    # The new master's rows are in another directory: replay says so, and prints no difference.
+    done = subprocess.run([sys.executable, "-m", "telemu.cli", "sim", "--replay", str(run)],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 1 and "the master restarted during the run" in done.stderr
+    assert "recorded|" not in done.stdout

@@ -178,3 +178,18 @@ def test_bad_parameters_are_refused():
         DelayRegulator(1024, 0.0, cells=1024)
     with pytest.raises(ValueError):
         DelayRegulator(10, 0.0, mode="eager")
+
+
+def test_threshold_mode_is_not_started_early_by_one_far_future_sequence_id():
+    """A forged packet far ahead of the stream before start-up (docs/security.md)."""
+    delay = 200
+    honest = DelayRegulator(delay, 0.0, 1024, "threshold")
+    attacked = DelayRegulator(delay, 0.0, 1024, "threshold")
+    attacked.store(900, [9.9] * 32)  # far future, within the buffer's reach
+    started = {}
+    for reg, name in ((honest, "honest"), (attacked, "attacked")):
+        for k in range(600):
+            reg.store(k, [float(k - i) for i in range(min(k + 1, 32))])
+            if reg.play(k).seq >= 0 and name not in started:
+                started[name] = k
+    assert started["attacked"] == started["honest"] == delay - 1
