@@ -17,6 +17,7 @@ import signal
 import socket
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator, Union
 
@@ -196,6 +197,54 @@ class Shutdown:
     def check_parent(self) -> None:
         if self.parent_pid is not None and os.getppid() != self.parent_pid:
             self.request("parent gone")
+
+
+def check_writable(out: Path, flag: str = "--out") -> None:
+    """Make `out` and prove it takes a file, or raise StartupError with the reason."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".telemu-probe-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise StartupError(flag, f"cannot write to {out}: {e.strerror or e}") from None
+
+
+@dataclass
+class Started:
+    """What a process has once its command line has checked out."""
+
+    table: dict[str, Any]
+    """The run's config table (each process builds its own setup from it)."""
+    secret: bytes | None
+    clock: Callable[[], int]
+    t0: int
+    """The epoch, ns on `clock`."""
+    telemetry: Telemetry
+
+    def key(self, purpose: str, per_run: bool = True) -> bytes | None:
+        """The key for one purpose (common/auth.py), bound to this run's epoch unless not `per_run`."""
+        return auth.derive(self.secret, purpose, self.t0 if per_run else None)
+
+
+def start(args: argparse.Namespace) -> Started:
+    """The start-up every process shares: key, config, clock and epoch, --out, telemetry.
+    Raises StartupError or ConfigError, each one line naming the flag or the key."""
+    from common.config_files import load_table, overrides_from
+
+    try:
+        secret = auth.read_key(args.key_file)
+    except ValueError as e:
+        raise StartupError("--key-file", str(e)) from None
+    table = load_table(args.config, overrides_from(args))
+    clock = clock_for(args.clock)
+    t0 = args.epoch_ns if args.epoch_ns is not None else default_epoch(clock)
+    check_writable(args.out)
+    telemetry = Telemetry(
+        resolve(args.telemetry, "--telemetry") if args.telemetry else None,
+        auth.derive(secret, "local", t0),
+        udp_socket(args.telemetry_from, "--telemetry-from") if args.telemetry_from is not None else None)
+    return Started(table, secret, clock, t0, telemetry)
 
 
 def say(prog: str, message: str) -> None:

@@ -22,15 +22,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Protocol
 
-from common import auth
 from common import recording as rec
 from common.config import LoopTiming
-from common.config_files import load_table, overrides_from
 from common.endpoint import Arrival, Endpoint
 from common.process import (EXIT_USAGE, TELEMETRY_HZ, Address, Shutdown, StartupError, Telemetry,
-                            add_common_arguments, clock_for, datagrams_from, default_epoch,
-                            parse_address, parse_bind, resolve, run, say,
-                            udp_socket)
+                            add_common_arguments, datagrams_from, parse_address, parse_bind, resolve,
+                            run, say, start, udp_socket)
 from common.schema import ConfigError
 from common.ticker import DeadlineWaiter, Lateness
 
@@ -167,17 +164,6 @@ def endpoint_arguments(prog: str, description: str) -> argparse.ArgumentParser:
     return p
 
 
-def check_writable(out: Path, flag: str = "--out") -> None:
-    """Make `out` and prove it takes a file, or raise StartupError with the reason."""
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / f".telemu-probe-{os.getpid()}"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as e:
-        raise StartupError(flag, f"cannot write to {out}: {e.strerror or e}") from None
-
-
 def launch_endpoint(prog: str, args: argparse.Namespace, make_core: MakeCore,
                     make_side: MakeSide | None = None,
                     telemetry_phase: Callable[[LoopTiming], int] = lambda timing: 0) -> int:
@@ -187,25 +173,14 @@ def launch_endpoint(prog: str, args: argparse.Namespace, make_core: MakeCore,
     before anything runs.
     """
     try:
-        secret = auth.read_key(args.key_file)
-    except ValueError as e:
-        say(prog, f"--key-file: {e}")
-        return EXIT_USAGE
-    try:
-        table = load_table(args.config, overrides_from(args))
-        clock = clock_for(args.clock)
-        t0 = args.epoch_ns if args.epoch_ns is not None else default_epoch(clock)
-        core, timing = make_core(table, secrets.randbits(32), auth.derive(secret, "data", t0))
-        check_writable(args.out)
+        started = start(args)
+        core, timing = make_core(started.table, secrets.randbits(32), started.key("data"))
         sock = udp_socket(args.bind, "--bind")
         peer = resolve(args.peer, "--peer")
-        telemetry = Telemetry(
-            resolve(args.telemetry, "--telemetry") if args.telemetry else None,
-            auth.derive(secret, "local", t0),
-            udp_socket(args.telemetry_from, "--telemetry-from") if args.telemetry_from is not None else None)
-        side = make_side(core, auth.derive(secret, "local", t0)) if make_side else []
+        side = make_side(core, started.key("local")) if make_side else []
     except (ConfigError, StartupError) as e:
         say(prog, str(e))
         return EXIT_USAGE
-    wiring = Wiring(prog, sock, peer, clock, args.clock, t0, args.out, telemetry, args.parent_pid, side)
+    wiring = Wiring(prog, sock, peer, started.clock, args.clock, started.t0, args.out, started.telemetry,
+                    args.parent_pid, side)
     return run(drive(core, wiring, timing.ticks, timing.T_ns, telemetry_phase(timing)))

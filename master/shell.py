@@ -9,7 +9,6 @@ there, and with a key only sealed, fresh commands count.
 from __future__ import annotations
 
 import socket
-import sys
 from typing import Any
 
 from common.process import Address, datagrams_from, parse_address, parse_bind, resolve, udp_socket

@@ -18,19 +18,14 @@ import argparse
 import asyncio
 import os
 import socket
-import sys
 import time
 from pathlib import Path
 
-from common import auth
 from common import recording as rec
-from common.config_files import load_table, overrides_from
-from common.directions import DIRECTIONS, MASTER_TO_SLAVE, SLAVE_TO_MASTER
-from common.process import (EXIT_USAGE, MAX_DATAGRAM, Address, Shutdown, StartupError, Telemetry,
-                            add_common_arguments, clock_for, datagrams_from, default_epoch,
-                            is_loopback, parse_address, parse_bind, resolve, run,
-                            say, udp_socket)
-from common.realtime_driver import check_writable
+from common.directions import DIRECTIONS
+from common.process import (EXIT_USAGE, MAX_DATAGRAM, TELEMETRY_HZ, Address, Shutdown, StartupError,
+                            Telemetry, add_common_arguments, clock_for, datagrams_from, is_loopback,
+                            parse_address, parse_bind, resolve, run, say, start, udp_socket)
 from common.schema import ConfigError
 from common.ticker import DeadlineWaiter, Lateness
 from netem.config import setup_from_table
@@ -38,7 +33,7 @@ from netem.control import MAX_REQUEST_BYTES, ControlEndpoint
 from netem.link import Fate
 from netem.pair import NetemPair
 
-TELEMETRY_PERIOD_NS = 1_000_000_000 // 15
+TELEMETRY_PERIOD_NS = 1_000_000_000 // TELEMETRY_HZ
 IDLE_WAIT_NS = 5_000_000
 CONTROL_PER_WAKE = 8
 """Control requests read per readable event; the token bucket bounds how many are served."""
@@ -200,26 +195,15 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
 def main(argv: list[str] | None = None, prog: str = "python -m netem") -> int:
     args = arguments(prog).parse_args(argv)
     try:
-        secret = auth.read_key(args.key_file)
-    except ValueError as e:
-        say(prog, f"--key-file: {e}")
-        return EXIT_USAGE
-    try:
-        setup = setup_from_table(load_table(args.config, overrides_from(args)))
-        clock = clock_for(args.clock)
-        t0 = args.epoch_ns if args.epoch_ns is not None else default_epoch(clock)
-        check_writable(args.out)
+        started = start(args)
+        setup = setup_from_table(started.table)
         wires = Wires(args)
-        if wires.control is not None and secret is None and not is_loopback(wires.control):
+        if wires.control is not None and started.secret is None and not is_loopback(wires.control):
             raise StartupError("--control", "without a key, live control is only offered on a "
                                             "loopback address (docs/security.md)")
-        telemetry = Telemetry(
-            resolve(args.telemetry, "--telemetry") if args.telemetry else None,
-            auth.derive(secret, "local", t0),
-            udp_socket(args.telemetry_from, "--telemetry-from") if args.telemetry_from is not None else None)
     except (ConfigError, StartupError) as e:
         say(prog, str(e))
         return EXIT_USAGE
     pair = NetemPair(setup)
-    control = ControlEndpoint(pair, auth.derive(secret, "control"))
-    return run(serve(prog, args, pair, wires, control, telemetry, t0, setup.T_ns))
+    control = ControlEndpoint(pair, started.key("control", per_run=False))
+    return run(serve(prog, args, pair, wires, control, started.telemetry, started.t0, setup.T_ns))

@@ -16,8 +16,7 @@ from common import recording as rec
 from common.config_files import to_toml
 from common.directions import DIRECTIONS
 from common.endpoint import Arrival
-from common.process import StartupError
-from common.realtime_driver import check_writable
+from common.process import StartupError, check_writable
 from master.core import MasterRow
 from netem.link import Fate
 from slave.core import SlaveRow
