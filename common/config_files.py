@@ -56,9 +56,9 @@ def resolve(name_or_path: str | Path | None) -> Path | Traversable:
     if preset is not None:
         return preset
     if (_BASES / path.name).is_file() or (_BASES / f"{path.name}.toml").is_file():
-        raise ConfigError("config", f"{str(name_or_path)!r} is a base that presets share, not a "
+        raise ConfigError("", f"{str(name_or_path)!r} is a base that presets share, not a "
                                     f"preset; presets: {', '.join(preset_names())}")
-    raise ConfigError("config", f"no file or preset named {str(name_or_path)!r}; "
+    raise ConfigError("", f"no file or preset named {str(name_or_path)!r}; "
                                 f"presets: {', '.join(preset_names())}")
 
 
@@ -69,32 +69,32 @@ def read_text(path: Path | Traversable) -> str:
     try:
         info = os.stat(path)
         if not stat.S_ISREG(info.st_mode):
-            raise ConfigError("config", f"{path} is not a regular file")
+            raise ConfigError("", f"{path} is not a regular file")
         if info.st_size > MAX_FILE_BYTES:
-            raise ConfigError("config", f"{path} is over {MAX_FILE_BYTES} bytes")
+            raise ConfigError("", f"{path} is over {MAX_FILE_BYTES} bytes")
         with open(path, "rb") as f:
             data = f.read(MAX_FILE_BYTES + 1)
         return data.decode()
     except OSError as e:
-        raise ConfigError("config", f"cannot read {path}: {e.strerror or e}") from None
+        raise ConfigError("", f"cannot read {path}: {e.strerror or e}") from None
     except UnicodeDecodeError:
-        raise ConfigError("config", f"{path} is not UTF-8 text") from None
+        raise ConfigError("", f"{path} is not UTF-8 text") from None
 
 
 def parse_toml(text: str, where: str) -> dict[str, Any]:
     try:
         table = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise ConfigError("config", f"{where} is not valid TOML: {e}") from None
+        raise ConfigError("", f"{where} is not valid TOML: {e}") from None
     except RecursionError:
-        raise ConfigError("config", f"{where} nests tables or arrays too deeply") from None
+        raise ConfigError("", f"{where} nests tables or arrays too deeply") from None
     _check_nesting(table, where)
     return table
 
 
 def _check_nesting(value: Any, where: str, depth: int = 0) -> None:
     if depth > MAX_NESTING:
-        raise ConfigError("config", f"{where} nests tables or arrays more than {MAX_NESTING} deep")
+        raise ConfigError("", f"{where} nests tables or arrays more than {MAX_NESTING} deep")
     children = value.values() if isinstance(value, dict) else value if isinstance(value, list) else ()
     for child in children:
         _check_nesting(child, where, depth + 1)
@@ -149,7 +149,7 @@ def parse_override(item: str) -> tuple[list[str], Any]:
     key = key.strip()
     parts = key.split(".")
     if not sep or not key or not all(p.strip() for p in parts):
-        raise ConfigError(item, "an override must look like key=value")
+        raise ConfigError("--set", f"{item!r}: an override must look like key=value")
     try:
         value = parse_toml(f"v = {text}", f"the value of {key}")["v"]
     except ConfigError:
@@ -162,7 +162,7 @@ def apply_overrides(table: dict[str, Any], overrides: list[str]) -> dict[str, An
     for item in overrides:
         parts, value = parse_override(item)
         if len(parts) > MAX_NESTING:
-            raise ConfigError(item, f"a key may have at most {MAX_NESTING} parts")
+            raise ConfigError("--set", f"{item!r}: a key may have at most {MAX_NESTING} parts")
         node: dict[str, Any] = {}
         cursor = node
         for p in parts[:-1]:
@@ -177,6 +177,18 @@ def load_table(name_or_path: str | Path | None, overrides: list[str] | None = No
     table = apply_overrides(read_table(resolve(name_or_path)), overrides or [])
     check_sections(table)
     return table
+
+
+FLAGS = {"run.duration_s": "--duration", "run.seed": "--seed"}
+"""The config keys that command-line flags set (besides --set)."""
+
+
+def blame_flag(error: ConfigError, args: Any) -> ConfigError:
+    """`error`, named after the flag the user typed when a flag set the bad value."""
+    flag = FLAGS.get(error.key)
+    if flag is not None and getattr(args, flag[2:], None) is not None:
+        return error.for_flag(flag)
+    return error
 
 
 def overrides_from(args: Any) -> list[str]:

@@ -94,6 +94,10 @@ class BadRunFile(ValueError):
     """A run directory's file is missing, or not what telemu writes; the message says where."""
 
 
+class NotARunDirectory(BadRunFile):
+    """A path given as a run directory is not one."""
+
+
 def read_columns(path: Path, names: Sequence[str] | None = None) -> dict[str, np.ndarray]:
     """Columns of a CSV written by telemu, streamed: numbers as float64 (exact, written with
     repr), text as object arrays of a few shared strings. Only `names` are kept (all when None).

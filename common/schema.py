@@ -14,12 +14,17 @@ from typing import Any, ClassVar
 
 
 class ConfigError(ValueError):
-    """A config value is missing, unknown or out of range; `key` is its dotted name."""
+    """A config value is missing, unknown or out of range; `key` is its dotted name, or empty
+    when the file itself is at fault (its message names the file). Shown as `key: message`."""
 
     def __init__(self, key: str, message: str):
-        super().__init__(f"config error: {key}: {message}")
+        super().__init__(f"{key}: {message}" if key else message)
         self.key = key
         self.message = message
+
+    def for_flag(self, flag: str) -> "ConfigError":
+        """The same error, named after the command-line flag that set the value."""
+        return ConfigError(flag, self.message)
 
 
 class FieldError(ValueError):

@@ -16,6 +16,7 @@ from common.endpoint import EndpointCore, watchdog_ticks
 from common.states import MASTER_TRANSITIONS
 from master.config import MasterSetup
 from master.controllers import make_controller
+from master.ideal import IdealLoop
 
 
 class MasterRow(NamedTuple):
@@ -50,6 +51,14 @@ class MasterCore(EndpointCore):
         """r (rad) set by the operator at the keyboard; replaces the reference while not None."""
         self.nonfinite = 0
         """Ticks whose u was not finite (a plugin's bug), sent as 0 A instead."""
+        self._setup = setup
+        self._ideal: IdealLoop | None = None
+        self.theta_ideal: float | None = None
+        """The delay-free loop's angle at this tick, when tracked (for the live dashboard)."""
+
+    def track_ideal(self) -> None:
+        """Also run the delay-free nominal loop on the same r, for telemetry. It never touches u."""
+        self._ideal = IdealLoop(self._setup)
 
     def set_operator_reference(self, r: float | None) -> None:
         """The keyboard operator sets r (rad), or hands it back to the reference with None."""
@@ -65,6 +74,8 @@ class MasterCore(EndpointCore):
         theta_fb, omega_fb = played.value
         r = self.reference.value(k * self.T) if self.operator_override is None else self.operator_override
         c = self.controller
+        if self._ideal is not None:
+            self.theta_ideal = self._ideal.step(r)
         u = c.update(r, theta_fb, omega_fb)
         if not math.isfinite(u):
             self.nonfinite += 1
@@ -83,5 +94,7 @@ class MasterCore(EndpointCore):
         out = super().telemetry()
         if row is not None:
             out.update(r=row.r, y_fb=row.y_fb, theta_hat=row.theta_hat, u=row.u)
+        if self.theta_ideal is not None:
+            out["theta_ideal"] = self.theta_ideal
         out["operator"] = self.operator_override
         return out

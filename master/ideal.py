@@ -23,7 +23,7 @@ from master.plugins import build_plugin
 def ideal_trajectory(setup: MasterSetup, reference: Iterable[float]) -> np.ndarray:
     """theta_ideal(k) for each r(k), rad."""
     loop = IdealLoop(setup)
-    return np.array([loop.step(float(r)) for r in reference])
+    return np.fromiter((loop.step(float(r)) for r in reference), dtype=float)
 
 
 class IdealLoop:

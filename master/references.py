@@ -162,9 +162,10 @@ class RecordedReference(Reference):
     so a run driven from the keyboard replays too. Not a config kind."""
 
     def __init__(self, values, T: float):
-        self._values = [float(v) for v in values]  # plain floats: the CSV writer repr()s them
+        self._values = values
+        """A sequence of floats (a numpy array of a long run costs 8 bytes a tick)."""
         self._T = T
 
     def value(self, t: float) -> float:
         k = min(round(t / self._T), len(self._values) - 1)
-        return self._values[k]
+        return float(self._values[k])  # a plain float: the CSV writer repr()s it

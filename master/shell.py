@@ -59,7 +59,9 @@ def main(argv: list[str] | None = None, prog: str = "python -m master") -> int:
 
     def make_core(table: dict[str, Any], session: int, key: bytes | None):
         setup = setup_from_table(table)
-        return MasterCore(setup, session, key), setup.timing
+        core = MasterCore(setup, session, key)
+        core.track_ideal()  # the dashboard's live transparency error
+        return core, setup.timing
 
     def make_side(core: Any, local_key: bytes | None) -> list:
         if args.operator is None:

@@ -1,4 +1,4 @@
-"""Real-time figures of `telemu run` against reference tickers measured in the same run (SPEC §12).
+"""Real-time figures of `telemu run` against reference tickers measured in the same run (docs/performance.md).
 
 Starts a headless `telemu run` and, on the same epoch and for the same time,
 three reference tickers in their own processes (scripts/tickers.py): the

@@ -1,4 +1,4 @@
-"""Speed of `telemu sim` as a multiple of real time, on a 60 s paper preset (SPEC §12).
+"""Speed of `telemu sim` as a multiple of real time, on a 60 s paper preset (docs/performance.md).
 
 Prints, from one invocation, the median over --repeat runs of:
 - the engine alone (cores, codec, netem, all in memory);

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import signal
 import sys
 from pathlib import Path
 
-from common.config_files import overrides_from
+from common.config_files import blame_flag, overrides_from
 from common.process import StartupError
-from common.recording import BadRunFile
+from common.recording import BadRunFile, NotARunDirectory
 from common.schema import ConfigError
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
@@ -19,15 +21,32 @@ its files are complete all the same."""
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("config", nargs="?", default=None,
-                   help="a TOML file or a preset name (default: paper-asp-noload; presets: "
-                        "`telemu sim --help` lists none, see README)")
-    p.add_argument("--duration", type=float, metavar="S", help="run for S seconds")
-    p.add_argument("--seed", type=int, metavar="N", help="run seed (netem fates derive from it)")
-    p.add_argument("--out", type=Path, metavar="DIR", help="run directory (default: runs/<name>-<time>)")
-    p.add_argument("--force", action="store_true", help="replace the run already in --out")
+    from common.config_files import preset_names
+
+    p.add_argument("config", nargs="?", default=None, metavar="CONFIG",
+                   help="a TOML file or a preset: " + ", ".join(preset_names())
+                        + " (default: paper-asp-noload)")
+    p.add_argument("--duration", type=float, metavar="S", help="run for S seconds (default: the config's)")
+    p.add_argument("--seed", type=int, metavar="N",
+                   help="the run seed; netem's per-direction seeds derive from it (default: the config's)")
+    p.add_argument("--out", type=Path, metavar="DIR",
+                   help="the run directory (default: runs/<config>-<mode>-<time>)")
+    p.add_argument("--force", action="store_true",
+                   help="replace the run already in --out (its files are removed first)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
-                   help="override a config value, e.g. --set master.smo.c=5; repeatable")
+                   help="override a config value, e.g. --set master.smo.c=5 (TOML values); repeatable")
+
+
+RUN_EPILOG = """\
+keys on the dashboard:
+  k        take r over at the keyboard, where it is (again: hand it back to the preset)
+  up/down  move r by 0.1 rad (also + and -)
+  q        end the run (exit 0)
+
+exit status: 0 finished; 1 a process failed or the run did not keep real time;
+2 a bad command line, config or --out; 130 Ctrl-C (SIGINT); 143 SIGTERM.
+The run directory is complete in every case (docs/realtime.md).
+"""
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -39,10 +58,15 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if args.replay is not None:
         from telemu.replay import replay_run
 
+        given = [flag for flag, value in (("CONFIG", args.config), ("--duration", args.duration),
+                                          ("--seed", args.seed), ("--set", args.overrides)) if value]
+        if given:
+            raise StartupError("--replay", f"a replay runs its recording's own config; "
+                                           f"{', '.join(given)} cannot go with it")
         run_dir = args.replay
         if not (run_dir / CONFIG_TOML).is_file():
-            raise BadRunFile(f"{run_dir} is not a run directory (no {CONFIG_TOML})")
-        config = load_config(run_dir / CONFIG_TOML, args.overrides)
+            raise NotARunDirectory(f"{run_dir} is not a run directory (it has no {CONFIG_TOML})")
+        config = load_config(run_dir / CONFIG_TOML)
         out = args.out or run_dir.parent / f"{run_dir.name}-replay"
         rundir.prepare(out, args.force)
         replayed, elapsed = _timed(replay_run, run_dir, config, out)
@@ -126,7 +150,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="telemu", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("run", help="run master, slave and netem as three processes, with a dashboard")
+    p = sub.add_parser("run", help="run master, slave and netem as three processes, with a dashboard",
+                       description="Run master, slave and netem as three processes on 127.0.0.1, "
+                                   "with a live dashboard, then write a summary and a run directory.",
+                       epilog=RUN_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_config_args(p)
     p.add_argument("--headless", action="store_true", help="no dashboard: plain lines once a second")
     p.add_argument("--key-file", type=Path, metavar="PATH",
@@ -138,10 +165,13 @@ def build_parser() -> argparse.ArgumentParser:
         sub.add_parser(name, help=f"run the {name} process alone (see telemu {name} --help)",
                        add_help=False)
 
-    p = sub.add_parser("sim", help="run in virtual time (deterministic, fast)")
+    p = sub.add_parser("sim", help="run in virtual time (deterministic, fast)",
+                       description="Run the same cores in virtual time: deterministic, and much "
+                                   "faster than real time. Writes a run directory and prints the metrics.")
     _add_config_args(p)
     p.add_argument("--replay", type=Path, metavar="RUN_DIR",
-                   help="re-run a recorded run from its per-packet delivery ticks")
+                   help="re-run a recorded run from its arrival logs, under its own config, and print "
+                        "the largest trajectory difference (rad)")
     p.set_defaults(func=cmd_sim)
 
     from telemu.ctl import add_arguments
@@ -150,14 +180,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_ctl)
 
     p = sub.add_parser("report", help="a run's metrics as a table or JSON; several runs side by side")
-    p.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR")
+    p.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR",
+                   help="one or more run directories (their metrics are recomputed from the CSVs)")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("plot", help="PNG figures of a run, in the manner of the paper's figs. 9-12")
-    p.add_argument("run_dir", type=Path)
+    p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run directory; the PNGs go into it")
     p.add_argument("--zoom", type=float, nargs=2, metavar=("T0", "T1"),
-                   help="the zoom window in s (default: around the first reference change)")
+                   help="the zoom window, s (default: around the first reference change)")
     p.set_defaults(func=cmd_plot)
     return parser
 
@@ -182,6 +213,7 @@ def _timed(fn, *args, **kwargs):
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command; every failure is one line on stderr and its exit status (docs/realtime.md)."""
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] in PROCESS_COMMANDS:
         return run_process(argv[0], argv[1:])
@@ -190,12 +222,22 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return args.func(args)
-    except (ConfigError, StartupError) as e:
-        print(f"telemu: {e}", file=sys.stderr)
-        return EXIT_USAGE
+    except ConfigError as e:
+        return _fail(blame_flag(e, args), EXIT_USAGE)
+    except (StartupError, NotARunDirectory) as e:
+        return _fail(e, EXIT_USAGE)
     except (BadRunFile, NotReplayable) as e:
-        print(f"telemu: {e}", file=sys.stderr)
-        return EXIT_FAILED
+        return _fail(e, EXIT_FAILED)
+    except BrokenPipeError:  # `telemu ... | head`: the reader is gone, quietly, as any Unix tool
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
+    except KeyboardInterrupt:
+        return EXIT_STOPPED["SIGINT"]
+
+
+def _fail(error: Exception, status: int) -> int:
+    print(f"telemu: {error}", file=sys.stderr)
+    return status
 
 
 if __name__ == "__main__":

@@ -50,7 +50,7 @@ class Keyboard:
         saved = termios.tcgetattr(fd)
         tty.setcbreak(fd)
         loop.add_reader(fd, self._on_input, fd)
-        self.board.keys = "keys: k keyboard r, ↑/↓ ±0.1 rad, q quit"
+        self.board.keys = "k: take r  ↑/↓: ±0.1 rad  q: quit"
         try:
             yield
         finally:

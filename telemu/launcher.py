@@ -119,7 +119,7 @@ def restart_command(command: list[str], s: Sockets) -> list[str]:
     (the launcher's handed-down ones are gone with it), and not tied to the launcher."""
     by_fd = {s.fd(name): s.at(name) for name in Sockets.CHILD}
     out, skip = [], False
-    for i, arg in enumerate(command):
+    for arg in command:
         if skip:
             skip = False
             continue
@@ -192,12 +192,14 @@ class ChildOutput:
                 pass
 
 
-def dashboard_text(board: Board, width: int = 80, height: int = 24) -> str:
-    """One frame of the dashboard as a user's 80x24 terminal shows it."""
+def dashboard_text(board: Board, width: int = 80, height: int = 24, now: float | None = None,
+                   styles: bool = False) -> str:
+    """One frame of the dashboard as a user's 80x24 terminal shows it (with its colours as
+    escape codes if `styles`)."""
     console = Console(file=io.StringIO(), width=width, height=height, force_terminal=True,
-                      color_system=None, record=True, legacy_windows=False)
-    console.print(render(board))
-    return console.export_text()
+                      color_system="standard" if styles else None, record=True, legacy_windows=False)
+    console.print(render(board, width=width, now=now))
+    return console.export_text(styles=styles)
 
 
 async def launch(config: Config, run_dir: Path, headless: bool, argv: list[str],
@@ -207,7 +209,9 @@ async def launch(config: Config, run_dir: Path, headless: bool, argv: list[str],
     secret = auth.read_key(key_file)
     epoch_ns = time.monotonic_ns() + round(STARTUP_S * 1e9)
     local_key = auth.derive(secret, "local", epoch_ns)
-    board = Board(config.description or "run", config.master.configuration, config.run.duration_s)
+    board = Board(config.description or "run", config.master.configuration, config.run.duration_s,
+                  config.control_ticks, config.feedback_ticks, config.run.tick_ms,
+                  round(config.run.settle_s / config.T))
     sockets = Sockets()
     sources = {("127.0.0.1", sockets.port[f"telemetry_{n}"]): n for n in PROCESSES}
     transport, protocol = await loop.create_datagram_endpoint(
@@ -248,24 +252,33 @@ async def launch(config: Config, run_dir: Path, headless: bool, argv: list[str],
 
     async def watch() -> None:
         last_line = 0.0
+        waiting_said = False
         while not stop.is_set():
             if all(p.poll() is not None for p in endpoints):
                 return
             if not interactive and time.monotonic() - last_line >= 1.0:
                 last_line = time.monotonic()
-                print(plain_line(board), flush=True)
+                if board.processes:
+                    print(plain_line(board), flush=True)
+                elif not waiting_said:
+                    waiting_said = True
+                    print("waiting for the processes to report (the run starts "
+                          f"{STARTUP_S:g} s after launch)", flush=True)
             await asyncio.sleep(0.1)
+
+    def frame():
+        return render(board, width=console.width)
 
     try:
         if interactive:
-            with Live(render(board), console=console, refresh_per_second=4, transient=False) as live, \
+            with Live(frame(), console=console, refresh_per_second=4, transient=False) as live, \
                     keyboard.attached(loop):
                 task = asyncio.ensure_future(watch())
                 while not task.done():
                     keyboard.resend()
-                    live.update(render(board))
+                    live.update(frame())
                     await asyncio.sleep(0.25)
-                live.update(render(board))
+                live.update(frame())
         else:
             await watch()
     finally:

@@ -58,12 +58,20 @@ def max_abs(x: np.ndarray) -> float | None:
 
 def trajectory_metrics(config: Config, master: Mapping[str, np.ndarray],
                        slave: Mapping[str, np.ndarray]) -> dict[str, Any]:
-    e = error_series(config, master, slave)
-    out: dict[str, Any] = {"measured_ticks": int(len(e["k"])),
-                           "measured_from_s": measured_from(config) * config.T}
+    # The same figures as error_series gives, one error at a time: an hour of them is 29 MB each.
+    n = min(len(master["r"]), len(slave["theta_act"]))
+    L = config.control_ticks
+    start = min(n, measured_from(config))
+    theta_act = slave["theta_act"][start:n]
+    out: dict[str, Any] = {"measured_ticks": n - start, "measured_from_s": measured_from(config) * config.T}
+    against = {"transparency": lambda: ideal_trajectory(config.master_setup, master["r"][:n])[start - L:n - L],
+               "tracking": lambda: master["r"][start - L:n - L],
+               "mtc": lambda: slave["theta_model"][start:n]}
     for name in ERRORS:
-        out[f"{name}_rms_rad"] = rms(e[name])
-        out[f"{name}_max_rad"] = max_abs(e[name])
+        e = theta_act - against[name]()
+        out[f"{name}_rms_rad"] = rms(e)
+        out[f"{name}_max_rad"] = max_abs(e)
+        del e
     out["slave_safe_hold_ticks"] = int(np.sum(slave["state"] == "SAFE_HOLD"))
     out["master_degraded_ticks"] = int(np.sum(master["state"] == "DEGRADED"))
     return out

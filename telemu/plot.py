@@ -1,9 +1,14 @@
 """`telemu plot`: PNG figures of a run in the manner of the paper's figures 9-12.
 
-- tracking.png: (a) reference against slave with the delay visible, (b) a zoom;
+- tracking.png: (a) the reference against the slave, with the delay visible and the master's
+  estimate x̂; (b) a zoom;
 - errors.png: transparency, tracking and MTC errors;
 - network.png: per-packet delay of both directions, and the regulators' occupancy;
 - lateness.png (real-time runs): master and slave tick lateness, and netem's release lateness.
+
+Lines that coincide (under P1 the slave model, the arm and the delayed ideal loop agree to
+1e-13 rad) are drawn in distinct dashes, and their legend entries say how close they are.
+A run too short to have a measured window is drawn as far as it goes, and says so.
 """
 
 from __future__ import annotations
@@ -18,8 +23,12 @@ import numpy as np  # noqa: E402
 
 from common import recording as rec  # noqa: E402
 from netem.link import RELEASED  # noqa: E402
-from telemu.metrics import error_series  # noqa: E402
+from telemu.metrics import error_series, measured_from  # noqa: E402
 from telemu.report import run_config  # noqa: E402
+
+LOG_FLOOR_US = 0.1
+"""On log axes, a lateness of 0 is drawn here."""
+COINCIDE_RAD = 1e-6
 
 
 def _zoom_window(t: np.ndarray, r: np.ndarray, delay_s: float) -> tuple[float, float]:
@@ -30,58 +39,89 @@ def _zoom_window(t: np.ndarray, r: np.ndarray, delay_s: float) -> tuple[float, f
     return t0 - 0.25 * span, t0 + span
 
 
+def delayed(x: np.ndarray, L: int) -> np.ndarray:
+    """x(k - L), with x(j < 0) = x(0); as long as x."""
+    n = len(x)
+    return np.concatenate([np.full(min(L, n), x[0] if n else 0.0), x[:max(0, n - L)]])
+
+
+def _agreement(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.max(np.abs(a - b))) if len(a) else 0.0
+
+
+def _same_as(other: str, gap: float) -> str:
+    """A legend's note that a line lies on another, and how closely."""
+    if gap >= COINCIDE_RAD:
+        return ""
+    return f" (= {other}, exactly)" if gap == 0 else f" (= {other} within {gap:.0e} rad)"
+
+
 def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Path]:
     config = run_config(run_dir)
     master = rec.read_columns(run_dir / rec.MASTER_CSV)
     slave = rec.read_columns(run_dir / rec.SLAVE_CSV)
-    errors = error_series(config, master, slave)
     n = min(len(master["r"]), len(slave["theta_act"]))
+    if n == 0:
+        raise rec.BadRunFile(f"{run_dir} has no ticks to plot")
+    errors = error_series(config, master, slave)
     t = slave["t"][:n]
     L = config.control_ticks
     delay_s = L * config.T
     r = master["r"][:n]
-    r_delayed = np.concatenate([np.full(L, r[0]), r[:n - L]])
-    ideal = errors["ideal"]
-    ideal_delayed = np.concatenate([np.full(L, ideal[0]), ideal[:n - L]])
+    theta_model, theta_act, theta_hat = slave["theta_model"][:n], slave["theta_act"][:n], master["theta_hat"][:n]
+    ideal_delayed = delayed(errors["ideal"], L)
     title = f"{config.master.configuration} — {config.description or run_dir.name}"
+    short = n <= measured_from(config)
+    note = (f"the run ({n * config.T:g} s) is shorter than L_c + settle = "
+            f"{measured_from(config) * config.T:g} s: no errors are measured") if short else ""
     out = []
 
-    fig, axes = plt.subplots(2, 1, figsize=(10, 7.5))
+    model_vs_ideal = _agreement(theta_model, ideal_delayed)
+    act_vs_model = _agreement(theta_act, theta_model)
+    fig, axes = plt.subplots(2, 1, figsize=(10, 8))
     window = zoom or _zoom_window(t, r, delay_s)
     for ax, label in zip(axes, ("(a)", "(b) zoom")):
-        ax.plot(t, r, color="0.6", lw=1.0, label="r (master reference)")
-        ax.plot(t, r_delayed, color="0.6", lw=1.0, ls="--", label=f"r delayed by L_c = {delay_s:g} s")
-        ax.plot(t, ideal_delayed, color="tab:green", lw=1.0, ls=":", label="ideal closed loop, delayed")
-        ax.plot(t, slave["theta_model"][:n], color="tab:orange", lw=1.0, label="θ slave model")
-        ax.plot(t, slave["theta_act"][:n], color="tab:blue", lw=1.2, label="θ slave actual")
+        ax.plot(t, r, color="0.6", lw=1.0, label="r, the master's reference")
+        ax.plot(t, delayed(r, L), color="0.6", lw=1.0, ls="--", label=f"r delayed by L_c = {delay_s:g} s")
+        ax.plot(t, theta_hat, color="tab:purple", lw=1.0, ls="-.", label="x̂, the master's estimate of the slave model")
+        ax.plot(t, ideal_delayed, color="tab:green", lw=2.4, alpha=0.5, label="ideal closed loop, delayed by L_c")
+        ax.plot(t, theta_model, color="tab:orange", lw=1.2, ls=(0, (6, 3)),
+                label="θ slave model" + _same_as("ideal", model_vs_ideal))
+        ax.plot(t, theta_act, color="tab:blue", lw=1.0, ls=(0, (1, 2)) if act_vs_model < COINCIDE_RAD else "-",
+                label="θ slave actual" + _same_as("model", act_vs_model))
         ax.set_ylabel("angle (rad)")
+        ax.set_xlabel("time (s)")
         ax.set_title(f"{label} {title}", fontsize=10, loc="left")
         ax.grid(alpha=0.3)
     axes[1].set_xlim(*window)
     inside = (t >= window[0]) & (t <= window[1])
     if inside.any():
-        shown = np.concatenate([r[inside], r_delayed[inside], slave["theta_act"][:n][inside]])
+        shown = np.concatenate([r[inside], theta_act[inside], theta_hat[inside]])
         pad = 0.05 * max(float(np.ptp(shown)), 1e-9)
         axes[1].set_ylim(float(shown.min()) - pad, float(shown.max()) + pad)
-    axes[1].set_xlabel("time (s)")
-    axes[0].legend(fontsize=8, loc="best")
-    out.append(_save(fig, run_dir / "tracking.png"))
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="lower center", ncol=3, fontsize=8,
+               frameon=False)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    out.append(_save(fig, run_dir / "tracking.png", layout=False))
 
     fig, axes = plt.subplots(3, 1, figsize=(10, 7.5), sharex=True)
     te = errors["k"] * config.T
     for ax, name, label in zip(axes, ("transparency", "tracking", "mtc"),
                                ("θ_act − θ_ideal(k−L_c)", "θ_act − r(k−L_c)", "θ_act − θ_model")):
         e = errors[name]
-        rms = float(np.sqrt(np.mean(e * e))) if len(e) else 0.0
+        rms = f"RMS {float(np.sqrt(np.mean(e * e))):.3e} rad" if len(e) else "not measured"
         ax.plot(te, e, lw=0.8)
         ax.set_ylabel("rad")
-        ax.set_title(f"{name}: {label}   RMS {rms:.3e} rad", fontsize=10, loc="left")
+        ax.set_xlabel("time (s)")
+        ax.set_title(f"{name}: {label}   {rms}", fontsize=10, loc="left")
         ax.grid(alpha=0.3)
-    axes[-1].set_xlabel("time (s)")
+        if short:
+            ax.text(0.5, 0.5, note, transform=ax.transAxes, ha="center", va="center", fontsize=9)
+    axes[-1].set_xlim(0, max(n * config.T, 1e-3))
     fig.suptitle(title, fontsize=10)
     out.append(_save(fig, run_dir / "errors.png"))
 
-    fig, axes = plt.subplots(2, 1, figsize=(10, 7), sharex=True)
+    fig, axes = plt.subplots(2, 1, figsize=(11, 7), sharex=True)
     fates = rec.read_columns(run_dir / rec.NETEM_CSV)
     if len(fates.get("direction", ())):
         for direction, color in (("master_to_slave", "tab:blue"), ("slave_to_master", "tab:red")):
@@ -93,23 +133,23 @@ def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Pat
                          ".", ms=1.0, color=color, alpha=0.5, label=f"{direction} delay")
             if lost.any():
                 axes[0].plot(fates["arrival_ns"][lost] / 1e9, np.zeros(int(lost.sum())), "x",
-                             ms=3, color=color, label=f"{direction} lost")
+                             ms=3, color=color, label=f"{direction} lost (at 0)")
     axes[0].axhline(config.regulator.control_delay_ms, color="k", lw=0.8, ls="--",
-                    label="regulated delay")
+                    label=f"regulated delay, {config.regulator.control_delay_ms:g} ms")
     axes[0].set_ylabel("network delay (ms)")
     axes[0].set_title("per-packet delay (netem fates)", fontsize=10, loc="left")
-    axes[0].legend(fontsize=8, markerscale=5, loc="upper right")
-    axes[0].grid(alpha=0.3)
     axes[1].plot(slave["t"], slave["occupancy"], lw=0.8, label="slave regulator (u)")
     axes[1].plot(master["t"], master["occupancy"], lw=0.8, label="master regulator (feedback)")
-    under = np.concatenate([np.nonzero(np.diff(slave["underruns"]) > 0)[0]])
+    under = np.nonzero(np.diff(slave["underruns"]) > 0)[0]
     if len(under):
         axes[1].plot(slave["t"][under], np.zeros(len(under)), "|", color="tab:red", label="slave underrun")
     axes[1].set_ylabel("samples buffered")
-    axes[1].set_xlabel("time (s)")
     axes[1].set_title("delay regulator occupancy", fontsize=10, loc="left")
-    axes[1].legend(fontsize=8, loc="upper right")
-    axes[1].grid(alpha=0.3)
+    for ax in axes:
+        ax.set_xlabel("time (s)")
+        ax.tick_params(labelbottom=True)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, markerscale=5, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     fig.suptitle(title, fontsize=10)
     out.append(_save(fig, run_dir / "network.png"))
     if "lateness_us" in slave:
@@ -118,7 +158,7 @@ def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Pat
 
 
 def _lateness_figure(run_dir: Path, master, slave, fates, title: str) -> Path:
-    fig, axes = plt.subplots(2, 1, figsize=(10, 7))
+    fig, axes = plt.subplots(2, 1, figsize=(11, 7))
     series = [("master tick", master["t"], master["lateness_us"]),
               ("slave tick", slave["t"], slave["lateness_us"])]
     if len(fates.get("outcome", ())):
@@ -126,30 +166,32 @@ def _lateness_figure(run_dir: Path, master, slave, fates, title: str) -> Path:
         series.append(("netem release", fates["released_ns"][ok] / 1e9,
                        (fates["released_ns"][ok] - fates["scheduled_ns"][ok]) / 1e3))
     for label, t, late in series:
-        axes[0].plot(t, np.maximum(late, 0.1), ".", ms=1.0, alpha=0.5, label=label)
+        if not len(late):
+            continue
+        axes[0].plot(t, np.maximum(late, LOG_FLOOR_US), ".", ms=1.0, alpha=0.5, label=label)
         p50, p99 = np.percentile(late, [50, 99])
-        values = np.sort(np.maximum(late, 0.1))
+        values = np.sort(np.maximum(late, LOG_FLOOR_US))
         axes[1].plot(values, 1.0 - np.arange(len(values)) / len(values),
                      label=f"{label}: p50 {p50:.0f} µs, p99 {p99:.0f} µs")
     axes[0].set_yscale("log")
-    axes[0].set_ylabel("lateness (µs)")
+    axes[0].set_ylabel(f"lateness (µs; 0 drawn at {LOG_FLOOR_US:g})")
     axes[0].set_xlabel("time (s)")
     axes[0].set_title("lateness against the deadline (log scale)", fontsize=10, loc="left")
-    axes[0].legend(fontsize=8, markerscale=5, loc="upper right")
     axes[1].set_xscale("log")
     axes[1].set_yscale("log")
-    axes[1].set_xlabel("lateness (µs)")
+    axes[1].set_xlabel(f"lateness (µs; 0 drawn at {LOG_FLOOR_US:g})")
     axes[1].set_ylabel("fraction later than")
     axes[1].set_title("tail of the lateness distribution", fontsize=10, loc="left")
-    axes[1].legend(fontsize=8, loc="lower left")
     for ax in axes:
         ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8, markerscale=5, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     fig.suptitle(title, fontsize=10)
     return _save(fig, run_dir / "lateness.png")
 
 
-def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
+def _save(fig, path: Path, layout: bool = True) -> Path:
+    if layout:
+        fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

@@ -12,7 +12,9 @@ directory), or a replayed datagram whose fate differs from the recorded one.
 
 from __future__ import annotations
 
+import csv
 import json
+from array import array
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -55,25 +57,54 @@ def _recorded_sessions(run_dir: Path) -> dict[str, int | None]:
         return {"master": None, "slave": None}
 
 
+def read_deliveries(path: Path) -> tuple[Deliveries, set[int]]:
+    """The arrivals that reached the regulator, streamed from one arrival log straight into
+    compact arrays (an hour's take 60 MB), and the sender sessions they came from."""
+    ticks, seqs, codes = array("i"), array("i"), array("b")  # a day of 0.25 ms ticks fits in 32 bits
+    names = sorted(DELIVERED)
+    code_of = {name: i for i, name in enumerate(names)}
+    sessions: set[int] = set()
+    try:
+        with open(path, newline="") as f:
+            reader = csv.reader(f)
+            header = next(reader, [])
+            try:
+                at = [header.index(c) for c in ARRIVAL_COLUMNS]
+            except ValueError:
+                raise rec.BadRunFile(f"{path} has not the columns {', '.join(ARRIVAL_COLUMNS)}") from None
+            for line, row in enumerate(reader, start=2):
+                if len(row) != len(header):
+                    continue  # a torn last row (checked whole by read_columns elsewhere)
+                code = code_of.get(row[at[3]])
+                if code is None:
+                    continue
+                try:
+                    ticks.append(int(row[at[0]]))
+                    seqs.append(int(row[at[1]]))
+                    sessions.add(int(row[at[2]]))
+                except ValueError:
+                    raise rec.BadRunFile(f"{path}, line {line}: not a number where one belongs") from None
+                codes.append(code)
+    except OSError as e:
+        raise rec.BadRunFile(f"cannot read {path}: {e.strerror or e}") from None
+    return Deliveries(ticks, seqs, codes, tuple(names)), sessions
+
+
 def load_deliveries(run_dir: Path) -> tuple[dict[str, Deliveries], dict[str, int]]:
     """Per receiver, the datagrams that reached its regulator, from the arrival logs; and each
-    sender's session (from meta.json, else from the first datagram the other side accepted)."""
+    sender's session (from meta.json, else from what the other side accepted)."""
     sessions = _recorded_sessions(run_dir)
     out = {}
     for receiver, sender in (("slave", "master"), ("master", "slave")):
-        log = rec.read_columns(run_dir / rec.ARRIVALS_CSV[receiver], ARRIVAL_COLUMNS)
-        delivered = np.isin(log["status"], list(DELIVERED))
-        seen = log["session"][delivered].astype(np.int64)
+        out[receiver], seen = read_deliveries(run_dir / rec.ARRIVALS_CSV[receiver])
         if sessions[sender] is None:
-            sessions[sender] = int(seen[0]) if len(seen) else 0
-        foreign = set(seen.tolist()) - {sessions[sender]}
+            sessions[sender] = min(seen) if seen else 0
+        foreign = seen - {sessions[sender]}
         if foreign:
             raise NotReplayable(
                 f"the {sender} restarted during the run (its datagrams came from sessions "
                 f"{sorted({sessions[sender], *foreign})}); the new {sender}'s rows are not in "
                 f"this run directory, so the run cannot be replayed exactly")
-        out[receiver] = Deliveries(log["tick"][delivered].astype(np.int64),
-                                   log["seq"][delivered].astype(np.int64), log["status"][delivered])
     return out, sessions  # type: ignore[return-value]
 
 
@@ -87,6 +118,7 @@ def replay_run(run_dir: Path, config: Config, out: Path | None = None) -> Replay
     reference = RecordedReference(master["r"], config.T)
     del master
     kwargs = dict(deliveries=deliveries, ticks=ticks, sessions=sessions, reference=reference)
+    del deliveries
     if out is None:
         result = replay(config, **kwargs)
     else:

@@ -10,6 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from common import recording as rec
+from common.directions import LABEL
 from telemu.config import load_config
 from telemu.metrics import MASTER_COLUMNS, SLAVE_COLUMNS, trajectory_metrics
 
@@ -37,8 +38,18 @@ def run_config(run_dir: Path):
     """The config a run directory was made with; one clear error if it is not a run directory."""
     for name in (rec.CONFIG_TOML, rec.MASTER_CSV, rec.SLAVE_CSV):
         if not (run_dir / name).is_file():
-            raise rec.BadRunFile(f"{run_dir} is not a run directory (no {name})")
+            raise rec.NotARunDirectory(f"{run_dir} is not a run directory (it has no {name})")
     return load_config(run_dir / rec.CONFIG_TOML)
+
+
+COUNTS = ("sent", "received", "lost", "reordered", "duplicates", "underruns", "late", "rescued",
+          "stale", "max_occupancy")
+LEGEND = ("received: accepted from the peer, never more than sent (forged or replayed ones are "
+          "rejected) · underruns: ticks whose sample was missing, the last value held · late: "
+          "samples that came after their tick · rescued: samples on time only because a later "
+          "datagram carried them (each carries 32) · stale: extra copies of samples already "
+          "played, so many more than sent")
+"""What the less obvious counts of the summary table mean, printed under it."""
 
 
 def print_summary(summary: dict[str, Any], title: str = "", console: Console | None = None) -> None:
@@ -52,6 +63,9 @@ def print_summary(summary: dict[str, Any], title: str = "", console: Console | N
                         ("mtc", "MTC           θ_act − θ_model")):
         errors.add_row(label, _rad(summary[f"{name}_rms_rad"]), _rad(summary[f"{name}_max_rad"]))
     console.print(errors)
+    if not summary.get("measured_ticks"):
+        console.print(f"not measured: the run is shorter than L_c + settle = "
+                      f"{summary.get('measured_from_s', 0):.2f} s, where the errors start to count")
 
     directions = summary.get("directions", {})
     if directions:
@@ -59,19 +73,20 @@ def print_summary(summary: dict[str, Any], title: str = "", console: Console | N
         net.add_column("count")
         names = list(directions)
         for d in names:
-            net.add_column(d.replace("_", " "), justify="right")
-        for key in ("sent", "lost", "reordered", "duplicates", "underruns", "late", "rescued",
-                    "stale", "max_occupancy"):
+            net.add_column(LABEL.get(d, d), justify="right")
+        for key in COUNTS:
             net.add_row(key, *(str(directions[d].get(key, "")) for d in names))
-        net.add_row("rejected", *(str(sum(directions[d].get("rejected", {}).values())) for d in names))
+        net.add_row("rejected (by reason: summary.json)",
+                    *(str(sum(directions[d].get("rejected", {}).values())) for d in names))
         if all("duplicated" in directions[d] for d in names):
-            net.add_row("netem dup/corrupt/drop", *(
+            net.add_row("netem copies/corrupted/dropped", *(
                 "{duplicated}/{corrupted}/{dropped}".format(**directions[d]) for d in names))
         if all("delay_ms" in directions[d] for d in names):
-            net.add_row("delay min/mean/max ms",
+            net.add_row("netem delay min/mean/max ms",
                         *("{min:.0f}/{mean:.0f}/{max:.0f}".format(**directions[d]["delay_ms"])
                           for d in names))
         console.print(net)
+        console.print(LEGEND, style="dim")
     states = (f"slave SAFE_HOLD ticks: {summary.get('slave_safe_hold_ticks', 0)}   "
               f"master DEGRADED ticks: {summary.get('master_degraded_ticks', 0)}")
     lateness = summary.get("lateness_us")

@@ -17,6 +17,7 @@ from common.config_files import to_toml
 from common.directions import DIRECTIONS
 from common.endpoint import Arrival
 from common.process import StartupError, check_writable
+from common.states import State
 from master.core import MasterRow
 from netem.link import Fate
 from slave.core import SlaveRow
@@ -77,6 +78,10 @@ def meta(config: Config, mode: str, seeds: dict[str, int], sessions: dict[str, A
     }
 
 
+STATE_NAMES = np.array([s.value for s in State], dtype=object)
+STATE_CODES = {s.value: i for i, s in enumerate(State)}
+
+
 class RunDirSink:
     """A virtual run's records, written into its run directory as they come.
 
@@ -96,13 +101,16 @@ class RunDirSink:
         self._fates = {DIRECTIONS[0]: rec.CsvLog(run_dir / rec.NETEM_CSV, rec.columns_of(Fate)),
                        DIRECTIONS[1]: rec.CsvLog(run_dir / f"{rec.NETEM_CSV}.part", ())}
         self._kept: dict[str, dict[str, Any]] = {
-            name: {c: ([] if c == "state" else array("d")) for c in columns}
+            name: {c: array("b" if c == "state" else "d") for c in columns}
             for name, columns in self.METRICS.items()}
 
     def rows(self, name: str, rows: list) -> None:
         self._logs[name].write_many(rows)
         for column, values in self._kept[name].items():
-            values.extend(getattr(row, column) for row in rows)
+            if column == "state":
+                values.extend(STATE_CODES[row.state] for row in rows)
+            else:
+                values.extend(getattr(row, column) for row in rows)
 
     def fates(self, direction: str, fates: list[Fate]) -> None:
         self._fates[direction].write_many(fates)
@@ -114,8 +122,8 @@ class RunDirSink:
         out = {}
         for column, values in self._kept[name].items():
             if column == "state":
-                out[column] = np.empty(len(values), dtype=object)
-                out[column][:] = values
+                out[column] = STATE_NAMES[np.frombuffer(values, dtype=np.int8)] if len(values) \
+                    else np.zeros(0, dtype=object)
             else:
                 out[column] = np.frombuffer(values, dtype=float) if len(values) else np.zeros(0)
         return out

@@ -16,6 +16,7 @@ been sent, so a run in which one side stalled and caught up replays exactly.
 
 from __future__ import annotations
 
+from array import array
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -192,11 +193,15 @@ class NotReplayable(Exception):
 @dataclass
 class Deliveries:
     """What one receiver was handed, in order: the tick before which, the sender's seq, and the
-    status the receiver gave it then."""
+    status the receiver gave it then. Compact arrays: an hour's deliveries take 30 MB."""
 
-    ticks: np.ndarray
-    seqs: np.ndarray
-    statuses: np.ndarray
+    ticks: array
+    """array('i') of receiver ticks."""
+    seqs: array
+    statuses: array
+    """array('b') of indices into `names`."""
+    names: tuple[str, ...]
+
 
 
 def replay(config: Config, deliveries: dict[str, Deliveries], ticks: dict[str, int],
@@ -206,6 +211,7 @@ def replay(config: Config, deliveries: dict[str, Deliveries], ticks: dict[str, i
     Each side ticks as soon as every datagram it was handed before that tick has
     been sent by the other; at equal ticks the slave goes first, as in `simulate`.
     A replayed arrival whose status differs from the recorded one is counted.
+    `deliveries` is emptied on the way out.
     """
     master, slave = _cores(config, sessions, reference)
     run = VirtualRun(config, master, slave, None, sink if sink is not None else MemorySink(), sessions)
@@ -218,9 +224,10 @@ def replay(config: Config, deliveries: dict[str, Deliveries], ticks: dict[str, i
     last_use = {}
     """By receiver: for each sender seq, the index of its last delivery (-1: never delivered)."""
     for name, d in deliveries.items():
-        uses = np.full(ticks[sides[name][1]] + 1, -1, dtype=np.int64)
-        inside = (d.seqs >= 0) & (d.seqs < len(uses))
-        uses[d.seqs[inside]] = np.nonzero(inside)[0]  # later entries win: the last use
+        uses = array("i", [-1]) * (ticks[sides[name][1]] + 1)
+        for i, seq in enumerate(d.seqs):
+            if 0 <= seq < len(uses):
+                uses[seq] = i  # later entries win: the last use
         last_use[name] = uses
     sent: dict[str, dict[int, bytes]] = {"slave": {}, "master": {}}
     """Datagrams a side has sent that the other is still to be handed, by seq."""
@@ -257,16 +264,17 @@ def replay(config: Config, deliveries: dict[str, Deliveries], ticks: dict[str, i
         while at[name] < len(d.ticks) and d.ticks[at[name]] == k:
             i = at[name]
             at[name] += 1
-            seq = int(d.seqs[i])
+            seq = d.seqs[i]
             datagram = sent[other][seq]
             if last_use[name][seq] == i:
                 del sent[other][seq]
             arrival = core.receive(datagram, now)
             arrivals[name].append(arrival)
-            if arrival.status != d.statuses[i]:
+            recorded = d.names[d.statuses[i]]
+            if arrival.status != recorded:
                 run.mismatch_count += 1
                 if len(run.mismatches) < 5:
-                    run.mismatches.append(f"{name} tick {k}, seq {seq}: recorded {d.statuses[i]}, "
+                    run.mismatches.append(f"{name} tick {k}, seq {seq}: recorded {recorded}, "
                                           f"replayed {arrival.status}")
         datagram, row = core.tick(k, now)
         rows[name].append(row)
@@ -276,5 +284,6 @@ def replay(config: Config, deliveries: dict[str, Deliveries], ticks: dict[str, i
         if k % CHUNK_TICKS == CHUNK_TICKS - 1 and name == "master":
             flush()
     flush()
+    deliveries.clear()  # the caller's: an hour's worth is tens of MB, not needed for the summary
     run.ticks = ticks["slave"]
     return run

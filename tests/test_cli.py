@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -99,3 +100,112 @@ def test_report_compares_several_runs(sim_run: Path, tmp_path: Path):
     assert "asp" in table.stdout and "smo" in table.stdout and "transparency" in table.stdout
     both = json.loads(telemu("report", str(sim_run), str(other), "--json").stdout)
     assert set(both) == {str(sim_run), str(other)}
+
+
+# --- every mistake gets one clear line and the right exit code ------------------------------
+
+@pytest.mark.parametrize("process", ["master", "slave", "netem"])
+def test_a_port_in_use_is_one_line_naming_the_flag_and_the_address(process, tmp_path):
+    import socket
+
+    taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    taken.bind(("127.0.0.1", 0))
+    port = taken.getsockname()[1]
+    extra = ["--slave-bind", "127.0.0.1:0", "--slave-peer", "127.0.0.1:9"] if process == "netem" else []
+    done = telemu(process, "--bind", f"127.0.0.1:{port}", "--peer", "127.0.0.1:9", "--out",
+                  str(tmp_path), *extra)
+    taken.close()
+    assert done.returncode == 2
+    assert done.stderr == (f"telemu {process}: --bind: cannot use 127.0.0.1:{port}: "
+                           "the address is already in use\n")
+
+
+def test_a_path_that_is_not_a_run_directory_is_named_as_such(tmp_path):
+    for command in (["plot", str(tmp_path)], ["sim", "--replay", str(tmp_path)], ["report", str(tmp_path)]):
+        done = telemu(*command)
+        assert done.returncode == 2, command
+        assert done.stderr == f"telemu: {tmp_path} is not a run directory (it has no config.toml)\n"
+
+
+def test_a_replay_refuses_a_config_or_duration_it_would_ignore(sim_run):
+    done = telemu("sim", "paper-asp-noload", "--duration", "3", "--replay", str(sim_run))
+    assert done.returncode == 2
+    assert done.stderr == ("telemu: --replay: a replay runs its recording's own config; "
+                           "CONFIG, --duration cannot go with it\n")
+
+
+def test_a_run_too_short_to_measure_says_so_and_never_reports_a_perfect_zero(tmp_path):
+    done = telemu("sim", "--duration", "1", "--out", str(tmp_path / "short"))
+    assert done.returncode == 0
+    assert "not measured: the run is shorter than L_c + settle = 1.40 s" in done.stdout
+    summary = json.loads((tmp_path / "short" / "summary.json").read_text())
+    assert summary["measured_ticks"] == 0 and summary["transparency_rms_rad"] is None
+    assert telemu("plot", str(tmp_path / "short")).returncode == 0  # draws what there is
+
+
+def test_messages_have_one_prefix_and_name_the_flag_typed(tmp_path):
+    done = telemu("sim", "--duration", "-5", "--out", str(tmp_path / "x"))
+    assert done.returncode == 2 and done.stderr == "telemu: --duration: must be in (0, 86400] s\n"
+    done = telemu("sim", "no-such-preset")
+    assert done.returncode == 2 and done.stderr.startswith("telemu: no file or preset named 'no-such-preset'; ")
+    done = telemu("sim", "--set", "run.duration_s=-5", "--out", str(tmp_path / "x"))
+    assert done.stderr == "telemu: run.duration_s: must be in (0, 86400] s\n"
+
+
+def test_output_into_a_closed_pipe_is_quiet(sim_run):
+    done = subprocess.run(f"{sys.executable} -m telemu.cli report {sim_run} --json | head -c 10",
+                          shell=True, capture_output=True, text=True, timeout=60)
+    assert done.stderr == "" and len(done.stdout) == 10
+
+
+def test_help_is_complete_with_units():
+    from telemu.cli import build_parser
+
+    parser = build_parser()
+    top = parser.format_help()
+    for command in ("run", "sim", "ctl", "report", "plot", "master", "slave", "netem"):
+        assert command in top
+    for name, sub in parser._subparsers._group_actions[0].choices.items():
+        if name in ("master", "slave", "netem"):
+            continue
+        for action in sub._actions:
+            if action.dest != "help":
+                assert action.help, f"telemu {name} {action.option_strings or action.dest} has no help"
+    run_help = parser._subparsers._group_actions[0].choices["run"].format_help()
+    assert "up/down" in run_help and "q        end the run" in run_help and "--key-file" in run_help
+    assert "130" in run_help
+    for process in ("master", "slave"):
+        text = telemu(process, "--help").stdout
+        assert text.startswith(f"usage: telemu {process}") and "until a signal" not in text
+    assert subprocess.run([sys.executable, "-m", "master", "--help"], capture_output=True,
+                          text=True).stdout.startswith("usage: python -m master")
+
+
+def test_ctl_into_a_closed_pipe_is_quiet(tmp_path):
+    import socket
+
+    ports = []
+    for _ in range(5):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        ports.append(s)
+    bind, slave_bind, control, peer, slave_peer = (f"127.0.0.1:{s.getsockname()[1]}" for s in ports)
+    for s in ports[:3]:
+        s.close()
+    netem = subprocess.Popen([sys.executable, "-m", "netem", "--bind", bind, "--peer", peer, "--slave-bind",
+                              slave_bind, "--slave-peer", slave_peer, "--control", control, "--duration",
+                              "20", "--out", str(tmp_path)])
+    try:
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            done = subprocess.run(f"{sys.executable} -m telemu.cli ctl {control} stats | head -n 2",
+                                  shell=True, capture_output=True, text=True, timeout=30)
+            if done.stdout:
+                break
+            time.sleep(0.2)
+        assert done.stdout.count("\n") == 2 and done.stderr == ""
+    finally:
+        netem.terminate()
+        netem.wait(timeout=10)
+        for s in ports[3:]:
+            s.close()

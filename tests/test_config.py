@@ -98,7 +98,7 @@ def bad(table):
 def test_a_bad_value_names_its_key(table, key):
     error = bad(table)
     assert error.key == key
-    assert str(error).startswith(f"config error: {key}: ")
+    assert str(error).startswith(f"{key}: ")
 
 
 def test_overrides_and_base_files(tmp_path: Path):

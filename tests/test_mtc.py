@@ -1,4 +1,4 @@
-"""Model tracking control (SPEC §7): the corrected law against its continuous closed loop,
+"""Model tracking control (slave/mtc.py): the corrected law against its continuous closed loop,
 and the paper's literal eq. 57 shown unstable."""
 
 import math

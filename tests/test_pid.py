@@ -1,4 +1,4 @@
-"""The main controller C against hand-computed values (SPEC §6)."""
+"""The main controller C against hand-computed values (master/pid.py)."""
 
 import pytest
 

@@ -1,4 +1,4 @@
-"""The arm and loads against scipy's solve_ivp at tight tolerance (SPEC §5)."""
+"""The arm and loads against scipy's solve_ivp at tight tolerance (common/plant.py)."""
 
 import math
 

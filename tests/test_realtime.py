@@ -1,4 +1,4 @@
-"""End-to-end: real processes on loopback UDP, launched by `telemu run` (SPEC §9, §10).
+"""End-to-end: real processes on loopback UDP, launched by `telemu run` (docs/realtime.md).
 
 Timing is only bounded loosely; what is asserted is behaviour: exact regulated
 delays, the P1 trajectory, replay, complete files and no orphans.
@@ -122,16 +122,21 @@ def test_dashboard_frame_fits_80x24_with_every_panel_and_live_numbers(p1_run):
     frame = (run / "dashboard.txt").read_text().rstrip("\n").splitlines()
     assert len(frame) <= 24 and max(cell_len(l) for l in frame) <= 80
     text = "\n".join(frame)
-    for needed in ("processes", "angles", "currents", "network and regulators", "seeds",
-                   "master", "slave", "netem", "rate Hz", "p99 µs", "overruns", "RUNNING",
-                   "r ", "x̂", "θ_model", "θ_act", "u (A)", "u_aux (A)", "load (N m)",
-                   "m→s", "s→m", "loss", "dup", "reord", "delay now/min/mean/max", "occ",
-                   "under", "late"):
+    ports = json.loads((run / "processes.json").read_text())["ports"]
+    for needed in ("processes", "angles (rad), one scale", "errors (rad), drive", "network",
+                   "seeds", "master", "slave", "netem", "tick Hz", "late p99 µs", "overruns",
+                   "RUNNING", "healthy", "L_c 400 ms", "L_f 400 ms", "r(k−L_c)", "x̂", "θ_model",
+                   "θ_act", "transp.", "tracking", "MTC", "RMS≈", "u, u_aux A", "load N m",
+                   "m→s", "s→m", "loss %", "dup", "reord %", "ms now/min/mean/max", "occ",
+                   "under", "late", f"ctl 127.0.0.1:{ports['netem_control']}"):
         assert needed in text, needed
     master_row = next(l for l in frame if l.startswith("│ master"))
     rate = float(master_row.split()[2])
     assert 500 < rate < 1500  # a live tick rate (1 kHz), not a placeholder
-    assert "—" not in next(l for l in frame if "m→s" in l and "%" in l)
+    assert "—" not in next(l for l in frame if "│ m→s" in l)
+    # The live transparency error under P1: the paired samples agree to rounding.
+    transparency = next(l for l in frame if "transp." in l).split("transp.")[1].split()
+    assert abs(float(transparency[0])) < 1e-9 and float(transparency[1]) < 1e-9
 
 
 def _wait_for_ticks(run: Path, name: str, ticks: int, timeout_s: float = 30.0) -> None:
@@ -245,16 +250,25 @@ needs_tmux = pytest.mark.skipif(shutil.which("tmux") is None, reason="tmux is no
 
 
 @needs_tmux
-def test_the_dashboard_in_an_80x24_terminal(tmp_path):
+def test_the_dashboard_in_an_80x24_terminal_and_its_warning_when_the_control_path_is_cut(tmp_path):
     """The dashboard as a user sees it: `telemu run` in a real 80x24 tmux pane."""
     run = tmp_path / "run"
-    with Terminal(run, "paper-asp-noload", "--duration", "6") as terminal:
+    with Terminal(run, "paper-asp-noload", "--duration", "12") as terminal:
         _wait_for_ticks(run, "slave", 3000)
-        screen = terminal.screen()
-    lines = screen.rstrip("\n").splitlines()
-    assert len(lines) <= 24 and max(cell_len(l) for l in lines) <= 80
-    for needed in ("processes", "angles", "currents", "network and regulators", "RUNNING", "m→s"):
-        assert needed in screen, screen
+        screen = terminal.wait_for("healthy")
+        lines = screen.rstrip("\n").splitlines()
+        assert len(lines) <= 24 and max(cell_len(l) for l in lines) <= 80
+        ports = json.loads((run / "processes.json").read_text())["ports"]
+        for needed in ("processes", "angles (rad), one scale", "errors (rad), drive", "RUNNING",
+                       "m→s", "L_c 400 ms", "transp.", "loss %", f"ctl 127.0.0.1:{ports['netem_control']}"):
+            assert needed in screen, screen
+        done = subprocess.run([sys.executable, "-m", "telemu.cli", "ctl", f"127.0.0.1:{ports['netem_control']}",
+                               "set", "master_to_slave", "loss.p=1.0"], capture_output=True, timeout=30)
+        assert done.returncode == 0
+        warned = terminal.wait_for("⚠ slave SAFE_HOLD")
+    words = next(l for l in warned.splitlines() if "│ m→s" in l).split()
+    loss = words[words.index("m→s") + 2]
+    assert loss.startswith("100/") and loss != "100/100"  # the last second's loss, apart from the total
 
 
 @needs_tmux

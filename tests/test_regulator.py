@@ -1,4 +1,4 @@
-"""The delay regulator against hand-built arrival patterns (SPEC §4).
+"""The delay regulator against hand-built arrival patterns (common/regulator.py).
 
 A sender at tick k sends the samples of k, k-1, ..., k-31. Here sample k's
 value is float(k), so a played value names its own sequence, and arrival

@@ -1,4 +1,4 @@
-"""The state machines, walked through their tables (SPEC §7)."""
+"""The state machines, walked through their tables (common/states.py)."""
 
 import pytest
 

@@ -70,7 +70,7 @@ def test_the_dashboard_renders_absurd_values_as_text():
         board.processes[name] = {"p": name, "k": 1, "r": math.nan, "theta_hat": math.inf,
                                  "theta_model": 1e308, "theta_act": -1e308, "underruns": 1.5,
                                  "state": "RUNNING", "late_p99_us": math.nan}
-        board.history["theta_act"].extend([math.nan, 1.0, math.inf, 2.0])
-    frame = dashboard_text(board)
+        board.history["theta_act"].extend([(0.0, math.nan), (0.1, 1.0), (0.2, math.inf), (0.3, 2.0)])
+    frame = dashboard_text(board, now=0.0)
     assert "RUNNING" in frame and "nan" not in frame.lower()
     plain_line(board)
