@@ -265,9 +265,14 @@ def test_the_dashboard_in_an_80x24_terminal_and_its_warning_when_the_control_pat
         done = subprocess.run([sys.executable, "-m", "telemu.cli", "ctl", f"127.0.0.1:{ports['netem_control']}",
                                "set", "master_to_slave", "loss.p=1.0"], capture_output=True, timeout=30)
         assert done.returncode == 0
-        warned = terminal.wait_for("⚠ slave SAFE_HOLD")
-    words = next(l for l in warned.splitlines() if "│ m→s" in l).split()
-    loss = words[words.index("m→s") + 2]
+        terminal.wait_for("⚠ slave SAFE_HOLD")
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:  # once a whole second has passed since the cut
+            words = next(l for l in terminal.screen().splitlines() if "│ m→s" in l).split()
+            loss = words[words.index("m→s") + 2]
+            if loss.startswith("100/"):
+                break
+            time.sleep(0.2)
     assert loss.startswith("100/") and loss != "100/100"  # the last second's loss, apart from the total
 
 
@@ -277,7 +282,7 @@ def test_the_operator_at_the_keyboard_drives_r_and_the_run_still_replays(tmp_pat
     with Terminal(run, "paper-asp-noload", "--duration", "60") as terminal:
         _wait_for_ticks(run, "master", 1500)
         terminal.keys("k")
-        terminal.wait_for("reference: KEYBOARD")  # the master confirmed taking r over
+        terminal.wait_for("r: KEYBOARD")  # the master confirmed taking r over
         for _ in range(5):
             terminal.keys("Up")
             time.sleep(0.05)
@@ -287,7 +292,7 @@ def test_the_operator_at_the_keyboard_drives_r_and_the_run_still_replays(tmp_pat
         deadline = time.monotonic() + 20
         while not (run / "summary.json").is_file() and time.monotonic() < deadline:
             time.sleep(0.1)
-    assert "reference: KEYBOARD" in shown
+    assert "r: KEYBOARD" in shown
     summary = json.loads((run / "summary.json").read_text())
     assert summary["stopped_by"] == "keyboard" and set(summary["exit_codes"].values()) == {0}
     m = read_columns(run / "master.csv")
