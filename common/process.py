@@ -247,6 +247,15 @@ def start(args: argparse.Namespace) -> Started:
     return Started(table, secret, clock, t0, telemetry)
 
 
+def refuse(prog: str, error: Exception, args: argparse.Namespace) -> int:
+    """A process that cannot start: one line naming the flag or key, and exit status 2."""
+    from common.config_files import blame_flag
+    from common.schema import ConfigError
+
+    say(prog, str(blame_flag(error, args) if isinstance(error, ConfigError) else error))
+    return EXIT_USAGE
+
+
 def say(prog: str, message: str) -> None:
     """One line on stderr; quiet if stderr is gone (the launcher died)."""
     try:

@@ -25,10 +25,9 @@ from typing import Any, Callable, Protocol
 from common import recording as rec
 from common.config import LoopTiming
 from common.endpoint import Arrival, Endpoint
-from common.process import (EXIT_USAGE, TELEMETRY_HZ, Address, Shutdown, StartupError, Telemetry,
-                            add_common_arguments, datagrams_from, parse_address, parse_bind, resolve,
-                            run, say, start, udp_socket)
-from common.config_files import blame_flag
+from common.process import (TELEMETRY_HZ, Address, Shutdown, StartupError, Telemetry,
+                            add_common_arguments, datagrams_from, parse_address, parse_bind, refuse,
+                            resolve, run, say, start, udp_socket)
 from common.schema import ConfigError
 from common.ticker import DeadlineWaiter, Lateness
 
@@ -179,12 +178,8 @@ def launch_endpoint(prog: str, args: argparse.Namespace, make_core: MakeCore,
         sock = udp_socket(args.bind, "--bind")
         peer = resolve(args.peer, "--peer")
         side = make_side(core, started.key("local")) if make_side else []
-    except ConfigError as e:
-        say(prog, str(blame_flag(e, args)))
-        return EXIT_USAGE
-    except StartupError as e:
-        say(prog, str(e))
-        return EXIT_USAGE
+    except (ConfigError, StartupError) as e:
+        return refuse(prog, e, args)
     wiring = Wiring(prog, sock, peer, started.clock, args.clock, started.t0, args.out, started.telemetry,
                     args.parent_pid, side)
     return run(drive(core, wiring, timing.ticks, timing.T_ns, telemetry_phase(timing)))

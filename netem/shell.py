@@ -23,10 +23,9 @@ from pathlib import Path
 
 from common import recording as rec
 from common.directions import DIRECTIONS
-from common.process import (EXIT_USAGE, MAX_DATAGRAM, TELEMETRY_HZ, Address, Shutdown, StartupError,
+from common.process import (MAX_DATAGRAM, TELEMETRY_HZ, Address, Shutdown, StartupError,
                             Telemetry, add_common_arguments, clock_for, datagrams_from, is_loopback,
-                            parse_address, parse_bind, resolve, run, say, start, udp_socket)
-from common.config_files import blame_flag
+                            parse_address, parse_bind, refuse, resolve, run, say, start, udp_socket)
 from common.schema import ConfigError
 from common.ticker import DeadlineWaiter, Lateness
 from netem.config import setup_from_table
@@ -202,12 +201,8 @@ def main(argv: list[str] | None = None, prog: str = "python -m netem") -> int:
         if wires.control is not None and started.secret is None and not is_loopback(wires.control):
             raise StartupError("--control", "without a key, live control is only offered on a "
                                             "loopback address (docs/security.md)")
-    except ConfigError as e:
-        say(prog, str(blame_flag(e, args)))
-        return EXIT_USAGE
-    except StartupError as e:
-        say(prog, str(e))
-        return EXIT_USAGE
+    except (ConfigError, StartupError) as e:
+        return refuse(prog, e, args)
     pair = NetemPair(setup)
     control = ControlEndpoint(pair, started.key("control", per_run=False))
     return run(serve(prog, args, pair, wires, control, started.telemetry, started.t0, setup.T_ns))
