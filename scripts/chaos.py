@@ -199,7 +199,7 @@ def network_session(tmp: Path, duration: float, key_file: Path) -> None:
     row("sealed control requests netem cannot run (1e308 ms, shape 0.001, 1e-300 kbit/s, a FIFO, /etc/shadow)",
         f"{refused} of 6 refused, naming the key; an unsealed set ignored", completed, d, lost, growth, 0, crashed)
     row(f"control flood, 2 s ({requests} sealed requests)",
-        f"{netem['control']['rate_limited']} rate-limited; underruns "
+        f"{netem['control']['rate_limited']} rate-limited over the run (the junk's too); underruns "
         f"{slave['regulator']['underruns']}/{master['regulator']['underruns']}", completed, d, lost, growth, 0, crashed)
 
 

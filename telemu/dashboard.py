@@ -251,16 +251,18 @@ def render(board: Board, width: int = 80, now: float | None = None) -> Group:
         state = p.get("state", "starting")
         style = {"RUNNING": "green", "DEGRADED": "yellow", "SAFE_HOLD": "bold red"}.get(state, "dim")
         over = board.over_last_second(name, "overruns")
-        row_style = "red" if name in board.silent(now) or (over and over[0] > 50) else None
+        under = board.over_last_second(name, "underruns")
+        row_style = ("red" if name in board.silent(now) or (over and over[0] > 0.05 * 1000 / T)
+                     else "yellow" if (over and over[0] > 0) or (under and under[0] > 0) else None)
         procs.add_row(name, _num(board.tick_rate(name), ".0f"), _num(p.get("late_p99_us"), ".0f"),
                       f"{_num(over[0] if over else None, '.0f')}/{_num(p.get('overruns'), 'd')}",
                       Text(state, style=style), style=row_style)
-    procs.add_row("netem", DASH, _num(n.get("release_p99_us"), ".0f"),
-                  f"early {_num(n.get('early'), 'd')}",
-                  Text("RUNNING" if n and "netem" not in board.silent(now) else
-                       ("SILENT" if n else "starting"),
-                       style="green" if n and "netem" not in board.silent(now) else "bold red" if n else "dim"),
-                  style="red" if "netem" in board.silent(now) else None)
+    netem_silent = "netem" in board.silent(now)
+    early = n.get("early")
+    netem_state = (Text("starting", style="dim") if not n else Text("SILENT", style="bold red") if netem_silent
+                   else Text(f"RUNNING, {_num(early, 'd')} early", style="bold red" if early else "green"))
+    procs.add_row("netem", DASH, _num(n.get("release_p99_us"), ".0f"), DASH, netem_state,
+                  style="red" if netem_silent or early else None)
 
     trend_width = max(8, (width * 3) // 5 - 26)
     seconds = trend_seconds(trend_width)

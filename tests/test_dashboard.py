@@ -67,7 +67,7 @@ def after(text, label, n=2):
 def test_a_frame_in_80x24_shows_what_the_telemetry_said():
     text = frame(feed(board()))
     for shown in ("L_c 400 ms", "L_f 400 ms", "healthy", "RUNNING", "+1.25", "-0.05", "+2.50",
-                  "2747289281/2747289282", "250/100/250/399", "275", "early 0",
+                  "2747289281/2747289282", "250/100/250/399", "275", "RUNNING, 0 early",
                   "ctl 127.0.0.1:54321"):
         assert shown in text, shown
     assert 990 <= float(row(text, "master").split()[2]) <= 1010
