@@ -78,12 +78,15 @@ def cmd_sim(args: argparse.Namespace) -> int:
         print(f"run directory: {out}")
         return EXIT_OK if not replayed.mismatch_count else EXIT_FAILED
     config = load_config(args.config, overrides_from(args))
+    engine, note = rundir.engine_for(config, args.engine)
     out = args.out or rundir.default_out(str(args.config or "paper-asp-noload"), "sim")
     rundir.prepare(out, args.force)
-    (_, summary), elapsed = _timed(rundir.simulate_into, out, config)
+    (_, summary), elapsed = _timed(rundir.simulate_into, out, config, engine=engine)
     print_summary(summary, title=f"telemu sim: {config.master.configuration}, "
                                  f"{config.run.duration_s:g} s in {elapsed:.2f} s "
-                                 f"({config.run.duration_s / elapsed:.0f}x real time)")
+                                 f"({config.run.duration_s / elapsed:.0f}x real time, {engine} engine)")
+    if note:
+        print(f"note: {note}")
     print(f"run directory: {out}")
     return EXIT_OK
 
@@ -172,6 +175,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--replay", type=Path, metavar="RUN_DIR",
                    help="re-run a recorded run from its arrival logs, under its own config, and print "
                         "the largest trajectory difference (rad)")
+    p.add_argument("--engine", choices=("auto", "compiled", "cores"), default="auto",
+                   help="compiled: the numba kernel, byte-identical to the cores and much faster "
+                        "(pip install 'telemu[fast]'); cores: the Python cores that real time runs; "
+                        "auto: compiled where it can (default)")
     p.set_defaults(func=cmd_sim)
 
     from telemu.ctl import add_arguments

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime
+import os
 import platform
 import shutil
 import sys
@@ -138,18 +139,98 @@ class RunDirSink:
         part.unlink()
 
 
-def simulate_into(run_dir: Path, config: Config, mode: str = "sim", run=None, **kwargs) -> tuple[Any, dict]:
-    """Run `config` in virtual time (or `run(config, sink=...)`, e.g. a replay) straight into
-    `run_dir`; returns the run and its summary."""
-    sink = RunDirSink(run_dir)
-    try:
-        result = (run or simulate)(config, sink=sink, **kwargs)
-    finally:
-        sink.close()
+ENGINES = ("auto", "compiled", "cores")
+
+
+def engine_for(config: Config, engine: str = "auto") -> tuple[str, str]:
+    """Which engine runs `config`, and a note when it is not the one asked for (or not the fast one)."""
+    from telemu import compiled_driver
+
+    why = compiled_driver.supports(config)
+    if engine == "cores":
+        return "cores", ""
+    if why is None:
+        return "compiled", ""
+    if engine == "compiled":
+        raise StartupError("--engine", f"the compiled kernel cannot run this config: {why}")
+    return "cores", f"the cores engine ran this ({why})"
+
+
+def simulate_into(run_dir: Path, config: Config, mode: str = "sim", run=None, engine: str = "cores",
+                  **kwargs) -> tuple[Any, dict]:
+    """Run `config` in virtual time straight into `run_dir`, on `engine` ("cores" or "compiled"),
+    or `run(config, sink=...)` (a replay); returns the run and its summary."""
+    if run is None and engine == "compiled":
+        from telemu import compiled_driver
+
+        result = compiled_driver.simulate(config, **kwargs)
+        write_columns_into(run_dir, result)
+    else:
+        sink = RunDirSink(run_dir)
+        try:
+            result = (run or simulate)(config, sink=sink, **kwargs)
+        finally:
+            sink.close()
     write_config(run_dir, config)
-    seeds = {d: result.netem.links[d].seed for d in DIRECTIONS} if result.netem is not None else {}
     rec.write_json(run_dir / rec.META_JSON,
-                   meta(config, mode, seeds, result.sessions, {"kind": "virtual", "t0_ns": 0}))
+                   meta(config, mode, result.seeds, result.sessions, {"kind": "virtual", "t0_ns": 0}))
     summary = result.summary()
     rec.write_json(run_dir / rec.SUMMARY_JSON, summary)
     return result, summary
+
+
+def write_columns_into(run_dir: Path, result: Any) -> None:
+    """A compiled run's records, straight from its columns, into the run directory's CSVs.
+
+    Formatting floats is most of the cost, so with two cores a forked child writes slave.csv
+    while this process writes the rest (the bytes are the same either way)."""
+    cols = result.record_columns()
+    files = [(rec.SLAVE_CSV, SlaveRow, ["slave"]), (rec.MASTER_CSV, MasterRow, ["master"]),
+             (rec.NETEM_CSV, Fate, list(DIRECTIONS)),
+             (rec.ARRIVALS_CSV["slave"], Arrival, ["arrivals:slave"]),
+             (rec.ARRIVALS_CSV["master"], Arrival, ["arrivals:master"])]
+
+    def write(name: str, record: type, parts: list[str]) -> None:
+        log = rec.CsvLog(run_dir / name, rec.columns_of(record))
+        try:
+            for part in parts:
+                log.write_columns(cols[part])
+        finally:
+            log.close()
+
+    in_child, here = files[:1], files[1:]
+    child = _fork(lambda: [write(*f) for f in in_child]) if (os.cpu_count() or 1) > 1 else None
+    if child is None:
+        here = files
+    for f in here:
+        write(*f)
+    if child is not None:
+        _join(child)
+
+
+def _fork(job) -> tuple[int, int] | None:
+    """Run `job` in a forked child; its pid and the read end of a pipe for its error, or None."""
+    if not hasattr(os, "fork"):
+        return None
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: do the job, say what went wrong, and leave without cleanup
+        os.close(read)
+        status = 0
+        try:
+            job()
+        except BaseException as e:  # reported to the parent, which raises it as an OSError
+            os.write(write, f"{type(e).__name__}: {e}".encode()[:4000])
+            status = 1
+        os._exit(status)
+    os.close(write)
+    return pid, read
+
+
+def _join(child: tuple[int, int]) -> None:
+    pid, read = child
+    with os.fdopen(read, "rb") as f:
+        error = f.read().decode(errors="replace")
+    _, status = os.waitpid(pid, 0)
+    if status != 0:
+        raise OSError(error or f"the writer process failed (status {status})")

@@ -118,6 +118,11 @@ class VirtualRun:
     def columns(self, name: str) -> dict[str, np.ndarray]:
         return self.sink.columns(name)
 
+    @property
+    def seeds(self) -> dict[str, int]:
+        """netem's generator seed per direction (none in a replay)."""
+        return {d: link.seed for d, link in self.netem.links.items()} if self.netem is not None else {}
+
     def summary(self) -> dict[str, Any]:
         stats = {"master": self.master.stats(), "slave": self.slave.stats()}
         links = self.netem.stats() if self.netem is not None else None

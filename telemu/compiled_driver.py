@@ -1,0 +1,372 @@
+"""The compiled virtual-time driver: telemu/compiled_kernel.py for one config, its results as records.
+
+`supports(config)` says whether the kernel can run a config exactly as the
+cores would (None), or why not; `simulate(config)` then returns a
+`CompiledRun` with the interface of telemu.virtual_driver.VirtualRun: the
+same records into the same sink, the same stats() and summary. Records and
+run directories are byte-identical to the cores' (tests/test_compiled.py).
+numba is an optional extra (`pip install 'telemu[fast]'`); without it, and
+for what the kernel does not cover, `telemu sim` runs the cores and says so.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from common import codec
+from common.codec import Kind, Reason, Rejection
+from common.directions import DIRECTIONS
+from common.endpoint import Arrival, Status
+from common.loads import GravityLoad, NoLoad, SineLoad, StepLoad, TableLoad
+from common.plant import zoh
+from master.core import MasterRow
+from netem.config import LinkConfig
+from netem.link import MAX_IN_FLIGHT, Fate, Outcome
+from netem.models import (MAX_DELAY_MS, BernoulliLoss, ConstantDelay, GilbertElliottLoss, NormalDelay,
+                          ParetoDelay, TraceDelay, UniformDelay)
+from slave.core import SlaveRow
+from telemu.config import Config
+from telemu.summary import summarize
+from telemu.virtual_driver import MemorySink, sessions_for
+
+STATUSES = (Status.OK.value, Status.DUPLICATE.value, Status.IMPLAUSIBLE.value, Status.NOT_FRESH.value,
+            *(r.value for r in Reason))
+"""The kernel's arrival status codes, in order (telemu/compiled_kernel.py: OK .. FIRST_REASON)."""
+OUTCOMES = (Outcome.DELIVERED.value, Outcome.EXTRA_COPY.value, Outcome.CORRUPTED.value, Outcome.LOST.value,
+            Outcome.DROPPED.value)
+STATES = ("RUNNING", "DEGRADED", "SAFE_HOLD")
+CONFIGURATIONS = {"pid": 0, "sp": 1, "asp": 2, "smo": 3}
+LAWS = {"corrected": 0, "paper-eq57": 1, "off": 2}
+REGULATOR_FIELDS = ("packets", "duplicate_packets", "stored", "played", "rescued", "underruns", "late",
+                    "stale", "ahead", "occupancy", "max_occupancy")
+
+
+def available() -> str | None:
+    """None if numba is installed, else why the kernel cannot run."""
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return "numba is not installed (pip install 'telemu[fast]')"
+    return None
+
+
+def supports(config: Config) -> str | None:
+    """None if the kernel runs `config` exactly as the cores would; else the reason it cannot."""
+    missing = available()
+    if missing:
+        return missing
+    if config.master.configuration not in CONFIGURATIONS:
+        return f"master.configuration = {config.master.configuration!r} runs only on the cores"
+    return None
+
+
+class LinkParams(NamedTuple):
+    delay_kind: int
+    d0: float
+    d1: float
+    d2: float
+    max_delay_ms: float
+    trace: np.ndarray
+    loss_kind: int
+    p: float
+    r: float
+    h: float
+    k: float
+    duplicate: float
+    corrupt: float
+    rate_kbps: float
+    queue_limit: int
+    fifo: bool
+    rho: float
+
+
+class ControllerParams(NamedTuple):
+    kind: int
+    pid: np.ndarray
+    asp: np.ndarray
+    smo: np.ndarray
+    zoh: np.ndarray
+    round_trip: int
+    offset: float
+    i_max: float
+    accel_per_amp: float
+    a: float
+    session: int
+
+
+class SlaveParams(NamedTuple):
+    zoh: np.ndarray
+    law: int
+    gain: float
+    k: float
+    mtc_zoh: np.ndarray
+    actual: np.ndarray
+    load: np.ndarray
+    table: np.ndarray
+    substeps: int
+    theta0: float
+    i_max: float
+    max_angle: float
+    max_speed: float
+    send_actual: bool
+    session: int
+
+
+def _link(cfg: LinkConfig) -> LinkParams:
+    d, loss = cfg.delay, cfg.loss
+    trace = np.zeros(1)
+    if isinstance(d, ConstantDelay):
+        kind, d0, d1, d2 = 0, d.delay_ms, 0.0, 0.0
+    elif isinstance(d, UniformDelay):
+        kind, d0, d1, d2 = 1, d.min_ms, d.max_ms, 0.0
+    elif isinstance(d, NormalDelay):
+        kind, d0, d1, d2 = 2, d.mean_ms, d.std_ms, 0.0
+    elif isinstance(d, ParetoDelay):
+        kind, d0, d1, d2 = 3, d.scale_ms, d.shape, d.max_ms
+    elif isinstance(d, TraceDelay):
+        kind, d0, d1, d2 = 4, 0.0, 0.0, 0.0
+        trace = np.array(d.values_ms, dtype=float)
+    else:
+        raise ValueError(f"no kernel for the delay model {d.kind!r}")
+    if isinstance(loss, BernoulliLoss):
+        loss_kind, p, r, h, k = 0, loss.p, 0.0, 0.0, 1.0
+    elif isinstance(loss, GilbertElliottLoss):
+        loss_kind, p, r, h, k = 1, loss.p, loss.r, loss.h, loss.k
+    else:
+        raise ValueError(f"no kernel for the loss model {loss.kind!r}")
+    return LinkParams(kind, d0, d1, d2, MAX_DELAY_MS, trace, loss_kind, p, r, h, k, cfg.duplicate,
+                      cfg.corrupt, cfg.rate_kbps, cfg.queue_limit, cfg.reorder == "fifo",
+                      cfg.delay_correlation)
+
+
+def _load(load) -> tuple[np.ndarray, np.ndarray]:
+    table = np.zeros((1, 2))
+    if isinstance(load, NoLoad):
+        return np.array([0.0, 0, 0, 0, 0]), table
+    if isinstance(load, GravityLoad):
+        return np.array([1.0, load.amplitude_Nm, 0, 0, 0]), table
+    if isinstance(load, SineLoad):
+        return np.array([2.0, load.amplitude_Nm, load.frequency_hz, load.phase_rad, load.offset_Nm]), table
+    if isinstance(load, StepLoad):
+        return np.array([3.0, load.time_s, load.torque_Nm, 0, 0]), table
+    if isinstance(load, TableLoad):
+        return np.array([4.0, 0, 0, 0, 0]), np.array(load.points, dtype=float)
+    raise ValueError(f"no kernel for the load {load.kind!r}")
+
+
+def _zoh(params, T: float) -> np.ndarray:
+    return np.array(zoh(params.B / params.J, params.Kt / params.J, T))
+
+
+def corruption_table() -> np.ndarray:
+    """What the codec says of a datagram with one of its first 32 bits flipped, by receiver
+    (0: the slave, control; 1: the master, feedback), sample count and bit; [r, 0, 0] is the
+    reason for any later bit (the CRC). Made by decoding stand-ins with the real codec."""
+    table = np.zeros((2, 33, 32), dtype=np.int64)
+    for r, kind in enumerate((Kind.CONTROL, Kind.FEEDBACK)):
+        width = codec.SAMPLE_WIDTH[kind]
+        for count in range(1, 33):
+            standin = bytearray(codec.encode(kind, 1, count - 1, 0, [0.0] * (count * width)))
+            for bit in range(32):
+                flipped = bytearray(standin)
+                flipped[bit // 8] ^= 1 << (bit % 8)
+                result = codec.decode(bytes(flipped))
+                assert isinstance(result, Rejection)
+                table[r, count, bit] = STATUSES.index(result.reason.value)
+            flipped = bytearray(standin)
+            flipped[len(standin) - 1] ^= 1
+            table[r, 0, 0] = STATUSES.index(codec.decode(bytes(flipped)).reason.value)
+    return table
+
+
+_CORRUPTION: np.ndarray | None = None
+
+
+@dataclass
+class CompiledRun:
+    """A virtual run made by the kernel, as arrays; the interface of VirtualRun
+    (telemu/virtual_driver.py), with the records built only when asked for."""
+
+    config: Config
+    sessions: dict[str, int]
+    seeds: dict[str, int]
+    ticks: int
+    endpoint_stats: dict[str, dict[str, Any]]
+    link_stats: dict[str, dict[str, Any]]
+    arrays: dict[str, np.ndarray]
+    netem: None = None
+    mismatches: list[str] = field(default_factory=list)
+    mismatch_count: int = 0
+    _memory: MemorySink | None = None
+
+    @property
+    def sink(self) -> MemorySink:
+        """Every record, as the cores' MemorySink holds them."""
+        if self._memory is None:
+            self._memory = MemorySink()
+            self.into(self._memory)
+        return self._memory
+
+    @property
+    def master_rows(self) -> list[MasterRow]:
+        return self.sink.master_rows
+
+    @property
+    def slave_rows(self) -> list[SlaveRow]:
+        return self.sink.slave_rows
+
+    @property
+    def fates(self) -> dict[str, list[Fate]]:
+        return self.sink.fate_rows
+
+    @property
+    def arrivals(self) -> dict[str, list[Arrival]]:
+        return self.sink.arrival_rows
+
+    def record_columns(self) -> dict[str, list[list[Any]]]:
+        """Each file's columns as lists of plain Python values, in its record's field order:
+        "master", "slave", the two directions' fates, "arrivals:slave", "arrivals:master"."""
+        a = self.arrays
+        n = self.ticks
+        ticks = list(range(n))
+        states = np.array(STATES, dtype=object)
+        mf, mi, sf, si = a["master_f"].T, a["master_i"].T, a["slave_f"].T, a["slave_i"].T
+        out = {
+            "master": [ticks, *(mf[j].tolist() for j in range(5)), states[mi[0]].tolist(), mf[5].tolist(),
+                       *(mi[j].tolist() for j in (1, 2, 3))],
+            "slave": [ticks, *(sf[j].tolist() for j in range(8)), states[si[0]].tolist(), sf[8].tolist(),
+                      *(si[j].tolist() for j in (1, 2, 3))],
+        }
+        outcomes = np.array(OUTCOMES, dtype=object)
+        for direction in DIRECTIONS:
+            f = a[f"fates:{direction}"].T
+            out[direction] = [[direction] * f.shape[1], *(f[j].tolist() for j in range(5)),
+                              outcomes[f[5]].tolist()]
+        statuses = np.array(STATUSES, dtype=object)
+        for receiver in ("slave", "master"):
+            r = a[f"arrivals:{receiver}"].T
+            seqs = np.where((r[1] < 0) & (r[2] == -1), r[1].astype(object) + (1 << 64), r[1].astype(object))
+            out[f"arrivals:{receiver}"] = [r[0].tolist(), seqs.tolist(), r[2].tolist(),
+                                           statuses[r[3]].tolist(), r[4].tolist()]
+        return out
+
+    def into(self, sink: Any) -> None:
+        """Hand every record to `sink`, as the cores' driver does."""
+        cols = self.record_columns()
+        sink.rows("master", [MasterRow(*row) for row in zip(*cols["master"])])
+        sink.rows("slave", [SlaveRow(*row) for row in zip(*cols["slave"])])
+        for direction in DIRECTIONS:
+            sink.fates(direction, [Fate(*row) for row in zip(*cols[direction])])
+        for receiver in ("slave", "master"):
+            sink.arrivals(receiver, [Arrival(*row) for row in zip(*cols[f"arrivals:{receiver}"])])
+
+    def columns(self, name: str) -> dict[str, np.ndarray]:
+        """An endpoint's columns as numpy arrays (text as object arrays)."""
+        record = MasterRow if name == "master" else SlaveRow
+        f, i = self.arrays[f"{name}_f"], self.arrays[f"{name}_i"]
+        floats = ("t", "r", "y_fb", "theta_hat", "u", "omega_fb") if name == "master" else (
+            "t", "u_slv", "theta_model", "omega_model", "theta_act", "omega_act", "u_aux", "load", "u_arm")
+        ints = ("state", "fb_seq" if name == "master" else "u_seq", "occupancy", "underruns")
+        out: dict[str, np.ndarray] = {"k": np.arange(self.ticks, dtype=float)}
+        for j, column in enumerate(floats):
+            out[column] = f[:, j]
+        for j, column in enumerate(ints):
+            out[column] = np.array(STATES, dtype=object)[i[:, j]] if column == "state" else i[:, j].astype(float)
+        return {c: out[c] for c in record._fields}
+
+    def summary(self) -> dict[str, Any]:
+        return summarize(self.config, self.columns("master"), self.columns("slave"), self.endpoint_stats,
+                         self.link_stats, self.ticks)
+
+
+def simulate(config: Config, sessions: dict[str, int] | None = None) -> CompiledRun:
+    """Run `config` in virtual time on the kernel."""
+    from telemu import compiled_kernel as kernel
+
+    global _CORRUPTION
+    why = supports(config)
+    if why:
+        raise ValueError(f"the compiled kernel cannot run this config: {why}")
+    if _CORRUPTION is None:
+        _CORRUPTION = corruption_table()
+    sessions = sessions or sessions_for(config.run.seed)
+    setup_m, setup_s, timing = config.master_setup, config.slave_setup, config.timing
+    n, T, T_ns = timing.ticks, timing.T, timing.T_ns
+    reference = np.fromiter((config.master.reference.value(k * T) for k in range(n)), dtype=float, count=n)
+    seeds = config.netem_setup.seeds
+    links = config.netem_setup.links
+    m, plant = config.master, config.plant
+    nominal = plant.params
+    ctl = ControllerParams(
+        CONFIGURATIONS[m.configuration], np.array([m.pid.kp, m.pid.ki, m.pid.kd, T, plant.i_max_A, 0.0, 0.0, 0.0]),
+        np.array([m.asp.kpm, m.asp.kdm]), np.array([m.smo.c, m.smo.d]), _zoh(nominal, T),
+        timing.round_trip_ticks, m.smo.initial_offset_rad, plant.i_max_A, nominal.Kt / nominal.J,
+        nominal.B / nominal.J, sessions["master"])
+    s = config.slave
+    load, table = _load(s.load)
+    actual = setup_s.actual_params
+    sl = SlaveParams(_zoh(nominal, T), LAWS[s.mtc.law], nominal.J * s.mtc.k / nominal.Kt, s.mtc.k,
+                     np.array(zoh(nominal.B / nominal.J, 1.0, T)), np.array([actual.Kt, actual.J, actual.B]),
+                     load, table, s.rk4_substeps, s.theta0_rad, plant.i_max_A, plant.max_angle_rad,
+                     plant.max_speed_rad_s, s.feedback == "actual", sessions["slave"])
+    inbound = timing.inbound(0)
+    from common.endpoint import watchdog_ticks
+
+    reg = (timing.regulator.cells, timing.control_ticks, timing.feedback_ticks, timing.regulator.mode == "fixed",
+           inbound.fresh_ns, watchdog_ticks(s.watchdog_ms, timing.tick_ms),
+           watchdog_ticks(m.degraded_ms, timing.tick_ms), MAX_IN_FLIGHT)
+    out = (np.zeros((n, 6)), np.zeros((n, 4), np.int64), np.zeros((n, 9)), np.zeros((n, 4), np.int64),
+           np.zeros((2 * n + 2, 6), np.int64), np.zeros((2 * n + 2, 6), np.int64),
+           np.zeros((2 * n + 2, 5), np.int64), np.zeros((2 * n + 2, 5), np.int64),
+           np.zeros((2, len(STATUSES)), np.int64), np.zeros((5, max(kernel.R_SIZE, kernel.L_SIZE)), np.int64))
+    rngs = [np.random.default_rng(seeds[d]) for d in DIRECTIONS]
+    lf_m2s, lf_s2m = kernel.run(n, T, T_ns, reference, _link(links[DIRECTIONS[0]]), _link(links[DIRECTIONS[1]]),
+                                rngs[0], rngs[1], reg, ctl, sl, _CORRUPTION, out)
+    master_f, master_i, slave_f, slave_i, fates_m2s, fates_s2m, arr_slave, arr_master, statuses, tallies = out
+    arrays = {"master_f": master_f, "master_i": master_i, "slave_f": slave_f, "slave_i": slave_i,
+              f"fates:{DIRECTIONS[0]}": fates_m2s[:tallies[2, kernel.L_NFATES]],
+              f"fates:{DIRECTIONS[1]}": fates_s2m[:tallies[3, kernel.L_NFATES]],
+              "arrivals:slave": arr_slave[:tallies[4, 4]], "arrivals:master": arr_master[:tallies[4, 5]]}
+    endpoint_stats = _endpoint_stats(tallies, statuses, sessions, n, kernel)
+    link_stats = {d: _link_stats(tallies[2 + i], lf, seeds[d], kernel)
+                  for i, (d, lf) in enumerate(zip(DIRECTIONS, (lf_m2s, lf_s2m)))}
+    return CompiledRun(config, sessions, dict(seeds), n, endpoint_stats, link_stats, arrays)
+
+
+def _endpoint_stats(tallies, statuses, sessions, n, kernel) -> dict[str, dict[str, Any]]:
+    out = {}
+    for r, (name, peer) in enumerate((("slave", "master"), ("master", "slave"))):
+        ri = tallies[r]
+        counts = {STATUSES[i]: int(c) for i, c in enumerate(statuses[r]) if c}
+        delivered = {Status.OK.value, Status.DUPLICATE.value}
+        regulator = {f: int(ri[i]) for f, i in zip(REGULATOR_FIELDS, (
+            kernel.R_PACKETS, kernel.R_DUP, kernel.R_STORED, kernel.R_PLAYED, kernel.R_RESCUED,
+            kernel.R_UNDERRUNS, kernel.R_LATE, kernel.R_STALE, kernel.R_AHEAD, kernel.R_OCC, kernel.R_MAXOCC))}
+        stats = {
+            "session": sessions[name], "peer_session": sessions[peer] if ri[kernel.R_ADOPTED] else None,
+            "sent": n, "received": sum(counts.get(s, 0) for s in delivered),
+            "duplicates": counts.get(Status.DUPLICATE.value, 0),
+            "rejected": {s: c for s, c in sorted(counts.items()) if s not in delivered},
+            "resyncs": 0, "state_changes": int(tallies[4, 0 if name == "slave" else 2]), "regulator": regulator,
+        }
+        if name == "master":
+            stats["nonfinite_u"] = int(tallies[4, 3])
+        else:
+            stats["invalid_ticks"] = int(tallies[4, 1])
+        out[name] = stats
+    return out
+
+
+def _link_stats(li, lf, seed, kernel) -> dict[str, Any]:
+    delivered = int(li[kernel.L_DELIVERED])
+    return {"seed": seed, "received": int(li[kernel.L_RECEIVED]), "delivered": delivered,
+            "lost": int(li[kernel.L_LOST]), "duplicated": int(li[kernel.L_DUPLICATED]),
+            "corrupted": int(li[kernel.L_CORRUPTED]), "dropped": int(li[kernel.L_DROPPED]),
+            "reordered": int(li[kernel.L_REORDERED]), "queued": int(li[kernel.L_NCOPIES]) - delivered,
+            "last_delay_ms": float(lf[kernel.F_LAST_MS]), "min_delay_ms": float(lf[kernel.F_MIN_MS]),
+            "max_delay_ms": float(lf[kernel.F_MAX_MS]), "sum_delay_ms": float(lf[kernel.F_SUM_MS]),
+            "mean_delay_ms": float(lf[kernel.F_SUM_MS]) / delivered if delivered else 0.0}
