@@ -24,6 +24,7 @@ from common.endpoint import Arrival, Status
 from common.loads import GravityLoad, NoLoad, SineLoad, StepLoad, TableLoad
 from common.plant import zoh
 from master.core import MasterRow
+from master.references import Chirp, CsvReference, Reference, Sine, StepSequence, Trapezoid, Waypoints
 from netem.config import LinkConfig
 from netem.link import MAX_IN_FLIGHT, Fate, Outcome
 from netem.models import (MAX_DELAY_MS, BernoulliLoss, ConstantDelay, GilbertElliottLoss, NormalDelay,
@@ -280,7 +281,26 @@ class CompiledRun:
 
     def summary(self) -> dict[str, Any]:
         return summarize(self.config, self.columns("master"), self.columns("slave"), self.endpoint_stats,
-                         self.link_stats, self.ticks)
+                         self.link_stats, self.ticks, ideal=self.arrays["ideal"])
+
+
+def _reference(reference: Reference, n: int, T: float, kernel) -> np.ndarray:
+    """r(k T) for the run: computed by the kernel for the built-in kinds, as Reference.value does."""
+    if isinstance(reference, StepSequence):
+        return kernel.reference_values(0, np.zeros(1), np.array(reference.steps, dtype=float), n, T)
+    if isinstance(reference, Trapezoid):
+        return kernel.reference_values(1, np.array([reference.start_s]), np.array(reference._cycle), n, T)
+    if isinstance(reference, Sine):
+        p = np.array([reference.offset_rad, reference.amplitude_rad, reference.frequency_hz, reference.phase_rad])
+        return kernel.reference_values(2, p, np.zeros((1, 2)), n, T)
+    if isinstance(reference, Chirp):
+        p = np.array([reference.amplitude_rad, reference.f0_hz, reference.f1_hz, reference.sweep_s])
+        return kernel.reference_values(3, p, np.zeros((1, 2)), n, T)
+    if isinstance(reference, Waypoints):
+        return kernel.reference_values(4, np.zeros(1), np.array(reference.points, dtype=float), n, T)
+    if isinstance(reference, CsvReference):
+        return kernel.reference_values(4, np.zeros(1), np.array(reference._points, dtype=float), n, T)
+    return np.fromiter((reference.value(k * T) for k in range(n)), dtype=float, count=n)
 
 
 def simulate(config: Config, sessions: dict[str, int] | None = None) -> CompiledRun:
@@ -296,7 +316,7 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
     sessions = sessions or sessions_for(config.run.seed)
     setup_m, setup_s, timing = config.master_setup, config.slave_setup, config.timing
     n, T, T_ns = timing.ticks, timing.T, timing.T_ns
-    reference = np.fromiter((config.master.reference.value(k * T) for k in range(n)), dtype=float, count=n)
+    reference = _reference(config.master.reference, n, T, kernel)
     seeds = config.netem_setup.seeds
     links = config.netem_setup.links
     m, plant = config.master, config.plant
@@ -326,11 +346,13 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
     rngs = [np.random.default_rng(seeds[d]) for d in DIRECTIONS]
     lf_m2s, lf_s2m = kernel.run(n, T, T_ns, reference, _link(links[DIRECTIONS[0]]), _link(links[DIRECTIONS[1]]),
                                 rngs[0], rngs[1], reg, ctl, sl, _CORRUPTION, out)
+    ideal = kernel.ideal_values(reference, ctl.pid.copy(), ctl.zoh)
     master_f, master_i, slave_f, slave_i, fates_m2s, fates_s2m, arr_slave, arr_master, statuses, tallies = out
     arrays = {"master_f": master_f, "master_i": master_i, "slave_f": slave_f, "slave_i": slave_i,
               f"fates:{DIRECTIONS[0]}": fates_m2s[:tallies[2, kernel.L_NFATES]],
               f"fates:{DIRECTIONS[1]}": fates_s2m[:tallies[3, kernel.L_NFATES]],
-              "arrivals:slave": arr_slave[:tallies[4, 4]], "arrivals:master": arr_master[:tallies[4, 5]]}
+              "arrivals:slave": arr_slave[:tallies[4, 4]], "arrivals:master": arr_master[:tallies[4, 5]],
+              "ideal": ideal}
     endpoint_stats = _endpoint_stats(tallies, statuses, sessions, n, kernel)
     link_stats = {d: _link_stats(tallies[2 + i], lf, seeds[d], kernel)
                   for i, (d, lf) in enumerate(zip(DIRECTIONS, (lf_m2s, lf_s2m)))}

@@ -356,13 +356,7 @@ def load_torque(load, table, t, theta):
     if kind == 3.0:
         return load[2] if t >= load[1] else 0.0
     if kind == 4.0:
-        if t <= table[0, 0]:
-            return table[0, 1]
-        if t >= table[-1, 0]:
-            return table[-1, 1]
-        i = np.searchsorted(table[:, 0], t, side="right")
-        t0, y0, t1, y1 = table[i - 1, 0], table[i - 1, 1], table[i, 0], table[i, 1]
-        return y0 + (y1 - y0) * (t - t0) / (t1 - t0)
+        return interpolate(table, t)
     return 0.0
 
 
@@ -409,6 +403,62 @@ def fire(state, event, slave):
     if event == MISSING:
         return state
     return SAFE_HOLD if slave else DEGRADED
+
+
+# --- the reference and the ideal loop (master/references.py, master/ideal.py) ----------------
+
+@numba.njit(cache=True)
+def interpolate(table, t):
+    """common/tables.interpolate over table[:, 0] (times) and table[:, 1] (values)."""
+    if t <= table[0, 0]:
+        return table[0, 1]
+    if t >= table[-1, 0]:
+        return table[-1, 1]
+    i = np.searchsorted(table[:, 0], t, side="right")
+    t0, y0, t1, y1 = table[i - 1, 0], table[i - 1, 1], table[i, 0], table[i, 1]
+    return y0 + (y1 - y0) * (t - t0) / (t1 - t0)
+
+
+@numba.njit(cache=True)
+def reference_values(kind, p, table, n, T):
+    """r(k T) for k < n, as Reference.value gives it: kind 0 steps, 1 trapezoid, 2 sine, 3 chirp,
+    4 waypoints or a CSV (both tables); p holds the kind's numbers."""
+    out = np.empty(n)
+    for k in range(n):
+        t = k * T
+        if kind == 0:
+            r = 0.0
+            for j in range(table.shape[0]):
+                if t < table[j, 0]:
+                    break
+                r = table[j, 1]
+        elif kind == 1:  # p = [start_s]; table = one cycle
+            r = 0.0 if t < p[0] else interpolate(table, (t - p[0]) % table[-1, 0])
+        elif kind == 2:  # p = [offset, amplitude, frequency, phase]
+            r = p[0] + p[1] * math.sin(2 * math.pi * p[2] * t + p[3])
+        elif kind == 3:  # p = [amplitude, f0, f1, sweep]
+            d = p[3]
+            if t <= d:
+                cycles = p[1] * t + (p[2] - p[1]) * t * t / (2 * d)
+            else:
+                cycles = (p[1] + p[2]) * d / 2 + p[2] * (t - d)
+            r = p[0] * math.sin(2 * math.pi * cycles)
+        else:
+            r = interpolate(table, t)
+        out[k] = r
+    return out
+
+
+@numba.njit(cache=True)
+def ideal_values(reference, pid, zoh):
+    """master.ideal.IdealLoop under C, the PID: theta_ideal(k) for each r(k)."""
+    model = np.zeros(2)
+    out = np.empty(len(reference))
+    for k in range(len(reference)):
+        theta = model[0]
+        out[k] = theta
+        model_step(model, zoh, pid_update(pid, reference[k] - theta))
+    return out
 
 
 # --- the whole run ---------------------------------------------------------------------------

@@ -57,14 +57,16 @@ def max_abs(x: np.ndarray) -> float | None:
 
 
 def trajectory_metrics(config: Config, master: Mapping[str, np.ndarray],
-                       slave: Mapping[str, np.ndarray]) -> dict[str, Any]:
+                       slave: Mapping[str, np.ndarray], ideal: np.ndarray | None = None) -> dict[str, Any]:
     # The same figures as error_series gives, one error at a time: an hour of them is 29 MB each.
     n = min(len(master["r"]), len(slave["theta_act"]))
     L = config.control_ticks
     start = min(n, measured_from(config))
     theta_act = slave["theta_act"][start:n]
     out: dict[str, Any] = {"measured_ticks": n - start, "measured_from_s": measured_from(config) * config.T}
-    against = {"transparency": lambda: ideal_trajectory(config.master_setup, master["r"][:n])[start - L:n - L],
+    full_ideal = (lambda: ideal[:n]) if ideal is not None else lambda: ideal_trajectory(config.master_setup,
+                                                                                          master["r"][:n])
+    against = {"transparency": lambda: full_ideal()[start - L:n - L],
                "tracking": lambda: master["r"][start - L:n - L],
                "mtc": lambda: slave["theta_model"][start:n]}
     for name in ERRORS:

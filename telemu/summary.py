@@ -45,9 +45,10 @@ def direction_counts(sender: Mapping[str, Any], receiver: Mapping[str, Any],
 
 def summarize(config: Config, master: Mapping[str, Any], slave: Mapping[str, Any],
               stats: Mapping[str, Mapping[str, Any]], links: Mapping[str, Mapping[str, Any]] | None,
-              ticks: int) -> dict[str, Any]:
-    """The whole summary: metrics from the columns, counts from the stats, what ran."""
-    summary = trajectory_metrics(config, master, slave)
+              ticks: int, ideal: Any = None) -> dict[str, Any]:
+    """The whole summary: metrics from the columns, counts from the stats, what ran.
+    `ideal` is theta_ideal when the caller has it already (the compiled engine)."""
+    summary = trajectory_metrics(config, master, slave, ideal)
     summary["directions"] = {
         d: direction_counts(stats.get(SENDER[d], {}), stats.get(RECEIVER[d], {}),
                             links.get(d) if links is not None else None)
