@@ -250,9 +250,34 @@ class CompiledRun:
         statuses = np.array(STATUSES, dtype=object)
         for receiver in ("slave", "master"):
             r = a[f"arrivals:{receiver}"].T
-            seqs = np.where((r[1] < 0) & (r[2] == -1), r[1].astype(object) + (1 << 64), r[1].astype(object))
+            seqs = r[1].view(np.uint64)  # a datagram's sequence id is a u64; the kernel keeps its bits
             out[f"arrivals:{receiver}"] = [r[0].tolist(), seqs.tolist(), r[2].tolist(),
                                            statuses[r[3]].tolist(), r[4].tolist()]
+        return out
+
+    def csv_tables(self) -> dict[str, list[Any]]:
+        """Each file's rows as telemu.compiled_csv tables, in record_columns' order and formats."""
+        from telemu.compiled_csv import FLOAT, INT, TEXT, UINT, Table
+
+        a, n = self.arrays, self.ticks
+        floats = [(FLOAT, j) for j in range(9)]
+        ints = [(INT, j) for j in range(5)]
+        out = {}
+        for name, nf in (("master", 5), ("slave", 8)):
+            f, i = a[f"{name}_f"], a[f"{name}_i"]
+            layout = [ints[0], *floats[:nf], (TEXT, 1), floats[nf], *ints[2:]]  # k, .., state, .., counts
+            out[name] = [Table(layout, f, np.column_stack([np.arange(n), i]), STATES)]
+        for d, direction in enumerate(DIRECTIONS):
+            f = a[f"fates:{direction}"]
+            names = (*OUTCOMES, direction)
+            layout = [(TEXT, 0), *((INT, j) for j in range(1, 6)), (TEXT, 6)]
+            column = np.full((len(f), 1), len(OUTCOMES), np.int64)
+            out[direction] = [Table(layout, np.zeros((len(f), 0)), np.column_stack([column, f]), names)]
+        for receiver in ("slave", "master"):
+            r = a[f"arrivals:{receiver}"]
+            layout = [(INT, 0), (UINT, 1), (INT, 2), (TEXT, 3), (INT, 4)]
+            out[f"arrivals:{receiver}"] = [Table(layout, np.zeros((len(r), 0)), np.ascontiguousarray(r),
+                                                 STATUSES)]
         return out
 
     def into(self, sink: Any) -> None:

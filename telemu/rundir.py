@@ -180,23 +180,20 @@ def simulate_into(run_dir: Path, config: Config, mode: str = "sim", run=None, en
 
 
 def write_columns_into(run_dir: Path, result: Any) -> None:
-    """A compiled run's records, straight from its columns, into the run directory's CSVs.
+    """A compiled run's records, straight from its arrays, into the run directory's CSVs.
 
-    Formatting floats is most of the cost, so with two cores a forked child writes slave.csv
-    while this process writes the rest (the bytes are the same either way)."""
-    cols = result.record_columns()
+    The text comes from telemu/compiled_csv.py, byte for byte what csv.writer makes of the
+    cores' records. With two cores a forked child writes slave.csv, the widest file, meanwhile."""
+    from telemu.compiled_csv import write_csv
+
+    tables = result.csv_tables()
     files = [(rec.SLAVE_CSV, SlaveRow, ["slave"]), (rec.MASTER_CSV, MasterRow, ["master"]),
              (rec.NETEM_CSV, Fate, list(DIRECTIONS)),
              (rec.ARRIVALS_CSV["slave"], Arrival, ["arrivals:slave"]),
              (rec.ARRIVALS_CSV["master"], Arrival, ["arrivals:master"])]
 
     def write(name: str, record: type, parts: list[str]) -> None:
-        log = rec.CsvLog(run_dir / name, rec.columns_of(record))
-        try:
-            for part in parts:
-                log.write_columns(cols[part])
-        finally:
-            log.close()
+        write_csv(run_dir / name, rec.columns_of(record), [t for part in parts for t in tables[part]])
 
     in_child, here = files[:1], files[1:]
     child = _fork(lambda: [write(*f) for f in in_child]) if (os.cpu_count() or 1) > 1 else None
