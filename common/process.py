@@ -9,7 +9,6 @@ the launcher choosing it and the child binding it (docs/security.md).
 from __future__ import annotations
 
 import argparse
-import asyncio
 import errno
 import ipaddress
 import os
@@ -19,12 +18,14 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Union
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Union
 
 import msgpack
 
 from common import auth
-from common.ticker import die_with_parent, set_timer_slack
+
+if TYPE_CHECKING:  # asyncio and the ticker load only in a process that runs a loop
+    import asyncio
 
 TELEMETRY_HZ = 15
 """How often each process tells the launcher what it is doing (docs/realtime.md)."""
@@ -184,6 +185,8 @@ class Shutdown:
         self.reason = ""
         self.parent_pid = parent_pid
         if parent_pid is not None:
+            from common.ticker import die_with_parent
+
             die_with_parent(signal.SIGTERM)
 
     def install(self, loop: asyncio.AbstractEventLoop) -> None:
@@ -267,6 +270,8 @@ def say(prog: str, message: str) -> None:
 def run(main_coro) -> int:
     """Run a shell's main coroutine on uvloop; returns its exit status."""
     import uvloop
+
+    from common.ticker import set_timer_slack
 
     set_timer_slack(1)
     return uvloop.run(main_coro)

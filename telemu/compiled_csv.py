@@ -196,37 +196,48 @@ def _put(buf, at, text):
 
 
 @numba.njit(cache=True)
-def put_float(buf, at, x, inverse, power):
-    """repr(x) into buf at `at`; returns the end."""
+def _digit_count(v):
+    n = 1
+    while v >= np.uint64(10):
+        v //= np.uint64(10)
+        n += 1
+    return n
+
+
+@numba.njit(cache=True)
+def _put_digits(buf, at, v, n):
+    """The n decimal digits of v into buf[at:at + n], written from the right (no scratch array)."""
+    for i in range(at + n - 1, at - 1, -1):
+        buf[i] = 48 + np.uint8(v % np.uint64(10))
+        v //= np.uint64(10)
+    return at + n
+
+
+@numba.njit(cache=True)
+def put_float(buf, at, x, bits, inverse, power):
+    """repr(x) into buf at `at`, given x's bits (its uint64 view); returns the end."""
     if x != x:
         return _put(buf, at, b"nan")
     if x == np.inf:
         return _put(buf, at, b"inf")
     if x == -np.inf:
         return _put(buf, at, b"-inf")
-    bits = np.array([x]).view(np.uint64)[0]
     if bits >> np.uint64(63):
         buf[at] = 45  # -
         at += 1
     if x == 0.0:
         return _put(buf, at, b"0.0")
     digits, exp10 = shortest(bits, inverse, power)
-    tmp = np.empty(20, np.uint8)
-    n = 0
-    while digits > np.uint64(0):
-        tmp[n] = 48 + np.uint8(digits % np.uint64(10))
-        digits //= np.uint64(10)
-        n += 1
+    n = _digit_count(digits)
     decpt = exp10 + n  # the decimal point after this many digits
     if decpt <= -4 or decpt > 16:  # repr's exponent notation: d.ddde+XX
-        buf[at] = tmp[n - 1]
-        at += 1
+        _put_digits(buf, at + 1, digits, n)  # then move the first digit before the point
+        buf[at] = buf[at + 1]
         if n > 1:
-            buf[at] = 46  # .
+            buf[at + 1] = 46  # .
+            at += n + 1
+        else:
             at += 1
-            for i in range(n - 2, -1, -1):
-                buf[at] = tmp[i]
-                at += 1
         e = decpt - 1
         buf[at] = 101  # e
         buf[at + 1] = 45 if e < 0 else 43
@@ -235,30 +246,27 @@ def put_float(buf, at, x, inverse, power):
         if e < 10:
             buf[at] = 48
             at += 1
-        return put_int(buf, at, e)
-    if decpt <= 0:
-        buf[at], buf[at + 1] = 48, 46  # 0.
+        return _put_digits(buf, at, np.uint64(e), _digit_count(np.uint64(e)))
+    if decpt <= 0:  # 0.000ddd
+        buf[at], buf[at + 1] = 48, 46
         at += 2
         for _ in range(-decpt):
             buf[at] = 48
             at += 1
-        for i in range(n - 1, -1, -1):
-            buf[at] = tmp[i]
-            at += 1
-        return at
-    for i in range(n - 1, -1, -1):
-        buf[at] = tmp[i]
-        at += 1
-        if n - i == decpt and i > 0:
-            buf[at] = 46
-            at += 1
-    if decpt >= n:
+        return _put_digits(buf, at, digits, n)
+    if decpt >= n:  # ddd000.0
+        at = _put_digits(buf, at, digits, n)
         for _ in range(decpt - n):
             buf[at] = 48
             at += 1
-        buf[at], buf[at + 1] = 46, 48  # .0
-        at += 2
-    return at
+        buf[at], buf[at + 1] = 46, 48
+        return at + 2
+    # ddd.ddd: all the digits one place on, then the integer part back over the gap
+    _put_digits(buf, at + 1, digits, n)
+    for i in range(decpt):
+        buf[at + i] = buf[at + 1 + i]
+    buf[at + decpt] = 46
+    return at + n + 1
 
 
 @numba.njit(cache=True)
@@ -275,18 +283,7 @@ def put_int(buf, at, v):
 
 @numba.njit(cache=True)
 def put_uint(buf, at, v):
-    tmp = np.empty(20, np.uint8)
-    n = 0
-    while True:
-        tmp[n] = 48 + np.uint8(v % np.uint64(10))
-        v //= np.uint64(10)
-        n += 1
-        if v == np.uint64(0):
-            break
-    for i in range(n - 1, -1, -1):
-        buf[at] = tmp[i]
-        at += 1
-    return at
+    return _put_digits(buf, at, v, _digit_count(v))
 
 
 FLOAT, INT, UINT, TEXT = 0, 1, 2, 3
@@ -294,11 +291,12 @@ FLOAT, INT, UINT, TEXT = 0, 1, 2, 3
 
 
 @numba.njit(cache=True)
-def csv_rows(layout, floats, ints, names, name_lengths, inverse, power):
+def csv_rows(layout, floats, bits, ints, names, name_lengths, inverse, power):
     """The CSV lines of a table's rows, as csv.writer writes them (numbers by repr, "\\r\\n").
 
-    layout[c] = (kind, index): column c is floats[:, index] (FLOAT), ints[:, index] (INT, or UINT
-    read as unsigned), or names[ints[:, index]] (TEXT: that name's first name_lengths bytes)."""
+    layout[c] = (kind, index): column c is floats[:, index] (FLOAT; bits is floats' uint64 view),
+    ints[:, index] (INT, or UINT read as unsigned), or names[ints[:, index]] (TEXT: that name's
+    first name_lengths bytes)."""
     n = len(ints)
     width = 2
     for c in range(len(layout)):
@@ -312,7 +310,7 @@ def csv_rows(layout, floats, ints, names, name_lengths, inverse, power):
                 at += 1
             kind, index = layout[c, 0], layout[c, 1]
             if kind == FLOAT:
-                at = put_float(buf, at, floats[r, index], inverse, power)
+                at = put_float(buf, at, floats[r, index], bits[r, index], inverse, power)
             elif kind == INT:
                 at = put_int(buf, at, ints[r, index])
             elif kind == UINT:
@@ -343,9 +341,12 @@ def write_csv(path: Path, columns: Sequence[str], tables: Sequence[Table], chunk
         for table in tables:
             layout = np.array(table.layout, np.int64).reshape(-1, 2)
             names, lengths = names_table(table.names)
-            floats = table.floats if table.floats.shape[1] else np.zeros((len(table.ints), 1))
+            floats = np.ascontiguousarray(table.floats if table.floats.shape[1]
+                                          else np.zeros((len(table.ints), 1)))
+            bits = floats.view(np.uint64)
             for start in range(0, len(table.ints), chunk):
-                f.write(csv_rows(layout, floats[start:start + chunk], table.ints[start:start + chunk],
+                stop = start + chunk
+                f.write(csv_rows(layout, floats[start:stop], bits[start:stop], table.ints[start:stop],
                                  names, lengths, POW5_INV_SPLIT, POW5_SPLIT).data)
 
 
@@ -360,9 +361,11 @@ def names_table(names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
 
 def float_repr(values: np.ndarray) -> list[str]:
     """repr of each double, through the compiled formatter (for tests)."""
+    values = np.ascontiguousarray(values, dtype=float)
+    bits = values.view(np.uint64)
     out = []
-    for x in np.asarray(values, dtype=float):
-        buf = np.empty(32, np.uint8)
-        end = put_float(buf, 0, x, POW5_INV_SPLIT, POW5_SPLIT)
+    buf = np.empty(32, np.uint8)
+    for i in range(len(values)):
+        end = put_float(buf, 0, values[i], bits[i], POW5_INV_SPLIT, POW5_SPLIT)
         out.append(buf[:end].tobytes().decode())
     return out

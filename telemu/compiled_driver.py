@@ -12,8 +12,9 @@ for what the kernel does not cover, `telemu sim` runs the cores and says so.
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
@@ -63,6 +64,30 @@ def supports(config: Config) -> str | None:
     if config.master.configuration not in CONFIGURATIONS:
         return f"master.configuration = {config.master.configuration!r} runs only on the cores"
     return None
+
+
+COMPILING = ("compiling the engine for this machine, once (about 20 s; later runs load it from "
+             "numba's cache)")
+
+
+@contextmanager
+def compile_notice(say: Callable[[str], None]):
+    """Within this, `say` hears COMPILING once if numba has to compile rather than load its cache."""
+    from numba.core import event
+
+    class Notice(event.Listener):
+        said = False
+
+        def on_start(self, _event) -> None:
+            if not Notice.said:
+                Notice.said = True
+                say(COMPILING)
+
+        def on_end(self, _event) -> None:
+            pass
+
+    with event.install_listener("numba:compile", Notice()):
+        yield
 
 
 class LinkParams(NamedTuple):

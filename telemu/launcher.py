@@ -39,6 +39,7 @@ from common.directions import DIRECTIONS
 from telemu.config import Config
 from telemu.dashboard import Board, plain_line, render
 from telemu.keyboard import Keyboard
+from telemu.report import StdoutConsole
 from telemu.rundir import meta, write_config
 from telemu.summary import summarize
 from telemu.metrics import MASTER_COLUMNS, SLAVE_COLUMNS
@@ -245,7 +246,7 @@ async def launch(config: Config, run_dir: Path, headless: bool, argv: list[str],
         "restart_commands": {n: restart_command(c, sockets) for n, (c, _) in cmds.items()}})
 
     interactive = not headless and sys.stdout.isatty()
-    console = Console()
+    console = StdoutConsole()
     keyboard = Keyboard(board, sockets.keyboard, ("127.0.0.1", sockets.port["operator"]),
                         request_stop, local_key)
     endpoints = (procs["master"], procs["slave"])

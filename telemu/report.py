@@ -15,6 +15,14 @@ from telemu.config import load_config
 from telemu.metrics import MASTER_COLUMNS, SLAVE_COLUMNS, trajectory_metrics
 
 
+class StdoutConsole(Console):
+    """rich's Console on stdout, except that a closed pipe (`telemu sim | head`) raises
+    BrokenPipeError for the command to end quietly with 141, as Unix tools do, not rich's exit 1."""
+
+    def on_broken_pipe(self) -> None:
+        raise BrokenPipeError
+
+
 def load_summary(run_dir: Path) -> dict[str, Any]:
     """The trajectory metrics recomputed from the run's CSVs, merged over summary.json.
 
@@ -53,7 +61,7 @@ LEGEND = ("received: accepted from the peer, never more than sent (forged or rep
 
 
 def print_summary(summary: dict[str, Any], title: str = "", console: Console | None = None) -> None:
-    console = console or Console()
+    console = console or StdoutConsole()
     errors = Table(title=title or None, title_justify="left")
     errors.add_column("error (after settle)")
     errors.add_column("RMS", justify="right")
@@ -99,7 +107,7 @@ def print_summary(summary: dict[str, Any], title: str = "", console: Console | N
 def print_comparison(run_dirs: list[Path], summaries: list[dict[str, Any]],
                      console: Console | None = None) -> None:
     """Several runs, one row each: the figures to compare controllers or networks by."""
-    console = console or Console()
+    console = console or StdoutConsole()
     table = Table(title="telemu report (rad)", title_justify="left")
     for col in ("run", "config", "transparency RMS", "tracking RMS", "MTC max", "underruns m→s/s→m"):
         table.add_column(col, justify="left" if col in ("run", "config") else "right")

@@ -17,7 +17,7 @@ from common import recording as rec
 from common.config_files import to_toml
 from common.directions import DIRECTIONS
 from common.endpoint import Arrival
-from common.process import StartupError, check_writable
+from common.process import StartupError, check_writable, say
 from common.states import State
 from master.core import MasterRow
 from netem.link import Fate
@@ -163,8 +163,9 @@ def simulate_into(run_dir: Path, config: Config, mode: str = "sim", run=None, en
     if run is None and engine == "compiled":
         from telemu import compiled_driver
 
-        result = compiled_driver.simulate(config, **kwargs)
-        write_columns_into(run_dir, result)
+        with compiled_driver.compile_notice(lambda text: say("telemu", text)):
+            result = compiled_driver.simulate(config, **kwargs)
+            write_columns_into(run_dir, result)
     else:
         sink = RunDirSink(run_dir)
         try:

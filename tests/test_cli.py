@@ -158,6 +158,15 @@ def test_output_into_a_closed_pipe_is_quiet(sim_run):
     assert done.stderr == "" and len(done.stdout) == 10
 
 
+def test_a_summary_table_into_a_closed_pipe_ends_as_sigpipe_would(tmp_path):
+    """rich's own handling would exit 1, as if the run had failed; the run directory is complete."""
+    done = subprocess.run(f"{sys.executable} -m telemu.cli sim --duration 2 --out {tmp_path / 'r'} | head -c 5;"
+                          " exit ${PIPESTATUS[0]}", shell=True, executable="/bin/bash",
+                          capture_output=True, text=True, timeout=120)
+    assert (done.returncode, done.stderr, len(done.stdout)) == (141, "", 5)
+    assert (tmp_path / "r" / "summary.json").is_file()
+
+
 def test_help_is_complete_with_units():
     from telemu.cli import build_parser
 

@@ -110,3 +110,28 @@ def test_the_kernel_s_reference_is_the_config_s_to_the_bit(reference):
     ref, n, T = config.master.reference, config.ticks, config.T
     expected = [ref.value(k * T) for k in range(n)]
     assert compiled_driver._reference(ref, n, T, compiled_kernel).tolist() == expected
+
+
+def test_a_compile_is_announced_once_and_a_cache_load_not_at_all():
+    import numba
+
+    heard = []
+
+    @numba.njit
+    def twice(x):
+        return 2 * x
+
+    @numba.njit
+    def thrice(x):
+        return 3 * x
+
+    with compiled_driver.compile_notice(heard.append):
+        assert twice(2) == 4 and thrice(2) == 6  # two compiles, one notice
+        assert twice(3) == 6  # already compiled: nothing
+    assert heard == [compiled_driver.COMPILING]
+    config = preset("paper-asp-noload", "run.duration_s=0.5")
+    compiled_driver.simulate(config)  # compiled or loaded by now
+    heard.clear()
+    with compiled_driver.compile_notice(heard.append):
+        compiled_driver.simulate(config)
+    assert heard == []
