@@ -12,8 +12,10 @@ import argparse
 import errno
 import ipaddress
 import os
+import select
 import signal
 import socket
+import struct
 import sys
 import time
 from dataclasses import dataclass
@@ -96,21 +98,79 @@ def is_loopback(sock: socket.socket) -> bool:
     return ipaddress.ip_address(sock.getsockname()[0]).is_loopback
 
 
-def datagrams_from(sock: socket.socket, peer: Address, counts: dict[str, int]) -> Iterator[bytes]:
-    """The datagrams waiting on `sock` from `peer`, at most DRAIN_LIMIT of them. Others are
-    counted as `foreign` and dropped: a process hears only its configured peer."""
-    for _ in range(DRAIN_LIMIT):
-        try:
-            data, addr = sock.recvfrom(MAX_DATAGRAM)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError:
-            counts["recv_errors"] += 1
-            return
-        if addr != peer:
-            counts["foreign"] += 1
-            continue
-        yield data
+SO_TIMESTAMPNS = 35
+"""Linux's SO_TIMESTAMPNS (and SCM_TIMESTAMPNS), which Python's socket module does not name."""
+_TIMESPEC = struct.Struct("@qq")
+
+
+class DatagramReader:
+    """The datagrams waiting on one socket from its one peer, at most DRAIN_LIMIT per read.
+
+    Datagrams from any other address are counted as `foreign` and dropped: a
+    process hears only its configured peer. Whether one is waiting is asked
+    of poll(2) with no timeout, so an empty socket costs a syscall but no
+    exception: at 1 kHz that is a third of what reading to EAGAIN costs
+    (docs/performance.md).
+
+    With `stamped`, the kernel stamps each datagram as it arrives (Linux's
+    SO_TIMESTAMPNS), so a reader that comes late still knows when it came;
+    `stamped` stays False where the kernel cannot.
+    """
+
+    def __init__(self, sock: socket.socket, peer: Address, counts: dict[str, int], stamped: bool = False):
+        self.sock = sock
+        self.peer = peer
+        self.counts = counts
+        poller = select.poll()
+        poller.register(sock, select.POLLIN)
+        self._waiting = poller.poll
+        self.stamped = stamped and _stamp_arrivals(sock)
+
+    def read(self) -> Iterator[bytes]:
+        for data, _ in self._read(False):
+            yield data
+
+    def read_stamped(self, clock: Callable[[], int]) -> Iterator[tuple[bytes, int]]:
+        """Each datagram with when it arrived on `clock` (ns): the kernel's stamp, or now."""
+        to_clock = clock() - time.time_ns()  # the stamps are CLOCK_REALTIME
+        for data, stamp in self._read(self.stamped):
+            yield data, stamp + to_clock if stamp is not None else clock()
+
+    def _read(self, stamped: bool) -> Iterator[tuple[bytes, int | None]]:
+        sock, waiting, counts = self.sock, self._waiting, self.counts
+        for _ in range(DRAIN_LIMIT):
+            if not waiting(0):
+                return
+            try:
+                if stamped:
+                    data, ancillary, _, addr = sock.recvmsg(MAX_DATAGRAM, 64)
+                else:
+                    data, addr = sock.recvfrom(MAX_DATAGRAM)
+                    ancillary = ()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                counts["recv_errors"] += 1
+                return
+            if addr != self.peer:
+                counts["foreign"] += 1
+                continue
+            stamp = None
+            for level, kind, payload in ancillary:
+                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(payload) >= _TIMESPEC.size:
+                    seconds, nanoseconds = _TIMESPEC.unpack_from(payload)
+                    stamp = seconds * 1_000_000_000 + nanoseconds
+            yield data, stamp
+
+
+def _stamp_arrivals(sock: socket.socket) -> bool:
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+    except OSError:
+        return False
+    return True
 
 
 class Telemetry:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import os
 import secrets
 import socket
@@ -26,7 +27,7 @@ from common import recording as rec
 from common.config import LoopTiming
 from common.endpoint import Arrival, Endpoint
 from common.process import (TELEMETRY_HZ, Address, Shutdown, StartupError, Telemetry,
-                            add_common_arguments, datagrams_from, parse_address, parse_bind, refuse,
+                            DatagramReader, add_common_arguments, parse_address, parse_bind, refuse,
                             resolve, run, say, start, udp_socket)
 from common.schema import ConfigError
 from common.ticker import DeadlineWaiter, Lateness
@@ -86,19 +87,21 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
     # CPU and wall time are counted from the first tick: start-up is not the 1 kHz load.
     started_wall = started_cpu = None
 
-    def drain(s: socket.socket) -> None:
-        for data in datagrams_from(s, peer, counts):
+    reader = DatagramReader(sock, peer, counts)
+
+    def drain() -> None:
+        for data in reader.read():
             arrivals.write(core.receive(data, clock() - t0))
 
-    lateness.warm_up()
     telemetry.send({"p": name, "event": "ready", "pid": os.getpid()})
     k = 0
+    gc.freeze()  # what start-up made lives for the run: the collector need not scan it each pass
     try:
         while k < n_ticks and not shutdown.requested:
             # Arrivals wait in the socket and are all handed in just before the tick's
             # playout, so waking for each one would change nothing but the CPU load.
-            late = await waiter.wait(t0 + k * period_ns, (), drain)
-            drain(sock)
+            late = await waiter.wait(t0 + k * period_ns)
+            drain()
             for side in wire.side:
                 side.poll()
             datagram, row = core.tick(k, clock() - t0)

@@ -41,36 +41,53 @@ def columns_of(record: type, extra: Sequence[str] = ()) -> tuple[str, ...]:
 class CsvLog:
     """One CSV file with a header, written row by row and flushed on a schedule.
 
-    A full disk shows as an OSError from `write`, `maybe_flush` or `close`;
-    the caller decides what that ends.
+    `write` keeps rows in a batch of up to `batch` and formats a whole batch
+    at once: at 1 kHz that costs a third of formatting each row as it comes
+    (docs/performance.md), and each batch is small enough not to delay the
+    next tick. A full disk shows as an OSError from `write`, `maybe_flush`
+    or `close`; the caller decides what that ends.
     """
 
-    def __init__(self, path: Path, columns: Sequence[str], flush_s: float = 0.5):
+    def __init__(self, path: Path, columns: Sequence[str], flush_s: float = 0.5, batch: int = 32):
         self.path = path
         self._file = open(path, "w", newline="")
-        self._writer = csv.writer(self._file)
-        self._writer.writerow(columns)
+        csv.writer(self._file).writerow(columns)
         self._file.flush()
         self.rows = 0
         self._format: str | None = None
         self._flush_s = flush_s
         self._next_flush = flush_s
+        self._batch = batch
+        self._pending: list[Sequence[Any]] = []
 
     def write(self, row: Sequence[Any]) -> None:
-        self._writer.writerow(row)
+        pending = self._pending
+        pending.append(row)
         self.rows += 1
+        if len(pending) >= self._batch:
+            self._write_pending()
 
     def write_many(self, rows: Iterable[Sequence[Any]]) -> None:
-        """Many rows at once, formatted as csv.writer would (the same bytes, 1.5x faster):
-        numbers by repr, text as it is (ours never needs quoting)."""
+        """Many rows at once (after any pending ones)."""
         rows = rows if isinstance(rows, list) else list(rows)
+        self._write_pending()
+        self._format_into_file(rows)
+        self.rows += len(rows)
+
+    def _write_pending(self) -> None:
+        if self._pending:
+            rows, self._pending = self._pending, []
+            self._format_into_file(rows)
+
+    def _format_into_file(self, rows: list[Sequence[Any]]) -> None:
+        """Rows formatted as csv.writer would (the same bytes, 1.5x faster): numbers by repr,
+        text as it is (ours never needs quoting)."""
         if not rows:
             return
         if self._format is None:
             self._format = row_format(rows[0])
         fmt = self._format
         self._file.write("".join([fmt % tuple(row) for row in rows]))
-        self.rows += len(rows)
 
     def write_columns(self, columns: Sequence[Sequence[Any]], chunk: int = 1 << 16) -> None:
         """Rows given as columns (lists of equal length), in chunks of `chunk` rows."""
@@ -81,12 +98,14 @@ class CsvLog:
     def maybe_flush(self, now_s: float) -> None:
         """Flush if `flush_s` of the caller's clock has passed since the last flush."""
         if now_s >= self._next_flush:
+            self._write_pending()
             self._file.flush()
             self._next_flush = now_s + self._flush_s
 
     def close(self) -> None:
         if not self._file.closed:
             try:
+                self._write_pending()
                 self._file.flush()
             finally:
                 self._file.close()

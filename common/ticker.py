@@ -27,8 +27,6 @@ import socket
 import time
 from typing import Callable, Sequence
 
-import numpy as np
-
 from common.histogram import LogHistogram
 
 PR_SET_TIMERSLACK = 29
@@ -63,8 +61,8 @@ class DeadlineWaiter:
         self.yield_every = yield_every
         self._waits = 0
 
-    async def wait(self, deadline_ns: int, sockets: Sequence[socket.socket],
-                   on_readable: Callable[[socket.socket], None]) -> int:
+    async def wait(self, deadline_ns: int, sockets: Sequence[socket.socket] = (),
+                   on_readable: Callable[[socket.socket], None] | None = None) -> int:
         """Wait until deadline_ns, serving readable sockets meanwhile; returns the lateness, ns."""
         clock = self.clock
         remaining = deadline_ns - clock()
@@ -98,13 +96,6 @@ class Lateness:
         self.overruns = 0
         """Events that started a whole period or more late."""
 
-    def warm_up(self) -> None:
-        """Run the percentile code once before the epoch: its first call costs milliseconds."""
-        self._recent[0] = 0
-        self._next = 1
-        self.recent_p99_us()
-        self._next = 0
-
     def add(self, lateness_ns: int) -> None:
         self.histogram.add(lateness_ns)
         recent = self._recent
@@ -117,9 +108,15 @@ class Lateness:
         return self.histogram.count
 
     def recent_p99_us(self) -> float:
-        """The p99 of the last `recent` events (exact), in µs."""
+        """The p99 of the last `recent` events (exact, interpolated as numpy's default), in µs."""
         n = min(self._next, len(self._recent))
-        return float(np.percentile(self._recent[:n], 99)) / 1e3 if n else 0.0
+        if not n:
+            return 0.0
+        values = sorted(self._recent[:n])
+        rank = 0.99 * (n - 1)
+        low = int(rank)
+        high = min(low + 1, n - 1)
+        return (values[low] + (values[high] - values[low]) * (rank - low)) / 1e3
 
     def summary_us(self) -> dict[str, float]:
         """Whole-run percentiles in µs, each within 0.8 % above the true value (common/histogram.py)."""

@@ -11,7 +11,7 @@ from __future__ import annotations
 import socket
 from typing import Any
 
-from common.process import Address, datagrams_from, parse_address, parse_bind, resolve, udp_socket
+from common.process import Address, DatagramReader, parse_address, parse_bind, resolve, udp_socket
 from common.realtime_driver import endpoint_arguments, launch_endpoint
 from master.config import setup_from_table
 from master.core import MasterCore
@@ -29,9 +29,10 @@ class OperatorPort:
         self.commands = commands
         self.core = core
         self.counts = {"foreign": 0, "recv_errors": 0}
+        self._reader = DatagramReader(sock, peer, self.counts)
 
     def poll(self) -> None:
-        for data in datagrams_from(self.sock, self.peer, self.counts):
+        for data in self._reader.read():
             command = self.commands.decode(data)
             if command is INVALID:
                 continue

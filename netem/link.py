@@ -181,6 +181,11 @@ class Link:
     def next_release_ns(self) -> int | None:
         return self._queue[0][0] if self._queue else None
 
+    def min_delay_ns(self) -> int:
+        """No packet submitted now is released sooner after its arrival than this: the delay
+        model's floor (a correlated delay mixes draws, each above it; the bottleneck only adds)."""
+        return int(self.config.delay.floor_ms() * 1e6)
+
     def release_due(self, now_ns: int) -> list[bytes]:
         """Every packet due by now_ns, in release order."""
         queue = self._queue

@@ -40,6 +40,10 @@ class DelayModel(Tagged):
         """A fresh process drawing this model's delays, for one direction."""
         return self  # type: ignore[return-value]  # stateless models draw themselves
 
+    def floor_ms(self) -> float:
+        """No delay this model draws is shorter (the real-time shell reads arrivals this late)."""
+        return 0.0
+
 
 @dataclass(frozen=True)
 class ConstantDelay(DelayModel, DelayProcess):
@@ -51,6 +55,9 @@ class ConstantDelay(DelayModel, DelayProcess):
 
     def sample(self, rng: np.random.Generator) -> float:
         return self.delay_ms / 1000.0
+
+    def floor_ms(self) -> float:
+        return self.delay_ms
 
 
 @dataclass(frozen=True)
@@ -67,6 +74,9 @@ class UniformDelay(DelayModel, DelayProcess):
 
     def sample(self, rng: np.random.Generator) -> float:
         return (self.min_ms + (self.max_ms - self.min_ms) * rng.random()) / 1000.0
+
+    def floor_ms(self) -> float:
+        return self.min_ms
 
 
 @dataclass(frozen=True)
@@ -113,6 +123,9 @@ class ParetoDelay(DelayModel, DelayProcess):
         d = self.scale_ms * min((1.0 - rng.random()) ** (-1.0 / self.shape), MAX_DELAY_MS / self.scale_ms)
         return min(d, self.max_ms or MAX_DELAY_MS) / 1000.0
 
+    def floor_ms(self) -> float:
+        return self.scale_ms
+
 
 @dataclass(frozen=True)
 class TraceDelay(DelayModel):
@@ -133,6 +146,9 @@ class TraceDelay(DelayModel):
 
     def start(self) -> DelayProcess:
         return _TraceProcess(self.values_ms)
+
+    def floor_ms(self) -> float:
+        return min(self.values_ms)
 
 
 class _TraceProcess(DelayProcess):

@@ -32,6 +32,10 @@ class NetemPair:
         due = [t for t in (link.next_release_ns() for link in self.links.values()) if t is not None]
         return min(due) if due else None
 
+    def min_delay_ns(self) -> int:
+        """The shortest time any packet can spend in netem, over both directions."""
+        return min(link.min_delay_ns() for link in self.links.values())
+
     def release_due(self, now_ns: int) -> list[tuple[str, bytes]]:
         """Every datagram due by now_ns, as (receiver, datagram), in release order per direction."""
         out = []

@@ -5,7 +5,7 @@
 
 Datagrams from the master arrive on `bind` and leave towards the slave from
 `slave-bind`, and the reverse; so each endpoint has exactly one peer, netem.
-A datagram is handed to the core (netem/pair.py) the moment it arrives and
+A datagram is handed to the core (netem/pair.py) with the time it arrived and
 released when the clock reaches its scheduled time, never before.
 
 The live control endpoint (netem/control.py) is served between releases,
@@ -24,7 +24,7 @@ from pathlib import Path
 from common import recording as rec
 from common.directions import DIRECTIONS
 from common.process import (MAX_DATAGRAM, TELEMETRY_HZ, Address, Shutdown, StartupError,
-                            Telemetry, add_common_arguments, clock_for, datagrams_from, is_loopback,
+                            DatagramReader, Telemetry, add_common_arguments, clock_for, is_loopback,
                             parse_address, parse_bind, refuse, resolve, run, say, start, udp_socket)
 from common.schema import ConfigError
 from common.ticker import DeadlineWaiter, Lateness
@@ -35,6 +35,8 @@ from netem.pair import NetemPair
 
 TELEMETRY_PERIOD_NS = 1_000_000_000 // TELEMETRY_HZ
 IDLE_WAIT_NS = 5_000_000
+COALESCE_MIN_NS = 2_000_000
+"""Below this delay floor netem wakes for each arrival (see `plan` in `serve`)."""
 CONTROL_PER_WAKE = 8
 """Control requests read per readable event; the token bucket bounds how many are served."""
 
@@ -57,6 +59,14 @@ def arguments(prog: str) -> argparse.ArgumentParser:
     return p
 
 
+class Watch:
+    """What netem's wait watches (see `plan` in `serve`)."""
+
+    ahead_ns = 0
+    """How long arrivals may wait unread in their sockets; 0: wake for each."""
+    sockets: tuple[socket.socket, ...] = ()
+
+
 class Wires:
     """netem's sockets, the peers they hear, and where each direction leaves."""
 
@@ -66,8 +76,7 @@ class Wires:
         self.master: Address = resolve(args.peer, "--peer")
         self.slave: Address = resolve(args.slave_peer, "--slave-peer")
         self.control = udp_socket(args.control, "--control") if args.control is not None else None
-        # Where each direction's packets come from, and where they go, from which socket.
-        self.sources = {self.master_side: ("master", self.master), self.slave_side: ("slave", self.slave)}
+        # Where each direction's packets leave, from which socket.
         self.exits = {"slave": (self.slave_side, self.slave), "master": (self.master_side, self.master)}
 
     def close(self) -> None:
@@ -86,19 +95,38 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
     fates = rec.CsvLog(out / rec.NETEM_CSV, rec.columns_of(Fate))
     release_lateness = Lateness(T_ns)
     counts = {"foreign": 0, "send_errors": 0, "recv_errors": 0, "early": 0, "control_requests": 0}
-    # No spin: netem waits once per packet, not once per tick, and the VM's ~50 µs
+    # No spin: netem waits once per release, not once per tick, and the VM's ~50 µs
     # wake-up latency already keeps its p50 well under the floor's (docs/performance.md).
     waiter = DeadlineWaiter(clock, spin_ns=0)
     started_wall = started_cpu = None
     failure = ""
+    readers = {wires.master_side: ("master", DatagramReader(wires.master_side, wires.master, counts, stamped=True)),
+               wires.slave_side: ("slave", DatagramReader(wires.slave_side, wires.slave, counts, stamped=True))}
+
+    def read_arrivals(sock: socket.socket) -> None:
+        sender, reader = readers[sock]
+        for data, arrival in reader.read_stamped(clock):
+            pair.submit(sender, data, arrival - t0)
 
     def on_readable(sock: socket.socket) -> None:
         if sock is wires.control:
             serve_control(sock)
-            return
-        sender, source = wires.sources[sock]
-        for data in datagrams_from(sock, source, counts):
-            pair.submit(sender, data, clock() - t0)
+            plan()
+        else:
+            read_arrivals(sock)
+
+    def plan() -> None:
+        """Whether to wake for each arrival, or let arrivals wait in their sockets.
+
+        No packet leaves sooner than the delay model's floor after it came, and the kernel
+        stamps each arrival; so when the floor is long enough netem need not wake for
+        arrivals at all: it reads them, at their stamps, whenever it wakes, and wakes at
+        least every half floor. That halves its wake-ups (docs/performance.md)."""
+        floor = pair.min_delay_ns()
+        stamped = all(reader.stamped for _, reader in readers.values())
+        watch.ahead_ns = min(floor // 2, IDLE_WAIT_NS) if stamped and floor >= COALESCE_MIN_NS else 0
+        watched = () if watch.ahead_ns else (wires.master_side, wires.slave_side)
+        watch.sockets = watched + ((wires.control,) if wires.control else ())
 
     def serve_control(sock: socket.socket) -> None:
         for _ in range(CONTROL_PER_WAKE):
@@ -133,19 +161,22 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
                     counts["early"] += 1
                 release_lateness.add(fate.released_ns - fate.scheduled_ns)
 
-    release_lateness.warm_up()
     telemetry.send({"p": "netem", "event": "ready", "pid": os.getpid()})
     next_telemetry = clock()
-    sockets = (wires.master_side, wires.slave_side) + ((wires.control,) if wires.control else ())
+    watch = Watch()
+    plan()
     try:
         while not shutdown.requested and (stop_at is None or clock() < stop_at):
-            target = min(clock() + IDLE_WAIT_NS, next_telemetry)
+            target = min(clock() + (watch.ahead_ns or IDLE_WAIT_NS), next_telemetry)
             due = pair.next_release_ns()
             if due is not None and t0 + due < target:
                 target = t0 + due
             # The wait hands in every datagram select reports; one that arrives after its
             # last select is reported by the next wait, microseconds later.
-            await waiter.wait(target, sockets, on_readable)
+            await waiter.wait(target, watch.sockets, on_readable)
+            if watch.ahead_ns:
+                for sock in readers:
+                    read_arrivals(sock)
             release()
             record_fates()
             now = clock()

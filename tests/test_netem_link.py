@@ -155,3 +155,17 @@ def test_rate_limit_serialises_packets_and_drops_at_the_queue_limit():
     dropped = sum(f.outcome == Outcome.DROPPED for f in link.fates)
     assert dropped == link.stats.dropped and 400 < dropped < 550
     assert len(released) + dropped == 1000
+
+
+@pytest.mark.parametrize("model", [ConstantDelay(3.0), UniformDelay(100.0, 400.0), NormalDelay(5.0, 20.0),
+                                   ParetoDelay(10.0, 1.5), ParetoDelay(10.0, 3.0, max_ms=50.0)])
+@pytest.mark.parametrize("rho", [0.0, 0.7])
+def test_no_packet_leaves_sooner_than_the_model_s_floor(model, rho):
+    """The real-time shell lets arrivals wait unread for half this floor (netem/shell.py)."""
+    config = LinkConfig(delay=model, delay_correlation=rho)
+    link, released = run_link(config, n=3000)
+    floor = Link("master_to_slave", config, 1).min_delay_ns()
+    delays = [f.scheduled_ns - f.arrival_ns for f in link.fates if f.scheduled_ns >= 0]
+    assert min(delays) >= floor
+    if rho == 0:  # and the floor is the model's own, not a loose bound
+        assert min(delays) < floor + 2_000_000

@@ -54,3 +54,50 @@ def test_keys_come_from_a_file_or_the_environment(tmp_path, monkeypatch):
     os.mkfifo(tmp_path / "fifo")
     with pytest.raises(ValueError, match="regular file"):
         read_key(tmp_path / "fifo")
+
+
+def _pair():
+    import socket
+
+    a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    a.bind(("127.0.0.1", 0))
+    b = udp_socket(("127.0.0.1", 0), "--bind")
+    return a, b
+
+
+def test_a_reader_hears_only_its_peer_and_an_empty_socket_is_no_error():
+    import socket
+
+    from common.process import DatagramReader
+
+    peer, sock = _pair()
+    stranger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    counts = {"foreign": 0, "recv_errors": 0}
+    reader = DatagramReader(sock, peer.getsockname(), counts)
+    assert list(reader.read()) == []
+    to = sock.getsockname()
+    peer.sendto(b"one", to)
+    stranger.sendto(b"forged", to)
+    peer.sendto(b"two", to)
+    import time
+
+    time.sleep(0.05)
+    assert list(reader.read()) == [b"one", b"two"] and counts == {"foreign": 1, "recv_errors": 0}
+    assert list(reader.read()) == []
+
+
+@pytest.mark.skipif(not os.uname().sysname == "Linux", reason="SO_TIMESTAMPNS is Linux's")
+def test_a_stamped_reader_knows_when_a_datagram_came_however_late_it_reads():
+    import time
+
+    from common.process import DatagramReader
+
+    peer, sock = _pair()
+    reader = DatagramReader(sock, peer.getsockname(), {"foreign": 0, "recv_errors": 0}, stamped=True)
+    assert reader.stamped
+    sent = time.monotonic_ns()
+    peer.sendto(b"x", sock.getsockname())
+    time.sleep(0.2)  # read 200 ms after it came
+    [(data, arrival)] = list(reader.read_stamped(time.monotonic_ns))
+    assert data == b"x"
+    assert 0 <= arrival - sent < 20_000_000, (arrival - sent) / 1e6  # not the read time, 200 ms on
