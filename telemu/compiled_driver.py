@@ -12,8 +12,10 @@ for what the kernel does not cover, `telemu sim` runs the cores and says so.
 from __future__ import annotations
 
 import math
+import os
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
 import numpy as np
@@ -351,6 +353,16 @@ def _reference(reference: Reference, n: int, T: float, kernel) -> np.ndarray:
     if isinstance(reference, CsvReference):
         return kernel.reference_values(4, np.zeros(1), np.array(reference._points, dtype=float), n, T)
     return np.fromiter((reference.value(k * T) for k in range(n)), dtype=float, count=n)
+
+
+def warm_up() -> None:
+    """Load (or compile) the kernel and its CSV writer now, with a run of 10 ms."""
+    from telemu.config import load_config
+
+    run = simulate(load_config("paper-asp-noload", ["run.duration_s=0.01"]))
+    from telemu.compiled_csv import write_csv
+
+    write_csv(Path(os.devnull), ("k",), run.csv_tables()["master"][:1])
 
 
 def simulate(config: Config, sessions: dict[str, int] | None = None) -> CompiledRun:
