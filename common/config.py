@@ -38,6 +38,9 @@ class RunConfig:
     """Run seed; netem's per-direction seeds derive from it unless set."""
     settle_s: float = 1.0
     """Metrics ignore the first settle_s after the regulated delay."""
+    file_format: Literal["csv", "parquet"] = "csv"
+    """The per-tick and per-packet run files: "csv", or "parquet" (compressed and typed; needs the
+    parquet extra; docs/recording.md)."""
 
     def check(self) -> None:
         require(0 < self.duration_s <= MAX_DURATION_S, "duration_s",
@@ -46,6 +49,11 @@ class RunConfig:
                 f"must be in [{MIN_TICK_MS:g}, {MAX_TICK_MS:g}] ms")
         require(0 <= self.seed < 2**63, "seed", "must be in [0, 2^63)")
         require(0 <= self.settle_s <= MAX_DURATION_S, "settle_s", f"must be in [0, {MAX_DURATION_S:g}] s")
+        if self.file_format == "parquet":
+            from common.parquet_log import available
+
+            why = available()
+            require(why is None, "file_format", f'"parquet" {why}')
 
     @property
     def T(self) -> float:

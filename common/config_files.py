@@ -179,26 +179,28 @@ def load_table(name_or_path: str | Path | None, overrides: list[str] | None = No
     return table
 
 
-FLAGS = {"run.duration_s": "--duration", "run.seed": "--seed"}
+FLAGS = {"run.duration_s": "--duration", "run.seed": "--seed", "run.file_format": "--file-format"}
 """The config keys that command-line flags set (besides --set)."""
 
 
 def blame_flag(error: ConfigError, args: Any) -> ConfigError:
     """`error`, named after the flag the user typed when a flag set the bad value."""
     flag = FLAGS.get(error.key)
-    if flag is not None and getattr(args, flag[2:], None) is not None:
+    if flag is not None and getattr(args, flag[2:].replace("-", "_"), None) is not None:
         return error.for_flag(flag)
     return error
 
 
 def overrides_from(args: Any) -> list[str]:
     """A command line's overrides, in one place: its --set values, then --duration and --seed
-    (where the command has them) as run.duration_s and run.seed."""
+    (where the command has them) as run.duration_s and run.seed, and --file-format."""
     overrides = list(getattr(args, "overrides", []))
     if getattr(args, "duration", None) is not None:
         overrides.append(f"run.duration_s={args.duration!r}")
     if getattr(args, "seed", None) is not None:
         overrides.append(f"run.seed={args.seed!r}")
+    if getattr(args, "file_format", None) is not None:
+        overrides.append(f"run.file_format={args.file_format!r}")
     return overrides
 
 

@@ -284,6 +284,8 @@ class Started:
     t0: int
     """The epoch, ns on `clock`."""
     telemetry: Telemetry
+    file_format: str = "csv"
+    """run.file_format: how this process writes its run files."""
 
     def key(self, purpose: str, per_run: bool = True) -> bytes | None:
         """The key for one purpose (common/auth.py), bound to this run's epoch unless not `per_run`."""
@@ -293,13 +295,16 @@ class Started:
 def start(args: argparse.Namespace) -> Started:
     """The start-up every process shares: key, config, clock and epoch, --out, telemetry.
     Raises StartupError or ConfigError, each one line naming the flag or the key."""
-    from common.config_files import load_table, overrides_from
+    from common.config import RunConfig
+    from common.config_files import load_table, overrides_from, section
+    from common.schema import build
 
     try:
         secret = auth.read_key(args.key_file)
     except ValueError as e:
         raise StartupError("--key-file", str(e)) from None
     table = load_table(args.config, overrides_from(args))
+    file_format = build(RunConfig, section(table, "run"), "run").file_format
     clock = clock_for(args.clock)
     t0 = args.epoch_ns if args.epoch_ns is not None else default_epoch(clock)
     check_writable(args.out)
@@ -307,7 +312,7 @@ def start(args: argparse.Namespace) -> Started:
         resolve(args.telemetry, "--telemetry") if args.telemetry else None,
         auth.derive(secret, "local", t0),
         udp_socket(args.telemetry_from, "--telemetry-from") if args.telemetry_from is not None else None)
-    return Started(table, secret, clock, t0, telemetry)
+    return Started(table, secret, clock, t0, telemetry, file_format)
 
 
 def refuse(prog: str, error: Exception, args: argparse.Namespace) -> int:

@@ -64,6 +64,7 @@ class Wiring:
     telemetry: Telemetry
     parent_pid: int | None
     side: list[SideInput] = field(default_factory=list)
+    file_format: str = "csv"
 
 
 async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
@@ -77,8 +78,8 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
     shutdown = Shutdown(wire.parent_pid)
     shutdown.install(asyncio.get_running_loop())
     clock, t0, sock, peer, telemetry = wire.clock, wire.t0, wire.sock, wire.peer, wire.telemetry
-    rows = rec.CsvLog(wire.out / f"{name}.csv", rec.columns_of(core.Row, (rec.LATENESS_COLUMN,)))
-    arrivals = rec.CsvLog(wire.out / rec.ARRIVALS_CSV[name], rec.columns_of(Arrival))
+    rows = rec.open_log(wire.out, name, core.Row, wire.file_format, ((rec.LATENESS_COLUMN, float),))
+    arrivals = rec.open_log(wire.out, rec.ARRIVALS[name], Arrival, wire.file_format)
     lateness = Lateness(period_ns)
     waiter = DeadlineWaiter(clock)
     counts = {"foreign": 0, "send_errors": 0, "recv_errors": 0}
@@ -184,5 +185,5 @@ def launch_endpoint(prog: str, args: argparse.Namespace, make_core: MakeCore,
     except (ConfigError, StartupError) as e:
         return refuse(prog, e, args)
     wiring = Wiring(prog, sock, peer, started.clock, args.clock, started.t0, args.out, started.telemetry,
-                    args.parent_pid, side)
+                    args.parent_pid, side, started.file_format)
     return run(drive(core, wiring, timing.ticks, timing.T_ns, telemetry_phase(timing)))

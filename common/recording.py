@@ -33,6 +33,33 @@ LATENESS_COLUMN = "lateness_us"
 """Added to master.csv and slave.csv in real time: how late each tick started."""
 
 
+FILE_FORMATS = {"csv": ".csv", "parquet": ".parquet"}
+"""The formats run files can be written in (docs/recording.md), and their suffixes."""
+MASTER, SLAVE, NETEM = "master", "slave", "netem"
+ARRIVALS = {"master": "master_arrivals", "slave": "slave_arrivals"}
+"""The run files' names without their suffix."""
+
+
+def run_file(run_dir: Path, stem: str) -> Path:
+    """The file `stem` of a run directory, in whichever format it was written (the CSV if none is)."""
+    for suffix in FILE_FORMATS.values():
+        path = run_dir / f"{stem}{suffix}"
+        if path.is_file():
+            return path
+    return run_dir / f"{stem}.csv"
+
+
+def open_log(run_dir: Path, stem: str, record: type, file_format: str = "csv",
+             extra: Sequence[tuple[str, type]] = ()):
+    """A log of `record`s (and the `extra` columns a driver appends) as run file `stem`:
+    a CsvLog, or a ParquetLog with the same interface."""
+    if file_format == "parquet":
+        from common.parquet_log import ParquetLog, column_types
+
+        return ParquetLog(run_dir / f"{stem}.parquet", column_types(record, extra))
+    return CsvLog(run_dir / f"{stem}.csv", columns_of(record, [name for name, _ in extra]))
+
+
 def columns_of(record: type, extra: Sequence[str] = ()) -> tuple[str, ...]:
     """A record's CSV columns: its fields, then any the driver adds."""
     return tuple(record._fields) + tuple(extra)  # type: ignore[attr-defined]
@@ -143,7 +170,12 @@ def read_columns(path: Path, names: Sequence[str] | None = None) -> dict[str, np
     """Columns of a CSV written by telemu, streamed: numbers as float64 (exact, written with
     repr), text as object arrays of a few shared strings. Only `names` are kept (all when None).
     A torn last row, as a full disk leaves, is left out; a torn row anywhere else is an error.
+    A .parquet file is read by common/parquet_log.py into the same arrays.
     """
+    if path.suffix == FILE_FORMATS["parquet"]:
+        from common.parquet_log import read_columns as read_parquet
+
+        return read_parquet(path, names, BadRunFile)
     try:
         with open(path, newline="") as f:
             reader = csv.reader(f)

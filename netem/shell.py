@@ -86,13 +86,14 @@ class Wires:
 
 
 async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wires,
-                control: ControlEndpoint, telemetry: Telemetry, t0: int, T_ns: int) -> int:
+                control: ControlEndpoint, telemetry: Telemetry, t0: int, T_ns: int,
+                file_format: str = "csv") -> int:
     shutdown = Shutdown(args.parent_pid)
     shutdown.install(asyncio.get_running_loop())
     clock = clock_for(args.clock)
     stop_at = t0 + round(args.duration * 1e9) if args.duration is not None else None
     out: Path = args.out
-    fates = rec.CsvLog(out / rec.NETEM_CSV, rec.columns_of(Fate))
+    fates = rec.open_log(out, rec.NETEM, Fate, file_format)
     release_lateness = Lateness(T_ns)
     counts = {"foreign": 0, "send_errors": 0, "recv_errors": 0, "early": 0, "control_requests": 0}
     # No spin: netem waits once per release, not once per tick, and the VM's ~50 µs
@@ -203,7 +204,7 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
             record_fates()
             fates.close()
         except OSError as e:
-            failure = failure or f"cannot write {rec.NETEM_CSV}: {e.strerror or e}"
+            failure = failure or f"cannot write {fates.path.name}: {e.strerror or e}"
         stats = {
             "name": "netem", "stopped_by": "failure" if failure else shutdown.reason or "duration",
             "failure": failure, "epoch_ns": t0, "seeds": {d: pair.links[d].seed for d in DIRECTIONS},
@@ -236,4 +237,5 @@ def main(argv: list[str] | None = None, prog: str = "python -m netem") -> int:
         return refuse(prog, e, args)
     pair = NetemPair(setup)
     control = ControlEndpoint(pair, started.key("control", per_run=False))
-    return run(serve(prog, args, pair, wires, control, started.telemetry, started.t0, setup.T_ns))
+    return run(serve(prog, args, pair, wires, control, started.telemetry, started.t0, setup.T_ns,
+                     started.file_format))

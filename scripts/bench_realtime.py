@@ -22,18 +22,19 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 REFERENCES = ("floor", "naive", "uvloop")
+CPU_TARGETS = {"master": 0.08, "slave": 0.08, "netem": 0.10}
+"""Of one core, at 1 kHz and 2000 datagrams/s (docs/performance.md)."""
 
 
-def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--duration", type=float, default=30.0)
-    p.add_argument("--preset", default="paper-asp-noload")
-    p.add_argument("--json", type=Path)
-    args = p.parse_args()
+def measure(preset: str, duration: float, overrides: tuple[str, ...] = (),
+            references: tuple[str, ...] = REFERENCES, period_ns: int = 1_000_000) -> tuple[dict, dict]:
+    """A headless `telemu run` and, on its epoch and for as long, each reference ticker in its own
+    process: (the run's summary.json, {reference: its figures})."""
+    sets = [a for o in overrides for a in ("--set", o)]
     with tempfile.TemporaryDirectory() as tmp:
         run = Path(tmp) / "run"
-        launcher = subprocess.Popen([sys.executable, "-m", "telemu.cli", "run", args.preset,
-                                     "--headless", "--duration", str(args.duration), "--out", str(run)],
+        launcher = subprocess.Popen([sys.executable, "-m", "telemu.cli", "run", preset, *sets,
+                                     "--headless", "--duration", str(duration), "--out", str(run)],
                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=ROOT)
         while not (run / "processes.json").is_file():
             if launcher.poll() is not None:
@@ -43,16 +44,26 @@ def main() -> int:
         commands = json.loads((run / "processes.json").read_text())["commands"]["master"]
         epoch = int(commands[commands.index("--epoch-ns") + 1])
         refs = {kind: subprocess.Popen([sys.executable, str(ROOT / "scripts" / "tickers.py"), kind,
-                                        "--epoch-ns", str(epoch), "--duration", str(args.duration),
+                                        "--epoch-ns", str(epoch), "--duration", str(duration),
+                                        "--period-ns", str(period_ns),
                                         "--json", str(Path(tmp) / f"{kind}.json")])
-                for kind in REFERENCES}
+                for kind in references}
         launcher.wait()
         for proc in refs.values():
             proc.wait()
         if launcher.returncode != 0:
             raise SystemExit(f"telemu run failed: {launcher.stderr.read()}")
-        ref = {k: json.loads((Path(tmp) / f"{k}.json").read_text()) for k in REFERENCES}
-        summary = json.loads((run / "summary.json").read_text())
+        ref = {k: json.loads((Path(tmp) / f"{k}.json").read_text()) for k in references}
+        return json.loads((run / "summary.json").read_text()), ref
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--duration", type=float, default=30.0)
+    p.add_argument("--preset", default="paper-asp-noload")
+    p.add_argument("--json", type=Path)
+    args = p.parse_args()
+    summary, ref = measure(args.preset, args.duration)
 
     floor, naive = ref["floor"], ref["naive"]
     report = {"duration_s": args.duration, "preset": args.preset, "references": ref,
@@ -89,6 +100,17 @@ def main() -> int:
     for name, r in report["ratios"].items():
         extra = f"   naive/ours p50 {r['naive_p50_vs_ours']:5.1f}x" if "naive_p50_vs_ours" in r else ""
         print(f"  {name:7s} p50 {r['p50_vs_floor']:5.2f}x floor   p99 {r['p99_vs_floor']:5.2f}x floor{extra}")
+    print("\ntargets")
+    for name, target in CPU_TARGETS.items():
+        cpu = summary["cpu_fraction"][name]
+        print(f"  {name:7s} CPU {100 * cpu:5.1f}%   target <= {100 * target:.0f}%   "
+              f"{'met' if cpu <= target else 'NOT MET'}")
+    for name, r in report["ratios"].items():
+        ok = r["p50_vs_floor"] <= 1.3 and r["p99_vs_floor"] <= 1.3 and r.get("naive_p50_vs_ours", 5) >= 5
+        print(f"  {name:7s} lateness within 1.3x of the floor{' and 5x under naive' if name != 'netem' else ''}"
+              f"   {'met' if ok else 'NOT MET'}")
+    early = summary["netem_early_releases"]
+    print(f"  netem   early releases {early}   target 0   {'met' if early == 0 else 'NOT MET'}")
     d = summary["directions"]
     print(f"\nunderruns m→s {d['master_to_slave']['underruns']}, s→m {d['slave_to_master']['underruns']}; "
           f"transparency max {summary['transparency_max_rad']:.2e} rad")

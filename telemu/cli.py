@@ -35,6 +35,9 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
                    help="replace the run already in --out (its files are removed first)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="override a config value, e.g. --set master.smo.c=5 (TOML values); repeatable")
+    p.add_argument("--file-format", choices=("csv", "parquet"), default=None,
+                   help="the run files' format (run.file_format; default: the config's, csv); "
+                        "parquet is compressed and needs the parquet extra (docs/recording.md)")
 
 
 RUN_EPILOG = """\
@@ -59,7 +62,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
         from telemu.replay import replay_run
 
         given = [flag for flag, value in (("CONFIG", args.config), ("--duration", args.duration),
-                                          ("--seed", args.seed), ("--set", args.overrides)) if value]
+                                          ("--seed", args.seed), ("--set", args.overrides),
+                                          ("--file-format", args.file_format)) if value]
         if given:
             raise StartupError("--replay", f"a replay runs its recording's own config; "
                                            f"{', '.join(given)} cannot go with it")

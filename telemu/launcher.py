@@ -358,8 +358,8 @@ def realtime_summary(config: Config, run_dir: Path, exit_codes: dict[str, int]) 
     netem = stats.get("netem")
     warnings = []
     try:
-        master = rec.read_columns(run_dir / rec.MASTER_CSV, MASTER_COLUMNS)
-        slave = rec.read_columns(run_dir / rec.SLAVE_CSV, SLAVE_COLUMNS)
+        master = rec.read_columns(rec.run_file(run_dir, rec.MASTER), MASTER_COLUMNS)
+        slave = rec.read_columns(rec.run_file(run_dir, rec.SLAVE), SLAVE_COLUMNS)
     except rec.BadRunFile as e:  # e.g. a process died before writing its header
         warnings.append(f"no trajectory metrics: {e}")
         master = {"r": np.zeros(0), "state": np.zeros(0, dtype=object)}

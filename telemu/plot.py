@@ -58,8 +58,8 @@ def _same_as(other: str, gap: float) -> str:
 
 def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Path]:
     config = run_config(run_dir)
-    master = rec.read_columns(run_dir / rec.MASTER_CSV)
-    slave = rec.read_columns(run_dir / rec.SLAVE_CSV)
+    master = rec.read_columns(rec.run_file(run_dir, rec.MASTER))
+    slave = rec.read_columns(rec.run_file(run_dir, rec.SLAVE))
     n = min(len(master["r"]), len(slave["theta_act"]))
     if n == 0:
         raise rec.BadRunFile(f"{run_dir} has no ticks to plot")
@@ -122,7 +122,7 @@ def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Pat
     out.append(_save(fig, run_dir / "errors.png"))
 
     fig, axes = plt.subplots(2, 1, figsize=(11, 7), sharex=True)
-    fates = rec.read_columns(run_dir / rec.NETEM_CSV)
+    fates = rec.read_columns(rec.run_file(run_dir, rec.NETEM))
     if len(fates.get("direction", ())):
         for direction, color in (("master_to_slave", "tab:blue"), ("slave_to_master", "tab:red")):
             sel = fates["direction"] == direction

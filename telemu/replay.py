@@ -64,6 +64,8 @@ def read_deliveries(path: Path) -> tuple[Deliveries, set[int]]:
     names = sorted(DELIVERED)
     code_of = {name: i for i, name in enumerate(names)}
     sessions: set[int] = set()
+    if path.suffix == rec.FILE_FORMATS["parquet"]:
+        return _read_parquet_deliveries(path, names)
     try:
         with open(path, newline="") as f:
             reader = csv.reader(f)
@@ -90,13 +92,23 @@ def read_deliveries(path: Path) -> tuple[Deliveries, set[int]]:
     return Deliveries(ticks, seqs, codes, tuple(names)), sessions
 
 
+def _read_parquet_deliveries(path: Path, names: list[str]) -> tuple[Deliveries, set[int]]:
+    columns = rec.read_columns(path, ARRIVAL_COLUMNS)
+    status = columns[ARRIVAL_COLUMNS[3]]
+    delivered = np.isin(status, names)
+    ticks, seqs, session = (columns[c][delivered].astype(np.int64) for c in ARRIVAL_COLUMNS[:3])
+    codes = np.searchsorted(np.array(names, dtype=object), status[delivered])
+    return (Deliveries(array("i", ticks.tolist()), array("i", seqs.tolist()), array("b", codes.tolist()),
+                       tuple(names)), set(session.tolist()))
+
+
 def load_deliveries(run_dir: Path) -> tuple[dict[str, Deliveries], dict[str, int]]:
     """Per receiver, the datagrams that reached its regulator, from the arrival logs; and each
     sender's session (from meta.json, else from what the other side accepted)."""
     sessions = _recorded_sessions(run_dir)
     out = {}
     for receiver, sender in (("slave", "master"), ("master", "slave")):
-        out[receiver], seen = read_deliveries(run_dir / rec.ARRIVALS_CSV[receiver])
+        out[receiver], seen = read_deliveries(rec.run_file(run_dir, rec.ARRIVALS[receiver]))
         if sessions[sender] is None:
             sessions[sender] = min(seen) if seen else 0
         foreign = seen - {sessions[sender]}
@@ -113,8 +125,8 @@ def replay_run(run_dir: Path, config: Config, out: Path | None = None) -> Replay
     from telemu.rundir import simulate_into
 
     deliveries, sessions = load_deliveries(run_dir)
-    master = rec.read_columns(run_dir / rec.MASTER_CSV, ("r",))
-    ticks = {"master": len(master["r"]), "slave": len(rec.read_columns(run_dir / rec.SLAVE_CSV, ("k",))["k"])}
+    master = rec.read_columns(rec.run_file(run_dir, rec.MASTER), ("r",))
+    ticks = {"master": len(master["r"]), "slave": len(rec.read_columns(rec.run_file(run_dir, rec.SLAVE), ("k",))["k"])}
     reference = RecordedReference(master["r"], config.T)
     del master
     kwargs = dict(deliveries=deliveries, ticks=ticks, sessions=sessions, reference=reference)
@@ -124,7 +136,7 @@ def replay_run(run_dir: Path, config: Config, out: Path | None = None) -> Replay
     else:
         result, _ = simulate_into(out, config, mode="replay", run=replay, **kwargs)
     mine = result.columns("slave")["theta_act"]
-    recorded = rec.read_columns(run_dir / rec.SLAVE_CSV, ("theta_act",))["theta_act"]
+    recorded = rec.read_columns(rec.run_file(run_dir, rec.SLAVE), ("theta_act",))["theta_act"]
     n = min(len(mine), len(recorded))
     gap = float(np.max(np.abs(mine[:n] - recorded[:n]))) if n else 0.0
     return Replayed(result, gap, ticks)

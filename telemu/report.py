@@ -36,17 +36,18 @@ def load_summary(run_dir: Path) -> dict[str, Any]:
         summary = {}
     if not isinstance(summary, dict):
         summary = {}
-    summary.update(trajectory_metrics(config, rec.read_columns(run_dir / rec.MASTER_CSV, MASTER_COLUMNS),
-                                      rec.read_columns(run_dir / rec.SLAVE_CSV, SLAVE_COLUMNS)))
+    master = rec.read_columns(rec.run_file(run_dir, rec.MASTER), MASTER_COLUMNS)
+    summary.update(trajectory_metrics(config, master,
+                                      rec.read_columns(rec.run_file(run_dir, rec.SLAVE), SLAVE_COLUMNS)))
     summary.setdefault("configuration", config.master.configuration)
     return summary
 
 
 def run_config(run_dir: Path):
     """The config a run directory was made with; one clear error if it is not a run directory."""
-    for name in (rec.CONFIG_TOML, rec.MASTER_CSV, rec.SLAVE_CSV):
-        if not (run_dir / name).is_file():
-            raise rec.NotARunDirectory(f"{run_dir} is not a run directory (it has no {name})")
+    for path in (run_dir / rec.CONFIG_TOML, rec.run_file(run_dir, rec.MASTER), rec.run_file(run_dir, rec.SLAVE)):
+        if not path.is_file():
+            raise rec.NotARunDirectory(f"{run_dir} is not a run directory (it has no {path.name})")
     return load_config(run_dir / rec.CONFIG_TOML)
 
 

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from common import recording as rec
+from common.parquet_log import column_types
 from common.config_files import to_toml
 from common.directions import DIRECTIONS
 from common.endpoint import Arrival
@@ -26,7 +27,7 @@ from telemu import __version__
 from telemu.config import Config
 from telemu.virtual_driver import simulate
 
-WRITTEN = ("*.csv", "*.json", "*.log", "*.png", "config.toml", "dashboard.txt")
+WRITTEN = ("*.csv", "*.parquet", "*.json", "*.log", "*.png", "config.toml", "dashboard.txt")
 """What telemu writes into a run directory: what --force clears first."""
 
 
@@ -93,14 +94,15 @@ class RunDirSink:
 
     METRICS = {"master": ("r", "state"), "slave": ("theta_act", "theta_model", "state")}
 
-    def __init__(self, run_dir: Path):
+    def __init__(self, run_dir: Path, file_format: str = "csv"):
         self.run_dir = run_dir
-        self._logs = {"master": rec.CsvLog(run_dir / rec.MASTER_CSV, rec.columns_of(MasterRow)),
-                      "slave": rec.CsvLog(run_dir / rec.SLAVE_CSV, rec.columns_of(SlaveRow))}
-        self._arrivals = {r: rec.CsvLog(run_dir / rec.ARRIVALS_CSV[r], rec.columns_of(Arrival))
+        self._file_format = file_format
+        self._logs = {name: rec.open_log(run_dir, name, record, file_format)
+                      for name, record in (("master", MasterRow), ("slave", SlaveRow))}
+        self._arrivals = {r: rec.open_log(run_dir, rec.ARRIVALS[r], Arrival, file_format)
                           for r in ("master", "slave")}
-        self._fates = {DIRECTIONS[0]: rec.CsvLog(run_dir / rec.NETEM_CSV, rec.columns_of(Fate)),
-                       DIRECTIONS[1]: rec.CsvLog(run_dir / f"{rec.NETEM_CSV}.part", ())}
+        self._fates = {DIRECTIONS[0]: rec.open_log(run_dir, rec.NETEM, Fate, file_format),
+                       DIRECTIONS[1]: rec.open_log(run_dir, f"{rec.NETEM}.part", Fate, file_format)}
         self._kept: dict[str, dict[str, Any]] = {
             name: {c: array("b" if c == "state" else "d") for c in columns}
             for name, columns in self.METRICS.items()}
@@ -130,13 +132,19 @@ class RunDirSink:
         return out
 
     def close(self) -> None:
-        for log in (*self._logs.values(), *self._arrivals.values(), *self._fates.values()):
+        whole, rest = self._fates[DIRECTIONS[0]], self._fates[DIRECTIONS[1]]
+        for log in (*self._logs.values(), *self._arrivals.values(), rest):
             log.close()
-        part = self._fates[DIRECTIONS[1]].path
-        with open(self._fates[DIRECTIONS[0]].path, "ab") as whole, open(part, "rb") as rest:
-            rest.readline()  # its empty header line
-            shutil.copyfileobj(rest, whole)
-        part.unlink()
+        if self._file_format == "csv":
+            whole.close()
+            with open(whole.path, "ab") as into, open(rest.path, "rb") as part:
+                part.readline()  # its header line
+                shutil.copyfileobj(part, into)
+        else:
+            columns = rec.read_columns(rest.path)
+            whole.write_columns([_as_record_values(columns[c], t) for c, t in column_types(Fate)])
+            whole.close()
+        rest.path.unlink()
 
 
 ENGINES = ("auto", "compiled", "cores")
@@ -165,9 +173,9 @@ def simulate_into(run_dir: Path, config: Config, mode: str = "sim", run=None, en
 
         with compiled_driver.compile_notice(lambda text: say("telemu", text)):
             result = compiled_driver.simulate(config, **kwargs)
-            write_columns_into(run_dir, result)
+            write_columns_into(run_dir, result, config.run.file_format)
     else:
-        sink = RunDirSink(run_dir)
+        sink = RunDirSink(run_dir, config.run.file_format)
         try:
             result = (run or simulate)(config, sink=sink, **kwargs)
         finally:
@@ -180,26 +188,45 @@ def simulate_into(run_dir: Path, config: Config, mode: str = "sim", run=None, en
     return result, summary
 
 
-def write_columns_into(run_dir: Path, result: Any) -> None:
-    """A compiled run's records, straight from its arrays, into the run directory's CSVs.
+def _as_record_values(column: np.ndarray, kind: type) -> list[Any]:
+    """A column read back from a run file, as the record's own type."""
+    return column.astype(np.int64).tolist() if kind is int else column.tolist()
 
-    The text comes from telemu/compiled_csv.py, byte for byte what csv.writer makes of the
-    cores' records. With two cores a forked child writes slave.csv, the widest file, meanwhile."""
+
+COMPILED_FILES = ((rec.SLAVE, SlaveRow, ("slave",)), (rec.MASTER, MasterRow, ("master",)),
+                  (rec.NETEM, Fate, DIRECTIONS),
+                  (rec.ARRIVALS["slave"], Arrival, ("arrivals:slave",)),
+                  (rec.ARRIVALS["master"], Arrival, ("arrivals:master",)))
+"""A compiled run's files: each file's stem, its record, and the parts of the run it holds in order."""
+
+
+def write_columns_into(run_dir: Path, result: Any, file_format: str = "csv") -> None:
+    """A compiled run's records, straight from its arrays, into the run directory's files.
+
+    CSV text comes from telemu/compiled_csv.py, byte for byte what csv.writer makes of the
+    cores' records; with two cores a forked child writes slave.csv, the widest file, meanwhile.
+    Parquet is written from the same columns."""
+    if file_format == "parquet":
+        columns = result.record_columns()
+        for stem, record, parts in COMPILED_FILES:
+            log = rec.open_log(run_dir, stem, record, "parquet")
+            try:
+                for part in parts:
+                    log.write_columns(columns[part])
+            finally:
+                log.close()
+        return
     from telemu.compiled_csv import write_csv
 
     tables = result.csv_tables()
-    files = [(rec.SLAVE_CSV, SlaveRow, ["slave"]), (rec.MASTER_CSV, MasterRow, ["master"]),
-             (rec.NETEM_CSV, Fate, list(DIRECTIONS)),
-             (rec.ARRIVALS_CSV["slave"], Arrival, ["arrivals:slave"]),
-             (rec.ARRIVALS_CSV["master"], Arrival, ["arrivals:master"])]
 
-    def write(name: str, record: type, parts: list[str]) -> None:
-        write_csv(run_dir / name, rec.columns_of(record), [t for part in parts for t in tables[part]])
+    def write(stem: str, record: type, parts: tuple[str, ...]) -> None:
+        write_csv(run_dir / f"{stem}.csv", rec.columns_of(record), [t for part in parts for t in tables[part]])
 
-    in_child, here = files[:1], files[1:]
+    in_child, here = COMPILED_FILES[:1], COMPILED_FILES[1:]
     child = _fork(lambda: [write(*f) for f in in_child]) if (os.cpu_count() or 1) > 1 else None
     if child is None:
-        here = files
+        here = COMPILED_FILES
     for f in here:
         write(*f)
     if child is not None:
