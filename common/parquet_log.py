@@ -20,7 +20,7 @@ import typing
 from array import array
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -125,6 +125,8 @@ class ParquetLog:
         if kind is float:
             return self._pa.array(np.asarray(values, dtype=np.float64))
         if kind is int:
+            if isinstance(values, np.ndarray) and values.dtype == np.uint64:  # held to int64, not wrapped
+                return self._pa.array(np.minimum(values, np.uint64(INT64_MAX)).astype(np.int64))
             try:
                 return self._pa.array(np.asarray(values, dtype=np.int64))
             except OverflowError:
@@ -168,17 +170,14 @@ class ParquetLog:
             writer.close()
 
 
-def read_columns(path: Path, names: Sequence[str] | None, bad: type[Exception]) -> dict[str, np.ndarray]:
-    """Columns of a Parquet run file, as common/recording.read_columns gives a CSV's: numbers as
-    float64 (exact: every int telemu writes is below 2^53), text as object arrays of a few shared
-    strings. Streamed a row group at a time, keeping only `names` (all when None)."""
+def row_groups(path: Path, names: Sequence[str] | None, bad: type[Exception]) -> Iterator[dict[str, np.ndarray]]:
+    """A Parquet run file's columns `names` (all when None), one row group at a time: numbers in
+    their own dtype (int64 or float64), text as object arrays. Any failure is a `bad`."""
     try:
+        import pyarrow as pa
         import pyarrow.parquet as pq
-        from pyarrow.types import is_string
     except ImportError:
         raise bad(f"{path} is a Parquet file; reading it {available()[6:]}") from None
-    import pyarrow as pa
-
     # The system allocator gives decoded pages back; pyarrow's default (mimalloc) keeps them,
     # which nearly doubled the peak memory of `telemu report` on a long run.
     pa.set_memory_pool(pa.system_memory_pool())
@@ -189,39 +188,50 @@ def read_columns(path: Path, names: Sequence[str] | None, bad: type[Exception]) 
         missing = [n for n in wanted if n not in header]
         if missing:
             raise bad(f"{path} has no column {', '.join(missing)}")
-        text = [is_string(parquet.schema_arrow.field(n).type) for n in wanted]
-        # Filled in place, a row group at a time: the arrays never grow (and never copy).
-        # Text (a state, an outcome) is kept as codes into the few distinct strings it holds.
-        n = parquet.metadata.num_rows
-        values = [np.empty(n, dtype=np.int32 if t else np.float64) for t in text]
-        distinct: list[dict[str, int]] = [{} for _ in wanted]
-        at = 0
+        if parquet.num_row_groups == 0:  # an empty file: its columns, empty
+            yield {n: np.zeros(0, dtype=object if pa.types.is_string(parquet.schema_arrow.field(n).type)
+                               else np.float64) for n in wanted}
         for group in range(parquet.num_row_groups):
             table = parquet.read_row_group(group, columns=wanted)
-            rows = table.num_rows
-            for i, name in enumerate(wanted):
-                column = table.column(name)
-                if text[i]:
-                    encoded = column.combine_chunks().dictionary_encode()
-                    codes = [distinct[i].setdefault(v, len(distinct[i])) for v in encoded.dictionary.to_pylist()]
-                    values[i][at:at + rows] = np.asarray(codes, dtype=np.int32)[
-                        encoded.indices.to_numpy(zero_copy_only=False)]
+            out = {}
+            for name in wanted:
+                column = table.column(name).combine_chunks()
+                if pa.types.is_string(column.type):
+                    encoded = column.dictionary_encode()
+                    strings = np.empty(len(encoded.dictionary), dtype=object)
+                    strings[:] = encoded.dictionary.to_pylist()
+                    out[name] = strings[encoded.indices.to_numpy(zero_copy_only=False)]
                 else:
-                    values[i][at:at + rows] = column.to_numpy()
-            at += rows
+                    out[name] = column.to_numpy()
             del table
+            yield out
     except OSError as e:
         raise bad(f"cannot read {path}: {e.strerror or e}") from None
     except bad:
         raise
     except Exception as e:  # pyarrow's own errors for a file that is not Parquet, or was torn
         raise bad(f"{path} is not a Parquet file telemu wrote (or it was not closed): {e}") from None
+
+
+def read_columns(path: Path, names: Sequence[str] | None, bad: type[Exception]) -> dict[str, np.ndarray]:
+    """Columns of a Parquet run file, as common/recording.read_columns gives a CSV's: numbers as
+    float64 (exact: every int telemu writes is below 2^53), text as object arrays of a few
+    distinct strings. Streamed a row group at a time into arrays made once at their full size."""
     out: dict[str, np.ndarray] = {}
-    for i, name in enumerate(wanted):
-        if text[i]:
-            strings = np.empty(len(distinct[i]), dtype=object)
-            strings[:] = list(distinct[i])
-            out[name] = strings[values[i][:at]] if at else np.zeros(0, dtype=object)
-        else:
-            out[name] = values[i][:at]
-    return out
+    at = 0
+    for group in row_groups(path, names, bad):
+        if not out:
+            n = _rows(path)
+            out = {name: np.empty(n, dtype=object if v.dtype == object else np.float64) for name, v in group.items()}
+        rows = 0
+        for name, values in group.items():
+            rows = len(values)
+            out[name][at:at + rows] = values
+        at += rows
+    return {name: column[:at] for name, column in out.items()}
+
+
+def _rows(path: Path) -> int:
+    import pyarrow.parquet as pq
+
+    return pq.ParquetFile(path).metadata.num_rows

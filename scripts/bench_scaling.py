@@ -12,7 +12,7 @@
    rate, and the highest rate at which release p99 stays within 1 ms.
 
     python scripts/bench_scaling.py [--duration 15] [--ticks 4,2,1,0.5]
-                                    [--rates 2000,5000,10000,20000,40000] [--json FILE]
+                                    [--rates 2000,5000,10000,20000,40000,60000] [--json FILE]
 """
 
 from __future__ import annotations
@@ -122,16 +122,8 @@ def drain(s: socket.socket) -> int:
         n += 1
 
 
-def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--duration", type=float, default=15.0)
-    p.add_argument("--preset", default="paper-asp-noload")
-    p.add_argument("--ticks", default="4,2,1,0.5", help="tick periods, ms")
-    p.add_argument("--rates", default="2000,5000,10000,20000,40000", help="datagrams/s through netem")
-    p.add_argument("--json", type=Path)
-    args = p.parse_args()
-    ticks = [tick_scaling(args.preset, args.duration, float(t)) for t in args.ticks.split(",") if t]
-    print(f"telemu run {args.preset}, {args.duration:g} s per tick period, headless; "
+def print_ticks(preset: str, duration: float, ticks: list[dict]) -> None:
+    print(f"telemu run {preset}, {duration:g} s per tick period, headless; "
           "the time.sleep floor at the same period in the same run\n")
     print(f"{'tick':>6s} | {'CPU % of a core':^23s} | {'master lateness µs':^24s} | "
           f"{'slave lateness µs':^24s} | {'floor µs':^13s} | netem p99")
@@ -144,8 +136,9 @@ def main() -> int:
               f"{s['p50_us']:6.1f} {s['p99_us']:6.1f} {s['p99_vs_floor']:9.2f}x | "
               f"{f['p50']:6.1f} {f['p99']:6.1f} | {n['p99_us']:.0f}")
 
-    rates = [netem_under_load(args.preset, args.duration, int(r)) for r in args.rates.split(",") if r]
-    print(f"\nnetem alone under load ({args.preset}'s delays), {args.duration:g} s per rate\n")
+
+def print_rates(preset: str, duration: float, rates: list[dict]) -> None:
+    print(f"\nnetem alone under load ({preset}'s delays), {duration:g} s per rate\n")
     print(f"{'datagrams/s':>12s} {'CPU %':>7s} {'release p50 µs':>15s} {'p99 µs':>8s} {'early':>6s} "
           f"{'sent':>8s} {'back':>8s}")
     for r in rates:
@@ -153,7 +146,24 @@ def main() -> int:
               f"{r['sent']:8d} {r['received']:8d}")
     within = [r["rate"] for r in rates if r["p99_us"] <= RELEASE_P99_LIMIT_US]
     print(f"\nhighest rate tried with release p99 <= {RELEASE_P99_LIMIT_US:g} µs: "
-          f"{max(within) if within else 'none'} datagrams/s")
+          + (f"{max(within)} datagrams/s" if within else "none of these"))
+    print("(the generator shares the machine: on 2 cores, netem and it together use both)")
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--duration", type=float, default=15.0)
+    p.add_argument("--preset", default="paper-asp-noload")
+    p.add_argument("--ticks", default="4,2,1,0.5", help="tick periods, ms")
+    p.add_argument("--rates", default="2000,5000,10000,20000,40000,60000", help="datagrams/s through netem")
+    p.add_argument("--json", type=Path)
+    args = p.parse_args()
+    ticks = [tick_scaling(args.preset, args.duration, float(t)) for t in args.ticks.split(",") if t]
+    if ticks:
+        print_ticks(args.preset, args.duration, ticks)
+    rates = [netem_under_load(args.preset, args.duration, int(r)) for r in args.rates.split(",") if r]
+    if rates:
+        print_rates(args.preset, args.duration, rates)
     if args.json:
         args.json.write_text(json.dumps({"ticks": ticks, "rates": rates}, indent=2))
     return 0

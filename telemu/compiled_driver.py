@@ -255,31 +255,33 @@ class CompiledRun:
     def arrivals(self) -> dict[str, list[Arrival]]:
         return self.sink.arrival_rows
 
-    def record_columns(self) -> dict[str, list[list[Any]]]:
-        """Each file's columns as lists of plain Python values, in its record's field order:
-        "master", "slave", the two directions' fates, "arrivals:slave", "arrivals:master"."""
+    def record_columns(self, lists: bool = True) -> dict[str, list[Any]]:
+        """Each file's columns in its record's field order: "master", "slave", the two
+        directions' fates, "arrivals:slave", "arrivals:master". As lists of plain Python values,
+        or (not `lists`) as numpy arrays, text as object arrays."""
         a = self.arrays
         n = self.ticks
-        ticks = list(range(n))
+        out_as = (lambda x: x.tolist()) if lists else (lambda x: x)
+        ticks = out_as(np.arange(n))
         states = np.array(STATES, dtype=object)
         mf, mi, sf, si = a["master_f"].T, a["master_i"].T, a["slave_f"].T, a["slave_i"].T
         out = {
-            "master": [ticks, *(mf[j].tolist() for j in range(5)), states[mi[0]].tolist(), mf[5].tolist(),
-                       *(mi[j].tolist() for j in (1, 2, 3))],
-            "slave": [ticks, *(sf[j].tolist() for j in range(8)), states[si[0]].tolist(), sf[8].tolist(),
-                      *(si[j].tolist() for j in (1, 2, 3))],
+            "master": [ticks, *(out_as(mf[j]) for j in range(5)), out_as(states[mi[0]]), out_as(mf[5]),
+                       *(out_as(mi[j]) for j in (1, 2, 3))],
+            "slave": [ticks, *(out_as(sf[j]) for j in range(8)), out_as(states[si[0]]), out_as(sf[8]),
+                      *(out_as(si[j]) for j in (1, 2, 3))],
         }
         outcomes = np.array(OUTCOMES, dtype=object)
         for direction in DIRECTIONS:
             f = a[f"fates:{direction}"].T
-            out[direction] = [[direction] * f.shape[1], *(f[j].tolist() for j in range(5)),
-                              outcomes[f[5]].tolist()]
+            out[direction] = [out_as(np.full(f.shape[1], direction, dtype=object)),
+                              *(out_as(f[j]) for j in range(5)), out_as(outcomes[f[5]])]
         statuses = np.array(STATUSES, dtype=object)
         for receiver in ("slave", "master"):
             r = a[f"arrivals:{receiver}"].T
             seqs = r[1].view(np.uint64)  # a datagram's sequence id is a u64; the kernel keeps its bits
-            out[f"arrivals:{receiver}"] = [r[0].tolist(), seqs.tolist(), r[2].tolist(),
-                                           statuses[r[3]].tolist(), r[4].tolist()]
+            out[f"arrivals:{receiver}"] = [out_as(r[0]), out_as(seqs), out_as(r[2]),
+                                           out_as(statuses[r[3]]), out_as(r[4])]
         return out
 
     def csv_tables(self) -> dict[str, list[Any]]:

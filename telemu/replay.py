@@ -93,13 +93,18 @@ def read_deliveries(path: Path) -> tuple[Deliveries, set[int]]:
 
 
 def _read_parquet_deliveries(path: Path, names: list[str]) -> tuple[Deliveries, set[int]]:
-    columns = rec.read_columns(path, ARRIVAL_COLUMNS)
-    status = columns[ARRIVAL_COLUMNS[3]]
-    delivered = np.isin(status, names)
-    ticks, seqs, session = (columns[c][delivered].astype(np.int64) for c in ARRIVAL_COLUMNS[:3])
-    codes = np.searchsorted(np.array(names, dtype=object), status[delivered])
-    return (Deliveries(array("i", ticks.tolist()), array("i", seqs.tolist()), array("b", codes.tolist()),
-                       tuple(names)), set(session.tolist()))
+    from common.parquet_log import row_groups
+
+    ticks, seqs, codes = array("i"), array("i"), array("b")
+    sessions: set[int] = set()
+    for group in row_groups(path, ARRIVAL_COLUMNS, rec.BadRunFile):
+        status = group[ARRIVAL_COLUMNS[3]]
+        delivered = np.isin(status, names)
+        ticks.extend(group["tick"][delivered].tolist())
+        seqs.extend(group["seq"][delivered].tolist())
+        sessions.update(np.unique(group["session"][delivered]).tolist())
+        codes.extend(np.searchsorted(np.array(names, dtype=object), status[delivered]).tolist())
+    return Deliveries(ticks, seqs, codes, tuple(names)), sessions
 
 
 def load_deliveries(run_dir: Path) -> tuple[dict[str, Deliveries], dict[str, int]]:

@@ -207,7 +207,7 @@ def write_columns_into(run_dir: Path, result: Any, file_format: str = "csv") -> 
     cores' records; with two cores a forked child writes slave.csv, the widest file, meanwhile.
     Parquet is written from the same columns."""
     if file_format == "parquet":
-        columns = result.record_columns()
+        columns = result.record_columns(lists=False)
         for stem, record, parts in COMPILED_FILES:
             log = rec.open_log(run_dir, stem, record, "parquet")
             try:
