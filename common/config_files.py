@@ -132,11 +132,14 @@ def _find_base(path: Path | Traversable, base: str) -> Path | Traversable:
 
 
 def merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    """Deep merge: tables merge key by key, except tagged tables whose `kind` changes."""
+    """Deep merge: tables merge key by key, except tagged tables whose `kind` changes, and a
+    table holding a netem `tc` line, which stands for a whole direction and replaces it."""
     out = dict(base)
     for key, value in over.items():
         old = out.get(key)
-        if isinstance(old, dict) and isinstance(value, dict) and old.get("kind") == value.get("kind", old.get("kind")):
+        if isinstance(value, dict) and "tc" in value:
+            out[key] = value
+        elif isinstance(old, dict) and isinstance(value, dict) and old.get("kind") == value.get("kind", old.get("kind")):
             out[key] = merge(old, value)
         else:
             out[key] = value

@@ -75,6 +75,9 @@ def build(cls: type, table: Any, key: str) -> Any:
         table = {k: v for k, v in table.items() if k != "kind"}
     if not isinstance(table, dict):
         raise ConfigError(key, f"expected a table, got {_show(table)}")
+    expand = getattr(cls, "expand_table", None)
+    if expand is not None:  # a shorthand that stands for other keys (netem's `tc` line)
+        table = expand(table, key)
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     for name in table:

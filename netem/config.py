@@ -10,12 +10,18 @@ import numpy as np
 from common.config import RunConfig
 from common.config_files import section
 from common.directions import DIRECTIONS, MASTER_TO_SLAVE, SLAVE_TO_MASTER
-from common.schema import build, require
+from common.schema import ConfigError, build, require
+from netem import tc_models  # noqa: F401  # registers the tc kinds of delay and loss
 from netem.models import BernoulliLoss, DelayModel, LossModel, UniformDelay
 
 MAX_RATE_KBPS = 1e7
 """10 Gbit/s; the smallest rate is 1 kbit/s, at which one 1400-byte datagram takes 11 s."""
 MAX_QUEUE = 100_000
+MAX_OVERHEAD = 65_535
+TC_FIELDS = ("semantics", "duplicate_correlation_pct", "corrupt_correlation_pct", "reorder_pct",
+             "reorder_correlation_pct", "reorder_gap", "rate_overhead_bytes", "rate_cell_bytes",
+             "rate_cell_overhead_bytes")
+"""What the tc packet path reads besides the models and the shared keys."""
 
 
 @dataclass(frozen=True)
@@ -39,6 +45,40 @@ class LinkConfig:
     """Packets waiting at the bottleneck beyond this are dropped (tail drop)."""
     seed: int | None = None
     """Generator seed; derived from the run seed when not given."""
+    semantics: Literal["telemu", "tc"] = "telemu"
+    """"tc": each packet takes Linux netem's path and draws (netem/tc_link.py), as a `tc` line
+    asks; queue_limit is then tc's `limit` (all packets held), and the keys below apply."""
+    duplicate_correlation_pct: float = 0.0
+    corrupt_correlation_pct: float = 0.0
+    reorder_pct: float = 0.0
+    """tc's `reorder`: this share of packets (outside the gap) is sent at once."""
+    reorder_correlation_pct: float = 0.0
+    reorder_gap: int = 0
+    """tc's `gap`: packets 1 .. gap-1 after a reordered one are always delayed."""
+    rate_overhead_bytes: int = 0
+    """tc's `rate` packet overhead (may be negative), cell size and cell overhead."""
+    rate_cell_bytes: int = 0
+    rate_cell_overhead_bytes: int = 0
+
+    @classmethod
+    def expand_table(cls, table: dict[str, Any], key: str) -> dict[str, Any]:
+        """A `tc` line in place of the keys it stands for (netem/tc.py); only `seed` may go with it."""
+        if "tc" not in table:
+            return table
+        from netem.tc import parse_line
+
+        line = table["tc"]
+        if not isinstance(line, str):
+            raise ConfigError(f"{key}.tc", "must be a tc netem line (a string)")
+        others = sorted(set(table) - {"tc", "seed"})
+        if others:
+            raise ConfigError(f"{key}.tc", f"stands for the whole direction; it cannot go with {', '.join(others)}")
+        parsed = parse_line(line, f"{key}.tc")
+        if "seed" in table:
+            if "seed" in parsed:
+                raise ConfigError(f"{key}.seed", "the tc line already sets its seed")
+            parsed["seed"] = table["seed"]
+        return parsed
 
     def check(self) -> None:
         require(0.0 <= self.delay_correlation < 1.0, "delay_correlation", "must be in [0, 1)")
@@ -48,6 +88,23 @@ class LinkConfig:
                 f"must be 0 (no limit) or in [1, {MAX_RATE_KBPS:g}] kbit/s")
         require(1 <= self.queue_limit <= MAX_QUEUE, "queue_limit", f"must be in [1, {MAX_QUEUE}]")
         require(self.seed is None or 0 <= self.seed < 2**63, "seed", "must be in [0, 2^63)")
+        for name in ("duplicate_correlation_pct", "corrupt_correlation_pct", "reorder_pct",
+                     "reorder_correlation_pct"):
+            require(0.0 <= getattr(self, name) <= 100.0, name, "must be in [0, 100] %")
+        require(0 <= self.reorder_gap <= 2**32 - 1, "reorder_gap", "must be in [0, 2^32)")
+        require(-MAX_OVERHEAD <= self.rate_overhead_bytes <= MAX_OVERHEAD, "rate_overhead_bytes",
+                f"must be in [-{MAX_OVERHEAD}, {MAX_OVERHEAD}] bytes")
+        for name in ("rate_cell_bytes", "rate_cell_overhead_bytes"):
+            require(0 <= getattr(self, name) <= MAX_OVERHEAD, name, f"must be in [0, {MAX_OVERHEAD}] bytes")
+        if self.semantics == "tc":
+            require(self.delay_correlation == 0, "delay_correlation",
+                    "is telemu's correlated delay; with semantics = 'tc' the delay model's own "
+                    "correlation_pct applies")
+            require(self.reorder == "allow", "reorder", "with semantics = 'tc' packets leave in "
+                    "release order ('allow'), and reorder_pct sends some at once")
+        else:
+            for name in TC_FIELDS[1:]:
+                require(getattr(self, name) == 0, name, "applies only with semantics = 'tc'")
 
 
 @dataclass(frozen=True)

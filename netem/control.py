@@ -133,8 +133,11 @@ class ControlEndpoint:
             raise ValueError("the seed cannot change while running")
         link = links[direction]
         current = to_table(link.config)
-        merged = merge(current, change)
         key = f"netem.{direction}"
+        if "tc" in change:  # a tc line replaces the whole direction
+            merged = self._from_tc_line(change, key)
+        else:
+            merged = merge(current, change)
         delay = merged.get("delay")
         if delay == current.get("delay"):
             # The delay model is unchanged: keep the object (a trace keeps what it read).
@@ -146,6 +149,23 @@ class ControlEndpoint:
             new = build(LinkConfig, merged, key)
         link.reconfigure(new)
         return {"ok": True, "config": to_table(new)}
+
+    @staticmethod
+    def _from_tc_line(change: dict[str, Any], key: str) -> dict[str, Any]:
+        from netem.tc import parse_line
+        from netem.tc_models import DISTRIBUTIONS
+
+        if set(change) != {"tc"}:
+            raise ValueError("tc stands for the whole direction; send it alone")
+        if not isinstance(change["tc"], str):
+            raise ValueError("tc must be a tc netem line (a string)")
+        parsed = parse_line(change["tc"], f"{key}.tc")
+        if "seed" in parsed:
+            raise ValueError("the seed cannot change while running")
+        if parsed["delay"].get("distribution", "uniform") not in DISTRIBUTIONS:
+            raise ValueError(f"a running netem reads no file: use {', '.join(DISTRIBUTIONS)}, "
+                             "or name the table at start-up")
+        return parsed
 
     def describe(self) -> dict[str, Any]:
         stats = self.pair.stats()

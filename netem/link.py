@@ -20,7 +20,8 @@ from typing import NamedTuple
 import numpy as np
 
 from common.codec import peek_seq
-from netem.config import LinkConfig
+from netem.config import TC_FIELDS, LinkConfig
+from netem.tc_link import TcPath
 
 MAX_IN_FLIGHT = 100_000
 """Packets held per direction at most (bottleneck and delay queue together); more are dropped."""
@@ -117,6 +118,8 @@ class Link:
         self.stats = LinkStats()
         self.fates: list[Fate] = []
         """Every packet's fate, in decision order; the owner drains it."""
+        self._tc = TcPath(self) if config.semantics == "tc" else None
+        """The tc-netem packet path (netem/tc_link.py), when the config asks for its semantics."""
 
     def submit(self, datagram: bytes, now_ns: int) -> None:
         """A packet arrives at netem at now_ns."""
@@ -125,6 +128,10 @@ class Link:
         st = self.stats
         st.received += 1
         seq = peek_seq(datagram)
+        if self._tc is not None:
+            self._tc.submit(self, datagram, now_ns, n, seq)
+            st.queued = len(self._queue)
+            return
         rng = self.rng
         cfg = self.config
         d = self.direction
@@ -166,6 +173,11 @@ class Link:
         self._last_delay_s = d
         return d
 
+    def _delay_ns(self, rng: np.random.Generator) -> int:
+        """One delay drawn from the model alone, ns (tc's models draw in whole ns)."""
+        draw_ns = getattr(self._delay, "sample_ns", None)
+        return draw_ns(rng) if draw_ns is not None else round(self._delay.sample(rng) * 1e9)
+
     def _through_bottleneck(self, size: int, now_ns: int) -> int | None:
         """When a packet of `size` bytes leaves the bottleneck, or None if its queue is full."""
         waiting = self._bottleneck
@@ -184,6 +196,8 @@ class Link:
     def min_delay_ns(self) -> int:
         """No packet submitted now is released sooner after its arrival than this: the delay
         model's floor (a correlated delay mixes draws, each above it; the bottleneck only adds)."""
+        if self._tc is not None and self._tc.reorder:
+            return 0  # tc's reordering sends a packet at once
         return int(self.config.delay.floor_ms() * 1e6)
 
     def release_due(self, now_ns: int) -> list[bytes]:
@@ -229,4 +243,13 @@ class Link:
         if config.delay != self.config.delay:
             self._delay = config.delay.start()
             self._last_delay_s = None
+        tc_changed = config.semantics == "tc" and (self._tc is None or _tc_fields(config) != _tc_fields(self.config))
         self.config = config
+        if config.semantics != "tc":
+            self._tc = None
+        elif tc_changed:
+            self._tc = TcPath(self)
+
+
+def _tc_fields(config: LinkConfig) -> tuple:
+    return tuple(getattr(config, name) for name in TC_FIELDS)

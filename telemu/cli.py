@@ -153,6 +153,30 @@ def cmd_ctl(args: argparse.Namespace) -> int:
     return ctl(args)
 
 
+def cmd_config(args: argparse.Namespace) -> int:
+    """`telemu config show`: the resolved config as TOML, every value (what config.toml holds)."""
+    from common.config_files import to_toml
+    from telemu.config import load_config
+
+    config = load_config(args.config, overrides_from(args))
+    print(to_toml(config.table()), end="")
+    return 0
+
+
+def cmd_maketable(args: argparse.Namespace) -> int:
+    """`telemu maketable TRACE`: a tc-netem distribution table from measured values."""
+    from common.tables import read_numbers
+    from netem.dist_tables import format_table, make_table
+
+    try:
+        values = [row[0] for row in read_numbers(args.trace, 1)]
+        table = make_table(values)
+    except (OSError, ValueError) as e:
+        raise StartupError("TRACE", f"{args.trace}: {getattr(e, 'strerror', None) or e}") from None
+    print(format_table(table, "experimental"), end="")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="telemu", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -189,6 +213,22 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("ctl", help="read a running netem's stats, or change its impairments live")
     add_arguments(p)
     p.set_defaults(func=cmd_ctl)
+
+    p = sub.add_parser("config", help="print a config as it resolves: every key, a tc line's keys too")
+    p.add_argument("action", choices=("show",), help="show: print the resolved config as TOML")
+    p.add_argument("config", nargs="?", default=None, metavar="CONFIG",
+                   help="a TOML file or a preset (default: paper-asp-noload)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="override a config value, e.g. --set netem.master_to_slave.tc=\"delay 100ms 10ms\"")
+    p.set_defaults(func=cmd_config)
+
+    p = sub.add_parser("maketable", help="a tc-netem distribution table (.dist) from measured delays",
+                       description="Build a distribution table from measured values, as iproute2's "
+                                   "maketable does, and print it: use it as `distribution FILE` in "
+                                   "a tc line, for telemu or for tc-netem (docs/netem.md).")
+    p.add_argument("trace", type=Path, metavar="TRACE",
+                   help="a file of values, one per line (or the first column of a CSV), any unit")
+    p.set_defaults(func=cmd_maketable)
 
     p = sub.add_parser("report", help="a run's metrics as a table or JSON; several runs side by side")
     p.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR",

@@ -65,6 +65,14 @@ def supports(config: Config) -> str | None:
         return missing
     if config.master.configuration not in CONFIGURATIONS:
         return f"master.configuration = {config.master.configuration!r} runs only on the cores"
+    for direction in DIRECTIONS:
+        link = getattr(config.netem, direction)
+        if link.semantics != "telemu":
+            return f"netem.{direction} has tc semantics, which run only on the cores"
+        try:
+            _link(link)
+        except ValueError as e:
+            return f"netem.{direction}: {e}, which runs only on the cores"
     return None
 
 

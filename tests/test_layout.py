@@ -24,13 +24,14 @@ IO_MODULES = {"asyncio", "socket", "select", "time", "signal", "subprocess", "th
               "selectors"}
 CORES = [
     "common.auth", "common.codec", "common.config", "common.config_files", "common.directions",
-    "common.endpoint", "common.histogram", "common.loads", "common.plant", "common.recording",
-    "common.regulator",
+    "common.endpoint", "common.histogram", "common.loads", "common.parquet_log", "common.plant",
+    "common.recording", "common.regulator",
     "common.schema", "common.states", "common.tables",
     "master.config", "master.controllers", "master.core", "master.ideal", "master.operator",
     "master.pid", "master.plugins", "master.references", "master.example_plugin",
     "slave.config", "slave.core", "slave.mtc",
-    "netem.config", "netem.control", "netem.link", "netem.models", "netem.pair",
+    "netem.config", "netem.control", "netem.dist_tables", "netem.link", "netem.models", "netem.pair",
+    "netem.tc", "netem.tc_link", "netem.tc_models", "netem.tc_random",
 ]
 
 
