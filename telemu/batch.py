@@ -25,7 +25,9 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from telemu import compiled_driver
+from common.directions import DIRECTIONS
 from telemu.config import Config
+from telemu.verdict import trace_digest, verdict
 from telemu.virtual_driver import simulate
 
 ENGINES = ("auto", "cores")
@@ -42,6 +44,10 @@ class ScenarioResult:
     """The actual arm's angle at each tick (rad), when the batch was asked for trajectories."""
     why_cores: str = ""
     """Why the cores engine ran it, when the compiled kernel was wanted."""
+    unstable: str = ""
+    """Why the run is unstable (telemu/verdict.py), or "" if it is stable."""
+    trace_sha256: str = ""
+    """The network trace it met (telemu/verdict.py): equal for equal networks and seeds."""
 
 
 @dataclass
@@ -71,12 +77,19 @@ def run_one(config: Config, engine: str = "auto", trajectories: bool = False,
     if engine == "auto" and why is None:
         run: Any = compiled_driver.simulate(config)
         name = "compiled"
-        theta = run.columns("slave")["theta_act"] if trajectories else None
+        theta = run.columns("slave")["theta_act"]
+        r = run.columns("master")["r"]
+        fates = {d: run.arrays[f"fates:{d}"] for d in DIRECTIONS}
     else:
         run = simulate(config)
         name = "cores"
-        theta = np.array([row.theta_act for row in run.slave_rows]) if trajectories else None
-    return ScenarioResult(index, name, run.summary(), theta, why or "")
+        theta = np.array([row.theta_act for row in run.slave_rows])
+        r = np.array([row.r for row in run.master_rows])
+        code = {outcome: i for i, outcome in enumerate(compiled_driver.OUTCOMES)}
+        fates = {d: [(f.index, f.seq, f.arrival_ns, f.scheduled_ns, f.released_ns, code[f.outcome])
+                     for f in run.fates[d]] for d in DIRECTIONS}
+    return ScenarioResult(index, name, run.summary(), theta if trajectories else None, why or "",
+                          verdict(theta, r, config.control_ticks), trace_digest(fates))
 
 
 _JOB: tuple[Sequence[Config], str, bool] | None = None

@@ -177,6 +177,90 @@ def cmd_maketable(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """`telemu sweep` and `telemu compare`: a grid × seeds in virtual time (docs/experiments.md)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from telemu import experiment as ex
+    from telemu import experiment_report as report
+    from telemu.report import StdoutConsole
+
+    configurations = args.configs if args.command == "compare" else [args.config or "paper-asp-noload"]
+    axes = ex.parse_vary(args.vary)
+    overrides = list(args.overrides) + ([f"run.duration_s={args.duration!r}"] if args.duration else [])
+    scenarios = ex.plan(configurations, axes, args.seeds, overrides)
+    if args.command == "compare":
+        ex.check_same_network(scenarios)
+    out = args.out or Path("runs") / f"{args.command}-{Path(configurations[0]).stem}-{_stamp()}"
+    manifest = {"command": args.command, "configurations": configurations,
+                "vary": [[a.key, list(a.values)] for a in axes], "seeds": args.seeds,
+                "overrides": overrides, "engine": args.engine}
+    ex.check_manifest(out, manifest, args.force)
+    results = ex.Results(out, axes)
+    dask = args.scheduler or args.cluster  # None: local worker processes
+    console = StdoutConsole()
+    done_before = sum(results.done(s) for s in scenarios)
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("ETA"), TimeRemainingColumn(), console=console, transient=False) as progress:
+        task = progress.add_task(f"{args.command} {', '.join(configurations)}", total=len(scenarios),
+                                 completed=done_before)
+        ran = ex.run_scenarios(scenarios, axes, results, dask=dask,
+                               workers=args.workers, engine=args.engine,
+                               on_done=lambda n: progress.advance(task, n))
+    rows = results.rewrite(scenarios)
+    (out / "results.md").write_text(report.markdown(rows, axes, configurations))
+    written = report.figures(rows, axes, configurations, out)
+    if args.command == "compare":
+        written.append(_overlay(scenarios, axes, configurations, args.overlay, out))
+    unstable = sum(not report.is_stable(r) for r in rows)
+    console.print(f"{len(rows)} runs ({ran} now, {len(rows) - ran} from before), {unstable} unstable; "
+                  f"{out / ex.RESULTS_CSV}, {out / 'results.md'}, {len(written)} figures")
+    return 0
+
+
+def _overlay(scenarios, axes, configurations, cell_index: int, out: Path) -> Path:
+    from telemu import experiment as ex
+    from telemu import experiment_report as report
+
+    cells = sorted({s.cell for s in scenarios}, key=[s.cell for s in scenarios].index)
+    if not 0 <= cell_index < len(cells):
+        raise StartupError("--overlay", f"must be a cell index in [0, {len(cells) - 1}]")
+    chosen = cells[cell_index]
+    runs = {s.configuration: ex.trajectories(s) for s in scenarios if s.cell == chosen and s.seed == 1}
+    where = ", ".join(f"{a.key} = {v}" for a, v in zip(axes, chosen)) or "the base config"
+    return report.overlay(runs, f"{where}, seed 1: every configuration on the same network trace",
+                          out / "overlay.png")
+
+
+def _stamp() -> str:
+    import datetime
+
+    return datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+
+
+def _add_experiment_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--vary", action="append", default=[], metavar="KEY=V1,V2,...",
+                   help="a config key and its values (TOML, as for --set); repeatable: the grid is "
+                        "every combination")
+    p.add_argument("--seeds", type=int, default=1, metavar="N",
+                   help="replicates: run.seed = 1..N in every cell (default 1)")
+    p.add_argument("--duration", type=float, metavar="S", help="each run's length (default: the config's)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="override a config value in every run; repeatable")
+    p.add_argument("--out", type=Path, metavar="DIR",
+                   help="where results.csv, results.md and the figures go; rerun with the same "
+                        "arguments to resume (default: runs/<command>-<config>-<time>)")
+    p.add_argument("--force", action="store_true", help="start again in --out, discarding what it holds")
+    p.add_argument("--engine", choices=("auto", "cores"), default="auto",
+                   help="auto: the compiled kernel where it can (default); cores: the Python cores")
+    p.add_argument("--workers", type=int, metavar="N", help="local worker processes (default: one per core)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--cluster", choices=("local",),
+                       help="run on a Dask LocalCluster started here (pip install -e '.[cluster]')")
+    where.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                       help="run on the Dask cluster of this scheduler (docs/experiments.md)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="telemu", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -213,6 +297,23 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("ctl", help="read a running netem's stats, or change its impairments live")
     add_arguments(p)
     p.set_defaults(func=cmd_ctl)
+
+    p = sub.add_parser("sweep", help="a grid of config values x seeds in virtual time: tables, figures",
+                       description="Run every combination of the --vary values, for --seeds seeds "
+                                   "each, in virtual time; write results.csv, results.md and figures.")
+    p.add_argument("config", nargs="?", default=None, metavar="CONFIG",
+                   help="a TOML file or a preset (default: paper-asp-noload)")
+    _add_experiment_args(p)
+    p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("compare", help="several configurations over one grid, on identical network traces",
+                       description="Run each configuration over the same grid and seeds: in each cell "
+                                   "and seed every configuration meets the same network trace.")
+    p.add_argument("configs", nargs="+", metavar="CONFIG", help="two or more TOML files or presets")
+    _add_experiment_args(p)
+    p.add_argument("--overlay", type=int, default=0, metavar="CELL",
+                   help="the cell (0-based, in grid order) whose seed-1 runs overlay.png draws (default 0)")
+    p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("config", help="print a config as it resolves: every key, a tc line's keys too")
     p.add_argument("action", choices=("show",), help="show: print the resolved config as TOML")

@@ -77,18 +77,20 @@ def test_a_bad_config_names_its_key_and_runs_nothing(tmp_path: Path):
     assert done.returncode == 2 and "run.tick_ms" in done.stderr
 
 
-def test_sweep_tabulates_every_combination_and_refuses_a_bad_key():
-    script = Path(__file__).resolve().parent.parent / "scripts" / "sweep.py"
-    done = subprocess.run([sys.executable, str(script), "paper-asp-gravity", "--duration", "2",
-                           "--vary", "slave.mtc.k=200,1000", "--vary", "master.configuration=sp,asp"],
-                          capture_output=True, text=True, timeout=120)
+def test_sweep_tabulates_every_combination_and_refuses_a_bad_key(tmp_path):
+    import csv
+
+    out = tmp_path / "sweep"
+    done = telemu("sweep", "paper-asp-gravity", "--duration", "2", "--vary", "slave.mtc.k=200,1000",
+                  "--vary", "master.configuration=sp,asp", "--out", str(out))
     assert done.returncode == 0, done.stderr
-    rows = [l for l in done.stdout.splitlines() if l.startswith("| ") and "slave.mtc.k" not in l]
+    with open(out / "results.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
     assert len(rows) == 4
-    mtc_max = {tuple(c.strip() for c in r.split("|")[1:3]): float(r.split("|")[6]) for r in rows}
+    mtc_max = {(r["slave.mtc.k"], r["master.configuration"]): float(r["mtc_max_rad"]) for r in rows}
     assert mtc_max[("1000", "asp")] < mtc_max[("200", "asp")]
-    bad = subprocess.run([sys.executable, str(script), "paper-asp-gravity", "--vary",
-                          "slave.mtc.kk=1,2"], capture_output=True, text=True, timeout=60)
+    assert "| 1000 | asp |" in (out / "results.md").read_text()
+    bad = telemu("sweep", "paper-asp-gravity", "--vary", "slave.mtc.kk=1,2", "--out", str(tmp_path / "bad"))
     assert bad.returncode == 2 and "slave.mtc.kk" in bad.stderr
 
 
