@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
 import sys
@@ -151,6 +152,46 @@ def cmd_ctl(args: argparse.Namespace) -> int:
     from telemu.ctl import ctl
 
     return ctl(args)
+
+
+def cmd_design(args: argparse.Namespace) -> int:
+    """`telemu design`: each loop's margins, exact delay; eq. 11's M gains; the Nyquist figure."""
+    from telemu import design
+    from telemu.config import load_config
+    from telemu.report import StdoutConsole
+
+    if not 1.0 < args.ns <= 10.0:
+        raise StartupError("--ns", "must be in (1, 10]")
+    config = load_config(args.config, overrides_from(args))
+    console = StdoutConsole()
+    loops = design.loops(config)
+    console.print(f"telemu design: {args.config or 'paper-asp-noload'} (T = {config.T * 1e3:g} ms, "
+                  f"round trip {config.round_trip_ticks} ticks)\n")
+    console.print(f"{'loop':12s}{'GM':>7s}{'at rad/s':>9s}{'PM deg':>7s}{'at rad/s':>9s}{'DM s':>7s}"
+                  f"{'peak|S|':>8s}{'max|pole|':>10s}  verdict", highlight=False)
+    for m in loops:
+        verdict = "stable" if m.stable else "[bold red]UNSTABLE[/]"
+        console.print(f"{m.name:12s}{m.gain_margin:7.3g}{m.phase_crossover_rad_s:9.3g}{m.phase_margin_deg:7.3g}"
+                      f"{m.gain_crossover_rad_s:9.3g}{m.delay_margin_s:7.2g}{m.peak_sensitivity:8.3g}"
+                      f"{m.max_pole:10.6f}  {verdict}", highlight=False)
+    console.print("  GM: the gain margin at the worst -180 deg crossing; PM: the phase margin at the gain "
+                  "crossover; DM: the extra delay the loop tolerates; verdict: from the closed loop's poles")
+    for m in loops:
+        console.print(f"  {m.name}: {m.what}")
+    kpm, kdm = design.eq11_gains(config.plant.params, config.round_trip_ticks * config.T, args.ns)
+    console.print(f"eq. 11 for N_s = {args.ns:g}, L = {config.round_trip_ticks * config.T:g} s: "
+                  f"kPM = {kpm:.4g}, kDM = {kdm:.4g}  (--set master.asp.kpm={kpm:.4g} --set master.asp.kdm={kdm:.4g})")
+    out = args.out or Path("runs") / f"design-{Path(args.config or 'paper-asp-noload').stem}"
+    out.mkdir(parents=True, exist_ok=True)
+    design.nyquist(config, out / "nyquist.png", args.ns)
+    console.print(f"Nyquist figure: {out / 'nyquist.png'}")
+    unstable = [m.name for m in loops if not m.stable]
+    for name in unstable:
+        m = next(m for m in loops if m.name == name)
+        console.print(f"[bold red]WARNING[/]: the {name} loop is unstable for this config's gains and delay "
+                      f"(largest closed-loop pole |z| = {m.max_pole:.6f}: it grows "
+                      f"{math.log(m.max_pole) / config.T:.3g} /s; |L| = {1 / m.gain_margin:.3g} at -180 deg)")
+    return 1 if unstable else 0
 
 
 def cmd_config(args: argparse.Namespace) -> int:
@@ -314,6 +355,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overlay", type=int, default=0, metavar="CELL",
                    help="the cell (0-based, in grid order) whose seed-1 runs overlay.png draws (default 0)")
     p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("design", help="each loop's margins with the exact delay; eq. 11's gains; Nyquist",
+                       description="Analyse the config's loops as implemented (discrete, exact delay): "
+                                   "gain, phase and delay margins, peak sensitivity and closed-loop "
+                                   "stability; the ASP's M gains by eq. 11; the Nyquist figure (fig. 4). "
+                                   "Exit status 1 when a loop is unstable (docs/design-analysis.md).")
+    p.add_argument("config", nargs="?", default=None, metavar="CONFIG",
+                   help="a TOML file or a preset (default: paper-asp-noload)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="override a config value; repeatable")
+    p.add_argument("--ns", type=float, default=1.5, metavar="N_S",
+                   help="the sensitivity N_s for eq. 11's gains (eq. 12-13; 1.3-2 is reasonable; default 1.5)")
+    p.add_argument("--out", type=Path, metavar="DIR", help="where nyquist.png goes (default: runs/design-<config>)")
+    p.set_defaults(func=cmd_design)
 
     p = sub.add_parser("config", help="print a config as it resolves: every key, a tc line's keys too")
     p.add_argument("action", choices=("show",), help="show: print the resolved config as TOML")

@@ -10,7 +10,11 @@ A run is unstable when any of these holds:
   loop's does: over the last three fifths of the run, its RMS rises by at
   least GROWTH from each fifth to the next, and ends above MIN_GROWTH_RAD.
   A stable loop's error rises and falls with the reference; it does not
-  keep doubling.
+  keep doubling;
+- the arm no longer tracks at all: the tracking error's RMS over the last
+  fifth exceeds NOT_TRACKING times the reference's peak (at least 1 rad).
+  This is how an unstable loop shows once the current limit has turned its
+  growth into a limit cycle.
 
 A run with fewer than GROWTH_MIN_TICKS measured ticks is judged only by the
 first two rules.
@@ -27,6 +31,7 @@ THETA_BOUND_RAD = 50.0
 GROWTH = 2.0
 MIN_GROWTH_RAD = 0.05
 GROWTH_MIN_TICKS = 500
+NOT_TRACKING = 5.0
 
 
 def verdict(theta_act: np.ndarray, r: np.ndarray, control_ticks: int) -> str:
@@ -45,6 +50,9 @@ def verdict(theta_act: np.ndarray, r: np.ndarray, control_ticks: int) -> str:
            for i in (2, 1, 0)]
     if rms[2] > MIN_GROWTH_RAD and rms[1] >= GROWTH * rms[0] and rms[2] >= GROWTH * rms[1]:
         return f"tracking error growing (RMS {rms[0]:.3g} -> {rms[1]:.3g} -> {rms[2]:.3g} rad)"
+    scale = max(1.0, float(np.max(np.abs(r[:n]))))
+    if rms[2] > NOT_TRACKING * scale:
+        return f"not tracking (error RMS {rms[2]:.3g} rad over the last fifth)"
     return ""
 
 

@@ -1,0 +1,231 @@
+"""`telemu design`: the loops of a config, analysed as implemented (docs/design-analysis.md).
+
+Every loop is a discrete transfer function in z at the tick T, built from
+the controllers exactly as master/ and slave/ run them (backward-difference
+derivatives, the PID's integral, the MTC's ZOH-stepped F(s)) and the arm's
+exact ZOH model. A regulated delay of N ticks is z^-N, which on the unit
+circle is exactly e^{-j w N T}: no Pade approximation anywhere.
+
+For each loop: the gain margin at its worst -180 deg crossing, the phase
+margin at its gain crossovers, the delay margin (the extra delay the loop
+tolerates: PM / w_c), the peak sensitivity max |1 / (1 + L)|, and whether
+the closed loop is stable, from its poles (the roots of den(z) + num(z)).
+The ASP's M gains of eq. 11 are given for a chosen N_s (eq. 12-13).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.plant import ArmParams, zoh
+from telemu.config import Config
+
+Poly = np.ndarray
+"""Polynomial coefficients in z, highest power first."""
+ASYMPTOTE = 1e6
+"""|L| beyond this is the low-frequency asymptote of an integrating loop, not a crossing."""
+
+
+def plant(params: ArmParams, T: float) -> tuple[Poly, Poly]:
+    """theta/u of the arm's exact ZOH model (common/plant.py): (g1 (z - p22) + p12 g2) / ((z-1)(z-p22))."""
+    p12, p22, g1, g2 = zoh(params.B / params.J, params.Kt / params.J, T)
+    return np.array([g1, -g1 * p22 + p12 * g2]), np.polymul([1.0, -1.0], [1.0, -p22])
+
+
+def pd(kp: float, kd: float, T: float) -> tuple[Poly, Poly]:
+    """kp + kd (1 - z^-1) / T: the ASP's M with its backward difference (master/controllers.py)."""
+    return np.array([kp + kd / T, -kd / T]), np.array([1.0, 0.0])
+
+
+def pid(kp: float, ki: float, kd: float, T: float) -> tuple[Poly, Poly]:
+    """kp + ki T z / (z - 1) + kd (z - 1) / (T z): master/pid.py, whose integral includes e_k."""
+    num = np.polyadd(np.polyadd(kp * np.array([1.0, -1.0, 0.0]), ki * T * np.array([1.0, 0.0, 0.0])),
+                     kd / T * np.array([1.0, -2.0, 1.0]))
+    return num, np.array([1.0, -1.0, 0.0])
+
+
+def mtc(nominal: ArmParams, k: float, law: str, T: float) -> tuple[Poly, Poly]:
+    """The MTC's u_aux / e (slave/mtc.py), F(s) = 1/(s(s+a)) stepped by ZOH: corrected
+    -(J k / Kt)(2 + k F); the literal eq. 57 +(J k / Kt) k F (so its loop gain is negated)."""
+    a = nominal.B / nominal.J
+    e = math.exp(-a * T)
+    f_num = np.array([a * T - 1 + e, 1 - e - a * T * e]) / a**2
+    f_den = np.polymul([1.0, -1.0], [1.0, -e])
+    gain = nominal.J * k / nominal.Kt
+    if law == "corrected":
+        return gain * np.polyadd(2 * f_den, k * f_num), f_den
+    return -gain * k * f_num, f_den
+
+
+def series(*parts: tuple[Poly, Poly]) -> tuple[Poly, Poly]:
+    num, den = np.array([1.0]), np.array([1.0])
+    for n, d in parts:
+        num, den = np.polymul(num, n), np.polymul(den, d)
+    return num, den
+
+
+def delay(ticks: int) -> tuple[Poly, Poly]:
+    den = np.zeros(ticks + 1)
+    den[0] = 1.0
+    return np.array([1.0]), den
+
+
+@dataclass
+class Margins:
+    name: str
+    what: str
+    num: Poly = field(repr=False)
+    den: Poly = field(repr=False)
+    T: float
+    gain_margin: float = math.inf
+    """1 / |L| at the -180 deg crossing where |L| is largest; inf if the phase never crosses."""
+    phase_crossover_rad_s: float = math.nan
+    phase_margin_deg: float = math.inf
+    gain_crossover_rad_s: float = math.nan
+    delay_margin_s: float = math.inf
+    peak_sensitivity: float = math.nan
+    peak_sensitivity_rad_s: float = math.nan
+    max_pole: float = math.nan
+    """The largest closed-loop pole magnitude: below 1 is stable."""
+
+    @property
+    def stable(self) -> bool:
+        return self.max_pole < 1.0
+
+    def response(self, w: np.ndarray) -> np.ndarray:
+        z = np.exp(1j * w * self.T)
+        return np.polyval(self.num, z) / np.polyval(self.den, z)
+
+
+def frequencies(T: float, points: int = 400_000) -> np.ndarray:
+    """A log grid from 1e-4 rad/s to the Nyquist frequency pi/T, dense enough to resolve a
+    delay of thousands of ticks (phase steps of a few mrad)."""
+    return np.logspace(-4, math.log10(math.pi / T * 0.999999), points)
+
+
+def analyse(m: Margins, w: np.ndarray | None = None) -> Margins:
+    w = frequencies(m.T) if w is None else w
+    L = m.response(w)
+    mag = np.abs(L)
+    # Phase crossings of -180 deg: Im L changes sign where Re L < 0.
+    im = L.imag
+    # A loop with two integrators sits at -180 deg as w -> 0, where |L| -> inf: that asymptote is
+    # not a crossing.
+    cross = np.flatnonzero((np.sign(im[:-1]) != np.sign(im[1:])) & (L.real[:-1] < 0) & (mag[:-1] < ASYMPTOTE))
+    if len(cross):
+        largest = mag[cross].max()
+        worst = next(i for i in cross if mag[i] >= largest * (1 - 1e-9))  # the lowest such frequency
+        wc = _refine(m, w[worst], w[worst + 1], lambda v: v.imag)
+        m.gain_margin = 1.0 / abs(m.response(np.array([wc]))[0])
+        m.phase_crossover_rad_s = wc
+    # Gain crossovers: |L| = 1.
+    above = mag > 1.0
+    gains = np.flatnonzero(above[:-1] != above[1:])
+    for i in gains:
+        wg = _refine(m, w[i], w[i + 1], lambda v: abs(v) - 1.0)
+        phase = math.degrees(np.angle(m.response(np.array([wg]))[0]))
+        pm = 180.0 + phase if phase <= 0 else phase - 180.0
+        if pm < m.phase_margin_deg:
+            m.phase_margin_deg, m.gain_crossover_rad_s = pm, wg
+        m.delay_margin_s = min(m.delay_margin_s, math.radians(pm) / wg if pm > 0 else 0.0)
+    sensitivity = 1.0 / np.abs(1.0 + L)
+    peak = int(np.argmax(sensitivity))
+    # The peak of a loop passing close to -1 is sharp: look again, finely, around the grid's.
+    local = np.linspace(w[max(peak - 1, 0)], w[min(peak + 1, len(w) - 1)], 4001)
+    s_local = 1.0 / np.abs(1.0 + m.response(local))
+    best = int(np.argmax(s_local))
+    m.peak_sensitivity, m.peak_sensitivity_rad_s = float(s_local[best]), float(local[best])
+    m.max_pole = float(np.max(np.abs(np.roots(np.polyadd(m.den, m.num)))))
+    return m
+
+
+def _refine(m: Margins, lo: float, hi: float, f) -> float:
+    """Bisection on f(L(jw)) between two grid points where it changes sign."""
+    flo = f(m.response(np.array([lo]))[0])
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        fm = f(m.response(np.array([mid]))[0])
+        if (fm > 0) == (flo > 0):
+            lo, flo = mid, fm
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def eq11_gains(nominal: ArmParams, round_trip_s: float, ns: float) -> tuple[float, float]:
+    """The paper's eq. 11: (kPMasp, kDMasp) for sensitivity N_s and delay L."""
+    factor = (1.451 - 1.508 / ns) / round_trip_s
+    return factor * nominal.B / nominal.Kt, factor * nominal.J / nominal.Kt
+
+
+def loops(config: Config) -> list[Margins]:
+    """Every loop of `config` that has a linear model, analysed."""
+    T = config.T
+    nominal = config.plant.params
+    N = config.round_trip_ticks
+    m = config.master
+    P = plant(nominal, T)
+    C = pid(m.pid.kp, m.pid.ki, m.pid.kd, T)
+    out = []
+    kind = m.configuration
+    if kind in ("asp", "sp", "smo"):
+        out.append(Margins("set-point", "C P_n: the PID on the delay-free model (the predictor "
+                                        "takes the delay out of this loop)", *series(C, P), T))
+    if kind == "asp":
+        M = pd(m.asp.kpm, m.asp.kdm, T)
+        out.append(Margins("disturbance", f"M P_n z^-{N}: the ASP's M (kPM {m.asp.kpm:g}, kDM "
+                                          f"{m.asp.kdm:g}) around the round trip", *series(M, P, delay(N)), T))
+    if kind == "pid":
+        out.append(Margins("delayed", f"C P_n z^-{N}: the PID on feedback {N} ticks old",
+                           *series(C, P, delay(N)), T))
+    s = config.slave
+    if s.mtc.law != "off":
+        actual = config.slave_setup.actual_params if hasattr(config.slave_setup, "actual_params") else nominal
+        Cm = mtc(nominal, s.mtc.k, s.mtc.law, T)
+        out.append(Margins("mtc", f"the slave's MTC ({s.mtc.law}, k {s.mtc.k:g}) on the actual arm "
+                                  f"(J {actual.J:g}, B {actual.B:g})", *series(Cm, plant(actual, T)), T))
+    return [analyse(loop) for loop in out]
+
+
+def nyquist(config: Config, path, ns: float = 1.5) -> None:
+    """The paper's figure 4: the loop around the delay (the ASP's M P e^-jwL, or the PID's C P e^-jwL)
+    in the complex plane, with -1, the unit circle and the N_s circle of radius 1/N_s around -1;
+    for the ASP with the config's gains and with eq. 11's for N_s."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    w = np.logspace(-2, math.log10(math.pi / config.T * 0.999), 60_000)
+    curves = [(m.name, m) for m in loops(config) if m.name in ("disturbance", "delayed")]
+    if config.master.configuration == "asp":
+        kpm, kdm = eq11_gains(config.plant.params, config.round_trip_ticks * config.T, ns)
+        M = pd(kpm, kdm, config.T)
+        curves.append((f"eq. 11, N_s = {ns:g}", analyse(Margins(
+            "eq11", "", *series(M, plant(config.plant.params, config.T), delay(config.round_trip_ticks)),
+            config.T))))
+    fig, ax = plt.subplots(figsize=(7, 6.5))
+    circle = np.exp(1j * np.linspace(0, 2 * math.pi, 400))
+    ax.plot(circle.real, circle.imag, ":", color="0.6", lw=0.8, label="unit circle")
+    ax.plot(-1 + circle.real / ns, circle.imag / ns, "--", color="tab:red", lw=0.8, label=f"1/N_s around -1 (N_s = {ns:g})")
+    ax.plot([-1], [0], "+", color="tab:red", ms=12, mew=2)
+    for label, m in curves:
+        L = m.response(w)
+        name = label if label.startswith("eq.") else f"{m.name}: {m.what.split(':')[0]}"
+        ax.plot(L.real, L.imag, lw=1.0, label=f"{name} (GM {m.gain_margin:.3g}, {'stable' if m.stable else 'UNSTABLE'})")
+    ax.set_xlim(-3, 1.5)
+    ax.set_ylim(-2.5, 2.0)
+    ax.set_aspect("equal")
+    ax.axhline(0, color="0.85", lw=0.6)
+    ax.axvline(0, color="0.85", lw=0.6)
+    ax.set_xlabel(r"Re $L(e^{j\omega T})$")
+    ax.set_ylabel(r"Im $L(e^{j\omega T})$")
+    ax.set_title(f"{config.master.configuration}: the loop around the round-trip delay "
+                 f"({config.round_trip_ticks} ticks), with the exact " + r"$e^{-j\omega L}$", fontsize=9)
+    ax.legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

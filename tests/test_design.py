@@ -1,0 +1,94 @@
+"""`telemu design` (telemu/design.py): margins against python-control and against the frequency
+response computed directly, closed forms, the paper's ASP gains flagged, and the predicted
+stability boundary against runs in virtual time."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from telemu import batch, design
+from tests.conftest import preset
+
+control = pytest.importorskip("control")
+
+
+def loop_of(name: str, which: str, *overrides: str) -> design.Margins:
+    return next(m for m in design.loops(preset(name, *overrides)) if m.name == which)
+
+
+def test_a_gain_and_a_delay_meet_their_closed_forms():
+    T, N = 0.001, 800
+    for K in (0.5, 0.99, 1.01, 2.0):
+        m = design.analyse(design.Margins("k", "", np.array([K]), design.delay(N)[1], T))
+        assert m.gain_margin == pytest.approx(1 / K, rel=1e-9)
+        assert m.phase_crossover_rad_s == pytest.approx(math.pi / (N * T), rel=1e-6)
+        assert m.max_pole == pytest.approx(K ** (1 / N), abs=1e-9)  # z^N = -K
+        assert m.stable == (K < 1)
+
+
+@pytest.mark.parametrize("name, which", [("paper-asp-noload", "set-point"), ("paper-asp-noload", "disturbance"),
+                                         ("tuned-asp-noload", "disturbance"), ("baseline-pid", "delayed"),
+                                         ("paper-asp-gravity", "mtc")])
+def test_margins_agree_with_python_control_and_the_direct_response(name, which):
+    m = loop_of(name, which)
+    sys_ = control.tf(m.num, m.den, m.T)
+    # python-control's frequency response is an independent evaluation of the same L(z).
+    w = np.array([0.3, 3.0, 30.0, 300.0])
+    assert np.allclose(control.frequency_response(sys_, w).complex.ravel(), m.response(w), rtol=1e-9)
+    # Its margins, from its own crossover search on a dense grid of its own response (its default
+    # grid is too coarse for hundreds of ticks of delay).
+    grid = np.logspace(-3, math.log10(math.pi / m.T * 0.999), 20_000)
+    _, pm, _, _, wgc, _ = control.stability_margins(control.frd(sys_, grid))
+    # Its crossover is interpolated on its grid, where a delay of 800 ticks turns the phase by up
+    # to 0.2 rad between points near 330 rad/s; ours is found by bisection on the response itself.
+    assert m.phase_margin_deg == pytest.approx(pm, abs=0.25)
+    assert m.gain_crossover_rad_s == pytest.approx(wgc, rel=1e-3)
+    # The reported -180 deg crossing is one, and no crossing on a finer grid has a larger |L|.
+    if math.isfinite(m.gain_margin):
+        L = m.response(np.array([m.phase_crossover_rad_s]))[0]
+        assert abs(abs(np.angle(L)) - math.pi) < 1e-6 and 1 / abs(L) == pytest.approx(m.gain_margin)
+        fine = m.response(np.linspace(0.01, math.pi / m.T, 2_000_000))
+        flips = np.flatnonzero((np.sign(fine.imag[:-1]) != np.sign(fine.imag[1:])) & (fine.real[:-1] < 0)
+                               & (np.abs(fine[:-1]) < design.ASYMPTOTE))
+        assert np.max(np.abs(fine[flips])) <= abs(L) * (1 + 1e-3)
+    # The peak sensitivity: no point of a finer grid beats it, and the finest one comes close.
+    s = 1 / np.abs(1 + m.response(np.logspace(-3, math.log10(math.pi / m.T * 0.999), 2_000_000)))
+    assert s.max() <= m.peak_sensitivity * (1 + 1e-9) and m.peak_sensitivity <= s.max() * 1.05
+
+
+def test_the_paper_asp_gains_are_flagged_and_eq11_meets_its_own_n_s(tmp_path):
+    paper = loop_of("paper-asp-noload", "disturbance")
+    assert not paper.stable and 1 / paper.gain_margin == pytest.approx(1.14, abs=0.01)  # docs/paper-notes.md
+    kpm, kdm = design.eq11_gains(preset("paper-asp-noload").plant.params, 0.8, 1.5)
+    assert (kpm, kdm) == pytest.approx((0.0577, 0.00334), rel=2e-3)
+    tuned = loop_of("paper-asp-noload", "disturbance", f"master.asp.kpm={kpm}", f"master.asp.kdm={kdm}")
+    assert tuned.stable and tuned.peak_sensitivity == pytest.approx(1.5, abs=0.02)
+    assert tuned.gain_margin > 1.5 / (1.5 - 1)  # eq. 13: A_m > N_s / (N_s - 1)
+    assert tuned.phase_margin_deg > math.degrees(2 * math.asin(1 / 3))  # eq. 13: phi_m > 2 asin(1/(2 N_s))
+    done = subprocess.run([sys.executable, "-m", "telemu.cli", "design", "paper-asp-noload", "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 1 and "disturbance loop is unstable" in done.stdout
+    assert (tmp_path / "nyquist.png").stat().st_size > 20_000
+    ok = subprocess.run([sys.executable, "-m", "telemu.cli", "design", "tuned-asp-noload", "--out", str(tmp_path)],
+                        capture_output=True, text=True, timeout=120)
+    assert ok.returncode == 0 and "UNSTABLE" not in ok.stdout
+
+
+def test_the_predicted_boundary_is_where_virtual_time_runs_turn_unstable():
+    # PID on raw delayed feedback: stable below the critical gain factor GM, unstable above.
+    critical = loop_of("baseline-pid", "delayed").gain_margin
+    factors = (0.5, 0.8, 1.25, 2.0)
+    configs = []
+    for f in factors:
+        g = f * critical
+        configs.append(preset("baseline-pid", f"master.pid.kp={0.92 * g}", f"master.pid.ki={0.1 * g}",
+                              f"master.pid.kd={2.0 * g}", "run.duration_s=60"))
+    predicted = [next(m for m in design.loops(c) if m.name == "delayed").stable for c in configs]
+    assert predicted == [True, True, False, False]
+    ran = batch.run_batch(configs, workers=2)
+    assert [r.unstable == "" for r in ran.results] == predicted
