@@ -20,8 +20,40 @@ MAX_QUEUE = 100_000
 MAX_OVERHEAD = 65_535
 TC_FIELDS = ("semantics", "duplicate_correlation_pct", "corrupt_correlation_pct", "reorder_pct",
              "reorder_correlation_pct", "reorder_gap", "rate_overhead_bytes", "rate_cell_bytes",
-             "rate_cell_overhead_bytes")
+             "rate_cell_overhead_bytes", "slot")
 """What the tc packet path reads besides the models and the shared keys."""
+
+
+@dataclass(frozen=True)
+class Slot:
+    """tc's `slot`: packets leave only in slots, each at most `packets` packets and `bytes` bytes
+    (0: no limit), the next slot a drawn time after the last one closed (netem/tc_link.py)."""
+
+    min_ms: float = 0.0
+    max_ms: float = 0.0
+    """The time to the next slot, uniform in [min_ms, max_ms]; or, with `distribution`:"""
+    distribution: str = ""
+    """A table name (as the delay's), drawing delay_ms + jitter_ms * t / 8192."""
+    delay_ms: float = 0.0
+    jitter_ms: float = 0.0
+    packets: int = 0
+    bytes: int = 0
+
+    def check(self) -> None:
+        from netem.models import MAX_DELAY_MS
+
+        for name in ("min_ms", "max_ms", "delay_ms", "jitter_ms"):
+            require(0 <= getattr(self, name) <= MAX_DELAY_MS, name, f"must be in [0, {MAX_DELAY_MS:g}] ms")
+        require(self.min_ms <= self.max_ms, "max_ms", "must be at least min_ms")
+        require(0 <= self.packets <= 2**31 - 1 and 0 <= self.bytes <= 2**31 - 1, "packets",
+                "packets and bytes must be in [0, 2^31)")
+        if self.distribution:
+            from netem.tc_models import TcDelay
+
+            TcDelay(delay_ms=self.delay_ms, jitter_ms=self.jitter_ms, distribution=self.distribution).check()
+            require(self.delay_ms > 0 or self.jitter_ms > 0, "delay_ms", "a slot distribution needs a delay")
+        else:
+            require(self.max_ms > 0, "max_ms", "slots need a time between them")
 
 
 @dataclass(frozen=True)
@@ -59,6 +91,8 @@ class LinkConfig:
     """tc's `rate` packet overhead (may be negative), cell size and cell overhead."""
     rate_cell_bytes: int = 0
     rate_cell_overhead_bytes: int = 0
+    slot: Slot | None = None
+    """tc's `slot` (semantics "tc" only): packets leave in bursts."""
 
     @classmethod
     def expand_table(cls, table: dict[str, Any], key: str) -> dict[str, Any]:
@@ -104,7 +138,7 @@ class LinkConfig:
                     "release order ('allow'), and reorder_pct sends some at once")
         else:
             for name in TC_FIELDS[1:]:
-                require(getattr(self, name) == 0, name, "applies only with semantics = 'tc'")
+                require(not getattr(self, name), name, "applies only with semantics = 'tc'")
 
 
 @dataclass(frozen=True)

@@ -191,7 +191,12 @@ class Link:
         return self._bottleneck_free_ns
 
     def next_release_ns(self) -> int | None:
-        return self._queue[0][0] if self._queue else None
+        if not self._queue:
+            return None
+        slots = self._tc.slots if self._tc is not None else None
+        if slots is not None and slots.next_ns is not None:
+            return max(self._queue[0][0], slots.next_ns)
+        return self._queue[0][0]
 
     def min_delay_ns(self) -> int:
         """No packet submitted now is released sooner after its arrival than this: the delay
@@ -205,8 +210,16 @@ class Link:
         queue = self._queue
         out = []
         st = self.stats
+        slots = self._tc.slots if self._tc is not None else None
         while queue and queue[0][0] <= now_ns:
-            release, _, n, seq, arrival, datagram, outcome = heapq.heappop(queue)
+            release = queue[0][0]
+            if slots is not None:  # tc's slots: a due packet waits for an open one
+                release = slots.gate(release, self.rng)
+                if release > now_ns:
+                    break
+            _, _, n, seq, arrival, datagram, outcome = heapq.heappop(queue)
+            if slots is not None:
+                slots.sent(len(datagram), now_ns, self.rng)
             out.append(datagram)
             if n < self._newest_released:
                 st.reordered += 1

@@ -37,8 +37,6 @@ KEYWORDS = ("limit", "latency", "delay", "loss", "drop", "ecn", "reorder", "gap"
 """In the order tc-netem tries them, which decides what an abbreviation means."""
 REFUSED = {
     "ecn": "ecn marks a packet's IP header instead of dropping it; a datagram proxy sees no IP header",
-    "slot": "slot releases packets in bursts decided when they leave; telemu fixes each packet's "
-            "release when it arrives, so slots are not emulated",
 }
 
 
@@ -197,6 +195,8 @@ def parse_line(line: str, key: str = "tc") -> dict[str, Any]:
                 out[name] = value
         elif word == "seed":
             out["seed"] = need(parse_int, "a seed")
+        elif word == "slot":
+            out["slot"] = _slot(tokens, need)
     delay = out["delay"]
     if distribution is not None:
         if not delay["delay_ms"] or not delay.get("jitter_ms"):
@@ -207,6 +207,25 @@ def parse_line(line: str, key: str = "tc") -> dict[str, Any]:
     if "reorder_pct" in out and not delay["delay_ms"]:
         raise ConfigError(key, "reordering needs some delay (as tc says)")
     return out
+
+
+def _slot(tokens: _Tokens, need) -> dict[str, Any]:
+    """`slot MIN [MAX] [packets N] [bytes N]` or `slot distribution NAME DELAY JITTER [...]`."""
+    slot: dict[str, Any] = {}
+    if tokens.peek() == "distribution":
+        tokens.at += 1
+        slot["distribution"] = tokens.next("a distribution name or file")
+        slot["delay_ms"] = need(parse_time_ms, "a time (the slot delay)")
+        slot["jitter_ms"] = need(parse_time_ms, "a time (the slot jitter)")
+    else:
+        slot["min_ms"] = need(parse_time_ms, "a time (the shortest time between slots)")
+        longest = tokens.optional(parse_time_ms)
+        slot["max_ms"] = slot["min_ms"] if longest is None else longest  # one value: a fixed gap, as tc
+    for name in ("packets", "bytes"):
+        if tokens.peek() == name:
+            tokens.at += 1
+            slot[name] = need(parse_int, f"a number of {name}")
+    return slot
 
 
 def _loss(tokens: _Tokens, need) -> dict[str, Any]:
@@ -303,6 +322,17 @@ def format_line(table: dict[str, Any]) -> str:
         while extras and extras[-1] == 0:
             extras.pop()
         parts += [str(v) for v in extras]
+    slot = table.get("slot")
+    if slot:
+        parts.append("slot")
+        if slot.get("distribution"):
+            parts += ["distribution", slot["distribution"], f"{_num(slot.get('delay_ms', 0.0))}ms",
+                      f"{_num(slot.get('jitter_ms', 0.0))}ms"]
+        else:
+            parts += [f"{_num(slot.get('min_ms', 0.0))}ms", f"{_num(slot.get('max_ms', 0.0))}ms"]
+        for name in ("packets", "bytes"):
+            if slot.get(name):
+                parts += [name, str(slot[name])]
     if table.get("seed") is not None:
         parts += ["seed", str(table["seed"])]
     return " ".join(parts)

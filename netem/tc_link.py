@@ -16,6 +16,11 @@ In order, for each packet:
    plus 42 bytes of Ethernet, IPv4 and UDP headers, plus any overhead and
    cells).
 
+With `slot`, a due packet leaves only while a slot is open (netem_dequeue):
+a slot opens a drawn time after the last one closed, lets out up to its
+packets and bytes, and closes; a slot that opened before the head packet
+was due is drawn again from that packet's time.
+
 `Link.submit` hands each packet here; what this records (fates, stats, the
 release queue) is the Link's own.
 """
@@ -49,11 +54,14 @@ class TcPath:
         self.cfg = cfg
         # tc turns a rate into whole bytes per second.
         self.rate_bytes_per_s = max(1, int(cfg.rate_kbps * 1000) // 8) if cfg.rate_kbps else 0
+        self.slots = Slots(cfg.slot) if cfg.slot is not None else None
 
     def submit(self, link: Link, datagram: bytes, now_ns: int, n: int, seq: int) -> None:
         from netem.link import Fate, Outcome
 
         rng = link.rng
+        if self.slots is not None and self.slots.next_ns is None:
+            self.slots.open_after(now_ns, rng)  # the first slot, from the first packet (the kernel: from its setup)
         count = 2 if self.duplicate and happens(self.duplicate, self.dup_source, rng) else 1
         if link._loss.lost(rng):
             count -= 1
@@ -106,3 +114,46 @@ class TcPath:
             cells = -(-length // cfg.rate_cell_bytes)
             length = cells * (cfg.rate_cell_bytes + cfg.rate_cell_overhead_bytes)
         return max(length, 0) * 1_000_000_000 // self.rate_bytes_per_s
+
+
+class Slots:
+    """sch_netem.c's slot state: when the next slot opens, and what the open one still lets out."""
+
+    def __init__(self, slot):
+        self.slot = slot
+        self.table = None
+        if slot.distribution:
+            from netem.tc_models import TcDelay
+
+            self.table = TcDelay(delay_ms=slot.delay_ms, jitter_ms=slot.jitter_ms,
+                                 distribution=slot.distribution).table
+        self.next_ns: int | None = None
+        self.packets_left = 0
+        self.bytes_left = 0
+
+    def open_after(self, now_ns: int, rng) -> None:
+        """get_slot_next: the next slot opens a drawn time after now, with its full allowance."""
+        from netem.tc_random import draw_u32, tabledist
+
+        s = self.slot
+        if s.distribution:
+            gap = max(0, tabledist(round(s.delay_ms * 1e6), round(s.jitter_ms * 1e6), draw_u32(rng), self.table))
+        else:
+            lo, hi = round(s.min_ms * 1e6), round(s.max_ms * 1e6)
+            gap = lo + ((draw_u32(rng) * (hi - lo)) >> 32)
+        self.next_ns = now_ns + gap
+        self.packets_left = s.packets or (1 << 62)
+        self.bytes_left = s.bytes or (1 << 62)
+
+    def gate(self, due_ns: int, rng) -> int:
+        """When the head packet, due at due_ns, may leave: a slot that opened before it was due
+        has passed unused, and the next is drawn from the packet's time."""
+        if self.next_ns is None or self.next_ns < due_ns:
+            self.open_after(due_ns, rng)
+        return max(due_ns, self.next_ns)
+
+    def sent(self, size: int, now_ns: int, rng) -> None:
+        self.packets_left -= 1
+        self.bytes_left -= size + HEADER_BYTES
+        if self.packets_left <= 0 or self.bytes_left <= 0:
+            self.open_after(now_ns, rng)

@@ -376,6 +376,8 @@ def test_netem_impairments_change_live_through_the_control_endpoint(tmp_path):
     assert code == 1 and "netem.master_to_slave.loss.p" in reply["error"]
     code, _ = ctl("set", "master_to_slave", "loss.p=0.0")  # and restore it
     assert code == 0
+    code, reply = ctl("set", "slave_to_master", 'tc="delay 150ms 50ms distribution normal"')  # in tc's words
+    assert code == 0 and reply["config"]["semantics"] == "tc" and reply["config"]["delay"]["kind"] == "tc"
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 0, stderr
     states = read_columns(run / "slave.csv")["state"]

@@ -68,6 +68,10 @@ MAN_PAGE = {  # the tc-netem(8) examples, and what each must become
     "netem latency 1s 300ms drop 2% seed 42": {"delay": {"delay_ms": 1000.0}, "loss": {"p_pct": 2.0},
                                                "seed": 42},
     "netem del 100 dup 1%": {"delay": {"delay_ms": 0.1}, "duplicate": 0.01},  # abbreviated; 100 is µs
+    "tc qdisc add dev eth0 root netem slot 800us 5ms packets 10":
+        {"slot": {"min_ms": 0.8, "max_ms": 5.0, "packets": 10}},
+    "netem delay 1ms slot distribution pareto 1ms 0.5ms packets 64 bytes 4096":
+        {"slot": {"distribution": "pareto", "delay_ms": 1.0, "jitter_ms": 0.5, "packets": 64, "bytes": 4096}},
 }
 
 
@@ -83,7 +87,7 @@ def test_every_man_page_example_becomes_the_documented_models(line):
 
 
 @pytest.mark.parametrize("line, token", [
-    ("delay 100ms 10ms distribution normal ecn", "ecn"), ("delay 10ms slot 800us 5ms", "slot"),
+    ("delay 100ms 10ms distribution normal ecn", "ecn"), ("delay 10ms slot 800us 5ms packets", "packets"),
     ("delay 100xs", "100xs"), ("delya 100ms", "delya"), ("loss 120%", "120%"), ("delay", "delay"),
     ("delay 100ms delay 200ms", "delay"), ("rate 10%", "10%"), ("limit many", "many"),
     ("loss gemodel", "gemodel"), ("delay nan", "nan"), ("seed -", "-"),
@@ -115,6 +119,8 @@ options = st.lists(st.one_of(
               st.sampled_from(["", " 20", " -4 53", " 20 100 5"])),
     st.tuples(st.just("limit"), st.sampled_from(["1", "1000", "50000"])),
     st.tuples(st.just("seed"), st.sampled_from(["0", "7", "123456789"])),
+    st.tuples(st.just("slot"), st.sampled_from(["800us", "2ms 5ms", "distribution normal 3ms 1ms"]),
+              st.sampled_from(["", " packets 4", " bytes 500", " packets 2 bytes 3000"])),
 ), max_size=6, unique_by=lambda o: o[0])
 
 
@@ -240,6 +246,12 @@ def test_delays_follow_the_kernel_formula_on_the_systems_table(name):
     observed = np.bincount(np.searchsorted(edges, drawn, side="right"), minlength=len(edges) + 1)
     chi = stats.chisquare(observed, expected / expected.sum() * len(drawn))
     assert chi.pvalue > 1e-4, chi
+    # And Kolmogorov-Smirnov against the exact discrete CDF, at every value it can take: the
+    # continuous critical value is conservative for a discrete law (alpha = 0.1 %).
+    support = np.unique(possible)
+    exact = np.searchsorted(np.sort(possible), support, side="right") / len(possible)
+    empirical = np.searchsorted(np.sort(drawn), support, side="right") / len(drawn)
+    assert np.max(np.abs(empirical - exact)) < 1.95 / np.sqrt(len(drawn))
     assert abs(drawn.mean() - possible.mean()) < 5 * possible.std() / np.sqrt(len(drawn))
 
 
@@ -360,6 +372,28 @@ def test_limit_drops_what_finds_the_queue_full():
     link = through("delay 1s limit 5", [0] * 8)
     assert [f.outcome for f in link.fates] == [Outcome.DROPPED] * 3
     assert link.stats.dropped == 3 and len(link.release_due(10**12)) == 5
+
+
+def drain(link: Link, until_ns: int = 10**10) -> list[int]:
+    """Release everything as the shells do, waking at each next release; the release times."""
+    times = []
+    while link.next_release_ns() is not None and link.next_release_ns() < until_ns:
+        now = link.next_release_ns()
+        times += [now] * len(link.release_due(now))
+    return times
+
+
+def test_slots_let_packets_out_in_bursts_of_their_allowance():
+    link = through("slot 20ms packets 3", range(0, 30_000_000, 1_000_000))
+    times = drain(link)
+    assert len(times) == 30 and sorted(set(times)) == [20_000_000 * k for k in range(1, 11)]
+    assert all(times.count(t) == 3 for t in set(times))
+    by_bytes = through("slot 10ms bytes 300", [0] * 6)  # 100 + 42 bytes each: the third empties the slot
+    times = drain(by_bytes)
+    assert [times.count(t) for t in sorted(set(times))] == [3, 3]
+    spread = drain(through("slot 2ms 6ms packets 1", range(0, 400_000_000, 1_000_000)))
+    gaps = np.diff(spread)
+    assert gaps.min() >= 2_000_000 and gaps.max() <= 6_000_000 and abs(gaps.mean() - 4e6) < 2e5
 
 
 # -- end to end ------------------------------------------------------------------------------------
