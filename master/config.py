@@ -62,13 +62,29 @@ class SmoGains:
         require(abs(self.initial_offset_rad) <= 1e3, "initial_offset_rad", "must be in [-1000, 1000]")
 
 
+MAX_CDOB_G = 1e12
+
+
+@dataclass(frozen=True)
+class CdobGains:
+    """The communication disturbance observer's low-pass filter (Natori and Ohnishi)."""
+
+    g: float = 20.0
+    """Its bandwidth, rad/s. At 1e6 and above e^{-gT} is 0 in double precision, and the observer
+    reads the delay-free model alone (docs/controllers.md)."""
+
+    def check(self) -> None:
+        require(0 < self.g <= MAX_CDOB_G, "g", f"must be in (0, {MAX_CDOB_G:g}] rad/s")
+
+
 @dataclass(frozen=True)
 class MasterConfig:
-    configuration: Literal["asp", "smo", "sp", "pid", "plugin"] = "asp"
+    configuration: Literal["asp", "smo", "sp", "pid", "cdob", "plugin"] = "asp"
     """The paper's configurations and baselines, or "plugin": your own (docs/controllers.md)."""
     pid: PidGains = PidGains()
     asp: AspGains = AspGains()
     smo: SmoGains = SmoGains()
+    cdob: CdobGains = CdobGains()
     reference: Reference = Trapezoid()
     degraded_ms: float = 50.0
     """Missing feedback for this long makes the master DEGRADED."""

@@ -100,6 +100,40 @@ class AstromSmithPredictor:
         return saturate(u_r - m, self.limit)
 
 
+class CommunicationDisturbanceObserver:
+    """`cdob`: the communication disturbance observer of Natori and Ohnishi (the paper's [21, 22]).
+
+    The delayed feedback is read as the true angle less a "communication
+    disturbance", d = theta - theta_fb. The observer estimates it from the
+    delay-free nominal model y_m, driven by the current input, through a
+    first-order low-pass filter of bandwidth g:
+
+        d_hat = g / (s + g) (y_m - theta_fb),   theta_hat = theta_fb + d_hat,   u = C(r - theta_hat)
+
+    The filter is stepped exactly (ZOH): d_hat(k) = a d_hat(k-1) + (1 - a)(y_m(k) - theta_fb(k)),
+    a = e^{-g T}. With g large (a = 0), theta_hat is y_m: the delay-free loop on the model, exact under P1;
+    with g -> 0, theta_hat is theta_fb: a PID on raw delayed feedback. Unlike a Smith predictor,
+    it never subtracts a delayed model, so in between it lags (docs/controllers.md).
+    """
+
+    def __init__(self, pid: PID, nominal: ArmParams, T: float, g: float):
+        self.pid = pid
+        self.model = LinearModel(nominal, T)
+        self.a = math.exp(-g * T)
+        self.d_hat = 0.0
+        self.theta_hat = 0.0
+        self.epsilon = 0.0
+
+    def update(self, r: float, theta_fb: float, omega_fb: float) -> float:
+        y = self.model.theta
+        self.d_hat = self.a * self.d_hat + (1.0 - self.a) * (y - theta_fb)
+        self.theta_hat = theta_fb + self.d_hat
+        self.epsilon = self.theta_hat - y
+        u = self.pid.update(r - self.theta_hat)
+        self.model.step(u)
+        return u
+
+
 class SlidingModeObserver:
     """`smo`: paper §4.2, with the time alignment of docs/paper-notes.md.
 
@@ -179,4 +213,6 @@ def make_controller(setup: MasterSetup):
         return SmithPredictor(pid, nominal, T, n)
     if m.configuration == "asp":
         return AstromSmithPredictor(pid, nominal, T, n, m.asp.kpm, m.asp.kdm, limit)
+    if m.configuration == "cdob":
+        return CommunicationDisturbanceObserver(pid, nominal, T, m.cdob.g)
     return SlidingModeObserver(pid, nominal, T, n, m.smo.c, m.smo.d, m.smo.initial_offset_rad)

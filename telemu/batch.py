@@ -79,17 +79,19 @@ def run_one(config: Config, engine: str = "auto", trajectories: bool = False,
         name = "compiled"
         theta = run.columns("slave")["theta_act"]
         r = run.columns("master")["r"]
+        u = run.columns("master")["u"]
         fates = {d: run.arrays[f"fates:{d}"] for d in DIRECTIONS}
     else:
         run = simulate(config)
         name = "cores"
         theta = np.array([row.theta_act for row in run.slave_rows])
         r = np.array([row.r for row in run.master_rows])
+        u = np.array([row.u for row in run.master_rows])
         code = {outcome: i for i, outcome in enumerate(compiled_driver.OUTCOMES)}
         fates = {d: [(f.index, f.seq, f.arrival_ns, f.scheduled_ns, f.released_ns, code[f.outcome])
                      for f in run.fates[d]] for d in DIRECTIONS}
     return ScenarioResult(index, name, run.summary(), theta if trajectories else None, why or "",
-                          verdict(theta, r, config.control_ticks), trace_digest(fates))
+                          verdict(theta, r, config.control_ticks, u, config.plant.i_max_A), trace_digest(fates))
 
 
 _JOB: tuple[Sequence[Config], str, bool] | None = None

@@ -178,6 +178,13 @@ def loops(config: Config) -> list[Margins]:
         M = pd(m.asp.kpm, m.asp.kdm, T)
         out.append(Margins("disturbance", f"M P_n z^-{N}: the ASP's M (kPM {m.asp.kpm:g}, kDM "
                                           f"{m.asp.kdm:g}) around the round trip", *series(M, P, delay(N)), T))
+    if kind == "cdob":
+        a = math.exp(-m.cdob.g * T)
+        # theta_hat = (F + (1 - F) z^-N) P u, F = (1 - a) z / (z - a): over (z - a) z^N.
+        bracket_num = np.polyadd(np.concatenate([[1 - a], np.zeros(N + 1)]), a * np.array([1.0, -1.0]))
+        bracket_den = np.polymul([1.0, -a], delay(N)[1])
+        out.append(Margins("cdob", f"C P_n (F + (1 - F) z^-{N}): the PID on the CDOB's estimate "
+                                   f"(g {m.cdob.g:g} rad/s)", *series(C, P, (bracket_num, bracket_den)), T))
     if kind == "pid":
         out.append(Margins("delayed", f"C P_n z^-{N}: the PID on feedback {N} ticks old",
                            *series(C, P, delay(N)), T))

@@ -14,7 +14,11 @@ A run is unstable when any of these holds:
 - the arm no longer tracks at all: the tracking error's RMS over the last
   fifth exceeds NOT_TRACKING times the reference's peak (at least 1 rad).
   This is how an unstable loop shows once the current limit has turned its
-  growth into a limit cycle.
+  growth into a limit cycle;
+- the master's command sits at the current limit for more than SATURATED
+  of the last fifth: a loop held only by that limit, chattering (a stable
+  preset's command is at its limit 0 % of that time, an unstable one's
+  75-99 %).
 
 A run with fewer than GROWTH_MIN_TICKS measured ticks is judged only by the
 first two rules.
@@ -32,10 +36,13 @@ GROWTH = 2.0
 MIN_GROWTH_RAD = 0.05
 GROWTH_MIN_TICKS = 500
 NOT_TRACKING = 5.0
+SATURATED = 0.5
 
 
-def verdict(theta_act: np.ndarray, r: np.ndarray, control_ticks: int) -> str:
-    """"" if the run is stable, else why not (one short phrase)."""
+def verdict(theta_act: np.ndarray, r: np.ndarray, control_ticks: int, u: np.ndarray | None = None,
+            limit: float = 0.0) -> str:
+    """"" if the run is stable, else why not (one short phrase). `u` is the master's command and
+    `limit` its current limit, A."""
     theta = np.asarray(theta_act, dtype=float)
     if not np.all(np.isfinite(theta)):
         return "non-finite angle"
@@ -53,6 +60,10 @@ def verdict(theta_act: np.ndarray, r: np.ndarray, control_ticks: int) -> str:
     scale = max(1.0, float(np.max(np.abs(r[:n]))))
     if rms[2] > NOT_TRACKING * scale:
         return f"not tracking (error RMS {rms[2]:.3g} rad over the last fifth)"
+    if u is not None and limit > 0:
+        held = float(np.mean(np.abs(np.asarray(u)[-fifth:]) >= limit * (1 - 1e-9)))
+        if held > SATURATED:
+            return f"held at the current limit ({100 * held:.0f} % of the last fifth)"
     return ""
 
 
