@@ -105,7 +105,7 @@ class RegulatorConfig:
     feedback_delay_ms: float = 400.0
     """L_f: the regulated delay of the feedback, slave to master, ms."""
     cells: int = 1024
-    mode: Literal["fixed", "threshold"] = "fixed"
+    mode: Literal["fixed", "threshold", "latest"] = "fixed"
     fresh_ms: float = 2000.0
     """A datagram may start a new sender session only if it was sent at most this long
     before it arrived, on the shared epoch (docs/security.md)."""

@@ -10,6 +10,11 @@ which case the last played value is held.
 buffer holds `L` consecutive samples from the oldest one seen, then one
 sample plays per tick. It needs no shared epoch, but the resulting delay
 depends on when the first packets arrived (see docs/paper-notes.md).
+
+"latest" mode is no regulator at all, for ablation: each tick plays the
+newest sample received so far, whatever its age, and skips the older ones
+still waiting; a tick with nothing newer holds the last value (an
+underrun). The delay is then the network's, random.
 Counting consecutive samples, not the span up to the newest sequence id,
 means one far-future id cannot start playout early (docs/security.md).
 
@@ -74,7 +79,7 @@ class DelayRegulator:
     def __post_init__(self) -> None:
         if not 0 <= self.delay_ticks < self.cells:
             raise ValueError(f"delay of {self.delay_ticks} ticks needs 0 <= L < cells={self.cells}")
-        if self.mode not in ("fixed", "threshold"):
+        if self.mode not in ("fixed", "threshold", "latest"):
             raise ValueError(f"unknown regulator mode {self.mode!r}")
         self.reset()
 
@@ -94,8 +99,10 @@ class DelayRegulator:
         self._packet_seen = [EMPTY] * n
         self._held = self.initial
         # The next sample to play. In threshold mode it is None until playout starts.
-        self._next: int | None = 0 if self.mode == "fixed" else None
+        self._next: int | None = None if self.mode == "threshold" else 0
         self._lowest_seen: int | None = None
+        self._newest = -1
+        """The newest sequence stored (latest mode plays it)."""
         self.stats.occupancy = 0
 
     def store(self, seq: int, flat: Sequence[float], width: int = 1) -> None:
@@ -142,11 +149,37 @@ class DelayRegulator:
                 cell_value[c] = flat[i] if width == 1 else flat[i * width:(i + 1) * width]
                 st.stored += 1
                 st.occupancy += 1
+        if top > self._newest:
+            self._newest = top
         while known < top and cell_seq[(known + 1) % n] == known + 1:
             known += 1
         self._known = known
         if st.occupancy > st.max_occupancy:
             st.max_occupancy = st.occupancy
+
+    def _play_latest(self) -> Playout:
+        """Latest mode: the newest sample, skipping (as stale) older ones never played."""
+        st = self.stats
+        nxt, newest = self._next, self._newest
+        if newest < 0:  # nothing from the sender yet: its initial state, not an underrun
+            return Playout(self._held, -1, False)
+        if newest < nxt:  # nothing newer than what was played
+            st.underruns += 1
+            return Playout(self._held, -1, True)
+        cell_seq = self._cell_seq
+        for s in range(nxt, newest):  # bounded: stored samples lie within `cells` of nxt
+            c = s % self.cells
+            if cell_seq[c] == s:
+                cell_seq[c] = EMPTY
+                st.occupancy -= 1
+                st.stale += 1
+        c = newest % self.cells
+        cell_seq[c] = EMPTY
+        st.occupancy -= 1
+        st.played += 1
+        self._next = newest + 1
+        value = self._held = self._cell_value[c]
+        return Playout(value, newest, False)
 
     def _count_past(self, lo: int, hi: int) -> None:
         """Samples lo..hi arrived after their playout: late if they underran, else stale."""
@@ -161,6 +194,8 @@ class DelayRegulator:
 
     def play(self, tick: int) -> Playout:
         """Play the sample due at receiver tick `tick`."""
+        if self.mode == "latest":
+            return self._play_latest()
         nxt = self._next
         if nxt is None:
             # Threshold mode: start once the buffer spans L samples.

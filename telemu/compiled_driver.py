@@ -65,6 +65,8 @@ def supports(config: Config) -> str | None:
         return missing
     if config.master.configuration not in CONFIGURATIONS:
         return f"master.configuration = {config.master.configuration!r} runs only on the cores"
+    if config.regulator.mode == "latest":
+        return "regulator.mode = 'latest' runs only on the cores"
     for direction in DIRECTIONS:
         link = getattr(config.netem, direction)
         if link.semantics != "telemu":

@@ -193,3 +193,25 @@ def test_threshold_mode_is_not_started_early_by_one_far_future_sequence_id():
             if reg.play(k).seq >= 0 and name not in started:
                 started[name] = k
     assert started["attacked"] == started["honest"] == delay - 1
+
+
+def test_latest_mode_plays_the_newest_sample_whatever_its_age_and_never_goes_back():
+    rng = np.random.default_rng(4)
+    arrivals: dict[int, list[int]] = {}
+    for seq in range(3000):
+        arrivals.setdefault(seq + int(rng.integers(100, 401)), []).append(seq)
+    reg, played = run(arrivals, 3400, mode="latest")
+    seqs = [p.seq for p in played if p.seq >= 0]
+    assert seqs == sorted(set(seqs))  # never an older sample after a newer one
+    newest = -1
+    for k, p in enumerate(played):
+        newest = max([newest, *arrivals.get(k, ())])
+        if p.seq >= 0:
+            assert p.seq == newest and p.value == float(newest)  # the newest stored, at once
+        else:
+            assert p.underrun == (newest >= 0)  # nothing newer this tick: the last value held
+    ages = [k - p.seq for k, p in enumerate(played) if p.seq >= 0]
+    assert min(ages) >= 100 and max(ages) <= 400 and len(set(ages)) > 20  # the network's delay, random
+    st = reg.stats
+    assert st.played == len(seqs) and st.occupancy == 0 and st.underruns == sum(
+        p.underrun for p in played)
