@@ -38,6 +38,10 @@ class RunConfig:
     """Run seed; netem's per-direction seeds derive from it unless set."""
     settle_s: float = 1.0
     """Metrics ignore the first settle_s after the regulated delay."""
+    late_tick_limit: float = 0.05
+    """Real time: a run whose master or slave starts more than this fraction of its ticks a whole
+    tick late did not run in real time, and `telemu run` says so and exits 1 (docs/realtime.md);
+    1 never judges it."""
     file_format: Literal["csv", "parquet"] = "csv"
     """The per-tick and per-packet run files: "csv", or "parquet" (compressed and typed; needs the
     parquet extra; docs/recording.md)."""
@@ -49,6 +53,7 @@ class RunConfig:
                 f"must be in [{MIN_TICK_MS:g}, {MAX_TICK_MS:g}] ms")
         require(0 <= self.seed < 2**63, "seed", "must be in [0, 2^63)")
         require(0 <= self.settle_s <= MAX_DURATION_S, "settle_s", f"must be in [0, {MAX_DURATION_S:g}] s")
+        require(0 <= self.late_tick_limit <= 1, "late_tick_limit", "must be in [0, 1]")
         if self.file_format == "parquet":
             from common.parquet_log import available
 

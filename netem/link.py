@@ -20,7 +20,7 @@ from typing import NamedTuple
 import numpy as np
 
 from common.codec import peek_seq
-from netem.config import TC_FIELDS, LinkConfig
+from netem.config import LinkConfig
 from netem.tc_link import TcPath
 
 MAX_IN_FLIGHT = 100_000
@@ -256,13 +256,9 @@ class Link:
         if config.delay != self.config.delay:
             self._delay = config.delay.start()
             self._last_delay_s = None
-        tc_changed = config.semantics == "tc" and (self._tc is None or _tc_fields(config) != _tc_fields(self.config))
+        changed = config != self.config
         self.config = config
         if config.semantics != "tc":
             self._tc = None
-        elif tc_changed:
+        elif changed or self._tc is None:  # its probabilities, sources, rate and slots, anew
             self._tc = TcPath(self)
-
-
-def _tc_fields(config: LinkConfig) -> tuple:
-    return tuple(getattr(config, name) for name in TC_FIELDS)

@@ -24,8 +24,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from telemu import compiled_driver
 from common.directions import DIRECTIONS
+from telemu import compiled_driver
 from telemu.config import Config
 from telemu.verdict import trace_digest, verdict
 from telemu.virtual_driver import simulate

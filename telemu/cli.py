@@ -227,6 +227,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from telemu.report import StdoutConsole
 
     configurations = args.configs if args.command == "compare" else [args.config or "paper-asp-noload"]
+    if len(set(configurations)) != len(configurations) or (args.command == "compare" and len(configurations) < 2):
+        raise StartupError("CONFIG", "compare needs two or more different configurations")
     axes = ex.parse_vary(args.vary)
     overrides = list(args.overrides) + ([f"run.duration_s={args.duration!r}"] if args.duration else [])
     scenarios = ex.plan(configurations, axes, args.seeds, overrides)

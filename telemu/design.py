@@ -190,7 +190,7 @@ def loops(config: Config) -> list[Margins]:
                            *series(C, P, delay(N)), T))
     s = config.slave
     if s.mtc.law != "off":
-        actual = config.slave_setup.actual_params if hasattr(config.slave_setup, "actual_params") else nominal
+        actual = config.slave_setup.actual_params
         Cm = mtc(nominal, s.mtc.k, s.mtc.law, T)
         out.append(Margins("mtc", f"the slave's MTC ({s.mtc.law}, k {s.mtc.k:g}) on the actual arm "
                                   f"(J {actual.J:g}, B {actual.B:g})", *series(Cm, plant(actual, T)), T))

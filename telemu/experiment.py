@@ -27,12 +27,11 @@ from typing import Any, Callable, Iterable, Sequence
 
 from common.config_files import apply_overrides, check_sections, load_table, parse_override
 from common.process import StartupError
-from common.schema import ConfigError, build
+from common.schema import build
 from telemu.config import Config
 
 RESULTS_CSV = "results.csv"
 MANIFEST_JSON = "sweep.json"
-FIXED_COLUMNS = ("config", "seed", "engine", "stable", "why_unstable", "trace_sha256")
 MAX_SCENARIOS = 1_000_000
 
 
@@ -249,14 +248,6 @@ def run_chunk(jobs: list[tuple[int, dict[str, Any]]], engine: str) -> list[tuple
         config = build(Config, table, "")
         out.append((i, batch.run_one(config, engine)))
     return out
-
-
-def validate_configurations(names: Sequence[str]) -> None:
-    for name in names:
-        try:
-            load_table(name)
-        except ConfigError as e:
-            raise StartupError("CONFIG", str(e)) from None
 
 
 def trajectories(scenario: Scenario) -> dict[str, Any]:

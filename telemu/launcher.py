@@ -49,9 +49,6 @@ STARTUP_S = 2.0
 """Time from launch to the epoch: three interpreters import numpy on two cores meanwhile."""
 STOP_GRACE_S = 5.0
 PROCESSES = ("netem", "slave", "master")
-OVERRUN_LIMIT = 0.05
-"""A run whose master or slave started more than this fraction of its ticks a whole tick late
-did not run in real time: the summary says so and `telemu run` exits 1 (docs/realtime.md)."""
 TAIL_LINES = 20
 
 
@@ -390,7 +387,7 @@ def realtime_summary(config: Config, run_dir: Path, exit_codes: dict[str, int]) 
     late = []
     for n in ("master", "slave"):
         done, over = ticks[n], summary["overruns"].get(n, 0)
-        if done and over > OVERRUN_LIMIT * done:
+        if done and over > config.run.late_tick_limit * done:
             late.append(f"{n}: {over} of {done} ticks ({100 * over / done:.1f} %) started a whole "
                         f"tick late: this machine could not hold tick_ms = {config.run.tick_ms:g}, "
                         "so the run was not real time")

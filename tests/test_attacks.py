@@ -37,8 +37,13 @@ def telemu(*args, timeout=90):
                           timeout=timeout)
 
 
+NOT_JUDGED = ("--set", "run.late_tick_limit=1.0")
+"""These tests judge behaviour, not whether this shared VM held 1 kHz: a run is not ended with
+exit 1 for late ticks (the rule has its own test)."""
+
+
 def launch(out: Path, *args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "telemu.cli", "run", "--headless", "--out", str(out),
+    return subprocess.Popen([sys.executable, "-m", "telemu.cli", "run", "--headless", *NOT_JUDGED, "--out", str(out),
                              *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -253,7 +258,7 @@ def test_a_stalled_master_is_replayed_exactly(tmp_path):
 
 def test_a_killed_slave_and_a_stall_are_reported_as_they_happened(tmp_path):
     run = tmp_path / "run"
-    proc = launch(run, "paper-asp-noload", "--duration", "5")
+    proc = launch(run, "paper-asp-noload", "--duration", "5", "--set", "run.late_tick_limit=0.05")
     try:
         wait_for_rows(run / "slave.csv", 1500)
         info = json.loads((run / "processes.json").read_text())

@@ -70,6 +70,7 @@ def test_plot_reads_parquet(tmp_path):
 def test_a_real_time_run_in_parquet_replays_exactly(tmp_path):
     run = tmp_path / "rt"
     telemu("run", "paper-asp-noload", "--headless", "--duration", "4", "--file-format", "parquet",
+           "--set", "run.late_tick_limit=1.0",
            "--out", str(run), timeout=90)
     assert sorted(p.name for p in run.glob("*.parquet")) == sorted(f"{s}.parquet" for s in STEMS)
     slave = rec.read_columns(run / "slave.parquet")

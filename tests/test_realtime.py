@@ -27,8 +27,13 @@ from master.ideal import ideal_trajectory
 DURATION_S = 6.0
 
 
+NOT_JUDGED = ("--set", "run.late_tick_limit=1.0")
+"""These tests judge behaviour, not whether this shared VM held 1 kHz: a run is not ended with
+exit 1 for late ticks (the rule has its own test)."""
+
+
 def launch(out: Path, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "telemu.cli", "run", "--headless", "--out",
+    return subprocess.Popen([sys.executable, "-m", "telemu.cli", "run", "--headless", *NOT_JUDGED, "--out",
                              str(out), *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
 

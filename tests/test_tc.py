@@ -403,7 +403,7 @@ def test_a_real_time_run_given_only_tc_lines_runs_and_replays_exactly(tmp_path):
     lines = {"master_to_slave": "delay 150ms 50ms 25% distribution paretonormal loss 0.3% 25% duplicate 1%",
              "slave_to_master": "delay 200ms 20ms distribution normal loss gemodel 1% 30% 70% 0.1% reorder 5% gap 3"}
     sets = [a for d, line in lines.items() for a in ("--set", f'netem.{d}.tc="{line}"')]
-    done = subprocess.run([sys.executable, "-m", "telemu.cli", "run", "paper-asp-noload", "--headless",
+    done = subprocess.run([sys.executable, "-m", "telemu.cli", "run", "paper-asp-noload", "--headless", "--set", "run.late_tick_limit=1.0",
                            "--duration", "5", "--out", str(run), "--set", "regulator.control_delay_ms=400",
                            *sets], capture_output=True, text=True, timeout=90)
     assert done.returncode == 0, done.stderr + done.stdout
