@@ -166,6 +166,27 @@ class NotARunDirectory(BadRunFile):
     """A path given as a run directory is not one."""
 
 
+def column_names(path: Path) -> list[str]:
+    """A run file's columns (its header), without reading its rows."""
+    try:
+        if path.suffix == FILE_FORMATS["parquet"]:
+            import pyarrow.parquet as pq
+
+            return list(pq.ParquetFile(path).schema_arrow.names)
+        with open(path, newline="") as f:
+            return next(csv.reader(f), [])
+    except ImportError:
+        raise BadRunFile(f"{path} is a Parquet file; reading it needs pyarrow") from None
+    except Exception as e:  # OSError, csv.Error, a torn Parquet footer
+        raise BadRunFile(f"cannot read the columns of {path}: {e}") from None
+
+
+def read_some(path: Path, wanted: Sequence[str], optional: Sequence[str] = ()) -> dict[str, np.ndarray]:
+    """The columns `wanted`, and those of `optional` the file has."""
+    have = set(column_names(path))
+    return read_columns(path, [*wanted, *(c for c in optional if c in have)])
+
+
 def read_columns(path: Path, names: Sequence[str] | None = None) -> dict[str, np.ndarray]:
     """Columns of a CSV written by telemu, streamed: numbers as float64 (exact, written with
     repr), text as object arrays of a few shared strings. Only `names` are kept (all when None).

@@ -39,6 +39,29 @@ def _zoom_window(t: np.ndarray, r: np.ndarray, delay_s: float) -> tuple[float, f
     return t0 - 0.25 * span, t0 + span
 
 
+MAX_BINS = 4000
+"""A line or cloud of more points than 2 x this is drawn thinned: per bin its lowest and highest
+point, so every excursion still shows (a figure is ~1100 pixels wide) and an hour's run
+plots in bounded memory."""
+
+
+def thin(x: np.ndarray, y: np.ndarray, bins: int = MAX_BINS) -> tuple[np.ndarray, np.ndarray]:
+    """(x, y) with, in each of `bins` equal runs of points, only the lowest and the highest y."""
+    n = min(len(x), len(y))
+    if n <= 2 * bins:
+        return x[:n], y[:n]
+    size = -(-n // bins)
+    whole = (n // size) * size
+    rows = np.asarray(y[:whole], dtype=float).reshape(-1, size)
+    start = np.arange(0, whole, size)
+    keep = [start + np.nanargmin(rows, axis=1), start + np.nanargmax(rows, axis=1)]
+    if whole < n:
+        tail = np.asarray(y[whole:n], dtype=float)
+        keep.append(np.array([whole + int(np.nanargmin(tail)), whole + int(np.nanargmax(tail))]))
+    index = np.unique(np.concatenate(keep))
+    return x[index], y[index]
+
+
 def delayed(x: np.ndarray, L: int) -> np.ndarray:
     """x(k - L), with x(j < 0) = x(0); as long as x."""
     n = len(x)
@@ -58,8 +81,11 @@ def _same_as(other: str, gap: float) -> str:
 
 def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Path]:
     config = run_config(run_dir)
-    master = rec.read_columns(rec.run_file(run_dir, rec.MASTER))
-    slave = rec.read_columns(rec.run_file(run_dir, rec.SLAVE))
+    # Only the columns drawn: an hour's run has 25 columns of 3.6 million rows.
+    master = rec.read_some(rec.run_file(run_dir, rec.MASTER), ("t", "r", "theta_hat", "occupancy", "state"),
+                           (rec.LATENESS_COLUMN,))
+    slave = rec.read_some(rec.run_file(run_dir, rec.SLAVE),
+                          ("t", "theta_model", "theta_act", "occupancy", "underruns", "state"), (rec.LATENESS_COLUMN,))
     n = min(len(master["r"]), len(slave["theta_act"]))
     if n == 0:
         raise rec.BadRunFile(f"{run_dir} has no ticks to plot")
@@ -80,21 +106,26 @@ def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Pat
     act_vs_model = _agreement(theta_act, theta_model)
     fig, axes = plt.subplots(2, 1, figsize=(10, 8))
     window = zoom or _zoom_window(t, r, delay_s)
+    inside = (t >= window[0]) & (t <= window[1])
     for ax, label in zip(axes, ("(a)", "(b) zoom")):
-        ax.plot(t, r, color="0.6", lw=1.0, label="r, the master's reference")
-        ax.plot(t, delayed(r, L), color="0.6", lw=1.0, ls="--", label=f"r delayed by L_c = {delay_s:g} s")
-        ax.plot(t, theta_hat, color="tab:purple", lw=1.0, ls="-.", label="x̂, the master's estimate of the slave model")
-        ax.plot(t, ideal_delayed, color="tab:green", lw=2.4, alpha=0.5, label="ideal closed loop, delayed by L_c")
-        ax.plot(t, theta_model, color="tab:orange", lw=1.2, ls=(0, (6, 3)),
-                label="θ slave model" + _same_as("ideal", model_vs_ideal))
-        ax.plot(t, theta_act, color="tab:blue", lw=1.0, ls=(0, (1, 2)) if act_vs_model < COINCIDE_RAD else "-",
-                label="θ slave actual" + _same_as("model", act_vs_model))
+        sel = inside if label.startswith("(b)") else slice(None)
+
+        def line(y, **style):
+            ax.plot(*thin(t[sel], y[sel]), **style)
+
+        line(r, color="0.6", lw=1.0, label="r, the master's reference")
+        line(delayed(r, L), color="0.6", lw=1.0, ls="--", label=f"r delayed by L_c = {delay_s:g} s")
+        line(theta_hat, color="tab:purple", lw=1.0, ls="-.", label="x̂, the master's estimate of the slave model")
+        line(ideal_delayed, color="tab:green", lw=2.4, alpha=0.5, label="ideal closed loop, delayed by L_c")
+        line(theta_model, color="tab:orange", lw=1.2, ls=(0, (6, 3)),
+             label="θ slave model" + _same_as("ideal", model_vs_ideal))
+        line(theta_act, color="tab:blue", lw=1.0, ls=(0, (1, 2)) if act_vs_model < COINCIDE_RAD else "-",
+             label="θ slave actual" + _same_as("model", act_vs_model))
         ax.set_ylabel("angle (rad)")
         ax.set_xlabel("time (s)")
         ax.set_title(f"{label} {title}", fontsize=10, loc="left")
         ax.grid(alpha=0.3)
     axes[1].set_xlim(*window)
-    inside = (t >= window[0]) & (t <= window[1])
     if inside.any():
         shown = np.concatenate([r[inside], theta_act[inside], theta_hat[inside]])
         pad = 0.05 * max(float(np.ptp(shown)), 1e-9)
@@ -110,7 +141,7 @@ def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Pat
                                ("θ_act − θ_ideal(k−L_c)", "θ_act − r(k−L_c)", "θ_act − θ_model")):
         e = errors[name]
         rms = f"RMS {float(np.sqrt(np.mean(e * e))):.3e} rad" if len(e) else "not measured"
-        ax.plot(te, e, lw=0.8)
+        ax.plot(*thin(te, e), lw=0.8)
         ax.set_ylabel("rad")
         ax.set_xlabel("time (s)")
         ax.set_title(f"{name}: {label}   {rms}", fontsize=10, loc="left")
@@ -122,27 +153,28 @@ def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Pat
     out.append(_save(fig, run_dir / "errors.png"))
 
     fig, axes = plt.subplots(2, 1, figsize=(11, 7), sharex=True)
-    fates = rec.read_columns(rec.run_file(run_dir, rec.NETEM))
+    fates = rec.read_columns(rec.run_file(run_dir, rec.NETEM),
+                             ("direction", "outcome", "arrival_ns", "scheduled_ns", "released_ns"))
     if len(fates.get("direction", ())):
         for direction, color in (("master_to_slave", "tab:blue"), ("slave_to_master", "tab:red")):
             sel = fates["direction"] == direction
             ok = sel & np.isin(fates["outcome"], RELEASED)
             lost = sel & np.isin(fates["outcome"], ("lost", "dropped"))
-            axes[0].plot(fates["arrival_ns"][ok] / 1e9,
-                         (fates["released_ns"][ok] - fates["arrival_ns"][ok]) / 1e6,
+            axes[0].plot(*thin(fates["arrival_ns"][ok] / 1e9,
+                               (fates["released_ns"][ok] - fates["arrival_ns"][ok]) / 1e6),
                          ".", ms=1.0, color=color, alpha=0.5, label=f"{direction} delay")
             if lost.any():
-                axes[0].plot(fates["arrival_ns"][lost] / 1e9, np.zeros(int(lost.sum())), "x",
+                axes[0].plot(*thin(fates["arrival_ns"][lost] / 1e9, np.zeros(int(lost.sum()))), "x",
                              ms=3, color=color, label=f"{direction} lost (at 0)")
     axes[0].axhline(config.regulator.control_delay_ms, color="k", lw=0.8, ls="--",
                     label=f"regulated delay, {config.regulator.control_delay_ms:g} ms")
     axes[0].set_ylabel("network delay (ms)")
     axes[0].set_title("per-packet delay (netem fates)", fontsize=10, loc="left")
-    axes[1].plot(slave["t"], slave["occupancy"], lw=0.8, label="slave regulator (u)")
-    axes[1].plot(master["t"], master["occupancy"], lw=0.8, label="master regulator (feedback)")
+    axes[1].plot(*thin(slave["t"], slave["occupancy"]), lw=0.8, label="slave regulator (u)")
+    axes[1].plot(*thin(master["t"], master["occupancy"]), lw=0.8, label="master regulator (feedback)")
     under = np.nonzero(np.diff(slave["underruns"]) > 0)[0]
     if len(under):
-        axes[1].plot(slave["t"][under], np.zeros(len(under)), "|", color="tab:red", label="slave underrun")
+        axes[1].plot(*thin(slave["t"][under], np.zeros(len(under))), "|", color="tab:red", label="slave underrun")
     axes[1].set_ylabel("samples buffered")
     axes[1].set_title("delay regulator occupancy", fontsize=10, loc="left")
     for ax in axes:
@@ -168,11 +200,15 @@ def _lateness_figure(run_dir: Path, master, slave, fates, title: str) -> Path:
     for label, t, late in series:
         if not len(late):
             continue
-        axes[0].plot(t, np.maximum(late, LOG_FLOOR_US), ".", ms=1.0, alpha=0.5, label=label)
+        axes[0].plot(*thin(t, np.maximum(late, LOG_FLOOR_US)), ".", ms=1.0, alpha=0.5, label=label)
         p50, p99 = np.percentile(late, [50, 99])
         values = np.sort(np.maximum(late, LOG_FLOOR_US))
-        axes[1].plot(values, 1.0 - np.arange(len(values)) / len(values),
-                     label=f"{label}: p50 {p50:.0f} µs, p99 {p99:.0f} µs")
+        # The tail's CCDF at log-spaced ranks from the top: every point of the tail, few of the bulk.
+        ranks = np.unique(np.concatenate([np.arange(min(len(values), MAX_BINS)),
+                                          np.geomspace(1, len(values), MAX_BINS).astype(int) - 1]))
+        ranks = ranks[ranks < len(values)]
+        at = len(values) - 1 - ranks
+        axes[1].plot(values[at], 1.0 - at / len(values), label=f"{label}: p50 {p50:.0f} µs, p99 {p99:.0f} µs")
     axes[0].set_yscale("log")
     axes[0].set_ylabel(f"lateness (µs; 0 drawn at {LOG_FLOOR_US:g})")
     axes[0].set_xlabel("time (s)")

@@ -52,6 +52,25 @@ def test_report_prints_a_table_and_json(sim_run: Path):
     assert summary["mtc_rms_rad"] == stored["mtc_rms_rad"]
 
 
+def test_a_long_line_is_thinned_to_its_bins_extremes():
+    import numpy as np
+
+    from telemu.plot import thin
+
+    x = np.arange(1_000_003, dtype=float)
+    y = np.sin(x / 5000.0) + (x == 123_457) * 7.0  # one spike among a million points
+    tx, ty = thin(x, y, bins=1000)
+    assert len(tx) <= 2 * 1000 + 2 and np.all(np.diff(tx) > 0)
+    assert ty.max() == y.max() and ty.min() == y.min() and 123_457.0 in tx
+    size = -(-len(x) // 1000)
+    for b in (0, 17, 999):  # every bin keeps its own lowest and highest point
+        chunk = y[b * size:(b + 1) * size]
+        inside = ty[(tx >= b * size) & (tx < (b + 1) * size)]
+        assert inside.max() == chunk.max() and inside.min() == chunk.min()
+    short = np.arange(10.0)
+    assert thin(short, short)[0] is not None and len(thin(short, short)[0]) == 10
+
+
 def test_plot_draws_the_figures(sim_run: Path):
     done = telemu("plot", str(sim_run))
     assert done.returncode == 0, done.stderr
