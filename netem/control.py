@@ -37,6 +37,7 @@ from common import auth
 from common.config_files import merge
 from common.schema import ConfigError, build, to_table
 from netem.config import LinkConfig
+from netem.dist_tables import without_files
 from netem.pair import NetemPair
 
 MAX_REQUEST_BYTES = 1400
@@ -138,6 +139,10 @@ class ControlEndpoint:
             merged = self._from_tc_line(change, key)
         else:
             merged = merge(current, change)
+        with without_files():
+            return self._apply(link, current, merged, key)
+
+    def _apply(self, link, current: dict[str, Any], merged: dict[str, Any], key: str) -> dict[str, Any]:
         delay = merged.get("delay")
         if delay == current.get("delay"):
             # The delay model is unchanged: keep the object (a trace keeps what it read).

@@ -4,14 +4,17 @@ measured delays (docs/netem.md).
 A table is up to 65 536 signed 16-bit entries, an inverse CDF in units of
 1/NETEM_DIST_SCALE standard deviations: the kernel picks entry
 `draw % size` and delays by mu + sigma * t / 8192. iproute2 ships
-`normal`, `pareto`, `paretonormal` and `experimental`; the first three are
-generated here from their definitions, exactly as iproute2's
-netem/normal.c, pareto.c and paretonormal.c build them (a test holds them
-to the system's files). `make_table` is iproute2's netem/maketable.c.
+`normal`, `pareto`, `paretonormal` and `experimental`. A name is looked up
+as tc looks it up; where iproute2 is not installed the first three are
+generated from their definitions, exactly as iproute2's netem/normal.c,
+pareto.c and paretonormal.c build them (a test holds them to the system's
+files). `make_table` is iproute2's netem/maketable.c.
 """
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import functools
 import math
 from pathlib import Path
@@ -117,11 +120,30 @@ def find(name: str, directory: str = "") -> Path | None:
     return None
 
 
+_FILES = contextvars.ContextVar("dist_tables_files", default=True)
+
+
+@contextlib.contextmanager
+def without_files():
+    """Within: no table is read from a file (a running netem reads none); the standard names
+    are generated, and any other name is an error."""
+    token = _FILES.set(False)
+    try:
+        yield
+    finally:
+        _FILES.reset(token)
+
+
 def load(name: str, directory: str = "") -> np.ndarray:
-    """Table `name`: generated for the standard names, else read (once, from a regular file)."""
-    if name in GENERATED:
-        return generate(name)
+    """Table `name`, as tc finds it: NAME.dist in `directory` or iproute2's directories (read
+    once, from a regular file); failing that, a standard table generated as iproute2 builds it."""
+    if not _FILES.get():
+        if name in GENERATED:
+            return generate(name)
+        raise ValueError(f"a running netem reads no file: use {', '.join(GENERATED)}, or name {name} at start-up")
     path = find(name, directory)
+    if path is None and name in GENERATED:
+        return generate(name)
     if path is None:
         where = ", ".join(([directory] if directory else []) + list(SYSTEM_DIRS))
         raise ValueError(f"no table {name}.dist in {where}")

@@ -21,7 +21,8 @@ from netem.models import MAX_DELAY_MS, DelayModel, DelayProcess, LossModel, Loss
 from netem.tc_random import INT32_MAX, NETEM_DIST_SCALE, CRandom, draw_u32, happens, percent_u32, tabledist
 
 DISTRIBUTIONS = ("uniform", *dist_tables.GENERATED)
-"""The names that need no file: uniform (no table, tc's default) and the generated tables."""
+"""The names that need no file: uniform (no table, tc's default) and the tables that can be
+generated (live control uses nothing else)."""
 
 
 def _check_pct(model, *names: str) -> None:

@@ -210,6 +210,19 @@ def test_maketable_builds_what_normal_samples_imply_and_the_file_reads_back(tmp_
     assert len(link.delay.table) == 4096
 
 
+def test_a_name_is_looked_up_as_tc_does_and_live_control_reads_no_file(tmp_path):
+    mine = dist_tables.generate("pareto")[::-1].copy()  # a "normal.dist" of one's own
+    (tmp_path / "normal.dist").write_text(dist_tables.format_table(mine, "normal"))
+    assert np.array_equal(TcDelay(50.0, 5.0, 0.0, "normal", str(tmp_path)).table, mine)  # table_dir first
+    # Without one: iproute2's file where installed, else generated; the two are the same table.
+    assert np.array_equal(link_of("delay 50ms 5ms distribution normal").delay.table, dist_tables.generate("normal"))
+    with dist_tables.without_files():
+        assert np.array_equal(TcDelay(50.0, 5.0, 0.0, "normal", str(tmp_path)).table,
+                              dist_tables.generate("normal"))
+        with pytest.raises(ValueError, match="reads no file"):
+            dist_tables.load("experimental")
+
+
 def test_a_table_file_is_read_safely():
     with pytest.raises(ConfigError, match="not an integer") as e:
         link_of("delay 50ms 5ms distribution /etc/passwd")
