@@ -177,7 +177,7 @@ def row_groups(path: Path, names: Sequence[str] | None, bad: type[Exception]) ->
         import pyarrow as pa
         import pyarrow.parquet as pq
     except ImportError:
-        raise bad(f"{path} is a Parquet file; reading it {available()[6:]}") from None
+        raise bad(f"{path} is a Parquet file, and reading it {available()}") from None
     # The system allocator gives decoded pages back; pyarrow's default (mimalloc) keeps them,
     # which nearly doubled the peak memory of `telemu report` on a long run.
     pa.set_memory_pool(pa.system_memory_pool())
@@ -216,22 +216,10 @@ def row_groups(path: Path, names: Sequence[str] | None, bad: type[Exception]) ->
 def read_columns(path: Path, names: Sequence[str] | None, bad: type[Exception]) -> dict[str, np.ndarray]:
     """Columns of a Parquet run file, as common/recording.read_columns gives a CSV's: numbers as
     float64 (exact: every int telemu writes is below 2^53), text as object arrays of a few
-    distinct strings. Streamed a row group at a time into arrays made once at their full size."""
-    out: dict[str, np.ndarray] = {}
-    at = 0
+    distinct strings. Streamed a row group at a time: memory follows the rows really decoded,
+    never the count a (possibly edited) footer claims."""
+    parts: dict[str, list[np.ndarray]] = {}
     for group in row_groups(path, names, bad):
-        if not out:
-            n = _rows(path)
-            out = {name: np.empty(n, dtype=object if v.dtype == object else np.float64) for name, v in group.items()}
-        rows = 0
         for name, values in group.items():
-            rows = len(values)
-            out[name][at:at + rows] = values
-        at += rows
-    return {name: column[:at] for name, column in out.items()}
-
-
-def _rows(path: Path) -> int:
-    import pyarrow.parquet as pq
-
-    return pq.ParquetFile(path).metadata.num_rows
+            parts.setdefault(name, []).append(values if values.dtype == object else values.astype(np.float64))
+    return {name: np.concatenate(chunks) if len(chunks) > 1 else chunks[0] for name, chunks in parts.items()}

@@ -158,7 +158,6 @@ class ControlEndpoint:
     @staticmethod
     def _from_tc_line(change: dict[str, Any], key: str) -> dict[str, Any]:
         from netem.tc import parse_line
-        from netem.tc_models import DISTRIBUTIONS
 
         if set(change) != {"tc"}:
             raise ValueError("tc stands for the whole direction; send it alone")
@@ -167,10 +166,7 @@ class ControlEndpoint:
         parsed = parse_line(change["tc"], f"{key}.tc")
         if "seed" in parsed:
             raise ValueError("the seed cannot change while running")
-        if parsed["delay"].get("distribution", "uniform") not in DISTRIBUTIONS:
-            raise ValueError(f"a running netem reads no file: use {', '.join(DISTRIBUTIONS)}, "
-                             "or name the table at start-up")
-        return parsed
+        return parsed  # its tables are generated, never read: `_set` builds it without_files()
 
     def describe(self) -> dict[str, Any]:
         stats = self.pair.stats()

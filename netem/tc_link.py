@@ -141,7 +141,9 @@ class Slots:
         else:
             lo, hi = round(s.min_ms * 1e6), round(s.max_ms * 1e6)
             gap = lo + ((draw_u32(rng) * (hi - lo)) >> 32)
-        self.next_ns = now_ns + gap
+        from netem.tc_models import MAX_DELAY_NS
+
+        self.next_ns = now_ns + min(gap, MAX_DELAY_NS)
         self.packets_left = s.packets or (1 << 62)
         self.bytes_left = s.bytes or (1 << 62)
 

@@ -18,11 +18,11 @@ import numpy as np
 from common.schema import FieldError, require, require_in
 from netem import dist_tables
 from netem.models import MAX_DELAY_MS, DelayModel, DelayProcess, LossModel, LossProcess
-from netem.tc_random import INT32_MAX, NETEM_DIST_SCALE, CRandom, draw_u32, happens, percent_u32, tabledist
+from netem.tc_random import INT32_MAX, CRandom, draw_u32, happens, percent_u32, tabledist
 
-DISTRIBUTIONS = ("uniform", *dist_tables.GENERATED)
-"""The names that need no file: uniform (no table, tc's default) and the tables that can be
-generated (live control uses nothing else)."""
+MAX_DELAY_NS = round(MAX_DELAY_MS * 1e6)
+"""A drawn delay beyond MAX_DELAY_MS (a long tail over a long delay) is clamped to it, as in
+netem/models.py."""
 
 
 def _check_pct(model, *names: str) -> None:
@@ -72,11 +72,12 @@ class TcDelay(DelayModel):
     def floor_ms(self) -> float:
         mu, sigma = round(self.delay_ms * 1e6), round(self.jitter_ms * 1e6)
         if sigma == 0:
-            return mu / 1e6
-        if self.table is None:
-            return max(0, mu - sigma) / 1e6
-        # tabledist grows with the entry, so the smallest entry gives the shortest delay.
-        return max(0, tabledist(mu, sigma, int(np.argmin(self.table)), self.table)) / 1e6
+            low = mu
+        elif self.table is None:
+            low = mu - sigma
+        else:  # tabledist grows with the entry, so the smallest entry gives the shortest delay
+            low = tabledist(mu, sigma, int(np.argmin(self.table)), self.table)
+        return min(max(0, low), MAX_DELAY_NS) / 1e6
 
 
 class _TcDelayProcess(DelayProcess):
@@ -89,10 +90,10 @@ class _TcDelayProcess(DelayProcess):
 
     def sample_ns(self, rng: np.random.Generator) -> int:
         if self.sigma == 0:
-            return self.mu
+            return min(self.mu, MAX_DELAY_NS)
         if self.source is None:
             self.source = CRandom(self.correlation_pct, rng)
-        return max(0, tabledist(self.mu, self.sigma, self.source.next(rng), self.table))
+        return min(max(0, tabledist(self.mu, self.sigma, self.source.next(rng), self.table)), MAX_DELAY_NS)
 
     def sample(self, rng: np.random.Generator) -> float:
         return self.sample_ns(rng) / 1e9
@@ -230,5 +231,3 @@ class _TcGemodelProcess(LossProcess):
             self.bad = False
         return draw_u32(rng) > self.a3
 
-
-__all__ = ["DISTRIBUTIONS", "NETEM_DIST_SCALE", "TcDelay", "TcGemodelLoss", "TcRandomLoss", "TcStateLoss"]

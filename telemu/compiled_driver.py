@@ -35,7 +35,7 @@ from netem.models import (MAX_DELAY_MS, BernoulliLoss, ConstantDelay, GilbertEll
 from slave.core import SlaveRow
 from telemu.config import Config
 from telemu.summary import summarize
-from telemu.virtual_driver import MemorySink, sessions_for
+from telemu.virtual_driver import MemorySink, RecordsByName, sessions_for
 
 STATUSES = (Status.OK.value, Status.DUPLICATE.value, Status.IMPLAUSIBLE.value, Status.NOT_FRESH.value,
             *(r.value for r in Reason))
@@ -225,7 +225,7 @@ _CORRUPTION: np.ndarray | None = None
 
 
 @dataclass
-class CompiledRun:
+class CompiledRun(RecordsByName):
     """A virtual run made by the kernel, as arrays; the interface of VirtualRun
     (telemu/virtual_driver.py), with the records built only when asked for."""
 
@@ -248,22 +248,6 @@ class CompiledRun:
             self._memory = MemorySink()
             self.into(self._memory)
         return self._memory
-
-    @property
-    def master_rows(self) -> list[MasterRow]:
-        return self.sink.master_rows
-
-    @property
-    def slave_rows(self) -> list[SlaveRow]:
-        return self.sink.slave_rows
-
-    @property
-    def fates(self) -> dict[str, list[Fate]]:
-        return self.sink.fate_rows
-
-    @property
-    def arrivals(self) -> dict[str, list[Arrival]]:
-        return self.sink.arrival_rows
 
     def record_columns(self, lists: bool = True) -> dict[str, list[Any]]:
         """Each file's columns in its record's field order: "master", "slave", the two

@@ -396,6 +396,16 @@ def arm_step(arm, actual, load, table, h, substeps, u, t):
 
 
 @numba.njit(cache=True)
+def watchdog(underrun, missing, limit):
+    """A playout's event for the state machine, and the run of missing samples it extends
+    (common/states.py's Watchdog): FRESH, MISSING, or EXPIRED after `limit` in a row."""
+    if not underrun:
+        return 0, FRESH
+    missing += 1
+    return missing, EXPIRED if missing >= limit else MISSING
+
+
+@numba.njit(cache=True)
 def fire(state, event, slave):
     """The transition tables of common/states.py."""
     if event == FRESH:
@@ -566,12 +576,7 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, ctl, sl, c
                 z, z_dot = 0.0, 0.0
         played, underrun = play(ris[0], cell_seqs[0], cell_values[0], owns[0], misseds[0], helds[0], k, L_c,
                                 fixed)
-        if not underrun:
-            s_missing = 0
-            event = FRESH
-        else:
-            s_missing += 1
-            event = EXPIRED if s_missing >= wd_c else MISSING
+        s_missing, event = watchdog(underrun, s_missing, wd_c)
         if not valid:
             event = INVALID
         new = fire(s_state, event, True)
@@ -610,12 +615,7 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, ctl, sl, c
         # the master's tick (master/core.py)
         played, underrun = play(ris[1], cell_seqs[1], cell_values[1], owns[1], misseds[1], helds[1], k, L_f,
                                 fixed)
-        if not underrun:
-            m_missing = 0
-            event = FRESH
-        else:
-            m_missing += 1
-            event = EXPIRED if m_missing >= wd_f else MISSING
+        m_missing, event = watchdog(underrun, m_missing, wd_f)
         new = fire(m_state, event, False)
         if new != m_state:
             m_changes += 1

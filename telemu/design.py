@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.plant import ArmParams, zoh
+from common.process import StartupError
 from telemu.config import Config
 
 Poly = np.ndarray
@@ -161,11 +162,19 @@ def eq11_gains(nominal: ArmParams, round_trip_s: float, ns: float) -> tuple[floa
     return factor * nominal.B / nominal.Kt, factor * nominal.J / nominal.Kt
 
 
+MAX_ROUND_TRIP_TICKS = 2000
+"""The closed-loop polynomial has a degree of about the round trip in ticks, and its roots take
+time with the cube of it: 2000 ticks (2 s at 1 ms; the paper's is 800) take about 15 s here."""
+
+
 def loops(config: Config) -> list[Margins]:
     """Every loop of `config` that has a linear model, analysed."""
     T = config.T
     nominal = config.plant.params
     N = config.round_trip_ticks
+    if N > MAX_ROUND_TRIP_TICKS:
+        raise StartupError("regulator", f"telemu design analyses round trips of up to {MAX_ROUND_TRIP_TICKS} "
+                                        f"ticks; this config's is {N}")
     m = config.master
     P = plant(nominal, T)
     C = pid(m.pid.kp, m.pid.ki, m.pid.kd, T)

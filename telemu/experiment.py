@@ -139,10 +139,14 @@ class Results:
         self.axes = list(axes)
         self.rows: dict[tuple[str, ...], dict[str, Any]] = {}
         if self.path.is_file():
-            with open(self.path, newline="") as f:
-                for row in csv.DictReader(f):
-                    key = (row["config"], *(row[a.key] for a in self.axes), row["seed"])
-                    self.rows[key] = row
+            try:
+                with open(self.path, newline="") as f:
+                    for row in csv.DictReader(f):
+                        key = (row["config"], *(row[a.key] for a in self.axes), row["seed"])
+                        self.rows[key] = row
+            except (KeyError, TypeError, csv.Error, UnicodeDecodeError, OSError):
+                raise StartupError("--out", f"{self.path} is not a results file this sweep wrote; "
+                                            "add --force to start again") from None
 
     def done(self, scenario: Scenario) -> bool:
         return scenario.key in self.rows
@@ -232,7 +236,7 @@ def dask_results(address: str, todo: Sequence[Scenario], engine: str) -> Iterabl
             futures = client.map(run_chunk, jobs, engine=engine, pure=False)
             for future in as_completed(futures):
                 yield from future.result()
-    except OSError as e:
+    except (OSError, ValueError) as e:  # unreachable, timed out, or not an address Dask reads
         raise StartupError("--scheduler", f"cannot reach the Dask scheduler {address}: {e}") from None
     finally:
         if cluster is not None:

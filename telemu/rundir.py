@@ -14,10 +14,10 @@ from typing import Any
 import numpy as np
 
 from common import recording as rec
-from common.parquet_log import column_types
 from common.config_files import to_toml
 from common.directions import DIRECTIONS
 from common.endpoint import Arrival
+from common.parquet_log import row_groups
 from common.process import StartupError, check_writable, say
 from common.states import State
 from master.core import MasterRow
@@ -141,8 +141,9 @@ class RunDirSink:
                 part.readline()  # its header line
                 shutil.copyfileobj(part, into)
         else:
-            columns = rec.read_columns(rest.path)
-            whole.write_columns([_as_record_values(columns[c], t) for c, t in column_types(Fate)])
+            # The second direction's row groups, in their own types (no float round trip).
+            for group in row_groups(rest.path, Fate._fields, rec.BadRunFile):
+                whole.write_columns([group[c] for c in Fate._fields])
             whole.close()
         rest.path.unlink()
 
@@ -186,11 +187,6 @@ def simulate_into(run_dir: Path, config: Config, mode: str = "sim", run=None, en
     summary = result.summary()
     rec.write_json(run_dir / rec.SUMMARY_JSON, summary)
     return result, summary
-
-
-def _as_record_values(column: np.ndarray, kind: type) -> list[Any]:
-    """A column read back from a run file, as the record's own type."""
-    return column.astype(np.int64).tolist() if kind is int else column.tolist()
 
 
 COMPILED_FILES = ((rec.SLAVE, SlaveRow, ("slave",)), (rec.MASTER, MasterRow, ("master",)),

@@ -83,22 +83,11 @@ class MemorySink:
         return out
 
 
-@dataclass
-class VirtualRun:
-    config: Config
-    master: MasterCore
-    slave: SlaveCore
-    netem: NetemPair | None
-    """None in a replay."""
-    sink: Any
-    sessions: dict[str, int] = field(default_factory=dict)
-    ticks: int = 0
-    """Slave ticks run."""
-    mismatches: list[str] = field(default_factory=list)
-    """Replay only: the first few arrivals whose fate differs from the recorded one."""
-    mismatch_count: int = 0
+class RecordsByName:
+    """Every record of a run whose `sink` is a MemorySink, by name."""
 
-    # With a MemorySink (the default), every record by name:
+    sink: Any
+
     @property
     def master_rows(self) -> list[MasterRow]:
         return self.sink.master_rows
@@ -114,6 +103,22 @@ class VirtualRun:
     @property
     def arrivals(self) -> dict[str, list[Arrival]]:
         return self.sink.arrival_rows
+
+
+@dataclass
+class VirtualRun(RecordsByName):
+    config: Config
+    master: MasterCore
+    slave: SlaveCore
+    netem: NetemPair | None
+    """None in a replay."""
+    sink: Any
+    sessions: dict[str, int] = field(default_factory=dict)
+    ticks: int = 0
+    """Slave ticks run."""
+    mismatches: list[str] = field(default_factory=list)
+    """Replay only: the first few arrivals whose fate differs from the recorded one."""
+    mismatch_count: int = 0
 
     def columns(self, name: str) -> dict[str, np.ndarray]:
         return self.sink.columns(name)

@@ -92,3 +92,10 @@ def test_the_predicted_boundary_is_where_virtual_time_runs_turn_unstable():
     assert predicted == [True, True, False, False]
     ran = batch.run_batch(configs, workers=2)
     assert [r.unstable == "" for r in ran.results] == predicted
+
+
+def test_a_round_trip_too_long_to_analyse_is_refused_naming_the_section(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "telemu.cli", "design", "--set", "regulator.cells=8192",
+                           "--set", "regulator.control_delay_ms=3000", "--set", "regulator.feedback_delay_ms=3000",
+                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "regulator" in done.stderr and "2000 ticks" in done.stderr

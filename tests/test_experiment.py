@@ -140,3 +140,13 @@ def test_a_bad_axis_stops_the_sweep_before_anything_runs(tmp_path):
                            "--out", str(tmp_path / "x")], capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "slave.mtc.k" in done.stderr
     assert not (tmp_path / "x" / ex.RESULTS_CSV).exists()
+
+
+def test_a_results_file_that_is_not_a_sweeps_is_refused_in_one_line(tmp_path):
+    out = tmp_path / "sweep"
+    args = ["sweep", "--vary", "slave.mtc.k=200,1000", "--duration", "1", "--out", str(out)]
+    telemu(*args)
+    (out / ex.RESULTS_CSV).write_text("who,what\n1,2\n")
+    done = subprocess.run([sys.executable, "-m", "telemu.cli", *args], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "not a results file this sweep wrote" in done.stderr
+    assert "Traceback" not in done.stderr
