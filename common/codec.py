@@ -6,6 +6,9 @@ docs/protocol.md:
     header   24 bytes  version u8, kind u8, flags u8, count u8,
                        session u32, seq u64, send_time_ns i64
     samples  count * width float64, newest first (sample seq, seq-1, ...)
+    schedule 16 bytes  tick i64, a u32, b u32, only if FLAG_SCHEDULE (the
+                       adaptive regulator's announcement or report,
+                       common/adaptive.py)
     crc      4 bytes   CRC-32 of everything before it
     tag      16 bytes  truncated HMAC-SHA256 of everything before it,
                        only if FLAG_TAG
@@ -35,10 +38,13 @@ TAG_BYTES = 16
 
 FLAG_TAG = 0x02
 """Bit 0 carried the slave's actual state in version 1; it is now refused."""
-_KNOWN_FLAGS = FLAG_TAG
+FLAG_SCHEDULE = 0x04
+"""A schedule block follows the samples; only regulator.mode = "adaptive" sends one."""
+_KNOWN_FLAGS = FLAG_TAG | FLAG_SCHEDULE
 
 HEADER = struct.Struct("<BBBBIQq")
 CRC = struct.Struct("<I")
+SCHEDULE = struct.Struct("<qII")
 
 
 class Kind(enum.IntEnum):
@@ -81,6 +87,8 @@ class Datagram(NamedTuple):
     """Sender's clock at send, ns since the run's epoch."""
     samples: tuple[float, ...]
     """Flat, newest first: u's for control, (theta, omega) pairs for feedback."""
+    schedule: tuple[int, int, int] | None = None
+    """The schedule block (tick, a, b), if the datagram carries one."""
 
     @property
     def n_samples(self) -> int:
@@ -97,6 +105,7 @@ def encode(
     send_time_ns: int,
     samples: Sequence[float],
     key: bytes | None = None,
+    schedule: tuple[int, int, int] | None = None,
 ) -> bytes:
     """Encode one datagram. `samples` is flat and newest first."""
     width = SAMPLE_WIDTH[kind]
@@ -104,9 +113,11 @@ def encode(
     count = n_values // width
     if count * width != n_values or not 1 <= count <= MAX_SAMPLES:
         raise ValueError(f"{n_values} values is not 1..{MAX_SAMPLES} samples of width {width}")
-    flags = FLAG_TAG if key else 0
+    flags = (FLAG_TAG if key else 0) | (FLAG_SCHEDULE if schedule is not None else 0)
     body = HEADER.pack(VERSION, kind, flags, count, session, seq, send_time_ns)
     body += _SAMPLE_STRUCTS[n_values].pack(*samples)
+    if schedule is not None:
+        body += SCHEDULE.pack(*schedule)
     body += CRC.pack(zlib.crc32(body))
     if key:
         body += _tag(key, body)
@@ -142,6 +153,9 @@ def decode(data: bytes, key: bytes | None = None) -> Datagram | Rejection:
     samples = values.unpack_from(data, HEADER.size)
     if not _all_finite(samples):
         return Rejection(Reason.NON_FINITE)
+    if flags & FLAG_SCHEDULE:
+        return Datagram(kind, session, seq, send_time_ns, samples,
+                        SCHEDULE.unpack_from(data, crc_at - SCHEDULE.size))
     return Datagram(kind, session, seq, send_time_ns, samples)
 
 
@@ -149,10 +163,10 @@ def _make_layouts() -> dict[tuple[int, int, int, int], tuple]:
     """Every valid (version, kind, flags, count): what follows the header, and where."""
     layouts = {}
     for kind in Kind:
-        for flags in (0, FLAG_TAG):
+        for flags in (0, FLAG_TAG, FLAG_SCHEDULE, FLAG_TAG | FLAG_SCHEDULE):
             for count in range(1, MAX_SAMPLES + 1):
                 n_values = count * SAMPLE_WIDTH[kind]
-                crc_at = HEADER.size + 8 * n_values
+                crc_at = HEADER.size + 8 * n_values + (SCHEDULE.size if flags & FLAG_SCHEDULE else 0)
                 size = crc_at + CRC.size + (TAG_BYTES if flags & FLAG_TAG else 0)
                 layouts[(VERSION, int(kind), flags, count)] = (
                     kind, _SAMPLE_STRUCTS[n_values], crc_at, size)

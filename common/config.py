@@ -104,13 +104,43 @@ class PlantConfig:
 
 
 @dataclass(frozen=True)
+class AdaptiveConfig:
+    """regulator.mode = "adaptive" (docs/adaptive.md): how L follows the measured delays."""
+
+    quantile: float = 0.995
+    """The share of samples that must be available in time."""
+    margin_ms: float = 50.0
+    """Added to the measured quantile before rounding up to a step."""
+    step_ms: float = 50.0
+    """L moves in whole steps of this."""
+    max_ms: float = 1000.0
+    """L never exceeds this (it never goes below the configured control/feedback delay)."""
+    window_ms: float = 5000.0
+    """The availability delays of this many ticks' samples are measured."""
+    lower_after_ms: float = 10_000.0
+    """L is lowered only after its need has stayed below it this long."""
+    lead_ms: float = 100.0
+    """A switch takes effect this long after the larger L_c could deliver its announcement."""
+    decide_every_ms: float = 100.0
+
+    def check(self) -> None:
+        require(0.5 <= self.quantile <= 1.0, "quantile", "must be in [0.5, 1]")
+        for name in ("margin_ms", "lead_ms"):
+            require(0 <= getattr(self, name) <= MAX_WINDOW_MS, name, f"must be in [0, {MAX_WINDOW_MS:g}] ms")
+        for name in ("step_ms", "max_ms", "window_ms", "lower_after_ms", "decide_every_ms"):
+            require(0 < getattr(self, name) <= MAX_WINDOW_MS, name, f"must be in (0, {MAX_WINDOW_MS:g}] ms")
+
+
+@dataclass(frozen=True)
 class RegulatorConfig:
     control_delay_ms: float = 400.0
     """L_c: the regulated delay of u, master to slave, ms."""
     feedback_delay_ms: float = 400.0
     """L_f: the regulated delay of the feedback, slave to master, ms."""
     cells: int = 1024
-    mode: Literal["fixed", "threshold", "latest"] = "fixed"
+    mode: Literal["fixed", "threshold", "latest", "adaptive"] = "fixed"
+    adaptive: AdaptiveConfig | None = None
+    """mode = "adaptive": its tuning (AdaptiveConfig's defaults when not given)."""
     fresh_ms: float = 2000.0
     """A datagram may start a new sender session only if it was sent at most this long
     before it arrived, on the shared epoch (docs/security.md)."""
@@ -118,7 +148,13 @@ class RegulatorConfig:
     """Without a key, a new session may replace the current one only after the current one
     has been silent this long."""
 
+    @property
+    def tuning(self) -> AdaptiveConfig:
+        """The adaptive mode's tuning, defaults filled in."""
+        return self.adaptive or AdaptiveConfig()
+
     def check(self) -> None:
+        require(self.adaptive is None or self.mode == "adaptive", "adaptive", "applies only with mode = 'adaptive'")
         require(2 <= self.cells <= MAX_CELLS, "cells", f"must be in [2, {MAX_CELLS}]")
         for name in ("control_delay_ms", "feedback_delay_ms"):
             require(0 <= getattr(self, name) <= MAX_WINDOW_MS, name, f"must be in [0, {MAX_WINDOW_MS:g}] ms")
@@ -136,6 +172,8 @@ class Inbound:
     mode: str
     fresh_ns: int
     takeover_ns: int
+    window_ticks: int = 0
+    """Adaptive mode: the ticks of samples whose availability is measured; 0 otherwise."""
 
 
 @dataclass(frozen=True)
@@ -161,8 +199,9 @@ class LoopTiming:
 
     def inbound(self, delay_ticks: int) -> Inbound:
         reg = self.regulator
+        window = max(1, round(reg.tuning.window_ms / self.tick_ms)) if reg.mode == "adaptive" else 0
         return Inbound(delay_ticks, reg.cells, reg.mode, round(reg.fresh_ms * 1e6),
-                       round(reg.takeover_ms * 1e6))
+                       round(reg.takeover_ms * 1e6), window)
 
 
 def loop_timing(run: RunConfig, regulator: RegulatorConfig) -> LoopTiming:
@@ -176,5 +215,13 @@ def loop_timing(run: RunConfig, regulator: RegulatorConfig) -> LoopTiming:
             raise ConfigError(f"regulator.{name}",
                               f"must be fewer than regulator.cells={regulator.cells} ticks")
         ticks[name] = round(exact)
+    if regulator.mode == "adaptive":
+        most = regulator.tuning.max_ms / run.tick_ms
+        if most >= regulator.cells:
+            raise ConfigError("regulator.adaptive.max_ms", f"must be fewer than regulator.cells={regulator.cells} ticks")
+        if most < max(ticks.values()):
+            raise ConfigError("regulator.adaptive.max_ms", "must be at least the control and feedback delays")
+        if min(ticks.values()) < 1:
+            raise ConfigError("regulator.control_delay_ms", "adaptive mode needs both delays of at least one tick")
     return LoopTiming(run.tick_ms, run.T, run.T_ns, run.ticks, ticks["control_delay_ms"],
                       ticks["feedback_delay_ms"], regulator)

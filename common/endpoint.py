@@ -21,6 +21,7 @@ from collections import Counter, deque
 from typing import Any, NamedTuple, Protocol, Sequence
 
 from common import codec
+from common.adaptive import AvailabilityWindow
 from common.auth import ReplayWindow
 from common.codec import Kind, Rejection
 from common.config import Inbound
@@ -103,13 +104,24 @@ class Outbox:
         self._values: deque[float] = deque(maxlen=codec.MAX_SAMPLES * codec.SAMPLE_WIDTH[kind])
         self.sent = 0
 
-    def datagram(self, seq: int, now_ns: int, sample: tuple[float, ...]) -> bytes:
-        """Push the sample of tick `seq` and encode the datagram to send."""
+    def datagram(self, seq: int, now_ns: int, sample: tuple[float, ...],
+                 schedule: tuple[int, int, int] | None = None) -> bytes:
+        """Push the sample of tick `seq` and encode the datagram to send (with a schedule block)."""
         values = self._values
         for v in reversed(sample):
             values.appendleft(v)
         self.sent += 1
-        return codec.encode(self.kind, self.session, seq, now_ns, values, self.key)
+        return codec.encode(self.kind, self.session, seq, now_ns, values, self.key, schedule)
+
+
+class ScheduleHandler(Protocol):
+    """What an adaptive core does with a datagram's schedule block (common/adaptive.py)."""
+
+    def valid(self, block: tuple[int, int, int], tick: int) -> bool:
+        """Whether the block's values are in range; nothing changes."""
+
+    def take(self, block: tuple[int, int, int], tick: int) -> None:
+        """Act on a block whose datagram was accepted."""
 
 
 class Inbox:
@@ -137,6 +149,8 @@ class Inbox:
         """Datagrams by status (and by codec rejection reason)."""
         self.resyncs = 0
         self.last_delay_ns = 0
+        self.schedule: ScheduleHandler | None = None
+        """Adaptive mode: every datagram must carry a schedule block, and this takes it."""
 
     def receive(self, data: bytes, tick: int, now_ns: int) -> Arrival:
         """Handle one datagram arriving before receiver tick `tick`; never raises."""
@@ -145,7 +159,7 @@ class Inbox:
             return self._refuse(Arrival(tick, codec.peek_seq(data), -1, d.reason.value, 0))
         if d.kind != self.kind:
             return self._refuse(Arrival(tick, d.seq, d.session, Status.WRONG_KIND, 0))
-        if not self._plausible(d.samples):
+        if not self._plausible(d.samples) or not self._schedule_valid(d.schedule, tick):
             return self._refuse(Arrival(tick, d.seq, d.session, Status.IMPLAUSIBLE, 0))
         if d.session != self.peer_session:
             verdict = self._new_session(d, now_ns)
@@ -158,7 +172,9 @@ class Inbox:
                 return self._refuse(Arrival(tick, d.seq, d.session, status, 0))
         reg = self.regulator
         before = reg.stats.duplicate_packets
-        reg.store(d.seq, d.samples, self.width)
+        reg.store(d.seq, d.samples, self.width, tick)
+        if d.schedule is not None:
+            self.schedule.take(d.schedule, tick)
         self._last_accepted_ns = now_ns
         self.last_delay_ns = now_ns - d.send_time_ns
         status = Status.DUPLICATE if reg.stats.duplicate_packets != before else Status.OK
@@ -168,6 +184,12 @@ class Inbox:
     def _refuse(self, arrival: Arrival) -> Arrival:
         self.counts[arrival.status] += 1
         return arrival
+
+    def _schedule_valid(self, block: tuple[int, int, int] | None, tick: int) -> bool:
+        """A block if and only if this receiver is adaptive, and then one in range."""
+        if self.schedule is None:
+            return block is None
+        return block is not None and self.schedule.valid(block, tick)
 
     def _plausible(self, samples: tuple[float, ...]) -> bool:
         if self.width == 1:
@@ -231,7 +253,8 @@ class EndpointCore:
 
     def __init__(self, inbound_kind: Kind, inbound: Inbound, initial: Any, limits: Sequence[float],
                  transitions: dict, watchdog: int, session: int, key: bytes | None):
-        self.regulator = DelayRegulator(inbound.delay_ticks, initial, inbound.cells, inbound.mode)
+        window = AvailabilityWindow(inbound.window_ticks, inbound.cells) if inbound.window_ticks else None
+        self.regulator = DelayRegulator(inbound.delay_ticks, initial, inbound.cells, inbound.mode, window=window)
         self.inbox = Inbox(inbound_kind, self.regulator, inbound, limits, key)
         outbound = Kind.FEEDBACK if inbound_kind == Kind.CONTROL else Kind.CONTROL
         self.outbox = Outbox(outbound, session, key)
@@ -266,7 +289,18 @@ class EndpointCore:
             "duplicates": inbox.counts[Status.DUPLICATE], "rejected": inbox.rejected(),
             "resyncs": inbox.resyncs, "state_changes": self.machine.transitions,
             "regulator": {f: getattr(reg, f) for f in reg.__dataclass_fields__},
+            **self._switch_stats(),
         }
+
+    def _switch_stats(self) -> dict[str, Any]:
+        """Adaptive mode: the switches this receiver took (docs/adaptive.md); nothing otherwise."""
+        head = self.regulator.playhead
+        if head is None:
+            return {}
+        reg = self.regulator
+        return {"switch_count": head.switch_count, "delay_ticks": head.delay,
+                "held_for_switch": reg.held_for_switch, "skipped_for_switch": reg.skipped_for_switch,
+                "switches": [s._asdict() for s in head.switches]}
 
     def telemetry(self) -> dict[str, Any]:
         reg = self.regulator.stats

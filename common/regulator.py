@@ -15,6 +15,10 @@ depends on when the first packets arrived (see docs/paper-notes.md).
 newest sample received so far, whatever its age, and skips the older ones
 still waiting; a tick with nothing newer holds the last value (an
 underrun). The delay is then the network's, random.
+"adaptive" mode is fixed mode with a delay that changes at announced
+ticks (common/adaptive.py, docs/adaptive.md): a `Playhead` says which sample
+is due, and every sample's availability delay is measured.
+
 Counting consecutive samples, not the span up to the newest sequence id,
 means one far-future id cannot start playout early (docs/security.md).
 
@@ -26,7 +30,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Sequence
 
+from common.adaptive import AvailabilityWindow, Playhead
+
 EMPTY = -1
+MODES = ("fixed", "threshold", "latest", "adaptive")
 
 
 @dataclass
@@ -75,12 +82,19 @@ class DelayRegulator:
     cells: int = 1024
     mode: str = "fixed"
     stats: RegulatorStats = field(default_factory=RegulatorStats)
+    window: AvailabilityWindow | None = None
+    """Adaptive mode: where each sample's availability delay goes."""
 
     def __post_init__(self) -> None:
         if not 0 <= self.delay_ticks < self.cells:
             raise ValueError(f"delay of {self.delay_ticks} ticks needs 0 <= L < cells={self.cells}")
-        if self.mode not in ("fixed", "threshold", "latest"):
+        if self.mode not in MODES:
             raise ValueError(f"unknown regulator mode {self.mode!r}")
+        self.playhead = Playhead(self.delay_ticks) if self.mode == "adaptive" else None
+        self.held_for_switch = 0
+        """Adaptive mode: ticks that held the last value while L was raised (not underruns)."""
+        self.skipped_for_switch = 0
+        """Adaptive mode: samples never played because L was lowered past them."""
         self.reset()
 
     def reset(self) -> None:
@@ -105,11 +119,12 @@ class DelayRegulator:
         """The newest sequence stored (latest mode plays it)."""
         self.stats.occupancy = 0
 
-    def store(self, seq: int, flat: Sequence[float], width: int = 1) -> None:
+    def store(self, seq: int, flat: Sequence[float], width: int = 1, tick: int = 0) -> None:
         """Store a packet carrying the samples of seq, seq-1, ... newest first.
 
         `flat` holds `width` floats per sample; a sample is played as a float
-        when width is 1 and as a tuple otherwise.
+        when width is 1 and as a tuple otherwise. `tick` is the receiver's next
+        tick, from which adaptive mode measures availability.
         """
         st = self.stats
         n = self.cells
@@ -130,10 +145,10 @@ class DelayRegulator:
         if seq >= floor:
             self._own_arrived[slot] = seq
         else:
-            self._count_past(oldest, seq)
+            self._count_past(oldest, seq, tick)
             return
         if oldest < floor:
-            self._count_past(oldest, floor - 1)
+            self._count_past(oldest, floor - 1, tick)
         top = seq
         if seq >= floor + n:
             st.ahead += min(seq - (floor + n) + 1, seq - oldest + 1)
@@ -141,6 +156,7 @@ class DelayRegulator:
         # Every sample up to `known` is stored or past already: only newer ones can be new.
         known = max(self._known, floor - 1)
         cell_seq, cell_value = self._cell_seq, self._cell_value
+        window = self.window
         for s in range(top, max(known, oldest - 1), -1):
             c = s % n
             if cell_seq[c] != s:
@@ -149,6 +165,8 @@ class DelayRegulator:
                 cell_value[c] = flat[i] if width == 1 else flat[i * width:(i + 1) * width]
                 st.stored += 1
                 st.occupancy += 1
+                if window is not None:
+                    window.add(tick - s)
         if top > self._newest:
             self._newest = top
         while known < top and cell_seq[(known + 1) % n] == known + 1:
@@ -181,7 +199,7 @@ class DelayRegulator:
         value = self._held = self._cell_value[c]
         return Playout(value, newest, False)
 
-    def _count_past(self, lo: int, hi: int) -> None:
+    def _count_past(self, lo: int, hi: int, tick: int) -> None:
         """Samples lo..hi arrived after their playout: late if they underran, else stale."""
         late = 0
         missed = self._missed
@@ -189,6 +207,8 @@ class DelayRegulator:
             for s in [s for s in missed if lo <= s <= hi]:
                 missed.discard(s)
                 late += 1
+                if self.window is not None:
+                    self.window.add(tick - s)  # how late it came is what L must grow to
         self.stats.late += late
         self.stats.stale += hi - lo + 1 - late
 
@@ -196,6 +216,8 @@ class DelayRegulator:
         """Play the sample due at receiver tick `tick`."""
         if self.mode == "latest":
             return self._play_latest()
+        if self.playhead is not None:
+            return self._play_scheduled(tick)
         nxt = self._next
         if nxt is None:
             # Threshold mode: start once the buffer spans L samples.
@@ -209,6 +231,32 @@ class DelayRegulator:
                 # Before the sender's first tick: its initial state, not an underrun.
                 return Playout(self._held, -1, False)
             nxt = due
+        return self._play_due(nxt)
+
+    def _play_scheduled(self, tick: int) -> Playout:
+        """Adaptive mode: the playhead's sample; the ones a lowered L jumps over are dropped."""
+        before = self.delay_ticks
+        due = self.playhead.due(tick)
+        self.delay_ticks = self.playhead.delay
+        st = self.stats
+        if due is None:
+            self.held_for_switch += 1
+            return Playout(self._held, -1, False)
+        if due < 0:
+            return Playout(self._held, -1, False)
+        nxt = self._next
+        if due > nxt and self.delay_ticks < before:
+            cell_seq = self._cell_seq
+            for s in range(max(nxt, due - self.cells), due):
+                c = s % self.cells
+                if cell_seq[c] == s:
+                    cell_seq[c] = EMPTY
+                    st.occupancy -= 1
+            self.skipped_for_switch += due - nxt
+        return self._play_due(due)
+
+    def _play_due(self, nxt: int) -> Playout:
+        """Play sample `nxt`, or hold the last value if it is missing (an underrun)."""
         self._next = nxt + 1
         st = self.stats
         c = nxt % self.cells

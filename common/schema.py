@@ -123,6 +123,9 @@ def _convert(tp: Any, value: Any, key: str) -> Any:
         options = typing.get_args(tp)
         if value is None and type(None) in options:
             return None
+        present = [o for o in options if o is not type(None)]
+        if len(present) == 1:  # an optional value: its own error, naming the key inside it
+            return _convert(present[0], value, key)
         errors = []
         for option in options:
             if option is type(None):

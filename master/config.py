@@ -7,7 +7,7 @@ from typing import Any, Literal
 
 from common.config import LoopTiming, PlantConfig, RegulatorConfig, RunConfig, loop_timing
 from common.config_files import section
-from common.schema import build, require
+from common.schema import ConfigError, build, require
 from master.references import Reference, Trapezoid
 
 MAX_GAIN = 1e6
@@ -121,6 +121,8 @@ class MasterSetup:
         return replace(self, timing=replace(self.timing, control_ticks=0, feedback_ticks=0))
 
 
+ADAPTIVE_CONFIGURATIONS = ("pid", "sp", "asp", "cdob")
+"""The configurations whose delayed model can follow a changing L (master/adaptive.py)."""
 SECTIONS = ("run", "plant", "regulator", "master")
 """The tables the master process reads from a run's config."""
 
@@ -130,6 +132,10 @@ def master_setup(run: RunConfig, plant: PlantConfig, regulator: RegulatorConfig,
     """The setup, validated as a whole (a plugin is built once here, so a broken one is a
     config error before anything runs)."""
     setup = MasterSetup(master, plant, loop_timing(run, regulator))
+    if regulator.mode == "adaptive" and master.configuration not in ADAPTIVE_CONFIGURATIONS:
+        raise ConfigError("regulator.mode", f"'adaptive' runs with master.configuration "
+                          f"{', '.join(ADAPTIVE_CONFIGURATIONS)}: {master.configuration!r} assumes a fixed "
+                          "round trip (docs/adaptive.md)")
     if master.configuration == "plugin":
         from master.plugins import build_plugin
 

@@ -14,6 +14,7 @@ from typing import Any, NamedTuple
 from common.codec import Kind
 from common.endpoint import EndpointCore, watchdog_ticks
 from common.states import MASTER_TRANSITIONS
+from master.adaptive import ReplicaDelay, ScheduleLeader, replica_for
 from master.config import MasterSetup
 from master.controllers import make_controller
 from master.ideal import IdealLoop
@@ -46,7 +47,14 @@ class MasterCore(EndpointCore):
                          watchdog_ticks(setup.master.degraded_ms, timing.tick_ms), session, key)
         self.T = setup.T
         self.reference = setup.master.reference
-        self.controller = make_controller(setup)
+        self.replica = replica_for(setup)
+        self.controller = make_controller(setup, ReplicaDelay(self.replica) if self.replica else None)
+        self.leader: ScheduleLeader | None = None
+        """Adaptive mode: decides the switches of L (master/adaptive.py)."""
+        if self.regulator.playhead is not None:
+            self.leader = self.inbox.schedule = ScheduleLeader(setup, self.regulator, self.replica)
+        self._value_seq = -1
+        """The slave tick of the feedback value played now (held values keep theirs)."""
         self.operator_override: float | None = None
         """r (rad) set by the operator at the keyboard; replaces the reference while not None."""
         self.nonfinite = 0
@@ -70,8 +78,15 @@ class MasterCore(EndpointCore):
 
     def tick(self, k: int, now_ns: int) -> tuple[bytes, MasterRow]:
         """Run tick k; returns the control datagram to send and the row."""
+        leader = self.leader
+        if leader is not None:
+            leader.before_tick(k)
         played, state = self._play(k)
         theta_fb, omega_fb = played.value
+        if played.seq >= 0:
+            self._value_seq = played.seq
+        if self.replica is not None:
+            self.replica.feedback_seq = self._value_seq
         r = self.reference.value(k * self.T) if self.operator_override is None else self.operator_override
         c = self.controller
         if self._ideal is not None:
@@ -80,14 +95,19 @@ class MasterCore(EndpointCore):
         if not math.isfinite(u):
             self.nonfinite += 1
             u = 0.0
-        datagram = self.outbox.datagram(k, now_ns, (u,))
+        if self.replica is not None:
+            self.replica.advance(k, c.model_input)
+        datagram = self.outbox.datagram(k, now_ns, (u,), leader.announced if leader is not None else None)
         st = self.regulator.stats
         row = self.last = MasterRow(k, k * self.T, r, theta_fb, c.theta_hat, u, state.value,
                                     omega_fb, played.seq, st.occupancy, st.underruns)
         return datagram, row
 
     def stats(self) -> dict[str, Any]:
-        return {**super().stats(), "nonfinite_u": self.nonfinite}
+        out = {**super().stats(), "nonfinite_u": self.nonfinite}
+        if self.leader is not None:
+            out.update(self.leader.stats())
+        return out
 
     def telemetry(self) -> dict[str, Any]:
         row = self.last

@@ -7,12 +7,12 @@ from typing import Any, Literal
 
 import numpy as np
 
-from common.config import RunConfig
+from common.config import MAX_DURATION_S, RunConfig
 from common.config_files import section
 from common.directions import DIRECTIONS, MASTER_TO_SLAVE, SLAVE_TO_MASTER
 from common.schema import ConfigError, build, require
 from netem import tc_models  # noqa: F401  # registers the tc kinds of delay and loss
-from netem.models import BernoulliLoss, DelayModel, LossModel, UniformDelay
+from netem.models import MAX_DELAY_MS, BernoulliLoss, DelayModel, LossModel, UniformDelay
 
 MAX_RATE_KBPS = 1e7
 """10 Gbit/s; the smallest rate is 1 kbit/s, at which one 1400-byte datagram takes 11 s."""
@@ -22,6 +22,7 @@ TC_FIELDS = ("semantics", "duplicate_correlation_pct", "corrupt_correlation_pct"
              "reorder_correlation_pct", "reorder_gap", "rate_overhead_bytes", "rate_cell_bytes",
              "rate_cell_overhead_bytes", "slot")
 """What the tc packet path reads besides the models and the shared keys."""
+MAX_DRIFT_POINTS = 1000
 
 
 @dataclass(frozen=True)
@@ -77,6 +78,9 @@ class LinkConfig:
     """Packets waiting at the bottleneck beyond this are dropped (tail drop)."""
     seed: int | None = None
     """Generator seed; derived from the run seed when not given."""
+    delay_drift: tuple[tuple[float, float], ...] | None = None
+    """[[t_s, offset_ms], ...]: an offset added to every drawn delay, linear between the points
+    (held before the first and after the last), for a delay that drifts over the run."""
     semantics: Literal["telemu", "tc"] = "telemu"
     """"tc": each packet takes Linux netem's path and draws (netem/tc_link.py), as a `tc` line
     asks; queue_limit is then tc's `limit` (all packets held), and the keys below apply."""
@@ -130,7 +134,17 @@ class LinkConfig:
                 f"must be in [-{MAX_OVERHEAD}, {MAX_OVERHEAD}] bytes")
         for name in ("rate_cell_bytes", "rate_cell_overhead_bytes"):
             require(0 <= getattr(self, name) <= MAX_OVERHEAD, name, f"must be in [0, {MAX_OVERHEAD}] bytes")
+        if self.delay_drift is not None:
+            points = self.delay_drift
+            require(1 <= len(points) <= MAX_DRIFT_POINTS, "delay_drift", f"must have 1 to {MAX_DRIFT_POINTS} points")
+            times = [t for t, _ in points]
+            require(all(0 <= t <= MAX_DURATION_S for t in times), "delay_drift",
+                    f"times must be in [0, {MAX_DURATION_S:g}] s")
+            require(all(a < b for a, b in zip(times, times[1:])), "delay_drift", "times must increase")
+            require(all(0 <= o <= MAX_DELAY_MS for _, o in points), "delay_drift",
+                    f"offsets must be in [0, {MAX_DELAY_MS:g}] ms")
         if self.semantics == "tc":
+            require(self.delay_drift is None, "delay_drift", "applies only with semantics = 'telemu'")
             require(self.delay_correlation == 0, "delay_correlation",
                     "is telemu's correlated delay; with semantics = 'tc' the delay model's own "
                     "correlation_pct applies")

@@ -10,8 +10,10 @@ pair of directions and their routing is `netem.pair.NetemPair`.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import enum
+import math
 import heapq
 from collections import deque
 from dataclasses import dataclass
@@ -158,6 +160,8 @@ class Link:
                 self.fates.append(Fate(d, n, seq, now_ns, -1, -1, Outcome.DROPPED))
                 continue
             release = departs + round(self._next_delay_s(rng) * 1e9)
+            if cfg.delay_drift is not None:
+                release += drift_ns(cfg.delay_drift, now_ns)
             if cfg.reorder == "fifo" and release < self._last_scheduled:
                 release = self._last_scheduled
             self._last_scheduled = max(self._last_scheduled, release)
@@ -262,3 +266,15 @@ class Link:
             self._tc = None
         elif changed or self._tc is None:  # its probabilities, sources, rate and slots, anew
             self._tc = TcPath(self)
+
+
+def drift_ns(points: tuple[tuple[float, float], ...], now_ns: int) -> int:
+    """The delay_drift offset at now_ns (ns since the epoch): linear between points, held outside."""
+    t = now_ns / 1e9
+    i = bisect.bisect_right(points, (t, math.inf))
+    if i == 0:
+        return round(points[0][1] * 1e6)
+    if i == len(points):
+        return round(points[-1][1] * 1e6)
+    (t0, o0), (t1, o1) = points[i - 1], points[i]
+    return round((o0 + (o1 - o0) * (t - t0) / (t1 - t0)) * 1e6)

@@ -16,7 +16,9 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
+from common.adaptive import NONE, furthest_switch
 from common.codec import Kind
+from common.config import LoopTiming
 from common.endpoint import EndpointCore, watchdog_ticks
 from common.plant import Arm, LinearModel, saturate
 from common.states import SLAVE_TRANSITIONS, State
@@ -43,6 +45,49 @@ class SlaveRow(NamedTuple):
     underruns: int
 
 
+class ScheduleFollower:
+    """The slave's side of the adaptive regulator (docs/adaptive.md): it takes the master's
+    switches of L_c and reports its own measured need, and which switch it applied, when."""
+
+    def __init__(self, timing: LoopTiming, regulator):
+        adaptive = timing.regulator.tuning
+        self.regulator = regulator
+        self.quantile = adaptive.quantile
+        self.base = (timing.control_ticks, timing.feedback_ticks)
+        self.most = int(adaptive.max_ms / timing.tick_ms)
+        self.furthest = furthest_switch(adaptive, timing.tick_ms)
+        self.every = max(1, round(adaptive.decide_every_ms / timing.tick_ms))
+        self.taken = NONE
+        """The newest K received (a switch pending or applied)."""
+        self._need = 0
+
+    def valid(self, block: tuple[int, int, int], tick: int) -> bool:
+        at, control, feedback = block
+        if not (self.base[0] <= control <= self.most and self.base[1] <= feedback <= self.most):
+            return False
+        return at == NONE or 0 <= at <= tick + self.furthest
+
+    def take(self, block: tuple[int, int, int], tick: int) -> None:
+        at, control, _ = block
+        if at > self.taken:  # a newer switch; repeats and reordered older ones change nothing
+            self.taken = at
+            self.regulator.playhead.schedule(at, control)
+
+    def report(self, k: int) -> tuple[int, int, int]:
+        """The feedback's schedule block: the K of the newest switch applied, the need for L_c
+        (+1, 0 unknown), and how late it was applied. The need is measured as often as the
+        master decides. Acknowledging only what has been applied keeps the master from
+        announcing the next switch while this one is still pending."""
+        if k % self.every == 0:
+            need = self.regulator.window.quantile(self.quantile)
+            self._need = 0 if need is None else need + 1
+        switches = self.regulator.playhead.switches
+        if not switches:
+            return NONE, self._need, 0
+        last = switches[-1]
+        return last.at, self._need, last.applied - last.at
+
+
 class SlaveCore(EndpointCore):
     name = "slave"
     Row = SlaveRow
@@ -62,6 +107,9 @@ class SlaveCore(EndpointCore):
                        theta=slave.theta0_rad)
         self.mtc = ModelTrackingControl(nominal, slave.mtc.k, self.T, slave.mtc.law)
         self.send_actual = slave.feedback == "actual"
+        self.follower: ScheduleFollower | None = None
+        if self.regulator.playhead is not None:
+            self.follower = self.inbox.schedule = ScheduleFollower(timing, self.regulator)
         self.invalid_ticks = 0
         """Ticks that began with the model or the arm outside the plausible range."""
 
@@ -98,7 +146,8 @@ class SlaveCore(EndpointCore):
         self.mtc.advance(e, u_arm != u_slv + u_aux)
         load = arm.load.torque(t, theta_a)
         sample = (theta_a, omega_a) if self.send_actual else (theta_m, omega_m)
-        datagram = self.outbox.datagram(k, now_ns, sample)
+        datagram = self.outbox.datagram(k, now_ns, sample,
+                                        self.follower.report(k) if self.follower is not None else None)
         model.step(u_slv)
         arm.step(u_arm, t)
         st = self.regulator.stats

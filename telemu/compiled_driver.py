@@ -65,12 +65,14 @@ def supports(config: Config) -> str | None:
         return missing
     if config.master.configuration not in CONFIGURATIONS:
         return f"master.configuration = {config.master.configuration!r} runs only on the cores"
-    if config.regulator.mode == "latest":
-        return "regulator.mode = 'latest' runs only on the cores"
+    if config.regulator.mode in ("latest", "adaptive"):
+        return f"regulator.mode = {config.regulator.mode!r} runs only on the cores"
     for direction in DIRECTIONS:
         link = getattr(config.netem, direction)
         if link.semantics != "telemu":
             return f"netem.{direction} has tc semantics, which run only on the cores"
+        if link.delay_drift:
+            return f"netem.{direction}.delay_drift runs only on the cores"
         try:
             _link(link)
         except ValueError as e:

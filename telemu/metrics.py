@@ -1,6 +1,7 @@
 """Metrics of a run (docs/recording.md), from its per-tick columns.
 
-All errors are taken after the regulated delay L_c plus `settle_s`:
+All errors are taken after the regulated delay L_c plus `settle_s` (with the
+adaptive regulator, L_c at each tick as the slave's switches made it):
 - transparency: theta_act(k) - theta_ideal(k - L_c), theta_ideal the
   delay-free nominal closed loop under the same reference;
 - tracking: theta_act(k) - r(k - L_c);
@@ -25,14 +26,41 @@ SLAVE_COLUMNS = ("theta_act", "theta_model", "state")
 """The columns the metrics read: all that `report` and `summary` need from the CSVs."""
 
 
+def control_delays(config: Config, adaptive: Mapping[str, Any] | None, n: int) -> np.ndarray | None:
+    """L_c at each of n ticks as the slave's switches made it (summary.json's "adaptive"), or None
+    when it is fixed. A raise by d holds the last value for d ticks, so over them the delay
+    grows by one a tick (common/adaptive.py: Playhead)."""
+    if adaptive is None:
+        return None
+    delays = np.full(n, config.control_ticks, dtype=np.int64)
+    for switch in adaptive.get("slave", {}).get("switches", []):
+        at, delay = int(switch["applied"]), int(switch["delay"])
+        if not 0 <= at < n:
+            continue
+        before = int(delays[at - 1]) if at else config.control_ticks
+        delays[at:] = delay
+        if delay > before:
+            ramp = np.arange(before + 1, delay)
+            delays[at:at + len(ramp)] = ramp[:n - at]
+    return delays
+
+
 def measured_from(config: Config) -> int:
     """The first measured tick: L_c + settle_s / T."""
     return config.control_ticks + round(config.run.settle_s / config.T)
 
 
+def _delayed(x: np.ndarray, start: int, n: int, L: int, delays: np.ndarray | None) -> np.ndarray:
+    """x(k - L_c) for k in [start, n): a slice while L_c is fixed, else by each tick's own L_c."""
+    if delays is None:
+        return x[start - L:n - L]
+    return x[np.maximum(np.arange(start, n) - delays[start:n], 0)]
+
+
 def error_series(config: Config, master: Mapping[str, np.ndarray],
-                 slave: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """The three error series over the measured window, and its tick indices."""
+                 slave: Mapping[str, np.ndarray], delays: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The three error series over the measured window, and its tick indices; `delays` is L_c at
+    each tick when the regulator is adaptive (control_delays)."""
     n = min(len(master["r"]), len(slave["theta_act"]))
     L = config.control_ticks
     start = min(n, measured_from(config))
@@ -41,8 +69,8 @@ def error_series(config: Config, master: Mapping[str, np.ndarray],
     ideal = ideal_trajectory(config.master_setup, r)
     return {
         "k": np.arange(start, n),
-        "transparency": theta_act[start:] - ideal[start - L:n - L],
-        "tracking": theta_act[start:] - r[start - L:n - L],
+        "transparency": theta_act[start:] - _delayed(ideal, start, n, L, delays),
+        "tracking": theta_act[start:] - _delayed(r, start, n, L, delays),
         "mtc": theta_act[start:] - slave["theta_model"][start:n],
         "ideal": ideal,
     }
@@ -57,7 +85,8 @@ def max_abs(x: np.ndarray) -> float | None:
 
 
 def trajectory_metrics(config: Config, master: Mapping[str, np.ndarray],
-                       slave: Mapping[str, np.ndarray], ideal: np.ndarray | None = None) -> dict[str, Any]:
+                       slave: Mapping[str, np.ndarray], ideal: np.ndarray | None = None,
+                       delays: np.ndarray | None = None) -> dict[str, Any]:
     # The same figures as error_series gives, one error at a time: an hour of them is 29 MB each.
     n = min(len(master["r"]), len(slave["theta_act"]))
     L = config.control_ticks
@@ -66,8 +95,8 @@ def trajectory_metrics(config: Config, master: Mapping[str, np.ndarray],
     out: dict[str, Any] = {"measured_ticks": n - start, "measured_from_s": measured_from(config) * config.T}
     full_ideal = (lambda: ideal[:n]) if ideal is not None else lambda: ideal_trajectory(config.master_setup,
                                                                                           master["r"][:n])
-    against = {"transparency": lambda: full_ideal()[start - L:n - L],
-               "tracking": lambda: master["r"][start - L:n - L],
+    against = {"transparency": lambda: _delayed(full_ideal(), start, n, L, delays),
+               "tracking": lambda: _delayed(master["r"], start, n, L, delays),
                "mtc": lambda: slave["theta_model"][start:n]}
     for name in ERRORS:
         e = theta_act - against[name]()

@@ -12,7 +12,7 @@ from typing import Any, Mapping
 
 from common.directions import DIRECTIONS, RECEIVER, SENDER
 from telemu.config import Config
-from telemu.metrics import trajectory_metrics
+from telemu.metrics import control_delays, trajectory_metrics
 
 REGULATOR_COUNTS = ("underruns", "late", "rescued", "stale", "played", "max_occupancy")
 
@@ -43,12 +43,28 @@ def direction_counts(sender: Mapping[str, Any], receiver: Mapping[str, Any],
     return out
 
 
+ADAPTIVE_KEYS = {"master": ("switch_count", "delay_ticks", "switches", "decided_switches", "late_switches",
+                            "held_for_switch", "skipped_for_switch"),
+                 "slave": ("switch_count", "delay_ticks", "switches", "held_for_switch", "skipped_for_switch")}
+
+
+def adaptive_record(stats: Mapping[str, Mapping[str, Any]]) -> dict[str, Any] | None:
+    """The adaptive regulator's switches, as each side took them (docs/adaptive.md); None in fixed mode."""
+    if "switches" not in stats.get("slave", {}):
+        return None
+    return {side: {key: stats[side][key] for key in keys if key in stats.get(side, {})}
+            for side, keys in ADAPTIVE_KEYS.items()}
+
+
 def summarize(config: Config, master: Mapping[str, Any], slave: Mapping[str, Any],
               stats: Mapping[str, Mapping[str, Any]], links: Mapping[str, Mapping[str, Any]] | None,
               ticks: int, ideal: Any = None) -> dict[str, Any]:
     """The whole summary: metrics from the columns, counts from the stats, what ran.
     `ideal` is theta_ideal when the caller has it already (the compiled engine)."""
-    summary = trajectory_metrics(config, master, slave, ideal)
+    switches = adaptive_record(stats)
+    summary = trajectory_metrics(config, master, slave, ideal, control_delays(config, switches, ticks))
+    if switches is not None:
+        summary["adaptive"] = switches
     summary["directions"] = {
         d: direction_counts(stats.get(SENDER[d], {}), stats.get(RECEIVER[d], {}),
                             links.get(d) if links is not None else None)

@@ -23,11 +23,11 @@ SHELLS = {"common.process", "common.realtime_driver", "common.ticker", "master.s
 IO_MODULES = {"asyncio", "socket", "select", "time", "signal", "subprocess", "threading", "uvloop",
               "selectors"}
 CORES = [
-    "common.auth", "common.codec", "common.config", "common.config_files", "common.directions",
+    "common.adaptive", "common.auth", "common.codec", "common.config", "common.config_files", "common.directions",
     "common.endpoint", "common.histogram", "common.loads", "common.parquet_log", "common.plant",
     "common.recording", "common.regulator",
     "common.schema", "common.states", "common.tables",
-    "master.config", "master.controllers", "master.core", "master.ideal", "master.operator",
+    "master.adaptive", "master.config", "master.controllers", "master.core", "master.ideal", "master.operator",
     "master.pid", "master.plugins", "master.references", "master.example_plugin",
     "slave.config", "slave.core", "slave.mtc",
     "netem.config", "netem.control", "netem.dist_tables", "netem.link", "netem.models", "netem.pair",

@@ -1,0 +1,188 @@
+"""The adaptive regulator (docs/adaptive.md): its parts against known truth, and the loop.
+
+- The playhead's raise and lower, sample by sample.
+- The availability quantile against numpy's.
+- Within L nothing changes: the run is the fixed-mode run, row for row.
+- Across switches the replica keeps the Smith predictor exact (eps = 0 bit for bit), and
+  the slave plays u through the switches exactly as an independent reconstruction says.
+- On the drifting delay it beats fixed L = 400 ms in underruns and transparency.
+- A schedule block out of range, or where none belongs, is refused and counted.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common import codec
+from common.adaptive import NONE, AdaptivePolicy, AvailabilityWindow, Playhead
+from common.codec import Kind
+from common.config import AdaptiveConfig
+from common.schema import ConfigError
+from master.ideal import ideal_trajectory
+from slave.core import SlaveCore
+from telemu.virtual_driver import simulate
+from tests.conftest import preset
+
+T_NS = 1_000_000
+
+
+def test_a_raise_holds_then_plays_on_and_a_lower_skips_no_sample_twice():
+    head = Playhead(400)
+    assert [head.due(k) for k in (0, 399, 400, 999)] == [-400, -1, 0, 599]
+    head.schedule(1000, 450)
+    played = [head.due(k) for k in range(1000, 1060)]
+    assert played[:50] == [None] * 50  # held for the 50 ticks L grew by
+    assert played[50:] == list(range(600, 610))  # then on from the sample after 599
+    head.schedule(2000, 300)
+    assert head.due(1999) == 1999 - 450
+    assert head.due(2000) == 1700  # 150 samples skipped at once
+    assert head.due(2001) == 1701
+    assert [tuple(s) for s in head.switches] == [(1000, 1000, 450), (2000, 2000, 300)]
+
+
+def test_a_switch_announced_late_still_holds_for_the_whole_raise():
+    head = Playhead(100)
+    assert head.due(500) == 400
+    head.schedule(490, 150)  # K has passed: it applies now
+    assert [head.due(k) for k in range(501, 552)] == [None] * 50 + [401]
+    assert tuple(head.switches[0]) == (490, 501, 150)
+
+
+@pytest.mark.parametrize("q", [0.5, 0.9, 0.99, 0.995, 1.0])
+def test_availability_quantile_is_numpys_inverted_cdf_over_the_window(q):
+    rng = np.random.default_rng(7)
+    values = rng.integers(0, 300, 5000)
+    window = AvailabilityWindow(2000, 1024)
+    for v in values:
+        window.add(int(v))
+    assert window.quantile(q) == int(np.quantile(values[-2000:], q, method="inverted_cdf"))
+
+
+def test_availability_window_says_nothing_until_a_quarter_full_and_clips_to_its_cap():
+    window = AvailabilityWindow(400, 100)
+    for _ in range(99):
+        window.add(5)
+    assert window.quantile(0.5) is None
+    window.add(10_000)
+    assert window.quantile(1.0) == 100
+
+
+def test_policy_raises_at_once_lowers_after_a_calm_spell_never_below_the_base():
+    policy = AdaptivePolicy(AdaptiveConfig(margin_ms=50, step_ms=50, lower_after_ms=1000,
+                                           decide_every_ms=100, lead_ms=100), 1.0, 400, 400)
+    assert policy.decide(0, (300, 200), (400, 400)) is None  # needs within the base
+    assert policy.decide(100, (610, 300), (400, 400)) == (100 + 700 + 100, 700, 400)
+    calm = [policy.decide(200 + 100 * i, (100, 100), (700, 400)) for i in range(10)]
+    assert calm[:9] == [None] * 9
+    assert calm[9] == (1100 + 700 + 100, 400, 400)  # down to the base, not to the need
+
+
+def test_within_L_the_adaptive_run_is_the_fixed_run_row_for_row(p1_config):
+    fixed = simulate(p1_config)
+    adaptive = simulate(preset("paper-asp-noload", "run.duration_s=20.0", "regulator.mode='adaptive'"))
+    assert adaptive.master.regulator.playhead.switch_count == 0
+    assert adaptive.master_rows == fixed.master_rows
+    assert adaptive.slave_rows == fixed.slave_rows
+
+
+def _constant_delay_that_drifts(*extra: str):
+    # Constant delays (no jitter), so every sample is available exactly when its datagram
+    # arrives; the margin is wide enough that L is raised before the delay reaches it.
+    drift = "[[2.0, 0.0], [4.0, 250.0], [7.0, 250.0], [8.0, 0.0]]"
+    return preset("baseline-sp", "run.duration_s=14.0", "regulator.mode='adaptive'",
+                  "regulator.control_delay_ms=200.0", "regulator.feedback_delay_ms=200.0",
+                  "regulator.adaptive={margin_ms=300.0, lower_after_ms=2000.0, window_ms=2000.0}",
+                  *(f"netem.{d}.{key}" for d in ("master_to_slave", "slave_to_master")
+                    for key in ("delay={kind='constant', delay_ms=100.0}", f"delay_drift={drift}")),
+                  *extra)
+
+
+def test_across_switches_the_replica_keeps_the_smith_predictor_exact():
+    config = _constant_delay_that_drifts()
+    run = simulate(config)
+    master, slave = run.master, run.slave
+    delays = [s.delay for s in slave.regulator.playhead.switches]
+    # Raised to cover 350 ms + the margin, and lowered back to 100 ms + the margin.
+    assert max(delays) == 650 and delays[-1] == 400, delays
+    assert master.leader.late_switches == 0
+    assert slave.regulator.stats.underruns == 0 and master.regulator.stats.underruns == 0
+    assert slave.regulator.skipped_for_switch > 0 and slave.regulator.held_for_switch > 0
+    # eps = theta_fb - replica is exactly 0, so theta_hat is the delay-free loop's angle.
+    r = np.array([row.r for row in run.master_rows])
+    theta_hat = np.array([row.theta_hat for row in run.master_rows])
+    assert np.array_equal(theta_hat, ideal_trajectory(config.master_setup, r))
+
+
+def test_the_slave_plays_u_through_the_switches_as_an_independent_reconstruction_says():
+    run = simulate(_constant_delay_that_drifts())
+    u = np.array([row.u for row in run.master_rows])
+    u_slv = np.array([row.u_slv for row in run.slave_rows])
+    # Rebuilt from the switch list alone: before a switch at A, sample k - L; a raise by d
+    # holds the value played last for d ticks; a lower jumps ahead.
+    expected, L, held, hold_until = [], 200, 0.0, 0
+    switches = {s.applied: s.delay for s in run.slave.regulator.playhead.switches}
+    for k in range(len(u)):
+        if k in switches:
+            if switches[k] > L:
+                hold_until = k + switches[k] - L
+            L = switches[k]
+        if k >= hold_until and k - L >= 0:
+            held = u[k - L]
+        expected.append(held)
+    assert np.array_equal(u_slv, np.array(expected))
+
+
+def test_on_the_drifting_delay_adaptive_beats_fixed_L_in_underruns_and_transparency():
+    from telemu.metrics import control_delays
+    from telemu.summary import adaptive_record
+
+    fixed = simulate(preset("drift-fixed"))
+    adaptive = simulate(preset("drift-adaptive"))
+    for side in ("master", "slave"):
+        got = getattr(adaptive, side).regulator.stats.underruns
+        assert got < getattr(fixed, side).regulator.stats.underruns / 10
+    assert adaptive.slave.regulator.playhead.delay == 400  # back down once the delays are
+    assert max(s.delay for s in adaptive.slave.regulator.playhead.switches) >= 650
+    assert adaptive.summary()["transparency_rms_rad"] < fixed.summary()["transparency_rms_rad"] / 10
+    record = adaptive_record({"master": adaptive.master.stats(), "slave": adaptive.slave.stats()})
+    assert record["slave"]["switch_count"] == len(record["slave"]["switches"]) > 2
+    delays = control_delays(adaptive.config, record, adaptive.ticks)
+    assert delays.min() == 400 and delays.max() >= 650
+
+
+def _control_with(block, seq=10, session=7):
+    return codec.encode(Kind.CONTROL, session, seq, seq * T_NS, [0.1] * min(seq + 1, 32), schedule=block)
+
+
+def test_schedule_blocks_out_of_range_or_where_none_belongs_are_refused():
+    fixed = SlaveCore(preset("paper-asp-noload").slave_setup, 1)
+    assert fixed.receive(_control_with((NONE, 400, 400)), 10 * T_NS).status == "implausible"
+    adaptive = SlaveCore(preset("paper-asp-noload", "regulator.mode='adaptive'").slave_setup, 1)
+    assert adaptive.receive(codec.encode(Kind.CONTROL, 7, 10, 10 * T_NS, [0.1] * 11),
+                            10 * T_NS).status == "implausible"  # adaptive needs the block
+    for bad in [(NONE, 399, 400), (NONE, 400, 2000), (10 ** 12, 500, 400), (-5, 500, 400)]:
+        assert adaptive.receive(_control_with(bad), 10 * T_NS).status == "implausible", bad
+    assert adaptive.regulator.playhead.pending is None
+    assert adaptive.receive(_control_with((900, 500, 450)), 10 * T_NS).status == "ok"
+    assert adaptive.regulator.playhead.pending == (900, 500)
+    # An older announcement arriving late changes nothing.
+    assert adaptive.receive(_control_with((800, 700, 450), seq=11), 11 * T_NS).status == "ok"
+    assert adaptive.regulator.playhead.pending == (900, 500)
+    assert adaptive.inbox.counts["implausible"] == 5
+
+
+@pytest.mark.parametrize("overrides, key", [
+    (["regulator.mode='adaptive'", "master.configuration='smo'"], "regulator.mode"),
+    (["regulator.mode='adaptive'", "regulator.adaptive={max_ms=2000.0}"], "regulator.adaptive.max_ms"),
+    (["regulator.mode='adaptive'", "regulator.adaptive={max_ms=300.0}"], "regulator.adaptive.max_ms"),
+    (["regulator.adaptive={quantile=0.9}"], "regulator.adaptive"),
+    (["regulator.mode='adaptive'", "regulator.adaptive={quantile=0.1}"], "regulator.adaptive.quantile"),
+    (["netem.master_to_slave.delay_drift=[[2.0, 1.0], [1.0, 2.0]]"], "netem.master_to_slave.delay_drift"),
+    (["netem.master_to_slave.delay_drift=[[1.0, -1.0]]"], "netem.master_to_slave.delay_drift"),
+])
+def test_adaptive_and_drift_settings_out_of_range_name_their_key(overrides, key):
+    with pytest.raises(ConfigError) as e:
+        preset("paper-asp-noload", *overrides).master_setup
+        preset("paper-asp-noload", *overrides).netem_setup
+    assert e.value.key == key
