@@ -68,11 +68,12 @@ class Wiring:
 
 
 async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
-                telemetry_phase: int = 0) -> int:
+                telemetry_phase: Callable[[], int] = lambda: 0) -> int:
     """Tick `core` in real time until the duration ends or a signal arrives; the exit status.
 
-    Telemetry goes out on ticks k with (k - telemetry_phase) % every == 0, so the
-    launcher can pair the slave's tick k with the master's tick k - L_c.
+    Telemetry goes out on ticks k with (k - telemetry_phase()) % every == 0, so the
+    launcher can pair the slave's tick k with the master's tick k - L_c, even while
+    the adaptive regulator moves L_c.
     """
     name = core.name
     shutdown = Shutdown(wire.parent_pid)
@@ -114,7 +115,7 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
             rows.write(row + (late / 1e3,))
             if started_wall is None:
                 started_wall, started_cpu = time.monotonic(), time.process_time()
-            if (k - telemetry_phase) % every == 0:
+            if (k - telemetry_phase()) % every == 0:
                 now_s = k * period_ns / 1e9
                 rows.maybe_flush(now_s)
                 arrivals.maybe_flush(now_s)
@@ -170,7 +171,7 @@ def endpoint_arguments(prog: str, description: str) -> argparse.ArgumentParser:
 
 def launch_endpoint(prog: str, args: argparse.Namespace, make_core: MakeCore,
                     make_side: MakeSide | None = None,
-                    telemetry_phase: Callable[[LoopTiming], int] = lambda timing: 0) -> int:
+                    telemetry_phase: Callable[[Any], int] = lambda core: 0) -> int:
     """Everything an endpoint process does: check what it was given, then drive its core.
 
     A bad config, key, directory or address is one line on stderr and exit 2,
@@ -186,4 +187,4 @@ def launch_endpoint(prog: str, args: argparse.Namespace, make_core: MakeCore,
         return refuse(prog, e, args)
     wiring = Wiring(prog, sock, peer, started.clock, args.clock, started.t0, args.out, started.telemetry,
                     args.parent_pid, side, started.file_format)
-    return run(drive(core, wiring, timing.ticks, timing.T_ns, telemetry_phase(timing)))
+    return run(drive(core, wiring, timing.ticks, timing.T_ns, lambda: telemetry_phase(core)))

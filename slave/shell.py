@@ -25,4 +25,4 @@ def main(argv: list[str] | None = None, prog: str = "python -m slave") -> int:
         return SlaveCore(setup, session, key), setup.timing
 
     return launch_endpoint(prog, args, make_core,
-                           telemetry_phase=lambda timing: timing.control_ticks)
+                           telemetry_phase=lambda core: core.regulator.delay_ticks)

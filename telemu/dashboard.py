@@ -94,6 +94,9 @@ class Board:
         past = self._past.setdefault(name, deque(maxlen=4 * TELEMETRY_HZ))
         past.append((now, message))
         t = message.get("t")
+        L = message.get("L_ticks")
+        if name in self.live_L and isinstance(L, int) and 0 < L < 1 << 20:
+            self.live_L[name] = L
         if name == "master":
             self._master(message, t)
         elif name == "slave":
@@ -103,7 +106,7 @@ class Board:
         k = m.get("k")
         if isinstance(k, int):
             self._master_at[k] = m
-            for old in [j for j in self._master_at if j < k - 4 * self.control_ticks - 1000]:
+            for old in [j for j in self._master_at if j < k - 4 * max(self.control_ticks, self.live_L["slave"]) - 1000]:
                 del self._master_at[old]
         for key in ("r", "theta_hat"):
             if finite(m.get(key)) and finite(t):
@@ -114,7 +117,8 @@ class Board:
         for key in ("theta_model", "theta_act"):
             if finite(s.get(key)) and finite(t):
                 self.history[key].append((t, s[key]))
-        then = self._master_at.get(k - self.control_ticks) if isinstance(k, int) else None
+        L = self.live_L["slave"] or self.control_ticks  # the adaptive regulator moves it
+        then = self._master_at.get(k - L) if isinstance(k, int) else None
         act = s.get("theta_act")
         if not finite(act):
             return
@@ -230,7 +234,8 @@ def render(board: Board, width: int = 80, now: float | None = None) -> Group:
     T = board.tick_ms
     head = Text.assemble((" telemu ", "bold reverse"), " ", (board.configuration, "bold"),
                          f"  t {board.elapsed_s:5.1f} / {board.duration_s:g} s",
-                         f"  L_c {board.control_ticks * T:g} ms  L_f {board.feedback_ticks * T:g} ms  ",
+                         f"  L_c {(board.live_L['slave'] or board.control_ticks) * T:g} ms"
+                         f"  L_f {(board.live_L['master'] or board.feedback_ticks) * T:g} ms  ",
                          (board.title, "dim"), no_wrap=True, overflow="ellipsis")
     attention = warnings(board, now)
     if attention:

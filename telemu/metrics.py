@@ -28,16 +28,24 @@ SLAVE_COLUMNS = ("theta_act", "theta_model", "state")
 
 def control_delays(config: Config, adaptive: Mapping[str, Any] | None, n: int) -> np.ndarray | None:
     """L_c at each of n ticks as the slave's switches made it (summary.json's "adaptive"), or None
-    when it is fixed. A raise by d holds the last value for d ticks, so over them the delay
-    grows by one a tick (common/adaptive.py: Playhead)."""
-    if adaptive is None:
+    when it is fixed."""
+    if not isinstance(adaptive, Mapping) or not isinstance(adaptive.get("slave"), Mapping):
         return None
-    delays = np.full(n, config.control_ticks, dtype=np.int64)
-    for switch in adaptive.get("slave", {}).get("switches", []):
-        at, delay = int(switch["applied"]), int(switch["delay"])
-        if not 0 <= at < n:
+    return scheduled_delays(config.control_ticks, adaptive["slave"].get("switches", []), n)
+
+
+def scheduled_delays(base: int, switches: list[Mapping[str, int]], n: int) -> np.ndarray:
+    """A receiver's delay at each of n ticks, from `base` and its switches. A raise by d holds the
+    last value for d ticks, so over them the delay grows by one a tick (common/adaptive.py)."""
+    delays = np.full(n, base, dtype=np.int64)
+    for switch in switches if isinstance(switches, list) else []:
+        try:  # a run directory is a file like any other: a damaged record is skipped, not trusted
+            at, delay = int(switch["applied"]), int(switch["delay"])
+        except (KeyError, TypeError, ValueError):
             continue
-        before = int(delays[at - 1]) if at else config.control_ticks
+        if not (0 <= at < n and 0 <= delay <= n):
+            continue
+        before = int(delays[at - 1]) if at else base
         delays[at:] = delay
         if delay > before:
             ramp = np.arange(before + 1, delay)

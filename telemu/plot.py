@@ -13,6 +13,7 @@ A run too short to have a measured window is drawn as far as it goes, and says s
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import matplotlib
@@ -23,7 +24,7 @@ import numpy as np  # noqa: E402
 
 from common import recording as rec  # noqa: E402
 from netem.link import RELEASED  # noqa: E402
-from telemu.metrics import error_series, measured_from  # noqa: E402
+from telemu.metrics import control_delays, error_series, measured_from, scheduled_delays  # noqa: E402
 from telemu.report import run_config  # noqa: E402
 
 LOG_FLOOR_US = 0.1
@@ -79,6 +80,15 @@ def _same_as(other: str, gap: float) -> str:
     return f" (= {other}, exactly)" if gap == 0 else f" (= {other} within {gap:.0e} rad)"
 
 
+def _adaptive_record(run_dir: Path) -> dict | None:
+    """summary.json's record of the adaptive regulator's switches, if the run has one."""
+    try:
+        record = json.loads((run_dir / rec.SUMMARY_JSON).read_text()).get("adaptive")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return record if isinstance(record, dict) and isinstance(record.get("slave"), dict) else None
+
+
 def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Path]:
     config = run_config(run_dir)
     # Only the columns drawn: an hour's run has 25 columns of 3.6 million rows.
@@ -89,13 +99,28 @@ def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Pat
     n = min(len(master["r"]), len(slave["theta_act"]))
     if n == 0:
         raise rec.BadRunFile(f"{run_dir} has no ticks to plot")
-    errors = error_series(config, master, slave)
+    adaptive = _adaptive_record(run_dir)
+    delays = control_delays(config, adaptive, n)
+    errors = error_series(config, master, slave, delays)
     t = slave["t"][:n]
     L = config.control_ticks
     delay_s = L * config.T
     r = master["r"][:n]
     theta_model, theta_act, theta_hat = slave["theta_model"][:n], slave["theta_act"][:n], master["theta_hat"][:n]
-    ideal_delayed = delayed(errors["ideal"], L)
+
+    def by_lc(x: np.ndarray) -> np.ndarray:
+        """x(k - L_c), L_c as it was at each tick."""
+        return delayed(x, L) if delays is None else x[np.maximum(np.arange(n) - delays, 0)]
+
+    lc_label = f"L_c = {delay_s:g} s" if delays is None else "L_c(t), adaptive"
+    switch_times = ([s["applied"] * config.T for s in adaptive["slave"]["switches"]]
+                    if adaptive is not None else [])
+
+    def mark_switches(ax) -> None:
+        for at in switch_times:
+            ax.axvline(at, color="k", lw=0.6, ls=":", alpha=0.6)
+
+    ideal_delayed = by_lc(errors["ideal"])
     title = f"{config.master.configuration} — {config.description or run_dir.name}"
     short = n <= measured_from(config)
     note = (f"the run ({n * config.T:g} s) is shorter than L_c + settle = "
@@ -114,16 +139,18 @@ def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Pat
             ax.plot(*thin(t[sel], y[sel]), **style)
 
         line(r, color="0.6", lw=1.0, label="r, the master's reference")
-        line(delayed(r, L), color="0.6", lw=1.0, ls="--", label=f"r delayed by L_c = {delay_s:g} s")
+        line(by_lc(r), color="0.6", lw=1.0, ls="--", label=f"r delayed by {lc_label}")
         line(theta_hat, color="tab:purple", lw=1.0, ls="-.", label="x̂, the master's estimate of the slave model")
         line(ideal_delayed, color="tab:green", lw=2.4, alpha=0.5, label="ideal closed loop, delayed by L_c")
+        mark_switches(ax)
         line(theta_model, color="tab:orange", lw=1.2, ls=(0, (6, 3)),
              label="θ slave model" + _same_as("ideal", model_vs_ideal))
         line(theta_act, color="tab:blue", lw=1.0, ls=(0, (1, 2)) if act_vs_model < COINCIDE_RAD else "-",
              label="θ slave actual" + _same_as("model", act_vs_model))
         ax.set_ylabel("angle (rad)")
         ax.set_xlabel("time (s)")
-        ax.set_title(f"{label} {title}", fontsize=10, loc="left")
+        ax.set_title(f"{label} {title}" + (" (dotted: switches of L)" if switch_times else ""),
+                     fontsize=10, loc="left")
         ax.grid(alpha=0.3)
     axes[1].set_xlim(*window)
     if inside.any():
@@ -142,6 +169,7 @@ def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Pat
         e = errors[name]
         rms = f"RMS {float(np.sqrt(np.mean(e * e))):.3e} rad" if len(e) else "not measured"
         ax.plot(*thin(te, e), lw=0.8)
+        mark_switches(ax)
         ax.set_ylabel("rad")
         ax.set_xlabel("time (s)")
         ax.set_title(f"{name}: {label}   {rms}", fontsize=10, loc="left")
@@ -166,8 +194,17 @@ def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Pat
             if lost.any():
                 axes[0].plot(*thin(fates["arrival_ns"][lost] / 1e9, np.zeros(int(lost.sum()))), "x",
                              ms=3, color=color, label=f"{direction} lost (at 0)")
-    axes[0].axhline(config.regulator.control_delay_ms, color="k", lw=0.8, ls="--",
-                    label=f"regulated delay, {config.regulator.control_delay_ms:g} ms")
+    if adaptive is None:
+        axes[0].axhline(config.regulator.control_delay_ms, color="k", lw=0.8, ls="--",
+                        label=f"regulated delay, {config.regulator.control_delay_ms:g} ms")
+    else:
+        feedback = scheduled_delays(config.feedback_ticks, adaptive["master"].get("switches", []), n)
+        axes[0].plot(*thin(t, delays * config.run.tick_ms), color="tab:blue", lw=1.2, drawstyle="steps-post",
+                     label="L_c, adaptive")
+        axes[0].plot(*thin(t, feedback * config.run.tick_ms), color="tab:red", lw=1.2, ls="--",
+                     drawstyle="steps-post", label="L_f, adaptive")
+        for ax in axes:
+            mark_switches(ax)
     axes[0].set_ylabel("network delay (ms)")
     axes[0].set_title("per-packet delay (netem fates)", fontsize=10, loc="left")
     axes[1].plot(*thin(slave["t"], slave["occupancy"]), lw=0.8, label="slave regulator (u)")

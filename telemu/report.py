@@ -12,7 +12,7 @@ from rich.table import Table
 from common import recording as rec
 from common.directions import LABEL
 from telemu.config import load_config
-from telemu.metrics import MASTER_COLUMNS, SLAVE_COLUMNS, trajectory_metrics
+from telemu.metrics import MASTER_COLUMNS, SLAVE_COLUMNS, control_delays, trajectory_metrics
 
 
 class StdoutConsole(Console):
@@ -37,8 +37,10 @@ def load_summary(run_dir: Path) -> dict[str, Any]:
     if not isinstance(summary, dict):
         summary = {}
     master = rec.read_columns(rec.run_file(run_dir, rec.MASTER), MASTER_COLUMNS)
-    summary.update(trajectory_metrics(config, master,
-                                      rec.read_columns(rec.run_file(run_dir, rec.SLAVE), SLAVE_COLUMNS)))
+    slave = rec.read_columns(rec.run_file(run_dir, rec.SLAVE), SLAVE_COLUMNS)
+    n = min(len(master["r"]), len(slave["theta_act"]))
+    summary.update(trajectory_metrics(config, master, slave,
+                                      delays=control_delays(config, summary.get("adaptive"), n)))
     summary.setdefault("configuration", config.master.configuration)
     return summary
 

@@ -86,16 +86,18 @@ def test_within_L_the_adaptive_run_is_the_fixed_run_row_for_row(p1_config):
     assert adaptive.slave_rows == fixed.slave_rows
 
 
-def _constant_delay_that_drifts(*extra: str):
-    # Constant delays (no jitter), so every sample is available exactly when its datagram
-    # arrives; the margin is wide enough that L is raised before the delay reaches it.
-    drift = "[[2.0, 0.0], [4.0, 250.0], [7.0, 250.0], [8.0, 0.0]]"
-    return preset("baseline-sp", "run.duration_s=14.0", "regulator.mode='adaptive'",
-                  "regulator.control_delay_ms=200.0", "regulator.feedback_delay_ms=200.0",
-                  "regulator.adaptive={margin_ms=300.0, lower_after_ms=2000.0, window_ms=2000.0}",
-                  *(f"netem.{d}.{key}" for d in ("master_to_slave", "slave_to_master")
-                    for key in ("delay={kind='constant', delay_ms=100.0}", f"delay_drift={drift}")),
-                  *extra)
+DRIFTING = ("regulator.mode='adaptive'", "regulator.control_delay_ms=200.0", "regulator.feedback_delay_ms=200.0",
+            "regulator.adaptive={margin_ms=300.0, lower_after_ms=2000.0, window_ms=2000.0}",
+            *(f"netem.{d}.{key}" for d in ("master_to_slave", "slave_to_master")
+              for key in ("delay={kind='constant', delay_ms=100.0}",
+                          "delay_drift=[[2.0, 0.0], [4.0, 250.0], [7.0, 250.0], [8.0, 0.0]]")))
+"""Constant delays (no jitter), so every sample is available exactly when its datagram arrives,
+drifting 100 -> 350 ms and back; the margin is wide enough that L is raised before the delay
+reaches it, so nothing underruns. L starts at 200 ms."""
+
+
+def _constant_delay_that_drifts():
+    return preset("baseline-sp", "run.duration_s=14.0", *DRIFTING)
 
 
 def test_across_switches_the_replica_keeps_the_smith_predictor_exact():
@@ -114,23 +116,28 @@ def test_across_switches_the_replica_keeps_the_smith_predictor_exact():
     assert np.array_equal(theta_hat, ideal_trajectory(config.master_setup, r))
 
 
+def played_through(u: np.ndarray, switches: list[tuple[int, int]], L: int) -> np.ndarray:
+    """u_slv rebuilt from u and the slave's (applied, delay) switches alone: before a switch,
+    sample k - L; a raise by d holds the value played last for d ticks; a lower jumps ahead."""
+    expected, held, hold_until = [], 0.0, 0
+    at = dict(switches)
+    for k in range(len(u)):
+        if k in at:
+            if at[k] > L:
+                hold_until = k + at[k] - L
+            L = at[k]
+        if k >= hold_until and k - L >= 0:
+            held = u[k - L]
+        expected.append(held)
+    return np.array(expected)
+
+
 def test_the_slave_plays_u_through_the_switches_as_an_independent_reconstruction_says():
     run = simulate(_constant_delay_that_drifts())
     u = np.array([row.u for row in run.master_rows])
     u_slv = np.array([row.u_slv for row in run.slave_rows])
-    # Rebuilt from the switch list alone: before a switch at A, sample k - L; a raise by d
-    # holds the value played last for d ticks; a lower jumps ahead.
-    expected, L, held, hold_until = [], 200, 0.0, 0
-    switches = {s.applied: s.delay for s in run.slave.regulator.playhead.switches}
-    for k in range(len(u)):
-        if k in switches:
-            if switches[k] > L:
-                hold_until = k + switches[k] - L
-            L = switches[k]
-        if k >= hold_until and k - L >= 0:
-            held = u[k - L]
-        expected.append(held)
-    assert np.array_equal(u_slv, np.array(expected))
+    switches = [(s.applied, s.delay) for s in run.slave.regulator.playhead.switches]
+    assert np.array_equal(u_slv, played_through(u, switches, 200))
 
 
 def test_on_the_drifting_delay_adaptive_beats_fixed_L_in_underruns_and_transparency():

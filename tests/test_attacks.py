@@ -109,6 +109,40 @@ def test_on_the_network_path_forged_and_absurd_datagrams_move_nothing(tmp_path):
     assert stats["resyncs"] == 0 and stats["rejected"]["live_session"] == 60
 
 
+def test_schedule_blocks_out_of_range_or_missing_move_nothing(tmp_path):
+    """The adaptive regulator's schedule block (docs/adaptive.md) from the live session itself:
+    absurd delays, a switch tick far away or negative, a block missing, an acknowledgement of a
+    switch never announced. Each is refused as implausible; no switch happens."""
+    config = write_config(tmp_path / "adaptive", "paper-asp-noload",
+                          P1_MARGIN + [f"run.duration_s={DURATION_S}", "regulator.mode='adaptive'"])
+    session = Session(tmp_path / "adaptive", str(config), DURATION_S)
+    session.start()
+    try:
+        session.wait_until(1.5)
+        genuine = codec.decode(session.relay.to_slave[-1])
+        feedback = codec.decode(session.relay.to_netem[-1])
+        now_ns = round(session.seconds_in() * 1e9)
+        k = round(session.seconds_in() * 1000)
+        to_slave = [(k + 500, 65535, 400), (10**15, 500, 400), (-7, 500, 400), (k + 500, 100, 400), None]
+        for i, block in enumerate(to_slave):
+            session.relay.inject_to_slave(codec.encode(Kind.CONTROL, genuine.session, k + 300 + i, now_ns,
+                                                       [0.0], schedule=block))
+        to_master = [(k + 10**6, 0, 0), (-1, 10**9, 0), (-1, 0, 10**9), None]
+        for i, block in enumerate(to_master):
+            session.relay.inject_to_master(codec.encode(Kind.FEEDBACK, feedback.session, k + 300 + i, now_ns,
+                                                        [0.0, 0.0], schedule=block))
+        codes = session.finish()
+    finally:
+        session.kill()
+    assert codes == {"master": 0, "slave": 0, "netem": 0}
+    s = session.slave_columns("theta_act", "state")
+    assert np.array_equal(s["theta_act"], unattacked(config)) and set(s["state"]) == {"RUNNING"}
+    for receiver, sent in (("slave", to_slave), ("master", to_master)):
+        assert list(arrivals(tmp_path / "adaptive", receiver)["status"]).count("implausible") == len(sent)
+        stats = json.loads((tmp_path / "adaptive" / receiver / f"{receiver}_stats.json").read_text())
+        assert stats["switch_count"] == 0 and stats["delay_ticks"] == 400
+
+
 def test_with_a_key_a_datagram_recorded_in_an_earlier_run_is_never_accepted(tmp_path):
     key = tmp_path / "key"
     key.write_bytes(b"the same secret, run after run\n")

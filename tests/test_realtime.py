@@ -352,6 +352,32 @@ def test_an_authenticated_run_is_still_exact(tmp_path):
     assert "--key-file" in json.loads((run / "processes.json").read_text())["commands"]["slave"]
 
 
+def test_the_adaptive_regulator_switches_both_sides_at_the_agreed_tick_in_real_time(tmp_path):
+    from tests.test_adaptive import DRIFTING, played_through
+
+    key = tmp_path / "key"
+    key.write_bytes(b"a shared secret for this test\n")
+    run = tmp_path / "run"
+    overrides = [a for o in DRIFTING for a in ("--set", o)]
+    proc = launch(run, "baseline-sp", "--duration", "14", "--key-file", str(key), *overrides)
+    _, stderr = proc.communicate(timeout=90)
+    assert proc.returncode == 0, stderr
+    master_stats = json.loads((run / "master_stats.json").read_text())
+    slave_stats = json.loads((run / "slave_stats.json").read_text())
+    switches = [(s["applied"], s["delay"]) for s in slave_stats["switches"]]
+    delays = [d for _, d in switches]
+    # Raised with the delay (350 ms + the 300 ms margin), lowered after it came back (100 ms plus
+    # the margin, and a step more if the host's own latency tips the need over 400 ms).
+    assert max(delays) >= 650 and delays[-1] in (400, 450), switches
+    assert master_stats["late_switches"] == 0
+    assert [s["at"] for s in master_stats["switches"]] == [s["at"] for s in slave_stats["switches"]]
+    m, s = columns(run)
+    assert np.array_equal(s["u_slv"], played_through(m["u"][:len(s["u_slv"])], switches, 200))
+    done = subprocess.run([sys.executable, "-m", "telemu.cli", "sim", "--replay", str(run),
+                           "--out", str(tmp_path / "replay")], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and "= 0.000e+00 rad" in done.stdout, done.stdout + done.stderr
+
+
 def test_plot_of_a_real_time_run_adds_the_lateness_figure(p1_run):
     run, _ = p1_run
     done = subprocess.run([sys.executable, "-m", "telemu.cli", "plot", str(run)],
