@@ -56,8 +56,6 @@ class Board:
     control_ticks: int = 0
     """L_c, ticks (shown, and used to pair samples)."""
     feedback_ticks: int = 0
-    live_L: dict[str, int] = field(default_factory=lambda: {"master": 0, "slave": 0})
-    """The regulated delay each side reports now (the adaptive regulator moves it); 0 until heard."""
     tick_ms: float = 1.0
     settle_ticks: int = 0
     """Errors count from tick L_c + settle_ticks, as in summary.json."""
@@ -81,6 +79,8 @@ class Board:
     """The key help line, when keys are read."""
     control: str = ""
     """netem's live control address, for `telemu ctl`."""
+    live_L: dict[str, int] = field(default_factory=lambda: {"master": 0, "slave": 0})
+    """The regulated delay each side reports now (the adaptive regulator moves it); 0 until heard."""
 
     def __post_init__(self) -> None:
         keep = int(HISTORY_S * TELEMETRY_HZ) + 1
