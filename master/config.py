@@ -8,6 +8,7 @@ from typing import Any, Literal
 from common.config import LoopTiming, PlantConfig, RegulatorConfig, RunConfig, loop_timing
 from common.config_files import section
 from common.schema import ConfigError, build, require
+from common.wave import WaveConfig
 from master.references import Reference, Trapezoid
 
 MAX_GAIN = 1e6
@@ -79,12 +80,14 @@ class CdobGains:
 
 @dataclass(frozen=True)
 class MasterConfig:
-    configuration: Literal["asp", "smo", "sp", "pid", "cdob", "plugin"] = "asp"
+    configuration: Literal["asp", "smo", "sp", "pid", "cdob", "wave", "plugin"] = "asp"
     """The paper's configurations and baselines, or "plugin": your own (docs/controllers.md)."""
     pid: PidGains = PidGains()
     asp: AspGains = AspGains()
     smo: SmoGains = SmoGains()
     cdob: CdobGains = CdobGains()
+    wave: WaveConfig | None = None
+    """For configuration "wave": the wave impedance b (common/wave.py); its defaults when not given."""
     reference: Reference = Trapezoid()
     degraded_ms: float = 50.0
     """Missing feedback for this long makes the master DEGRADED."""
@@ -93,7 +96,12 @@ class MasterConfig:
     plugin_args: dict[str, float] = field(default_factory=dict)
     """Free numeric parameters handed to the plugin, as setup.master.plugin_args."""
 
+    @property
+    def wave_gains(self) -> WaveConfig:
+        return self.wave or WaveConfig()
+
     def check(self) -> None:
+        require(self.wave is None or self.configuration == "wave", "wave", "applies only with configuration = 'wave'")
         require(0 < self.degraded_ms <= 60_000, "degraded_ms", "must be in (0, 60000] ms")
         require(len(self.plugin_args) <= 64, "plugin_args", "at most 64 values")
 

@@ -12,6 +12,7 @@ import math
 from collections import deque
 
 from common.plant import ArmParams, LinearModel, saturate
+from common.wave import clamp, wave_bound
 from master.config import MasterSetup
 from master.pid import PID
 from master.plugins import build_plugin
@@ -182,6 +183,34 @@ class SlidingModeObserver:
         return u
 
 
+class WaveVariables:
+    """`wave`: wave variables (Niemeyer and Slotine 1991; 2004), the passivity-based baseline.
+
+    The master is a velocity source following r: xdot_m = (r(k) - r(k-1)) / T,
+    within +-plant.max_speed. With the returning wave v_m (the feedback's
+    second component, common/wave.py) it sends u_m = sqrt(2b) xdot_m - v_m and
+    would reflect F_m = b xdot_m - sqrt(2b) v_m to an operator's hand. No model,
+    no prediction: theta_hat is the delayed feedback itself. The slave is a wave
+    port (slave/wave.py); no PID is involved.
+    """
+
+    def __init__(self, b: float, T: float, max_speed: float, bound: float):
+        self.root = math.sqrt(2.0 * b)
+        self.b, self.T, self.max_speed, self.bound = b, T, max_speed, bound
+        self._r_last: float | None = None
+        self.theta_hat = 0.0
+        self.force = 0.0
+        """F_m, N m: what the operator would feel."""
+
+    def update(self, r: float, theta_fb: float, v_m: float) -> float:
+        last = self._r_last
+        xdot = 0.0 if last is None else clamp((r - last) / self.T, self.max_speed)
+        self._r_last = r
+        self.theta_hat = theta_fb
+        self.force = self.b * xdot - self.root * v_m
+        return clamp(self.root * xdot - v_m, self.bound)
+
+
 class PluginController:
     """`plugin`: a user's controller (docs/controllers.md), held to the same contract.
 
@@ -223,4 +252,7 @@ def make_controller(setup: MasterSetup, delayed=None):
         return AstromSmithPredictor(pid, nominal, T, n, m.asp.kpm, m.asp.kdm, limit, delayed)
     if m.configuration == "cdob":
         return CommunicationDisturbanceObserver(pid, nominal, T, m.cdob.g)
+    if m.configuration == "wave":
+        b = m.wave_gains.b
+        return WaveVariables(b, T, setup.plant.max_speed_rad_s, wave_bound(b, setup.plant))
     return SlidingModeObserver(pid, nominal, T, n, m.smo.c, m.smo.d, m.smo.initial_offset_rad)

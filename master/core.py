@@ -14,6 +14,7 @@ from typing import Any, NamedTuple
 from common.codec import Kind
 from common.endpoint import EndpointCore, watchdog_ticks
 from common.states import MASTER_TRANSITIONS
+from common.wave import wave_bound
 from master.adaptive import ReplicaDelay, ScheduleLeader, replica_for
 from master.config import MasterSetup
 from master.controllers import make_controller
@@ -42,8 +43,11 @@ class MasterCore(EndpointCore):
 
     def __init__(self, setup: MasterSetup, session: int, key: bytes | None = None):
         timing, plant = setup.timing, setup.plant
+        # With wave variables the feedback's second component is the returning wave, not omega.
+        second = (wave_bound(setup.master.wave_gains.b, plant) if setup.master.configuration == "wave"
+                  else plant.max_speed_rad_s)
         super().__init__(Kind.FEEDBACK, timing.inbound(timing.feedback_ticks), (0.0, 0.0),
-                         (plant.max_angle_rad, plant.max_speed_rad_s), MASTER_TRANSITIONS,
+                         (plant.max_angle_rad, second), MASTER_TRANSITIONS,
                          watchdog_ticks(setup.master.degraded_ms, timing.tick_ms), session, key)
         self.T = setup.T
         self.reference = setup.master.reference

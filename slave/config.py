@@ -10,6 +10,7 @@ from common.config_files import section
 from common.loads import Load, NoLoad
 from common.plant import ArmParams
 from common.schema import ConfigError, build, require, require_in
+from common.wave import WaveConfig
 
 RK4_STABLE_HA = 2.5
 """RK4's stability interval on the real axis ends at h a = 2.785; stay inside it."""
@@ -51,6 +52,9 @@ class SlaveConfig:
     rk4_substeps: int = 4
     theta0_rad: float = 0.0
     """The actual arm's initial angle; the models start at 0."""
+    wave: WaveConfig | None = None
+    """Set with master.configuration = "wave": the slave is a wave port (slave/wave.py) whose
+    control samples are waves, and its feedback carries (theta, v)."""
 
     def check(self) -> None:
         require(0 < self.watchdog_ms <= 60_000, "watchdog_ms", "must be in (0, 60000] ms")

@@ -2,6 +2,8 @@
 
 Each tick k, in this order:
  1. the regulated u_slv(k) = u(k - L_c) drives the slave model (nominal parameters, eq. 14);
+    with wave variables the regulated sample is a wave, and the wave port (slave/wave.py)
+    turns it into u_slv and the returning wave;
  2. the MTC computes u_aux from e = theta_act - theta_model;
  3. the actual arm receives sat(u_slv + u_aux) for one tick;
  4. the model state at k (or the arm's, for the ablation) goes back to the master.
@@ -22,8 +24,10 @@ from common.config import LoopTiming
 from common.endpoint import EndpointCore, watchdog_ticks
 from common.plant import Arm, LinearModel, saturate
 from common.states import SLAVE_TRANSITIONS, State
+from common.wave import wave_bound
 from slave.config import SlaveSetup
 from slave.mtc import ModelTrackingControl
+from slave.wave import WavePort
 
 
 class SlaveRow(NamedTuple):
@@ -94,7 +98,13 @@ class SlaveCore(EndpointCore):
 
     def __init__(self, setup: SlaveSetup, session: int, key: bytes | None = None):
         timing, plant, slave = setup.timing, setup.plant, setup.slave
-        super().__init__(Kind.CONTROL, timing.inbound(timing.control_ticks), 0.0, (plant.i_max_A,),
+        self.wave: WavePort | None = None
+        """With wave variables: the port that turns u waves into current (slave/wave.py)."""
+        limit = plant.i_max_A
+        if slave.wave is not None:
+            limit = wave_bound(slave.wave.b, plant)
+            self.wave = WavePort(slave.wave, plant.params, setup.T, plant.i_max_A, limit)
+        super().__init__(Kind.CONTROL, timing.inbound(timing.control_ticks), 0.0, (limit,),
                          SLAVE_TRANSITIONS, watchdog_ticks(slave.watchdog_ms, timing.tick_ms),
                          session, key)
         self.T = setup.T
@@ -139,6 +149,9 @@ class SlaveCore(EndpointCore):
         u_slv = 0.0 if state is State.SAFE_HOLD else played.value
         model, arm = self.model, self.arm
         theta_m, omega_m = model.theta, model.omega
+        wave = self.wave
+        if wave is not None:
+            u_slv, v_s = wave.step(u_slv, theta_m, omega_m) if state is not State.SAFE_HOLD else (0.0, wave.hold(theta_m))
         theta_a, omega_a = arm.theta, arm.omega
         e = theta_a - theta_m
         u_aux = self.mtc.output(e)
@@ -146,6 +159,8 @@ class SlaveCore(EndpointCore):
         self.mtc.advance(e, u_arm != u_slv + u_aux)
         load = arm.load.torque(t, theta_a)
         sample = (theta_a, omega_a) if self.send_actual else (theta_m, omega_m)
+        if wave is not None:
+            sample = (sample[0], v_s)
         datagram = self.outbox.datagram(k, now_ns, sample,
                                         self.follower.report(k) if self.follower is not None else None)
         model.step(u_slv)

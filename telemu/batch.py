@@ -90,8 +90,11 @@ def run_one(config: Config, engine: str = "auto", trajectories: bool = False,
         code = {outcome: i for i, outcome in enumerate(compiled_driver.OUTCOMES)}
         fates = {d: [(f.index, f.seq, f.arrival_ns, f.scheduled_ns, f.released_ns, code[f.outcome])
                      for f in run.fates[d]] for d in DIRECTIONS}
+    # With wave variables the master sends waves, not a current: the saturation rule does not apply.
+    command = None if config.master.configuration == "wave" else u
     return ScenarioResult(index, name, run.summary(), theta if trajectories else None, why or "",
-                          verdict(theta, r, config.control_ticks, u, config.plant.i_max_A), trace_digest(fates))
+                          verdict(theta, r, config.control_ticks, command, config.plant.i_max_A),
+                          trace_digest(fates))
 
 
 _JOB: tuple[Sequence[Config], str, bool] | None = None

@@ -178,6 +178,11 @@ def cmd_design(args: argparse.Namespace) -> int:
                   "crossover; DM: the extra delay the loop tolerates; verdict: from the closed loop's poles")
     for m in loops:
         console.print(f"  {m.name}: {m.what}")
+    unanalysed = {"wave": "wave variables are passive at any constant delay; their loop is not a linear "
+                          "one this analysis covers (docs/controllers.md)",
+                  "plugin": "a plugin's own loop is not analysed"}.get(config.master.configuration)
+    if unanalysed:
+        console.print(f"  not analysed: {unanalysed}")
     kpm, kdm = design.eq11_gains(config.plant.params, config.round_trip_ticks * config.T, args.ns)
     console.print(f"eq. 11 for N_s = {args.ns:g}, L = {config.round_trip_ticks * config.T:g} s: "
                   f"kPM = {kpm:.4g}, kDM = {kdm:.4g}  (--set master.asp.kpm={kpm:.4g} --set master.asp.kdm={kdm:.4g})")

@@ -37,6 +37,11 @@ class Config:
         # Each process's setup is built once here, so whatever would stop one of them stops
         # the run before it starts.
         self.master_setup, self.slave_setup, self.netem_setup  # noqa: B018
+        waves = self.master.configuration == "wave"
+        require(waves == (self.slave.wave is not None), "slave.wave",
+                "must be set exactly when master.configuration = 'wave' (the slave must be a wave port)")
+        require(not waves or self.slave.wave.b == self.master.wave_gains.b, "slave.wave.b",
+                "must equal master.wave.b: both ends of the channel use one wave impedance")
 
     @cached_property
     def timing(self) -> LoopTiming:

@@ -36,13 +36,16 @@ def rows(out: Path) -> list[dict]:
 
 def test_every_configuration_in_a_cell_meets_the_same_trace_byte_for_byte():
     fates = {}
-    for name in ("paper-asp-gravity", "paper-smo-gravity", "baseline-pid"):
+    # Wave datagrams carry waves, and the adaptive regulator's control datagrams 16 bytes more:
+    # netem's fates depend on neither.
+    for name, *more in (("paper-asp-gravity",), ("paper-smo-gravity",), ("baseline-pid",), ("baseline-cdob",),
+                        ("baseline-wave",), ("paper-asp-gravity", "regulator.mode='adaptive'")):
         run = simulate(preset(name, "run.duration_s=3", "netem.master_to_slave.loss.p=0.2",
-                              "netem.slave_to_master.duplicate=0.1", "run.seed=5"))
-        fates[name] = {d: [(f.index, f.seq, f.arrival_ns, f.scheduled_ns, f.released_ns, f.outcome)
+                              "netem.slave_to_master.duplicate=0.1", "run.seed=5", *more))
+        fates[(name, *more)] = {d: [(f.index, f.seq, f.arrival_ns, f.scheduled_ns, f.released_ns, f.outcome)
                            for f in rows_] for d, rows_ in run.fates.items()}
-    first = fates["paper-asp-gravity"]
-    assert all(f == first for f in fates.values())
+    first = fates[("paper-asp-gravity",)]
+    assert len(fates) == 6 and all(f == first for f in fates.values())
     assert any(f[-1] == "lost" for f in first["master_to_slave"])  # a trace with something in it
 
 
@@ -58,6 +61,16 @@ def test_compare_records_one_digest_per_cell_and_seed_and_draws_the_overlay(tmp_
     assert (out / "overlay.png").stat().st_size > 10_000
     md = (out / "results.md").read_text()
     assert "| netem.master_to_slave.loss.p | paper-asp-gravity | paper-smo-gravity | baseline-sp |" in md
+
+
+def test_compare_puts_every_scheme_side_by_side(tmp_path):
+    schemes = ("paper-asp-noload", "paper-smo-noload", "baseline-sp", "baseline-pid", "baseline-cdob",
+               "baseline-wave")
+    out = tmp_path / "all"
+    telemu("compare", *schemes, "--duration", "3", "--out", str(out))
+    assert {row["config"] for row in rows(out)} == set(schemes)
+    assert "| cell | " + " | ".join(schemes) + " |" in (out / "results.md").read_text()
+    assert len({row["trace_sha256"] for row in rows(out)}) == 1
 
 
 def test_compare_refuses_configurations_on_different_networks():
