@@ -163,3 +163,18 @@ def test_a_results_file_that_is_not_a_sweeps_is_refused_in_one_line(tmp_path):
     done = subprocess.run([sys.executable, "-m", "telemu.cli", *args], capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "not a results file this sweep wrote" in done.stderr
     assert "Traceback" not in done.stderr
+
+
+def test_the_results_script_writes_every_section_from_its_own_runs(tmp_path):
+    out = tmp_path / "results.md"
+    script = Path(__file__).parent.parent / "scripts" / "results.py"
+    done = subprocess.run([sys.executable, str(script), "--seeds", "2", "--duration", "3", "--no-figures",
+                           "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    text = out.read_text()
+    for heading in ("## The paper's properties", "## The MTC gain", "## Every scheme under the same networks",
+                    "## Ablations", "## Beyond 400 ms: the adaptive regulator",
+                    "## Which of the paper's claims the numbers support"):
+        assert heading in text
+    assert "--seeds 2 --duration 3" in text and "| wave (`baseline-wave`) |" in text
+    assert text.count(": supported") + text.count(": not supported") >= 5
