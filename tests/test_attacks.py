@@ -72,15 +72,19 @@ def arrivals(out: Path, receiver: str):
     return read_columns(out / receiver / f"{receiver}_arrivals.csv", ("status", "session"))
 
 
+def live_session(session: Session):
+    """1.5 s in: the genuine control and feedback datagrams last seen, the time and the tick."""
+    session.wait_until(1.5)
+    genuine = codec.decode(session.relay.to_slave[-1])
+    feedback = codec.decode(session.relay.to_netem[-1])
+    return genuine, feedback, round(session.seconds_in() * 1e9), round(session.seconds_in() * 1000)
+
+
 def test_on_the_network_path_forged_and_absurd_datagrams_move_nothing(tmp_path):
     session, config = session_of(tmp_path, "unkeyed")
     session.start()
     try:
-        session.wait_until(1.5)
-        genuine = codec.decode(session.relay.to_slave[-1])
-        feedback = codec.decode(session.relay.to_netem[-1])
-        now_ns = round(session.seconds_in() * 1e9)
-        k = round(session.seconds_in() * 1000)
+        genuine, feedback, now_ns, k = live_session(session)
         # A new "master": one datagram, then a stream, each fresh and at full current.
         for i in range(60):
             session.relay.inject_to_slave(codec.encode(Kind.CONTROL, 0xBAD, k + i, now_ns, [7.5]))
@@ -118,11 +122,7 @@ def test_schedule_blocks_out_of_range_or_missing_move_nothing(tmp_path):
     session = Session(tmp_path / "adaptive", str(config), DURATION_S)
     session.start()
     try:
-        session.wait_until(1.5)
-        genuine = codec.decode(session.relay.to_slave[-1])
-        feedback = codec.decode(session.relay.to_netem[-1])
-        now_ns = round(session.seconds_in() * 1e9)
-        k = round(session.seconds_in() * 1000)
+        genuine, feedback, now_ns, k = live_session(session)
         to_slave = [(k + 500, 65535, 400), (10**15, 500, 400), (-7, 500, 400), (k + 500, 100, 400), None]
         for i, block in enumerate(to_slave):
             session.relay.inject_to_slave(codec.encode(Kind.CONTROL, genuine.session, k + 300 + i, now_ns,
