@@ -1,8 +1,10 @@
 """Real-time figures of `telemu run` against reference tickers measured in the same run (docs/performance.md).
 
 Starts a headless `telemu run` and, on the same epoch and for the same time,
-three reference tickers in their own processes (scripts/tickers.py): the
-blocking time.sleep floor, asyncio's call_at, and uvloop's call_at. Prints
+reference tickers in their own processes (scripts/tickers.py): the blocking
+time.sleep floor, asyncio's call_at, uvloop's call_at, and a pair of bare I/O
+loops (telemu's wait, read what waits, send a full datagram to each other, and
+nothing else: the CPU an endpoint costs before it does any work). Prints
 for master and slave the tick lateness p50/p99/p99.9/max and overruns, CPU
 per process, netem's release lateness and early releases, each beside the
 references, with ratios.
@@ -21,9 +23,22 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-REFERENCES = ("floor", "naive", "uvloop")
+REFERENCES = ("floor", "naive", "uvloop", "io-a", "io-b")
+"""io-a and io-b are one pair of the `io` ticker, sending to each other: an endpoint's bare I/O."""
 CPU_TARGETS = {"master": 0.08, "slave": 0.08, "netem": 0.10}
 """Of one core, at 1 kHz and 2000 datagrams/s (docs/performance.md)."""
+
+
+def free_ports(n: int) -> list[int]:
+    import socket
+
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    for sock in socks:
+        sock.bind(("127.0.0.1", 0))
+    ports = [sock.getsockname()[1] for sock in socks]
+    for sock in socks:
+        sock.close()
+    return ports
 
 
 def measure(preset: str, duration: float, overrides: tuple[str, ...] = (),
@@ -43,10 +58,14 @@ def measure(preset: str, duration: float, overrides: tuple[str, ...] = (),
         time.sleep(0.05)
         commands = json.loads((run / "processes.json").read_text())["commands"]["master"]
         epoch = int(commands[commands.index("--epoch-ns") + 1])
-        refs = {kind: subprocess.Popen([sys.executable, str(ROOT / "scripts" / "tickers.py"), kind,
+        ports = dict(zip(("io-a", "io-b"), free_ports(2)))
+        peers = {"io-a": ports["io-b"], "io-b": ports["io-a"]}
+        refs = {kind: subprocess.Popen([sys.executable, str(ROOT / "scripts" / "tickers.py"), kind.split("-")[0],
                                         "--epoch-ns", str(epoch), "--duration", str(duration),
                                         "--period-ns", str(period_ns),
-                                        "--json", str(Path(tmp) / f"{kind}.json")])
+                                        "--json", str(Path(tmp) / f"{kind}.json"),
+                                        *(["--port", str(ports[kind]), "--peer-port", str(peers[kind])]
+                                          if kind in ports else [])])
                 for kind in references}
         launcher.wait()
         for proc in refs.values():
@@ -85,8 +104,11 @@ def main() -> int:
             "p50_vs_floor": f["p50"] / floor["p50"], "p99_vs_floor": f["p99"] / floor["p99"],
             "naive_p50_vs_ours": naive["p50"] / f["p50"]}
     for kind, label in (("floor", "floor: time.sleep"), ("naive", "naive: asyncio call_at"),
-                        ("uvloop", "uvloop call_at")):
+                        ("uvloop", "uvloop call_at"), ("io-a", "I/O floor: wait+recv+send"),
+                        ("io-b", "I/O floor, its peer")):
         line(label, ref[kind], None, ref[kind]["cpu_fraction"])
+    io_cpu = (ref["io-a"]["cpu_fraction"] + ref["io-b"]["cpu_fraction"]) / 2
+    report["io_floor_cpu_fraction"] = io_cpu
 
     nf = summary["netem_release_lateness_us"]
     cpu = summary["cpu_fraction"]["netem"]
@@ -103,8 +125,9 @@ def main() -> int:
     print("\ntargets")
     for name, target in CPU_TARGETS.items():
         cpu = summary["cpu_fraction"][name]
+        beside = f"   (the I/O floor alone {100 * io_cpu:.1f}%)" if name != "netem" else ""
         print(f"  {name:7s} CPU {100 * cpu:5.1f}%   target <= {100 * target:.0f}%   "
-              f"{'met' if cpu <= target else 'NOT MET'}")
+              f"{'met' if cpu <= target else 'NOT MET'}{beside}")
     for name, r in report["ratios"].items():
         ok = r["p50_vs_floor"] <= 1.3 and r["p99_vs_floor"] <= 1.3 and r.get("naive_p50_vs_ours", 5) >= 5
         print(f"  {name:7s} lateness within 1.3x of the floor{' and 5x under naive' if name != 'netem' else ''}"

@@ -3,8 +3,12 @@
     floor   a plain blocking time.sleep to each absolute deadline: what the OS gives Python
     naive   asyncio's default loop, loop.call_at for each deadline
     uvloop  the same call_at ticker on uvloop
+    io      the floor of an endpoint's I/O: telemu's wait (select to 40 us before the deadline,
+            then spin), every waiting datagram read (poll, recvfrom) and one full-size datagram
+            sent to --peer-port each tick, and nothing else. Run as a pair, one per endpoint.
 
-    python scripts/tickers.py floor|naive|uvloop --epoch-ns N --duration S --json FILE
+    python scripts/tickers.py floor|naive|uvloop|io --epoch-ns N --duration S --json FILE
+        [--port P --peer-port Q]
 """
 
 from __future__ import annotations
@@ -54,6 +58,34 @@ def call_at_ticker(t0: int, period: int, n: int) -> tuple[asyncio.Future, list[i
     return done, out
 
 
+def io_loop(t0: int, period: int, n: int, port: int, peer_port: int) -> list[int]:
+    import select
+    import socket
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", port))
+    peer = ("127.0.0.1", peer_port)
+    poller = select.poll()
+    poller.register(sock, select.POLLIN)
+    datagram = bytes(556)  # a full feedback datagram with a tag (docs/protocol.md)
+    spin = 40_000
+    out = []
+    for k in range(n):
+        deadline = t0 + k * period
+        while True:
+            remaining = deadline - time.monotonic_ns()
+            if remaining <= spin:
+                break
+            select.select((), (), (), (remaining - spin) / 1e9)
+        while time.monotonic_ns() < deadline:
+            pass
+        out.append(time.monotonic_ns() - deadline)
+        while poller.poll(0):
+            sock.recvfrom(2048)
+        sock.sendto(datagram, peer)
+    return out
+
+
 async def run_call_at(t0: int, period: int, n: int) -> list[int]:
     done, out = call_at_ticker(t0, period, n)
     await done
@@ -62,11 +94,13 @@ async def run_call_at(t0: int, period: int, n: int) -> list[int]:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("kind", choices=("floor", "naive", "uvloop"))
+    p.add_argument("kind", choices=("floor", "naive", "uvloop", "io"))
     p.add_argument("--epoch-ns", type=int, required=True)
     p.add_argument("--duration", type=float, required=True)
     p.add_argument("--period-ns", type=int, default=1_000_000)
     p.add_argument("--json", required=True)
+    p.add_argument("--port", type=int, default=0)
+    p.add_argument("--peer-port", type=int, default=0)
     args = p.parse_args()
     n = round(args.duration * 1e9 / args.period_ns)
     while time.monotonic_ns() < args.epoch_ns - 50_000_000:
@@ -74,6 +108,8 @@ def main() -> int:
     cpu0, wall0 = time.process_time(), time.monotonic()
     if args.kind == "floor":
         lateness = floor(args.epoch_ns, args.period_ns, n)
+    elif args.kind == "io":
+        lateness = io_loop(args.epoch_ns, args.period_ns, n, args.port, args.peer_port)
     elif args.kind == "naive":
         lateness = asyncio.run(run_call_at(args.epoch_ns, args.period_ns, n))
     else:
