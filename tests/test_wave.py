@@ -128,3 +128,15 @@ def test_an_implausible_wave_is_refused_by_both_ports():
     slave = SlaveCore(config.slave_setup, 1)
     assert slave.receive(codec.encode(Kind.CONTROL, 7, 0, 0, [bound * 0.99]), 0).status == "ok"
     assert slave.receive(codec.encode(Kind.CONTROL, 7, 1, 0, [bound * 1.01]), 0).status == "implausible"
+
+
+def test_under_load_and_mismatch_the_mtc_holds_the_arm_on_the_wave_ports_model():
+    gravity = ["slave.load={kind='gravity', amplitude_Nm=10.0}", "slave.mismatch={J=1.3, B=0.7}",
+               "run.duration_s=30.0"]
+    paper_k = run_one(preset("baseline-wave", *gravity), engine="cores")
+    stiff = run_one(preset("baseline-wave", *gravity, "slave.mtc.k=1000.0"), engine="cores")
+    assert paper_k.unstable == "" and stiff.unstable == ""
+    # As with every scheme, the MTC alone bounds the arm's error from its model, and a stiffer
+    # MTC shrinks it (the ASP under the same load: 0.33 rad at k = 200, 0.024 at k = 1000).
+    assert paper_k.summary["mtc_max_rad"] < 0.5
+    assert stiff.summary["mtc_max_rad"] < paper_k.summary["mtc_max_rad"] / 5
