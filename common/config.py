@@ -218,7 +218,8 @@ def loop_timing(run: RunConfig, regulator: RegulatorConfig) -> LoopTiming:
     if regulator.mode == "adaptive":
         most = regulator.tuning.max_ms / run.tick_ms
         if most >= regulator.cells:
-            raise ConfigError("regulator.adaptive.max_ms", f"must be fewer than regulator.cells={regulator.cells} ticks")
+            raise ConfigError("regulator.adaptive.max_ms",
+                              f"must be fewer than regulator.cells={regulator.cells} ticks")
         if most < max(ticks.values()):
             raise ConfigError("regulator.adaptive.max_ms", "must be at least the control and feedback delays")
         if min(ticks.values()) < 1:

@@ -10,17 +10,17 @@ which case the last played value is held.
 buffer holds `L` consecutive samples from the oldest one seen, then one
 sample plays per tick. It needs no shared epoch, but the resulting delay
 depends on when the first packets arrived (see docs/paper-notes.md).
+Counting consecutive samples, not the span up to the newest sequence id,
+means one far-future id cannot start playout early (docs/security.md).
 
 "latest" mode is no regulator at all, for ablation: each tick plays the
 newest sample received so far, whatever its age, and skips the older ones
 still waiting; a tick with nothing newer holds the last value (an
 underrun). The delay is then the network's, random.
+
 "adaptive" mode is fixed mode with a delay that changes at announced
 ticks (common/adaptive.py, docs/adaptive.md): a `Playhead` says which sample
 is due, and every sample's availability delay is measured.
-
-Counting consecutive samples, not the span up to the newest sequence id,
-means one far-future id cannot start playout early (docs/security.md).
 
 The regulator is sans-I/O: ticks and samples come in as arguments.
 """

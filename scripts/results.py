@@ -199,7 +199,8 @@ def write(args: argparse.Namespace) -> str:
         lines.append(f"| {label} | {g(s['transparency_rms_rad'])} / {g(s['transparency_max_rad'])} "
                      f"| {g(s['tracking_rms_rad'])} | {g(s['mtc_rms_rad'])} / {g(s['mtc_max_rad'])} "
                      f"| {s['directions.master_to_slave.underruns']} / {s['directions.slave_to_master.underruns']} "
-                     f"| {s['directions.master_to_slave.rescued']} | {'no: ' + s['unstable'] if s['unstable'] else 'yes'} |")
+                     f"| {s['directions.master_to_slave.rescued']} "
+                     f"| {'no: ' + s['unstable'] if s['unstable'] else 'yes'} |")
     p1 = max(case[f"P1 {c}, no load"]["transparency_max_rad"] for c in ("asp", "smo", "sp"))
     pid = case["P4 pid, no load"]["transparency_rms_rad"]
     p2 = case["P2 asp, gravity, J x1.3, B x0.7"]
@@ -313,8 +314,8 @@ def write(args: argparse.Namespace) -> str:
     alike = alike_gap < 1e-9
     paper_asp_p2 = stats(by_config(results["cond1"], "paper-asp-noload"), "tracking_rms_rad")
     spread = [report.metric(r, "transparency_rms_rad") for r in adaptive]
-    peaks = [disturbance_loop("tuned-asp-noload", more).peak_sensitivity for more in ([], ["regulator.control_delay_ms=750.0",
-                                                      "regulator.feedback_delay_ms=750.0"])]
+    longer = ["regulator.control_delay_ms=750.0", "regulator.feedback_delay_ms=750.0"]
+    peaks = [disturbance_loop("tuned-asp-noload", more).peak_sensitivity for more in ([], longer)]
     lines += ["", f"The adaptive regulator cuts the transparency error {ratio:.0f}-fold on average and the "
               f"underruns from {under[0]:.0f} to {under[1]:.0f}; the ones left fall while the delay is still "
               f"rising (docs/adaptive.md). Per seed it is {', '.join(g(x) for x in spread)} rad: the ASP's M "

@@ -151,7 +151,8 @@ class SlaveCore(EndpointCore):
         theta_m, omega_m = model.theta, model.omega
         wave = self.wave
         if wave is not None:
-            u_slv, v_s = wave.step(u_slv, theta_m, omega_m) if state is not State.SAFE_HOLD else (0.0, wave.hold(theta_m))
+            u_slv, v_s = (wave.step(u_slv, theta_m, omega_m) if state is not State.SAFE_HOLD
+                          else (0.0, wave.hold(theta_m)))
         theta_a, omega_a = arm.theta, arm.omega
         e = theta_a - theta_m
         u_aux = self.mtc.output(e)

@@ -62,7 +62,10 @@ def _delayed(x: np.ndarray, start: int, n: int, L: int, delays: np.ndarray | Non
     """x(k - L_c) for k in [start, n): a slice while L_c is fixed, else by each tick's own L_c."""
     if delays is None:
         return x[start - L:n - L]
-    return x[np.maximum(np.arange(start, n) - delays[start:n], 0)]
+    own = delays[start:n]
+    if len(own) < n - start:  # a run whose rows outlast its recorded tick count: the last L holds
+        own = np.concatenate([own, np.full(n - start - len(own), delays[-1] if len(delays) else L)])
+    return x[np.maximum(np.arange(start, n) - own, 0)]
 
 
 def error_series(config: Config, master: Mapping[str, np.ndarray],
