@@ -7,12 +7,12 @@ too many would miss it, and lowers it again (never below the configured L)
 once they have stayed early for a while. Unlike an audio buffer, a control
 loop must know its own delay: the Smith predictor's model delay has to equal
 the loop's. So the master decides, announces each switch for a tick K far
-enough ahead that the announcement arrives first, and master, slave and the
-master's replica of the slave model all switch at K.
+enough ahead that the announcement arrives first, and master, slave and
+the master's predictor all switch at K.
 
 Three sans-I/O parts:
 - `Playhead`: which sample a receiver plays at each tick while L changes;
-  the regulator and the master's replica share it, so they cannot disagree.
+  the regulators and the master's predictor share it, so they cannot disagree.
 - `AvailabilityWindow`: how many ticks after its own tick each recent sample
   first arrived; its quantile is the L that sample stream needs.
 - `AdaptivePolicy`: the master's rule from those needs to the next switch.

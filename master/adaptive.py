@@ -3,15 +3,20 @@
 `ScheduleLeader` decides each switch of (L_c, L_f) from the slave's
 measured need for L_c and its own for L_f (common/adaptive.py), announces it
 in every control datagram until the slave acknowledges it, and switches its
-own feedback regulator and the replica at the same tick K.
+own feedback regulator and the predictor's model delay at the same tick K.
 
-`SlaveReplica` is the predictor's delay-free model as the slave would run
-it: the nominal model driven by the same input (u for the Smith predictor,
-u_r for the ASP) through the slave's L_c schedule, held and skipped exactly
-as the slave's playhead does. The predictor subtracts the replica's angle at
-the tick the played feedback was measured (its sequence), instead of
-y_m(k - L_rt): equal while L is fixed and the feedback arrives, and still the
-loop's real delay while L changes.
+`ScheduledDelay` is the predictor's delayed model output while L changes.
+A Smith predictor compares the feedback with its delay-free model delayed
+by the round trip, y_m(k - L_rt). Here the played feedback is the slave's
+sample of tick s (its sequence), and the slave model at s has taken the
+inputs up to the one the slave's playhead gave it at s - 1; so the
+predictor compares it with y_m at that many inputs, c(s), on the slave's
+own schedule (the same `Playhead`, fed the same announced switches). While
+L is fixed and the feedback arrives this is y_m(k - L_rt) exactly. Across
+a switch it is still the loop's real delay, and what a switch does to the
+slave (the value held while L grows, the inputs skipped when it shrinks)
+shows in the correction term, which the loop then removes like any other
+disturbance.
 """
 
 from __future__ import annotations
@@ -19,68 +24,62 @@ from __future__ import annotations
 from typing import Any
 
 from common.adaptive import NONE, AdaptivePolicy, Playhead
-from common.plant import ArmParams, LinearModel
 from common.regulator import DelayRegulator
 from master.config import MasterSetup
 
-REPLICA_TICKS = 4096
-"""Replica angles kept: more than the largest L_rt (cells <= 1024 each way) plus an outage's hold."""
+KEPT_TICKS = 4096
+"""Model outputs kept: more than the largest L_rt (cells <= 1024 each way) plus an outage's hold."""
 
 
-class SlaveReplica:
-    """The model's angle at each slave tick, as its input through the announced L_c schedule makes it."""
+class ScheduledDelay:
+    """y_m at the inputs the played feedback's slave tick had taken; a `_Delayed` in adaptive mode."""
 
-    def __init__(self, nominal: ArmParams, T: float, control_ticks: int):
-        self.model = LinearModel(nominal, T)
+    def __init__(self, control_ticks: int):
         self.playhead = Playhead(control_ticks)
-        self._u = [0.0] * REPLICA_TICKS
-        self._theta = [0.0] * REPLICA_TICKS
-        self._held = 0.0
+        """The slave's L_c schedule, as the master announced it."""
+        self._y = [0.0] * KEPT_TICKS
+        """y_m(j) by master tick j."""
+        self._taken = [0] * KEPT_TICKS
+        """c(s): the inputs the slave model had taken before slave tick s."""
         self._next = 0
+        self._played = -1 - control_ticks
         self.feedback_seq = NONE
         """The slave tick of the feedback value the master plays now (set by the core each tick)."""
 
-    def theta_at(self, seq: int) -> float:
-        """The replica's angle at slave tick `seq` (its initial 0 before tick 0), within the kept range."""
+    def push(self, y: float) -> float:
+        """y = y_m(k) at master tick k; returns y_m(c(s)) for the played feedback's tick s."""
+        k = self._next
+        self._y[k % KEPT_TICKS] = y
+        if k == 0:
+            self._taken[0] = self._played + 1
+        due = self.playhead.due(k)  # what the slave plays at its tick k
+        if due is not None:
+            self._played = due
+        self._taken[(k + 1) % KEPT_TICKS] = self._played + 1
+        self._next = k + 1
+        return self.model_output(self.feedback_seq)
+
+    def model_output(self, seq: int) -> float:
+        """y_m(c(seq)): 0 (the model's initial angle) before the first input, and within the kept range."""
         if seq < 0:
             return 0.0
-        seq = min(max(seq, self._next - REPLICA_TICKS), self._next - 1)
-        return self._theta[seq % REPLICA_TICKS] if seq >= 0 else 0.0
-
-    def advance(self, k: int, u: float) -> None:
-        """u(k) drove the delay-free model at master tick k: run slave tick k on the replica."""
-        self._u[k % REPLICA_TICKS] = u
-        self._theta[k % REPLICA_TICKS] = self.model.theta
-        due = self.playhead.due(k)
-        if due is not None:
-            self._held = self._u[due % REPLICA_TICKS] if due >= 0 else 0.0
-        self.model.step(self._held)
-        self._next = k + 1
-
-
-class ReplicaDelay:
-    """A predictor's delayed model output from the replica: y at the played feedback's own tick."""
-
-    __slots__ = ("replica",)
-
-    def __init__(self, replica: SlaveReplica):
-        self.replica = replica
-
-    def push(self, y: float) -> float:
-        replica = self.replica
-        return replica.theta_at(replica.feedback_seq)
+        seq = min(max(seq, self._next - KEPT_TICKS + 1), self._next)
+        taken = self._taken[seq % KEPT_TICKS]
+        if taken < 0:
+            return 0.0
+        return self._y[max(taken, self._next - KEPT_TICKS) % KEPT_TICKS]
 
 
 class ScheduleLeader:
     """Decides, announces and takes the switches; the slave follows (slave/core.py)."""
 
-    def __init__(self, setup: MasterSetup, regulator: DelayRegulator, replica: SlaveReplica | None):
+    def __init__(self, setup: MasterSetup, regulator: DelayRegulator, delayed: ScheduledDelay | None):
         timing = setup.timing
         adaptive = timing.regulator.tuning
         self.policy = AdaptivePolicy(adaptive, timing.tick_ms, timing.control_ticks, timing.feedback_ticks)
         self.quantile = adaptive.quantile
         self.regulator = regulator
-        self.replica = replica
+        self.delayed = delayed
         self.current = (timing.control_ticks, timing.feedback_ticks)
         self.announced = (NONE, *self.current)
         """The schedule block every control datagram carries: (K, L_c, L_f) of the newest switch."""
@@ -88,7 +87,7 @@ class ScheduleLeader:
         self.slave_need: int | None = None
         self._cells = timing.regulator.cells
         self.late_switches = 0
-        """Switches the slave took after K (its announcement came late): the replica was off meanwhile."""
+        """Switches the slave took after K (its announcement came late): the model delay was off meanwhile."""
         self.decided: list[dict[str, int]] = []
 
     def valid(self, block: tuple[int, int, int], tick: int) -> bool:
@@ -116,8 +115,8 @@ class ScheduleLeader:
         self.announced = decision
         self.current = (control, feedback)
         self.regulator.playhead.schedule(at, feedback)
-        if self.replica is not None:
-            self.replica.playhead.schedule(at, control)
+        if self.delayed is not None:
+            self.delayed.playhead.schedule(at, control)
         if len(self.decided) < 1000:
             self.decided.append({"decided": k, "at": at, "control_ticks": control, "feedback_ticks": feedback})
 
@@ -126,9 +125,8 @@ class ScheduleLeader:
                 "slave_need_ticks": self.slave_need}
 
 
-def replica_for(setup: MasterSetup) -> SlaveReplica | None:
-    """The replica, when the regulator is adaptive and the configuration predicts (sp, asp)."""
+def scheduled_delay_for(setup: MasterSetup) -> ScheduledDelay | None:
+    """The predictor's model delay, when the regulator is adaptive and the configuration predicts."""
     if setup.timing.regulator.mode != "adaptive" or setup.master.configuration not in ("sp", "asp"):
         return None
-    return SlaveReplica(setup.plant.params, setup.T, setup.timing.control_ticks)
-
+    return ScheduledDelay(setup.timing.control_ticks)

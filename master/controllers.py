@@ -49,8 +49,7 @@ class SmithPredictor:
 
     C acts on y_m(k) + theta_fb - y_m(k - L_rt): the delay-free model's output,
     corrected by how far the delayed feedback is from the model delayed alike.
-    With the adaptive regulator, `delayed` is the replica (master/adaptive.py),
-    whose delay follows the switches.
+    With the adaptive regulator, `delayed` follows the switches (master/adaptive.py).
     """
 
     def __init__(self, pid: PID, nominal: ArmParams, T: float, round_trip_ticks: int, delayed=None):
@@ -59,14 +58,12 @@ class SmithPredictor:
         self._delayed = delayed or _Delayed(round_trip_ticks, 0.0)
         self.theta_hat = 0.0
         self.epsilon = 0.0
-        self.model_input = 0.0
-        """What drove the delay-free model this tick (u); the adaptive replica repeats it."""
 
     def update(self, r: float, theta_fb: float, omega_fb: float) -> float:
         y = self.model.theta
         self.epsilon = theta_fb - self._delayed.push(y)
         self.theta_hat = y + self.epsilon
-        u = self.model_input = self.pid.update(r - self.theta_hat)
+        u = self.pid.update(r - self.theta_hat)
         self.model.step(u)
         return u
 
@@ -87,8 +84,6 @@ class AstromSmithPredictor:
         self.model = LinearModel(nominal, T)
         self._delayed = delayed or _Delayed(round_trip_ticks, 0.0)
         self.kpm, self.kdm, self.T, self.limit = kpm, kdm, T, limit
-        self.model_input = 0.0
-        """What drove the delay-free model this tick (u_r); the adaptive replica repeats it."""
         self._last_eps: float | None = None
         self.theta_hat = 0.0
         self.epsilon = 0.0
@@ -103,7 +98,6 @@ class AstromSmithPredictor:
         # M_asp(s) = kPM + kDM s, its derivative a backward difference.
         m = self.kpm * eps + (0.0 if last is None else self.kdm * (eps - last) / self.T)
         self._last_eps = eps
-        self.model_input = u_r
         self.model.step(u_r)
         return saturate(u_r - m, self.limit)
 
@@ -238,7 +232,7 @@ def make_pid(setup: MasterSetup) -> PID:
 
 def make_controller(setup: MasterSetup, delayed=None):
     """The configuration named by master.configuration, with its gains; `delayed` is the adaptive
-    regulator's replica delay for the predictors (master/adaptive.py)."""
+    regulator's model delay for the predictors (master/adaptive.py)."""
     m, T, limit = setup.master, setup.T, setup.plant.i_max_A
     nominal, n = setup.plant.params, setup.round_trip_ticks
     if m.configuration == "plugin":

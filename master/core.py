@@ -15,7 +15,7 @@ from common.codec import Kind
 from common.endpoint import EndpointCore, watchdog_ticks
 from common.states import MASTER_TRANSITIONS
 from common.wave import wave_bound
-from master.adaptive import ReplicaDelay, ScheduleLeader, replica_for
+from master.adaptive import ScheduleLeader, scheduled_delay_for
 from master.config import MasterSetup
 from master.controllers import make_controller
 from master.ideal import IdealLoop
@@ -51,12 +51,13 @@ class MasterCore(EndpointCore):
                          watchdog_ticks(setup.master.degraded_ms, timing.tick_ms), session, key)
         self.T = setup.T
         self.reference = setup.master.reference
-        self.replica = replica_for(setup)
-        self.controller = make_controller(setup, ReplicaDelay(self.replica) if self.replica else None)
+        self.delayed = scheduled_delay_for(setup)
+        """Adaptive mode, sp and asp: the predictor's model delay on the slave's schedule."""
+        self.controller = make_controller(setup, self.delayed)
         self.leader: ScheduleLeader | None = None
         """Adaptive mode: decides the switches of L (master/adaptive.py)."""
         if self.regulator.playhead is not None:
-            self.leader = self.inbox.schedule = ScheduleLeader(setup, self.regulator, self.replica)
+            self.leader = self.inbox.schedule = ScheduleLeader(setup, self.regulator, self.delayed)
         self._value_seq = -1
         """The slave tick of the feedback value played now (held values keep theirs)."""
         self.operator_override: float | None = None
@@ -89,8 +90,8 @@ class MasterCore(EndpointCore):
         theta_fb, omega_fb = played.value
         if played.seq >= 0:
             self._value_seq = played.seq
-        if self.replica is not None:
-            self.replica.feedback_seq = self._value_seq
+        if self.delayed is not None:
+            self.delayed.feedback_seq = self._value_seq
         r = self.reference.value(k * self.T) if self.operator_override is None else self.operator_override
         c = self.controller
         if self._ideal is not None:
@@ -99,8 +100,6 @@ class MasterCore(EndpointCore):
         if not math.isfinite(u):
             self.nonfinite += 1
             u = 0.0
-        if self.replica is not None:
-            self.replica.advance(k, c.model_input)
         datagram = self.outbox.datagram(k, now_ns, (u,), leader.announced if leader is not None else None)
         st = self.regulator.stats
         row = self.last = MasterRow(k, k * self.T, r, theta_fb, c.theta_hat, u, state.value,

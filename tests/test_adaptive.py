@@ -3,8 +3,9 @@
 - The playhead's raise and lower, sample by sample.
 - The availability quantile against numpy's.
 - Within L nothing changes: the run is the fixed-mode run, row for row.
-- Across switches the replica keeps the Smith predictor exact (eps = 0 bit for bit), and
-  the slave plays u through the switches exactly as an independent reconstruction says.
+- The predictor's model delay follows the slave's schedule input for input; across switches
+  it sees what a switch does to the slave and the loop removes it; and the slave plays u
+  through the switches exactly as an independent reconstruction says.
 - On the drifting delay it beats fixed L = 400 ms in underruns and transparency.
 - A schedule block out of range, or where none belongs, is refused and counted.
 """
@@ -19,8 +20,10 @@ from common.adaptive import NONE, AdaptivePolicy, AvailabilityWindow, Playhead
 from common.codec import Kind
 from common.config import AdaptiveConfig
 from common.schema import ConfigError
+from master.adaptive import ScheduledDelay
 from master.ideal import ideal_trajectory
 from slave.core import SlaveCore
+from telemu.metrics import control_delays, error_series
 from telemu.virtual_driver import simulate
 from tests.conftest import preset
 
@@ -100,8 +103,8 @@ def _constant_delay_that_drifts():
     return preset("baseline-sp", "run.duration_s=14.0", *DRIFTING)
 
 
-def test_across_switches_the_replica_keeps_the_smith_predictor_exact():
-    config = _constant_delay_that_drifts()
+def test_across_switches_the_predictor_sees_the_real_delay_and_removes_what_a_switch_does():
+    config = preset("tuned-asp-noload", "run.duration_s=22.0", *DRIFTING)
     run = simulate(config)
     master, slave = run.master, run.slave
     delays = [s.delay for s in slave.regulator.playhead.switches]
@@ -110,10 +113,44 @@ def test_across_switches_the_replica_keeps_the_smith_predictor_exact():
     assert master.leader.late_switches == 0
     assert slave.regulator.stats.underruns == 0 and master.regulator.stats.underruns == 0
     assert slave.regulator.skipped_for_switch > 0 and slave.regulator.held_for_switch > 0
-    # eps = theta_fb - replica is exactly 0, so theta_hat is the delay-free loop's angle.
+    # Until the first switch takes effect the correction term is exactly 0: theta_hat is the
+    # delay-free loop's angle, as in fixed mode.
     r = np.array([row.r for row in run.master_rows])
     theta_hat = np.array([row.theta_hat for row in run.master_rows])
-    assert np.array_equal(theta_hat, ideal_trajectory(config.master_setup, r))
+    first = slave.regulator.playhead.switches[0].applied
+    assert np.array_equal(theta_hat[:first], ideal_trajectory(config.master_setup, r)[:first])
+    # A switch moves the slave off the delay-free loop (a value held, inputs skipped); the
+    # correction term sees it and the loop brings the slave back.
+    summary = run.summary()
+    errors = error_series(config, run.columns("master"), run.columns("slave"),
+                          control_delays(config, summary["adaptive"], run.ticks))
+    t = errors["k"] * config.T
+    assert np.abs(errors["transparency"][t < 8]).max() > 1e-2
+    assert np.abs(errors["transparency"][t > 20]).max() < 1e-4
+
+
+def test_the_predictors_model_delay_follows_the_slaves_schedule_input_for_input():
+    # Fed y_m(k) = k, the delayed output is the number of inputs the slave model had taken
+    # before the played feedback's tick: rebuilt here from the switches alone.
+    L_c, L_f, n = 300, 200, 6000
+    switches = [(1000, 450), (3000, 350), (4500, 500)]
+    delayed = ScheduledDelay(L_c)
+    head = {at: delay for at, delay in switches}
+    got, taken, played, L, hold_until = [], [], -1 - L_c, L_c, 0
+    for k in range(n):
+        if k in head:
+            delayed.playhead.schedule(k, head[k])
+        delayed.feedback_seq = k - L_f
+        got.append(delayed.push(float(k)))
+        taken.append(played + 1)  # c(k): the inputs taken before slave tick k
+        if k in head:
+            if head[k] > L:
+                hold_until = k + head[k] - L
+            L = head[k]
+        if k >= hold_until:
+            played = k - L
+    expected = [float(taken[k - L_f]) if k >= L_f and taken[k - L_f] >= 0 else 0.0 for k in range(n)]
+    assert got == expected
 
 
 def played_through(u: np.ndarray, switches: list[tuple[int, int]], L: int) -> np.ndarray:
