@@ -314,16 +314,13 @@ def write(args: argparse.Namespace) -> str:
     alike = alike_gap < 1e-9
     paper_asp_p2 = stats(by_config(results["cond1"], "paper-asp-noload"), "tracking_rms_rad")
     spread = [report.metric(r, "transparency_rms_rad") for r in adaptive]
-    longer = ["regulator.control_delay_ms=750.0", "regulator.feedback_delay_ms=750.0"]
-    peaks = [disturbance_loop("tuned-asp-noload", more).peak_sensitivity for more in ([], longer)]
     lines += ["", f"The adaptive regulator cuts the transparency error {ratio:.0f}-fold on average and the "
               f"underruns from {under[0]:.0f} to {under[1]:.0f}; the ones left fall while the delay is still "
-              f"rising (docs/adaptive.md). Per seed it is {', '.join(g(x) for x in spread)} rad: the ASP's M "
-              "gains are eq. 11's for the configured 800 ms round trip and are not redesigned when L "
-              "grows, and at the 1.5 s round trip the disturbance loop, though stable, is slower and less "
-              "damped (`telemu design tuned-asp-noload --set regulator.control_delay_ms=750.0 --set "
-              f"regulator.feedback_delay_ms=750.0`: peak |S| {g(peaks[1])} against {g(peaks[0])}), so the "
-              "seeds whose underruns excite it more take longer to settle.", "",
+              f"rising (docs/adaptive.md). Per seed it is {', '.join(g(x) for x in spread)} rad. What spreads "
+              "them is where in the reference's motion the switches fall: a switch displaces the slave "
+              "(it holds a value while L grows, and skips inputs when L shrinks), least when it comes "
+              "at rest, and the predictor's correction term removes the displacement within seconds "
+              "(docs/adaptive.md).", "",
               "## Which of the paper's claims the numbers support", "",
               f"- **P1, exact transparency with the slave model fed back**: {verdict(p1 < 1e-10)} "
               f"({g(p1)} rad at most, for asp, smo and sp alike).",
