@@ -148,6 +148,11 @@ class RegulatorConfig:
     """Without a key, a new session may replace the current one only after the current one
     has been silent this long."""
 
+    def __post_init__(self) -> None:
+        # The tuning an adaptive run used is written out with it (config.toml, config show).
+        if self.mode == "adaptive" and self.adaptive is None:
+            object.__setattr__(self, "adaptive", AdaptiveConfig())
+
     @property
     def tuning(self) -> AdaptiveConfig:
         """The adaptive mode's tuning, defaults filled in."""

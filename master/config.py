@@ -96,6 +96,10 @@ class MasterConfig:
     plugin_args: dict[str, float] = field(default_factory=dict)
     """Free numeric parameters handed to the plugin, as setup.master.plugin_args."""
 
+    def __post_init__(self) -> None:
+        if self.configuration == "wave" and self.wave is None:  # written out with the run
+            object.__setattr__(self, "wave", WaveConfig())
+
     @property
     def wave_gains(self) -> WaveConfig:
         return self.wave or WaveConfig()
