@@ -27,6 +27,7 @@ import numpy as np
 from common.directions import DIRECTIONS
 from telemu import compiled_driver
 from telemu.config import Config
+from telemu.metrics import control_delays
 from telemu.verdict import trace_digest, verdict
 from telemu.virtual_driver import simulate
 
@@ -92,8 +93,10 @@ def run_one(config: Config, engine: str = "auto", trajectories: bool = False,
                      for f in run.fates[d]] for d in DIRECTIONS}
     # With wave variables the master sends waves, not a current: the saturation rule does not apply.
     command = None if config.master.configuration == "wave" else u
-    return ScenarioResult(index, name, run.summary(), theta if trajectories else None, why or "",
-                          verdict(theta, r, config.control_ticks, command, config.plant.i_max_A),
+    summary = run.summary()
+    delays = control_delays(config, summary.get("adaptive"), len(theta))
+    return ScenarioResult(index, name, summary, theta if trajectories else None, why or "",
+                          verdict(theta, r, config.control_ticks, command, config.plant.i_max_A, delays),
                           trace_digest(fates))
 
 

@@ -40,9 +40,10 @@ SATURATED = 0.5
 
 
 def verdict(theta_act: np.ndarray, r: np.ndarray, control_ticks: int, u: np.ndarray | None = None,
-            limit: float = 0.0) -> str:
+            limit: float = 0.0, delays: np.ndarray | None = None) -> str:
     """"" if the run is stable, else why not (one short phrase). `u` is the master's command and
-    `limit` its current limit, A."""
+    `limit` its current limit, A; `delays` is L_c at each tick when the adaptive regulator moved
+    it (telemu/metrics.py: control_delays), so that the error is against r as delayed then."""
     theta = np.asarray(theta_act, dtype=float)
     if not np.all(np.isfinite(theta)):
         return "non-finite angle"
@@ -51,7 +52,12 @@ def verdict(theta_act: np.ndarray, r: np.ndarray, control_ticks: int, u: np.ndar
     n = min(len(theta), len(r))
     if n - control_ticks < GROWTH_MIN_TICKS:
         return ""
-    error = theta[control_ticks:n] - np.asarray(r, dtype=float)[:n - control_ticks]
+    reference = np.asarray(r, dtype=float)
+    if delays is None:
+        error = theta[control_ticks:n] - reference[:n - control_ticks]
+    else:
+        k = np.arange(control_ticks, n)
+        error = theta[control_ticks:n] - reference[np.maximum(k - np.asarray(delays)[control_ticks:n], 0)]
     fifth = len(error) // 5
     rms = [float(np.sqrt(np.mean(error[len(error) - (i + 1) * fifth:len(error) - i * fifth] ** 2)))
            for i in (2, 1, 0)]

@@ -230,3 +230,14 @@ def test_adaptive_and_drift_settings_out_of_range_name_their_key(overrides, key)
         preset("paper-asp-noload", *overrides).master_setup
         preset("paper-asp-noload", *overrides).netem_setup
     assert e.value.key == key
+
+
+def test_the_stability_verdict_measures_against_r_as_delayed_at_each_tick():
+    from telemu.batch import run_one
+    from telemu.verdict import verdict
+
+    result = run_one(preset("drift-adaptive", "run.duration_s=40.0"), engine="cores", trajectories=True)
+    assert result.unstable == ""
+    # Against r delayed by the configured 400 ms instead, the growing L looks like a growing error.
+    r = np.array(simulate(preset("drift-adaptive", "run.duration_s=40.0")).columns("master")["r"])
+    assert verdict(result.theta_act, r, 400).startswith("tracking error growing")
