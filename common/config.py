@@ -111,7 +111,7 @@ class AdaptiveConfig:
     """The share of samples that must be available in time."""
     margin_ms: float = 100.0
     """Added to the measured quantile before rounding up to a step. On the drifting delay of
-    configs/drift-adaptive.toml, 50 ms leaves 3800 underruns and 100 ms 60 (docs/adaptive.md)."""
+    configs/drift-adaptive.toml, 50 ms leaves 3900 underruns and 100 ms 20 (docs/adaptive.md)."""
     step_ms: float = 50.0
     """L moves in whole steps of this."""
     max_ms: float = 1000.0

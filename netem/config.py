@@ -78,9 +78,11 @@ class LinkConfig:
     """Packets waiting at the bottleneck beyond this are dropped (tail drop)."""
     seed: int | None = None
     """Generator seed; derived from the run seed when not given."""
-    delay_drift: tuple[tuple[float, float], ...] | None = None
-    """[[t_s, offset_ms], ...]: an offset added to every drawn delay, linear between the points
-    (held before the first and after the last), for a delay that drifts over the run."""
+    delay_drift: tuple[tuple[float, ...], ...] | None = None
+    """[[t_s, offset_ms], ...] or [[t_s, offset_ms, spread], ...]: every drawn delay d becomes
+    floor + (d - floor) * spread + offset (floor, the model's least delay; spread 1 when not
+    given), linear between the points and held before the first and after the last: a delay
+    that drifts over the run."""
     semantics: Literal["telemu", "tc"] = "telemu"
     """"tc": each packet takes Linux netem's path and draws (netem/tc_link.py), as a `tc` line
     asks; queue_limit is then tc's `limit` (all packets held), and the keys below apply."""
@@ -137,12 +139,16 @@ class LinkConfig:
         if self.delay_drift is not None:
             points = self.delay_drift
             require(1 <= len(points) <= MAX_DRIFT_POINTS, "delay_drift", f"must have 1 to {MAX_DRIFT_POINTS} points")
-            times = [t for t, _ in points]
+            require(all(len(p) in (2, 3) for p in points), "delay_drift",
+                    "each point is [t_s, offset_ms] or [t_s, offset_ms, spread]")
+            times = [p[0] for p in points]
             require(all(0 <= t <= MAX_DURATION_S for t in times), "delay_drift",
                     f"times must be in [0, {MAX_DURATION_S:g}] s")
             require(all(a < b for a, b in zip(times, times[1:])), "delay_drift", "times must increase")
-            require(all(0 <= o <= MAX_DELAY_MS for _, o in points), "delay_drift",
+            require(all(0 <= p[1] <= MAX_DELAY_MS for p in points), "delay_drift",
                     f"offsets must be in [0, {MAX_DELAY_MS:g}] ms")
+            require(all(0 <= p[2] <= 100 for p in points if len(p) == 3), "delay_drift",
+                    "spreads must be in [0, 100]")
         if self.semantics == "tc":
             require(self.delay_drift is None, "delay_drift", "applies only with semantics = 'telemu'")
             require(self.delay_correlation == 0, "delay_correlation",

@@ -13,7 +13,6 @@ from __future__ import annotations
 import bisect
 import dataclasses
 import enum
-import math
 import heapq
 from collections import deque
 from dataclasses import dataclass
@@ -120,6 +119,8 @@ class Link:
         self.stats = LinkStats()
         self.fates: list[Fate] = []
         """Every packet's fate, in decision order; the owner drains it."""
+        self._drift_times: tuple = (None, [])
+        """delay_drift's points and their times, for the config they came from."""
         self._tc = TcPath(self) if config.semantics == "tc" else None
         """The tc-netem packet path (netem/tc_link.py), when the config asks for its semantics."""
 
@@ -159,9 +160,17 @@ class Link:
                 st.dropped += 1
                 self.fates.append(Fate(d, n, seq, now_ns, -1, -1, Outcome.DROPPED))
                 continue
-            release = departs + round(self._next_delay_s(rng) * 1e9)
-            if cfg.delay_drift is not None:
-                release += drift_ns(cfg.delay_drift, now_ns)
+            delay_s = self._next_delay_s(rng)
+            if cfg.delay_drift is None:
+                release = departs + round(delay_s * 1e9)
+            else:
+                if self._drift_times[0] is not cfg.delay_drift:  # a config changed live
+                    self._drift_times = (cfg.delay_drift, [p[0] for p in cfg.delay_drift])
+                offset_ns, spread = drift_at(cfg.delay_drift, self._drift_times[1], now_ns)
+                if spread != 1.0:
+                    floor_s = cfg.delay.floor_ms() / 1000.0
+                    delay_s = floor_s + (delay_s - floor_s) * spread
+                release = departs + round(delay_s * 1e9) + offset_ns
             if cfg.reorder == "fifo" and release < self._last_scheduled:
                 release = self._last_scheduled
             self._last_scheduled = max(self._last_scheduled, release)
@@ -268,13 +277,15 @@ class Link:
             self._tc = TcPath(self)
 
 
-def drift_ns(points: tuple[tuple[float, float], ...], now_ns: int) -> int:
-    """The delay_drift offset at now_ns (ns since the epoch): linear between points, held outside."""
+def drift_at(points: tuple[tuple[float, ...], ...], times: list[float], now_ns: int) -> tuple[int, float]:
+    """delay_drift at now_ns (ns since the epoch): (the offset, ns; the spread), each linear
+    between the points (at `times`) and held outside them."""
     t = now_ns / 1e9
-    i = bisect.bisect_right(points, (t, math.inf))
-    if i == 0:
-        return round(points[0][1] * 1e6)
-    if i == len(points):
-        return round(points[-1][1] * 1e6)
-    (t0, o0), (t1, o1) = points[i - 1], points[i]
-    return round((o0 + (o1 - o0) * (t - t0) / (t1 - t0)) * 1e6)
+    i = bisect.bisect_right(times, t)
+    if i == 0 or i == len(points):
+        p = points[0] if i == 0 else points[-1]
+        return round(p[1] * 1e6), p[2] if len(p) == 3 else 1.0
+    a, b = points[i - 1], points[i]
+    w = (t - a[0]) / (b[0] - a[0])
+    spread_a, spread_b = (a[2] if len(a) == 3 else 1.0), (b[2] if len(b) == 3 else 1.0)
+    return round((a[1] + (b[1] - a[1]) * w) * 1e6), spread_a + (spread_b - spread_a) * w

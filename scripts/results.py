@@ -291,7 +291,7 @@ def write(args: argparse.Namespace) -> str:
     fixed, adaptive = by_config(drift, "drift-fixed"), by_config(drift, "drift-adaptive")
     lines += ["", "## Beyond 400 ms: the adaptive regulator", "",
               "The paper's open problem (docs/adaptive.md): delays drifting from U[100, 400] ms to "
-              f"U[600, 900] ms and back over 80 s, the tuned ASP, {args.seeds} seeds, fixed L = 400 ms "
+              f"U[600, 800] ms and back over 80 s, the tuned ASP, {args.seeds} seeds, fixed L = 400 ms "
               "against the adaptive regulator on the same traces:", "",
               "| | `drift-fixed` | `drift-adaptive` |", "|---|---|---|"]
     for metric, label in (("transparency_rms_rad", "transparency RMS (rad)"),

@@ -224,6 +224,8 @@ def test_schedule_blocks_out_of_range_or_where_none_belongs_are_refused():
     (["regulator.mode='adaptive'", "regulator.adaptive={quantile=0.1}"], "regulator.adaptive.quantile"),
     (["netem.master_to_slave.delay_drift=[[2.0, 1.0], [1.0, 2.0]]"], "netem.master_to_slave.delay_drift"),
     (["netem.master_to_slave.delay_drift=[[1.0, -1.0]]"], "netem.master_to_slave.delay_drift"),
+    (["netem.master_to_slave.delay_drift=[[1.0, 5.0, -0.5]]"], "netem.master_to_slave.delay_drift"),
+    (["netem.master_to_slave.delay_drift=[[1.0, 5.0, 1.0, 2.0]]"], "netem.master_to_slave.delay_drift"),
 ])
 def test_adaptive_and_drift_settings_out_of_range_name_their_key(overrides, key):
     with pytest.raises(ConfigError) as e:

@@ -169,3 +169,24 @@ def test_no_packet_leaves_sooner_than_the_model_s_floor(model, rho):
     assert min(delays) >= floor
     if rho == 0:  # and the floor is the model's own, not a loose bound
         assert min(delays) < floor + 2_000_000
+
+
+def test_a_drifting_delay_is_the_model_moved_and_narrowed_as_its_points_say():
+    # 0-2 s U[100, 400]; 2-4 s moving; from 4 s on 600 + (d - 100) * 2/3: U[600, 800].
+    drift = ((2.0, 0.0, 1.0), (4.0, 500.0, 2 / 3))
+    link, _ = run_link(LinkConfig(delay=UniformDelay(100.0, 400.0), delay_drift=drift), n=8000)
+    fates = [f for f in link.fates if f.outcome == Outcome.DELIVERED]
+    t = np.array([f.arrival_ns / 1e9 for f in fates])
+    d = np.array([(f.scheduled_ns - f.arrival_ns) / MS for f in fates])
+    before, after = d[t < 2.0], d[t >= 4.0]
+    assert stats.kstest(before, stats.uniform(loc=100, scale=300).cdf).pvalue > 1e-3
+    assert stats.kstest(after, stats.uniform(loc=600, scale=200).cdf).pvalue > 1e-3
+    # Every packet, ramp included, within its instant's bounds: 100 + offset and 100 + offset +
+    # 300 spread, the offset and the spread linear between the points.
+    w = np.clip((t - 2.0) / 2.0, 0.0, 1.0)
+    offset, spread = 500.0 * w, 1.0 + (2 / 3 - 1.0) * w
+    assert np.all(d >= 100 + offset - 1e-6) and np.all(d <= 100 + offset + 300 * spread + 1e-6)
+    # An offset alone (two numbers a point) leaves the model's own draws untouched.
+    same, _ = run_link(LinkConfig(delay=UniformDelay(100.0, 400.0), delay_drift=((0.0, 0.0),)), n=500)
+    plain, _ = run_link(LinkConfig(delay=UniformDelay(100.0, 400.0)), n=500)
+    assert [f.scheduled_ns for f in same.fates] == [f.scheduled_ns for f in plain.fates]
