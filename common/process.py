@@ -114,7 +114,9 @@ class DatagramReader:
 
     With `stamped`, the kernel stamps each datagram as it arrives (Linux's
     SO_TIMESTAMPNS), so a reader that comes late still knows when it came;
-    `stamped` stays False where the kernel cannot.
+    `stamped` stays False where the kernel cannot. Linux switches stamping on
+    asynchronously, so the very first datagrams may be stamped when read: late,
+    never early.
     """
 
     def __init__(self, sock: socket.socket, peer: Address, counts: dict[str, int], stamped: bool = False):

@@ -95,6 +95,9 @@ def test_a_stamped_reader_knows_when_a_datagram_came_however_late_it_reads():
     peer, sock = _pair()
     reader = DatagramReader(sock, peer.getsockname(), {"foreign": 0, "recv_errors": 0}, stamped=True)
     assert reader.stamped
+    # Linux turns stamping on for the whole stack asynchronously (net_enable_timestamp defers
+    # it): a datagram in the first moments is stamped when it is read, as if it came then.
+    time.sleep(0.1)
     sent = time.monotonic_ns()
     peer.sendto(b"x", sock.getsockname())
     time.sleep(0.2)  # read 200 ms after it came
