@@ -40,9 +40,11 @@ class ScheduledDelay:
         self._y = [0.0] * KEPT_TICKS
         """y_m(j) by master tick j."""
         self._taken = [0] * KEPT_TICKS
-        """c(s): the inputs the slave model had taken before slave tick s."""
+        """c(s): the inputs the slave model had taken before slave tick s (negative: none yet)."""
+        self._taken[0] = -control_ticks
         self._next = 0
         self._played = -1 - control_ticks
+        """The sample the slave played last (negative before its first)."""
         self.feedback_seq = NONE
         """The slave tick of the feedback value the master plays now (set by the core each tick)."""
 
@@ -50,8 +52,6 @@ class ScheduledDelay:
         """y = y_m(k) at master tick k; returns y_m(c(s)) for the played feedback's tick s."""
         k = self._next
         self._y[k % KEPT_TICKS] = y
-        if k == 0:
-            self._taken[0] = self._played + 1
         due = self.playhead.due(k)  # what the slave plays at its tick k
         if due is not None:
             self._played = due

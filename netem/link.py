@@ -22,6 +22,7 @@ import numpy as np
 
 from common.codec import peek_seq
 from netem.config import LinkConfig
+from netem.models import MAX_DELAY_NS
 from netem.tc_link import TcPath
 
 MAX_IN_FLIGHT = 100_000
@@ -170,7 +171,8 @@ class Link:
                 if spread != 1.0:
                     floor_s = cfg.delay.floor_ms() / 1000.0
                     delay_s = floor_s + (delay_s - floor_s) * spread
-                release = departs + round(delay_s * 1e9) + offset_ns
+                # Clamped as every drawn delay is (netem/models.py): a netem can run it.
+                release = departs + min(round(delay_s * 1e9) + offset_ns, MAX_DELAY_NS)
             if cfg.reorder == "fifo" and release < self._last_scheduled:
                 release = self._last_scheduled
             self._last_scheduled = max(self._last_scheduled, release)

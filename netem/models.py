@@ -25,6 +25,7 @@ from common.tables import read_numbers_for
 MAX_DELAY_MS = 600_000.0
 """Ten minutes: no delay, drawn or configured, is longer."""
 MAX_DELAY_S = MAX_DELAY_MS / 1000.0
+MAX_DELAY_NS = round(MAX_DELAY_MS * 1e6)
 
 
 class DelayProcess:

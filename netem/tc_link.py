@@ -30,7 +30,9 @@ from __future__ import annotations
 import heapq
 from typing import TYPE_CHECKING
 
-from netem.tc_random import CRandom, happens, percent_u32
+from netem.models import MAX_DELAY_NS
+from netem.tc_models import TcDelay
+from netem.tc_random import CRandom, draw_u32, happens, percent_u32, tabledist
 
 if TYPE_CHECKING:
     from netem.link import Link
@@ -123,8 +125,6 @@ class Slots:
         self.slot = slot
         self.table = None
         if slot.distribution:
-            from netem.tc_models import TcDelay
-
             self.table = TcDelay(delay_ms=slot.delay_ms, jitter_ms=slot.jitter_ms,
                                  distribution=slot.distribution).table
         self.next_ns: int | None = None
@@ -133,16 +133,12 @@ class Slots:
 
     def open_after(self, now_ns: int, rng) -> None:
         """get_slot_next: the next slot opens a drawn time after now, with its full allowance."""
-        from netem.tc_random import draw_u32, tabledist
-
         s = self.slot
         if s.distribution:
             gap = max(0, tabledist(round(s.delay_ms * 1e6), round(s.jitter_ms * 1e6), draw_u32(rng), self.table))
         else:
             lo, hi = round(s.min_ms * 1e6), round(s.max_ms * 1e6)
             gap = lo + ((draw_u32(rng) * (hi - lo)) >> 32)
-        from netem.tc_models import MAX_DELAY_NS
-
         self.next_ns = now_ns + min(gap, MAX_DELAY_NS)
         self.packets_left = s.packets or (1 << 62)
         self.bytes_left = s.bytes or (1 << 62)

@@ -17,12 +17,9 @@ import numpy as np
 
 from common.schema import FieldError, require, require_in
 from netem import dist_tables
-from netem.models import MAX_DELAY_MS, DelayModel, DelayProcess, LossModel, LossProcess
+from netem.models import MAX_DELAY_MS, MAX_DELAY_NS, DelayModel, DelayProcess, LossModel, LossProcess
 from netem.tc_random import INT32_MAX, CRandom, draw_u32, happens, percent_u32, tabledist
 
-MAX_DELAY_NS = round(MAX_DELAY_MS * 1e6)
-"""A drawn delay beyond MAX_DELAY_MS (a long tail over a long delay) is clamped to it, as in
-netem/models.py."""
 
 
 def _check_pct(model, *names: str) -> None:

@@ -11,7 +11,6 @@ for what the kernel does not cover, `telemu sim` runs the cores and says so.
 
 from __future__ import annotations
 
-import math
 import os
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -374,7 +373,7 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
     if _CORRUPTION is None:
         _CORRUPTION = corruption_table()
     sessions = sessions or sessions_for(config.run.seed)
-    setup_m, setup_s, timing = config.master_setup, config.slave_setup, config.timing
+    setup_s, timing = config.slave_setup, config.timing
     n, T, T_ns = timing.ticks, timing.T, timing.T_ns
     reference = _reference(config.master.reference, n, T, kernel)
     seeds = config.netem_setup.seeds

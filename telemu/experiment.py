@@ -259,6 +259,7 @@ def trajectories(scenario: Scenario) -> dict[str, Any]:
     import numpy as np
 
     from telemu import compiled_driver
+    from telemu.metrics import control_delays, delayed
     from telemu.virtual_driver import simulate
 
     config = scenario.config or build(Config, scenario.table, "")
@@ -270,7 +271,9 @@ def trajectories(scenario: Scenario) -> dict[str, Any]:
         t = np.array([row.t for row in run.slave_rows])
         r = np.array([row.r for row in run.master_rows])
         theta = np.array([row.theta_act for row in run.slave_rows])
-    L = config.control_ticks
-    error = np.full(len(theta), np.nan)
-    error[L:] = theta[L:] - r[:len(theta) - L]
+    L, n = config.control_ticks, len(theta)
+    # Against r as delayed at each tick: the adaptive regulator moves L_c.
+    delays = control_delays(config, run.summary().get("adaptive"), n) if config.regulator.mode == "adaptive" else None
+    error = np.full(n, np.nan)
+    error[L:] = theta[L:] - delayed(r, L, n, L, delays)
     return {"t": t, "r": r, "theta_act": theta, "error": error}

@@ -58,14 +58,18 @@ def measured_from(config: Config) -> int:
     return config.control_ticks + round(config.run.settle_s / config.T)
 
 
-def _delayed(x: np.ndarray, start: int, n: int, L: int, delays: np.ndarray | None) -> np.ndarray:
-    """x(k - L_c) for k in [start, n): a slice while L_c is fixed, else by each tick's own L_c."""
-    if delays is None:
+def delayed(x: np.ndarray, start: int, n: int, L: int, delays: np.ndarray | None = None) -> np.ndarray:
+    """x(k - L_c) for k in [start, n), x(j < 0) = x(0): L_c = L, or as it was at each tick when
+    `delays` says (control_delays; a record shorter than the rows holds its last L)."""
+    if delays is None and start >= L:
         return x[start - L:n - L]
+    k = np.arange(start, n)
+    if delays is None:
+        return x[np.maximum(k - L, 0)]
     own = delays[start:n]
-    if len(own) < n - start:  # a run whose rows outlast its recorded tick count: the last L holds
+    if len(own) < n - start:
         own = np.concatenate([own, np.full(n - start - len(own), delays[-1] if len(delays) else L)])
-    return x[np.maximum(np.arange(start, n) - own, 0)]
+    return x[np.maximum(k - own, 0)]
 
 
 def error_series(config: Config, master: Mapping[str, np.ndarray],
@@ -80,8 +84,8 @@ def error_series(config: Config, master: Mapping[str, np.ndarray],
     ideal = ideal_trajectory(config.master_setup, r)
     return {
         "k": np.arange(start, n),
-        "transparency": theta_act[start:] - _delayed(ideal, start, n, L, delays),
-        "tracking": theta_act[start:] - _delayed(r, start, n, L, delays),
+        "transparency": theta_act[start:] - delayed(ideal, start, n, L, delays),
+        "tracking": theta_act[start:] - delayed(r, start, n, L, delays),
         "mtc": theta_act[start:] - slave["theta_model"][start:n],
         "ideal": ideal,
     }
@@ -106,8 +110,8 @@ def trajectory_metrics(config: Config, master: Mapping[str, np.ndarray],
     out: dict[str, Any] = {"measured_ticks": n - start, "measured_from_s": measured_from(config) * config.T}
     full_ideal = (lambda: ideal[:n]) if ideal is not None else lambda: ideal_trajectory(config.master_setup,
                                                                                           master["r"][:n])
-    against = {"transparency": lambda: _delayed(full_ideal(), start, n, L, delays),
-               "tracking": lambda: _delayed(master["r"], start, n, L, delays),
+    against = {"transparency": lambda: delayed(full_ideal(), start, n, L, delays),
+               "tracking": lambda: delayed(master["r"], start, n, L, delays),
                "mtc": lambda: slave["theta_model"][start:n]}
     for name in ERRORS:
         e = theta_act - against[name]()

@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 
 from common import recording as rec  # noqa: E402
 from netem.link import RELEASED  # noqa: E402
-from telemu.metrics import control_delays, error_series, measured_from, scheduled_delays  # noqa: E402
+from telemu.metrics import control_delays, delayed, error_series, measured_from, scheduled_delays  # noqa: E402
 from telemu.report import run_config  # noqa: E402
 
 LOG_FLOOR_US = 0.1
@@ -61,12 +61,6 @@ def thin(x: np.ndarray, y: np.ndarray, bins: int = MAX_BINS) -> tuple[np.ndarray
         keep.append(np.array([whole + int(np.nanargmin(tail)), whole + int(np.nanargmax(tail))]))
     index = np.unique(np.concatenate(keep))
     return x[index], y[index]
-
-
-def delayed(x: np.ndarray, L: int) -> np.ndarray:
-    """x(k - L), with x(j < 0) = x(0); as long as x."""
-    n = len(x)
-    return np.concatenate([np.full(min(L, n), x[0] if n else 0.0), x[:max(0, n - L)]])
 
 
 def _agreement(a: np.ndarray, b: np.ndarray) -> float:
@@ -110,7 +104,7 @@ def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Pat
 
     def by_lc(x: np.ndarray) -> np.ndarray:
         """x(k - L_c), L_c as it was at each tick."""
-        return delayed(x, L) if delays is None else x[np.maximum(np.arange(n) - delays, 0)]
+        return delayed(x, 0, n, L, delays)
 
     lc_label = f"L_c = {delay_s:g} s" if delays is None else "L_c(t), adaptive"
     switch_times = ([s["applied"] * config.T for s in adaptive["slave"]["switches"]]

@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from telemu.metrics import delayed
+
 THETA_BOUND_RAD = 50.0
 GROWTH = 2.0
 MIN_GROWTH_RAD = 0.05
@@ -52,12 +54,7 @@ def verdict(theta_act: np.ndarray, r: np.ndarray, control_ticks: int, u: np.ndar
     n = min(len(theta), len(r))
     if n - control_ticks < GROWTH_MIN_TICKS:
         return ""
-    reference = np.asarray(r, dtype=float)
-    if delays is None:
-        error = theta[control_ticks:n] - reference[:n - control_ticks]
-    else:
-        k = np.arange(control_ticks, n)
-        error = theta[control_ticks:n] - reference[np.maximum(k - np.asarray(delays)[control_ticks:n], 0)]
+    error = theta[control_ticks:n] - delayed(np.asarray(r, dtype=float), control_ticks, n, control_ticks, delays)
     fifth = len(error) // 5
     rms = [float(np.sqrt(np.mean(error[len(error) - (i + 1) * fifth:len(error) - i * fifth] ** 2)))
            for i in (2, 1, 0)]

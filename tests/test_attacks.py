@@ -72,6 +72,13 @@ def arrivals(out: Path, receiver: str):
     return read_columns(out / receiver / f"{receiver}_arrivals.csv", ("status", "session"))
 
 
+def assert_untouched(session: Session, codes: dict[str, int], config: Path) -> None:
+    """Every process finished, and the slave moved exactly as the unattacked run, never held."""
+    assert codes == {"master": 0, "slave": 0, "netem": 0}
+    s = session.slave_columns("theta_act", "state")
+    assert np.array_equal(s["theta_act"], unattacked(config)) and set(s["state"]) == {"RUNNING"}
+
+
 def live_session(session: Session):
     """1.5 s in: the genuine control and feedback datagrams last seen, the time and the tick."""
     session.wait_until(1.5)
@@ -134,9 +141,7 @@ def test_schedule_blocks_out_of_range_or_missing_move_nothing(tmp_path):
         codes = session.finish()
     finally:
         session.kill()
-    assert codes == {"master": 0, "slave": 0, "netem": 0}
-    s = session.slave_columns("theta_act", "state")
-    assert np.array_equal(s["theta_act"], unattacked(config)) and set(s["state"]) == {"RUNNING"}
+    assert_untouched(session, codes, config)
     for receiver, sent in (("slave", to_slave), ("master", to_master)):
         assert list(arrivals(tmp_path / "adaptive", receiver)["status"]).count("implausible") == len(sent)
         stats = json.loads((tmp_path / "adaptive" / receiver / f"{receiver}_stats.json").read_text())
@@ -169,9 +174,7 @@ def test_with_a_key_a_datagram_recorded_in_an_earlier_run_is_never_accepted(tmp_
         codes = session.finish()
     finally:
         session.kill()
-    assert codes == {"master": 0, "slave": 0, "netem": 0}
-    s = session.slave_columns("theta_act", "state")
-    assert np.array_equal(s["theta_act"], unattacked(config)) and set(s["state"]) == {"RUNNING"}
+    assert_untouched(session, codes, config)
     slave = json.loads((tmp_path / "attacked" / "slave" / "slave_stats.json").read_text())
     master = json.loads((tmp_path / "attacked" / "master" / "master_stats.json").read_text())
     assert slave["rejected"]["bad_tag"] == 65 and master["rejected"]["bad_tag"] == 64
