@@ -25,12 +25,14 @@ from common.directions import DIRECTIONS
 from common.endpoint import Arrival, Status
 from common.loads import GravityLoad, NoLoad, SineLoad, StepLoad, TableLoad
 from common.plant import zoh
+from master.compiled import new_state as master_state
 from master.core import MasterRow
 from master.references import Chirp, CsvReference, Reference, Sine, StepSequence, Trapezoid, Waypoints
 from netem.config import LinkConfig
 from netem.link import MAX_IN_FLIGHT, Fate, Outcome
 from netem.models import (MAX_DELAY_MS, BernoulliLoss, ConstantDelay, GilbertElliottLoss, NormalDelay,
                           ParetoDelay, TraceDelay, UniformDelay)
+from slave.compiled import new_state as slave_state
 from slave.core import SlaveRow
 from telemu.config import Config
 from telemu.summary import summarize
@@ -404,7 +406,7 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
            np.zeros((2, len(STATUSES)), np.int64), np.zeros((5, max(kernel.R_SIZE, kernel.L_SIZE)), np.int64))
     rngs = [np.random.default_rng(seeds[d]) for d in DIRECTIONS]
     lf_m2s, lf_s2m = kernel.run(n, T, T_ns, reference, _link(links[DIRECTIONS[0]]), _link(links[DIRECTIONS[1]]),
-                                rngs[0], rngs[1], reg, ctl, sl, _CORRUPTION, out)
+                                rngs[0], rngs[1], reg, ctl, sl, master_state(ctl), slave_state(sl), _CORRUPTION, out)
     ideal = kernel.ideal_values(reference, ctl.pid.copy(), ctl.zoh)
     master_f, master_i, slave_f, slave_i, fates_m2s, fates_s2m, arr_slave, arr_master, statuses, tallies = out
     arrays = {"master_f": master_f, "master_i": master_i, "slave_f": slave_f, "slave_i": slave_i,

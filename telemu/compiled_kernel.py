@@ -25,19 +25,19 @@ import math
 import numba
 import numpy as np
 
-EMPTY = -1
+from common.compiled_core import (  # noqa: F401  (the regulator's indices are read through this module)
+    EMPTY, EXPIRED, FRESH, INVALID, MISSING, R_ADOPTED, R_AHEAD, R_DUP, R_KNOWN, R_LATE, R_LOWEST, R_LOWEST_SET,
+    R_MAXOCC, R_MISSED_N, R_NEXT, R_OCC, R_PACKETS, R_PLAYED, R_RESCUED, R_SIZE, R_STALE, R_STARTED, R_STORED,
+    R_UNDERRUNS, RUNNING, SAFE_HOLD, arm_step, fire, interpolate, load_torque, model_step, pid_update, play,
+    saturate, store, watchdog)
+from master.compiled import master_tick
+from slave.compiled import slave_tick
+
 # Fate outcomes, as telemu/compiled_driver.py names them.
 DELIVERED, EXTRA_COPY, CORRUPTED, LOST, DROPPED = 0, 1, 2, 3, 4
 # Arrival statuses; the codec's reasons follow from FIRST_REASON (telemu/compiled_driver.py).
 OK, DUP, IMPLAUSIBLE, NOT_FRESH, FIRST_REASON = 0, 1, 2, 3, 4
-# States and their events (common/states.py).
-RUNNING, DEGRADED, SAFE_HOLD = 0, 1, 2
-FRESH, MISSING, EXPIRED, INVALID = 0, 1, 2, 3
 
-# Regulator counters and scalars, in one int64 array per receiver.
-R_KNOWN, R_NEXT, R_STARTED, R_LOWEST, R_LOWEST_SET = 0, 1, 2, 3, 4
-R_PACKETS, R_DUP, R_STORED, R_PLAYED, R_RESCUED, R_UNDERRUNS, R_LATE, R_STALE, R_AHEAD = 5, 6, 7, 8, 9, 10, 11, 12, 13
-R_OCC, R_MAXOCC, R_ADOPTED, R_MISSED_N, R_SIZE = 14, 15, 16, 17, 18
 # Link counters.
 L_COUNT, L_ORDER, L_LAST_SCHED, L_NEWEST_REL, L_FREE_NS, L_RECEIVED, L_DELIVERED, L_LOST = 0, 1, 2, 3, 4, 5, 6, 7
 L_DUPLICATED, L_CORRUPTED, L_DROPPED, L_REORDERED, L_BAD, L_TRACE_AT, L_HAS_LAST, L_BN_HEAD, L_BN_LEN, L_NFATES = \
@@ -55,11 +55,6 @@ def py_round(x):
     if diff > 0.5 or (diff == 0.5 and r % 2.0 == 1.0):
         r += 1.0
     return np.int64(r)
-
-
-@numba.njit(cache=True)
-def saturate(u, limit):
-    return limit if u > limit else -limit if u < -limit else u
 
 
 # --- netem: one direction (netem/link.py, netem/models.py) ---------------------------------
@@ -194,105 +189,7 @@ def release_due(li, lf, heap, copies, fates, now, out):
     return m
 
 
-# --- the delay regulator (common/regulator.py) ---------------------------------------------
-
-@numba.njit(cache=True)
-def count_past(ri, missed, lo, hi):
-    """DelayRegulator._count_past. `missed` holds the sequences that underran, ascending (playout
-    adds them one tick at a time): those in lo..hi are a contiguous block of it."""
-    n = ri[R_MISSED_N]
-    late = 0
-    if n > 0:
-        i = np.searchsorted(missed[:n], lo, side="left")
-        j = np.searchsorted(missed[:n], hi, side="right")
-        late = j - i
-        if late > 0:
-            missed[i:n - late] = missed[j:n]
-            ri[R_MISSED_N] = n - late
-    ri[R_LATE] += late
-    ri[R_STALE] += hi - lo + 1 - late
-
-
-@numba.njit(cache=True)
-def store(ri, cell_seq, cell_value, own_arrived, packet_seen, missed, history, seq, count):
-    """DelayRegulator.store of the packet of `seq` carrying history[seq], history[seq-1], ..."""
-    n = len(cell_seq)
-    slot = seq % n
-    if packet_seen[slot] == seq:
-        ri[R_DUP] += 1
-        return
-    packet_seen[slot] = seq
-    ri[R_PACKETS] += 1
-    oldest = max(seq - count + 1, 0)
-    started = ri[R_STARTED] == 1
-    if not started and (ri[R_LOWEST_SET] == 0 or oldest < ri[R_LOWEST]):
-        ri[R_LOWEST] = oldest
-        ri[R_LOWEST_SET] = 1
-        ri[R_KNOWN] = min(ri[R_KNOWN], oldest - 1)
-    floor = ri[R_NEXT] if started else ri[R_LOWEST]
-    if seq >= floor:
-        own_arrived[slot] = seq
-    else:
-        count_past(ri, missed, oldest, seq)
-        return
-    if oldest < floor:
-        count_past(ri, missed, oldest, floor - 1)
-    top = seq
-    if seq >= floor + n:
-        ri[R_AHEAD] += min(seq - (floor + n) + 1, seq - oldest + 1)
-        top = floor + n - 1
-    known = max(ri[R_KNOWN], floor - 1)
-    for s in range(top, max(known, oldest - 1), -1):
-        c = s % n
-        if cell_seq[c] != s:
-            cell_seq[c] = s
-            cell_value[c, :] = history[s, :]
-            ri[R_STORED] += 1
-            ri[R_OCC] += 1
-    while known < top and cell_seq[(known + 1) % n] == known + 1:
-        known += 1
-    ri[R_KNOWN] = known
-    if ri[R_OCC] > ri[R_MAXOCC]:
-        ri[R_MAXOCC] = ri[R_OCC]
-
-
-@numba.njit(cache=True)
-def play(ri, cell_seq, cell_value, own_arrived, missed, held, tick, delay, fixed):
-    """DelayRegulator.play at `tick`: the seq played (-1 if held) and whether it underran;
-    the value is left in `held`."""
-    n = len(cell_seq)
-    if ri[R_STARTED] == 0:
-        low = ri[R_LOWEST]
-        if ri[R_LOWEST_SET] == 0 or ri[R_KNOWN] - low + 1 < delay:
-            return -1, False
-        nxt = low
-        ri[R_STARTED] = 1
-    else:
-        due = tick - delay if fixed else ri[R_NEXT]
-        if due < 0:
-            return -1, False
-        nxt = due
-    ri[R_NEXT] = nxt + 1
-    c = nxt % n
-    if cell_seq[c] == nxt:
-        cell_seq[c] = EMPTY
-        held[:] = cell_value[c, :]
-        ri[R_PLAYED] += 1
-        ri[R_OCC] -= 1
-        if own_arrived[c] != nxt:
-            ri[R_RESCUED] += 1
-        return nxt, False
-    m = ri[R_MISSED_N]
-    missed[m] = nxt
-    m += 1
-    if m > n:  # keep only the window's: the sequences after nxt - cells
-        gone = np.searchsorted(missed[:m], nxt - n, side="right")
-        missed[:m - gone] = missed[gone:m]
-        m -= gone
-    ri[R_MISSED_N] = m
-    ri[R_UNDERRUNS] += 1
-    return -1, True
-
+# --- a receiver (common/endpoint.py) ---------------------------------------------------------
 
 @numba.njit(cache=True)
 def receive(ri, cell_seq, cell_value, own_arrived, packet_seen, missed, history, limits, seq, now, T_ns,
@@ -314,120 +211,11 @@ def receive(ri, cell_seq, cell_value, own_arrived, packet_seen, missed, history,
             return NOT_FRESH
         ri[R_ADOPTED] = 1
     before = ri[R_DUP]
-    store(ri, cell_seq, cell_value, own_arrived, packet_seen, missed, history, seq, count)
+    store(ri, cell_seq, cell_value, own_arrived, packet_seen, missed, history[seq::-1], seq, count)
     return DUP if ri[R_DUP] != before else OK
 
 
-# --- the controllers (master/pid.py, master/controllers.py) ---------------------------------
-
-@numba.njit(cache=True)
-def pid_update(pid, e):
-    """PID.update; pid = [kp, ki, kd, T, limit, integral, last_e, has_last]."""
-    kp, ki, kd, T, limit = pid[0], pid[1], pid[2], pid[3], pid[4]
-    d = 0.0 if pid[7] == 0.0 else kd * (e - pid[6]) / T
-    pid[6] = e
-    pid[7] = 1.0
-    p = kp * e
-    candidate = pid[5] + T * e
-    u = p + ki * candidate + d
-    if (u > limit and e > 0) or (u < -limit and e < 0):
-        u = p + ki * pid[5] + d
-    else:
-        pid[5] = candidate
-    return saturate(u, limit)
-
-
-@numba.njit(cache=True)
-def model_step(m, zoh, u):
-    """LinearModel.step; m = [theta, omega], zoh = [p12, p22, g1, g2]."""
-    theta, omega = m[0], m[1]
-    m[0] = theta + zoh[0] * omega + zoh[2] * u
-    m[1] = zoh[1] * omega + zoh[3] * u
-
-
-@numba.njit(cache=True)
-def load_torque(load, table, t, theta):
-    """Load.torque; load = [kind, a, b, c, d] (common/loads.py)."""
-    kind = load[0]
-    if kind == 1.0:
-        return load[1] * math.sin(theta)
-    if kind == 2.0:
-        return load[4] + load[1] * math.sin(2.0 * math.pi * load[2] * t + load[3])
-    if kind == 3.0:
-        return load[2] if t >= load[1] else 0.0
-    if kind == 4.0:
-        return interpolate(table, t)
-    return 0.0
-
-
-@numba.njit(cache=True)
-def arm_step(arm, actual, load, table, h, substeps, u, t):
-    """Arm.step: RK4 with `substeps` per tick, u held; actual = [Kt, J, B]."""
-    torque = actual[0] * u
-    inv_j = 1.0 / actual[1]
-    B = actual[2]
-    half = 0.5 * h
-    th, om = arm[0], arm[1]
-    if load[0] == 0.0:
-        for _ in range(substeps):
-            k1w = (torque - B * om) * inv_j
-            k2t = om + half * k1w
-            k2w = (torque - B * k2t) * inv_j
-            k3t = om + half * k2w
-            k3w = (torque - B * k3t) * inv_j
-            k4t = om + h * k3w
-            k4w = (torque - B * k4t) * inv_j
-            th += h / 6.0 * (om + 2.0 * k2t + 2.0 * k3t + k4t)
-            om += h / 6.0 * (k1w + 2.0 * k2w + 2.0 * k3w + k4w)
-    else:
-        for i in range(substeps):
-            t0 = t + i * h
-            k1t = om
-            k1w = (torque - B * om - load_torque(load, table, t0, th)) * inv_j
-            k2t = om + half * k1w
-            k2w = (torque - B * k2t - load_torque(load, table, t0 + half, th + half * k1t)) * inv_j
-            k3t = om + half * k2w
-            k3w = (torque - B * k3t - load_torque(load, table, t0 + half, th + half * k2t)) * inv_j
-            k4t = om + h * k3w
-            k4w = (torque - B * k4t - load_torque(load, table, t0 + h, th + h * k3t)) * inv_j
-            th += h / 6.0 * (k1t + 2.0 * k2t + 2.0 * k3t + k4t)
-            om += h / 6.0 * (k1w + 2.0 * k2w + 2.0 * k3w + k4w)
-    arm[0], arm[1] = th, om
-
-
-@numba.njit(cache=True)
-def watchdog(underrun, missing, limit):
-    """A playout's event for the state machine, and the run of missing samples it extends
-    (common/states.py's Watchdog): FRESH, MISSING, or EXPIRED after `limit` in a row."""
-    if not underrun:
-        return 0, FRESH
-    missing += 1
-    return missing, EXPIRED if missing >= limit else MISSING
-
-
-@numba.njit(cache=True)
-def fire(state, event, slave):
-    """The transition tables of common/states.py."""
-    if event == FRESH:
-        return RUNNING
-    if event == MISSING:
-        return state
-    return SAFE_HOLD if slave else DEGRADED
-
-
 # --- the reference and the ideal loop (master/references.py, master/ideal.py) ----------------
-
-@numba.njit(cache=True)
-def interpolate(table, t):
-    """common/tables.interpolate over table[:, 0] (times) and table[:, 1] (values)."""
-    if t <= table[0, 0]:
-        return table[0, 1]
-    if t >= table[-1, 0]:
-        return table[-1, 1]
-    i = np.searchsorted(table[:, 0], t, side="right")
-    t0, y0, t1, y1 = table[i - 1, 0], table[i - 1, 1], table[i, 0], table[i, 1]
-    return y0 + (y1 - y0) * (t - t0) / (t1 - t0)
-
 
 @numba.njit(cache=True)
 def reference_values(kind, p, table, n, T):
@@ -474,12 +262,13 @@ def ideal_values(reference, pid, zoh):
 # --- the whole run ---------------------------------------------------------------------------
 
 @numba.njit(cache=True)
-def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, ctl, sl, corruption, out):
+def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, ctl, sl, master, slave, corruption, out):
     """Both endpoints and both directions for n_ticks; every record into the arrays of `out`.
 
     `reg` = (cells, L_c, L_f, fixed, fresh_ns, watchdog_c, watchdog_f, max_in_flight);
     `ctl` = the master's controller (kind, PID, gains, ZOH, L_rt, smo offset, limit);
-    `sl` = the slave (nominal ZOH, MTC, actual arm, load, limits).
+    `sl` = the slave (nominal ZOH, MTC, actual arm, load, limits); `master` and `slave` their
+    states at tick 0 (master/compiled.py, slave/compiled.py).
     """
     cells, L_c, L_f, fixed, fresh_ns, wd_c, wd_f, max_in_flight = reg
     (master_f, master_i, slave_f, slave_i, fates_m2s, fates_s2m, arrivals_slave, arrivals_master,
@@ -513,27 +302,6 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, ctl, sl, c
     fb_history = np.zeros((n_ticks, 2))
     limits_c = np.array([sl.i_max])
     limits_f = np.array([sl.max_angle, sl.max_speed])
-    # the master
-    kind, pid, asp, smo_cd, zoh_n, L_rt, offset, i_max = ctl.kind, ctl.pid.copy(), ctl.asp, ctl.smo, \
-        ctl.zoh, ctl.round_trip, ctl.offset, ctl.i_max
-    model_m = np.zeros(2)
-    observer = np.array([offset, 0.0])
-    ring = L_rt + 1
-    delayed_y = np.zeros(ring)
-    delayed_x = np.zeros((ring, 2))
-    delayed_u = np.zeros(ring)
-    last_eps, has_last_eps = 0.0, False
-    u_o, sigma_prev = 0.0, 0.0
-    accel = ctl.accel_per_amp
-    decay_a = ctl.a
-    m_state, m_missing, m_changes, m_nonfinite = RUNNING, 0, 0, 0
-    # the slave
-    model_s = np.zeros(2)
-    arm = np.array([sl.theta0, 0.0])
-    z, z_dot = 0.0, 0.0
-    s_state, s_missing, s_changes, s_invalid = RUNNING, 0, 0, 0
-    h = T / sl.substeps
-
     for k in range(n_ticks):
         now = k * T_ns
         # netem releases what is due into the receivers: master_to_slave first, as NetemPair does.
@@ -564,107 +332,20 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, ctl, sl, c
                 delay = now - seq * T_ns if status <= DUP else 0
                 arrivals[a, 1], arrivals[a, 2], arrivals[a, 3], arrivals[a, 4] = seq, sender_session, status, delay
 
-        # the slave's tick (slave/core.py)
-        lim, spd = sl.max_angle, sl.max_speed
-        valid = (abs(model_s[0]) <= lim and abs(model_s[1]) <= spd and abs(arm[0]) <= lim
-                 and abs(arm[1]) <= spd)
-        if not valid:
-            s_invalid += 1
-            if not (abs(model_s[0]) <= lim and abs(model_s[1]) <= spd):
-                model_s[0] = arm[0] if abs(arm[0]) <= lim else 0.0
-                model_s[1] = 0.0
-                z, z_dot = 0.0, 0.0
-        played, underrun = play(ris[0], cell_seqs[0], cell_values[0], owns[0], misseds[0], helds[0], k, L_c,
-                                fixed)
-        s_missing, event = watchdog(underrun, s_missing, wd_c)
-        if not valid:
-            event = INVALID
-        new = fire(s_state, event, True)
-        if new != s_state:
-            s_changes += 1
-            s_state = new
-        t = k * T
-        u_slv = 0.0 if s_state == SAFE_HOLD else helds[0][0]
-        theta_m, omega_m = model_s[0], model_s[1]
-        theta_a, omega_a = arm[0], arm[1]
-        e = theta_a - theta_m
-        if sl.law == 0:
-            u_aux = -sl.gain * (2.0 * e + sl.k * z)
-        elif sl.law == 1:
-            u_aux = sl.gain * sl.k * z
-        else:
-            u_aux = 0.0
-        u_arm = saturate(u_slv + u_aux, sl.i_max)
-        if not (u_arm != u_slv + u_aux):
-            z, z_dot = z + sl.mtc_zoh[0] * z_dot + sl.mtc_zoh[2] * e, sl.mtc_zoh[1] * z_dot + sl.mtc_zoh[3] * e
-        load_now = load_torque(sl.load, sl.table, t, theta_a)
-        if sl.send_actual:
-            fb_history[k, 0], fb_history[k, 1] = theta_a, omega_a
-        else:
-            fb_history[k, 0], fb_history[k, 1] = theta_m, omega_m
-        model_step(model_s, sl.zoh, u_slv)
-        arm_step(arm, sl.actual, sl.load, sl.table, h, sl.substeps, u_arm, t)
+        # the slave's tick (slave/core.py), then the master's (master/core.py)
+        rx = (ris[0], cell_seqs[0], cell_values[0], owns[0], seens[0], misseds[0], helds[0])
+        played = slave_tick(k, T, sl, slave, rx, L_c, fixed, wd_c, slave_f[k], fb_history[k])
         ri = ris[0]
-        row = slave_f[k]
-        row[0], row[1], row[2], row[3], row[4], row[5], row[6], row[7], row[8] = \
-            t, u_slv, theta_m, omega_m, theta_a, omega_a, u_aux, load_now, u_arm
-        slave_i[k, 0], slave_i[k, 1], slave_i[k, 2], slave_i[k, 3] = s_state, played, ri[R_OCC], ri[R_UNDERRUNS]
+        slave_i[k, 0], slave_i[k, 1], slave_i[k, 2], slave_i[k, 3] = \
+            slave[0][0], played, ri[R_OCC], ri[R_UNDERRUNS]
         submit(rng_s2m, s2m, lis[1], lfs[1], heaps[1], copies[1], bottlenecks[1], fates_s2m, k,
                28 + 16 * min(k + 1, 32), now, max_in_flight)
-
-        # the master's tick (master/core.py)
-        played, underrun = play(ris[1], cell_seqs[1], cell_values[1], owns[1], misseds[1], helds[1], k, L_f,
-                                fixed)
-        m_missing, event = watchdog(underrun, m_missing, wd_f)
-        new = fire(m_state, event, False)
-        if new != m_state:
-            m_changes += 1
-            m_state = new
-        theta_fb, omega_fb = helds[1][0], helds[1][1]
-        r_k = reference[k]
-        if kind == 0:  # pid on the feedback
-            theta_hat = theta_fb
-            u = pid_update(pid, r_k - theta_fb)
-        elif kind == 1 or kind == 2:  # sp, asp: _Delayed.push(y) is y(k - L_rt), 0 before the start
-            y = model_m[0]
-            delayed_y[k % ring] = y
-            eps = theta_fb - delayed_y[(k + 1) % ring]
-            theta_hat = y + eps
-            if kind == 1:
-                u = pid_update(pid, r_k - theta_hat)
-                model_step(model_m, zoh_n, u)
-            else:
-                u_r = pid_update(pid, r_k - y)
-                mm = asp[0] * eps + (0.0 if not has_last_eps else asp[1] * (eps - last_eps) / T)
-                last_eps, has_last_eps = eps, True
-                model_step(model_m, zoh_n, u_r)
-                u = saturate(u_r - mm, i_max)
-        else:  # smo (eq. 15-30)
-            e_o = theta_fb - observer[0]
-            sigma = smo_cd[0] * e_o + (omega_fb - observer[1])
-            u_o += ((1.0 + smo_cd[1] * T) * sigma - sigma_prev) / T
-            sigma_prev = sigma
-            delayed_x[k % ring, 0], delayed_x[k % ring, 1] = model_m[0], model_m[1]
-            th_then, om_then = delayed_x[(k + 1) % ring, 0], delayed_x[(k + 1) % ring, 1]
-            d_th, d_om = observer[0] - th_then, observer[1] - om_then
-            decay = zoh_n[1] ** float(L_rt)
-            if decay_a == 0.0:
-                d_theta = d_th + L_rt * T * d_om
-            else:
-                d_theta = d_th + (1.0 - decay) / decay_a * d_om
-            theta_hat = model_m[0] + d_theta
-            u = pid_update(pid, r_k - theta_hat)
-            delayed_u[k % ring] = u
-            model_step(observer, zoh_n, delayed_u[(k + 1) % ring] + u_o / accel)
-            model_step(model_m, zoh_n, u)
-        if not math.isfinite(u):
-            m_nonfinite += 1
-            u = 0.0
+        rx = (ris[1], cell_seqs[1], cell_values[1], owns[1], seens[1], misseds[1], helds[1])
+        played, u = master_tick(k, T, ctl, master, rx, L_f, fixed, wd_f, reference[k], master_f[k])
         u_history[k, 0] = u
         ri = ris[1]
-        row = master_f[k]
-        row[0], row[1], row[2], row[3], row[4], row[5] = k * T, r_k, theta_fb, theta_hat, u, omega_fb
-        master_i[k, 0], master_i[k, 1], master_i[k, 2], master_i[k, 3] = m_state, played, ri[R_OCC], ri[R_UNDERRUNS]
+        master_i[k, 0], master_i[k, 1], master_i[k, 2], master_i[k, 3] = \
+            master[0][0], played, ri[R_OCC], ri[R_UNDERRUNS]
         submit(rng_m2s, m2s, lis[0], lfs[0], heaps[0], copies[0], bottlenecks[0], fates_m2s, k,
                28 + 8 * min(k + 1, 32), now, max_in_flight)
 
@@ -673,7 +354,7 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, ctl, sl, c
         tallies[r, :R_SIZE] = ris[r]
     for d in range(2):
         tallies[2 + d, :L_SIZE] = lis[d]
-    tallies[4, 0], tallies[4, 1], tallies[4, 2], tallies[4, 3] = s_changes, s_invalid, m_changes, m_nonfinite
+    tallies[4, 0], tallies[4, 1], tallies[4, 2], tallies[4, 3] = slave[0][2], slave[0][3], master[0][2], master[0][3]
     tallies[4, 4], tallies[4, 5] = n_arrivals[0], n_arrivals[1]
     return lfs[0], lfs[1]
 

@@ -23,13 +23,15 @@ SHELLS = {"common.process", "common.realtime_driver", "common.ticker", "master.s
 IO_MODULES = {"asyncio", "socket", "select", "time", "signal", "subprocess", "threading", "uvloop",
               "selectors"}
 CORES = [
-    "common.adaptive", "common.auth", "common.codec", "common.config", "common.config_files", "common.directions",
+    "common.adaptive", "common.auth", "common.codec", "common.compiled_core",
+    "common.config", "common.config_files", "common.directions",
     "common.endpoint", "common.histogram", "common.loads", "common.parquet_log", "common.plant",
     "common.recording", "common.regulator",
     "common.schema", "common.states", "common.tables", "common.wave",
-    "master.adaptive", "master.config", "master.controllers", "master.core", "master.ideal", "master.operator",
+    "master.adaptive", "master.compiled", "master.config", "master.controllers",
+    "master.core", "master.ideal", "master.operator",
     "master.pid", "master.plugins", "master.references", "master.example_plugin",
-    "slave.config", "slave.core", "slave.mtc", "slave.wave",
+    "slave.compiled", "slave.config", "slave.core", "slave.mtc", "slave.wave",
     "netem.config", "netem.control", "netem.dist_tables", "netem.link", "netem.models", "netem.pair",
     "netem.tc", "netem.tc_link", "netem.tc_models", "netem.tc_random",
 ]

@@ -1,0 +1,79 @@
+"""The slave core's tick, compiled by numba: what both compiled engines run (docs/performance.md).
+
+`slave_tick` is SlaveCore.tick (slave/core.py) without wave variables, on a
+fixed or threshold regulator, with state in arrays: every float operation in
+the core's order, so the arm, the model and the feedback come out bit for
+bit as the core's (tests/test_compiled.py, tests/test_realtime.py).
+
+The state is `new_state(sl)`: ints [state, missing, state_changes,
+invalid_ticks], the MTC's [z, z_dot], the model and the arm.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from common.compiled_core import (INVALID, RUNNING, SAFE_HOLD, arm_step, fire, load_torque, model_step, play,
+                                  saturate, watchdog)
+
+CORRECTED, PAPER_EQ57, OFF = 0, 1, 2
+"""slave.mtc.law, as the compiled engines number it."""
+
+
+def new_state(sl) -> tuple:
+    """The slave's state at tick 0 for the slave params `sl` (telemu/compiled_driver.py)."""
+    ints = np.zeros(4, np.int64)
+    ints[0] = RUNNING
+    return ints, np.zeros(2), np.zeros(2), np.array([sl.theta0, 0.0])
+
+
+@numba.njit(cache=True)
+def slave_tick(k, T, sl, state, rx, delay, fixed, wd, row, sample):
+    """Tick k: check the model and arm, play u (rx, the receiver's arrays), run the MTC and the
+    arm; returns the played seq. row = SlaveRow's floats [t, u_slv, theta_model, omega_model,
+    theta_act, omega_act, u_aux, load, u_arm]; sample = the feedback sample to send."""
+    ints, mtc, model_s, arm = state
+    ri, cell_seq, cell_value, own, seen, missed, held = rx
+    lim, spd = sl.max_angle, sl.max_speed
+    valid = (abs(model_s[0]) <= lim and abs(model_s[1]) <= spd and abs(arm[0]) <= lim
+             and abs(arm[1]) <= spd)
+    if not valid:
+        ints[3] += 1
+        if not (abs(model_s[0]) <= lim and abs(model_s[1]) <= spd):
+            model_s[0] = arm[0] if abs(arm[0]) <= lim else 0.0
+            model_s[1] = 0.0
+            mtc[0], mtc[1] = 0.0, 0.0
+    played, underrun = play(ri, cell_seq, cell_value, own, missed, held, k, delay, fixed)
+    ints[1], event = watchdog(underrun, ints[1], wd)
+    if not valid:
+        event = INVALID
+    new = fire(ints[0], event, True)
+    if new != ints[0]:
+        ints[2] += 1
+        ints[0] = new
+    t = k * T
+    u_slv = 0.0 if ints[0] == SAFE_HOLD else held[0]
+    theta_m, omega_m = model_s[0], model_s[1]
+    theta_a, omega_a = arm[0], arm[1]
+    e = theta_a - theta_m
+    z, z_dot = mtc[0], mtc[1]
+    if sl.law == CORRECTED:
+        u_aux = -sl.gain * (2.0 * e + sl.k * z)
+    elif sl.law == PAPER_EQ57:
+        u_aux = sl.gain * sl.k * z
+    else:
+        u_aux = 0.0
+    u_arm = saturate(u_slv + u_aux, sl.i_max)
+    if not (u_arm != u_slv + u_aux):
+        mtc[0], mtc[1] = z + sl.mtc_zoh[0] * z_dot + sl.mtc_zoh[2] * e, sl.mtc_zoh[1] * z_dot + sl.mtc_zoh[3] * e
+    load_now = load_torque(sl.load, sl.table, t, theta_a)
+    if sl.send_actual:
+        sample[0], sample[1] = theta_a, omega_a
+    else:
+        sample[0], sample[1] = theta_m, omega_m
+    model_step(model_s, sl.zoh, u_slv)
+    arm_step(arm, sl.actual, sl.load, sl.table, T / sl.substeps, sl.substeps, u_arm, t)
+    row[0], row[1], row[2], row[3], row[4], row[5], row[6], row[7], row[8] = \
+        t, u_slv, theta_m, omega_m, theta_a, omega_a, u_aux, load_now, u_arm
+    return played
