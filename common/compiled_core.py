@@ -21,6 +21,8 @@ import math
 import numba
 import numpy as np
 
+from common.plant import zoh
+
 EMPTY = -1
 # States and their events (common/states.py).
 RUNNING, DEGRADED, SAFE_HOLD = 0, 1, 2
@@ -30,6 +32,21 @@ FRESH, MISSING, EXPIRED, INVALID = 0, 1, 2, 3
 R_KNOWN, R_NEXT, R_STARTED, R_LOWEST, R_LOWEST_SET = 0, 1, 2, 3, 4
 R_PACKETS, R_DUP, R_STORED, R_PLAYED, R_RESCUED, R_UNDERRUNS, R_LATE, R_STALE, R_AHEAD = 5, 6, 7, 8, 9, 10, 11, 12, 13
 R_OCC, R_MAXOCC, R_ADOPTED, R_MISSED_N, R_SIZE = 14, 15, 16, 17, 18
+
+
+def zoh_array(params, T: float) -> np.ndarray:
+    """The nominal model's exact discretisation [p12, p22, g1, g2] (common/plant.py), for model_step."""
+    return np.array(zoh(params.B / params.J, params.Kt / params.J, T))
+
+
+def receiver(cells: int, width: int, fixed: bool) -> tuple:
+    """A receiver's regulator at its start: (ri, cell_seq, cell_value, own_arrived, packet_seen,
+    missed, held), the arrays store and play take; `width` floats a sample."""
+    ri = np.zeros(R_SIZE, np.int64)
+    ri[R_KNOWN] = -1
+    ri[R_STARTED] = 1 if fixed else 0
+    return (ri, np.full(cells, EMPTY, np.int64), np.zeros((cells, width)), np.full(cells, EMPTY, np.int64),
+            np.full(cells, EMPTY, np.int64), np.zeros(cells + 2, np.int64), np.zeros(width))
 
 
 @numba.njit(cache=True)

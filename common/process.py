@@ -288,6 +288,8 @@ class Started:
     telemetry: Telemetry
     file_format: str = "csv"
     """run.file_format: how this process writes its run files."""
+    loop: str = "auto"
+    """run.loop: whether master and slave may run their compiled loops."""
 
     def key(self, purpose: str, per_run: bool = True) -> bytes | None:
         """The key for one purpose (common/auth.py), bound to this run's epoch unless not `per_run`."""
@@ -306,7 +308,7 @@ def start(args: argparse.Namespace) -> Started:
     except ValueError as e:
         raise StartupError("--key-file", str(e)) from None
     table = load_table(args.config, overrides_from(args))
-    file_format = build(RunConfig, section(table, "run"), "run").file_format
+    run_config = build(RunConfig, section(table, "run"), "run")
     clock = clock_for(args.clock)
     t0 = args.epoch_ns if args.epoch_ns is not None else default_epoch(clock)
     check_writable(args.out)
@@ -314,7 +316,7 @@ def start(args: argparse.Namespace) -> Started:
         resolve(args.telemetry, "--telemetry") if args.telemetry else None,
         auth.derive(secret, "local", t0),
         udp_socket(args.telemetry_from, "--telemetry-from") if args.telemetry_from is not None else None)
-    return Started(table, secret, clock, t0, telemetry, file_format)
+    return Started(table, secret, clock, t0, telemetry, run_config.file_format, run_config.loop)
 
 
 def refuse(prog: str, error: Exception, args: argparse.Namespace) -> int:

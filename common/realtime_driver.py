@@ -30,6 +30,8 @@ from common.process import (TELEMETRY_HZ, Address, Shutdown, StartupError, Telem
                             DatagramReader, add_common_arguments, parse_address, parse_bind, refuse,
                             resolve, run, say, start, udp_socket)
 from common.schema import ConfigError
+from common.compiled_batch import (BATCH_END, BATCH_TICKS, C_ARRIVALS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS,
+                                   PYTHON, SIDE)
 from common.ticker import DeadlineWaiter, Lateness
 
 EXIT_OK, EXIT_FAILED = 0, 1
@@ -38,6 +40,8 @@ MakeCore = Callable[[dict[str, Any], int, "bytes | None"], "tuple[Endpoint, Loop
 """(config table, session id, data key) -> the core and its loop timing."""
 MakeSide = Callable[[Endpoint, "bytes | None"], "list[SideInput]"]
 """(core, local key) -> the side inputs the process reads before each tick."""
+MakeFast = Callable[[Endpoint, "bytes | None", dict], "FastLoop | str"]
+"""(core, data key, its I/O: sock, peer, side, clock, t0, period_ns) -> a compiled loop, or why not."""
 
 
 class SideInput(Protocol):
@@ -68,12 +72,19 @@ class Wiring:
 
 
 async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
-                telemetry_phase: Callable[[], int] = lambda: 0) -> int:
+                telemetry_phase: Callable[[], int] = lambda: 0, fast: "FastLoop | str | None" = None) -> int:
     """Tick `core` in real time until the duration ends or a signal arrives; the exit status.
 
     Telemetry goes out on ticks k with (k - telemetry_phase()) % every == 0, so the
     launcher can pair the slave's tick k with the master's tick k - L_c, even while
     the adaptive regulator moves L_c.
+
+    With `fast`, a compiled loop (common/compiled_side.py), the ticks run compiled in
+    batches and each batch is then handed to the core, datagram by datagram and tick
+    by tick, as the Python loop would: the core writes every row, and the datagram it
+    sends must equal the one the compiled loop sent. If not, or if a datagram needs
+    the core's own rules, the run goes on in the Python loop (docs/realtime.md).
+    A string instead says why the Python loop runs.
     """
     name = core.name
     shutdown = Shutdown(wire.parent_pid)
@@ -86,6 +97,7 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
     counts = {"foreign": 0, "send_errors": 0, "recv_errors": 0}
     every = max(1, round(1e9 / TELEMETRY_HZ / period_ns))
     failure = ""
+    loop = LoopReport(fast)
     # CPU and wall time are counted from the first tick: start-up is not the 1 kHz load.
     started_wall = started_cpu = None
 
@@ -95,34 +107,90 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
         for data in reader.read():
             arrivals.write(core.receive(data, clock() - t0))
 
+    def finish(k: int, row: Any, late: int) -> None:
+        """What follows every tick, in either loop: its row, its lateness, and now and then telemetry."""
+        nonlocal started_wall, started_cpu
+        lateness.add(late)
+        rows.write(row + (late / 1e3,))
+        if started_wall is None:
+            started_wall, started_cpu = time.monotonic(), time.process_time()
+        if (k - telemetry_phase()) % every == 0:
+            now_s = k * period_ns / 1e9
+            rows.maybe_flush(now_s)
+            arrivals.maybe_flush(now_s)
+            telemetry.send({"p": name, "k": k, "t": now_s, "late_p99_us": lateness.recent_p99_us(),
+                            "overruns": lateness.overruns, **core.telemetry()})
+        if k % 1000 == 0:
+            shutdown.check_parent()
+
+    def python_tick(k: int, late: int) -> None:
+        """Tick k in Python, once it has waited and its datagrams are in."""
+        for side in wire.side:
+            side.poll()
+        datagram, row = core.tick(k, clock() - t0)
+        try:
+            sock.sendto(datagram, peer)
+        except OSError:
+            counts["send_errors"] += 1
+        finish(k, row, late)
+
+    def hand_over(start: int, reached: int) -> bool:
+        """Give the core the compiled loop's batch of ticks start..reached-1 (and the datagrams read
+        before tick `reached`); False if the core sent a different datagram."""
+        batch = fast.batch
+        meta, tick_meta = batch.arrival_meta, batch.tick_meta
+        held = int(batch.counts[C_ARRIVALS])
+        i, same = 0, True
+        for k in range(start, reached + 1):
+            while i < held and meta[i, 0] == k:
+                _, at, data = batch.arrival(i)
+                arrivals.write(core.receive(data, at))
+                i += 1
+            if k == reached:
+                break
+            late, now, _ = tick_meta[k - start]
+            datagram, row = core.tick(k, int(now))
+            if same and datagram != batch.sent_datagram(k - start):
+                same = False
+                loop.mismatch(k)
+            finish(k, row, int(late))
+        for key, index in (("foreign", C_FOREIGN), ("send_errors", C_SEND_ERRORS), ("recv_errors", C_RECV_ERRORS)):
+            counts[key] += int(batch.counts[index])
+        batch.counts[:] = 0
+        return same
+
     telemetry.send({"p": name, "event": "ready", "pid": os.getpid()})
-    k = 0
+    k = phase = late = 0
     gc.freeze()  # what start-up made lives for the run: the collector need not scan it each pass
     try:
         while k < n_ticks and not shutdown.requested:
+            if loop.compiled:
+                # A batch ends at a telemetry tick, so the dashboard hears from the core on time.
+                to_telemetry = (telemetry_phase() - k) % every
+                k_end = min(n_ticks, k + min(BATCH_TICKS, to_telemetry + 1))
+                start = k
+                k, why, late = fast.run(k, k_end, phase, late)
+                same = hand_over(start, k)
+                phase = 0
+                if not same:
+                    loop.fall_back(k, "the core sent a different datagram than the compiled loop")
+                elif why == SIDE:
+                    for side in wire.side:
+                        side.poll()
+                    phase = 1  # tick k has waited and read: the loop goes on with its tick
+                elif why == PYTHON:
+                    loop.fall_back(k, "a datagram needs the core's session rules")
+                if not loop.compiled and why != BATCH_END:
+                    drain()
+                    python_tick(k, late)
+                    k += 1
+                await asyncio.sleep(0)  # signals and the loop's own callbacks
+                continue
             # Arrivals wait in the socket and are all handed in just before the tick's
             # playout, so waking for each one would change nothing but the CPU load.
             late = await waiter.wait(t0 + k * period_ns)
             drain()
-            for side in wire.side:
-                side.poll()
-            datagram, row = core.tick(k, clock() - t0)
-            try:
-                sock.sendto(datagram, peer)
-            except OSError:
-                counts["send_errors"] += 1
-            lateness.add(late)
-            rows.write(row + (late / 1e3,))
-            if started_wall is None:
-                started_wall, started_cpu = time.monotonic(), time.process_time()
-            if (k - telemetry_phase()) % every == 0:
-                now_s = k * period_ns / 1e9
-                rows.maybe_flush(now_s)
-                arrivals.maybe_flush(now_s)
-                telemetry.send({"p": name, "k": k, "t": now_s, "late_p99_us": lateness.recent_p99_us(),
-                                "overruns": lateness.overruns, **core.telemetry()})
-            if k % 1000 == 0:
-                shutdown.check_parent()
+            python_tick(k, late)
             k += 1
     except OSError as e:  # the run directory's disk is full or failing
         failure = f"cannot write the run directory: {e.strerror or e} ({getattr(e, 'filename', '') or wire.out})"
@@ -143,6 +211,7 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
             "stopped_by": "failure" if failure else shutdown.reason or "duration", "failure": failure,
             "epoch_ns": t0, "clock": wire.clock_name, "lateness_us": lateness.summary_us(),
             "overruns": lateness.overruns, "cpu_s": cpu, "wall_s": wall, **counts, **side_counts,
+            "loop": loop.stats(),
         }
         try:
             rec.write_json(wire.out / f"{name}_stats.json", stats)
@@ -158,6 +227,37 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
     return EXIT_FAILED if failure else EXIT_OK
 
 
+class FastLoop(Protocol):
+    """A compiled loop (common/compiled_side.py), as the driver sees it."""
+
+    batch: Any
+    ticks: int
+
+    def run(self, k: int, k_end: int, phase: int, late: int) -> tuple[int, int, int]: ...
+
+
+class LoopReport:
+    """Which loop ran the ticks, and why it changed: the stats' "loop" entry (docs/realtime.md)."""
+
+    def __init__(self, fast: "FastLoop | str | None"):
+        self.fast = fast if not isinstance(fast, str) else None
+        self.compiled = self.fast is not None
+        self.reason = fast if isinstance(fast, str) else ""
+        self.fallback_tick: int | None = None
+        self.mismatches = 0
+
+    def mismatch(self, k: int) -> None:
+        self.mismatches += 1
+
+    def fall_back(self, k: int, reason: str) -> None:
+        self.compiled = False
+        self.fallback_tick, self.reason = k, reason
+
+    def stats(self) -> dict[str, Any]:
+        return {"compiled": self.fast is not None, "compiled_ticks": self.fast.ticks if self.fast else 0,
+                "fallback_tick": self.fallback_tick, "mismatches": self.mismatches, "python_because": self.reason}
+
+
 def endpoint_arguments(prog: str, description: str) -> argparse.ArgumentParser:
     """The command line of `telemu master` and `telemu slave`."""
     p = argparse.ArgumentParser(prog=prog, description=description)
@@ -171,7 +271,8 @@ def endpoint_arguments(prog: str, description: str) -> argparse.ArgumentParser:
 
 def launch_endpoint(prog: str, args: argparse.Namespace, make_core: MakeCore,
                     make_side: MakeSide | None = None,
-                    telemetry_phase: Callable[[Any], int] = lambda core: 0) -> int:
+                    telemetry_phase: Callable[[Any], int] = lambda core: 0,
+                    make_fast: MakeFast | None = None) -> int:
     """Everything an endpoint process does: check what it was given, then drive its core.
 
     A bad config, key, directory or address is one line on stderr and exit 2,
@@ -187,4 +288,28 @@ def launch_endpoint(prog: str, args: argparse.Namespace, make_core: MakeCore,
         return refuse(prog, e, args)
     wiring = Wiring(prog, sock, peer, started.clock, args.clock, started.t0, args.out, started.telemetry,
                     args.parent_pid, side, started.file_format)
-    return run(drive(core, wiring, timing.ticks, timing.T_ns, lambda: telemetry_phase(core)))
+    fast = fast_loop(make_fast, core, started, dict(sock=sock, peer=peer, side=side[0].sock if side else None,
+                                                      clock=args.clock, t0=started.t0, period_ns=timing.T_ns))
+    return run(drive(core, wiring, timing.ticks, timing.T_ns, lambda: telemetry_phase(core), fast))
+
+
+READY_BEFORE_NS = 50_000_000
+"""A compiled loop must be loaded this long before the epoch, or the Python loop runs."""
+
+
+def fast_loop(make_fast: MakeFast | None, core: Endpoint, started: Any, io: dict[str, Any]) -> "FastLoop | str":
+    """The compiled loop run.loop asks for, loaded before the epoch; or why the Python loop runs."""
+    if started.loop == "python":
+        return 'run.loop = "python"'
+    if make_fast is None:
+        return "this process has no compiled loop"
+    try:
+        fast = make_fast(core, started.key("data"), io)
+        if isinstance(fast, str):
+            return fast
+        fast.prepare()  # numba loads it from its cache, or compiles it once
+    except Exception as e:  # numba's own failure: the Python loop still runs the core
+        return f"the compiled loop could not be built: {type(e).__name__}: {e}"
+    if started.clock() > started.t0 - READY_BEFORE_NS:
+        return "the compiled loop was not loaded before the epoch"
+    return fast

@@ -14,14 +14,41 @@ model, the observer and the predictor's delay rings of L_rt + 1 ticks.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numba
 import numpy as np
 
-from common.compiled_core import RUNNING, fire, model_step, pid_update, play, saturate, watchdog
+from common.compiled_core import RUNNING, fire, model_step, pid_update, play, saturate, watchdog, zoh_array
 
 PID, SP, ASP, SMO = 0, 1, 2, 3
+CONFIGURATIONS = {"pid": PID, "sp": SP, "asp": ASP, "smo": SMO}
 """master.configuration, as the compiled engines number it."""
+
+
+class ControllerParams(NamedTuple):
+    kind: int
+    pid: np.ndarray
+    """[kp, ki, kd, T, limit, integral, last_e, has_last] (compiled_core.pid_update)."""
+    asp: np.ndarray
+    smo: np.ndarray
+    zoh: np.ndarray
+    round_trip: int
+    offset: float
+    i_max: float
+    accel_per_amp: float
+    a: float
+    session: int
+
+
+def controller_params(m, plant, timing, session: int) -> ControllerParams:
+    """The master's controller for its table `m` (master/config.py), the plant and the loop's timing."""
+    nominal, T = plant.params, timing.T
+    return ControllerParams(
+        CONFIGURATIONS[m.configuration], np.array([m.pid.kp, m.pid.ki, m.pid.kd, T, plant.i_max_A, 0.0, 0.0, 0.0]),
+        np.array([m.asp.kpm, m.asp.kdm]), np.array([m.smo.c, m.smo.d]), zoh_array(nominal, T),
+        timing.round_trip_ticks, m.smo.initial_offset_rad, plant.i_max_A, nominal.Kt / nominal.J,
+        nominal.B / nominal.J, session)
 
 
 def new_state(ctl) -> tuple:

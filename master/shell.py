@@ -58,11 +58,18 @@ def main(argv: list[str] | None = None, prog: str = "python -m master") -> int:
     if (args.operator is None) != (args.operator_peer is None):
         parser.error("--operator and --operator-peer go together")
 
+    setups = []
+
     def make_core(table: dict[str, Any], session: int, key: bytes | None):
-        setup = setup_from_table(table)
-        core = MasterCore(setup, session, key)
+        setups.append(setup_from_table(table))
+        core = MasterCore(setups[0], session, key)
         core.track_ideal()  # the dashboard's live transparency error
-        return core, setup.timing
+        return core, setups[0].timing
+
+    def make_fast(core: Any, key: bytes | None, io: dict[str, Any]):
+        from master.compiled_loop import compiled_master  # numba loads only when it may run
+
+        return compiled_master(core, setups[0], key, **io)
 
     def make_side(core: Any, local_key: bytes | None) -> list:
         if args.operator is None:
@@ -71,4 +78,4 @@ def main(argv: list[str] | None = None, prog: str = "python -m master") -> int:
                              resolve(args.operator_peer, "--operator-peer"),
                              OperatorCommands(local_key), core)]
 
-    return launch_endpoint(prog, args, make_core, make_side)
+    return launch_endpoint(prog, args, make_core, make_side, make_fast=make_fast)

@@ -11,14 +11,65 @@ invalid_ticks], the MTC's [z, z_dot], the model and the arm.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numba
 import numpy as np
 
 from common.compiled_core import (INVALID, RUNNING, SAFE_HOLD, arm_step, fire, load_torque, model_step, play,
-                                  saturate, watchdog)
+                                  saturate, watchdog, zoh_array)
+from common.loads import GravityLoad, NoLoad, SineLoad, StepLoad, TableLoad
+from common.plant import zoh
 
 CORRECTED, PAPER_EQ57, OFF = 0, 1, 2
+LAWS = {"corrected": CORRECTED, "paper-eq57": PAPER_EQ57, "off": OFF}
 """slave.mtc.law, as the compiled engines number it."""
+
+
+class SlaveParams(NamedTuple):
+    zoh: np.ndarray
+    law: int
+    gain: float
+    k: float
+    mtc_zoh: np.ndarray
+    actual: np.ndarray
+    """The actual arm's [Kt, J, B]."""
+    load: np.ndarray
+    table: np.ndarray
+    substeps: int
+    theta0: float
+    i_max: float
+    max_angle: float
+    max_speed: float
+    send_actual: bool
+    session: int
+
+
+def slave_params(setup, session: int) -> SlaveParams:
+    """The slave's numbers from its setup (slave/config.py); ValueError for a load it has no kernel for."""
+    s, plant, T = setup.slave, setup.plant, setup.T
+    nominal, actual = plant.params, setup.actual_params
+    load, table = load_params(s.load)
+    return SlaveParams(zoh_array(nominal, T), LAWS[s.mtc.law], nominal.J * s.mtc.k / nominal.Kt, s.mtc.k,
+                       np.array(zoh(nominal.B / nominal.J, 1.0, T)), np.array([actual.Kt, actual.J, actual.B]),
+                       load, table, s.rk4_substeps, s.theta0_rad, plant.i_max_A, plant.max_angle_rad,
+                       plant.max_speed_rad_s, s.feedback == "actual", session)
+
+
+def load_params(load) -> tuple[np.ndarray, np.ndarray]:
+    """A load (common/loads.py) as compiled_core.load_torque takes it: [kind, a, b, c, d] and a table."""
+    table = np.zeros((1, 2))
+    if isinstance(load, NoLoad):
+        return np.array([0.0, 0, 0, 0, 0]), table
+    if isinstance(load, GravityLoad):
+        return np.array([1.0, load.amplitude_Nm, 0, 0, 0]), table
+    if isinstance(load, SineLoad):
+        return np.array([2.0, load.amplitude_Nm, load.frequency_hz, load.phase_rad, load.offset_Nm]), table
+    if isinstance(load, StepLoad):
+        return np.array([3.0, load.time_s, load.torque_Nm, 0, 0]), table
+    if isinstance(load, TableLoad):
+        return np.array([4.0, 0, 0, 0, 0]), np.array(load.points, dtype=float)
+    raise ValueError(f"no kernel for the load {load.kind!r}")
 
 
 def new_state(sl) -> tuple:

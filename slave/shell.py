@@ -20,9 +20,16 @@ DESCRIPTION = "The slave: the regulated u, the slave model, the MTC and the arm,
 def main(argv: list[str] | None = None, prog: str = "python -m slave") -> int:
     args = endpoint_arguments(prog, DESCRIPTION).parse_args(argv)
 
-    def make_core(table: dict[str, Any], session: int, key: bytes | None):
-        setup = setup_from_table(table)
-        return SlaveCore(setup, session, key), setup.timing
+    setups = []
 
-    return launch_endpoint(prog, args, make_core,
-                           telemetry_phase=lambda core: core.regulator.delay_ticks)
+    def make_core(table: dict[str, Any], session: int, key: bytes | None):
+        setups.append(setup_from_table(table))
+        return SlaveCore(setups[0], session, key), setups[0].timing
+
+    def make_fast(core: Any, key: bytes | None, io: dict[str, Any]):
+        from slave.compiled_loop import compiled_slave  # numba loads only when it may run
+
+        return compiled_slave(core, setups[0], key, **io)
+
+    return launch_endpoint(prog, args, make_core, telemetry_phase=lambda core: core.regulator.delay_ticks,
+                           make_fast=make_fast)

@@ -23,16 +23,14 @@ from common import codec
 from common.codec import Kind, Reason, Rejection
 from common.directions import DIRECTIONS
 from common.endpoint import Arrival, Status
-from common.loads import GravityLoad, NoLoad, SineLoad, StepLoad, TableLoad
-from common.plant import zoh
-from master.compiled import new_state as master_state
+from master.compiled import CONFIGURATIONS, controller_params, new_state as master_state
 from master.core import MasterRow
 from master.references import Chirp, CsvReference, Reference, Sine, StepSequence, Trapezoid, Waypoints
 from netem.config import LinkConfig
 from netem.link import MAX_IN_FLIGHT, Fate, Outcome
 from netem.models import (MAX_DELAY_MS, BernoulliLoss, ConstantDelay, GilbertElliottLoss, NormalDelay,
                           ParetoDelay, TraceDelay, UniformDelay)
-from slave.compiled import new_state as slave_state
+from slave.compiled import new_state as slave_state, slave_params
 from slave.core import SlaveRow
 from telemu.config import Config
 from telemu.summary import summarize
@@ -44,8 +42,6 @@ STATUSES = (Status.OK.value, Status.DUPLICATE.value, Status.IMPLAUSIBLE.value, S
 OUTCOMES = (Outcome.DELIVERED.value, Outcome.EXTRA_COPY.value, Outcome.CORRUPTED.value, Outcome.LOST.value,
             Outcome.DROPPED.value)
 STATES = ("RUNNING", "DEGRADED", "SAFE_HOLD")
-CONFIGURATIONS = {"pid": 0, "sp": 1, "asp": 2, "smo": 3}
-LAWS = {"corrected": 0, "paper-eq57": 1, "off": 2}
 REGULATOR_FIELDS = ("packets", "duplicate_packets", "stored", "played", "rescued", "underruns", "late",
                     "stale", "ahead", "occupancy", "max_occupancy")
 
@@ -125,38 +121,6 @@ class LinkParams(NamedTuple):
     rho: float
 
 
-class ControllerParams(NamedTuple):
-    kind: int
-    pid: np.ndarray
-    asp: np.ndarray
-    smo: np.ndarray
-    zoh: np.ndarray
-    round_trip: int
-    offset: float
-    i_max: float
-    accel_per_amp: float
-    a: float
-    session: int
-
-
-class SlaveParams(NamedTuple):
-    zoh: np.ndarray
-    law: int
-    gain: float
-    k: float
-    mtc_zoh: np.ndarray
-    actual: np.ndarray
-    load: np.ndarray
-    table: np.ndarray
-    substeps: int
-    theta0: float
-    i_max: float
-    max_angle: float
-    max_speed: float
-    send_actual: bool
-    session: int
-
-
 def _link(cfg: LinkConfig) -> LinkParams:
     d, loss = cfg.delay, cfg.loss
     trace = np.zeros(1)
@@ -182,25 +146,6 @@ def _link(cfg: LinkConfig) -> LinkParams:
     return LinkParams(kind, d0, d1, d2, MAX_DELAY_MS, trace, loss_kind, p, r, h, k, cfg.duplicate,
                       cfg.corrupt, cfg.rate_kbps, cfg.queue_limit, cfg.reorder == "fifo",
                       cfg.delay_correlation)
-
-
-def _load(load) -> tuple[np.ndarray, np.ndarray]:
-    table = np.zeros((1, 2))
-    if isinstance(load, NoLoad):
-        return np.array([0.0, 0, 0, 0, 0]), table
-    if isinstance(load, GravityLoad):
-        return np.array([1.0, load.amplitude_Nm, 0, 0, 0]), table
-    if isinstance(load, SineLoad):
-        return np.array([2.0, load.amplitude_Nm, load.frequency_hz, load.phase_rad, load.offset_Nm]), table
-    if isinstance(load, StepLoad):
-        return np.array([3.0, load.time_s, load.torque_Nm, 0, 0]), table
-    if isinstance(load, TableLoad):
-        return np.array([4.0, 0, 0, 0, 0]), np.array(load.points, dtype=float)
-    raise ValueError(f"no kernel for the load {load.kind!r}")
-
-
-def _zoh(params, T: float) -> np.ndarray:
-    return np.array(zoh(params.B / params.J, params.Kt / params.J, T))
 
 
 def corruption_table() -> np.ndarray:
@@ -375,31 +320,19 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
     if _CORRUPTION is None:
         _CORRUPTION = corruption_table()
     sessions = sessions or sessions_for(config.run.seed)
-    setup_s, timing = config.slave_setup, config.timing
+    timing = config.timing
     n, T, T_ns = timing.ticks, timing.T, timing.T_ns
     reference = _reference(config.master.reference, n, T, kernel)
     seeds = config.netem_setup.seeds
     links = config.netem_setup.links
-    m, plant = config.master, config.plant
-    nominal = plant.params
-    ctl = ControllerParams(
-        CONFIGURATIONS[m.configuration], np.array([m.pid.kp, m.pid.ki, m.pid.kd, T, plant.i_max_A, 0.0, 0.0, 0.0]),
-        np.array([m.asp.kpm, m.asp.kdm]), np.array([m.smo.c, m.smo.d]), _zoh(nominal, T),
-        timing.round_trip_ticks, m.smo.initial_offset_rad, plant.i_max_A, nominal.Kt / nominal.J,
-        nominal.B / nominal.J, sessions["master"])
-    s = config.slave
-    load, table = _load(s.load)
-    actual = setup_s.actual_params
-    sl = SlaveParams(_zoh(nominal, T), LAWS[s.mtc.law], nominal.J * s.mtc.k / nominal.Kt, s.mtc.k,
-                     np.array(zoh(nominal.B / nominal.J, 1.0, T)), np.array([actual.Kt, actual.J, actual.B]),
-                     load, table, s.rk4_substeps, s.theta0_rad, plant.i_max_A, plant.max_angle_rad,
-                     plant.max_speed_rad_s, s.feedback == "actual", sessions["slave"])
+    ctl = controller_params(config.master, config.plant, timing, sessions["master"])
+    sl = slave_params(config.slave_setup, sessions["slave"])
     inbound = timing.inbound(0)
     from common.endpoint import watchdog_ticks
 
     reg = (timing.regulator.cells, timing.control_ticks, timing.feedback_ticks, timing.regulator.mode == "fixed",
-           inbound.fresh_ns, watchdog_ticks(s.watchdog_ms, timing.tick_ms),
-           watchdog_ticks(m.degraded_ms, timing.tick_ms), MAX_IN_FLIGHT)
+           inbound.fresh_ns, watchdog_ticks(config.slave.watchdog_ms, timing.tick_ms),
+           watchdog_ticks(config.master.degraded_ms, timing.tick_ms), MAX_IN_FLIGHT)
     out = (np.zeros((n, 6)), np.zeros((n, 4), np.int64), np.zeros((n, 9)), np.zeros((n, 4), np.int64),
            np.zeros((2 * n + 2, 6), np.int64), np.zeros((2 * n + 2, 6), np.int64),
            np.zeros((2 * n + 2, 5), np.int64), np.zeros((2 * n + 2, 5), np.int64),

@@ -1,0 +1,94 @@
+"""libc's clock and socket calls from compiled code: the I/O of the compiled real-time loops.
+
+numba calls them directly, by name, with no interpreter between them (docs/performance.md): waiting for a deadline is one
+clock_nanosleep(TIMER_ABSTIME), reading a datagram one recvfrom, sending
+one sendto. The loops themselves (master/compiled_loop.py,
+slave/compiled_loop.py) share `wait_until`, `drain` and `send` from here.
+
+What they read and send goes into a batch (common/compiled_batch.py).
+"""
+
+from __future__ import annotations
+
+import errno
+
+import numba
+from numba import types
+
+from common.compiled_batch import C_ARRIVALS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, DRAIN_LIMIT, MAX_DATAGRAM
+from common.compiled_wire import PYTHON, accept
+
+# libc's symbols, resolved by name when numba links (so the loops can be cached); pointers are
+# passed as intp, as the C ABI passes them.
+_P, _I32 = types.intp, types.int32
+_clock_gettime = types.ExternalFunction("clock_gettime", _I32(_I32, _P))
+_clock_nanosleep = types.ExternalFunction("clock_nanosleep", _I32(_I32, _I32, _P, _P))
+_recvfrom = types.ExternalFunction("recvfrom", _P(_I32, _P, types.uintp, _I32, _P, _P))
+_sendto = types.ExternalFunction("sendto", _P(_I32, _P, types.uintp, _I32, _P, types.uint32))
+_errno_location = types.ExternalFunction("__errno_location", types.CPointer(_I32)())
+
+TIMER_ABSTIME, MSG_DONTWAIT, MSG_PEEK = 1, 0x40, 0x02
+EINTR, EAGAIN = errno.EINTR, errno.EAGAIN
+
+
+@numba.njit(cache=True)
+def now_ns(clock, scratch):
+    _clock_gettime(clock, scratch.ctypes.data)
+    return scratch[0] * 1_000_000_000 + scratch[1]
+
+
+@numba.njit(cache=True)
+def wait_until(clock, deadline_ns, scratch):
+    """Sleep to the absolute deadline (retrying after a signal); returns the lateness, ns."""
+    scratch[2] = deadline_ns // 1_000_000_000
+    scratch[3] = deadline_ns % 1_000_000_000
+    while _clock_nanosleep(clock, TIMER_ABSTIME, scratch[2:].ctypes.data, 0) == EINTR:
+        pass
+    return now_ns(clock, scratch) - deadline_ns
+
+
+@numba.njit(cache=True)
+def readable(fd, scratch):
+    """Whether a datagram waits on fd (a peek that takes nothing)."""
+    return _recvfrom(fd, scratch[7:].ctypes.data, 1, MSG_DONTWAIT | MSG_PEEK, 0, 0) >= 0
+
+
+@numba.njit(cache=True)
+def drain(fd, peer, clock, t0, tick, batch, kind, limits, fresh_ns, takeover_ns, session, rx):
+    """Read what waits on fd from `peer` (at most DRAIN_LIMIT, and what the batch holds), each
+    into the batch and through `accept`; True if one needs the cores (the loop must return)."""
+    arrivals, meta, _, _, counts, scratch, addr = batch
+    u8, u32, i64, f64 = arrivals
+    for _ in range(DRAIN_LIMIT):
+        i = counts[C_ARRIVALS]
+        if i == len(meta):
+            return False
+        scratch[6] = 16
+        n = _recvfrom(fd, u8[i].ctypes.data, MAX_DATAGRAM, MSG_DONTWAIT, addr.ctypes.data, scratch[6:].ctypes.data)
+        if n < 0:
+            error = _errno_location()[0]
+            if error != EAGAIN and error != EINTR:
+                counts[C_RECV_ERRORS] += 1
+            return False
+        same = True
+        for b in range(2, 8):  # port and IPv4 address
+            if addr[b] != peer[b]:
+                same = False
+        if not same:
+            counts[C_FOREIGN] += 1
+            continue
+        at = now_ns(clock, scratch) - t0
+        meta[i, 0], meta[i, 1], meta[i, 2] = tick, at, n
+        counts[C_ARRIVALS] = i + 1
+        buf = (u8[i], u32[i], i64[i], f64[i])
+        if accept(buf, n, at, kind, limits, fresh_ns, takeover_ns, session, rx) == PYTHON:
+            return True
+    return False
+
+
+@numba.njit(cache=True)
+def send(fd, peer, batch, j, n):
+    """Send the batch's datagram of tick j (n bytes) to peer; a failure is counted, as the shell does."""
+    sent, counts = batch[2], batch[4]
+    if _sendto(fd, sent[0][j].ctypes.data, n, 0, peer.ctypes.data, 16) < 0:
+        counts[C_SEND_ERRORS] += 1

@@ -1,0 +1,57 @@
+"""What the master's and the slave's compiled loops share on the Python side (docs/realtime.md).
+
+A `CompiledSide` holds one endpoint's arrays and calls its compiled
+`run_ticks`; `unsupported` says why no compiled loop can run a setup. The
+driver (common/realtime_driver.py) calls only `run` and reads `batch`.
+Nothing here needs numba until `run_ticks` is called.
+"""
+
+from __future__ import annotations
+
+import socket
+import sys
+from typing import Any, Callable
+
+from common.compiled_batch import CLOCKS, Batch, sockaddr
+
+
+def unsupported(key: bytes | None, mode: str) -> str | None:
+    """Why no compiled loop can run here, or None: what both sides need."""
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return "numba is not installed (pip install 'telemu[fast]')"
+    if not sys.platform.startswith("linux") or sys.byteorder != "little":
+        return "the compiled loop runs on little-endian Linux only"
+    if key is not None:
+        return "keyed datagrams are checked by the cores' codec only"
+    if mode not in ("fixed", "threshold"):
+        return f"regulator.mode = {mode!r} runs only on the cores"
+    return None
+
+
+class CompiledSide:
+    """One endpoint's compiled loop: its I/O, its batch, and its kernel's arguments."""
+
+    def __init__(self, run_ticks: Callable, sock: socket.socket, peer: tuple[str, int],
+                 side: socket.socket | None, clock: str, t0: int, period_ns: int, arguments: tuple):
+        self.batch = Batch()
+        self._run_ticks = run_ticks
+        self._io = (sock.fileno(), sockaddr(peer), side.fileno() if side is not None else -1, CLOCKS[clock],
+                    t0, period_ns)
+        self._arguments = arguments
+        self.ticks = 0
+        """Ticks run compiled so far."""
+
+    def prepare(self) -> None:
+        """Load the loop from numba's cache (or compile it) with a call that runs no tick."""
+        self._call(0, 0, 0, 0)
+
+    def run(self, k: int, k_end: int, phase: int, late: int) -> tuple[int, int, int]:
+        """Ticks k..k_end-1 at their deadlines: (next tick, why it returned, that tick's lateness)."""
+        reached, why, late = self._call(k, k_end, phase, late)
+        self.ticks += reached - k
+        return reached, why, late
+
+    def _call(self, k: int, k_end: int, phase: int, late: int) -> Any:
+        return self._run_ticks(k, k_end, phase, late, self._io, self.batch.as_tuple(), *self._arguments)

@@ -1,0 +1,92 @@
+"""The master's compiled real-time loop (docs/realtime.md): wait, read, tick and send, all compiled.
+
+`run_ticks` runs ticks k..k_end-1 of the master at their deadlines with
+libc's calls (common/compiled_io.py) and master/compiled.py's tick, and
+returns to the driver (common/realtime_driver.py), which hands every
+datagram and every tick to the MasterCore as well and checks that the core
+sent, byte for byte, what the loop sent. `compiled_master` builds it.
+"""
+
+from __future__ import annotations
+
+import socket
+
+import numba
+import numpy as np
+
+from common.codec import Kind
+from common.compiled_core import receiver
+from common.compiled_batch import BATCH_END, BATCH_TICKS, C_ARRIVALS, DRAIN_LIMIT, PYTHON, SIDE
+from common.compiled_io import drain, now_ns, readable, send, wait_until
+from common.compiled_side import CompiledSide, unsupported
+from common.compiled_wire import encode
+from common.endpoint import watchdog_ticks
+from master.compiled import CONFIGURATIONS, controller_params, master_tick, new_state
+from master.config import MasterSetup
+from master.core import MasterCore
+
+
+@numba.njit(cache=True)
+def run_ticks(k, k_end, phase, late, io, batch, wire, rx, ctl, state, timing, r_batch, history):
+    """Ticks k..k_end-1 (phase 1: tick k has waited and read already, `late` ns late); returns
+    (the next tick, why, the lateness of that tick if it has begun)."""
+    fd, peer, side_fd, clock, t0, period = io
+    kind, limits, fresh_ns, takeover_ns, session, own_session = wire
+    delay, fixed, wd, T = timing
+    sent, tick_meta, counts, scratch = batch[2], batch[3], batch[4], batch[5]
+    start = k
+    row = np.zeros(6)
+    while k < k_end:
+        if phase == 0:
+            late = wait_until(clock, t0 + k * period, scratch)
+            if drain(fd, peer, clock, t0, k, batch, kind, limits, fresh_ns, takeover_ns, session, rx):
+                return k, PYTHON, late
+            if side_fd >= 0 and readable(side_fd, scratch):
+                return k, SIDE, late
+        phase = 0
+        j = k - start
+        now = now_ns(clock, scratch) - t0
+        _, u = master_tick(k, T, ctl, state, rx, delay, fixed, wd, r_batch[j], row)
+        history[k % 32, 0] = u
+        n = encode((sent[0][j], sent[1][j], sent[2][j], sent[3][j]), Kind.CONTROL.value, own_session, k, now,
+                   history, k)
+        send(fd, peer, batch, j, n)
+        tick_meta[j, 0], tick_meta[j, 1], tick_meta[j, 2] = late, now, n
+        k += 1
+        if counts[C_ARRIVALS] + DRAIN_LIMIT > len(batch[1]):
+            break  # the next tick's datagrams might not fit
+    return k, BATCH_END, 0
+
+
+class CompiledMaster(CompiledSide):
+    """The master's loop; r for each tick of a batch comes from the core, as MasterCore.tick takes it."""
+
+    def __init__(self, core: MasterCore, setup: MasterSetup, sock: socket.socket, peer, side, clock: str,
+                 t0: int, period_ns: int):
+        timing, plant = setup.timing, setup.plant
+        inbound = timing.inbound(timing.feedback_ticks)
+        self.core = core
+        self.r = np.zeros(BATCH_TICKS)
+        ctl = controller_params(setup.master, plant, timing, core.outbox.session)
+        wire = (Kind.FEEDBACK.value, np.array([plant.max_angle_rad, plant.max_speed_rad_s]), inbound.fresh_ns,
+                inbound.takeover_ns, np.zeros(3, np.int64), core.outbox.session)
+        loop_timing = (inbound.delay_ticks, inbound.mode == "fixed",
+                       watchdog_ticks(setup.master.degraded_ms, timing.tick_ms), timing.T)
+        super().__init__(run_ticks, sock, peer, side, clock, t0, period_ns,
+                         (wire, receiver(inbound.cells, 2, inbound.mode == "fixed"), ctl, new_state(ctl),
+                          loop_timing, self.r, np.zeros((32, 1))))
+
+    def run(self, k: int, k_end: int, phase: int, late: int) -> tuple[int, int, int]:
+        core, r = self.core, self.r
+        override = core.operator_override
+        for j in range(k_end - k):
+            r[j] = core.reference.value((k + j) * core.T) if override is None else override
+        return super().run(k, k_end, phase, late)
+
+
+def compiled_master(core: MasterCore, setup: MasterSetup, key: bytes | None, **io) -> CompiledMaster | str:
+    """The master's compiled loop for this setup, or why the cores' Python loop runs instead."""
+    why = unsupported(key, setup.timing.regulator.mode)
+    if why is None and setup.master.configuration not in CONFIGURATIONS:
+        why = f"master.configuration = {setup.master.configuration!r} runs only on the cores"
+    return why or CompiledMaster(core, setup, **io)
