@@ -98,17 +98,18 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from common import auth
-    from telemu import launcher, rundir
+    from telemu import launcher, realtime_loops, rundir
     from telemu.config import load_config
     from telemu.report import print_summary
 
     config = load_config(args.config, overrides_from(args))
     try:
-        auth.read_key(args.key_file)
+        secret = auth.read_key(args.key_file)
     except ValueError as e:
         raise StartupError("--key-file", str(e)) from None
     out = args.out or rundir.default_out(str(args.config or "paper-asp-noload"), "run")
     rundir.prepare(out, args.force)
+    realtime_loops.prepare(config, keyed=secret is not None)
     summary = launcher.run(config, out, args.headless, sys.argv, args.key_file)
     print_summary(summary, title=f"telemu run: {config.master.configuration}, "
                                  f"{summary['duration_s']:.1f} s in real time "

@@ -82,8 +82,8 @@ COMPILING = ("compiling the engine for this machine, once (about 20 s; later run
 
 
 @contextmanager
-def compile_notice(say: Callable[[str], None]):
-    """Within this, `say` hears COMPILING once if numba has to compile rather than load its cache."""
+def compile_notice(say: Callable[[str], None], notice: str = COMPILING):
+    """Within this, `say` hears `notice` once if numba has to compile rather than load its cache."""
     from numba.core import event
 
     class Notice(event.Listener):
@@ -92,7 +92,7 @@ def compile_notice(say: Callable[[str], None]):
         def on_start(self, _event) -> None:
             if not Notice.said:
                 Notice.said = True
-                say(COMPILING)
+                say(notice)
 
         def on_end(self, _event) -> None:
             pass

@@ -1,0 +1,233 @@
+"""The compiled real-time loops (master/compiled_loop.py, slave/compiled_loop.py) against the cores.
+
+The loop's codec and receive path are held to the cores' on every kind of
+datagram an attacker or a network could produce; real processes show that
+the loops run, that the cores send byte for byte what the loops sent (the
+driver checks every tick), that replay stays exact, and that a datagram
+only the cores can judge hands the run over to the Python loop with
+nothing changed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import zlib
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common import codec
+from common.codec import Kind
+from common.endpoint import DELIVERED
+from common.regulator import RegulatorStats
+from master.core import MasterCore
+from slave.core import SlaveCore
+from tests.conftest import preset
+from tests.harness import P1_MARGIN, Session, unattacked, write_config
+
+numba = pytest.importorskip("numba", reason="the compiled loops need numba (pip install 'telemu[fast]')")
+
+from common.compiled_batch import views  # noqa: E402
+from common.compiled_core import (R_DUP, R_LATE, R_MAXOCC, R_OCC, R_PACKETS, R_PLAYED, R_RESCUED,  # noqa: E402
+                                  R_STALE, R_AHEAD, R_STORED, R_UNDERRUNS, play, receiver)
+from common.compiled_wire import ACCEPTED, PYTHON, REJECTED, accept, crc32, encode  # noqa: E402
+
+COUNTERS = {"packets": R_PACKETS, "duplicate_packets": R_DUP, "stored": R_STORED, "played": R_PLAYED,
+            "rescued": R_RESCUED, "underruns": R_UNDERRUNS, "late": R_LATE, "stale": R_STALE, "ahead": R_AHEAD,
+            "occupancy": R_OCC, "max_occupancy": R_MAXOCC}
+assert set(COUNTERS) == set(RegulatorStats.__dataclass_fields__)
+
+
+def buffer(data: bytes = b"") -> tuple:
+    bufs = views(np.zeros(2048 // 8))
+    bufs[0][:len(data)] = np.frombuffer(data, np.uint8)
+    return bufs
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.binary(max_size=1500))
+def test_the_crc_is_zlibs(data):
+    u8 = buffer(data)[0]
+    assert crc32(u8, len(data)) == zlib.crc32(data)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.sampled_from([Kind.CONTROL, Kind.FEEDBACK]), st.integers(0, 2**32 - 1), st.integers(0, 10**6),
+       st.integers(-2**63, 2**63 - 1), st.lists(st.floats(allow_nan=False), min_size=64, max_size=64))
+def test_an_encoded_datagram_is_the_codecs_byte_for_byte(kind, session, k, send_time, values):
+    width = codec.SAMPLE_WIDTH[kind]
+    history = np.array(values).reshape(32, 2)[:, :width].copy()
+    newest_first = [v for i in range(min(k + 1, 32)) for v in history[(k - i) % 32]]
+    buf = buffer()
+    n = encode(buf, int(kind), session, k, send_time, history, k)
+    assert buf[0][:n].tobytes() == codec.encode(kind, session, k, send_time, newest_first)
+
+
+def genuine(kind: Kind, session: int, seq: int, sent_at: int, value: float, **extra) -> bytes:
+    width = codec.SAMPLE_WIDTH[kind]
+    count = min(seq + 1, 32)
+    samples = [value + 0.001 * i for i in range(count) for _ in range(width)]
+    return codec.encode(kind, session, seq, sent_at, samples, **extra)
+
+
+STRANGE = st.one_of(
+    st.builds(lambda v: ("stranger", 0, v), st.floats(-0.9, 0.9)),
+    st.builds(lambda v: ("absurd", 0, v), st.sampled_from([50.0, -1e308, 1e9])),
+    *(st.just((what, 0, 0.1)) for what in ("other_kind", "schedule", "tagged", "stale", "huge_seq")),
+    st.builds(lambda b: ("flipped", b, 0.2), st.integers(0, 8 * 28 - 1)),
+    st.builds(lambda b: ("junk", b, 0.0), st.binary(max_size=600)),
+)
+"""What else may arrive: a stranger's datagrams, absurd values, the wrong kind, a schedule block, a
+wrong tag, a stale send time, a sequence id beyond 2^63, a flipped bit, junk."""
+TICKS = 1200
+
+
+def arrivals(kind: Kind, seed: int, loss: float, strange: list, T_ns: int) -> list[tuple[int, str, bytes]]:
+    """(tick it arrives before, what, bytes): the live sender's datagram of every tick, lost with
+    `loss`, delayed 0..600 ticks (L is 400: some come late) and now and then duplicated; and the
+    strange ones at their ticks. In the order they arrive."""
+    other = Kind.FEEDBACK if kind == Kind.CONTROL else Kind.CONTROL
+    width = codec.SAMPLE_WIDTH[kind]
+    rng = np.random.default_rng(seed)
+    out = []
+    for seq in range(TICKS):
+        copies = 0 if rng.random() < loss else 2 if rng.random() < 0.05 else 1
+        value = float(np.sin(seq / 50.0) * 0.8)
+        for _ in range(copies):
+            out.append((seq + int(rng.integers(0, 600)), len(out), "live", genuine(kind, LIVE, seq, seq * T_ns, value)))
+    for at, (what, b, value) in strange:
+        seq, sent_at = max(0, at - 400), at * T_ns if what != "stale" else at * T_ns - 10**10
+        data = {"stranger": lambda: genuine(kind, 0xBAD, seq, sent_at, value),
+                "absurd": lambda: genuine(kind, LIVE, seq, sent_at, value),
+                "other_kind": lambda: genuine(other, LIVE, seq, sent_at, value),
+                "schedule": lambda: genuine(kind, LIVE, seq, sent_at, value, schedule=(seq, 400, 400)),
+                "tagged": lambda: genuine(kind, LIVE, seq, sent_at, value, key=b"k" * 32)[:-16]
+                + bytes(16),  # a wrong tag: without a key only the CRC counts
+                "stale": lambda: genuine(kind, 0xBAD, seq, sent_at, value),
+                "huge_seq": lambda: codec.encode(kind, LIVE, 2**63 + seq, sent_at, [value] * width),
+                "flipped": lambda: genuine(kind, LIVE, seq, sent_at, value),
+                "junk": lambda: b}[what]()
+        if what == "flipped":
+            data = bytes(data[:b // 8]) + bytes([data[b // 8] ^ (1 << (b % 8))]) + data[b // 8 + 1:]
+        out.append((at, len(out), what, data))
+    return [(at, what, data) for at, _, what, data in sorted(out)]
+
+
+LIVE = 0x5EED
+
+
+@pytest.mark.parametrize("kind", [Kind.CONTROL, Kind.FEEDBACK])
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), loss=st.sampled_from([0.0, 0.1, 0.6]),
+       strange=st.lists(st.tuples(st.integers(0, TICKS - 1), STRANGE), max_size=30))
+def test_the_loops_receive_path_decides_as_the_core_and_plays_the_same(kind, seed, loss, strange):
+    """Each datagram goes to the core's Inbox and to `accept`: the verdicts agree (accepted is
+    ok or dup; refused is any other status), and so do the regulators, tick by tick (played seq
+    and value, and every count), until the first datagram the loop leaves to the core."""
+    config = preset("paper-asp-noload")
+    core = SlaveCore(config.slave_setup, 7) if kind == Kind.CONTROL else MasterCore(config.master_setup, 7)
+    inbound = config.timing.inbound(config.control_ticks if kind == Kind.CONTROL else config.feedback_ticks)
+    width = codec.SAMPLE_WIDTH[kind]
+    rx = receiver(inbound.cells, width, True)
+    plant = config.plant
+    limits = np.array([plant.i_max_A] if kind == Kind.CONTROL else [plant.max_angle_rad, plant.max_speed_rad_s])
+    session = np.zeros(3, np.int64)
+    T_ns, L = config.timing.T_ns, inbound.delay_ticks
+    for tick, what, data in arrivals(kind, seed, loss, strange, T_ns):
+        while core.next_tick < tick:  # both play the ticks in between
+            k = core.next_tick
+            core.next_tick += 1
+            played = core.regulator.play(k)
+            seq_played, _ = play(rx[0], rx[1], rx[2], rx[3], rx[5], rx[6], k, L, True)
+            assert seq_played == played.seq
+            assert tuple(rx[6]) == ((played.value,) if width == 1 else tuple(played.value))
+        now = tick * T_ns + 50_000
+        status = core.inbox.receive(data, core.next_tick, now).status
+        verdict = accept(buffer(data), len(data), now, int(kind), limits, inbound.fresh_ns,
+                         inbound.takeover_ns, session, rx)
+        if verdict == PYTHON:  # a sequence id beyond 2^63, or the first of a new sender after a silence
+            assert what == "huge_seq" or status == "pending", (what, status)
+            return
+        assert verdict == (ACCEPTED if status in DELIVERED else REJECTED), (what, status)
+        stats = core.regulator.stats
+        assert {f: int(rx[0][i]) for f, i in COUNTERS.items()} == {f: getattr(stats, f) for f in COUNTERS}
+
+
+def test_a_new_sender_after_a_silence_is_left_to_the_cores_rules():
+    """A live sender gone quiet for takeover_ms, then a new one: only the core's rules decide."""
+    config = preset("paper-asp-noload")
+    inbound = config.timing.inbound(config.control_ticks)
+    rx, session = receiver(inbound.cells, 1, True), np.zeros(3, np.int64)
+    limits = np.array([config.plant.i_max_A])
+    first = genuine(Kind.CONTROL, 1, 0, 0, 0.1)
+    assert accept(buffer(first), len(first), 0, 1, limits, inbound.fresh_ns, inbound.takeover_ns, session,
+                  rx) == ACCEPTED
+    later = inbound.takeover_ns + 1
+    new = genuine(Kind.CONTROL, 2, 5000, later, 0.1)
+    assert accept(buffer(new), len(new), later, 1, limits, inbound.fresh_ns, inbound.takeover_ns, session,
+                  rx) == PYTHON
+    soon = genuine(Kind.CONTROL, 2, 1, 1000, 0.1)
+    assert accept(buffer(soon), len(soon), 1000, 1, limits, inbound.fresh_ns, inbound.takeover_ns, session,
+                  rx) == REJECTED  # the live session is alive: refused, as the core's LIVE_SESSION
+
+
+def telemu(*args: str, timeout: float = 120):
+    return subprocess.run([sys.executable, "-m", "telemu.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def loop_stats(run, name: str) -> dict:
+    return json.loads((run / f"{name}_stats.json").read_text())
+
+
+def test_telemu_run_ticks_both_endpoints_compiled_and_replays_exactly(tmp_path):
+    run = tmp_path / "run"
+    done = telemu("run", "paper-asp-gravity", "--headless", "--duration", "4", "--set", "run.late_tick_limit=1.0",
+                  "--out", str(run))
+    assert done.returncode == 0, done.stdout + done.stderr
+    for name in ("master", "slave"):
+        stats = loop_stats(run, name)
+        assert stats["loop"] == {"compiled": True, "compiled_ticks": 4000, "fallback_tick": None,
+                                 "mismatches": 0, "python_because": ""}, name
+        assert stats["rows"] == 4000
+    replayed = telemu("sim", "--replay", str(run), "--out", str(tmp_path / "replay"))
+    assert replayed.returncode == 0 and "= 0.000e+00 rad" in replayed.stdout, replayed.stdout + replayed.stderr
+
+
+def test_run_loop_python_runs_the_cores_loop_and_says_so(tmp_path):
+    run = tmp_path / "run"
+    done = telemu("run", "--headless", "--duration", "2", "--set", "run.late_tick_limit=1.0",
+                  "--set", "run.loop='python'", "--out", str(run))
+    assert done.returncode == 0, done.stdout + done.stderr
+    for name in ("master", "slave"):
+        loop = loop_stats(run, name)["loop"]
+        assert loop["compiled"] is False and loop["python_because"] == 'run.loop = "python"'
+
+
+def test_a_datagram_only_the_core_can_judge_hands_the_run_to_python_with_nothing_changed(tmp_path):
+    """From the live session, a sequence id beyond 2^63: the slave's loop stops there, the core
+    takes the datagram and every later tick, and the trajectory is the unattacked one."""
+    config = write_config(tmp_path / "run", "paper-asp-noload", P1_MARGIN + ["run.duration_s=4.0"])
+    session = Session(tmp_path / "run", str(config), 4.0)
+    session.start()
+    try:
+        session.wait_until(1.5)
+        live = codec.decode(session.relay.to_slave[-1])
+        now_ns = round(session.seconds_in() * 1e9)
+        session.relay.inject_to_slave(codec.encode(Kind.CONTROL, live.session, 2**63 + 5, now_ns, [0.0]))
+        codes = session.finish()
+    finally:
+        session.kill()
+    assert codes == {"master": 0, "slave": 0, "netem": 0}
+    loop = loop_stats(tmp_path / "run" / "slave", "slave")["loop"]
+    assert loop["compiled"] is True and 1000 < loop["fallback_tick"] < 4000, loop
+    assert loop["compiled_ticks"] == loop["fallback_tick"] and "session rules" in loop["python_because"]
+    assert loop_stats(tmp_path / "run" / "master", "master")["loop"]["compiled_ticks"] == 4000
+    s = session.slave_columns("theta_act", "state")
+    assert np.array_equal(s["theta_act"], unattacked(config)) and set(s["state"]) == {"RUNNING"}
+    assert math.isfinite(float(s["theta_act"][-1]))
