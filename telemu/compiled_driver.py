@@ -15,7 +15,7 @@ import os
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable
 
 import numpy as np
 
@@ -26,10 +26,8 @@ from common.endpoint import Arrival, Status
 from master.compiled import CONFIGURATIONS, controller_params, new_state as master_state
 from master.core import MasterRow
 from master.references import Chirp, CsvReference, Reference, Sine, StepSequence, Trapezoid, Waypoints
-from netem.config import LinkConfig
+from netem.compiled import link_params
 from netem.link import MAX_IN_FLIGHT, Fate, Outcome
-from netem.models import (MAX_DELAY_MS, BernoulliLoss, ConstantDelay, GilbertElliottLoss, NormalDelay,
-                          ParetoDelay, TraceDelay, UniformDelay)
 from slave.compiled import new_state as slave_state, slave_params
 from slave.core import SlaveRow
 from telemu.config import Config
@@ -71,7 +69,7 @@ def supports(config: Config) -> str | None:
         if link.delay_drift:
             return f"netem.{direction}.delay_drift runs only on the cores"
         try:
-            _link(link)
+            link_params(link)
         except ValueError as e:
             return f"netem.{direction}: {e}, which runs only on the cores"
     return None
@@ -99,53 +97,6 @@ def compile_notice(say: Callable[[str], None], notice: str = COMPILING):
 
     with event.install_listener("numba:compile", Notice()):
         yield
-
-
-class LinkParams(NamedTuple):
-    delay_kind: int
-    d0: float
-    d1: float
-    d2: float
-    max_delay_ms: float
-    trace: np.ndarray
-    loss_kind: int
-    p: float
-    r: float
-    h: float
-    k: float
-    duplicate: float
-    corrupt: float
-    rate_kbps: float
-    queue_limit: int
-    fifo: bool
-    rho: float
-
-
-def _link(cfg: LinkConfig) -> LinkParams:
-    d, loss = cfg.delay, cfg.loss
-    trace = np.zeros(1)
-    if isinstance(d, ConstantDelay):
-        kind, d0, d1, d2 = 0, d.delay_ms, 0.0, 0.0
-    elif isinstance(d, UniformDelay):
-        kind, d0, d1, d2 = 1, d.min_ms, d.max_ms, 0.0
-    elif isinstance(d, NormalDelay):
-        kind, d0, d1, d2 = 2, d.mean_ms, d.std_ms, 0.0
-    elif isinstance(d, ParetoDelay):
-        kind, d0, d1, d2 = 3, d.scale_ms, d.shape, d.max_ms
-    elif isinstance(d, TraceDelay):
-        kind, d0, d1, d2 = 4, 0.0, 0.0, 0.0
-        trace = np.array(d.values_ms, dtype=float)
-    else:
-        raise ValueError(f"no kernel for the delay model {d.kind!r}")
-    if isinstance(loss, BernoulliLoss):
-        loss_kind, p, r, h, k = 0, loss.p, 0.0, 0.0, 1.0
-    elif isinstance(loss, GilbertElliottLoss):
-        loss_kind, p, r, h, k = 1, loss.p, loss.r, loss.h, loss.k
-    else:
-        raise ValueError(f"no kernel for the loss model {loss.kind!r}")
-    return LinkParams(kind, d0, d1, d2, MAX_DELAY_MS, trace, loss_kind, p, r, h, k, cfg.duplicate,
-                      cfg.corrupt, cfg.rate_kbps, cfg.queue_limit, cfg.reorder == "fifo",
-                      cfg.delay_correlation)
 
 
 def corruption_table() -> np.ndarray:
@@ -338,8 +289,9 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
            np.zeros((2 * n + 2, 5), np.int64), np.zeros((2 * n + 2, 5), np.int64),
            np.zeros((2, len(STATUSES)), np.int64), np.zeros((5, max(kernel.R_SIZE, kernel.L_SIZE)), np.int64))
     rngs = [np.random.default_rng(seeds[d]) for d in DIRECTIONS]
-    lf_m2s, lf_s2m = kernel.run(n, T, T_ns, reference, _link(links[DIRECTIONS[0]]), _link(links[DIRECTIONS[1]]),
-                                rngs[0], rngs[1], reg, ctl, sl, master_state(ctl), slave_state(sl), _CORRUPTION, out)
+    lf_m2s, lf_s2m = kernel.run(n, T, T_ns, reference, link_params(links[DIRECTIONS[0]]),
+                                link_params(links[DIRECTIONS[1]]), rngs[0], rngs[1], reg, ctl, sl,
+                                master_state(ctl), slave_state(sl), _CORRUPTION, out)
     ideal = kernel.ideal_values(reference, ctl.pid.copy(), ctl.zoh)
     master_f, master_i, slave_f, slave_i, fates_m2s, fates_s2m, arr_slave, arr_master, statuses, tallies = out
     arrays = {"master_f": master_f, "master_i": master_i, "slave_f": slave_f, "slave_i": slave_i,

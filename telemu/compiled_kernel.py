@@ -19,7 +19,6 @@ real codec made (CORRUPTION).
 
 from __future__ import annotations
 
-import heapq
 import math
 
 import numba
@@ -31,163 +30,15 @@ from common.compiled_core import (  # noqa: F401  (the regulator's indices are r
     R_UNDERRUNS, RUNNING, SAFE_HOLD, arm_step, fire, interpolate, load_torque, model_step, pid_update, play,
     saturate, store, watchdog)
 from master.compiled import master_tick
+from netem.compiled import (  # noqa: F401  (the link's indices are read through this module)
+    CORRUPTED, DELIVERED, DROPPED, EXTRA_COPY, F_LAST_DELAY_S, F_LAST_MS, F_MAX_MS, F_MIN_MS, F_SIZE, F_SUM_MS,
+    L_BAD, L_BN_HEAD, L_BN_LEN, L_COUNT, L_CORRUPTED, L_DELIVERED, L_DROPPED, L_DUPLICATED, L_FREE_NS, L_HAS_LAST,
+    L_LAST_SCHED, L_LOST, L_NCOPIES, L_NEWEST_REL, L_NFATES, L_ORDER, L_RECEIVED, L_REORDERED, L_SIZE, L_TRACE_AT,
+    LOST, release_due, submit)
 from slave.compiled import slave_tick
 
-# Fate outcomes, as telemu/compiled_driver.py names them.
-DELIVERED, EXTRA_COPY, CORRUPTED, LOST, DROPPED = 0, 1, 2, 3, 4
 # Arrival statuses; the codec's reasons follow from FIRST_REASON (telemu/compiled_driver.py).
 OK, DUP, IMPLAUSIBLE, NOT_FRESH, FIRST_REASON = 0, 1, 2, 3, 4
-
-# Link counters.
-L_COUNT, L_ORDER, L_LAST_SCHED, L_NEWEST_REL, L_FREE_NS, L_RECEIVED, L_DELIVERED, L_LOST = 0, 1, 2, 3, 4, 5, 6, 7
-L_DUPLICATED, L_CORRUPTED, L_DROPPED, L_REORDERED, L_BAD, L_TRACE_AT, L_HAS_LAST, L_BN_HEAD, L_BN_LEN, L_NFATES = \
-    8, 9, 10, 11, 12, 13, 14, 15, 16, 17
-L_NCOPIES, L_SIZE = 18, 19
-# Link floats.
-F_LAST_DELAY_S, F_LAST_MS, F_MIN_MS, F_MAX_MS, F_SUM_MS, F_SIZE = 0, 1, 2, 3, 4, 5
-
-
-@numba.njit(cache=True)
-def py_round(x):
-    """Python's round(x) for a float: half to even."""
-    r = math.floor(x)
-    diff = x - r
-    if diff > 0.5 or (diff == 0.5 and r % 2.0 == 1.0):
-        r += 1.0
-    return np.int64(r)
-
-
-# --- netem: one direction (netem/link.py, netem/models.py) ---------------------------------
-
-@numba.njit(cache=True)
-def lost(rng, lp, li):
-    """LossModel.lost; li[L_BAD] is Gilbert-Elliott's state."""
-    if lp.loss_kind == 0:
-        return rng.random() < lp.p
-    if li[L_BAD]:
-        li[L_BAD] = 1 if rng.random() >= lp.r else 0
-    else:
-        li[L_BAD] = 1 if rng.random() < lp.p else 0
-    return rng.random() >= (lp.h if li[L_BAD] else lp.k)
-
-
-@numba.njit(cache=True)
-def delay_s(rng, lp, li, lf):
-    """DelayModel.sample, then the correlation of Link._next_delay_s."""
-    kind = lp.delay_kind
-    if kind == 0:
-        d = lp.d0 / 1000.0
-    elif kind == 1:
-        d = (lp.d0 + (lp.d1 - lp.d0) * rng.random()) / 1000.0
-    elif kind == 2:
-        while True:
-            x = rng.normal(lp.d0, lp.d1)
-            if x >= 0:
-                d = min(x, lp.max_delay_ms) / 1000.0
-                break
-    elif kind == 3:
-        x = lp.d0 * min((1.0 - rng.random()) ** (-1.0 / lp.d1), lp.max_delay_ms / lp.d0)
-        cap = lp.d2 if lp.d2 != 0.0 else lp.max_delay_ms
-        d = min(x, cap) / 1000.0
-    else:
-        d = lp.trace[li[L_TRACE_AT]] / 1000.0
-        li[L_TRACE_AT] = (li[L_TRACE_AT] + 1) % len(lp.trace)
-    rho = lp.rho
-    if rho != 0.0 and li[L_HAS_LAST]:
-        d = rho * lf[F_LAST_DELAY_S] + (1.0 - rho) * d
-    lf[F_LAST_DELAY_S] = d
-    li[L_HAS_LAST] = 1
-    return d
-
-
-@numba.njit(cache=True)
-def through_bottleneck(lp, li, bottleneck, size, now):
-    """Link._through_bottleneck: when the packet leaves, or -1 if the queue is full."""
-    while li[L_BN_LEN] > 0 and bottleneck[li[L_BN_HEAD]] <= now:
-        li[L_BN_HEAD] = (li[L_BN_HEAD] + 1) % len(bottleneck)
-        li[L_BN_LEN] -= 1
-    if li[L_BN_LEN] >= lp.queue_limit:
-        return -1
-    start = max(now, li[L_FREE_NS])
-    li[L_FREE_NS] = start + py_round(size * 8 / (lp.rate_kbps * 1e3) * 1e9)
-    bottleneck[(li[L_BN_HEAD] + li[L_BN_LEN]) % len(bottleneck)] = li[L_FREE_NS]
-    li[L_BN_LEN] += 1
-    return li[L_FREE_NS]
-
-
-@numba.njit(cache=True)
-def fate(fates, li, n, seq, arrival, scheduled, released, outcome):
-    i = li[L_NFATES]
-    fates[i, 0], fates[i, 1], fates[i, 2], fates[i, 3], fates[i, 4], fates[i, 5] = \
-        n, seq, arrival, scheduled, released, outcome
-    li[L_NFATES] = i + 1
-
-
-@numba.njit(cache=True)
-def submit(rng, lp, li, lf, heap, copies, bottleneck, fates, seq, size, now, max_in_flight):
-    """Link.submit of the datagram of `seq` (`size` bytes) at `now`."""
-    n = li[L_COUNT]
-    li[L_COUNT] += 1
-    li[L_RECEIVED] += 1
-    if lost(rng, lp, li):
-        li[L_LOST] += 1
-        fate(fates, li, n, seq, now, -1, -1, LOST)
-        return
-    extra = lp.duplicate != 0.0 and rng.random() < lp.duplicate
-    for c in range(2 if extra else 1):
-        outcome = EXTRA_COPY if c == 1 else DELIVERED
-        if c == 1:
-            li[L_DUPLICATED] += 1
-        bit = -1
-        if lp.corrupt != 0.0 and rng.random() < lp.corrupt:
-            bit = rng.integers(0, size * 8)
-            outcome = CORRUPTED
-            li[L_CORRUPTED] += 1
-        if len(heap) >= max_in_flight:
-            departs = -1
-        elif lp.rate_kbps != 0.0:
-            departs = through_bottleneck(lp, li, bottleneck, size, now)
-        else:
-            departs = now
-        if departs == -1:
-            li[L_DROPPED] += 1
-            fate(fates, li, n, seq, now, -1, -1, DROPPED)
-            continue
-        release = departs + py_round(delay_s(rng, lp, li, lf) * 1e9)
-        if lp.fifo and release < li[L_LAST_SCHED]:
-            release = li[L_LAST_SCHED]
-        li[L_LAST_SCHED] = max(li[L_LAST_SCHED], release)
-        li[L_ORDER] += 1
-        i = li[L_NCOPIES]
-        li[L_NCOPIES] = i + 1
-        copies[i, 0], copies[i, 1], copies[i, 2], copies[i, 3], copies[i, 4] = n, seq, now, outcome, bit
-        heapq.heappush(heap, (release, li[L_ORDER], i))
-
-
-@numba.njit(cache=True)
-def release_due(li, lf, heap, copies, fates, now, out):
-    """Link.release_due: the copies due by `now`, into `out`; returns how many."""
-    m = 0
-    while len(heap) > 0 and heap[0][0] <= now:
-        release, _, i = heapq.heappop(heap)
-        n, seq, arrival, outcome = copies[i, 0], copies[i, 1], copies[i, 2], copies[i, 3]
-        out[m] = i
-        m += 1
-        if n < li[L_NEWEST_REL]:
-            li[L_REORDERED] += 1
-        else:
-            li[L_NEWEST_REL] = n
-        delay_ms = (now - arrival) / 1e6
-        li[L_DELIVERED] += 1
-        lf[F_LAST_MS] = delay_ms
-        lf[F_SUM_MS] += delay_ms
-        if li[L_DELIVERED] == 1 or delay_ms < lf[F_MIN_MS]:
-            lf[F_MIN_MS] = delay_ms
-        if delay_ms > lf[F_MAX_MS]:
-            lf[F_MAX_MS] = delay_ms
-        fate(fates, li, n, seq, arrival, release, now, outcome)
-    return m
-
 
 # --- a receiver (common/endpoint.py) ---------------------------------------------------------
 

@@ -33,7 +33,7 @@ CORES = [
     "master.core", "master.ideal", "master.operator",
     "master.pid", "master.plugins", "master.references", "master.example_plugin",
     "slave.compiled", "slave.config", "slave.core", "slave.mtc", "slave.wave",
-    "netem.config", "netem.control", "netem.dist_tables", "netem.link", "netem.models", "netem.pair",
+    "netem.compiled", "netem.config", "netem.control", "netem.dist_tables", "netem.link", "netem.models", "netem.pair",
     "netem.tc", "netem.tc_link", "netem.tc_models", "netem.tc_random",
 ]
 
