@@ -25,8 +25,10 @@ hundred µs: short enough to fit before the next deadline, long enough to amorti
 BATCH_DATAGRAMS = 1024
 """Datagrams a batch holds; a loop returns early when fewer than a drain's worth remain free."""
 BATCH_END, SIDE, PYTHON = 0, 1, 2
-"""Why a loop returned: the batch is done, a side input waits (the operator), or a datagram needs
-the core's rules."""
+"""Why a loop returned: the batch is done, a side input waits (the operator, netem's live control),
+or a datagram needs the core's rules."""
+ARRIVAL, RELEASE = 0, 1
+"""netem's events: a datagram read, a release time (netem/compiled_loop.py)."""
 # Counts, one int64 array per batch.
 C_FOREIGN, C_SEND_ERRORS, C_RECV_ERRORS, C_ARRIVALS, C_SIZE = 0, 1, 2, 3, 4
 

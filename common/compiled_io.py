@@ -1,6 +1,7 @@
 """libc's clock and socket calls from compiled code: the I/O of the compiled real-time loops.
 
-numba calls them directly, by name, with no interpreter between them (docs/performance.md): waiting for a deadline is one
+numba calls them directly, by name, with no interpreter between them
+(docs/performance.md): waiting for a deadline is one
 clock_nanosleep(TIMER_ABSTIME), reading a datagram one recvfrom, sending
 one sendto. The loops themselves (master/compiled_loop.py,
 slave/compiled_loop.py) share `wait_until`, `drain` and `send` from here.
@@ -92,3 +93,11 @@ def send(fd, peer, batch, j, n):
     sent, counts = batch[2], batch[4]
     if _sendto(fd, sent[0][j].ctypes.data, n, 0, peer.ctypes.data, 16) < 0:
         counts[C_SEND_ERRORS] += 1
+
+
+def compiled_entry(function, arguments: tuple):
+    """Call `function` once with `arguments` (loading or compiling it), and return its compiled
+    entry point for their types: calling that skips numba's dispatch, which types every argument
+    on every call (for a namedtuple in a tuple, in Python: 230 µs for netem's against 11 µs)."""
+    function(*arguments)
+    return function.overloads[tuple(numba.typeof(a) for a in arguments)].entry_point

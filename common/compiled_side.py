@@ -45,7 +45,10 @@ class CompiledSide:
 
     def prepare(self) -> None:
         """Load the loop from numba's cache (or compile it) with a call that runs no tick."""
-        self._call(0, 0, 0, 0)
+        from common.compiled_io import compiled_entry
+
+        self._run_ticks = compiled_entry(self._run_ticks, (0, 0, 0, 0, self._io, self.batch.as_tuple(),
+                                                           *self._arguments))
 
     def run(self, k: int, k_end: int, phase: int, late: int) -> tuple[int, int, int]:
         """Ticks k..k_end-1 at their deadlines: (next tick, why it returned, that tick's lateness)."""

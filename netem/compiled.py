@@ -22,6 +22,7 @@ import numba
 import numpy as np
 
 from netem.config import LinkConfig
+from netem.link import OUTCOMES  # noqa: F401  (their numbering, read through this module)
 from netem.models import (MAX_DELAY_MS, BernoulliLoss, ConstantDelay, GilbertElliottLoss, NormalDelay,
                           ParetoDelay, TraceDelay, UniformDelay)
 

@@ -74,6 +74,8 @@ class Outcome(enum.StrEnum):
 
 RELEASED = (Outcome.DELIVERED.value, Outcome.EXTRA_COPY.value, Outcome.CORRUPTED.value)
 """The outcomes of packets that netem sent on."""
+OUTCOMES = (*RELEASED, Outcome.LOST.value, Outcome.DROPPED.value)
+"""The outcomes a packet's path decides, as the compiled engines number them (netem/compiled.py)."""
 
 
 class Fate(NamedTuple):

@@ -20,8 +20,10 @@ import os
 import socket
 import time
 from pathlib import Path
+from typing import Any, Callable
 
 from common import recording as rec
+from common.compiled_batch import ARRIVAL, PYTHON, SIDE
 from common.directions import DIRECTIONS
 from common.process import (MAX_DATAGRAM, TELEMETRY_HZ, Address, Shutdown, StartupError,
                             DatagramReader, Telemetry, add_common_arguments, clock_for, is_loopback,
@@ -30,13 +32,18 @@ from common.schema import ConfigError
 from common.ticker import DeadlineWaiter, Lateness
 from netem.config import setup_from_table
 from netem.control import MAX_REQUEST_BYTES, ControlEndpoint
-from netem.link import Fate
+from netem.link import OUTCOMES, Fate
 from netem.pair import NetemPair
 
 TELEMETRY_PERIOD_NS = 1_000_000_000 // TELEMETRY_HZ
 IDLE_WAIT_NS = 5_000_000
 COALESCE_MIN_NS = 2_000_000
 """Below this delay floor netem wakes for each arrival (see `plan` in `serve`)."""
+READY_BEFORE_NS = 50_000_000
+"""The compiled loop must be loaded this long before the epoch, or the Python loop serves."""
+BATCH_NS = 10_000_000
+"""How long netem's compiled loop serves before handing its events to the pair (at 2000
+datagrams/s, about 40 of them: a millisecond of Python)."""
 CONTROL_PER_WAKE = 8
 """Control requests read per readable event; the token bucket bounds how many are served."""
 
@@ -67,6 +74,45 @@ class Watch:
     sockets: tuple[socket.socket, ...] = ()
 
 
+class NetemLoop:
+    """Whether netem's compiled loop serves (netem/compiled_loop.py), and why not: the stats' "loop"."""
+
+    def __init__(self, mode: str, clock: Callable[[], int], t0: int):
+        self.compiled = False
+        self.reason = 'run.loop = "python"' if mode == "python" else ""
+        self.clock, self.t0 = clock, t0
+        self.batches = 0
+        self.fallback_s: float | None = None
+        self._started = False
+
+    def start(self, make: Callable[[], Any]) -> Any:
+        """The compiled loop `make` builds, loaded before the epoch; None (and the reason) if not."""
+        if self.reason:
+            return None
+        try:
+            fast = make()
+            if not isinstance(fast, str):
+                fast.prepare()  # numba loads it from its cache, or compiles it once
+        except Exception as e:  # numba's own failure: the Python loop still serves
+            fast = f"the compiled loop could not be built: {type(e).__name__}: {e}"
+        if not isinstance(fast, str) and self.clock() > self.t0 - READY_BEFORE_NS:
+            fast = "the compiled loop was not loaded before the epoch"
+        if isinstance(fast, str):
+            self.reason = fast
+            return None
+        self.compiled = self._started = True
+        return fast
+
+    def fall_back(self, reason: str) -> None:
+        self.compiled = False
+        self.reason = reason
+        self.fallback_s = (self.clock() - self.t0) / 1e9
+
+    def stats(self) -> dict[str, Any]:
+        return {"compiled": self._started, "compiled_batches": self.batches, "fallback_s": self.fallback_s,
+                "python_because": self.reason}
+
+
 class Wires:
     """netem's sockets, the peers they hear, and where each direction leaves."""
 
@@ -87,7 +133,7 @@ class Wires:
 
 async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wires,
                 control: ControlEndpoint, telemetry: Telemetry, t0: int, T_ns: int,
-                file_format: str = "csv") -> int:
+                file_format: str = "csv", loop_mode: str = "auto") -> int:
     shutdown = Shutdown(args.parent_pid)
     shutdown.install(asyncio.get_running_loop())
     clock = clock_for(args.clock)
@@ -101,6 +147,7 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
     waiter = DeadlineWaiter(clock, spin_ns=0)
     started_wall = started_cpu = None
     failure = ""
+    loop = NetemLoop(loop_mode, clock, t0)
     readers = {wires.master_side: ("master", DatagramReader(wires.master_side, wires.master, counts, stamped=True)),
                wires.slave_side: ("slave", DatagramReader(wires.slave_side, wires.slave, counts, stamped=True))}
 
@@ -154,20 +201,84 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
             except OSError:
                 counts["send_errors"] += 1
 
-    def record_fates() -> None:
-        for fate in pair.take_fates():
+    def record_fates(taken: list[Fate] | None = None) -> None:
+        for fate in pair.take_fates() if taken is None else taken:
             fates.write(fate)
             if fate.released_ns >= 0:  # released: delivered, a copy, or corrupted
                 if fate.released_ns < fate.scheduled_ns:
                     counts["early"] += 1
                 release_lateness.add(fate.released_ns - fate.scheduled_ns)
 
+    def after_wake() -> None:
+        nonlocal started_wall, started_cpu, next_telemetry
+        now = clock()
+        if started_wall is None and now >= t0:
+            started_wall, started_cpu = time.monotonic(), time.process_time()
+        if now >= next_telemetry:
+            next_telemetry = now + TELEMETRY_PERIOD_NS
+            fates.maybe_flush((now - t0) / 1e9)
+            shutdown.check_parent()
+            telemetry.send({"p": "netem", "t": (now - t0) / 1e9,
+                            "release_p99_us": release_lateness.recent_p99_us(),
+                            "early": counts["early"], "foreign": counts["foreign"],
+                            "control": counts["control_requests"], "links": pair.stats()})
+
+    def hand_over(why: int) -> bool:
+        """Give the pair the compiled loop's events, in order; False if a fate differs from the loop's."""
+        buffers = fast.buffers
+        events = buffers.events[:buffers.counts[0]].tolist()
+        arrival = buffers.arrival
+        decided = []
+        # A batch that ends with the loop handing over ends with the arrival it left to the pair.
+        last = events.pop() if why == PYTHON else None
+        for i, (kind, sender, at) in enumerate(events):
+            if kind == ARRIVAL:
+                pair.submit("master" if sender == 0 else "slave", arrival(i), at)
+            else:
+                pair.release_due(at)
+                taken = pair.take_fates()
+                record_fates(taken)
+                decided.extend(taken)
+        if last is not None:
+            pair.submit("master" if last[1] == 0 else "slave", arrival(len(events)), last[2])
+        same = True
+        for d, direction in enumerate(DIRECTIONS):
+            ours = [(*row[:5], OUTCOMES[row[5]]) for row in fast.fates(d).tolist()]
+            same = same and ours == [(*f[1:6], f.outcome) for f in decided if f.direction == direction]
+        for key, index in (("foreign", 1), ("send_errors", 2), ("recv_errors", 3)):
+            counts[key] += int(buffers.counts[index])
+        buffers.counts[1:4] = 0
+        fast.clear()
+        return same
+
     telemetry.send({"p": "netem", "event": "ready", "pid": os.getpid()})
     next_telemetry = clock()
     watch = Watch()
     plan()
+    fast = loop.start(lambda: compiled_loop().compiled_netem(pair, wires, args.clock, t0, watch.ahead_ns))
     try:
         while not shutdown.requested and (stop_at is None or clock() < stop_at):
+            if loop.compiled:
+                # A batch ends where the next release leaves time to hand it over, about every
+                # BATCH_NS; at the latest a little after the telemetry is due.
+                soft = min(clock() + BATCH_NS, next_telemetry)
+                hard = soft + BATCH_NS if stop_at is None else min(soft + BATCH_NS, stop_at)
+                why = fast.run(soft, hard, watch.ahead_ns)
+                loop.batches += 1
+                if not hand_over(why):
+                    loop.fall_back("the pair decided a fate differently from the compiled loop")
+                elif why == PYTHON:
+                    loop.fall_back("a datagram needs Python (a sequence id beyond 2^63, an empty one, or a "
+                                   "full ring)")
+                elif why == SIDE:
+                    configs = [link.config for link in pair.links.values()]
+                    serve_control(wires.control)
+                    plan()
+                    if [link.config for link in pair.links.values()] != configs:
+                        loop.fall_back("a live control request changed a link")
+                after_wake()
+                await asyncio.sleep(0)  # signals and the event loop's own callbacks
+                continue
             target = min(clock() + (watch.ahead_ns or IDLE_WAIT_NS), next_telemetry)
             due = pair.next_release_ns()
             if due is not None and t0 + due < target:
@@ -180,17 +291,7 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
                     read_arrivals(sock)
             release()
             record_fates()
-            now = clock()
-            if started_wall is None and now >= t0:
-                started_wall, started_cpu = time.monotonic(), time.process_time()
-            if now >= next_telemetry:
-                next_telemetry = now + TELEMETRY_PERIOD_NS
-                fates.maybe_flush((now - t0) / 1e9)
-                shutdown.check_parent()
-                telemetry.send({"p": "netem", "t": (now - t0) / 1e9,
-                                "release_p99_us": release_lateness.recent_p99_us(),
-                                "early": counts["early"], "foreign": counts["foreign"],
-                                "control": counts["control_requests"], "links": pair.stats()})
+            after_wake()
     except OSError as e:  # the run directory's disk is full or failing
         failure = f"cannot write the run directory: {e.strerror or e}"
         say(prog, failure)
@@ -211,7 +312,7 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
             "links": pair.stats(), "release_lateness_us": release_lateness.summary_us(),
             "cpu_s": time.process_time() - started_cpu if started_cpu is not None else 0.0,
             "wall_s": time.monotonic() - started_wall if started_wall is not None else 0.0,
-            "control": control.counts, **counts}
+            "control": control.counts, **counts, "loop": loop.stats()}
         try:
             rec.write_json(out / "netem_stats.json", stats)
         except OSError as e:
@@ -238,4 +339,11 @@ def main(argv: list[str] | None = None, prog: str = "python -m netem") -> int:
     pair = NetemPair(setup)
     control = ControlEndpoint(pair, started.key("control", per_run=False))
     return run(serve(prog, args, pair, wires, control, started.telemetry, started.t0, setup.T_ns,
-                     started.file_format))
+                     started.file_format, started.loop))
+
+
+def compiled_loop():
+    """netem/compiled_loop.py, imported only when it may run (it loads numba)."""
+    from netem import compiled_loop
+
+    return compiled_loop

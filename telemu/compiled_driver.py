@@ -26,8 +26,8 @@ from common.endpoint import Arrival, Status
 from master.compiled import CONFIGURATIONS, controller_params, new_state as master_state
 from master.core import MasterRow
 from master.references import Chirp, CsvReference, Reference, Sine, StepSequence, Trapezoid, Waypoints
-from netem.compiled import link_params
-from netem.link import MAX_IN_FLIGHT, Fate, Outcome
+from netem.compiled import OUTCOMES, link_params
+from netem.link import MAX_IN_FLIGHT, Fate
 from slave.compiled import new_state as slave_state, slave_params
 from slave.core import SlaveRow
 from telemu.config import Config
@@ -37,8 +37,6 @@ from telemu.virtual_driver import MemorySink, RecordsByName, sessions_for
 STATUSES = (Status.OK.value, Status.DUPLICATE.value, Status.IMPLAUSIBLE.value, Status.NOT_FRESH.value,
             *(r.value for r in Reason))
 """The kernel's arrival status codes, in order (telemu/compiled_kernel.py: OK .. FIRST_REASON)."""
-OUTCOMES = (Outcome.DELIVERED.value, Outcome.EXTRA_COPY.value, Outcome.CORRUPTED.value, Outcome.LOST.value,
-            Outcome.DROPPED.value)
 STATES = ("RUNNING", "DEGRADED", "SAFE_HOLD")
 REGULATOR_FIELDS = ("packets", "duplicate_packets", "stored", "played", "rescued", "underruns", "late",
                     "stale", "ahead", "occupancy", "max_occupancy")

@@ -1,7 +1,8 @@
 """The compiled real-time loops, loaded before `telemu run` picks its epoch (docs/realtime.md).
 
-The master and the slave each load their compiled loop from numba's cache
-before their first tick (master/compiled_loop.py, slave/compiled_loop.py).
+Master, slave and netem each load their compiled loop from numba's cache
+before the epoch (master/compiled_loop.py, slave/compiled_loop.py,
+netem/compiled_loop.py).
 The first time on a machine numba compiles them, which takes longer than
 the launcher's start-up allows; so the launcher compiles them first, once,
 and says so.
@@ -11,15 +12,17 @@ from __future__ import annotations
 
 import socket
 import sys
+from types import SimpleNamespace
 
 from telemu.config import Config
 
-COMPILING = ("compiling the real-time loops for this machine, once (about 10 s; later runs load them "
+COMPILING = ("compiling the real-time loops for this machine, once (about 15 s; later runs load them "
              "from numba's cache)")
 
 
 def prepare(config: Config, keyed: bool) -> str | None:
-    """Load (or compile) both loops for `config`; None if they will run, else why the Python loop will."""
+    """Load (or compile) the three loops for `config`; None if master and slave will run theirs, else why
+    the Python loop will."""
     from common.compiled_side import unsupported
 
     if config.run.loop == "python":
@@ -29,6 +32,8 @@ def prepare(config: Config, keyed: bool) -> str | None:
         return why
     from master.compiled_loop import compiled_master
     from master.core import MasterCore
+    from netem.compiled_loop import compiled_netem
+    from netem.pair import NetemPair
     from slave.compiled_loop import compiled_slave
     from slave.core import SlaveCore
     from telemu.compiled_driver import compile_notice
@@ -37,11 +42,13 @@ def prepare(config: Config, keyed: bool) -> str | None:
         sock.bind(("127.0.0.1", 0))
         io = dict(sock=sock, peer=("127.0.0.1", 9), side=None, clock="monotonic", t0=0,
                   period_ns=config.timing.T_ns)
+        wires = SimpleNamespace(master_side=sock, slave_side=sock, master=io["peer"], slave=io["peer"], control=sock)
         loops = (compiled_master(MasterCore(config.master_setup, 0), config.master_setup, None, **io),
-                 compiled_slave(SlaveCore(config.slave_setup, 0), config.slave_setup, None, **io))
+                 compiled_slave(SlaveCore(config.slave_setup, 0), config.slave_setup, None, **io),
+                 compiled_netem(NetemPair(config.netem_setup), wires, "monotonic", 0, 1))
         with compile_notice(lambda text: print(f"telemu: {text}", file=sys.stderr, flush=True), COMPILING):
             for loop in loops:
                 if not isinstance(loop, str):
                     loop.prepare()
-    reasons = [loop for loop in loops if isinstance(loop, str)]
+    reasons = [loop for loop in loops[:2] if isinstance(loop, str)]
     return "; ".join(reasons) or None

@@ -19,7 +19,7 @@ PACKAGES = ("common", "master", "slave", "netem", "telemu")
 PROCESSES = ("master", "slave", "netem")
 SHELLS = {"common.process", "common.realtime_driver", "common.ticker", "master.shell", "slave.shell",
           "netem.shell", "common.compiled_io", "common.compiled_batch", "common.compiled_side",
-          "master.compiled_loop", "slave.compiled_loop"}
+          "master.compiled_loop", "slave.compiled_loop", "netem.compiled_loop"}
 """I/O: sockets, deadlines, signals, files of a live run."""
 IO_MODULES = {"asyncio", "socket", "select", "time", "signal", "subprocess", "threading", "uvloop",
               "selectors"}

@@ -1,0 +1,245 @@
+"""netem's compiled real-time loop (docs/realtime.md): read, schedule and release, all compiled.
+
+`run_until` serves both directions until a time, as netem/shell.py's Python
+loop does when arrivals may wait in their sockets (the delay floor is 2 ms
+or more and the kernel stamps each arrival): it wakes at the next release
+or at most `ahead_ns` later, reads every datagram waiting with its kernel
+stamp, schedules each with netem/compiled.py (the link's own Generator, in
+the link's order) and sends what is due, with libc's calls
+(common/compiled_io.py).
+
+Every wake is logged as events (each arrival, then one release time), and
+the shell hands the events to the NetemPair in the same order: the pair
+writes every fate, and each fate must be the one the loop decided, field
+for field, or the run goes on in Python.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from numba import types
+
+from common.compiled_batch import (ARRIVAL, BATCH_END, CLOCKS, DRAIN_LIMIT, MAX_DATAGRAM, PYTHON, RELEASE,
+                                   SIDE, sockaddr, views)
+from common.compiled_io import EAGAIN, EINTR, MSG_DONTWAIT, compiled_entry, now_ns, readable, wait_until
+from common.directions import DIRECTIONS
+from netem.compiled import (F_SIZE, L_LAST_SCHED, L_NCOPIES, L_NEWEST_REL, L_NFATES, L_SIZE, link_params,
+                            release_due, submit)
+from netem.link import MAX_IN_FLIGHT
+
+POOL = 4096
+"""Datagrams held per direction. A wake that could need more hands the run to Python, whose
+links hold up to MAX_IN_FLIGHT."""
+EVENTS = 4096
+"""Events logged per batch; a batch ends early when a wake might not fit."""
+HAND_OVER_NS, HAND_OVER_PER_EVENT_NS = 300_000, 20_000
+"""What handing a batch to the pair takes in Python, generously: a batch ends only where the next
+release is further away than that, so no release waits for it (docs/realtime.md)."""
+SOL_SOCKET, SO_TIMESTAMPNS = 1, 35
+
+_P, _I32 = types.intp, types.int32
+_recvmsg = types.ExternalFunction("recvmsg", _P(_I32, _P, _I32))
+_sendto = types.ExternalFunction("sendto", _P(_I32, _P, types.uintp, _I32, _P, types.uint32))
+_errno_location = types.ExternalFunction("__errno_location", types.CPointer(_I32)())
+
+
+class Buffers:
+    """What the loop fills between two returns: the wake's events, the datagrams read, counts."""
+
+    def __init__(self):
+        self.events = np.zeros((EVENTS, 3), np.int64)
+        """Per event: ARRIVAL or RELEASE, the sender (0 master, 1 slave) or -1, the time (ns since the epoch)."""
+        self.arrivals = views(np.zeros((EVENTS, MAX_DATAGRAM // 8)))
+        self.sizes = np.zeros(EVENTS, np.int64)
+        self.counts = np.zeros(6, np.int64)
+        """[events, foreign, send_errors, recv_errors, _, _]."""
+        # recvmsg's msghdr, iovec, control buffer and sender address; two timespecs
+        self.msghdr = np.zeros(7, np.int64)
+        self.iovec = np.zeros(2, np.int64)
+        self.control = np.zeros(8, np.int64)
+        self.address = np.zeros(16, np.uint8)
+        self.scratch = np.zeros(8, np.int64)
+
+    def as_tuple(self) -> tuple:
+        return (self.events, self.arrivals, self.sizes, self.counts, self.msghdr, self.iovec, self.control,
+                self.address, self.scratch)
+
+    def arrival(self, i: int) -> bytes:
+        return self.arrivals[0][i, :self.sizes[i]].tobytes()
+
+
+@numba.njit(cache=True)
+def _read(fd, peer, sender, clock, t0, to_clock, buffers, link):
+    """Every datagram waiting on fd from `peer` (at most DRAIN_LIMIT), each logged and scheduled;
+    False if the last one logged is left to Python (a sequence id beyond 2^63, an empty
+    datagram, or no free slot for its copies)."""
+    events, arrivals, sizes, counts, msghdr, iovec, control, address, scratch = buffers
+    rng, lp, li, lf, heap, copies, bottleneck, fates, pool, pool_sizes, due = link
+    u8, i64 = arrivals[0], arrivals[2]
+    for _ in range(DRAIN_LIMIT):
+        e = counts[0]
+        if e + 2 >= len(events):
+            return True  # run_until leaves room for a whole wake: this is only a guard
+        iovec[0], iovec[1] = u8[e].ctypes.data, MAX_DATAGRAM
+        msghdr[0], msghdr[1], msghdr[2], msghdr[3] = address.ctypes.data, 16, iovec.ctypes.data, 1
+        msghdr[4], msghdr[5], msghdr[6] = control.ctypes.data, 64, 0
+        n = _recvmsg(fd, msghdr.ctypes.data, MSG_DONTWAIT)
+        if n < 0:
+            error = _errno_location()[0]
+            if error != EAGAIN and error != EINTR:
+                counts[3] += 1
+            return True
+        same = True
+        for b in range(2, 8):  # port and IPv4 address
+            if address[b] != peer[b]:
+                same = False
+        if not same:
+            counts[1] += 1
+            continue
+        # The kernel's stamp (CLOCK_REALTIME) on our clock; a datagram not stamped, when read.
+        if msghdr[5] >= 32 and control[1] == SOL_SOCKET | (SO_TIMESTAMPNS << 32):  # cmsg level, type
+            at = control[2] * 1_000_000_000 + control[3] + to_clock
+        else:
+            at = now_ns(clock, scratch)
+        at -= t0
+        events[e, 0], events[e, 1], events[e, 2] = ARRIVAL, sender, at
+        sizes[e] = n
+        counts[0] = e + 1
+        seq = -1 if n < 24 else i64[e, 1]
+        first = li[L_NCOPIES]  # the copies it makes take the next slots of the ring
+        if seq < -1 or n == 0 or pool_sizes[first % len(copies)] >= 0 or pool_sizes[(first + 1) % len(copies)] >= 0:
+            return False  # a u64 sequence id beyond int64, an empty datagram, or no room
+        submit(rng, lp, li, lf, heap, copies, bottleneck, fates, seq, n, at, MAX_IN_FLIGHT)
+        for c in range(first, li[L_NCOPIES]):
+            slot = c % len(copies)
+            pool[slot, :n] = u8[e, :n]
+            pool_sizes[slot] = n
+    return True
+
+
+@numba.njit(cache=True)
+def _release(fd, peer, link, now, counts):
+    """Send every copy of one direction due by `now`, a flipped bit flipped, as Link.release_due."""
+    rng, lp, li, lf, heap, copies, bottleneck, fates, pool, pool_sizes, due = link
+    if len(heap) == 0 or heap[0][0] > now:
+        return
+    m = release_due(li, lf, heap, copies, fates, now, due)
+    for j in range(m):
+        slot = due[j]
+        bit = copies[slot, 4]
+        if bit >= 0:
+            pool[slot, bit // 8] ^= np.uint8(1 << (bit % 8))
+        if _sendto(fd, pool[slot].ctypes.data, pool_sizes[slot], 0, peer.ctypes.data, 16) < 0:
+            counts[2] += 1
+        pool_sizes[slot] = -1
+
+
+@numba.njit(cache=True)
+def run_until(soft_ns, hard_ns, ahead_ns, io, buffers, m2s, s2m):
+    """Serve both directions until a wake after `soft_ns` leaves time to hand the batch over
+    before the next release, or until `hard_ns` (both on the clock); returns why it stopped:
+    BATCH_END, SIDE (a live control request waits) or PYTHON (the last arrival logged is left
+    to the pair)."""
+    master_fd, master, slave_fd, slave, control_fd, clock, t0 = io
+    events, counts, scratch = buffers[0], buffers[3], buffers[8]
+    while True:
+        now = now_ns(clock, scratch)
+        if now >= hard_ns:
+            return BATCH_END
+        target = min(now + ahead_ns, hard_ns, _next_release(m2s, s2m, t0, hard_ns))
+        wait_until(clock, target, scratch)
+        # Arrivals are read at their kernel stamps, master's side first, as the Python loop does.
+        to_clock = now_ns(clock, scratch) - now_ns(0, scratch[4:])
+        if not _read(master_fd, master, 0, clock, t0, to_clock, buffers, m2s):
+            return PYTHON
+        if not _read(slave_fd, slave, 1, clock, t0, to_clock, buffers, s2m):
+            return PYTHON
+        now = now_ns(clock, scratch) - t0
+        e = counts[0]
+        events[e, 0], events[e, 1], events[e, 2] = RELEASE, -1, now
+        counts[0] = e + 1
+        _release(slave_fd, slave, m2s, now, counts)  # master_to_slave leaves towards the slave
+        _release(master_fd, master, s2m, now, counts)
+        if control_fd >= 0 and readable(control_fd, scratch):
+            return SIDE
+        if counts[0] + 2 * DRAIN_LIMIT + 2 >= len(events) or max(m2s[2][L_NFATES], s2m[2][L_NFATES]) >= POOL:
+            return BATCH_END
+        if now + t0 >= soft_ns:
+            budget = HAND_OVER_NS + HAND_OVER_PER_EVENT_NS * counts[0]
+            if _next_release(m2s, s2m, t0, hard_ns) - (now + t0) >= budget:
+                return BATCH_END
+
+
+@numba.njit(cache=True)
+def _next_release(m2s, s2m, t0, otherwise):
+    """The earliest release queued (on the clock), or `otherwise`."""
+    out = otherwise
+    for link in (m2s, s2m):
+        heap = link[4]
+        if len(heap) > 0 and t0 + heap[0][0] < out:
+            out = t0 + heap[0][0]
+    return out
+
+
+class CompiledNetem:
+    """Both directions' arrays and netem's I/O; `run` serves until a time."""
+
+    def __init__(self, pair, wires, clock: str, t0: int):
+        self.buffers = Buffers()
+        self.links = tuple(self._link(pair.links[d].config, pair.links[d].seed) for d in DIRECTIONS)
+        self._io = (wires.master_side.fileno(), sockaddr(wires.master), wires.slave_side.fileno(),
+                    sockaddr(wires.slave), wires.control.fileno() if wires.control is not None else -1,
+                    CLOCKS[clock], t0)
+
+    @staticmethod
+    def _link(cfg, seed: int) -> tuple:
+        """One direction at its start, as a new Link is."""
+        li = np.zeros(L_SIZE, np.int64)
+        li[L_LAST_SCHED], li[L_NEWEST_REL] = -(1 << 62), -1
+        heap = numba.typed.List.empty_list(types.UniTuple(types.int64, 3))
+        return (np.random.default_rng(seed), link_params(cfg), li, np.zeros(F_SIZE), heap,
+                np.zeros((POOL, 5), np.int64), np.zeros(max(1, cfg.queue_limit), np.int64),
+                np.zeros((2 * POOL + 4 * DRAIN_LIMIT, 6), np.int64), np.zeros((POOL, MAX_DATAGRAM), np.uint8),
+                np.full(POOL, -1, np.int64), np.zeros(POOL, np.int64))
+        # (rng, params, ints, floats, heap, copies, bottleneck, fates, pool, pool sizes (-1: free), due)
+
+    def prepare(self) -> None:
+        """Load the loop from numba's cache (or compile it) with a call that serves nothing."""
+        self._arguments = (self._io, self.buffers.as_tuple(), *self.links)
+        self._run = compiled_entry(run_until, (0, 0, 0, *self._arguments))
+
+    def run(self, soft_ns: int, hard_ns: int, ahead_ns: int) -> int:
+        return self._run(soft_ns, hard_ns, ahead_ns, *self._arguments)
+
+    def fates(self, d: int) -> np.ndarray:
+        """The fates direction d decided since the last `clear`: [n, seq, arrival, scheduled, released, outcome]."""
+        li, fates = self.links[d][2], self.links[d][7]
+        return fates[:li[L_NFATES]]
+
+    def clear(self) -> None:
+        for link in self.links:
+            link[2][L_NFATES] = 0
+        self.buffers.counts[0] = 0
+
+
+def compiled_netem(pair, wires, clock: str, t0: int, ahead_ns: int) -> CompiledNetem | str:
+    """netem's compiled loop for a pair that has seen no packet yet, or why the Python loop runs."""
+    from common.compiled_side import unsupported
+
+    why = unsupported(None, "fixed")  # numba, and little-endian Linux
+    if why is not None:
+        return why
+    if not ahead_ns:
+        return "arrivals are not kernel-stamped, or the delay floor is under 2 ms: netem wakes for each"
+    for direction in DIRECTIONS:
+        link = pair.links[direction].config
+        if link.semantics != "telemu":
+            return f"netem.{direction} has tc semantics, which run only in Python"
+        if link.delay_drift:
+            return f"netem.{direction}.delay_drift runs only in Python"
+        try:
+            link_params(link)
+        except ValueError as e:
+            return f"netem.{direction}: {e}, which runs only in Python"
+    return CompiledNetem(pair, wires, clock, t0)
