@@ -14,6 +14,7 @@ from __future__ import annotations
 import errno
 
 import numba
+import numpy as np
 from numba import types
 
 from common.compiled_batch import C_ARRIVALS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, DRAIN_LIMIT, MAX_DATAGRAM
@@ -27,8 +28,9 @@ _clock_nanosleep = types.ExternalFunction("clock_nanosleep", _I32(_I32, _I32, _P
 _recvfrom = types.ExternalFunction("recvfrom", _P(_I32, _P, types.uintp, _I32, _P, _P))
 _sendto = types.ExternalFunction("sendto", _P(_I32, _P, types.uintp, _I32, _P, types.uint32))
 _errno_location = types.ExternalFunction("__errno_location", types.CPointer(_I32)())
+_ppoll = types.ExternalFunction("ppoll", _I32(_P, types.uintp, _P, _P))
 
-TIMER_ABSTIME, MSG_DONTWAIT, MSG_PEEK = 1, 0x40, 0x02
+TIMER_ABSTIME, MSG_DONTWAIT, MSG_PEEK, POLLIN = 1, 0x40, 0x02, 0x0001
 EINTR, EAGAIN = errno.EINTR, errno.EAGAIN
 
 
@@ -46,6 +48,26 @@ def wait_until(clock, deadline_ns, scratch):
     while _clock_nanosleep(clock, TIMER_ABSTIME, scratch[2:].ctypes.data, 0) == EINTR:
         pass
     return now_ns(clock, scratch) - deadline_ns
+
+
+@numba.njit(cache=True)
+def poll_fds(fds):
+    """struct pollfd for each fd (POLLIN; a negative fd is ignored), one int64 each: fd | events << 32."""
+    out = np.zeros(len(fds), np.int64)
+    for i in range(len(fds)):
+        out[i] = (fds[i] & 0xFFFFFFFF) | (POLLIN << 32)
+    return out
+
+
+@numba.njit(cache=True)
+def wait_readable(clock, deadline_ns, pollfds, scratch):
+    """Sleep until the deadline or until one of `pollfds` is readable, whichever comes first."""
+    remaining = deadline_ns - now_ns(clock, scratch)
+    if remaining <= 0:
+        return
+    scratch[2] = remaining // 1_000_000_000
+    scratch[3] = remaining % 1_000_000_000
+    _ppoll(pollfds.ctypes.data, len(pollfds), scratch[2:].ctypes.data, 0)
 
 
 @numba.njit(cache=True)

@@ -1,12 +1,12 @@
 """netem's compiled real-time loop (docs/realtime.md): read, schedule and release, all compiled.
 
 `run_until` serves both directions until a time, as netem/shell.py's Python
-loop does when arrivals may wait in their sockets (the delay floor is 2 ms
-or more and the kernel stamps each arrival): it wakes at the next release
-or at most `ahead_ns` later, reads every datagram waiting with its kernel
-stamp, schedules each with netem/compiled.py (the link's own Generator, in
-the link's order) and sends what is due, with libc's calls
-(common/compiled_io.py).
+loop does: it wakes at the next release, at the latest `ahead_ns` later
+when arrivals may wait in their sockets (the delay floor is 2 ms or more and
+the kernel stamps each arrival), else also for each arrival; reads every
+datagram waiting, at its kernel stamp; schedules each with
+netem/compiled.py (the link's own Generator, in the link's order) and sends
+what is due, with libc's calls (common/compiled_io.py).
 
 Every wake is logged as events (each arrival, then one release time), and
 the shell hands the events to the NetemPair in the same order: the pair
@@ -22,7 +22,8 @@ from numba import types
 
 from common.compiled_batch import (ARRIVAL, BATCH_END, CLOCKS, DRAIN_LIMIT, MAX_DATAGRAM, PYTHON, RELEASE,
                                    SIDE, sockaddr, views)
-from common.compiled_io import EAGAIN, EINTR, MSG_DONTWAIT, compiled_entry, now_ns, readable, wait_until
+from common.compiled_io import (EAGAIN, EINTR, MSG_DONTWAIT, compiled_entry, now_ns, poll_fds, readable,
+                                wait_readable, wait_until)
 from common.directions import DIRECTIONS
 from netem.compiled import (F_SIZE, L_LAST_SCHED, L_NCOPIES, L_NEWEST_REL, L_NFATES, L_SIZE, link_params,
                             release_due, submit)
@@ -136,19 +137,25 @@ def _release(fd, peer, link, now, counts):
 
 
 @numba.njit(cache=True)
-def run_until(soft_ns, hard_ns, ahead_ns, io, buffers, m2s, s2m):
+def run_until(soft_ns, hard_ns, ahead_ns, idle_ns, io, buffers, m2s, s2m):
     """Serve both directions until a wake after `soft_ns` leaves time to hand the batch over
-    before the next release, or until `hard_ns` (both on the clock); returns why it stopped:
+    before the next release, or until `hard_ns` (both on the clock), waking at least every
+    `ahead_ns` (arrivals read at their stamps) or, if it is 0, for each arrival and at least
+    every `idle_ns`; returns why it stopped:
     BATCH_END, SIDE (a live control request waits) or PYTHON (the last arrival logged is left
     to the pair)."""
     master_fd, master, slave_fd, slave, control_fd, clock, t0 = io
     events, counts, scratch = buffers[0], buffers[3], buffers[8]
+    pollfds = poll_fds(np.array([master_fd, slave_fd, control_fd]))
     while True:
         now = now_ns(clock, scratch)
         if now >= hard_ns:
             return BATCH_END
-        target = min(now + ahead_ns, hard_ns, _next_release(m2s, s2m, t0, hard_ns))
-        wait_until(clock, target, scratch)
+        target = min(now + (ahead_ns or idle_ns), hard_ns, _next_release(m2s, s2m, t0, hard_ns))
+        if ahead_ns:  # arrivals wait in their sockets: they are read at their stamps
+            wait_until(clock, target, scratch)
+        else:  # a packet may be due at once: wake for each arrival too
+            wait_readable(clock, target, pollfds, scratch)
         # Arrivals are read at their kernel stamps, master's side first, as the Python loop does.
         to_clock = now_ns(clock, scratch) - now_ns(0, scratch[4:])
         if not _read(master_fd, master, 0, clock, t0, to_clock, buffers, m2s):
@@ -207,10 +214,10 @@ class CompiledNetem:
     def prepare(self) -> None:
         """Load the loop from numba's cache (or compile it) with a call that serves nothing."""
         self._arguments = (self._io, self.buffers.as_tuple(), *self.links)
-        self._run = compiled_entry(run_until, (0, 0, 0, *self._arguments))
+        self._run = compiled_entry(run_until, (0, 0, 0, 0, *self._arguments))
 
-    def run(self, soft_ns: int, hard_ns: int, ahead_ns: int) -> int:
-        return self._run(soft_ns, hard_ns, ahead_ns, *self._arguments)
+    def run(self, soft_ns: int, hard_ns: int, ahead_ns: int, idle_ns: int) -> int:
+        return self._run(soft_ns, hard_ns, ahead_ns, idle_ns, *self._arguments)
 
     def fates(self, d: int) -> np.ndarray:
         """The fates direction d decided since the last `clear`: [n, seq, arrival, scheduled, released, outcome]."""
@@ -223,15 +230,13 @@ class CompiledNetem:
         self.buffers.counts[0] = 0
 
 
-def compiled_netem(pair, wires, clock: str, t0: int, ahead_ns: int) -> CompiledNetem | str:
+def compiled_netem(pair, wires, clock: str, t0: int) -> CompiledNetem | str:
     """netem's compiled loop for a pair that has seen no packet yet, or why the Python loop runs."""
     from common.compiled_side import unsupported
 
     why = unsupported(None, "fixed")  # numba, and little-endian Linux
     if why is not None:
         return why
-    if not ahead_ns:
-        return "arrivals are not kernel-stamped, or the delay floor is under 2 ms: netem wakes for each"
     for direction in DIRECTIONS:
         link = pair.links[direction].config
         if link.semantics != "telemu":

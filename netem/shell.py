@@ -255,7 +255,7 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
     next_telemetry = clock()
     watch = Watch()
     plan()
-    fast = loop.start(lambda: compiled_loop().compiled_netem(pair, wires, args.clock, t0, watch.ahead_ns))
+    fast = loop.start(lambda: compiled_loop().compiled_netem(pair, wires, args.clock, t0))
     try:
         while not shutdown.requested and (stop_at is None or clock() < stop_at):
             if loop.compiled:
@@ -263,7 +263,7 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
                 # BATCH_NS; at the latest a little after the telemetry is due.
                 soft = min(clock() + BATCH_NS, next_telemetry)
                 hard = soft + BATCH_NS if stop_at is None else min(soft + BATCH_NS, stop_at)
-                why = fast.run(soft, hard, watch.ahead_ns)
+                why = fast.run(soft, hard, watch.ahead_ns, IDLE_WAIT_NS)
                 loop.batches += 1
                 if not hand_over(why):
                     loop.fall_back("the pair decided a fate differently from the compiled loop")

@@ -45,7 +45,7 @@ def prepare(config: Config, keyed: bool) -> str | None:
         wires = SimpleNamespace(master_side=sock, slave_side=sock, master=io["peer"], slave=io["peer"], control=sock)
         loops = (compiled_master(MasterCore(config.master_setup, 0), config.master_setup, None, **io),
                  compiled_slave(SlaveCore(config.slave_setup, 0), config.slave_setup, None, **io),
-                 compiled_netem(NetemPair(config.netem_setup), wires, "monotonic", 0, 1))
+                 compiled_netem(NetemPair(config.netem_setup), wires, "monotonic", 0))
         with compile_notice(lambda text: print(f"telemu: {text}", file=sys.stderr, flush=True), COMPILING):
             for loop in loops:
                 if not isinstance(loop, str):

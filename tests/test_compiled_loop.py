@@ -14,6 +14,7 @@ import json
 import math
 import subprocess
 import sys
+import time
 import zlib
 
 import numpy as np
@@ -24,6 +25,7 @@ from hypothesis import strategies as st
 from common import codec
 from common.codec import Kind
 from common.endpoint import DELIVERED
+from common.recording import read_columns
 from common.regulator import RegulatorStats
 from master.core import MasterCore
 from slave.core import SlaveCore
@@ -185,18 +187,46 @@ def loop_stats(run, name: str) -> dict:
     return json.loads((run / f"{name}_stats.json").read_text())
 
 
-def test_telemu_run_ticks_both_endpoints_compiled_and_replays_exactly(tmp_path):
+def test_telemu_run_runs_all_three_compiled_and_replays_exactly(tmp_path):
+    """Every impairment at once, and netem asked for its stats twice while it runs: the three
+    loops run compiled to the end, the cores agree with every datagram and every fate, and the
+    run replays exactly."""
     run = tmp_path / "run"
-    done = telemu("run", "paper-asp-gravity", "--headless", "--duration", "4", "--set", "run.late_tick_limit=1.0",
-                  "--out", str(run))
-    assert done.returncode == 0, done.stdout + done.stderr
+    proc = subprocess.Popen([sys.executable, "-m", "telemu.cli", "run", "example-harsh-network", "--headless",
+                             "--duration", "5", "--set", "run.late_tick_limit=1.0", "--out", str(run)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for_ticks(run, 2000)
+        address = f"127.0.0.1:{json.loads((run / 'processes.json').read_text())['ports']['netem_control']}"
+        for _ in range(2):
+            asked = telemu("ctl", address, "stats")
+            assert asked.returncode == 0 and json.loads(asked.stdout)["links"]["master_to_slave"]["stats"]["received"]
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stdout + stderr
     for name in ("master", "slave"):
         stats = loop_stats(run, name)
-        assert stats["loop"] == {"compiled": True, "compiled_ticks": 4000, "fallback_tick": None,
+        assert stats["loop"] == {"compiled": True, "compiled_ticks": 5000, "fallback_tick": None,
                                  "mismatches": 0, "python_because": ""}, name
-        assert stats["rows"] == 4000
+        assert stats["rows"] == 5000
+    netem = loop_stats(run, "netem")
+    assert netem["loop"]["compiled"] and netem["loop"]["fallback_s"] is None, netem["loop"]
+    assert netem["control_requests"] == 2 and netem["early"] == 0
+    links = netem["links"]["master_to_slave"]
+    assert links["lost"] and links["duplicated"] and links["corrupted"]  # the impairments happened
     replayed = telemu("sim", "--replay", str(run), "--out", str(tmp_path / "replay"))
     assert replayed.returncode == 0 and "= 0.000e+00 rad" in replayed.stdout, replayed.stdout + replayed.stderr
+
+
+def wait_for_ticks(run, ticks: int, timeout_s: float = 40.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if (run / "slave.csv").is_file() and (run / "slave.csv").stat().st_size > ticks * 80:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"{run} never reached {ticks} ticks")
 
 
 def test_run_loop_python_runs_the_cores_loop_and_says_so(tmp_path):
@@ -209,9 +239,10 @@ def test_run_loop_python_runs_the_cores_loop_and_says_so(tmp_path):
         assert loop["compiled"] is False and loop["python_because"] == 'run.loop = "python"'
 
 
-def test_a_datagram_only_the_core_can_judge_hands_the_run_to_python_with_nothing_changed(tmp_path):
-    """From the live session, a sequence id beyond 2^63: the slave's loop stops there, the core
-    takes the datagram and every later tick, and the trajectory is the unattacked one."""
+def test_a_datagram_only_the_cores_can_judge_hands_the_run_to_python_with_nothing_changed(tmp_path):
+    """From the live session, a sequence id beyond 2^63 to the slave, and an empty datagram to
+    netem: each loop stops there, the cores take that datagram and all that follows, and the
+    trajectory is the unattacked one."""
     config = write_config(tmp_path / "run", "paper-asp-noload", P1_MARGIN + ["run.duration_s=4.0"])
     session = Session(tmp_path / "run", str(config), 4.0)
     session.start()
@@ -220,6 +251,7 @@ def test_a_datagram_only_the_core_can_judge_hands_the_run_to_python_with_nothing
         live = codec.decode(session.relay.to_slave[-1])
         now_ns = round(session.seconds_in() * 1e9)
         session.relay.inject_to_slave(codec.encode(Kind.CONTROL, live.session, 2**63 + 5, now_ns, [0.0]))
+        session.relay.inject_to_master(b"")
         codes = session.finish()
     finally:
         session.kill()
@@ -228,6 +260,10 @@ def test_a_datagram_only_the_core_can_judge_hands_the_run_to_python_with_nothing
     assert loop["compiled"] is True and 1000 < loop["fallback_tick"] < 4000, loop
     assert loop["compiled_ticks"] == loop["fallback_tick"] and "session rules" in loop["python_because"]
     assert loop_stats(tmp_path / "run" / "master", "master")["loop"]["compiled_ticks"] == 4000
+    netem = loop_stats(tmp_path / "run" / "netem", "netem")["loop"]
+    assert netem["compiled"] and 1.0 < netem["fallback_s"] < 4.0 and "empty" in netem["python_because"], netem
+    truncated = read_columns(tmp_path / "run" / "master" / "master_arrivals.csv", ("status",))["status"]
+    assert list(truncated).count("truncated") == 1  # netem forwarded it; the master refused it
     s = session.slave_columns("theta_act", "state")
     assert np.array_equal(s["theta_act"], unattacked(config)) and set(s["state"]) == {"RUNNING"}
     assert math.isfinite(float(s["theta_act"][-1]))
