@@ -9,13 +9,15 @@ for master and slave the tick lateness p50/p99/p99.9/max and overruns, CPU
 per process, netem's release lateness and early releases, each beside the
 references, with ratios.
 
-    python scripts/bench_realtime.py [--duration 30] [--preset paper-asp-noload] [--json FILE]
+    python scripts/bench_realtime.py [--duration 30] [--preset paper-asp-noload] [--repeat 3]
+                                     [--loops auto,python] [--json FILE]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -80,13 +82,40 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--duration", type=float, default=30.0)
     p.add_argument("--preset", default="paper-asp-noload")
+    p.add_argument("--repeat", type=int, default=1, help="runs per loop; the targets are judged on medians")
+    p.add_argument("--loops", default="auto",
+                   help="run.loop values to measure, comma-separated: auto (compiled where it can), python")
     p.add_argument("--json", type=Path)
     args = p.parse_args()
-    summary, ref = measure(args.preset, args.duration)
+    runs: dict[str, list[dict]] = {}
+    for mode in args.loops.split(","):
+        for i in range(args.repeat):
+            summary, ref = measure(args.preset, args.duration, (f"run.loop='{mode}'",))
+            print(f"--- run.loop = {mode!r}, run {i + 1} of {args.repeat}")
+            runs.setdefault(mode, []).append(report_one(args, summary, ref))
+    print(f"\nmedians over {args.repeat} run(s) of {args.duration:g} s each")
+    medians = {}
+    for mode, reports in runs.items():
+        medians[mode] = m = {key: statistics.median(r[key] for r in reports) for key in reports[0]}
+        print(f"  run.loop = {mode!r}: CPU master {100 * m['master_cpu']:.1f}%, slave {100 * m['slave_cpu']:.1f}%, "
+              f"netem {100 * m['netem_cpu']:.1f}% (the I/O floor {100 * m['io_floor_cpu']:.1f}%); "
+              f"lateness p50/p99 vs the floor: master {m['master_p50_ratio']:.2f}x/{m['master_p99_ratio']:.2f}x, "
+              f"slave {m['slave_p50_ratio']:.2f}x/{m['slave_p99_ratio']:.2f}x, "
+              f"netem {m['netem_p50_ratio']:.2f}x/{m['netem_p99_ratio']:.2f}x")
+        for name, target in CPU_TARGETS.items():
+            cpu = m[f"{name}_cpu"]
+            print(f"    {name:7s} CPU {100 * cpu:5.1f}%   target <= {100 * target:.0f}%   "
+                  f"{'met' if cpu <= target else 'NOT MET'}")
+    if args.json:
+        args.json.write_text(json.dumps({"duration_s": args.duration, "preset": args.preset, "runs": runs,
+                                         "medians": medians}, indent=2))
+    return 0
 
+
+def report_one(args: argparse.Namespace, summary: dict, ref: dict) -> dict:
+    """Print one run's table beside its references; its headline figures."""
     floor, naive = ref["floor"], ref["naive"]
-    report = {"duration_s": args.duration, "preset": args.preset, "references": ref,
-              "project": {}, "ratios": {}}
+    report = {"project": {}, "ratios": {}}
     print(f"telemu run {args.preset}, {args.duration:g} s at 1 kHz, headless; references in the same run\n")
     print(f"{'tick lateness (µs)':28s} {'p50':>8s} {'p99':>8s} {'p99.9':>8s} {'max':>8s} {'overruns':>8s} {'CPU':>6s}")
 
@@ -108,7 +137,6 @@ def main() -> int:
                         ("io-b", "I/O floor, its peer")):
         line(label, ref[kind], None, ref[kind]["cpu_fraction"])
     io_cpu = (ref["io-a"]["cpu_fraction"] + ref["io-b"]["cpu_fraction"]) / 2
-    report["io_floor_cpu_fraction"] = io_cpu
 
     nf = summary["netem_release_lateness_us"]
     cpu = summary["cpu_fraction"]["netem"]
@@ -136,10 +164,13 @@ def main() -> int:
     print(f"  netem   early releases {early}   target 0   {'met' if early == 0 else 'NOT MET'}")
     d = summary["directions"]
     print(f"\nunderruns m→s {d['master_to_slave']['underruns']}, s→m {d['slave_to_master']['underruns']}; "
-          f"transparency max {summary['transparency_max_rad']:.2e} rad")
-    if args.json:
-        args.json.write_text(json.dumps(report, indent=2))
-    return 0
+          f"transparency max {summary['transparency_max_rad']:.2e} rad\n")
+    out = {"io_floor_cpu": io_cpu, "early": early}
+    for name in ("master", "slave", "netem"):
+        out[f"{name}_cpu"] = report["project"][name]["cpu_fraction"]
+        out[f"{name}_p50_ratio"] = report["ratios"][name]["p50_vs_floor"]
+        out[f"{name}_p99_ratio"] = report["ratios"][name]["p99_vs_floor"]
+    return out
 
 
 if __name__ == "__main__":
