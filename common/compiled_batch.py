@@ -20,8 +20,9 @@ MAX_DATAGRAM = 2048
 DRAIN_LIMIT = 256
 """Datagrams read per tick at most, as common/process.py's DatagramReader."""
 BATCH_TICKS = 16
-"""Ticks per return to the driver. The driver then hands the batch to the core, warm, in a few
-hundred µs: short enough to fit before the next deadline, long enough to amortise the return."""
+"""Ticks per return to the driver at a 1 ms tick (proportionally fewer at a shorter one). The
+driver then hands the batch to the core in about 0.6 ms: short enough to fit before the next
+deadline, long enough to amortise the return."""
 BATCH_DATAGRAMS = 1024
 """Datagrams a batch holds; a loop returns early when fewer than a drain's worth remain free."""
 BATCH_END, SIDE, PYTHON = 0, 1, 2

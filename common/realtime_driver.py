@@ -98,6 +98,8 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
     every = max(1, round(1e9 / TELEMETRY_HZ / period_ns))
     failure = ""
     loop = LoopReport(fast)
+    # A batch is handed to the core in the gap before the next deadline: fewer ticks when they are shorter.
+    batch_ticks = max(1, min(BATCH_TICKS, period_ns * BATCH_TICKS // 1_000_000))
     # CPU and wall time are counted from the first tick: start-up is not the 1 kHz load.
     started_wall = started_cpu = None
 
@@ -167,7 +169,7 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
             if loop.compiled:
                 # A batch ends at a telemetry tick, so the dashboard hears from the core on time.
                 to_telemetry = (telemetry_phase() - k) % every
-                k_end = min(n_ticks, k + min(BATCH_TICKS, to_telemetry + 1))
+                k_end = min(n_ticks, k + min(batch_ticks, to_telemetry + 1))
                 start = k
                 k, why, late = fast.run(k, k_end, phase, late)
                 same = hand_over(start, k)
