@@ -34,9 +34,12 @@ POOL = 4096
 links hold up to MAX_IN_FLIGHT."""
 EVENTS = 4096
 """Events logged per batch; a batch ends early when a wake might not fit."""
-HAND_OVER_NS, HAND_OVER_PER_EVENT_NS = 300_000, 20_000
-"""What handing a batch to the pair takes in Python, generously: a batch ends only where the next
-release is further away than that, so no release waits for it (docs/realtime.md)."""
+HAND_OVER_NS, HAND_OVER_PER_EVENT_NS = 300_000, 10_000
+"""What handing a batch to the pair takes in Python, generously (7 µs an event measured): a batch
+ends where the next release is further away than that, so no release waits for it."""
+SOFT_EVENTS, HARD_EVENTS = 32, 64
+"""A batch looks for such a gap from SOFT_EVENTS events on, and ends at HARD_EVENTS regardless
+(about half a ms of Python), so that at a high rate no release waits long for a hand-over."""
 SOL_SOCKET, SO_TIMESTAMPNS = 1, 35
 
 _P, _I32 = types.intp, types.int32
@@ -138,8 +141,8 @@ def _release(fd, peer, link, now, counts):
 
 @numba.njit(cache=True)
 def run_until(soft_ns, hard_ns, ahead_ns, idle_ns, io, buffers, m2s, s2m):
-    """Serve both directions until a wake after `soft_ns` leaves time to hand the batch over
-    before the next release, or until `hard_ns` (both on the clock), waking at least every
+    """Serve both directions until a wake after `soft_ns` (or SOFT_EVENTS) leaves time to hand the
+    batch over before the next release, or until `hard_ns` (both on the clock) or HARD_EVENTS, waking at least every
     `ahead_ns` (arrivals read at their stamps) or, if it is 0, for each arrival and at least
     every `idle_ns`; returns why it stopped:
     BATCH_END, SIDE (a live control request waits) or PYTHON (the last arrival logged is left
@@ -172,7 +175,9 @@ def run_until(soft_ns, hard_ns, ahead_ns, idle_ns, io, buffers, m2s, s2m):
             return SIDE
         if counts[0] + 2 * DRAIN_LIMIT + 2 >= len(events) or max(m2s[2][L_NFATES], s2m[2][L_NFATES]) >= POOL:
             return BATCH_END
-        if now + t0 >= soft_ns:
+        if counts[0] >= HARD_EVENTS:
+            return BATCH_END  # at a high rate there is no gap: hand over while it is still short
+        if now + t0 >= soft_ns or counts[0] >= SOFT_EVENTS:
             budget = HAND_OVER_NS + HAND_OVER_PER_EVENT_NS * counts[0]
             if _next_release(m2s, s2m, t0, hard_ns) - (now + t0) >= budget:
                 return BATCH_END

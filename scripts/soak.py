@@ -1,8 +1,10 @@
 """Memory over a long real-time run: the resident set of master, slave and netem, sampled.
 
-    python scripts/soak.py [--duration 600] [--every 10] [--junk] [--json FILE]
+    python scripts/soak.py [--duration 600] [--every 10] [--junk] [--unkeyed] [--json FILE]
 
-It runs `telemu run --headless` (keyed) for --duration seconds and reads each
+It runs `telemu run --headless` (keyed, so master and slave run their Python
+loops; with --unkeyed all three run their compiled loops, docs/realtime.md)
+for --duration seconds and reads each
 child's VmRSS every --every seconds. Growth is measured from the first sample
 after a minute of warm-up (allocator pools, the first flushes) to the last.
 With --junk, a stranger sends random datagrams to every port throughout.
@@ -46,14 +48,16 @@ def main() -> int:
     p.add_argument("--duration", type=float, default=600.0, metavar="S")
     p.add_argument("--every", type=float, default=10.0, metavar="S")
     p.add_argument("--junk", action="store_true", help="send random datagrams to every port meanwhile")
+    p.add_argument("--unkeyed", action="store_true", help="no key: master and slave run compiled")
     p.add_argument("--json", type=Path)
     args = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         key = Path(tmp) / "key"
         key.write_bytes(os.urandom(32))
         run = Path(tmp) / "run"
+        keyed = [] if args.unkeyed else ["--key-file", str(key)]
         proc = subprocess.Popen([sys.executable, "-m", "telemu.cli", "run", "--headless", "--duration",
-                                 str(args.duration), "--key-file", str(key), "--out", str(run)],
+                                 str(args.duration), *keyed, "--set", "run.late_tick_limit=1", "--out", str(run)],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         while not (run / "processes.json").is_file():
             time.sleep(0.1)
@@ -71,12 +75,13 @@ def main() -> int:
             time.sleep(args.every)
         stop.set()
         summary = json.loads((run / "summary.json").read_text())
+        loops = {n: json.loads((run / f"{n}_stats.json").read_text())["loop"]["compiled"] for n in pids}
     warm = [s for s in samples if s[0] >= WARM_UP_S and all(s[1].values())]
     if len(warm) < 2:
         print("soak: too short to measure growth after the warm-up", file=sys.stderr)
         return 1
     first, last = warm[0], warm[-1]
-    print(f"RSS over {last[0] - first[0]:.0f} s of a {args.duration:g} s keyed run"
+    print(f"RSS over {last[0] - first[0]:.0f} s of a {args.duration:g} s {'unkeyed' if args.unkeyed else 'keyed'} run"
           f"{' under a junk flood' if args.junk else ''} (after {WARM_UP_S:g} s of warm-up):")
     print(f"{'process':10s} {'first MiB':>10s} {'last MiB':>10s} {'growth MiB':>11s} {'target':>8s}")
     growth = {}
@@ -84,7 +89,7 @@ def main() -> int:
         a, b = first[1][n] / 1024, last[1][n] / 1024
         growth[n] = b - a
         print(f"{n:10s} {a:10.1f} {b:10.1f} {b - a:+11.2f} {'< ' + str(TARGET_MIB):>8s}")
-    print(f"ticks: {summary['ticks_executed']}, exit codes: {summary['exit_codes']}")
+    print(f"ticks: {summary['ticks_executed']}, exit codes: {summary['exit_codes']}, compiled loops: {loops}")
     if args.json:
         args.json.write_text(json.dumps({"duration_s": args.duration, "junk": args.junk,
                                          "samples": samples, "growth_mib": growth}, indent=2))
