@@ -153,6 +153,8 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, ctl, sl, m
     fb_history = np.zeros((n_ticks, 2))
     limits_c = np.array([sl.i_max])
     limits_f = np.array([sl.max_angle, sl.max_speed])
+    rx_slave = (ris[0], cell_seqs[0], cell_values[0], owns[0], seens[0], misseds[0], helds[0])
+    rx_master = (ris[1], cell_seqs[1], cell_values[1], owns[1], seens[1], misseds[1], helds[1])
     for k in range(n_ticks):
         now = k * T_ns
         # netem releases what is due into the receivers: master_to_slave first, as NetemPair does.
@@ -184,15 +186,13 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, ctl, sl, m
                 arrivals[a, 1], arrivals[a, 2], arrivals[a, 3], arrivals[a, 4] = seq, sender_session, status, delay
 
         # the slave's tick (slave/core.py), then the master's (master/core.py)
-        rx = (ris[0], cell_seqs[0], cell_values[0], owns[0], seens[0], misseds[0], helds[0])
-        played = slave_tick(k, T, sl, slave, rx, L_c, fixed, wd_c, slave_f[k], fb_history[k])
+        played = slave_tick(k, T, sl, slave, rx_slave, L_c, fixed, wd_c, slave_f[k], fb_history[k])
         ri = ris[0]
         slave_i[k, 0], slave_i[k, 1], slave_i[k, 2], slave_i[k, 3] = \
             slave[0][0], played, ri[R_OCC], ri[R_UNDERRUNS]
         submit(rng_s2m, s2m, lis[1], lfs[1], heaps[1], copies[1], bottlenecks[1], fates_s2m, k,
                28 + 16 * min(k + 1, 32), now, max_in_flight)
-        rx = (ris[1], cell_seqs[1], cell_values[1], owns[1], seens[1], misseds[1], helds[1])
-        played, u = master_tick(k, T, ctl, master, rx, L_f, fixed, wd_f, reference[k], master_f[k])
+        played, u = master_tick(k, T, ctl, master, rx_master, L_f, fixed, wd_f, reference[k], master_f[k])
         u_history[k, 0] = u
         ri = ris[1]
         master_i[k, 0], master_i[k, 1], master_i[k, 2], master_i[k, 3] = \
