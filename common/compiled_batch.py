@@ -30,8 +30,10 @@ BATCH_END, SIDE, PYTHON = 0, 1, 2
 or a datagram needs the core's rules."""
 ARRIVAL, RELEASE = 0, 1
 """netem's events: a datagram read, a release time (netem/compiled_loop.py)."""
-# Counts, one int64 array per batch.
+# Counts, one int64 array per batch: what the loop read or logged since the driver last took them.
 C_FOREIGN, C_SEND_ERRORS, C_RECV_ERRORS, C_ARRIVALS, C_SIZE = 0, 1, 2, 3, 4
+C_EVENTS = C_ARRIVALS
+"""netem's batch counts its events (arrivals and releases) where an endpoint's counts datagrams."""
 
 
 def views(base: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -4,7 +4,8 @@ numba calls them directly, by name, with no interpreter between them
 (docs/performance.md): waiting for a deadline is one
 clock_nanosleep(TIMER_ABSTIME), reading a datagram one recvfrom, sending
 one sendto. The loops themselves (master/compiled_loop.py,
-slave/compiled_loop.py) share `wait_until`, `drain` and `send` from here.
+slave/compiled_loop.py) share `begin_tick` and `end_tick` from here, netem
+(netem/compiled_loop.py) the clock, the wait and the reading of addresses.
 
 What they read and send goes into a batch (common/compiled_batch.py).
 """
@@ -17,8 +18,9 @@ import numba
 import numpy as np
 from numba import types
 
-from common.compiled_batch import C_ARRIVALS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, DRAIN_LIMIT, MAX_DATAGRAM
-from common.compiled_wire import PYTHON, accept
+from common.compiled_batch import (BATCH_END, C_ARRIVALS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, DRAIN_LIMIT,
+                                   MAX_DATAGRAM, PYTHON, SIDE)
+from common.compiled_wire import CONTROL, FEEDBACK, PYTHON as LEAVE_TO_PYTHON, accept, encode
 
 # libc's symbols, resolved by name when numba links (so the loops can be cached); pointers are
 # passed as intp, as the C ABI passes them.
@@ -89,24 +91,64 @@ def drain(fd, peer, clock, t0, tick, batch, kind, limits, fresh_ns, takeover_ns,
         scratch[6] = 16
         n = _recvfrom(fd, u8[i].ctypes.data, MAX_DATAGRAM, MSG_DONTWAIT, addr.ctypes.data, scratch[6:].ctypes.data)
         if n < 0:
-            error = _errno_location()[0]
-            if error != EAGAIN and error != EINTR:
-                counts[C_RECV_ERRORS] += 1
+            count_read_error(counts)
             return False
-        same = True
-        for b in range(2, 8):  # port and IPv4 address
-            if addr[b] != peer[b]:
-                same = False
-        if not same:
+        if not same_peer(addr, peer):
             counts[C_FOREIGN] += 1
             continue
         at = now_ns(clock, scratch) - t0
         meta[i, 0], meta[i, 1], meta[i, 2] = tick, at, n
         counts[C_ARRIVALS] = i + 1
         buf = (u8[i], u32[i], i64[i], f64[i])
-        if accept(buf, n, at, kind, limits, fresh_ns, takeover_ns, session, rx) == PYTHON:
+        if accept(buf, n, at, kind, limits, fresh_ns, takeover_ns, session, rx) == LEAVE_TO_PYTHON:
             return True
     return False
+
+
+@numba.njit(cache=True)
+def count_read_error(counts):
+    """A read that failed: counted unless it only found nothing (EAGAIN) or met a signal."""
+    error = _errno_location()[0]
+    if error != EAGAIN and error != EINTR:
+        counts[C_RECV_ERRORS] += 1
+
+
+@numba.njit(cache=True)
+def same_peer(address, peer):
+    """Whether two struct sockaddr_in name the same IPv4 address and port."""
+    for b in range(2, 8):
+        if address[b] != peer[b]:
+            return False
+    return True
+
+
+@numba.njit(cache=True)
+def begin_tick(k, phase, late, io, batch, wire, rx):
+    """Wait for tick k and read what waits, unless `phase` is 1 (done already, `late` ns late);
+    (its lateness, PYTHON or SIDE if the loop must return first, else BATCH_END)."""
+    fd, peer, side_fd, clock, t0, period = io
+    kind, limits, fresh_ns, takeover_ns, session, _ = wire
+    if phase == 0:
+        late = wait_until(clock, t0 + k * period, batch[5])
+        if drain(fd, peer, clock, t0, k, batch, kind, limits, fresh_ns, takeover_ns, session, rx):
+            return late, PYTHON
+        if side_fd >= 0 and readable(side_fd, batch[5]):
+            return late, SIDE
+    return late, BATCH_END
+
+
+@numba.njit(cache=True)
+def end_tick(k, j, late, now, io, batch, wire, history):
+    """Send tick k's datagram (batch tick j, sent at `now`), encoded from `history`, and note it;
+    True if the batch must end, for the next tick's datagrams might not fit."""
+    fd, peer = io[0], io[1]
+    kind, own_session = wire[0], wire[5]
+    sent, tick_meta, counts = batch[2], batch[3], batch[4]
+    outgoing = CONTROL if kind == FEEDBACK else FEEDBACK  # the master hears feedback and sends control
+    n = encode((sent[0][j], sent[1][j], sent[2][j], sent[3][j]), outgoing, own_session, k, now, history, k)
+    send(fd, peer, batch, j, n)
+    tick_meta[j, 0], tick_meta[j, 1], tick_meta[j, 2] = late, now, n
+    return counts[C_ARRIVALS] + DRAIN_LIMIT > len(batch[1])
 
 
 @numba.njit(cache=True)

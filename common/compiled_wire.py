@@ -28,8 +28,10 @@ from common.compiled_core import store
 ACCEPTED, REJECTED, PYTHON = 0, 1, 2
 VERSION, FLAG_TAG, FLAG_SCHEDULE, KNOWN_FLAGS = 2, 0x02, 0x04, 0x06
 HEADER_BYTES, MAX_SAMPLES, MAX_DATAGRAM_BYTES, TAG_BYTES, SCHEDULE_BYTES = 24, 32, 1400, 16, 16
+CONTROL, FEEDBACK = 1, 2
+"""common/codec.py's Kind."""
 WIDTH = (0, 1, 2)
-"""Floats per sample, by kind (1: control, 2: feedback)."""
+"""Floats per sample, by kind."""
 # Session state, one int64 array per receiver.
 S_ADOPTED, S_PEER, S_LAST_ACCEPTED = 0, 1, 2
 

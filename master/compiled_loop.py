@@ -16,10 +16,9 @@ import numpy as np
 
 from common.codec import Kind
 from common.compiled_core import receiver
-from common.compiled_batch import BATCH_END, BATCH_TICKS, C_ARRIVALS, DRAIN_LIMIT, PYTHON, SIDE
-from common.compiled_io import drain, now_ns, readable, send, wait_until
+from common.compiled_batch import BATCH_END, BATCH_TICKS
+from common.compiled_io import begin_tick, end_tick, now_ns
 from common.compiled_side import CompiledSide, unsupported
-from common.compiled_wire import encode
 from common.endpoint import watchdog_ticks
 from master.compiled import CONFIGURATIONS, controller_params, master_tick, new_state
 from master.config import MasterSetup
@@ -29,32 +28,23 @@ from master.core import MasterCore
 @numba.njit(cache=True)
 def run_ticks(k, k_end, phase, late, io, batch, wire, rx, ctl, state, timing, r_batch, history):
     """Ticks k..k_end-1 (phase 1: tick k has waited and read already, `late` ns late); returns
-    (the next tick, why, the lateness of that tick if it has begun)."""
-    fd, peer, side_fd, clock, t0, period = io
-    kind, limits, fresh_ns, takeover_ns, session, own_session = wire
+    (the next tick, why, the lateness of that tick if it has begun). The slave's loop is this one
+    with its own tick: numba caches no function that takes another as an argument."""
     delay, fixed, wd, T = timing
-    sent, tick_meta, counts, scratch = batch[2], batch[3], batch[4], batch[5]
     start = k
     row = np.zeros(6)
     while k < k_end:
-        if phase == 0:
-            late = wait_until(clock, t0 + k * period, scratch)
-            if drain(fd, peer, clock, t0, k, batch, kind, limits, fresh_ns, takeover_ns, session, rx):
-                return k, PYTHON, late
-            if side_fd >= 0 and readable(side_fd, scratch):
-                return k, SIDE, late
+        late, why = begin_tick(k, phase, late, io, batch, wire, rx)
+        if why != BATCH_END:
+            return k, why, late
         phase = 0
         j = k - start
-        now = now_ns(clock, scratch) - t0
+        now = now_ns(io[3], batch[5]) - io[4]
         _, u = master_tick(k, T, ctl, state, rx, delay, fixed, wd, r_batch[j], row)
         history[k % 32, 0] = u
-        n = encode((sent[0][j], sent[1][j], sent[2][j], sent[3][j]), Kind.CONTROL.value, own_session, k, now,
-                   history, k)
-        send(fd, peer, batch, j, n)
-        tick_meta[j, 0], tick_meta[j, 1], tick_meta[j, 2] = late, now, n
+        if end_tick(k, j, late, now, io, batch, wire, history):
+            return k + 1, BATCH_END, 0
         k += 1
-        if counts[C_ARRIVALS] + DRAIN_LIMIT > len(batch[1]):
-            break  # the next tick's datagrams might not fit
     return k, BATCH_END, 0
 
 

@@ -58,6 +58,20 @@ class LinkParams(NamedTuple):
     rho: float
 
 
+def not_compiled(direction: str, cfg: LinkConfig) -> str | None:
+    """What of a direction's config has no compiled path ("netem.<direction> has tc semantics", ...),
+    or None: the compiled engines run it exactly as netem/link.py does."""
+    if cfg.semantics != "telemu":
+        return f"netem.{direction} has tc semantics"
+    if cfg.delay_drift:
+        return f"netem.{direction}.delay_drift"
+    try:
+        link_params(cfg)
+    except ValueError as e:
+        return f"netem.{direction}: {e}"
+    return None
+
+
 def link_params(cfg: LinkConfig) -> LinkParams:
     """A link's config as the compiled path takes it; ValueError for a model it has no kernel for."""
     d, loss = cfg.delay, cfg.loss

@@ -20,13 +20,13 @@ import numba
 import numpy as np
 from numba import types
 
-from common.compiled_batch import (ARRIVAL, BATCH_END, CLOCKS, DRAIN_LIMIT, MAX_DATAGRAM, PYTHON, RELEASE,
-                                   SIDE, sockaddr, views)
-from common.compiled_io import (EAGAIN, EINTR, MSG_DONTWAIT, compiled_entry, now_ns, poll_fds, readable,
-                                wait_readable, wait_until)
+from common.compiled_batch import (ARRIVAL, BATCH_END, C_EVENTS, C_FOREIGN, C_SEND_ERRORS, C_SIZE, CLOCKS,
+                                   DRAIN_LIMIT, MAX_DATAGRAM, PYTHON, RELEASE, SIDE, sockaddr, views)
+from common.compiled_io import (MSG_DONTWAIT, compiled_entry, count_read_error, now_ns, poll_fds, readable,
+                                same_peer, wait_readable, wait_until)
 from common.directions import DIRECTIONS
 from netem.compiled import (F_SIZE, L_LAST_SCHED, L_NCOPIES, L_NEWEST_REL, L_NFATES, L_SIZE, link_params,
-                            release_due, submit)
+                            not_compiled, release_due, submit)
 from netem.link import MAX_IN_FLIGHT
 
 POOL = 4096
@@ -45,7 +45,6 @@ SOL_SOCKET, SO_TIMESTAMPNS = 1, 35
 _P, _I32 = types.intp, types.int32
 _recvmsg = types.ExternalFunction("recvmsg", _P(_I32, _P, _I32))
 _sendto = types.ExternalFunction("sendto", _P(_I32, _P, types.uintp, _I32, _P, types.uint32))
-_errno_location = types.ExternalFunction("__errno_location", types.CPointer(_I32)())
 
 
 class Buffers:
@@ -56,8 +55,8 @@ class Buffers:
         """Per event: ARRIVAL or RELEASE, the sender (0 master, 1 slave) or -1, the time (ns since the epoch)."""
         self.arrivals = views(np.zeros((EVENTS, MAX_DATAGRAM // 8)))
         self.sizes = np.zeros(EVENTS, np.int64)
-        self.counts = np.zeros(6, np.int64)
-        """[events, foreign, send_errors, recv_errors, _, _]."""
+        self.counts = np.zeros(C_SIZE, np.int64)
+        """Indexed as every batch's (common/compiled_batch.py), C_EVENTS the events logged."""
         # recvmsg's msghdr, iovec, control buffer and sender address; two timespecs
         self.msghdr = np.zeros(7, np.int64)
         self.iovec = np.zeros(2, np.int64)
@@ -82,7 +81,7 @@ def _read(fd, peer, sender, clock, t0, to_clock, buffers, link):
     rng, lp, li, lf, heap, copies, bottleneck, fates, pool, pool_sizes, due = link
     u8, i64 = arrivals[0], arrivals[2]
     for _ in range(DRAIN_LIMIT):
-        e = counts[0]
+        e = counts[C_EVENTS]
         if e + 2 >= len(events):
             return True  # run_until leaves room for a whole wake: this is only a guard
         iovec[0], iovec[1] = u8[e].ctypes.data, MAX_DATAGRAM
@@ -90,16 +89,10 @@ def _read(fd, peer, sender, clock, t0, to_clock, buffers, link):
         msghdr[4], msghdr[5], msghdr[6] = control.ctypes.data, 64, 0
         n = _recvmsg(fd, msghdr.ctypes.data, MSG_DONTWAIT)
         if n < 0:
-            error = _errno_location()[0]
-            if error != EAGAIN and error != EINTR:
-                counts[3] += 1
+            count_read_error(counts)
             return True
-        same = True
-        for b in range(2, 8):  # port and IPv4 address
-            if address[b] != peer[b]:
-                same = False
-        if not same:
-            counts[1] += 1
+        if not same_peer(address, peer):
+            counts[C_FOREIGN] += 1
             continue
         # The kernel's stamp (CLOCK_REALTIME) on our clock; a datagram not stamped, when read.
         if msghdr[5] >= 32 and control[1] == SOL_SOCKET | (SO_TIMESTAMPNS << 32):  # cmsg level, type
@@ -109,7 +102,7 @@ def _read(fd, peer, sender, clock, t0, to_clock, buffers, link):
         at -= t0
         events[e, 0], events[e, 1], events[e, 2] = ARRIVAL, sender, at
         sizes[e] = n
-        counts[0] = e + 1
+        counts[C_EVENTS] = e + 1
         seq = -1 if n < 24 else i64[e, 1]
         first = li[L_NCOPIES]  # the copies it makes take the next slots of the ring
         if seq < -1 or n == 0 or pool_sizes[first % len(copies)] >= 0 or pool_sizes[(first + 1) % len(copies)] >= 0:
@@ -135,7 +128,7 @@ def _release(fd, peer, link, now, counts):
         if bit >= 0:
             pool[slot, bit // 8] ^= np.uint8(1 << (bit % 8))
         if _sendto(fd, pool[slot].ctypes.data, pool_sizes[slot], 0, peer.ctypes.data, 16) < 0:
-            counts[2] += 1
+            counts[C_SEND_ERRORS] += 1
         pool_sizes[slot] = -1
 
 
@@ -166,19 +159,19 @@ def run_until(soft_ns, hard_ns, ahead_ns, idle_ns, io, buffers, m2s, s2m):
         if not _read(slave_fd, slave, 1, clock, t0, to_clock, buffers, s2m):
             return PYTHON
         now = now_ns(clock, scratch) - t0
-        e = counts[0]
+        e = counts[C_EVENTS]
         events[e, 0], events[e, 1], events[e, 2] = RELEASE, -1, now
-        counts[0] = e + 1
+        counts[C_EVENTS] = e + 1
         _release(slave_fd, slave, m2s, now, counts)  # master_to_slave leaves towards the slave
         _release(master_fd, master, s2m, now, counts)
         if control_fd >= 0 and readable(control_fd, scratch):
             return SIDE
-        if counts[0] + 2 * DRAIN_LIMIT + 2 >= len(events) or max(m2s[2][L_NFATES], s2m[2][L_NFATES]) >= POOL:
+        if counts[C_EVENTS] + 2 * DRAIN_LIMIT + 2 >= len(events) or max(m2s[2][L_NFATES], s2m[2][L_NFATES]) >= POOL:
             return BATCH_END
-        if counts[0] >= HARD_EVENTS:
+        if counts[C_EVENTS] >= HARD_EVENTS:
             return BATCH_END  # at a high rate there is no gap: hand over while it is still short
-        if now + t0 >= soft_ns or counts[0] >= SOFT_EVENTS:
-            budget = HAND_OVER_NS + HAND_OVER_PER_EVENT_NS * counts[0]
+        if now + t0 >= soft_ns or counts[C_EVENTS] >= SOFT_EVENTS:
+            budget = HAND_OVER_NS + HAND_OVER_PER_EVENT_NS * counts[C_EVENTS]
             if _next_release(m2s, s2m, t0, hard_ns) - (now + t0) >= budget:
                 return BATCH_END
 
@@ -232,7 +225,7 @@ class CompiledNetem:
     def clear(self) -> None:
         for link in self.links:
             link[2][L_NFATES] = 0
-        self.buffers.counts[0] = 0
+        self.buffers.counts[C_EVENTS] = 0
 
 
 def compiled_netem(pair, wires, clock: str, t0: int) -> CompiledNetem | str:
@@ -243,13 +236,7 @@ def compiled_netem(pair, wires, clock: str, t0: int) -> CompiledNetem | str:
     if why is not None:
         return why
     for direction in DIRECTIONS:
-        link = pair.links[direction].config
-        if link.semantics != "telemu":
-            return f"netem.{direction} has tc semantics, which run only in Python"
-        if link.delay_drift:
-            return f"netem.{direction}.delay_drift runs only in Python"
-        try:
-            link_params(link)
-        except ValueError as e:
-            return f"netem.{direction}: {e}, which runs only in Python"
+        what = not_compiled(direction, pair.links[direction].config)
+        if what is not None:
+            return f"{what}: it runs only in Python"
     return CompiledNetem(pair, wires, clock, t0)

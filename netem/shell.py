@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from common import recording as rec
-from common.compiled_batch import ARRIVAL, PYTHON, SIDE
+from common.compiled_batch import ARRIVAL, C_EVENTS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, PYTHON, SIDE
 from common.directions import DIRECTIONS
 from common.process import (MAX_DATAGRAM, TELEMETRY_HZ, Address, Shutdown, StartupError,
                             DatagramReader, Telemetry, add_common_arguments, clock_for, is_loopback,
@@ -226,7 +226,7 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
     def hand_over(why: int) -> bool:
         """Give the pair the compiled loop's events, in order; False if a fate differs from the loop's."""
         buffers = fast.buffers
-        events = buffers.events[:buffers.counts[0]].tolist()
+        events = buffers.events[:buffers.counts[C_EVENTS]].tolist()
         arrival = buffers.arrival
         decided = []
         # A batch that ends with the loop handing over ends with the arrival it left to the pair.
@@ -245,9 +245,9 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
         for d, direction in enumerate(DIRECTIONS):
             ours = [(*row[:5], OUTCOMES[row[5]]) for row in fast.fates(d).tolist()]
             same = same and ours == [(*f[1:6], f.outcome) for f in decided if f.direction == direction]
-        for key, index in (("foreign", 1), ("send_errors", 2), ("recv_errors", 3)):
+        for key, index in (("foreign", C_FOREIGN), ("send_errors", C_SEND_ERRORS), ("recv_errors", C_RECV_ERRORS)):
             counts[key] += int(buffers.counts[index])
-        buffers.counts[1:4] = 0
+            buffers.counts[index] = 0
         fast.clear()
         return same
 

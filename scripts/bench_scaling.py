@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import select
 import socket
 import subprocess
@@ -38,7 +37,8 @@ LOAD_DATAGRAM = bytes(range(48))
 
 
 def tick_scaling(preset: str, duration: float, tick_ms: float) -> dict:
-    summary, ref = measure(preset, duration, (f"run.tick_ms={tick_ms:g}",), ("floor",),
+    # Measured, not judged: a period this machine cannot hold shows in the figures, not as a failure.
+    summary, ref = measure(preset, duration, (f"run.tick_ms={tick_ms:g}", "run.late_tick_limit=1"), ("floor",),
                            round(tick_ms * 1e6))
     floor = ref["floor"]
     row = {"tick_ms": tick_ms, "floor": floor, "netem_early": summary["netem_early_releases"]}

@@ -26,7 +26,7 @@ from common.endpoint import Arrival, Status
 from master.compiled import CONFIGURATIONS, controller_params, new_state as master_state
 from master.core import MasterRow
 from master.references import Chirp, CsvReference, Reference, Sine, StepSequence, Trapezoid, Waypoints
-from netem.compiled import OUTCOMES, link_params
+from netem.compiled import OUTCOMES, link_params, not_compiled
 from netem.link import MAX_IN_FLIGHT, Fate
 from slave.compiled import new_state as slave_state, slave_params
 from slave.core import SlaveRow
@@ -61,15 +61,9 @@ def supports(config: Config) -> str | None:
     if config.regulator.mode in ("latest", "adaptive"):
         return f"regulator.mode = {config.regulator.mode!r} runs only on the cores"
     for direction in DIRECTIONS:
-        link = getattr(config.netem, direction)
-        if link.semantics != "telemu":
-            return f"netem.{direction} has tc semantics, which run only on the cores"
-        if link.delay_drift:
-            return f"netem.{direction}.delay_drift runs only on the cores"
-        try:
-            link_params(link)
-        except ValueError as e:
-            return f"netem.{direction}: {e}, which runs only on the cores"
+        what = not_compiled(direction, getattr(config.netem, direction))
+        if what is not None:
+            return f"{what}: it runs only on the cores"
     return None
 
 
