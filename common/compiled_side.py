@@ -15,8 +15,8 @@ from typing import Any, Callable
 from common.compiled_batch import CLOCKS, Batch, sockaddr
 
 
-def unsupported(key: bytes | None, mode: str) -> str | None:
-    """Why no compiled loop can run here, or None: what both sides need."""
+def unsupported(key: bytes | None, mode: str, *socks: socket.socket) -> str | None:
+    """Why no compiled loop can run here, or None: what every side needs."""
     try:
         import numba  # noqa: F401
     except ImportError:
@@ -27,6 +27,8 @@ def unsupported(key: bytes | None, mode: str) -> str | None:
         return "keyed datagrams are checked by the cores' codec only"
     if mode not in ("fixed", "threshold"):
         return f"regulator.mode = {mode!r} runs only on the cores"
+    if any(sock.family != socket.AF_INET for sock in socks):
+        return "the compiled loop reads IPv4 sockets only"
     return None
 
 

@@ -24,14 +24,14 @@ from pathlib import Path
 from typing import Any, Callable, Protocol
 
 from common import recording as rec
+from common.compiled_batch import (BATCH_END, BATCH_TICKS, C_ARRIVALS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS,
+                                   PYTHON, SIDE)
 from common.config import LoopTiming
 from common.endpoint import Arrival, Endpoint
 from common.process import (TELEMETRY_HZ, Address, Shutdown, StartupError, Telemetry,
                             DatagramReader, add_common_arguments, parse_address, parse_bind, refuse,
                             resolve, run, say, start, udp_socket)
 from common.schema import ConfigError
-from common.compiled_batch import (BATCH_END, BATCH_TICKS, C_ARRIVALS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS,
-                                   PYTHON, SIDE)
 from common.ticker import DeadlineWaiter, Lateness
 
 EXIT_OK, EXIT_FAILED = 0, 1
@@ -140,22 +140,23 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
         """Give the core the compiled loop's batch of ticks start..reached-1 (and the datagrams read
         before tick `reached`); False if the core sent a different datagram."""
         batch = fast.batch
-        meta, tick_meta = batch.arrival_meta, batch.tick_meta
         held = int(batch.counts[C_ARRIVALS])
+        read = batch.arrival_meta[:held, 0].tolist()  # the tick each datagram came before
+        ticks = batch.tick_meta[:reached - start].tolist()
         i, same = 0, True
         for k in range(start, reached + 1):
-            while i < held and meta[i, 0] == k:
+            while i < held and read[i] == k:
                 _, at, data = batch.arrival(i)
                 arrivals.write(core.receive(data, at))
                 i += 1
             if k == reached:
                 break
-            late, now, _ = tick_meta[k - start]
-            datagram, row = core.tick(k, int(now))
+            late, now, _ = ticks[k - start]
+            datagram, row = core.tick(k, now)
             if same and datagram != batch.sent_datagram(k - start):
                 same = False
-                loop.mismatch(k)
-            finish(k, row, int(late))
+                loop.mismatches += 1
+            finish(k, row, late)
         for key, index in (("foreign", C_FOREIGN), ("send_errors", C_SEND_ERRORS), ("recv_errors", C_RECV_ERRORS)):
             counts[key] += int(batch.counts[index])
         batch.counts[:] = 0
@@ -247,9 +248,7 @@ class LoopReport:
         self.reason = fast if isinstance(fast, str) else ""
         self.fallback_tick: int | None = None
         self.mismatches = 0
-
-    def mismatch(self, k: int) -> None:
-        self.mismatches += 1
+        """Ticks whose datagram the core and the loop made differently (0 unless telemu has a bug)."""
 
     def fall_back(self, k: int, reason: str) -> None:
         self.compiled = False

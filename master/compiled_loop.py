@@ -76,7 +76,7 @@ class CompiledMaster(CompiledSide):
 
 def compiled_master(core: MasterCore, setup: MasterSetup, key: bytes | None, **io) -> CompiledMaster | str:
     """The master's compiled loop for this setup, or why the cores' Python loop runs instead."""
-    why = unsupported(key, setup.timing.regulator.mode)
+    why = unsupported(key, setup.timing.regulator.mode, io["sock"])
     if why is None and setup.master.configuration not in CONFIGURATIONS:
         why = f"master.configuration = {setup.master.configuration!r} runs only on the cores"
     return why or CompiledMaster(core, setup, **io)

@@ -232,7 +232,7 @@ def compiled_netem(pair, wires, clock: str, t0: int) -> CompiledNetem | str:
     """netem's compiled loop for a pair that has seen no packet yet, or why the Python loop runs."""
     from common.compiled_side import unsupported
 
-    why = unsupported(None, "fixed")  # numba, and little-endian Linux
+    why = unsupported(None, "fixed", wires.master_side, wires.slave_side)  # numba, Linux, IPv4
     if why is not None:
         return why
     for direction in DIRECTIONS:

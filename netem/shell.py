@@ -42,8 +42,8 @@ COALESCE_MIN_NS = 2_000_000
 READY_BEFORE_NS = 50_000_000
 """The compiled loop must be loaded this long before the epoch, or the Python loop serves."""
 BATCH_NS = 10_000_000
-"""How long netem's compiled loop serves before handing its events to the pair (at 2000
-datagrams/s, about 40 of them: a millisecond of Python)."""
+"""About how long netem's compiled loop serves before handing its events to the pair (at 2000
+datagrams/s about 40 of them, a third of a millisecond of Python; netem/compiled_loop.py)."""
 CONTROL_PER_WAKE = 8
 """Control requests read per readable event; the token bucket bounds how many are served."""
 

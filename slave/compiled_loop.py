@@ -42,7 +42,7 @@ def run_ticks(k, k_end, phase, late, io, batch, wire, rx, sl, state, timing, his
 
 def compiled_slave(core: SlaveCore, setup: SlaveSetup, key: bytes | None, **io) -> CompiledSide | str:
     """The slave's compiled loop for this setup, or why the cores' Python loop runs instead."""
-    why = unsupported(key, setup.timing.regulator.mode)
+    why = unsupported(key, setup.timing.regulator.mode, io["sock"])
     if why is None and setup.slave.wave is not None:
         why = "wave variables run only on the cores"
     if why is not None:

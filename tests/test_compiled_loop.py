@@ -234,7 +234,7 @@ def test_run_loop_python_runs_the_cores_loop_and_says_so(tmp_path):
     done = telemu("run", "--headless", "--duration", "2", "--set", "run.late_tick_limit=1.0",
                   "--set", "run.loop='python'", "--out", str(run))
     assert done.returncode == 0, done.stdout + done.stderr
-    for name in ("master", "slave"):
+    for name in ("master", "slave", "netem"):
         loop = loop_stats(run, name)["loop"]
         assert loop["compiled"] is False and loop["python_because"] == 'run.loop = "python"'
 
