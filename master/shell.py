@@ -11,6 +11,7 @@ from __future__ import annotations
 import socket
 from typing import Any
 
+from common.compiled_side import unsupported
 from common.process import Address, DatagramReader, parse_address, parse_bind, resolve, udp_socket
 from common.realtime_driver import endpoint_arguments, launch_endpoint
 from master.config import setup_from_table
@@ -67,6 +68,9 @@ def main(argv: list[str] | None = None, prog: str = "python -m master") -> int:
         return core, setups[0].timing
 
     def make_fast(core: Any, key: bytes | None, io: dict[str, Any]):
+        why = unsupported(key, setups[0].timing.regulator.mode, io["sock"])
+        if why is not None:
+            return why
         from master.compiled_loop import compiled_master  # numba loads only when it may run
 
         return compiled_master(core, setups[0], key, **io)

@@ -24,6 +24,7 @@ from typing import Any, Callable
 
 from common import recording as rec
 from common.compiled_batch import ARRIVAL, C_EVENTS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, PYTHON, SIDE
+from common.compiled_side import unsupported
 from common.directions import DIRECTIONS
 from common.process import (MAX_DATAGRAM, TELEMETRY_HZ, Address, Shutdown, StartupError,
                             DatagramReader, Telemetry, add_common_arguments, clock_for, is_loopback,
@@ -255,7 +256,7 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
     next_telemetry = clock()
     watch = Watch()
     plan()
-    fast = loop.start(lambda: compiled_loop().compiled_netem(pair, wires, args.clock, t0))
+    fast = loop.start(lambda: compiled_netem(pair, wires, args.clock, t0))
     try:
         while not shutdown.requested and (stop_at is None or clock() < stop_at):
             if loop.compiled:
@@ -342,8 +343,11 @@ def main(argv: list[str] | None = None, prog: str = "python -m netem") -> int:
                      started.file_format, started.loop))
 
 
-def compiled_loop():
-    """netem/compiled_loop.py, imported only when it may run (it loads numba)."""
-    from netem import compiled_loop
+def compiled_netem(pair: NetemPair, wires: Wires, clock: str, t0: int) -> Any:
+    """netem's compiled loop (netem/compiled_loop.py), or why not; numba loads only when it may run."""
+    why = unsupported(None, "fixed", wires.master_side, wires.slave_side)
+    if why is not None:
+        return why
+    from netem.compiled_loop import compiled_netem as build
 
-    return compiled_loop
+    return build(pair, wires, clock, t0)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from common.compiled_side import unsupported
 from common.realtime_driver import endpoint_arguments, launch_endpoint
 from slave.config import setup_from_table
 from slave.core import SlaveCore
@@ -27,6 +28,9 @@ def main(argv: list[str] | None = None, prog: str = "python -m slave") -> int:
         return SlaveCore(setups[0], session, key), setups[0].timing
 
     def make_fast(core: Any, key: bytes | None, io: dict[str, Any]):
+        why = unsupported(key, setups[0].timing.regulator.mode, io["sock"])
+        if why is not None:
+            return why
         from slave.compiled_loop import compiled_slave  # numba loads only when it may run
 
         return compiled_slave(core, setups[0], key, **io)
