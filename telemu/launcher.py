@@ -377,6 +377,7 @@ def realtime_summary(config: Config, run_dir: Path, exit_codes: dict[str, int]) 
     summary["overruns"] = {n: stats[n]["overruns"] for n in ("master", "slave") if n in stats}
     summary["ticks_executed"] = ticks
     summary["cpu_fraction"] = {n: s["cpu_s"] / s["wall_s"] for n, s in stats.items() if s.get("wall_s")}
+    summary["loops"] = {n: stats[n]["loop"] for n in ("master", "slave", "netem") if "loop" in stats.get(n, {})}
     if netem:
         summary["netem_release_lateness_us"] = netem["release_lateness_us"]
         summary["netem_early_releases"] = netem["early"]

@@ -104,7 +104,19 @@ def print_summary(summary: dict[str, Any], title: str = "", console: Console | N
     if lateness:
         states += "".join(f"\n{p} tick lateness p50 {v['p50']:.0f} µs, p99 {v['p99']:.0f} µs, "
                           f"max {v['max']:.0f} µs" for p, v in lateness.items())
+    loops = summary.get("loops")
+    if loops:
+        states += "\nloops: " + ", ".join(f"{p} {loop_of(v)}" for p, v in loops.items())
     console.print(states)
+
+
+def loop_of(loop: dict[str, Any]) -> str:
+    """A process's tick loop in a few words (docs/realtime.md): compiled, or Python and why."""
+    if not loop.get("compiled"):
+        return f"Python ({loop.get('python_because', '')})"
+    if loop.get("python_because"):
+        return f"compiled, then Python ({loop['python_because']})"
+    return "compiled"
 
 
 def print_comparison(run_dirs: list[Path], summaries: list[dict[str, Any]],

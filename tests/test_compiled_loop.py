@@ -216,6 +216,7 @@ def test_telemu_run_runs_all_three_compiled_and_replays_exactly(tmp_path):
     assert netem["control_requests"] == 2 and netem["early"] == 0
     links = netem["links"]["master_to_slave"]
     assert links["lost"] and links["duplicated"] and links["corrupted"]  # the impairments happened
+    assert "loops: master compiled, slave compiled, netem compiled" in stdout
     replayed = telemu("sim", "--replay", str(run), "--out", str(tmp_path / "replay"))
     assert replayed.returncode == 0 and "= 0.000e+00 rad" in replayed.stdout, replayed.stdout + replayed.stderr
 
@@ -237,6 +238,7 @@ def test_run_loop_python_runs_the_cores_loop_and_says_so(tmp_path):
     for name in ("master", "slave", "netem"):
         loop = loop_stats(run, name)["loop"]
         assert loop["compiled"] is False and loop["python_because"] == 'run.loop = "python"'
+    assert 'master Python (run.loop = "python")' in done.stdout
 
 
 def test_a_datagram_only_the_cores_can_judge_hands_the_run_to_python_with_nothing_changed(tmp_path):
