@@ -21,13 +21,13 @@ COMPILING = ("compiling the real-time loops for this machine, once (about 15 s; 
 
 
 def prepare(config: Config, keyed: bool) -> str | None:
-    """Load (or compile) the three loops for `config`; None if master and slave will run theirs, else why
-    the Python loop will."""
+    """Load (or compile) the loops `config` will run; None if master and slave will run theirs,
+    else why the Python loop will."""
     from common.compiled_side import unsupported
 
     if config.run.loop == "python":
         return 'run.loop = "python"'
-    why = unsupported(b"key" if keyed else None, config.regulator.mode)
+    why = unsupported(None, "fixed")  # numba, and little-endian Linux
     if why is not None:
         return why
     from master.compiled_loop import compiled_master
@@ -38,17 +38,18 @@ def prepare(config: Config, keyed: bool) -> str | None:
     from slave.core import SlaveCore
     from telemu.compiled_driver import compile_notice
 
+    endpoints = unsupported(b"key" if keyed else None, config.regulator.mode)  # netem runs compiled keyed too
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.bind(("127.0.0.1", 0))
         io = dict(sock=sock, peer=("127.0.0.1", 9), side=None, clock="monotonic", t0=0,
                   period_ns=config.timing.T_ns)
         wires = SimpleNamespace(master_side=sock, slave_side=sock, master=io["peer"], slave=io["peer"], control=sock)
-        loops = (compiled_master(MasterCore(config.master_setup, 0), config.master_setup, None, **io),
-                 compiled_slave(SlaveCore(config.slave_setup, 0), config.slave_setup, None, **io),
-                 compiled_netem(NetemPair(config.netem_setup), wires, "monotonic", 0))
+        loops = [compiled_netem(NetemPair(config.netem_setup), wires, "monotonic", 0)]
+        if endpoints is None:
+            loops += [compiled_master(MasterCore(config.master_setup, 0), config.master_setup, None, **io),
+                      compiled_slave(SlaveCore(config.slave_setup, 0), config.slave_setup, None, **io)]
         with compile_notice(lambda text: print(f"telemu: {text}", file=sys.stderr, flush=True), COMPILING):
             for loop in loops:
                 if not isinstance(loop, str):
                     loop.prepare()
-    reasons = [loop for loop in loops[:2] if isinstance(loop, str)]
-    return "; ".join(reasons) or None
+    return endpoints or "; ".join(loop for loop in loops[1:] if isinstance(loop, str)) or None
