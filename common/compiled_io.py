@@ -38,6 +38,7 @@ EINTR, EAGAIN = errno.EINTR, errno.EAGAIN
 
 @numba.njit(cache=True)
 def now_ns(clock, scratch):
+    """clock_gettime(clock), ns (scratch[0:2] holds the timespec)."""
     _clock_gettime(clock, scratch.ctypes.data)
     return scratch[0] * 1_000_000_000 + scratch[1]
 

@@ -134,12 +134,11 @@ def _release(fd, peer, link, now, counts):
 
 @numba.njit(cache=True)
 def run_until(soft_ns, hard_ns, ahead_ns, idle_ns, io, buffers, m2s, s2m):
-    """Serve both directions until a wake after `soft_ns` (or SOFT_EVENTS) leaves time to hand the
-    batch over before the next release, or until `hard_ns` (both on the clock) or HARD_EVENTS, waking at least every
-    `ahead_ns` (arrivals read at their stamps) or, if it is 0, for each arrival and at least
-    every `idle_ns`; returns why it stopped:
-    BATCH_END, SIDE (a live control request waits) or PYTHON (the last arrival logged is left
-    to the pair)."""
+    """Serve both directions until a wake after `soft_ns` (or SOFT_EVENTS events) leaves time to
+    hand the batch over before the next release, or until `hard_ns` (both on the clock) or
+    HARD_EVENTS events. It wakes at least every `ahead_ns` (arrivals read at their stamps) or, if
+    that is 0, for each arrival and at least every `idle_ns`. Returns why it stopped: BATCH_END,
+    SIDE (a live control request waits) or PYTHON (the last arrival logged is left to the pair)."""
     master_fd, master, slave_fd, slave, control_fd, clock, t0 = io
     events, counts, scratch = buffers[0], buffers[3], buffers[8]
     pollfds = poll_fds(np.array([master_fd, slave_fd, control_fd]))

@@ -95,7 +95,9 @@ class Fate(NamedTuple):
 
 
 def flip_bit(data: bytes, rng: np.random.Generator) -> bytes:
-    """`data` with one uniformly chosen bit flipped."""
+    """`data` with one uniformly chosen bit flipped (an empty datagram has none, and draws nothing)."""
+    if not data:
+        return data
     bit = int(rng.integers(len(data) * 8))
     out = bytearray(data)
     out[bit // 8] ^= 1 << (bit % 8)

@@ -33,6 +33,13 @@ def delays_ms(link):
     return np.array([(f.scheduled_ns - f.arrival_ns) / MS for f in link.fates if f.outcome == Outcome.DELIVERED])
 
 
+def test_an_empty_datagram_through_a_corrupting_link_is_delivered_as_it_came():
+    link = Link("master_to_slave", LinkConfig(delay=ConstantDelay(10.0), corrupt=1.0), 7)
+    link.submit(b"", 0)
+    assert link.release_due(20 * MS) == [b""]
+    assert [f.outcome for f in link.fates] == [Outcome.CORRUPTED] and link.stats.corrupted == 1
+
+
 def test_uniform_delay_follows_its_cdf():
     link, _ = run_link(LinkConfig(delay=UniformDelay(100.0, 400.0)))
     d = delays_ms(link)
