@@ -23,12 +23,9 @@ from common import codec
 from common.codec import Kind, Reason, Rejection
 from common.directions import DIRECTIONS
 from common.endpoint import Arrival, Status
-from master.compiled import CONFIGURATIONS, controller_params, new_state as master_state
 from master.core import MasterRow
 from master.references import Chirp, CsvReference, Reference, Sine, StepSequence, Trapezoid, Waypoints
-from netem.compiled import OUTCOMES, link_params, not_compiled
-from netem.link import MAX_IN_FLIGHT, Fate
-from slave.compiled import new_state as slave_state, slave_params
+from netem.link import MAX_IN_FLIGHT, OUTCOMES, Fate
 from slave.core import SlaveRow
 from telemu.config import Config
 from telemu.summary import summarize
@@ -56,6 +53,9 @@ def supports(config: Config) -> str | None:
     missing = available()
     if missing:
         return missing
+    from master.compiled import CONFIGURATIONS  # numba: only once it is known to be there
+    from netem.compiled import not_compiled
+
     if config.master.configuration not in CONFIGURATIONS:
         return f"master.configuration = {config.master.configuration!r} runs only on the cores"
     if config.regulator.mode in ("latest", "adaptive"):
@@ -254,6 +254,9 @@ def warm_up() -> None:
 
 def simulate(config: Config, sessions: dict[str, int] | None = None) -> CompiledRun:
     """Run `config` in virtual time on the kernel."""
+    from master.compiled import controller_params, new_state as master_state
+    from netem.compiled import link_params
+    from slave.compiled import new_state as slave_state, slave_params
     from telemu import compiled_kernel as kernel
 
     global _CORRUPTION

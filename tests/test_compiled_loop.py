@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 import time
@@ -269,3 +270,27 @@ def test_a_datagram_only_the_cores_can_judge_hands_the_run_to_python_with_nothin
     s = session.slave_columns("theta_act", "state")
     assert np.array_equal(s["theta_act"], unattacked(config)) and set(s["state"]) == {"RUNNING"}
     assert math.isfinite(float(s["theta_act"][-1]))
+
+
+def test_without_numba_sim_and_run_work_on_the_cores_and_say_why(tmp_path):
+    """As after a plain `pip install -e .`: numba cannot be imported in any process (a
+    sitecustomize blocks it), and `telemu sim` and `telemu run` still work, on the cores engine and
+    the Python loops, saying why."""
+    blocker = tmp_path / "no_numba"
+    blocker.mkdir()
+    (blocker / "sitecustomize.py").write_text("import sys\nsys.modules['numba'] = None  # import numba fails\n")
+    env = {**os.environ, "PYTHONPATH": f"{blocker}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+
+    def without_numba(*args: str):
+        return subprocess.run([sys.executable, "-m", "telemu.cli", *args], capture_output=True, text=True,
+                              timeout=120, env=env)
+
+    sim = without_numba("sim", "--duration", "2", "--out", str(tmp_path / "sim"))
+    assert sim.returncode == 0, sim.stdout + sim.stderr
+    assert json.loads((tmp_path / "sim" / "summary.json").read_text())["ticks"] == 2000
+    run = without_numba("run", "--headless", "--duration", "2", "--set", "run.late_tick_limit=1.0",
+                        "--out", str(tmp_path / "run"))
+    assert run.returncode == 0, run.stdout + run.stderr
+    for name in ("master", "slave", "netem"):
+        loop = loop_stats(tmp_path / "run", name)["loop"]
+        assert loop["compiled"] is False and loop["python_because"].startswith("numba is not installed"), loop
