@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from common import recording as rec
@@ -106,7 +107,7 @@ def print_summary(summary: dict[str, Any], title: str = "", console: Console | N
                           f"max {v['max']:.0f} µs" for p, v in lateness.items())
     loops = summary.get("loops")
     if loops:
-        states += "\nloops: " + ", ".join(f"{p} {loop_of(v)}" for p, v in loops.items())
+        states += "\nloops: " + escape(", ".join(f"{p} {loop_of(v)}" for p, v in loops.items()))
     console.print(states)
 
 

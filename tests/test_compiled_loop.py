@@ -294,3 +294,4 @@ def test_without_numba_sim_and_run_work_on_the_cores_and_say_why(tmp_path):
     for name in ("master", "slave", "netem"):
         loop = loop_stats(tmp_path / "run", name)["loop"]
         assert loop["compiled"] is False and loop["python_because"].startswith("numba is not installed"), loop
+    assert "loops: master Python (numba is not installed" in run.stdout and "'telemu[fast]'" in run.stdout
