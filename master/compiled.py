@@ -4,7 +4,7 @@
 configurations pid, sp, asp and smo (master/controllers.py), on a fixed or
 threshold regulator, with state in arrays: every float operation in the
 core's order, so u comes out bit for bit as the core's
-(tests/test_compiled.py, tests/test_realtime.py).
+(tests/test_compiled.py, tests/test_compiled_loop.py).
 
 The state is `new_state(ctl)`: ints [state, missing, state_changes,
 nonfinite_u], floats [last_eps, has_last_eps, u_o, sigma_prev], the PID, the

@@ -3,7 +3,7 @@
 `slave_tick` is SlaveCore.tick (slave/core.py) without wave variables, on a
 fixed or threshold regulator, with state in arrays: every float operation in
 the core's order, so the arm, the model and the feedback come out bit for
-bit as the core's (tests/test_compiled.py, tests/test_realtime.py).
+bit as the core's (tests/test_compiled.py, tests/test_compiled_loop.py).
 
 The state is `new_state(sl)`: ints [state, missing, state_changes,
 invalid_ticks], the MTC's [z, z_dot], the model and the arm.
