@@ -3,7 +3,8 @@
 A `CompiledSide` holds one endpoint's arrays and calls its compiled
 `run_ticks`; `unsupported` says why no compiled loop can run a setup. The
 driver (common/realtime_driver.py) calls only `run` and reads `batch`.
-Nothing here needs numba until `run_ticks` is called.
+`load_before_epoch` and `LoopReport` serve netem's shell too. Nothing here
+needs numba until `run_ticks` is called.
 """
 
 from __future__ import annotations
@@ -13,6 +14,9 @@ import sys
 from typing import Any, Callable
 
 from common.compiled_batch import CLOCKS, Batch, sockaddr
+
+READY_BEFORE_NS = 50_000_000
+"""A compiled loop must be loaded this long before the epoch, or the Python loop runs."""
 
 
 def unsupported(key: bytes | None, mode: str, *socks: socket.socket) -> str | None:
@@ -60,3 +64,42 @@ class CompiledSide:
 
     def _call(self, k: int, k_end: int, phase: int, late: int) -> Any:
         return self._run_ticks(k, k_end, phase, late, self._io, self.batch.as_tuple(), *self._arguments)
+
+
+def load_before_epoch(make: Callable[[], Any], clock: Callable[[], int], t0: int) -> Any:
+    """The compiled loop `make` builds, loaded from numba's cache (or compiled) before the epoch;
+    else why the Python loop runs, a string (`make` may return one itself)."""
+    try:
+        fast = make()
+        if isinstance(fast, str):
+            return fast
+        fast.prepare()
+    except Exception as e:  # numba's own failure: the Python loop still runs the core
+        return f"the compiled loop could not be built: {type(e).__name__}: {e}"
+    if clock() > t0 - READY_BEFORE_NS:
+        return "the compiled loop was not loaded before the epoch"
+    return fast
+
+
+class LoopReport:
+    """Which loop ran, and why it changed: a process's stats' "loop" entry (docs/realtime.md)."""
+
+    def __init__(self, fast: Any):
+        self.started = not isinstance(fast, str)
+        self.compiled = self.started
+        """The compiled loop runs now."""
+        self.reason = "" if self.started else fast
+        """Why the Python loop runs (or took over)."""
+        self.fallback: int | float | None = None
+        """Where the Python loop took over (a tick, or seconds into the run)."""
+        self.mismatches = 0
+        """Batches the core decided differently from the loop (0 unless telemu has a bug)."""
+
+    def fall_back(self, at: int | float, reason: str) -> None:
+        self.compiled = False
+        self.fallback, self.reason = at, reason
+
+    def stats(self, progress: tuple[str, int], fallback: str) -> dict[str, Any]:
+        """The entry, with how far the compiled loop came and the key its fallback is named by."""
+        return {"compiled": self.started, progress[0]: progress[1], fallback: self.fallback,
+                "mismatches": self.mismatches, "python_because": self.reason}

@@ -26,6 +26,7 @@ from typing import Any, Callable, Protocol
 from common import recording as rec
 from common.compiled_batch import (BATCH_END, BATCH_TICKS, C_ARRIVALS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS,
                                    PYTHON, SIDE)
+from common.compiled_side import LoopReport, load_before_epoch
 from common.config import LoopTiming
 from common.endpoint import Arrival, Endpoint
 from common.process import (TELEMETRY_HZ, Address, Shutdown, StartupError, Telemetry,
@@ -97,7 +98,7 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
     counts = {"foreign": 0, "send_errors": 0, "recv_errors": 0}
     every = max(1, round(1e9 / TELEMETRY_HZ / period_ns))
     failure = ""
-    loop = LoopReport(fast)
+    loop = LoopReport(fast if fast is not None else "this process has no compiled loop")
     # A batch is handed to the core in the gap before the next deadline: fewer ticks when they are shorter.
     batch_ticks = max(1, min(BATCH_TICKS, period_ns * BATCH_TICKS // 1_000_000))
     # CPU and wall time are counted from the first tick: start-up is not the 1 kHz load.
@@ -155,7 +156,7 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
             datagram, row = core.tick(k, now)
             if same and datagram != batch.sent_datagram(k - start):
                 same = False
-                loop.mismatches += 1
+                loop.mismatches += 1  # one a batch: the loop ends with it
             finish(k, row, late)
         for key, index in (("foreign", C_FOREIGN), ("send_errors", C_SEND_ERRORS), ("recv_errors", C_RECV_ERRORS)):
             counts[key] += int(batch.counts[index])
@@ -214,7 +215,7 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
             "stopped_by": "failure" if failure else shutdown.reason or "duration", "failure": failure,
             "epoch_ns": t0, "clock": wire.clock_name, "lateness_us": lateness.summary_us(),
             "overruns": lateness.overruns, "cpu_s": cpu, "wall_s": wall, **counts, **side_counts,
-            "loop": loop.stats(),
+            "loop": loop.stats(("compiled_ticks", fast.ticks if loop.started else 0), "fallback_tick"),
         }
         try:
             rec.write_json(wire.out / f"{name}_stats.json", stats)
@@ -237,26 +238,6 @@ class FastLoop(Protocol):
     ticks: int
 
     def run(self, k: int, k_end: int, phase: int, late: int) -> tuple[int, int, int]: ...
-
-
-class LoopReport:
-    """Which loop ran the ticks, and why it changed: the stats' "loop" entry (docs/realtime.md)."""
-
-    def __init__(self, fast: "FastLoop | str | None"):
-        self.fast = fast if not isinstance(fast, str) else None
-        self.compiled = self.fast is not None
-        self.reason = fast if isinstance(fast, str) else ""
-        self.fallback_tick: int | None = None
-        self.mismatches = 0
-        """Ticks whose datagram the core and the loop made differently (0 unless telemu has a bug)."""
-
-    def fall_back(self, k: int, reason: str) -> None:
-        self.compiled = False
-        self.fallback_tick, self.reason = k, reason
-
-    def stats(self) -> dict[str, Any]:
-        return {"compiled": self.fast is not None, "compiled_ticks": self.fast.ticks if self.fast else 0,
-                "fallback_tick": self.fallback_tick, "mismatches": self.mismatches, "python_because": self.reason}
 
 
 def endpoint_arguments(prog: str, description: str) -> argparse.ArgumentParser:
@@ -294,23 +275,10 @@ def launch_endpoint(prog: str, args: argparse.Namespace, make_core: MakeCore,
     return run(drive(core, wiring, timing.ticks, timing.T_ns, lambda: telemetry_phase(core), fast))
 
 
-READY_BEFORE_NS = 50_000_000
-"""A compiled loop must be loaded this long before the epoch, or the Python loop runs."""
-
-
 def fast_loop(make_fast: MakeFast | None, core: Endpoint, started: Any, io: dict[str, Any]) -> "FastLoop | str":
     """The compiled loop run.loop asks for, loaded before the epoch; or why the Python loop runs."""
     if started.loop == "python":
         return 'run.loop = "python"'
     if make_fast is None:
         return "this process has no compiled loop"
-    try:
-        fast = make_fast(core, started.key("data"), io)
-        if isinstance(fast, str):
-            return fast
-        fast.prepare()  # numba loads it from its cache, or compiles it once
-    except Exception as e:  # numba's own failure: the Python loop still runs the core
-        return f"the compiled loop could not be built: {type(e).__name__}: {e}"
-    if started.clock() > started.t0 - READY_BEFORE_NS:
-        return "the compiled loop was not loaded before the epoch"
-    return fast
+    return load_before_epoch(lambda: make_fast(core, started.key("data"), io), started.clock, started.t0)

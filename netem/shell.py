@@ -20,11 +20,11 @@ import os
 import socket
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from common import recording as rec
 from common.compiled_batch import ARRIVAL, C_EVENTS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, PYTHON, SIDE
-from common.compiled_side import unsupported
+from common.compiled_side import LoopReport, load_before_epoch, unsupported
 from common.directions import DIRECTIONS
 from common.process import (MAX_DATAGRAM, TELEMETRY_HZ, Address, Shutdown, StartupError,
                             DatagramReader, Telemetry, add_common_arguments, clock_for, is_loopback,
@@ -40,8 +40,6 @@ TELEMETRY_PERIOD_NS = 1_000_000_000 // TELEMETRY_HZ
 IDLE_WAIT_NS = 5_000_000
 COALESCE_MIN_NS = 2_000_000
 """Below this delay floor netem wakes for each arrival (see `plan` in `serve`)."""
-READY_BEFORE_NS = 50_000_000
-"""The compiled loop must be loaded this long before the epoch, or the Python loop serves."""
 BATCH_NS = 10_000_000
 """About how long netem's compiled loop serves before handing its events to the pair (at 2000
 datagrams/s about 40 of them, a third of a millisecond of Python; netem/compiled_loop.py)."""
@@ -73,45 +71,6 @@ class Watch:
     ahead_ns = 0
     """How long arrivals may wait unread in their sockets; 0: wake for each."""
     sockets: tuple[socket.socket, ...] = ()
-
-
-class NetemLoop:
-    """Whether netem's compiled loop serves (netem/compiled_loop.py), and why not: the stats' "loop"."""
-
-    def __init__(self, mode: str, clock: Callable[[], int], t0: int):
-        self.compiled = False
-        self.reason = 'run.loop = "python"' if mode == "python" else ""
-        self.clock, self.t0 = clock, t0
-        self.batches = 0
-        self.fallback_s: float | None = None
-        self._started = False
-
-    def start(self, make: Callable[[], Any]) -> Any:
-        """The compiled loop `make` builds, loaded before the epoch; None (and the reason) if not."""
-        if self.reason:
-            return None
-        try:
-            fast = make()
-            if not isinstance(fast, str):
-                fast.prepare()  # numba loads it from its cache, or compiles it once
-        except Exception as e:  # numba's own failure: the Python loop still serves
-            fast = f"the compiled loop could not be built: {type(e).__name__}: {e}"
-        if not isinstance(fast, str) and self.clock() > self.t0 - READY_BEFORE_NS:
-            fast = "the compiled loop was not loaded before the epoch"
-        if isinstance(fast, str):
-            self.reason = fast
-            return None
-        self.compiled = self._started = True
-        return fast
-
-    def fall_back(self, reason: str) -> None:
-        self.compiled = False
-        self.reason = reason
-        self.fallback_s = (self.clock() - self.t0) / 1e9
-
-    def stats(self) -> dict[str, Any]:
-        return {"compiled": self._started, "compiled_batches": self.batches, "fallback_s": self.fallback_s,
-                "python_because": self.reason}
 
 
 class Wires:
@@ -148,7 +107,6 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
     waiter = DeadlineWaiter(clock, spin_ns=0)
     started_wall = started_cpu = None
     failure = ""
-    loop = NetemLoop(loop_mode, clock, t0)
     readers = {wires.master_side: ("master", DatagramReader(wires.master_side, wires.master, counts, stamped=True)),
                wires.slave_side: ("slave", DatagramReader(wires.slave_side, wires.slave, counts, stamped=True))}
 
@@ -256,7 +214,10 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
     next_telemetry = clock()
     watch = Watch()
     plan()
-    fast = loop.start(lambda: compiled_netem(pair, wires, args.clock, t0))
+    fast = ('run.loop = "python"' if loop_mode == "python"
+            else load_before_epoch(lambda: compiled_netem(pair, wires, args.clock, t0), clock, t0))
+    loop = LoopReport(fast)
+    batches = 0
     try:
         while not shutdown.requested and (stop_at is None or clock() < stop_at):
             if loop.compiled:
@@ -265,18 +226,20 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
                 soft = min(clock() + BATCH_NS, next_telemetry)
                 hard = soft + BATCH_NS if stop_at is None else min(soft + BATCH_NS, stop_at)
                 why = fast.run(soft, hard, watch.ahead_ns, IDLE_WAIT_NS)
-                loop.batches += 1
+                batches += 1
+                now_s = (clock() - t0) / 1e9
                 if not hand_over(why):
-                    loop.fall_back("the pair decided a fate differently from the compiled loop")
+                    loop.mismatches += 1
+                    loop.fall_back(now_s, "the pair decided a fate differently from the compiled loop")
                 elif why == PYTHON:
-                    loop.fall_back("a datagram needs Python (a sequence id beyond 2^63, an empty one, or a "
-                                   "full ring)")
+                    loop.fall_back(now_s, "a datagram needs Python (a sequence id beyond 2^63, an empty one, "
+                                          "or a full ring)")
                 elif why == SIDE:
                     configs = [link.config for link in pair.links.values()]
                     serve_control(wires.control)
                     plan()
                     if [link.config for link in pair.links.values()] != configs:
-                        loop.fall_back("a live control request changed a link")
+                        loop.fall_back(now_s, "a live control request changed a link")
                 after_wake()
                 await asyncio.sleep(0)  # signals and the event loop's own callbacks
                 continue
@@ -313,7 +276,7 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
             "links": pair.stats(), "release_lateness_us": release_lateness.summary_us(),
             "cpu_s": time.process_time() - started_cpu if started_cpu is not None else 0.0,
             "wall_s": time.monotonic() - started_wall if started_wall is not None else 0.0,
-            "control": control.counts, **counts, "loop": loop.stats()}
+            "control": control.counts, **counts, "loop": loop.stats(("compiled_batches", batches), "fallback_s")}
         try:
             rec.write_json(out / "netem_stats.json", stats)
         except OSError as e:
