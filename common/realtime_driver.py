@@ -118,13 +118,17 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
         if started_wall is None:
             started_wall, started_cpu = time.monotonic(), time.process_time()
         if (k - telemetry_phase()) % every == 0:
-            now_s = k * period_ns / 1e9
-            rows.maybe_flush(now_s)
-            arrivals.maybe_flush(now_s)
-            telemetry.send({"p": name, "k": k, "t": now_s, "late_p99_us": lateness.recent_p99_us(),
-                            "overruns": lateness.overruns, **core.telemetry()})
+            send_telemetry(k)
         if k % 1000 == 0:
             shutdown.check_parent()
+
+    def send_telemetry(k: int) -> None:
+        """Tick k's telemetry, once it has run; the files are flushed on the same schedule."""
+        now_s = k * period_ns / 1e9
+        rows.maybe_flush(now_s)
+        arrivals.maybe_flush(now_s)
+        telemetry.send({"p": name, "k": k, "t": now_s, "late_p99_us": lateness.recent_p99_us(),
+                        "overruns": lateness.overruns, **core.telemetry()})
 
     def python_tick(k: int, late: int) -> None:
         """Tick k in Python, once it has waited and its datagrams are in."""
@@ -139,25 +143,48 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
 
     def hand_over(start: int, reached: int) -> bool:
         """Give the core the compiled loop's batch of ticks start..reached-1 (and the datagrams read
-        before tick `reached`); False if the core sent a different datagram."""
+        before tick `reached`); False if the core sent a different datagram.
+
+        What `finish` does tick by tick is done here once a batch, with the same result: the rows
+        written together, the lateness added in order, and the telemetry of the batch's last tick,
+        the only one that can be due (the driver ends each batch there)."""
+        nonlocal started_wall, started_cpu
+        if started_wall is None:
+            started_wall, started_cpu = time.monotonic(), time.process_time()
         batch = fast.batch
         held = int(batch.counts[C_ARRIVALS])
-        read = batch.arrival_meta[:held, 0].tolist()  # the tick each datagram came before
-        ticks = batch.tick_meta[:reached - start].tolist()
+        read = batch.arrival_meta[:held].tolist()  # [the tick each datagram came before, when, length]
+        received = batch.arrivals[0][:held].tobytes()
+        ticks = batch.tick_meta[:reached - start].tolist()  # [lateness, when, sent length]
+        sent = batch.sent[0][:reached - start].tobytes()
+        receive, tick = core.receive, core.tick
+        read_width, sent_width = batch.arrivals[0].shape[1], batch.sent[0].shape[1]
+        arrived, done = [], []
         i, same = 0, True
         for k in range(start, reached + 1):
-            while i < held and read[i] == k:
-                _, at, data = batch.arrival(i)
-                arrivals.write(core.receive(data, at))
+            while i < held and read[i][0] == k:
+                _, at, size = read[i]
+                offset = i * read_width
+                arrived.append(receive(received[offset:offset + size], at))
                 i += 1
             if k == reached:
                 break
-            late, now, _ = ticks[k - start]
-            datagram, row = core.tick(k, now)
-            if same and datagram != batch.sent_datagram(k - start):
+            j = k - start
+            late, now, size = ticks[j]
+            datagram, row = tick(k, now)
+            if same and datagram != sent[j * sent_width:j * sent_width + size]:
                 same = False
                 loop.mismatches += 1  # one a batch: the loop ends with it
-            finish(k, row, late)
+            done.append(row + (late / 1e3,))
+        arrivals.write_many(arrived)
+        rows.write_many(done)
+        lateness.add_many([t[0] for t in ticks])
+        if reached > start:
+            last = reached - 1
+            if (last - telemetry_phase()) % every == 0:
+                send_telemetry(last)
+            if last // 1000 != (start - 1) // 1000:  # a multiple of 1000 in the batch, as `finish` checks
+                shutdown.check_parent()
         for key, index in (("foreign", C_FOREIGN), ("send_errors", C_SEND_ERRORS), ("recv_errors", C_RECV_ERRORS)):
             counts[key] += int(batch.counts[index])
         batch.counts[:] = 0

@@ -104,6 +104,19 @@ class Lateness:
         if lateness_ns >= self.period_ns:
             self.overruns += 1
 
+    def add_many(self, lateness_ns: list[int]) -> None:
+        """`add` for each, in order (a compiled loop's batch)."""
+        add = self.histogram.add
+        recent, size, at, period, overruns = self._recent, len(self._recent), self._next, self.period_ns, 0
+        for late in lateness_ns:
+            add(late)
+            recent[at % size] = late
+            at += 1
+            if late >= period:
+                overruns += 1
+        self._next = at
+        self.overruns += overruns
+
     def __len__(self) -> int:
         return self.histogram.count
 

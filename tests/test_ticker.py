@@ -84,3 +84,18 @@ def test_lateness_memory_is_flat_however_many_events():
     assert len(stats.histogram.counts) == len(Lateness(1).histogram.counts)
     assert len(stats._recent) == 1000 and stats.histogram.count == 200_000
     assert sys.getsizeof(stats.histogram.counts) < 100_000
+
+
+def test_lateness_of_a_batch_is_the_lateness_of_its_events_one_by_one():
+    import random
+
+    rng = random.Random(7)
+    one, batch = Lateness(period_ns=1_000_000, recent=100), Lateness(period_ns=1_000_000, recent=100)
+    values = [rng.choice((-5, 0, 999_999, 1_000_000, rng.randrange(3_000_000))) for _ in range(1234)]
+    for v in values:
+        one.add(v)
+    for start in range(0, len(values), 16):  # a compiled loop's batches
+        batch.add_many(values[start:start + 16])
+    assert batch.overruns == one.overruns > 0 and batch.recent_p99_us() == one.recent_p99_us()
+    assert batch.summary_us() == one.summary_us() and batch.histogram.counts == one.histogram.counts
+    assert batch.histogram.negative == one.histogram.negative > 0
