@@ -13,6 +13,9 @@ import struct
 
 import numpy as np
 
+from common.codec import Reason
+from common.endpoint import Status
+
 CLOCKS = {"monotonic": 1, "wall": 0}
 """CLOCK_MONOTONIC (time.monotonic_ns) and CLOCK_REALTIME (time.time_ns)."""
 MAX_DATAGRAM = 2048
@@ -28,8 +31,17 @@ BATCH_DATAGRAMS = 1024
 BATCH_END, SIDE, PYTHON = 0, 1, 2
 """Why a loop returned: the batch is done, a side input waits (the operator, netem's live control),
 or a datagram needs the core's rules."""
+STATUSES = (Status.OK.value, Status.DUPLICATE.value, Status.IMPLAUSIBLE.value, Status.NOT_FRESH.value,
+            *(r.value for r in Reason), Status.WRONG_KIND.value, Status.OLD_SESSION.value,
+            Status.LIVE_SESSION.value, Status.PENDING.value, Status.TOO_OLD.value)
+"""Every status an arrival can have, as the compiled engines number them (the virtual-time kernel
+uses the first ones: telemu/compiled_kernel.py)."""
 ARRIVAL, RELEASE = 0, 1
 """netem's events: a datagram read, a release time (netem/compiled_loop.py)."""
+ROW_FLOATS = 9
+"""The most floats a row has (the slave's)."""
+A_TICK, A_AT, A_LENGTH, A_STATUS, A_SEQ, A_SESSION, A_DELAY, A_SIZE = range(8)
+"""The columns of Batch.arrival_meta."""
 # Counts, one int64 array per batch: what the loop read or logged since the driver last took them.
 C_FOREIGN, C_SEND_ERRORS, C_RECV_ERRORS, C_ARRIVALS, C_SIZE = 0, 1, 2, 3, 4
 C_EVENTS = C_ARRIVALS
@@ -56,24 +68,22 @@ class Batch:
     def __init__(self, capacity: int = BATCH_DATAGRAMS, ticks: int = BATCH_TICKS):
         self.capacity = capacity
         self.arrivals = views(np.zeros((capacity, MAX_DATAGRAM // 8)))
-        self.arrival_meta = np.zeros((capacity, 3), np.int64)
-        """Per datagram: the tick it was read before, the time it was read (ns since the epoch), its length."""
+        self.arrival_meta = np.zeros((capacity, A_SIZE), np.int64)
+        """Per datagram: the tick it was read before, the time it was read (ns since the epoch), its
+        length, and its Arrival's status (a STATUSES index), seq (a u64's bits), session and delay."""
         self.sent = views(np.zeros((ticks, 1408 // 8)))
         self.tick_meta = np.zeros((ticks, 3), np.int64)
         """Per tick of the batch: lateness (ns), the tick's time (ns since the epoch), the sent length."""
+        self.rows = np.zeros((ticks, ROW_FLOATS))
+        """Per tick: its row's floats, in its record's order (MasterRow's t..u, omega_fb; SlaveRow's t..load, u_arm)."""
+        self.row_ints = np.zeros((ticks, 4), np.int64)
+        """Per tick: its row's state (0 RUNNING, 1 DEGRADED, 2 SAFE_HOLD), the seq played, occupancy, underruns."""
         self.counts = np.zeros(C_SIZE, np.int64)
         self.scratch = np.zeros(8, np.int64)
         """Two timespecs, a socklen_t and a peeked byte."""
         self.address = np.zeros(16, np.uint8)
         """The sockaddr a datagram came from."""
 
-    def arrival(self, i: int) -> tuple[int, int, bytes]:
-        tick, at, n = self.arrival_meta[i]
-        return int(tick), int(at), self.arrivals[0][i, :n].tobytes()
-
-    def sent_datagram(self, j: int) -> bytes:
-        return self.sent[0][j, :self.tick_meta[j, 2]].tobytes()
-
     def as_tuple(self) -> tuple:
         return (self.arrivals, self.arrival_meta, self.sent, self.tick_meta, self.counts, self.scratch,
-                self.address)
+                self.address, self.rows, self.row_ints)

@@ -50,6 +50,20 @@ def receiver(cells: int, width: int, fixed: bool) -> tuple:
 
 
 @numba.njit(cache=True)
+def reset(rx, fixed):
+    """DelayRegulator.reset: forget every sample (a new sender session); the counts go on. The
+    state is then receiver()'s, but for the counts and R_ADOPTED."""
+    ri, cell_seq, cell_value, own_arrived, packet_seen, missed, held = rx
+    cell_seq[:] = EMPTY
+    cell_value[:] = 0.0  # both receivers' initial value
+    own_arrived[:] = EMPTY
+    packet_seen[:] = EMPTY
+    held[:] = 0.0
+    ri[R_KNOWN], ri[R_NEXT], ri[R_STARTED], ri[R_LOWEST], ri[R_LOWEST_SET] = -1, 0, 1 if fixed else 0, 0, 0
+    ri[R_OCC], ri[R_MISSED_N] = 0, 0
+
+
+@numba.njit(cache=True)
 def saturate(u, limit):
     return limit if u > limit else -limit if u < -limit else u
 

@@ -18,9 +18,10 @@ import numba
 import numpy as np
 from numba import types
 
-from common.compiled_batch import (BATCH_END, C_ARRIVALS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, DRAIN_LIMIT,
-                                   MAX_DATAGRAM, PYTHON, SIDE)
-from common.compiled_wire import CONTROL, FEEDBACK, PYTHON as LEAVE_TO_PYTHON, accept, encode
+from common.compiled_batch import (A_AT, A_LENGTH, A_TICK, BATCH_END, C_ARRIVALS, C_FOREIGN, C_RECV_ERRORS,
+                                   C_SEND_ERRORS, DRAIN_LIMIT, MAX_DATAGRAM, SIDE)
+from common.compiled_core import R_OCC, R_UNDERRUNS
+from common.compiled_wire import CONTROL, FEEDBACK, accept, encode
 
 # libc's symbols, resolved by name when numba links (so the loops can be cached); pointers are
 # passed as intp, as the C ABI passes them.
@@ -80,30 +81,29 @@ def readable(fd, scratch):
 
 
 @numba.njit(cache=True)
-def drain(fd, peer, clock, t0, tick, batch, kind, limits, fresh_ns, takeover_ns, session, rx):
+def drain(fd, peer, clock, t0, tick, batch, wire, rx):
     """Read what waits on fd from `peer` (at most DRAIN_LIMIT, and what the batch holds), each
-    into the batch and through `accept`; True if one needs the cores (the loop must return)."""
-    arrivals, meta, _, _, counts, scratch, addr = batch
+    into the batch and through `accept`."""
+    kind, limits, fresh_ns, takeover_ns, session, _, fixed = wire
+    arrivals, meta, counts, scratch, addr = batch[0], batch[1], batch[4], batch[5], batch[6]
     u8, u32, i64, f64 = arrivals
     for _ in range(DRAIN_LIMIT):
         i = counts[C_ARRIVALS]
         if i == len(meta):
-            return False
+            return
         scratch[6] = 16
         n = _recvfrom(fd, u8[i].ctypes.data, MAX_DATAGRAM, MSG_DONTWAIT, addr.ctypes.data, scratch[6:].ctypes.data)
         if n < 0:
             count_read_error(counts)
-            return False
+            return
         if not same_peer(addr, peer):
             counts[C_FOREIGN] += 1
             continue
         at = now_ns(clock, scratch) - t0
-        meta[i, 0], meta[i, 1], meta[i, 2] = tick, at, n
+        meta[i, A_TICK], meta[i, A_AT], meta[i, A_LENGTH] = tick, at, n
         counts[C_ARRIVALS] = i + 1
-        buf = (u8[i], u32[i], i64[i], f64[i])
-        if accept(buf, n, at, kind, limits, fresh_ns, takeover_ns, session, rx) == LEAVE_TO_PYTHON:
-            return True
-    return False
+        accept((u8[i], u32[i], i64[i], f64[i]), n, at, kind, limits, fresh_ns, takeover_ns, session, rx, fixed,
+               meta[i])
 
 
 @numba.njit(cache=True)
@@ -126,13 +126,11 @@ def same_peer(address, peer):
 @numba.njit(cache=True)
 def begin_tick(k, phase, late, io, batch, wire, rx):
     """Wait for tick k and read what waits, unless `phase` is 1 (done already, `late` ns late);
-    (its lateness, PYTHON or SIDE if the loop must return first, else BATCH_END)."""
+    (its lateness, SIDE if the loop must return first, else BATCH_END)."""
     fd, peer, side_fd, clock, t0, period = io
-    kind, limits, fresh_ns, takeover_ns, session, _ = wire
     if phase == 0:
         late = wait_until(clock, t0 + k * period, batch[5])
-        if drain(fd, peer, clock, t0, k, batch, kind, limits, fresh_ns, takeover_ns, session, rx):
-            return late, PYTHON
+        drain(fd, peer, clock, t0, k, batch, wire, rx)
         if side_fd >= 0 and readable(side_fd, batch[5]):
             return late, SIDE
     return late, BATCH_END
@@ -150,6 +148,12 @@ def end_tick(k, j, late, now, io, batch, wire, history):
     send(fd, peer, batch, j, n)
     tick_meta[j, 0], tick_meta[j, 1], tick_meta[j, 2] = late, now, n
     return counts[C_ARRIVALS] + DRAIN_LIMIT > len(batch[1])
+
+
+@numba.njit(cache=True)
+def note_row(row_ints, state, played, ri):
+    """A row's integers: the state, the seq played (-1 if held), the regulator's occupancy and underruns."""
+    row_ints[0], row_ints[1], row_ints[2], row_ints[3] = state, played, ri[R_OCC], ri[R_UNDERRUNS]
 
 
 @numba.njit(cache=True)

@@ -1,19 +1,19 @@
 """The wire's common path, compiled by numba: encode a datagram, and decide what an arriving one does.
 
-This is common/codec.py and the Inbox of common/endpoint.py for the case a
-compiled real-time loop handles (docs/realtime.md): no key, a fixed or
-threshold regulator, one sender session. A datagram lives in one 8-byte
-aligned buffer seen four ways (u8, u32, i64, f64), so each header field is
-one indexed load: version, kind, flags and count are bytes 0-3, the session
-u32[1], seq i64[1], send_time_ns i64[2], the samples f64[3:], and the CRC
-the u32 after them (docs/protocol.md).
+This is common/codec.py and the Inbox of common/endpoint.py for what a
+compiled real-time loop runs (docs/realtime.md): no key, a fixed or
+threshold regulator. A datagram lives in one 8-byte aligned buffer seen
+four ways (u8, u32, i64, f64), so each header field is one indexed load:
+version, kind, flags and count are bytes 0-3, the session u32[1], seq
+i64[1], send_time_ns i64[2], the samples f64[3:], and the CRC the u32
+after them (docs/protocol.md).
 
-`accept` says ACCEPTED (and stores the samples, as Inbox.receive would),
-REJECTED (the cores would refuse it and change nothing but a count), or
-PYTHON: a case only the cores decide (a sender session replacing another,
-a sequence id beyond 2^63). The cores see every datagram anyway: the
-driver hands each one to them after the tick, and checks that they sent
-what the loop sent.
+`accept` decides as Inbox.receive does, check for check and in the same
+order: the codec's reason, or the Inbox's status (the sessions' rules
+included: a new sender after a silence, the retired sessions), storing the
+samples when it is "ok" or "dup"; and it writes the Arrival the core would
+log. tests/test_compiled_loop.py holds it to the Inbox on every kind of
+datagram an attacker or a network could produce.
 """
 
 from __future__ import annotations
@@ -23,17 +23,41 @@ import math
 import numba
 import numpy as np
 
-from common.compiled_core import store
+from common.codec import Reason
+from common.compiled_batch import A_DELAY, A_SEQ, A_SESSION, A_STATUS, STATUSES
+from common.compiled_core import R_DUP, reset, store
+from common.endpoint import TAKEOVER_DATAGRAMS, Status
 
-ACCEPTED, REJECTED, PYTHON = 0, 1, 2
 VERSION, FLAG_TAG, FLAG_SCHEDULE, KNOWN_FLAGS = 2, 0x02, 0x04, 0x06
 HEADER_BYTES, MAX_SAMPLES, MAX_DATAGRAM_BYTES, TAG_BYTES, SCHEDULE_BYTES = 24, 32, 1400, 16, 16
 CONTROL, FEEDBACK = 1, 2
 """common/codec.py's Kind."""
 WIDTH = (0, 1, 2)
 """Floats per sample, by kind."""
-# Session state, one int64 array per receiver.
-S_ADOPTED, S_PEER, S_LAST_ACCEPTED = 0, 1, 2
+OK, DUP, IMPLAUSIBLE, NOT_FRESH, WRONG_KIND, OLD_SESSION, LIVE_SESSION, PENDING = (
+    STATUSES.index(s.value) for s in (Status.OK, Status.DUPLICATE, Status.IMPLAUSIBLE, Status.NOT_FRESH,
+                                      Status.WRONG_KIND, Status.OLD_SESSION, Status.LIVE_SESSION, Status.PENDING))
+OVERSIZE, TRUNCATED, BAD_VERSION, BAD_KIND, BAD_FLAGS, BAD_COUNT, BAD_LENGTH, BAD_CRC, NON_FINITE = (
+    STATUSES.index(r.value) for r in (Reason.OVERSIZE, Reason.TRUNCATED, Reason.BAD_VERSION, Reason.BAD_KIND,
+                                      Reason.BAD_FLAGS, Reason.BAD_COUNT, Reason.BAD_LENGTH, Reason.BAD_CRC,
+                                      Reason.NON_FINITE))
+RETIRED = 16
+"""Sessions a receiver remembers as retired (the Inbox's deque)."""
+# A receiver's session state, one int64 array (the Inbox's fields): the peer, when it was last
+# accepted, the candidate replacing it after a silence, resyncs, the last delay, the retired
+# sessions (a ring), and the datagrams by status.
+(S_ADOPTED, S_PEER, S_LAST_ACCEPTED, S_CANDIDATE, S_CANDIDATE_SEQ, S_CANDIDATE_COUNT, S_RESYNCS, S_LAST_DELAY,
+ S_RETIRED_N) = range(9)
+S_RETIRED = 9
+S_COUNTS = S_RETIRED + RETIRED
+S_SIZE = S_COUNTS + len(STATUSES)
+
+
+def session_state() -> np.ndarray:
+    """A receiver's session state before any datagram."""
+    session = np.zeros(S_SIZE, np.int64)
+    session[S_CANDIDATE] = -1
+    return session
 
 
 def _crc_table() -> np.ndarray:
@@ -78,44 +102,106 @@ def encode(buf, kind, session, seq, send_time_ns, history, k):
 
 
 @numba.njit(cache=True)
-def accept(buf, n, now_ns, kind, limits, fresh_ns, takeover_ns, session, rx):
-    """What Inbox.receive does with the n-byte datagram in buf, arriving at now_ns:
-    ACCEPTED (stored into the regulator rx), REJECTED or PYTHON (see the module's docstring)."""
-    u8, u32, i64, f64 = buf
-    if n > MAX_DATAGRAM_BYTES or n < HEADER_BYTES + 4:
-        return REJECTED
-    version, got, flags, count = np.int64(u8[0]), np.int64(u8[1]), np.int64(u8[2]), np.int64(u8[3])
-    if version != VERSION or got < 1 or got > 2 or flags & ~KNOWN_FLAGS or count < 1 or count > MAX_SAMPLES:
-        return REJECTED
-    n_values = count * WIDTH[got]
+def decode_reason(u8, u32, f64, n):
+    """codec.decode's verdict on the n-byte datagram in (u8, u32, f64) without a key: its Reason's
+    STATUSES index, or -1 if it decodes."""
+    if n > MAX_DATAGRAM_BYTES:
+        return OVERSIZE
+    if n < HEADER_BYTES + 4:
+        return TRUNCATED
+    version, kind, flags, count = np.int64(u8[0]), np.int64(u8[1]), np.int64(u8[2]), np.int64(u8[3])
+    if version != VERSION:
+        return BAD_VERSION
+    if kind < 1 or kind > 2:
+        return BAD_KIND
+    if flags & ~KNOWN_FLAGS:
+        return BAD_FLAGS
+    if count < 1 or count > MAX_SAMPLES:
+        return BAD_COUNT
+    n_values = count * WIDTH[kind]
     crc_at = HEADER_BYTES + 8 * n_values + (SCHEDULE_BYTES if flags & FLAG_SCHEDULE else 0)
-    if n != crc_at + 4 + (TAG_BYTES if flags & FLAG_TAG else 0) or u32[crc_at // 4] != crc32(u8, crc_at):
-        return REJECTED  # without a key a tag is not checked, as codec.decode does
+    if n != crc_at + 4 + (TAG_BYTES if flags & FLAG_TAG else 0):
+        return BAD_LENGTH
+    if u32[crc_at // 4] != crc32(u8, crc_at):
+        return BAD_CRC  # without a key a tag is not checked, as codec.decode does
     for i in range(n_values):
         if not math.isfinite(f64[3 + i]):
-            return REJECTED
-    if got != kind or flags & FLAG_SCHEDULE:  # wrong kind; a schedule block is implausible here
-        return REJECTED
+            return NON_FINITE
+    return -1
+
+
+@numba.njit(cache=True)
+def accept(buf, n, now_ns, kind, limits, fresh_ns, takeover_ns, session, rx, fixed, record):
+    """Inbox.receive of the n-byte datagram in buf, arriving at now_ns: its status (a STATUSES
+    index), counted in `session`; "ok" and "dup" store the samples into the regulator rx. The
+    Arrival's status, seq, session and delay go into `record` (a row of Batch.arrival_meta)."""
+    u8, u32, i64, f64 = buf
+    status = decode_reason(u8, u32, f64, n)
+    if status >= 0:
+        record[A_SEQ] = i64[1] if n >= HEADER_BYTES else -1  # codec.peek_seq
+        record[A_SESSION] = -1
+    else:
+        sender, seq = np.int64(u32[1]), i64[1]
+        record[A_SEQ], record[A_SESSION] = seq, sender
+        status = _judge(u8, f64, sender, seq, i64[2], now_ns, kind, limits, fresh_ns, takeover_ns, session, rx,
+                        fixed)
+    record[A_STATUS] = status
+    record[A_DELAY] = now_ns - i64[2] if status == OK or status == DUP else 0
+    if status == OK or status == DUP:
+        session[S_LAST_ACCEPTED] = now_ns
+        session[S_LAST_DELAY] = record[A_DELAY]
+    session[S_COUNTS + status] += 1
+    return status
+
+
+@numba.njit(cache=True)
+def _judge(u8, f64, sender, seq, sent_at, now_ns, kind, limits, fresh_ns, takeover_ns, session, rx, fixed):
+    """The Inbox's checks of a datagram the codec decoded: kind, plausibility, session; then store."""
+    got, count = np.int64(u8[1]), np.int64(u8[3])
+    if got != kind:
+        return WRONG_KIND
+    if seq < 0 or np.int64(u8[2]) & FLAG_SCHEDULE:  # beyond MAX_SEQ; a schedule block where none belongs
+        return IMPLAUSIBLE
     width = WIDTH[kind]
     for component in range(width):
         limit = limits[component]
         for i in range(count):
             v = f64[3 + i * width + component]
             if not (-limit <= v <= limit):
-                return REJECTED
-    sender, seq, sent_at = np.int64(u32[1]), i64[1], i64[2]
-    if seq < 0:
-        return PYTHON  # a u64 beyond int64: the cores' arithmetic, not ours
+                return IMPLAUSIBLE
     if session[S_ADOPTED] == 0 or sender != session[S_PEER]:
-        if sent_at < now_ns - fresh_ns or sent_at > now_ns + fresh_ns:
-            return REJECTED  # not fresh (written so that no int64 can overflow)
-        if session[S_ADOPTED] == 0:
-            session[S_ADOPTED], session[S_PEER] = 1, sender
-        elif now_ns - session[S_LAST_ACCEPTED] < takeover_ns:
-            return REJECTED  # another session while this one is alive
-        else:
-            return PYTHON  # a takeover: the cores' candidate rules
+        verdict = _new_session(sender, seq, sent_at, now_ns, fresh_ns, takeover_ns, session, rx, fixed)
+        if verdict >= 0:
+            return verdict
     ri, cell_seq, cell_value, own, seen, missed, held = rx
-    store(ri, cell_seq, cell_value, own, seen, missed, f64[3:3 + n_values].reshape((count, width)), seq, count)
-    session[S_LAST_ACCEPTED] = now_ns
-    return ACCEPTED
+    before = ri[R_DUP]
+    store(ri, cell_seq, cell_value, own, seen, missed, f64[3:3 + count * width].reshape((count, width)), seq, count)
+    return DUP if ri[R_DUP] != before else OK
+
+
+@numba.njit(cache=True)
+def _new_session(sender, seq, sent_at, now_ns, fresh_ns, takeover_ns, session, rx, fixed):
+    """Inbox._new_session: adopt the sender's session (-1), or say why not (docs/security.md: sessions)."""
+    for i in range(min(session[S_RETIRED_N], RETIRED)):
+        if session[S_RETIRED + i] == sender:
+            return OLD_SESSION  # a straggler from a sender that has since restarted
+    if sent_at < now_ns - fresh_ns or sent_at > now_ns + fresh_ns:
+        return NOT_FRESH  # written so that no int64 can overflow
+    if session[S_ADOPTED] == 1:
+        if now_ns - session[S_LAST_ACCEPTED] < takeover_ns:
+            return LIVE_SESSION
+        # The current sender has gone silent: a new one must show itself in order.
+        if sender != session[S_CANDIDATE]:
+            session[S_CANDIDATE], session[S_CANDIDATE_SEQ], session[S_CANDIDATE_COUNT] = sender, seq, 1
+        elif seq > session[S_CANDIDATE_SEQ]:
+            session[S_CANDIDATE_SEQ] = seq
+            session[S_CANDIDATE_COUNT] += 1
+        if session[S_CANDIDATE_COUNT] < TAKEOVER_DATAGRAMS:
+            return PENDING
+        # A new sender process: its samples are a new stream.
+        session[S_RETIRED + session[S_RETIRED_N] % RETIRED] = session[S_PEER]
+        session[S_RETIRED_N] += 1
+        reset(rx, fixed)
+        session[S_RESYNCS] += 1
+    session[S_ADOPTED], session[S_PEER], session[S_CANDIDATE] = 1, sender, -1
+    return -1

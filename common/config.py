@@ -45,10 +45,11 @@ class RunConfig:
     file_format: Literal["csv", "parquet"] = "csv"
     """The per-tick and per-packet run files: "csv", or "parquet" (compressed and typed; needs the
     parquet extra; docs/recording.md)."""
-    loop: Literal["auto", "python"] = "auto"
-    """Real time: "auto" runs master and slave on their compiled loops where they can (numba, no
-    key, a built-in controller; docs/realtime.md), checked tick by tick against the cores;
-    "python" always runs the cores' Python loop."""
+    loop: Literal["auto", "checked", "python"] = "auto"
+    """Real time: "auto" runs each process on its compiled loop where it can (numba, no key, a
+    built-in controller; docs/realtime.md), writing its own records; "checked" also hands every
+    batch to the cores, which must write the same rows and send the same datagrams (for tests and
+    doubts: it costs the cores' CPU); "python" always runs the cores' Python loop."""
 
     def check(self) -> None:
         require(0 < self.duration_s <= MAX_DURATION_S, "duration_s",

@@ -38,7 +38,8 @@ class Status(enum.StrEnum):
     """A sequence id this session had already delivered (a netem copy, or a replay)."""
     WRONG_KIND = "wrong_kind"
     IMPLAUSIBLE = "implausible"
-    """A sample outside the configured physical range (plant.i_max_A, max_angle_rad, max_speed_rad_s)."""
+    """A sample outside the configured physical range (plant.i_max_A, max_angle_rad, max_speed_rad_s),
+    a sequence id beyond MAX_SEQ, or a schedule block where none belongs (or out of range)."""
     OLD_SESSION = "old_session"
     """From a sender session this receiver has retired."""
     NOT_FRESH = "not_fresh"
@@ -55,6 +56,10 @@ DELIVERED = frozenset({Status.OK.value, Status.DUPLICATE.value})
 """The statuses of datagrams that reached the regulator, which replay delivers again."""
 TAKEOVER_DATAGRAMS = 8
 """Without a key, a new session replaces a silent one after this many in-order datagrams."""
+MAX_SEQ = 2**63 - 1
+"""The largest plausible sequence id. It counts the sender's ticks, and 2^63 of them at 1 kHz take
+292 million years: a larger one is forged, and refusing it keeps every id an int64 (the compiled
+loops' arithmetic, docs/realtime.md)."""
 
 
 class Arrival(NamedTuple):
@@ -159,7 +164,7 @@ class Inbox:
             return self._refuse(Arrival(tick, codec.peek_seq(data), -1, d.reason.value, 0))
         if d.kind != self.kind:
             return self._refuse(Arrival(tick, d.seq, d.session, Status.WRONG_KIND, 0))
-        if not self._plausible(d.samples) or not self._schedule_valid(d.schedule, tick):
+        if d.seq > MAX_SEQ or not self._plausible(d.samples) or not self._schedule_valid(d.schedule, tick):
             return self._refuse(Arrival(tick, d.seq, d.session, Status.IMPLAUSIBLE, 0))
         if d.session != self.peer_session:
             verdict = self._new_session(d, now_ns)

@@ -24,8 +24,8 @@ from pathlib import Path
 from typing import Any, Callable, Protocol
 
 from common import recording as rec
-from common.compiled_batch import (BATCH_END, BATCH_TICKS, C_ARRIVALS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS,
-                                   PYTHON, SIDE)
+from common.compiled_batch import (A_LENGTH, BATCH_TICKS, C_ARRIVALS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS,
+                                   SIDE)
 from common.compiled_side import LoopReport, load_before_epoch
 from common.config import LoopTiming
 from common.endpoint import Arrival, Endpoint
@@ -73,19 +73,20 @@ class Wiring:
 
 
 async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
-                telemetry_phase: Callable[[], int] = lambda: 0, fast: "FastLoop | str | None" = None) -> int:
+                telemetry_phase: Callable[[], int] = lambda: 0, fast: "FastLoop | str | None" = None,
+                checked: bool = False) -> int:
     """Tick `core` in real time until the duration ends or a signal arrives; the exit status.
 
     Telemetry goes out on ticks k with (k - telemetry_phase()) % every == 0, so the
     launcher can pair the slave's tick k with the master's tick k - L_c, even while
     the adaptive regulator moves L_c.
 
-    With `fast`, a compiled loop (common/compiled_side.py), the ticks run compiled in
-    batches and each batch is then handed to the core, datagram by datagram and tick
-    by tick, as the Python loop would: the core writes every row, and the datagram it
-    sends must equal the one the compiled loop sent. If not, or if a datagram needs
-    the core's own rules, the run goes on in the Python loop (docs/realtime.md).
-    A string instead says why the Python loop runs.
+    With `fast`, a compiled loop (common/compiled_records.py), the ticks run compiled in
+    batches, and the loop writes its own rows and arrivals, telemetry and stats, as the core
+    would have (docs/realtime.md). `checked` also hands each batch to the core, datagram by
+    datagram and tick by tick, as the Python loop would: the core writes every row, and its rows,
+    arrivals and datagrams must equal the loop's; if not, the run goes on in the Python loop.
+    A string instead of a loop says why the Python loop runs.
     """
     name = core.name
     shutdown = Shutdown(wire.parent_pid)
@@ -128,7 +129,7 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
         rows.maybe_flush(now_s)
         arrivals.maybe_flush(now_s)
         telemetry.send({"p": name, "k": k, "t": now_s, "late_p99_us": lateness.recent_p99_us(),
-                        "overruns": lateness.overruns, **core.telemetry()})
+                        "overruns": lateness.overruns, **(fast if loop.compiled and not checked else core).telemetry()})
 
     def python_tick(k: int, late: int) -> None:
         """Tick k in Python, once it has waited and its datagrams are in."""
@@ -141,19 +142,19 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
             counts["send_errors"] += 1
         finish(k, row, late)
 
-    def hand_over(start: int, reached: int) -> bool:
-        """Give the core the compiled loop's batch of ticks start..reached-1 (and the datagrams read
-        before tick `reached`); False if the core sent a different datagram.
+    def take_records(start: int, reached: int) -> None:
+        """Write the compiled loop's batch of ticks start..reached-1, as the core would have."""
+        arrivals.write_many(fast.arrival_records())
+        rows.write_many(fast.row_records(start, reached))
+        after_batch(start, reached)
 
-        What `finish` does tick by tick is done here once a batch, with the same result: the rows
-        written together, the lateness added in order, and the telemetry of the batch's last tick,
-        the only one that can be due (the driver ends each batch there)."""
-        nonlocal started_wall, started_cpu
-        if started_wall is None:
-            started_wall, started_cpu = time.monotonic(), time.process_time()
+    def hand_over(start: int, reached: int) -> bool:
+        """run.loop = "checked": give the core the compiled loop's batch of ticks start..reached-1
+        (and the datagrams read before tick `reached`); False if the core logged an arrival, wrote
+        a row, sent a datagram or has telemetry other than the loop's."""
         batch = fast.batch
         held = int(batch.counts[C_ARRIVALS])
-        read = batch.arrival_meta[:held].tolist()  # [the tick each datagram came before, when, length]
+        read = batch.arrival_meta[:held, :A_LENGTH + 1].tolist()  # the tick each came before, when, length
         received = batch.arrivals[0][:held].tobytes()
         ticks = batch.tick_meta[:reached - start].tolist()  # [lateness, when, sent length]
         sent = batch.sent[0][:reached - start].tobytes()
@@ -172,13 +173,27 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
             j = k - start
             late, now, size = ticks[j]
             datagram, row = tick(k, now)
-            if same and datagram != sent[j * sent_width:j * sent_width + size]:
-                same = False
-                loop.mismatches += 1  # one a batch: the loop ends with it
+            same = same and datagram == sent[j * sent_width:j * sent_width + size]
             done.append(row + (late / 1e3,))
+        same = same and identical(arrived, fast.arrival_records()) and identical(done, fast.row_records(start, reached))
+        if same and reached > start and (reached - 1 - telemetry_phase()) % every == 0:
+            same = fast.telemetry() == core.telemetry()
+        if not same:
+            loop.mismatches += 1  # one a batch: the loop ends with it
         arrivals.write_many(arrived)
         rows.write_many(done)
-        lateness.add_many([t[0] for t in ticks])
+        after_batch(start, reached)
+        return same
+
+    def after_batch(start: int, reached: int) -> None:
+        """What `finish` does tick by tick, done once a batch with the same result: the lateness
+        added in order, and the telemetry of the batch's last tick, the only one that can be due
+        (a batch ends there)."""
+        nonlocal started_wall, started_cpu
+        if started_wall is None:
+            started_wall, started_cpu = time.monotonic(), time.process_time()
+        batch = fast.batch
+        lateness.add_many(batch.tick_meta[:reached - start, 0].tolist())
         if reached > start:
             last = reached - 1
             if (last - telemetry_phase()) % every == 0:
@@ -188,7 +203,6 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
         for key, index in (("foreign", C_FOREIGN), ("send_errors", C_SEND_ERRORS), ("recv_errors", C_RECV_ERRORS)):
             counts[key] += int(batch.counts[index])
         batch.counts[:] = 0
-        return same
 
     telemetry.send({"p": name, "event": "ready", "pid": os.getpid()})
     k = phase = late = 0
@@ -196,25 +210,25 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
     try:
         while k < n_ticks and not shutdown.requested:
             if loop.compiled:
-                # A batch ends at a telemetry tick, so the dashboard hears from the core on time.
+                # A batch ends at a telemetry tick, so the dashboard hears from the loop on time.
                 to_telemetry = (telemetry_phase() - k) % every
                 k_end = min(n_ticks, k + min(batch_ticks, to_telemetry + 1))
                 start = k
                 k, why, late = fast.run(k, k_end, phase, late)
-                same = hand_over(start, k)
                 phase = 0
-                if not same:
-                    loop.fall_back(k, "the core sent a different datagram than the compiled loop")
-                elif why == SIDE:
-                    for side in wire.side:
-                        side.poll()
-                    phase = 1  # tick k has waited and read: the loop goes on with its tick
-                elif why == PYTHON:
-                    loop.fall_back(k, "a datagram needs the core's session rules")
-                if not loop.compiled and why != BATCH_END:
-                    drain()
-                    python_tick(k, late)
-                    k += 1
+                if not checked:
+                    take_records(start, k)
+                elif not hand_over(start, k):
+                    loop.fall_back(k, "the core logged, wrote or sent something other than the compiled loop")
+                if why == SIDE:  # tick k has waited and read
+                    if loop.compiled:
+                        for side in wire.side:
+                            side.poll()
+                        phase = 1  # the loop goes on with its tick
+                    else:
+                        drain()
+                        python_tick(k, late)
+                        k += 1
                 await asyncio.sleep(0)  # signals and the loop's own callbacks
                 continue
             # Arrivals wait in the socket and are all handed in just before the tick's
@@ -237,12 +251,15 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
         side_counts: dict[str, int] = {}
         for side in wire.side:
             side_counts.update(side.stats())
+        if checked and loop.compiled and fast.stats() != core.stats():
+            loop.mismatches += 1
         stats = {
-            **core.stats(), "name": name, "ticks": k, "rows": rows.rows,
+            **(core if checked or not loop.started else fast).stats(), "name": name, "ticks": k, "rows": rows.rows,
             "stopped_by": "failure" if failure else shutdown.reason or "duration", "failure": failure,
             "epoch_ns": t0, "clock": wire.clock_name, "lateness_us": lateness.summary_us(),
             "overruns": lateness.overruns, "cpu_s": cpu, "wall_s": wall, **counts, **side_counts,
-            "loop": loop.stats(("compiled_ticks", fast.ticks if loop.started else 0), "fallback_tick"),
+            "loop": {**loop.stats(("compiled_ticks", fast.ticks if loop.started else 0), "fallback_tick"),
+                     "checked": checked},
         }
         try:
             rec.write_json(wire.out / f"{name}_stats.json", stats)
@@ -258,13 +275,27 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
     return EXIT_FAILED if failure else EXIT_OK
 
 
+def identical(ours: list[tuple], theirs: list[tuple]) -> bool:
+    """Equal records that a run file writes alike: 0 and 0.0 are equal, but not in a CSV."""
+    return ours == theirs and all([type(v) is float for v in a] == [type(v) is float for v in b]
+                                  for a, b in zip(ours, theirs))
+
+
 class FastLoop(Protocol):
-    """A compiled loop (common/compiled_side.py), as the driver sees it."""
+    """A compiled loop (common/compiled_records.py), as the driver sees it."""
 
     batch: Any
     ticks: int
 
     def run(self, k: int, k_end: int, phase: int, late: int) -> tuple[int, int, int]: ...
+
+    def arrival_records(self) -> list[tuple]: ...
+
+    def row_records(self, start: int, reached: int) -> list[tuple]: ...
+
+    def telemetry(self) -> dict[str, Any]: ...
+
+    def stats(self) -> dict[str, Any]: ...
 
 
 def endpoint_arguments(prog: str, description: str) -> argparse.ArgumentParser:
@@ -299,7 +330,8 @@ def launch_endpoint(prog: str, args: argparse.Namespace, make_core: MakeCore,
                     args.parent_pid, side, started.file_format)
     fast = fast_loop(make_fast, core, started, dict(sock=sock, peer=peer, side=side[0].sock if side else None,
                                                       clock=args.clock, t0=started.t0, period_ns=timing.T_ns))
-    return run(drive(core, wiring, timing.ticks, timing.T_ns, lambda: telemetry_phase(core), fast))
+    return run(drive(core, wiring, timing.ticks, timing.T_ns, lambda: telemetry_phase(core), fast,
+                     checked=started.loop == "checked"))
 
 
 def fast_loop(make_fast: MakeFast | None, core: Endpoint, started: Any, io: dict[str, Any]) -> "FastLoop | str":

@@ -10,19 +10,23 @@ sent, byte for byte, what the loop sent. `compiled_master` builds it.
 from __future__ import annotations
 
 import socket
+from typing import Any
 
 import numba
 import numpy as np
 
 from common.codec import Kind
 from common.compiled_core import receiver
+from common.compiled_wire import session_state
 from common.compiled_batch import BATCH_END, BATCH_TICKS
-from common.compiled_io import begin_tick, end_tick, now_ns
-from common.compiled_side import CompiledSide, unsupported
+from common.compiled_io import begin_tick, end_tick, note_row, now_ns
+from common.compiled_records import STATES, CompiledEndpoint
+from common.compiled_side import unsupported
 from common.endpoint import watchdog_ticks
 from master.compiled import CONFIGURATIONS, controller_params, master_tick, new_state
 from master.config import MasterSetup
-from master.core import MasterCore
+from master.core import MasterCore, MasterRow
+from master.ideal import IdealLoop
 
 
 @numba.njit(cache=True)
@@ -32,7 +36,6 @@ def run_ticks(k, k_end, phase, late, io, batch, wire, rx, ctl, state, timing, r_
     with its own tick: numba caches no function that takes another as an argument."""
     delay, fixed, wd, T = timing
     start = k
-    row = np.zeros(6)
     while k < k_end:
         late, why = begin_tick(k, phase, late, io, batch, wire, rx)
         if why != BATCH_END:
@@ -40,7 +43,8 @@ def run_ticks(k, k_end, phase, late, io, batch, wire, rx, ctl, state, timing, r_
         phase = 0
         j = k - start
         now = now_ns(io[3], batch[5]) - io[4]
-        _, u = master_tick(k, T, ctl, state, rx, delay, fixed, wd, r_batch[j], row)
+        played, u = master_tick(k, T, ctl, state, rx, delay, fixed, wd, r_batch[j], batch[7][j])
+        note_row(batch[8][j], state[0][0], played, rx[0])
         history[k % 32, 0] = u
         if end_tick(k, j, late, now, io, batch, wire, history):
             return k + 1, BATCH_END, 0
@@ -48,8 +52,10 @@ def run_ticks(k, k_end, phase, late, io, batch, wire, rx, ctl, state, timing, r_
     return k, BATCH_END, 0
 
 
-class CompiledMaster(CompiledSide):
+class CompiledMaster(CompiledEndpoint):
     """The master's loop; r for each tick of a batch comes from the core, as MasterCore.tick takes it."""
+
+    side_count = "nonfinite_u"
 
     def __init__(self, core: MasterCore, setup: MasterSetup, sock: socket.socket, peer, side, clock: str,
                  t0: int, period_ns: int):
@@ -57,21 +63,46 @@ class CompiledMaster(CompiledSide):
         inbound = timing.inbound(timing.feedback_ticks)
         self.core = core
         self.r = np.zeros(BATCH_TICKS)
+        self.ideal = IdealLoop(setup) if core.tracks_ideal else None
+        """The delay-free loop the core would run for the dashboard, on the same r."""
+        self.theta_ideal: float | None = None
         ctl = controller_params(setup.master, plant, timing, core.outbox.session)
         wire = (Kind.FEEDBACK.value, np.array([plant.max_angle_rad, plant.max_speed_rad_s]), inbound.fresh_ns,
-                inbound.takeover_ns, np.zeros(3, np.int64), core.outbox.session)
+                inbound.takeover_ns, session_state(), core.outbox.session, inbound.mode == "fixed")
         loop_timing = (inbound.delay_ticks, inbound.mode == "fixed",
                        watchdog_ticks(setup.master.degraded_ms, timing.tick_ms), timing.T)
         super().__init__(run_ticks, sock, peer, side, clock, t0, period_ns,
                          (wire, receiver(inbound.cells, 2, inbound.mode == "fixed"), ctl, new_state(ctl),
-                          loop_timing, self.r, np.zeros((32, 1))))
+                          loop_timing, self.r, np.zeros((32, 1))), delay_ticks=inbound.delay_ticks)
 
     def run(self, k: int, k_end: int, phase: int, late: int) -> tuple[int, int, int]:
-        core, r = self.core, self.r
+        core, r, ideal = self.core, self.r, self.ideal
         override = core.operator_override
         for j in range(k_end - k):
             r[j] = core.reference.value((k + j) * core.T) if override is None else override
-        return super().run(k, k_end, phase, late)
+        reached, why, late = super().run(k, k_end, phase, late)
+        if ideal is not None:
+            for j in range(reached - k):
+                self.theta_ideal = ideal.step(float(r[j]))
+        return reached, why, late
+
+    def rows(self, ticks: range, floats: list, ints: list, lateness_us: list) -> list[tuple]:
+        rows = [(k, t, r, y_fb, theta_hat, u, STATES[state], omega_fb, seq, occupancy, underruns, late)
+                for k, (t, r, y_fb, theta_hat, u, omega_fb, _, _, _), (state, seq, occupancy, underruns), late
+                in zip(ticks, floats, ints, lateness_us)]
+        if rows:
+            self.core.last = MasterRow(*rows[-1][:-1])  # the operator's hold takes r from it
+        return rows
+
+    def side_telemetry(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        if self.last_row is not None:
+            _, _, r, y_fb, theta_hat, u, *_ = self.last_row
+            out.update(r=r, y_fb=y_fb, theta_hat=theta_hat, u=u)
+        if self.theta_ideal is not None:
+            out["theta_ideal"] = self.theta_ideal
+        out["operator"] = self.core.operator_override
+        return out
 
 
 def compiled_master(core: MasterCore, setup: MasterSetup, key: bytes | None, **io) -> CompiledMaster | str:

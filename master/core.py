@@ -73,6 +73,11 @@ class MasterCore(EndpointCore):
         """Also run the delay-free nominal loop on the same r, for telemetry. It never touches u."""
         self._ideal = IdealLoop(self._setup)
 
+    @property
+    def tracks_ideal(self) -> bool:
+        """Whether the delay-free loop runs beside this one (track_ideal)."""
+        return self._ideal is not None
+
     def set_operator_reference(self, r: float | None) -> None:
         """The keyboard operator sets r (rad), or hands it back to the reference with None."""
         self.operator_override = r

@@ -161,12 +161,12 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
                 counts["send_errors"] += 1
 
     def record_fates(taken: list[Fate] | None = None) -> None:
-        for fate in pair.take_fates() if taken is None else taken:
-            fates.write(fate)
-            if fate.released_ns >= 0:  # released: delivered, a copy, or corrupted
-                if fate.released_ns < fate.scheduled_ns:
-                    counts["early"] += 1
-                release_lateness.add(fate.released_ns - fate.scheduled_ns)
+        taken = pair.take_fates() if taken is None else taken
+        fates.write_many(taken)
+        # Released: delivered, a copy, or corrupted. Earlier than scheduled would be a bug.
+        late = [f.released_ns - f.scheduled_ns for f in taken if f.released_ns >= 0]
+        counts["early"] += sum(1 for x in late if x < 0)
+        release_lateness.add_many(late)
 
     def after_wake() -> None:
         nonlocal started_wall, started_cpu, next_telemetry
@@ -195,11 +195,10 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
                 pair.submit("master" if sender == 0 else "slave", arrival(i), at)
             else:
                 pair.release_due(at)
-                taken = pair.take_fates()
-                record_fates(taken)
-                decided.extend(taken)
+                decided.extend(pair.take_fates())
         if last is not None:
             pair.submit("master" if last[1] == 0 else "slave", arrival(len(events)), last[2])
+        record_fates(decided)
         same = True
         for d, direction in enumerate(DIRECTIONS):
             ours = [(*row[:5], OUTCOMES[row[5]]) for row in fast.fates(d).tolist()]

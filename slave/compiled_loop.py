@@ -3,14 +3,18 @@ with slave/compiled.py's tick, and no side input. `compiled_slave` builds it."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import numba
 import numpy as np
 
 from common.codec import Kind
 from common.compiled_core import receiver
+from common.compiled_wire import session_state
 from common.compiled_batch import BATCH_END
-from common.compiled_io import begin_tick, end_tick, now_ns
-from common.compiled_side import CompiledSide, unsupported
+from common.compiled_io import begin_tick, end_tick, note_row, now_ns
+from common.compiled_records import STATES, CompiledEndpoint
+from common.compiled_side import unsupported
 from common.endpoint import watchdog_ticks
 from slave.compiled import new_state, slave_params, slave_tick
 from slave.config import SlaveSetup
@@ -23,7 +27,6 @@ def run_ticks(k, k_end, phase, late, io, batch, wire, rx, sl, state, timing, his
     (the next tick, why, the lateness of that tick if it has begun)."""
     delay, fixed, wd, T = timing
     start = k
-    row = np.zeros(9)
     sample = np.zeros(2)
     while k < k_end:
         late, why = begin_tick(k, phase, late, io, batch, wire, rx)
@@ -32,7 +35,8 @@ def run_ticks(k, k_end, phase, late, io, batch, wire, rx, sl, state, timing, his
         phase = 0
         j = k - start
         now = now_ns(io[3], batch[5]) - io[4]
-        slave_tick(k, T, sl, state, rx, delay, fixed, wd, row, sample)
+        played = slave_tick(k, T, sl, state, rx, delay, fixed, wd, batch[7][j], sample)
+        note_row(batch[8][j], state[0][0], played, rx[0])
         history[k % 32, 0], history[k % 32, 1] = sample[0], sample[1]
         if end_tick(k, j, late, now, io, batch, wire, history):
             return k + 1, BATCH_END, 0
@@ -40,7 +44,27 @@ def run_ticks(k, k_end, phase, late, io, batch, wire, rx, sl, state, timing, his
     return k, BATCH_END, 0
 
 
-def compiled_slave(core: SlaveCore, setup: SlaveSetup, key: bytes | None, **io) -> CompiledSide | str:
+class CompiledSlave(CompiledEndpoint):
+    """The slave's loop."""
+
+    side_count = "invalid_ticks"
+
+    def rows(self, ticks: range, floats: list, ints: list, lateness_us: list) -> list[tuple]:
+        return [(k, t, u_slv, theta_m, omega_m, theta_a, omega_a, u_aux, load, STATES[state], u_arm, seq,
+                 occupancy, underruns, late)
+                for k, (t, u_slv, theta_m, omega_m, theta_a, omega_a, u_aux, load, u_arm),
+                (state, seq, occupancy, underruns), late in zip(ticks, floats, ints, lateness_us)]
+
+    def side_telemetry(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        if self.last_row is not None:
+            _, _, u_slv, theta_model, _, theta_act, _, u_aux, load, *_ = self.last_row
+            out.update(u_slv=u_slv, theta_model=theta_model, theta_act=theta_act, u_aux=u_aux, load=load)
+        out["invalid_ticks"] = int(self._ints[3])
+        return out
+
+
+def compiled_slave(core: SlaveCore, setup: SlaveSetup, key: bytes | None, **io) -> CompiledSlave | str:
     """The slave's compiled loop for this setup, or why the cores' Python loop runs instead."""
     why = unsupported(key, setup.timing.regulator.mode, io["sock"])
     if why is None and setup.slave.wave is not None:
@@ -54,9 +78,9 @@ def compiled_slave(core: SlaveCore, setup: SlaveSetup, key: bytes | None, **io) 
     timing, plant = setup.timing, setup.plant
     inbound = timing.inbound(timing.control_ticks)
     wire = (Kind.CONTROL.value, np.array([plant.i_max_A]), inbound.fresh_ns, inbound.takeover_ns,
-            np.zeros(3, np.int64), core.outbox.session)
+            session_state(), core.outbox.session, inbound.mode == "fixed")
     loop_timing = (inbound.delay_ticks, inbound.mode == "fixed",
                    watchdog_ticks(setup.slave.watchdog_ms, timing.tick_ms), timing.T)
-    return CompiledSide(run_ticks, **io,
-                        arguments=(wire, receiver(inbound.cells, 1, inbound.mode == "fixed"), sl, new_state(sl),
-                                   loop_timing, np.zeros((32, 2))))
+    return CompiledSlave(run_ticks, **io,
+                         arguments=(wire, receiver(inbound.cells, 1, inbound.mode == "fixed"), sl, new_state(sl),
+                                    loop_timing, np.zeros((32, 2))), delay_ticks=inbound.delay_ticks)

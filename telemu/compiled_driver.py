@@ -20,7 +20,8 @@ from typing import Any, Callable
 import numpy as np
 
 from common import codec
-from common.codec import Kind, Reason, Rejection
+from common.compiled_batch import STATUSES
+from common.codec import Kind, Rejection
 from common.directions import DIRECTIONS
 from common.endpoint import Arrival, Status
 from master.core import MasterRow
@@ -31,9 +32,6 @@ from telemu.config import Config
 from telemu.summary import summarize
 from telemu.virtual_driver import MemorySink, RecordsByName, sessions_for
 
-STATUSES = (Status.OK.value, Status.DUPLICATE.value, Status.IMPLAUSIBLE.value, Status.NOT_FRESH.value,
-            *(r.value for r in Reason))
-"""The kernel's arrival status codes, in order (telemu/compiled_kernel.py: OK .. FIRST_REASON)."""
 STATES = ("RUNNING", "DEGRADED", "SAFE_HOLD")
 REGULATOR_FIELDS = ("packets", "duplicate_packets", "stored", "played", "rescued", "underruns", "late",
                     "stale", "ahead", "occupancy", "max_occupancy")

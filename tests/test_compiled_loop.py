@@ -1,15 +1,17 @@
 """The compiled real-time loops (master/compiled_loop.py, slave/compiled_loop.py) against the cores.
 
 The loop's codec and receive path are held to the cores' on every kind of
-datagram an attacker or a network could produce; real processes show that
-the loops run, that the cores send byte for byte what the loops sent (the
-driver checks every tick), that replay stays exact, and that a datagram
-only the cores can judge hands the run over to the Python loop with
-nothing changed.
+datagram an attacker or a network could produce, and on senders replacing
+each other; real processes show that the loops run, that in run.loop =
+"checked" the cores write, byte for byte, the rows and arrivals the loops
+write and send the datagrams they send (the driver compares every batch),
+that replay stays exact, and that an attack the loop refuses changes
+nothing, as the cores would refuse it.
 """
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import os
@@ -25,7 +27,6 @@ from hypothesis import strategies as st
 
 from common import codec
 from common.codec import Kind
-from common.endpoint import DELIVERED
 from common.recording import read_columns
 from common.regulator import RegulatorStats
 from master.core import MasterCore
@@ -35,14 +36,13 @@ from tests.harness import P1_MARGIN, Session, unattacked, write_config
 
 numba = pytest.importorskip("numba", reason="the compiled loops need numba (pip install 'telemu[fast]')")
 
-from common.compiled_batch import views  # noqa: E402
-from common.compiled_core import (R_DUP, R_LATE, R_MAXOCC, R_OCC, R_PACKETS, R_PLAYED, R_RESCUED,  # noqa: E402
-                                  R_STALE, R_AHEAD, R_STORED, R_UNDERRUNS, play, receiver)
-from common.compiled_wire import ACCEPTED, PYTHON, REJECTED, accept, crc32, encode  # noqa: E402
+from common.compiled_batch import (A_DELAY, A_SEQ, A_SESSION, A_SIZE, A_STATUS, STATUSES,  # noqa: E402
+                                   views)
+from common.compiled_core import play, receiver  # noqa: E402
+from common.compiled_records import REGULATOR_FIELDS as COUNTERS  # noqa: E402
+from common.compiled_wire import (S_COUNTS, S_PEER, S_RESYNCS, accept, crc32, encode,  # noqa: E402
+                                  session_state)
 
-COUNTERS = {"packets": R_PACKETS, "duplicate_packets": R_DUP, "stored": R_STORED, "played": R_PLAYED,
-            "rescued": R_RESCUED, "underruns": R_UNDERRUNS, "late": R_LATE, "stale": R_STALE, "ahead": R_AHEAD,
-            "occupancy": R_OCC, "max_occupancy": R_MAXOCC}
 assert set(COUNTERS) == set(RegulatorStats.__dataclass_fields__)
 
 
@@ -135,48 +135,93 @@ def test_the_loops_receive_path_decides_as_the_core_and_plays_the_same(kind, see
     config = preset("paper-asp-noload")
     core = SlaveCore(config.slave_setup, 7) if kind == Kind.CONTROL else MasterCore(config.master_setup, 7)
     inbound = config.timing.inbound(config.control_ticks if kind == Kind.CONTROL else config.feedback_ticks)
-    width = codec.SAMPLE_WIDTH[kind]
-    rx = receiver(inbound.cells, width, True)
-    plant = config.plant
-    limits = np.array([plant.i_max_A] if kind == Kind.CONTROL else [plant.max_angle_rad, plant.max_speed_rad_s])
-    session = np.zeros(3, np.int64)
+    receive = receiver_pair(core, inbound, kind, config.plant)
     T_ns, L = config.timing.T_ns, inbound.delay_ticks
+    width = codec.SAMPLE_WIDTH[kind]
     for tick, what, data in arrivals(kind, seed, loss, strange, T_ns):
         while core.next_tick < tick:  # both play the ticks in between
             k = core.next_tick
             core.next_tick += 1
             played = core.regulator.play(k)
+            rx = receive.rx
             seq_played, _ = play(rx[0], rx[1], rx[2], rx[3], rx[5], rx[6], k, L, True)
             assert seq_played == played.seq
             assert tuple(rx[6]) == ((played.value,) if width == 1 else tuple(played.value))
-        now = tick * T_ns + 50_000
-        status = core.inbox.receive(data, core.next_tick, now).status
-        verdict = accept(buffer(data), len(data), now, int(kind), limits, inbound.fresh_ns,
-                         inbound.takeover_ns, session, rx)
-        if verdict == PYTHON:  # a sequence id beyond 2^63, or the first of a new sender after a silence
-            assert what == "huge_seq" or status == "pending", (what, status)
-            return
-        assert verdict == (ACCEPTED if status in DELIVERED else REJECTED), (what, status)
-        stats = core.regulator.stats
-        assert {f: int(rx[0][i]) for f, i in COUNTERS.items()} == {f: getattr(stats, f) for f in COUNTERS}
+        theirs, ours = receive(data, tick * T_ns + 50_000)
+        assert ours == theirs, what
+        if what == "huge_seq":
+            assert ours[2] == "implausible"  # beyond MAX_SEQ: forged
 
 
-def test_a_new_sender_after_a_silence_is_left_to_the_cores_rules():
-    """A live sender gone quiet for takeover_ms, then a new one: only the core's rules decide."""
+class receiver_pair:
+    """A core's Inbox and the compiled `accept` with its own receiver, fed the same datagrams:
+    calling it returns each one's Arrival and what `accept` recorded, after checking that both
+    regulators and session states agree."""
+
+    def __init__(self, core, inbound, kind: Kind, plant):
+        self.core, self.inbound, self.kind = core, inbound, kind
+        self.rx = receiver(inbound.cells, codec.SAMPLE_WIDTH[kind], inbound.mode == "fixed")
+        self.limits = np.array([plant.i_max_A] if kind == Kind.CONTROL else [plant.max_angle_rad,
+                                                                              plant.max_speed_rad_s])
+        self.session = session_state()
+        self.record = np.zeros(A_SIZE, np.int64)
+
+    def __call__(self, data: bytes, now: int) -> tuple[tuple, tuple]:
+        core, inbound, record = self.core, self.inbound, self.record
+        arrival = core.inbox.receive(data, core.next_tick, now)
+        status = accept(buffer(data), len(data), now, int(self.kind), self.limits, inbound.fresh_ns,
+                        inbound.takeover_ns, self.session, self.rx, inbound.mode == "fixed", record)
+        seq = int(np.uint64(np.int64(record[A_SEQ]))) if len(data) >= 24 else -1
+        ours = (seq, int(record[A_SESSION]), STATUSES[status], int(record[A_DELAY]))
+        assert STATUSES[int(record[A_STATUS])] == ours[2]
+        stats, inbox = core.regulator.stats, core.inbox
+        assert {f: int(self.rx[0][i]) for f, i in COUNTERS.items()} == {f: getattr(stats, f) for f in COUNTERS}
+        assert {s: int(n) for s, n in zip(STATUSES, self.session[S_COUNTS:]) if n} == dict(inbox.counts)
+        assert (int(self.session[S_PEER]), int(self.session[S_RESYNCS])) == (inbox.peer_session or 0, inbox.resyncs)
+        return (arrival.seq, arrival.session, str(arrival.status), arrival.delay_ns), ours
+
+
+@settings(max_examples=60, deadline=None)
+@given(events=st.lists(st.tuples(st.sampled_from([0, 1, 3, 200, 499, 500, 700, 2500]), st.sampled_from([1, 2, 3]),
+                                 st.integers(-3, 40), st.sampled_from([0, 0, 0, 2500])), max_size=120))
+def test_senders_replacing_each_other_are_judged_as_the_cores_judge_them(events):
+    """Three sender sessions taking turns, with silences around takeover_ms (500), sequence ids
+    that go back as well as forward, and stale send times: each datagram's status and Arrival,
+    the regulator and the session state (peer, resyncs, counts) agree with the core's after every
+    datagram: live sessions, pending candidates, takeovers, retired sessions, not fresh."""
     config = preset("paper-asp-noload")
+    core = SlaveCore(config.slave_setup, 7)
     inbound = config.timing.inbound(config.control_ticks)
-    rx, session = receiver(inbound.cells, 1, True), np.zeros(3, np.int64)
-    limits = np.array([config.plant.i_max_A])
-    first = genuine(Kind.CONTROL, 1, 0, 0, 0.1)
-    assert accept(buffer(first), len(first), 0, 1, limits, inbound.fresh_ns, inbound.takeover_ns, session,
-                  rx) == ACCEPTED
-    later = inbound.takeover_ns + 1
-    new = genuine(Kind.CONTROL, 2, 5000, later, 0.1)
-    assert accept(buffer(new), len(new), later, 1, limits, inbound.fresh_ns, inbound.takeover_ns, session,
-                  rx) == PYTHON
-    soon = genuine(Kind.CONTROL, 2, 1, 1000, 0.1)
-    assert accept(buffer(soon), len(soon), 1000, 1, limits, inbound.fresh_ns, inbound.takeover_ns, session,
-                  rx) == REJECTED  # the live session is alive: refused, as the core's LIVE_SESSION
+    receive = receiver_pair(core, inbound, Kind.CONTROL, config.plant)
+    now_ms, seqs = 0, {1: 0, 2: 0, 3: 0}
+    for gap_ms, sender, step, stale_ms in events:
+        now_ms += gap_ms
+        seqs[sender] = max(0, seqs[sender] + step)
+        data = genuine(Kind.CONTROL, sender, seqs[sender], (now_ms - stale_ms) * 1_000_000, 0.1)
+        theirs, ours = receive(data, now_ms * 1_000_000)
+        assert ours == theirs
+
+
+def test_a_takeover_and_its_straggler_go_as_the_cores_rules_say():
+    """Sender 1 lives, sender 2 is refused while it does, then pends after 1 falls silent, takes
+    over with its 8th datagram in order (a resync), and 1's stragglers are an old session; a new
+    sender must be fresh (fresh_ms 2000)."""
+    config = preset("paper-asp-noload")
+    core = SlaveCore(config.slave_setup, 7)
+    receive = receiver_pair(core, config.timing.inbound(config.control_ticks), Kind.CONTROL, config.plant)
+
+    def send(sender: int, seq: int, at_ms: int, sent_ms: int | None = None) -> str:
+        sent_ms = at_ms if sent_ms is None else sent_ms
+        theirs, ours = receive(genuine(Kind.CONTROL, sender, seq, sent_ms * 1_000_000, 0.1), at_ms * 1_000_000)
+        assert ours == theirs
+        return ours[2]
+
+    assert [send(1, seq, seq) for seq in range(3)] == ["ok"] * 3
+    assert send(2, 0, 10) == "live_session" and send(1, 3 - 1, 11) == "dup"
+    assert [send(2, seq, 600 + seq) for seq in range(8)] == ["pending"] * 7 + ["ok"]
+    assert send(1, 3, 609) == "old_session" and core.inbox.resyncs == 1
+    assert send(3, 0, 5000, sent_ms=5000 - 2001) == "not_fresh"  # sent more than fresh_ms before it arrived
+    assert send(3, 1, 5000, sent_ms=5000 - 1999) == "pending"
 
 
 def telemu(*args: str, timeout: float = 120):
@@ -188,13 +233,15 @@ def loop_stats(run, name: str) -> dict:
     return json.loads((run / f"{name}_stats.json").read_text())
 
 
-def test_telemu_run_runs_all_three_compiled_and_replays_exactly(tmp_path):
+@pytest.mark.parametrize("loop", ["auto", "checked"])
+def test_telemu_run_runs_all_three_compiled_and_replays_exactly(tmp_path, loop):
     """Every impairment at once, and netem asked for its stats twice while it runs: the three
-    loops run compiled to the end, the cores agree with every datagram and every fate, and the
-    run replays exactly."""
+    loops run compiled to the end and the run replays exactly; "checked", the cores agree with
+    every row, arrival, datagram and telemetry message, the stats, and every fate."""
     run = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "telemu.cli", "run", "example-harsh-network", "--headless",
-                             "--duration", "5", "--set", "run.late_tick_limit=1.0", "--out", str(run)],
+                             "--duration", "5", "--set", "run.late_tick_limit=1.0", "--set", f"run.loop='{loop}'",
+                             "--out", str(run)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         wait_for_ticks(run, 2000)
@@ -210,8 +257,9 @@ def test_telemu_run_runs_all_three_compiled_and_replays_exactly(tmp_path):
     for name in ("master", "slave"):
         stats = loop_stats(run, name)
         assert stats["loop"] == {"compiled": True, "compiled_ticks": 5000, "fallback_tick": None,
-                                 "mismatches": 0, "python_because": ""}, name
-        assert stats["rows"] == 5000
+                                 "mismatches": 0, "python_because": "", "checked": loop == "checked"}, name
+        assert stats["rows"] == 5000 and stats["received"] > 3000, stats
+    assert sum(loop_stats(run, "slave")["rejected"].values()) > 0  # netem corrupts what goes to the slave
     netem = loop_stats(run, "netem")
     assert netem["loop"]["compiled"] and netem["loop"]["fallback_s"] is None, netem["loop"]
     assert netem["control_requests"] == 2 and netem["early"] == 0
@@ -242,9 +290,10 @@ def test_run_loop_python_runs_the_cores_loop_and_says_so(tmp_path):
     assert 'master Python (run.loop = "python")' in done.stdout
 
 
-def test_a_datagram_only_the_cores_can_judge_hands_the_run_to_python_with_nothing_changed(tmp_path):
+def test_a_forged_sequence_id_is_refused_by_the_loop_and_an_empty_datagram_hands_netem_over(tmp_path):
     """From the live session, a sequence id beyond 2^63 to the slave, and an empty datagram to
-    netem: each loop stops there, the cores take that datagram and all that follows, and the
+    netem: the slave's loop refuses the first as implausible, as the cores do, and runs on
+    compiled; netem's loop leaves the second to its pair, which goes on from there; the
     trajectory is the unattacked one."""
     config = write_config(tmp_path / "run", "paper-asp-noload", P1_MARGIN + ["run.duration_s=4.0"])
     session = Session(tmp_path / "run", str(config), 4.0)
@@ -259,9 +308,12 @@ def test_a_datagram_only_the_cores_can_judge_hands_the_run_to_python_with_nothin
     finally:
         session.kill()
     assert codes == {"master": 0, "slave": 0, "netem": 0}
-    loop = loop_stats(tmp_path / "run" / "slave", "slave")["loop"]
-    assert loop["compiled"] is True and 1000 < loop["fallback_tick"] < 4000, loop
-    assert loop["compiled_ticks"] == loop["fallback_tick"] and "session rules" in loop["python_because"]
+    slave = loop_stats(tmp_path / "run" / "slave", "slave")
+    assert slave["loop"]["compiled"] is True and slave["loop"]["compiled_ticks"] == 4000, slave["loop"]
+    assert slave["rejected"] == {"implausible": 1}
+    with open(tmp_path / "run" / "slave" / "slave_arrivals.csv") as f:
+        refused = [row["seq"] for row in csv.DictReader(f) if row["status"] == "implausible"]
+    assert refused == [str(2**63 + 5)]  # logged as the core logs it: the u64 from the header
     assert loop_stats(tmp_path / "run" / "master", "master")["loop"]["compiled_ticks"] == 4000
     netem = loop_stats(tmp_path / "run" / "netem", "netem")["loop"]
     assert netem["compiled"] and 1.0 < netem["fallback_s"] < 4.0 and "empty" in netem["python_because"], netem

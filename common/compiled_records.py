@@ -1,0 +1,105 @@
+"""What an endpoint's compiled loop says of itself, from its arrays: records, telemetry, stats.
+
+A compiled loop (master/compiled_loop.py, slave/compiled_loop.py) keeps
+the core's state in arrays (common/compiled_core.py, common/compiled_wire.py)
+and fills a batch (common/compiled_batch.py). `CompiledEndpoint` turns those
+into what the core would give the driver (common/realtime_driver.py): the
+Arrival records, the rows, the telemetry and the stats, value for value, so
+that a run directory is the cores' byte for byte (tests/test_compiled_loop.py
+runs the same loops "checked", with the cores beside them, and compares).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from common.compiled_batch import (A_DELAY, A_LENGTH, A_SEQ, A_SESSION, A_STATUS, A_TICK, C_ARRIVALS, STATUSES)
+from common.compiled_core import (R_AHEAD, R_DUP, R_LATE, R_MAXOCC, R_OCC, R_PACKETS, R_PLAYED, R_RESCUED,
+                                  R_STALE, R_STORED, R_UNDERRUNS)
+from common.compiled_side import CompiledSide
+from common.compiled_wire import (DUP, HEADER_BYTES, OK, S_ADOPTED, S_COUNTS, S_LAST_DELAY, S_PEER, S_RESYNCS)
+from common.endpoint import DELIVERED
+
+STATES = ("RUNNING", "DEGRADED", "SAFE_HOLD")
+"""common/states.py's State values, as the compiled engines number them."""
+REGULATOR_FIELDS = {"packets": R_PACKETS, "duplicate_packets": R_DUP, "stored": R_STORED, "played": R_PLAYED,
+                    "rescued": R_RESCUED, "underruns": R_UNDERRUNS, "late": R_LATE, "stale": R_STALE,
+                    "ahead": R_AHEAD, "occupancy": R_OCC, "max_occupancy": R_MAXOCC}
+"""RegulatorStats' fields (common/regulator.py), where the compiled receiver counts them."""
+U64 = 1 << 64
+
+
+class CompiledEndpoint(CompiledSide):
+    """A master's or slave's compiled loop, with what its core would say. Its arguments start
+    (wire, rx, params, state, ...): wire[4] is the receiver's session state, wire[5] its own session,
+    rx[0] its regulator's counters, state[0] its ints [state, missing, state_changes, the side's count]."""
+
+    side_count = ""
+    """The side's own count in its stats and telemetry, state[0][3]."""
+
+    def __init__(self, *args: Any, delay_ticks: int, **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        self.delay_ticks = delay_ticks
+        wire, rx, _, state = self._arguments[:4]
+        self._session, self._own_session, self._ri, self._ints = wire[4], wire[5], rx[0], state[0]
+        self.last_row: tuple | None = None
+
+    def arrival_records(self) -> list[tuple]:
+        """The batch's Arrivals (common/endpoint.py), as the core's receive returns them."""
+        meta = self.batch.arrival_meta[:int(self.batch.counts[C_ARRIVALS])]
+        seqs = meta[:, A_SEQ].astype(np.uint64).tolist()  # a u64's bits, as the header has them
+        for i in np.flatnonzero(meta[:, A_LENGTH] < HEADER_BYTES).tolist():
+            seqs[i] = -1  # codec.peek_seq of a datagram too short to have one
+        statuses = [STATUSES[s] for s in meta[:, A_STATUS].tolist()]
+        return list(zip(meta[:, A_TICK].tolist(), seqs, meta[:, A_SESSION].tolist(), statuses,
+                        meta[:, A_DELAY].tolist()))
+
+    def row_records(self, start: int, reached: int) -> list[tuple]:
+        """Rows start..reached-1 with their lateness (µs) last, as the driver writes the core's."""
+        n = reached - start
+        batch = self.batch
+        rows = self.rows(range(start, reached), batch.rows[:n].tolist(), batch.row_ints[:n].tolist(),
+                         (batch.tick_meta[:n, 0] / 1e3).tolist())
+        if rows:
+            self.last_row = rows[-1]
+        return rows
+
+    def rows(self, ticks: range, floats: list, ints: list, lateness_us: list) -> list[tuple]:
+        """The side's rows from the batch's row floats and ints (common/compiled_batch.py)."""
+        raise NotImplementedError
+
+    def _counts(self) -> tuple[dict[str, int], int, int]:
+        """Datagrams by status (those seen), and how many were delivered and duplicates."""
+        counts = self._session[S_COUNTS:].tolist()
+        by_status = {STATUSES[i]: n for i, n in enumerate(counts) if n}
+        return by_status, counts[OK] + counts[DUP], counts[DUP]
+
+    def telemetry(self) -> dict[str, Any]:
+        """EndpointCore.telemetry, after the last row."""
+        ri = self._ri
+        by_status, delivered, duplicates = self._counts()
+        return {
+            "state": STATES[int(self._ints[0])], "L_ticks": self.delay_ticks,
+            "occupancy": int(ri[R_OCC]), "underruns": int(ri[R_UNDERRUNS]), "late": int(ri[R_LATE]),
+            "rescued": int(ri[R_RESCUED]), "received": delivered, "duplicates": duplicates,
+            "rejected": sum(by_status.values()) - delivered, "delay_ms": int(self._session[S_LAST_DELAY]) / 1e6,
+            "sent": self.ticks, **self.side_telemetry(),
+        }
+
+    def side_telemetry(self) -> dict[str, Any]:
+        """What the side's core adds to the telemetry."""
+        raise NotImplementedError
+
+    def stats(self) -> dict[str, Any]:
+        """EndpointCore.stats and the side's count, at the end of the run."""
+        session, ri = self._session, self._ri
+        by_status, delivered, duplicates = self._counts()
+        return {
+            "session": self._own_session, "peer_session": int(session[S_PEER]) if session[S_ADOPTED] else None,
+            "sent": self.ticks, "received": delivered, "duplicates": duplicates,
+            "rejected": {s: n for s, n in sorted(by_status.items()) if s not in DELIVERED},
+            "resyncs": int(session[S_RESYNCS]), "state_changes": int(self._ints[2]),
+            "regulator": {f: int(ri[i]) for f, i in REGULATOR_FIELDS.items()}, self.side_count: int(self._ints[3]),
+        }
