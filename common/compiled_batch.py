@@ -13,8 +13,7 @@ import struct
 
 import numpy as np
 
-from common.codec import Reason
-from common.endpoint import Status
+from common.compiled_codes import A_SIZE
 
 CLOCKS = {"monotonic": 1, "wall": 0}
 """CLOCK_MONOTONIC (time.monotonic_ns) and CLOCK_REALTIME (time.time_ns)."""
@@ -31,17 +30,10 @@ BATCH_DATAGRAMS = 1024
 BATCH_END, SIDE, PYTHON = 0, 1, 2
 """Why a loop returned: the batch is done, a side input waits (the operator, netem's live control),
 or a datagram needs the core's rules."""
-STATUSES = (Status.OK.value, Status.DUPLICATE.value, Status.IMPLAUSIBLE.value, Status.NOT_FRESH.value,
-            *(r.value for r in Reason), Status.WRONG_KIND.value, Status.OLD_SESSION.value,
-            Status.LIVE_SESSION.value, Status.PENDING.value, Status.TOO_OLD.value)
-"""Every status an arrival can have, as the compiled engines number them (the virtual-time kernel
-uses the first ones: telemu/compiled_kernel.py)."""
 ARRIVAL, RELEASE = 0, 1
 """netem's events: a datagram read, a release time (netem/compiled_loop.py)."""
 ROW_FLOATS = 9
 """The most floats a row has (the slave's)."""
-A_TICK, A_AT, A_LENGTH, A_STATUS, A_SEQ, A_SESSION, A_DELAY, A_SIZE = range(8)
-"""The columns of Batch.arrival_meta."""
 # Counts, one int64 array per batch: what the loop read or logged since the driver last took them.
 C_FOREIGN, C_SEND_ERRORS, C_RECV_ERRORS, C_ARRIVALS, C_SIZE = 0, 1, 2, 3, 4
 C_EVENTS = C_ARRIVALS
@@ -69,8 +61,7 @@ class Batch:
         self.capacity = capacity
         self.arrivals = views(np.zeros((capacity, MAX_DATAGRAM // 8)))
         self.arrival_meta = np.zeros((capacity, A_SIZE), np.int64)
-        """Per datagram: the tick it was read before, the time it was read (ns since the epoch), its
-        length, and its Arrival's status (a STATUSES index), seq (a u64's bits), session and delay."""
+        """Per datagram: the columns A_TICK .. A_DELAY of common/compiled_codes.py."""
         self.sent = views(np.zeros((ticks, 1408 // 8)))
         self.tick_meta = np.zeros((ticks, 3), np.int64)
         """Per tick of the batch: lateness (ns), the tick's time (ns since the epoch), the sent length."""

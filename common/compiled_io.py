@@ -18,8 +18,9 @@ import numba
 import numpy as np
 from numba import types
 
-from common.compiled_batch import (A_AT, A_LENGTH, A_TICK, BATCH_END, C_ARRIVALS, C_FOREIGN, C_RECV_ERRORS,
-                                   C_SEND_ERRORS, DRAIN_LIMIT, MAX_DATAGRAM, SIDE)
+from common.compiled_batch import (BATCH_END, C_ARRIVALS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, DRAIN_LIMIT,
+                                   MAX_DATAGRAM, SIDE)
+from common.compiled_codes import A_AT, A_LENGTH, A_TICK
 from common.compiled_core import R_OCC, R_UNDERRUNS
 from common.compiled_wire import CONTROL, FEEDBACK, accept, encode
 

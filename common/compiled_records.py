@@ -15,15 +15,14 @@ from typing import Any
 
 import numpy as np
 
-from common.compiled_batch import (A_DELAY, A_LENGTH, A_SEQ, A_SESSION, A_STATUS, A_TICK, C_ARRIVALS, STATUSES)
+from common.compiled_batch import C_ARRIVALS
+from common.compiled_codes import A_DELAY, A_LENGTH, A_SEQ, A_SESSION, A_STATUS, A_TICK, STATES, STATUSES
 from common.compiled_core import (R_AHEAD, R_DUP, R_LATE, R_MAXOCC, R_OCC, R_PACKETS, R_PLAYED, R_RESCUED,
                                   R_STALE, R_STORED, R_UNDERRUNS)
 from common.compiled_side import CompiledSide
 from common.compiled_wire import (DUP, HEADER_BYTES, OK, S_ADOPTED, S_COUNTS, S_LAST_DELAY, S_PEER, S_RESYNCS)
 from common.endpoint import DELIVERED
 
-STATES = ("RUNNING", "DEGRADED", "SAFE_HOLD")
-"""common/states.py's State values, as the compiled engines number them."""
 REGULATOR_FIELDS = {"packets": R_PACKETS, "duplicate_packets": R_DUP, "stored": R_STORED, "played": R_PLAYED,
                     "rescued": R_RESCUED, "underruns": R_UNDERRUNS, "late": R_LATE, "stale": R_STALE,
                     "ahead": R_AHEAD, "occupancy": R_OCC, "max_occupancy": R_MAXOCC}

@@ -24,7 +24,7 @@ import numba
 import numpy as np
 
 from common.codec import Reason
-from common.compiled_batch import A_DELAY, A_SEQ, A_SESSION, A_STATUS, STATUSES
+from common.compiled_codes import A_DELAY, A_SEQ, A_SESSION, A_STATUS, STATUSES
 from common.compiled_core import R_DUP, reset, store
 from common.endpoint import TAKEOVER_DATAGRAMS, Status
 

@@ -24,8 +24,8 @@ from pathlib import Path
 from typing import Any, Callable, Protocol
 
 from common import recording as rec
-from common.compiled_batch import (A_LENGTH, BATCH_TICKS, C_ARRIVALS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS,
-                                   SIDE)
+from common.compiled_batch import BATCH_TICKS, C_ARRIVALS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, SIDE
+from common.compiled_codes import A_LENGTH
 from common.compiled_side import LoopReport, load_before_epoch
 from common.config import LoopTiming
 from common.endpoint import Arrival, Endpoint

@@ -16,24 +16,26 @@ import numba
 import numpy as np
 
 from common.codec import Kind
-from common.compiled_core import receiver
+from common.compiled_core import model_step, pid_update, receiver
 from common.compiled_wire import session_state
 from common.compiled_batch import BATCH_END, BATCH_TICKS
 from common.compiled_io import begin_tick, end_tick, note_row, now_ns
-from common.compiled_records import STATES, CompiledEndpoint
+from common.compiled_codes import STATES
+from common.compiled_records import CompiledEndpoint
 from common.compiled_side import unsupported
 from common.endpoint import watchdog_ticks
 from master.compiled import CONFIGURATIONS, controller_params, master_tick, new_state
 from master.config import MasterSetup
 from master.core import MasterCore, MasterRow
-from master.ideal import IdealLoop
 
 
 @numba.njit(cache=True)
-def run_ticks(k, k_end, phase, late, io, batch, wire, rx, ctl, state, timing, r_batch, history):
+def run_ticks(k, k_end, phase, late, io, batch, wire, rx, ctl, state, timing, r_batch, history, ideal):
     """Ticks k..k_end-1 (phase 1: tick k has waited and read already, `late` ns late); returns
     (the next tick, why, the lateness of that tick if it has begun). The slave's loop is this one
-    with its own tick: numba caches no function that takes another as an argument."""
+    with its own tick: numba caches no function that takes another as an argument. `ideal` is
+    the delay-free loop beside it (master/ideal.py), for the dashboard: its PID, its model, and
+    theta_ideal for each tick of the batch."""
     delay, fixed, wd, T = timing
     start = k
     while k < k_end:
@@ -46,6 +48,9 @@ def run_ticks(k, k_end, phase, late, io, batch, wire, rx, ctl, state, timing, r_
         played, u = master_tick(k, T, ctl, state, rx, delay, fixed, wd, r_batch[j], batch[7][j])
         note_row(batch[8][j], state[0][0], played, rx[0])
         history[k % 32, 0] = u
+        ideal_pid, ideal_model, theta_ideal = ideal
+        theta_ideal[j] = ideal_model[0]  # IdealLoop.step: theta before r acts on it
+        model_step(ideal_model, ctl.zoh, pid_update(ideal_pid, r_batch[j] - ideal_model[0]))
         if end_tick(k, j, late, now, io, batch, wire, history):
             return k + 1, BATCH_END, 0
         k += 1
@@ -63,9 +68,8 @@ class CompiledMaster(CompiledEndpoint):
         inbound = timing.inbound(timing.feedback_ticks)
         self.core = core
         self.r = np.zeros(BATCH_TICKS)
-        self.ideal = IdealLoop(setup) if core.tracks_ideal else None
-        """The delay-free loop the core would run for the dashboard, on the same r."""
         self.theta_ideal: float | None = None
+        """The delay-free loop's angle at the last tick, if the core tracks it (for the dashboard)."""
         ctl = controller_params(setup.master, plant, timing, core.outbox.session)
         wire = (Kind.FEEDBACK.value, np.array([plant.max_angle_rad, plant.max_speed_rad_s]), inbound.fresh_ns,
                 inbound.takeover_ns, session_state(), core.outbox.session, inbound.mode == "fixed")
@@ -73,17 +77,17 @@ class CompiledMaster(CompiledEndpoint):
                        watchdog_ticks(setup.master.degraded_ms, timing.tick_ms), timing.T)
         super().__init__(run_ticks, sock, peer, side, clock, t0, period_ns,
                          (wire, receiver(inbound.cells, 2, inbound.mode == "fixed"), ctl, new_state(ctl),
-                          loop_timing, self.r, np.zeros((32, 1))), delay_ticks=inbound.delay_ticks)
+                          loop_timing, self.r, np.zeros((32, 1)),
+                          (ctl.pid.copy(), np.zeros(2), np.zeros(BATCH_TICKS))), delay_ticks=inbound.delay_ticks)
 
     def run(self, k: int, k_end: int, phase: int, late: int) -> tuple[int, int, int]:
-        core, r, ideal = self.core, self.r, self.ideal
+        core, r = self.core, self.r
         override = core.operator_override
         for j in range(k_end - k):
             r[j] = core.reference.value((k + j) * core.T) if override is None else override
         reached, why, late = super().run(k, k_end, phase, late)
-        if ideal is not None:
-            for j in range(reached - k):
-                self.theta_ideal = ideal.step(float(r[j]))
+        if reached > k and core.tracks_ideal:
+            self.theta_ideal = float(self._arguments[-1][2][reached - k - 1])
         return reached, why, late
 
     def rows(self, ticks: range, floats: list, ints: list, lateness_us: list) -> list[tuple]:

@@ -20,7 +20,7 @@ from typing import Any, Callable
 import numpy as np
 
 from common import codec
-from common.compiled_batch import STATUSES
+from common.compiled_codes import STATES, STATUSES
 from common.codec import Kind, Rejection
 from common.directions import DIRECTIONS
 from common.endpoint import Arrival, Status
@@ -32,7 +32,6 @@ from telemu.config import Config
 from telemu.summary import summarize
 from telemu.virtual_driver import MemorySink, RecordsByName, sessions_for
 
-STATES = ("RUNNING", "DEGRADED", "SAFE_HOLD")
 REGULATOR_FIELDS = ("packets", "duplicate_packets", "stored", "played", "rescued", "underruns", "late",
                     "stale", "ahead", "occupancy", "max_occupancy")
 

@@ -36,8 +36,8 @@ from tests.harness import P1_MARGIN, Session, unattacked, write_config
 
 numba = pytest.importorskip("numba", reason="the compiled loops need numba (pip install 'telemu[fast]')")
 
-from common.compiled_batch import (A_DELAY, A_SEQ, A_SESSION, A_SIZE, A_STATUS, STATUSES,  # noqa: E402
-                                   views)
+from common.compiled_batch import views  # noqa: E402
+from common.compiled_codes import A_DELAY, A_SEQ, A_SESSION, A_SIZE, A_STATUS, STATUSES  # noqa: E402
 from common.compiled_core import play, receiver  # noqa: E402
 from common.compiled_records import REGULATOR_FIELDS as COUNTERS  # noqa: E402
 from common.compiled_wire import (S_COUNTS, S_PEER, S_RESYNCS, accept, crc32, encode,  # noqa: E402

@@ -19,12 +19,13 @@ PACKAGES = ("common", "master", "slave", "netem", "telemu")
 PROCESSES = ("master", "slave", "netem")
 SHELLS = {"common.process", "common.realtime_driver", "common.ticker", "master.shell", "slave.shell",
           "netem.shell", "common.compiled_io", "common.compiled_batch", "common.compiled_side",
-          "master.compiled_loop", "slave.compiled_loop", "netem.compiled_loop"}
+          "common.compiled_records", "master.compiled_loop", "slave.compiled_loop", "netem.compiled_loop"}
 """I/O: sockets, deadlines, signals, files of a live run."""
 IO_MODULES = {"asyncio", "socket", "select", "time", "signal", "subprocess", "threading", "uvloop",
               "selectors"}
 CORES = [
-    "common.adaptive", "common.auth", "common.codec", "common.compiled_core", "common.compiled_wire",
+    "common.adaptive", "common.auth", "common.codec", "common.compiled_codes", "common.compiled_core",
+    "common.compiled_wire",
     "common.config", "common.config_files", "common.directions",
     "common.endpoint", "common.histogram", "common.loads", "common.parquet_log", "common.plant",
     "common.recording", "common.regulator",
