@@ -13,10 +13,8 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
-
 from common.compiled_batch import C_ARRIVALS
-from common.compiled_codes import A_DELAY, A_LENGTH, A_SEQ, A_SESSION, A_STATUS, A_TICK, STATES, STATUSES
+from common.compiled_codes import A_SIZE, STATES, STATUSES
 from common.compiled_core import (R_AHEAD, R_DUP, R_LATE, R_MAXOCC, R_OCC, R_PACKETS, R_PLAYED, R_RESCUED,
                                   R_STALE, R_STORED, R_UNDERRUNS)
 from common.compiled_side import CompiledSide
@@ -28,6 +26,7 @@ REGULATOR_FIELDS = {"packets": R_PACKETS, "duplicate_packets": R_DUP, "stored": 
                     "ahead": R_AHEAD, "occupancy": R_OCC, "max_occupancy": R_MAXOCC}
 """RegulatorStats' fields (common/regulator.py), where the compiled receiver counts them."""
 U64 = 1 << 64
+assert A_SIZE == 7  # arrival_records unpacks the columns A_TICK .. A_DELAY in order
 
 
 class CompiledEndpoint(CompiledSide):
@@ -47,13 +46,9 @@ class CompiledEndpoint(CompiledSide):
 
     def arrival_records(self) -> list[tuple]:
         """The batch's Arrivals (common/endpoint.py), as the core's receive returns them."""
-        meta = self.batch.arrival_meta[:int(self.batch.counts[C_ARRIVALS])]
-        seqs = meta[:, A_SEQ].astype(np.uint64).tolist()  # a u64's bits, as the header has them
-        for i in np.flatnonzero(meta[:, A_LENGTH] < HEADER_BYTES).tolist():
-            seqs[i] = -1  # codec.peek_seq of a datagram too short to have one
-        statuses = [STATUSES[s] for s in meta[:, A_STATUS].tolist()]
-        return list(zip(meta[:, A_TICK].tolist(), seqs, meta[:, A_SESSION].tolist(), statuses,
-                        meta[:, A_DELAY].tolist()))
+        meta = self.batch.arrival_meta[:int(self.batch.counts[C_ARRIVALS])].tolist()
+        return [(tick, -1 if length < HEADER_BYTES else seq % U64, session, STATUSES[status], delay)
+                for tick, _, length, status, seq, session, delay in meta]  # seq: a u64's bits; -1 as peek_seq
 
     def row_records(self, start: int, reached: int) -> list[tuple]:
         """Rows start..reached-1 with their lateness (µs) last, as the driver writes the core's."""
