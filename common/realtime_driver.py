@@ -112,7 +112,8 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
             arrivals.write(core.receive(data, clock() - t0))
 
     def finish(k: int, row: Any, late: int) -> None:
-        """What follows every tick, in either loop: its row, its lateness, and now and then telemetry."""
+        """What follows every tick of the Python loop: its row, its lateness, and now and then
+        telemetry (`after_batch` does the same once a compiled batch)."""
         nonlocal started_wall, started_cpu
         lateness.add(late)
         rows.write(row + (late / 1e3,))
