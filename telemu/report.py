@@ -115,9 +115,10 @@ def loop_of(loop: dict[str, Any]) -> str:
     """A process's tick loop in a few words (docs/realtime.md): compiled, or Python and why."""
     if not loop.get("compiled"):
         return f"Python ({loop.get('python_because', '')})"
+    compiled = "compiled, checked by the core" if loop.get("checked") else "compiled"
     if loop.get("python_because"):
-        return f"compiled, then Python ({loop['python_because']})"
-    return "compiled"
+        return f"{compiled}, then Python ({loop['python_because']})"
+    return compiled
 
 
 def print_comparison(run_dirs: list[Path], summaries: list[dict[str, Any]],

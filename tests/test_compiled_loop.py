@@ -265,7 +265,9 @@ def test_telemu_run_runs_all_three_compiled_and_replays_exactly(tmp_path, loop):
     assert netem["control_requests"] == 2 and netem["early"] == 0
     links = netem["links"]["master_to_slave"]
     assert links["lost"] and links["duplicated"] and links["corrupted"]  # the impairments happened
-    assert "loops: master compiled, slave compiled, netem compiled" in stdout
+    checked = ", checked by the core" if loop == "checked" else ""
+    said = " ".join(stdout.split())  # the console wraps long lines
+    assert f"loops: master compiled{checked}, slave compiled{checked}, netem compiled" in said
     replayed = telemu("sim", "--replay", str(run), "--out", str(tmp_path / "replay"))
     assert replayed.returncode == 0 and "= 0.000e+00 rad" in replayed.stdout, replayed.stdout + replayed.stderr
 
