@@ -26,7 +26,7 @@ import numpy as np
 from common.codec import Reason
 from common.compiled_codes import A_DELAY, A_SEQ, A_SESSION, A_STATUS, STATUSES
 from common.compiled_core import R_DUP, reset, store
-from common.endpoint import TAKEOVER_DATAGRAMS, Status
+from common.endpoint import RETIRED_SESSIONS as RETIRED, TAKEOVER_DATAGRAMS, Status
 
 VERSION, FLAG_TAG, FLAG_SCHEDULE, KNOWN_FLAGS = 2, 0x02, 0x04, 0x06
 HEADER_BYTES, MAX_SAMPLES, MAX_DATAGRAM_BYTES, TAG_BYTES, SCHEDULE_BYTES = 24, 32, 1400, 16, 16
@@ -41,8 +41,6 @@ OVERSIZE, TRUNCATED, BAD_VERSION, BAD_KIND, BAD_FLAGS, BAD_COUNT, BAD_LENGTH, BA
     STATUSES.index(r.value) for r in (Reason.OVERSIZE, Reason.TRUNCATED, Reason.BAD_VERSION, Reason.BAD_KIND,
                                       Reason.BAD_FLAGS, Reason.BAD_COUNT, Reason.BAD_LENGTH, Reason.BAD_CRC,
                                       Reason.NON_FINITE))
-RETIRED = 16
-"""Sessions a receiver remembers as retired (the Inbox's deque)."""
 # A receiver's session state, one int64 array (the Inbox's fields): the peer, when it was last
 # accepted, the candidate replacing it after a silence, resyncs, the last delay, the retired
 # sessions (a ring), and the datagrams by status.

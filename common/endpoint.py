@@ -56,6 +56,8 @@ DELIVERED = frozenset({Status.OK.value, Status.DUPLICATE.value})
 """The statuses of datagrams that reached the regulator, which replay delivers again."""
 TAKEOVER_DATAGRAMS = 8
 """Without a key, a new session replaces a silent one after this many in-order datagrams."""
+RETIRED_SESSIONS = 16
+"""Sender sessions a receiver remembers as replaced, to refuse their stragglers (old_session)."""
 MAX_SEQ = 2**63 - 1
 """The largest plausible sequence id. It counts the sender's ticks, and 2^63 of them at 1 kHz take
 292 million years: a larger one is forged, and refusing it keeps every id an int64 (the compiled
@@ -149,7 +151,7 @@ class Inbox:
         self._candidate: int | None = None
         self._candidate_seq = -1
         self._candidate_count = 0
-        self._retired: deque[int] = deque(maxlen=16)
+        self._retired: deque[int] = deque(maxlen=RETIRED_SESSIONS)
         self.counts: Counter[str] = Counter()
         """Datagrams by status (and by codec rejection reason)."""
         self.resyncs = 0

@@ -224,6 +224,25 @@ def test_a_takeover_and_its_straggler_go_as_the_cores_rules_say():
     assert send(3, 1, 5000, sent_ms=5000 - 1999) == "pending"
 
 
+def test_only_the_last_16_replaced_sessions_are_remembered_as_the_core_remembers_them():
+    """20 senders take over in turn: a straggler from the 1st is no longer known as retired (the
+    live session refuses it), one from the 10th still is; each verdict is the core's."""
+    config = preset("paper-asp-noload")
+    core = SlaveCore(config.slave_setup, 7)
+    receive = receiver_pair(core, config.timing.inbound(config.control_ticks), Kind.CONTROL, config.plant)
+
+    def send(sender: int, seq: int, at_ms: int) -> str:
+        theirs, ours = receive(genuine(Kind.CONTROL, sender, seq, at_ms * 1_000_000, 0.1), at_ms * 1_000_000)
+        assert ours == theirs
+        return ours[2]
+
+    for sender in range(1, 21):
+        at = sender * 1000
+        assert [send(sender, seq, at + seq) for seq in range(8)][-1] == "ok"
+    assert core.inbox.resyncs == 19
+    assert send(1, 8, 20_010) == "live_session" and send(10, 8, 20_011) == "old_session"
+
+
 def telemu(*args: str, timeout: float = 120):
     return subprocess.run([sys.executable, "-m", "telemu.cli", *args], capture_output=True, text=True,
                           timeout=timeout)
