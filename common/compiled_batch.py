@@ -23,13 +23,13 @@ DRAIN_LIMIT = 256
 """Datagrams read per tick at most, as common/process.py's DatagramReader."""
 BATCH_TICKS = 16
 """Ticks per return to the driver at a 1 ms tick (proportionally fewer at a shorter one). The
-driver then hands the batch to the core in about 0.6 ms: short enough to fit before the next
-deadline, long enough to amortise the return."""
+driver then writes the batch's records (and in run.loop = "checked" hands it to the core, about
+0.6 ms): short enough to fit before the next deadline, long enough to amortise the return."""
 BATCH_DATAGRAMS = 1024
 """Datagrams a batch holds; a loop returns early when fewer than a drain's worth remain free."""
 BATCH_END, SIDE, PYTHON = 0, 1, 2
 """Why a loop returned: the batch is done, a side input waits (the operator, netem's live control),
-or a datagram needs the core's rules."""
+or (netem only) a datagram needs the pair's rules."""
 ARRIVAL, RELEASE = 0, 1
 """netem's events: a datagram read, a release time (netem/compiled_loop.py)."""
 ROW_FLOATS = 9

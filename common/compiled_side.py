@@ -2,7 +2,8 @@
 
 A `CompiledSide` holds one endpoint's arrays and calls its compiled
 `run_ticks`; `unsupported` says why no compiled loop can run a setup. The
-driver (common/realtime_driver.py) calls only `run` and reads `batch`.
+driver (common/realtime_driver.py) calls `run`, reads `batch`, and takes the
+records from the endpoint's subclass (common/compiled_records.py).
 `load_before_epoch` and `LoopReport` serve netem's shell too. Nothing here
 needs numba until `run_ticks` is called.
 """

@@ -2,9 +2,10 @@
 
 `run_ticks` runs ticks k..k_end-1 of the master at their deadlines with
 libc's calls (common/compiled_io.py) and master/compiled.py's tick, and
-returns to the driver (common/realtime_driver.py), which hands every
-datagram and every tick to the MasterCore as well and checks that the core
-sent, byte for byte, what the loop sent. `compiled_master` builds it.
+returns to the driver (common/realtime_driver.py), which writes the batch's
+records as `CompiledMaster` gives them (common/compiled_records.py), and in
+run.loop = "checked" also hands the batch to the MasterCore and compares.
+`compiled_master` builds it.
 """
 
 from __future__ import annotations
@@ -16,13 +17,13 @@ import numba
 import numpy as np
 
 from common.codec import Kind
-from common.compiled_core import model_step, pid_update, receiver
-from common.compiled_wire import session_state
 from common.compiled_batch import BATCH_END, BATCH_TICKS
-from common.compiled_io import begin_tick, end_tick, note_row, now_ns
 from common.compiled_codes import STATES
+from common.compiled_core import model_step, pid_update, receiver
+from common.compiled_io import begin_tick, end_tick, note_row, now_ns
 from common.compiled_records import CompiledEndpoint
 from common.compiled_side import unsupported
+from common.compiled_wire import session_state
 from common.endpoint import watchdog_ticks
 from master.compiled import CONFIGURATIONS, controller_params, master_tick, new_state
 from master.config import MasterSetup
@@ -70,6 +71,8 @@ class CompiledMaster(CompiledEndpoint):
         self.r = np.zeros(BATCH_TICKS)
         self.theta_ideal: float | None = None
         """The delay-free loop's angle at the last tick, if the core tracks it (for the dashboard)."""
+        self._theta_ideal = np.zeros(BATCH_TICKS)
+        """The delay-free loop's angle at each tick of the batch, as the loop computes it."""
         ctl = controller_params(setup.master, plant, timing, core.outbox.session)
         wire = (Kind.FEEDBACK.value, np.array([plant.max_angle_rad, plant.max_speed_rad_s]), inbound.fresh_ns,
                 inbound.takeover_ns, session_state(), core.outbox.session, inbound.mode == "fixed")
@@ -78,7 +81,7 @@ class CompiledMaster(CompiledEndpoint):
         super().__init__(run_ticks, sock, peer, side, clock, t0, period_ns,
                          (wire, receiver(inbound.cells, 2, inbound.mode == "fixed"), ctl, new_state(ctl),
                           loop_timing, self.r, np.zeros((32, 1)),
-                          (ctl.pid.copy(), np.zeros(2), np.zeros(BATCH_TICKS))), delay_ticks=inbound.delay_ticks)
+                          (ctl.pid.copy(), np.zeros(2), self._theta_ideal)), delay_ticks=inbound.delay_ticks)
 
     def run(self, k: int, k_end: int, phase: int, late: int) -> tuple[int, int, int]:
         core, r = self.core, self.r
@@ -87,7 +90,7 @@ class CompiledMaster(CompiledEndpoint):
             r[j] = core.reference.value((k + j) * core.T) if override is None else override
         reached, why, late = super().run(k, k_end, phase, late)
         if reached > k and core.tracks_ideal:
-            self.theta_ideal = float(self._arguments[-1][2][reached - k - 1])
+            self.theta_ideal = float(self._theta_ideal[reached - k - 1])
         return reached, why, late
 
     def rows(self, ticks: range, floats: list, ints: list, lateness_us: list) -> list[tuple]:

@@ -20,8 +20,8 @@ from typing import Any, Callable
 import numpy as np
 
 from common import codec
-from common.compiled_codes import STATES, STATUSES
 from common.codec import Kind, Rejection
+from common.compiled_codes import STATES, STATUSES
 from common.directions import DIRECTIONS
 from common.endpoint import Arrival, Status
 from master.core import MasterRow

@@ -243,6 +243,15 @@ def test_only_the_last_16_replaced_sessions_are_remembered_as_the_core_remembers
     assert send(1, 8, 20_010) == "live_session" and send(10, 8, 20_011) == "old_session"
 
 
+def test_checked_records_must_be_written_alike_not_only_equal():
+    """run.loop = "checked" compares records as a CSV would show them: 0 == 0.0, but not there."""
+    from common.realtime_driver import identical
+
+    assert identical([(1, 0.5, "ok")], [(1, 0.5, "ok")])
+    assert not identical([(1, 0.0, "ok")], [(1, 0, "ok")])  # "0.0" against "0" in the file
+    assert not identical([(1, 0.5, "ok")], [(1, 0.25, "ok")]) and not identical([(1,)], [(1,), (2,)])
+
+
 def telemu(*args: str, timeout: float = 120):
     return subprocess.run([sys.executable, "-m", "telemu.cli", *args], capture_output=True, text=True,
                           timeout=timeout)
