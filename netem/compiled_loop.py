@@ -8,10 +8,14 @@ datagram waiting, at its kernel stamp; schedules each with
 netem/compiled.py (the link's own Generator, in the link's order) and sends
 what is due, with libc's calls (common/compiled_io.py).
 
-Every wake is logged as events (each arrival, then one release time), and
-the shell hands the events to the NetemPair in the same order: the pair
-writes every fate, and each fate must be the one the loop decided, field
-for field, or the run goes on in Python.
+Every wake is logged as events (each arrival, then one release time and how
+many fates each direction has decided by then). From those the shell writes
+the fates in the order the NetemPair would take them (`fates_in_order`); in
+run.loop = "checked" it hands the events to the pair instead, which decides
+each fate again, and each must be the loop's, field for field, or the run
+goes on in Python. When the Python loop takes over, the pair carries on
+from the loop's state (`hand_to`: each direction's queue, counters, models
+and generator, as netem/link.py's `LinkState`).
 """
 
 from __future__ import annotations
@@ -25,9 +29,12 @@ from common.compiled_batch import (ARRIVAL, BATCH_END, C_EVENTS, C_FOREIGN, C_SE
 from common.compiled_io import (MSG_DONTWAIT, compiled_entry, count_read_error, now_ns, poll_fds, readable,
                                 same_peer, wait_readable, wait_until)
 from common.directions import DIRECTIONS
-from netem.compiled import (F_SIZE, L_LAST_SCHED, L_NCOPIES, L_NEWEST_REL, L_NFATES, L_SIZE, link_params,
-                            not_compiled, release_due, submit)
-from netem.link import MAX_IN_FLIGHT
+from netem.compiled import (F_LAST_DELAY_S, F_LAST_MS, F_MAX_MS, F_MIN_MS, F_SIZE, F_SUM_MS, L_BAD, L_BN_HEAD,
+                            L_BN_LEN, L_CORRUPTED, L_COUNT, L_DELIVERED, L_DROPPED, L_DUPLICATED, L_FREE_NS,
+                            L_HAS_LAST, L_LAST_SCHED, L_LOST, L_NCOPIES, L_NEWEST_REL, L_NFATES, L_ORDER,
+                            L_RECEIVED, L_REORDERED, L_SIZE, L_TRACE_AT, link_params, not_compiled, release_due,
+                            submit)
+from netem.link import MAX_IN_FLIGHT, OUTCOMES, Fate, LinkState, LinkStats, Outcome
 
 POOL = 4096
 """Datagrams held per direction. A wake that could need more hands the run to Python, whose
@@ -41,6 +48,8 @@ SOFT_EVENTS, HARD_EVENTS = 32, 64
 """A batch looks for such a gap from SOFT_EVENTS events on, and ends at HARD_EVENTS regardless
 (about half a ms of Python), so that at a high rate no release waits long for a hand-over."""
 SOL_SOCKET, SO_TIMESTAMPNS = 1, 35
+_OUTCOME = tuple(Outcome(o) for o in OUTCOMES)
+"""The compiled path's outcome numbers, as the Link's Outcomes."""
 
 _P, _I32 = types.intp, types.int32
 _recvmsg = types.ExternalFunction("recvmsg", _P(_I32, _P, _I32))
@@ -51,8 +60,9 @@ class Buffers:
     """What the loop fills between two returns: the wake's events, the datagrams read, counts."""
 
     def __init__(self):
-        self.events = np.zeros((EVENTS, 3), np.int64)
-        """Per event: ARRIVAL or RELEASE, the sender (0 master, 1 slave) or -1, the time (ns since the epoch)."""
+        self.events = np.zeros((EVENTS, 5), np.int64)
+        """Per event: ARRIVAL or RELEASE, the sender (0 master, 1 slave) or -1, the time (ns since the
+        epoch); a release, the fates each direction had decided after it (the pair takes them then)."""
         self.arrivals = views(np.zeros((EVENTS, MAX_DATAGRAM // 8)))
         self.sizes = np.zeros(EVENTS, np.int64)
         self.counts = np.zeros(C_SIZE, np.int64)
@@ -163,6 +173,7 @@ def run_until(soft_ns, hard_ns, ahead_ns, idle_ns, io, buffers, m2s, s2m):
         counts[C_EVENTS] = e + 1
         _release(slave_fd, slave, m2s, now, counts)  # master_to_slave leaves towards the slave
         _release(master_fd, master, s2m, now, counts)
+        events[e, 3], events[e, 4] = m2s[2][L_NFATES], s2m[2][L_NFATES]
         if control_fd >= 0 and readable(control_fd, scratch):
             return SIDE
         if counts[C_EVENTS] + 2 * DRAIN_LIMIT + 2 >= len(events) or max(m2s[2][L_NFATES], s2m[2][L_NFATES]) >= POOL:
@@ -191,6 +202,7 @@ class CompiledNetem:
 
     def __init__(self, pair, wires, clock: str, t0: int):
         self.buffers = Buffers()
+        self.configs = tuple(pair.links[d].config for d in DIRECTIONS)
         self.links = tuple(self._link(pair.links[d].config, pair.links[d].seed) for d in DIRECTIONS)
         self._io = (wires.master_side.fileno(), sockaddr(wires.master), wires.slave_side.fileno(),
                     sockaddr(wires.slave), wires.control.fileno() if wires.control is not None else -1,
@@ -220,6 +232,84 @@ class CompiledNetem:
         """The fates direction d decided since the last `clear`: [n, seq, arrival, scheduled, released, outcome]."""
         li, fates = self.links[d][2], self.links[d][7]
         return fates[:li[L_NFATES]]
+
+    def _events(self) -> np.ndarray:
+        return self.buffers.events[:self.buffers.counts[C_EVENTS]]
+
+    def fates_in_order(self) -> list[Fate]:
+        """The batch's fates up to its last release, in the order the pair takes them: at each
+        release, master_to_slave's since the last, then slave_to_master's (netem/pair.py)."""
+        events = self._events()
+        ends = events[events[:, 0] == RELEASE, 3:5].tolist()
+        rows = [self.fates(d).tolist() for d in range(len(DIRECTIONS))]
+        taken, out = [0, 0], []
+        for end in ends:
+            for d, direction in enumerate(DIRECTIONS):
+                if end[d] > taken[d]:
+                    out.extend([Fate(direction, n, seq, arrival, scheduled, released, _OUTCOME[o])
+                                for n, seq, arrival, scheduled, released, o in rows[d][taken[d]:end[d]]])
+                    taken[d] = end[d]
+        return out
+
+    def replay(self, pair, why: int) -> list[Fate]:
+        """run.loop = "checked": the batch's events handed to the pair in order (each arrival
+        submitted, at each release its fates taken); the fates it took. A batch the loop ended
+        by leaving its last arrival to the pair ends with the pair given that arrival too."""
+        events = self._events().tolist()
+        decided = []
+        for i, (kind, sender, at, _, _) in enumerate(events):
+            if kind == ARRIVAL:
+                pair.submit("master" if sender == 0 else "slave", self.buffers.arrival(i), at)
+            else:
+                pair.release_due(at)
+                decided.extend(pair.take_fates())
+        return decided
+
+    def link_state(self, d: int) -> LinkState:
+        """Direction d as its Link would hold it now; its fates not yet taken are those since
+        the batch's last release."""
+        rng, _, li, lf, heap, copies, bottleneck, _, pool, pool_sizes, _ = self.links[d]
+        queue = []
+        for release, order, i in heap:
+            n, seq, arrival, outcome, bit = copies[i].tolist()
+            data = bytearray(pool[i, :pool_sizes[i]].tobytes())
+            if bit >= 0:  # the loop flips it on the way out, the Link on the way in
+                data[bit // 8] ^= 1 << (bit % 8)
+            queue.append((release, order, n, seq, arrival, bytes(data), _OUTCOME[outcome]))
+        head, size = int(li[L_BN_HEAD]), len(bottleneck)
+        releases = self._events()[self._events()[:, 0] == RELEASE]
+        taken = int(releases[-1, 3 + d]) if len(releases) else 0
+        direction = DIRECTIONS[d]
+        return LinkState(
+            self.configs[d], rng.bit_generator.state, int(li[L_COUNT]), int(li[L_ORDER]), int(li[L_LAST_SCHED]),
+            int(li[L_NEWEST_REL]), int(li[L_FREE_NS]),
+            tuple(int(bottleneck[(head + j) % size]) for j in range(li[L_BN_LEN])), tuple(queue),
+            float(lf[F_LAST_DELAY_S]) if li[L_HAS_LAST] else None, int(li[L_BAD]), int(li[L_TRACE_AT]),
+            self.link_stats(d),
+            tuple(Fate(direction, n, seq, a, s, r, _OUTCOME[o]) for n, seq, a, s, r, o in
+                  self.fates(d)[taken:].tolist()))
+
+    def link_stats(self, d: int) -> LinkStats:
+        """Direction d's counts, as its Link's `stats`."""
+        li, lf, heap = self.links[d][2], self.links[d][3], self.links[d][4]
+        return LinkStats(int(li[L_RECEIVED]), int(li[L_DELIVERED]), int(li[L_LOST]), int(li[L_DUPLICATED]),
+                         int(li[L_CORRUPTED]), int(li[L_DROPPED]), int(li[L_REORDERED]), len(heap),
+                         float(lf[F_LAST_MS]), float(lf[F_MIN_MS]), float(lf[F_MAX_MS]), float(lf[F_SUM_MS]))
+
+    def share_stats(self, pair) -> None:
+        """The pair's counts made the loop's, for what reads them (telemetry, `telemu ctl stats`)."""
+        for d, direction in enumerate(DIRECTIONS):
+            pair.links[direction].stats = self.link_stats(d)
+
+    def hand_to(self, pair, last_arrival: bool = False) -> None:
+        """The pair carries on from here (the Python loop takes over): each direction's state,
+        its fates not yet taken and, with `last_arrival`, the arrival the loop left to it."""
+        for d, direction in enumerate(DIRECTIONS):
+            pair.links[direction].resume(self.link_state(d))
+        if last_arrival:
+            i = len(self._events()) - 1
+            _, sender, at, _, _ = self._events()[i].tolist()
+            pair.submit("master" if sender == 0 else "slave", self.buffers.arrival(i), at)
 
     def clear(self) -> None:
         for link in self.links:

@@ -94,6 +94,31 @@ class Fate(NamedTuple):
     outcome: str
 
 
+class LinkState(NamedTuple):
+    """Everything a link of telemu semantics remembers (`Link.state`, `Link.resume`): what netem's
+    compiled loop hands over (netem/compiled_loop.py), field for field what the link would hold."""
+
+    config: LinkConfig
+    """The config this state was reached under."""
+    rng: dict
+    """The generator's state (`bit_generator.state`)."""
+    count: int
+    order: int
+    last_scheduled: int
+    newest_released: int
+    bottleneck_free_ns: int
+    bottleneck: tuple[int, ...]
+    queue: tuple[tuple[int, int, int, int, int, bytes, str], ...]
+    """(release, order, index, seq, arrival, datagram, outcome), a heap as `heapq` keeps it."""
+    last_delay_s: float | None
+    loss_state: int
+    delay_state: int
+    """The models' states (netem/models.py, `state`)."""
+    stats: LinkStats
+    fates: tuple[Fate, ...]
+    """Fates decided and not yet taken."""
+
+
 def flip_bit(data: bytes, rng: np.random.Generator) -> bytes:
     """`data` with one uniformly chosen bit flipped (an empty datagram has none, and draws nothing)."""
     if not data:
@@ -262,6 +287,41 @@ class Link:
             self.fates.append(Fate(self.direction, n, seq, arrival, release, -1, Outcome.UNDELIVERED))
         self._queue.clear()
         self.stats.queued = 0
+
+    def state(self) -> LinkState:
+        """A copy of what this link remembers (telemu semantics: tc's path keeps more)."""
+        if self._tc is not None:
+            raise ValueError("a link of tc semantics keeps state LinkState does not hold")
+        return LinkState(self.config, self.rng.bit_generator.state, self._count, self._order, self._last_scheduled,
+                         self._newest_released, self._bottleneck_free_ns, tuple(self._bottleneck),
+                         tuple(self._queue), self._last_delay_s, self._loss.state, self._delay.state,
+                         dataclasses.replace(self.stats), tuple(self.fates))
+
+    def resume(self, state: LinkState) -> None:
+        """Carry on from `state`, reached by another engine of this link (netem's compiled loop).
+
+        If this link's config has changed since (a live control request), the change applies
+        as `reconfigure` applies it: a model whose config changed starts afresh.
+        """
+        if state.config.semantics == "tc":
+            raise ValueError("a link of tc semantics keeps state LinkState does not hold")
+        now = self.config
+        self.config, self._tc = state.config, None
+        self.rng.bit_generator.state = state.rng
+        self._count, self._order, self._last_scheduled = state.count, state.order, state.last_scheduled
+        self._newest_released, self._bottleneck_free_ns = state.newest_released, state.bottleneck_free_ns
+        self._bottleneck = deque(state.bottleneck)
+        self._queue = list(state.queue)
+        heapq.heapify(self._queue)  # already a heap: this only makes sure
+        self._last_delay_s = state.last_delay_s
+        self._loss = state.config.loss.start()
+        self._loss.restore(state.loss_state)
+        self._delay = state.config.delay.start()
+        self._delay.restore(state.delay_state)
+        self.stats = dataclasses.replace(state.stats)
+        self.fates = list(state.fates)
+        if now != state.config:
+            self.reconfigure(now)
 
     def reconfigure(self, config: LinkConfig) -> None:
         """Apply a new, already validated config to packets arriving from now on.

@@ -33,6 +33,17 @@ class DelayProcess:
         """One packet's delay, s."""
         raise NotImplementedError
 
+    @property
+    def state(self) -> int:
+        """What the process remembers between packets, as one int, as the compiled path keeps
+        it (netem/compiled.py); 0 for a model that remembers nothing."""
+        return 0
+
+    def restore(self, state: int) -> None:
+        """Carry on from `state` (netem's compiled loop handing a link over, netem/link.py)."""
+        if state != 0:
+            raise ValueError(f"{type(self).__name__} remembers nothing, not {state}")
+
 
 class DelayModel(Tagged):
     registry: ClassVar[dict[str, type]] = {}
@@ -162,10 +173,20 @@ class _TraceProcess(DelayProcess):
         self._next = (self._next + 1) % len(self._values)
         return d / 1000.0
 
+    @property
+    def state(self) -> int:
+        return self._next  # the next value's index
+
+    def restore(self, state: int) -> None:
+        self._next = state % len(self._values)
+
 
 class LossProcess:
     def lost(self, rng: np.random.Generator) -> bool:
         raise NotImplementedError
+
+    state = DelayProcess.state
+    restore = DelayProcess.restore
 
 
 class LossModel(Tagged):
@@ -229,3 +250,10 @@ class _GilbertElliottProcess(LossProcess):
         # Move first, then let the new state decide this packet.
         self.bad = (rng.random() >= m.r) if self.bad else (rng.random() < m.p)
         return rng.random() >= (m.h if self.bad else m.k)
+
+    @property
+    def state(self) -> int:
+        return int(self.bad)
+
+    def restore(self, state: int) -> None:
+        self.bad = bool(state)

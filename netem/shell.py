@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from common import recording as rec
-from common.compiled_batch import ARRIVAL, C_EVENTS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, PYTHON, SIDE
+from common.compiled_batch import C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, PYTHON, SIDE
 from common.compiled_side import LoopReport, load_before_epoch, unsupported
 from common.directions import DIRECTIONS
 from common.process import (MAX_DATAGRAM, TELEMETRY_HZ, Address, Shutdown, StartupError,
@@ -33,7 +33,7 @@ from common.schema import ConfigError
 from common.ticker import DeadlineWaiter, Lateness
 from netem.config import setup_from_table
 from netem.control import MAX_REQUEST_BYTES, ControlEndpoint
-from netem.link import OUTCOMES, Fate
+from netem.link import Fate
 from netem.pair import NetemPair
 
 TELEMETRY_PERIOD_NS = 1_000_000_000 // TELEMETRY_HZ
@@ -175,6 +175,8 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
             started_wall, started_cpu = time.monotonic(), time.process_time()
         if now >= next_telemetry:
             next_telemetry = now + TELEMETRY_PERIOD_NS
+            if loop.compiled and not checked:
+                fast.share_stats(pair)
             fates.maybe_flush((now - t0) / 1e9)
             shutdown.check_parent()
             telemetry.send({"p": "netem", "t": (now - t0) / 1e9,
@@ -183,26 +185,16 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
                             "control": counts["control_requests"], "links": pair.stats()})
 
     def hand_over(why: int) -> bool:
-        """Give the pair the compiled loop's events, in order; False if a fate differs from the loop's."""
-        buffers = fast.buffers
-        events = buffers.events[:buffers.counts[C_EVENTS]].tolist()
-        arrival = buffers.arrival
-        decided = []
-        # A batch that ends with the loop handing over ends with the arrival it left to the pair.
-        last = events.pop() if why == PYTHON else None
-        for i, (kind, sender, at) in enumerate(events):
-            if kind == ARRIVAL:
-                pair.submit("master" if sender == 0 else "slave", arrival(i), at)
-            else:
-                pair.release_due(at)
-                decided.extend(pair.take_fates())
-        if last is not None:
-            pair.submit("master" if last[1] == 0 else "slave", arrival(len(events)), last[2])
+        """Write the compiled loop's batch of fates; False if, checked, the pair decided one otherwise."""
+        if checked:
+            decided = fast.replay(pair, why)
+            same = decided == fast.fates_in_order()
+        else:
+            decided, same = fast.fates_in_order(), True
+            if why == PYTHON:  # the pair goes on from here, with the arrival the loop left to it
+                fast.hand_to(pair, last_arrival=True)
         record_fates(decided)
-        same = True
-        for d, direction in enumerate(DIRECTIONS):
-            ours = [(*row[:5], OUTCOMES[row[5]]) for row in fast.fates(d).tolist()]
-            same = same and ours == [(*f[1:6], f.outcome) for f in decided if f.direction == direction]
+        buffers = fast.buffers
         for key, index in (("foreign", C_FOREIGN), ("send_errors", C_SEND_ERRORS), ("recv_errors", C_RECV_ERRORS)):
             counts[key] += int(buffers.counts[index])
             buffers.counts[index] = 0
@@ -216,6 +208,7 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
     fast = ('run.loop = "python"' if loop_mode == "python"
             else load_before_epoch(lambda: compiled_netem(pair, wires, args.clock, t0), clock, t0))
     loop = LoopReport(fast)
+    checked = loop_mode == "checked"
     batches = 0
     try:
         while not shutdown.requested and (stop_at is None or clock() < stop_at):
@@ -235,9 +228,13 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
                                           "or a full ring)")
                 elif why == SIDE:
                     configs = [link.config for link in pair.links.values()]
+                    if not checked:
+                        fast.share_stats(pair)  # what `telemu ctl stats` reads
                     serve_control(wires.control)
                     plan()
                     if [link.config for link in pair.links.values()] != configs:
+                        if not checked:
+                            fast.hand_to(pair)  # the change applies as it would have in Python
                         loop.fall_back(now_s, "a live control request changed a link")
                 after_wake()
                 await asyncio.sleep(0)  # signals and the event loop's own callbacks
@@ -263,6 +260,8 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
         say(prog, failure)
         raise
     finally:
+        if loop.compiled and not checked:
+            fast.hand_to(pair)  # the queues, to be logged as undelivered, and the counts
         pair.abandon_queued()
         try:
             record_fates()
@@ -275,7 +274,8 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
             "links": pair.stats(), "release_lateness_us": release_lateness.summary_us(),
             "cpu_s": time.process_time() - started_cpu if started_cpu is not None else 0.0,
             "wall_s": time.monotonic() - started_wall if started_wall is not None else 0.0,
-            "control": control.counts, **counts, "loop": loop.stats(("compiled_batches", batches), "fallback_s")}
+            "control": control.counts, **counts,
+            "loop": {**loop.stats(("compiled_batches", batches), "fallback_s"), "checked": checked}}
         try:
             rec.write_json(out / "netem_stats.json", stats)
         except OSError as e:
