@@ -13,6 +13,7 @@ same config bit for bit (`unattacked`).
 
 from __future__ import annotations
 
+import json
 import os
 import select
 import signal
@@ -21,6 +22,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -193,6 +195,24 @@ def write_config(session_dir: Path, name: str, overrides: list[str]) -> Path:
     session_dir.mkdir(parents=True, exist_ok=True)
     path.write_text(to_toml(config.table()))
     return path
+
+
+def check_netem_records(netem_dir: Path) -> None:
+    """netem.csv held to netem_stats.json, whichever loop wrote them: each direction's packets
+    numbered 0 .. received-1, one fate each and one more per extra copy, the counts by outcome
+    the stats' counts, and nothing released before its time."""
+    links = json.loads((netem_dir / "netem_stats.json").read_text())["links"]
+    fates = read_columns(netem_dir / "netem.csv", ("direction", "index", "scheduled_ns", "released_ns", "outcome"))
+    for direction, stats in links.items():
+        mine = fates["direction"] == direction
+        index, outcome = fates["index"][mine], fates["outcome"][mine]
+        assert np.array_equal(np.unique(index), np.arange(stats["received"])), direction
+        assert len(index) == stats["received"] + stats["duplicated"], direction
+        counts = Counter(outcome)
+        assert counts["delivered"] + counts["duplicate"] + counts["corrupted"] == stats["delivered"], direction
+        assert (counts["lost"], counts["dropped"]) == (stats["lost"], stats["dropped"]), direction
+        released = fates["released_ns"][mine] >= 0
+        assert np.all(fates["released_ns"][mine][released] >= fates["scheduled_ns"][mine][released]), direction
 
 
 def pause(pid: int, seconds: float) -> None:

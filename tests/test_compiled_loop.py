@@ -32,7 +32,7 @@ from common.regulator import RegulatorStats
 from master.core import MasterCore
 from slave.core import SlaveCore
 from tests.conftest import preset
-from tests.harness import P1_MARGIN, Session, unattacked, write_config
+from tests.harness import P1_MARGIN, Session, check_netem_records, unattacked, write_config
 
 numba = pytest.importorskip("numba", reason="the compiled loops need numba (pip install 'telemu[fast]')")
 
@@ -290,12 +290,14 @@ def test_telemu_run_runs_all_three_compiled_and_replays_exactly(tmp_path, loop):
     assert sum(loop_stats(run, "slave")["rejected"].values()) > 0  # netem corrupts what goes to the slave
     netem = loop_stats(run, "netem")
     assert netem["loop"]["compiled"] and netem["loop"]["fallback_s"] is None, netem["loop"]
+    assert netem["loop"]["checked"] == (loop == "checked") and netem["loop"]["mismatches"] == 0
     assert netem["control_requests"] == 2 and netem["early"] == 0
     links = netem["links"]["master_to_slave"]
     assert links["lost"] and links["duplicated"] and links["corrupted"]  # the impairments happened
+    check_netem_records(run)
     checked = ", checked by the core" if loop == "checked" else ""
     said = " ".join(stdout.split())  # the console wraps long lines
-    assert f"loops: master compiled{checked}, slave compiled{checked}, netem compiled" in said
+    assert f"loops: master compiled{checked}, slave compiled{checked}, netem compiled{checked}" in said
     replayed = telemu("sim", "--replay", str(run), "--out", str(tmp_path / "replay"))
     assert replayed.returncode == 0 and "= 0.000e+00 rad" in replayed.stdout, replayed.stdout + replayed.stderr
 
@@ -347,6 +349,7 @@ def test_a_forged_sequence_id_is_refused_by_the_loop_and_an_empty_datagram_hands
     assert loop_stats(tmp_path / "run" / "master", "master")["loop"]["compiled_ticks"] == 4000
     netem = loop_stats(tmp_path / "run" / "netem", "netem")["loop"]
     assert netem["compiled"] and 1.0 < netem["fallback_s"] < 4.0 and "empty" in netem["python_because"], netem
+    check_netem_records(tmp_path / "run" / "netem")
     truncated = read_columns(tmp_path / "run" / "master" / "master_arrivals.csv", ("status",))["status"]
     assert list(truncated).count("truncated") == 1  # netem forwarded it; the master refused it
     s = session.slave_columns("theta_act", "state")

@@ -119,7 +119,7 @@ def test_the_loop_writes_the_pairs_fates_and_hands_over_the_pairs_state(tmp_path
     assert not isinstance(fast, str), fast
     fast.prepare()
     reference = NetemPair(setup)  # handed every event, as run.loop = "checked" does
-    queued, outcomes = 0, []
+    queued, outcomes, remembered = 0, [], set()
     try:
         for _ in range(250):
             stream.send()
@@ -129,6 +129,10 @@ def test_the_loop_writes_the_pairs_fates_and_hands_over_the_pairs_state(tmp_path
             decided = fast.replay(reference, why)
             assert fast.fates_in_order() == decided
             assert loop_states(fast) == states(reference)
+            resumed = NetemPair(setup)  # as if the Python loop took over here
+            fast.hand_to(resumed)
+            assert states(resumed) == states(reference)
+            remembered |= {(d, s.loss_state, s.delay_state > 0) for d, s in enumerate(states(resumed))}
             outcomes += [f.outcome for f in decided]
             queued = max(queued, *(len(s.queue) for s in states(reference)))
             fast.clear()
@@ -137,10 +141,12 @@ def test_the_loop_writes_the_pairs_fates_and_hands_over_the_pairs_state(tmp_path
         every = {"delivered", "duplicate", "corrupted", "lost", "dropped"}
         assert set(outcomes) == (every if name == "every impairment, both ways" else every - {"dropped"})
 
-        # The Python loop takes over: a pair handed the loop's state goes on as the reference does.
-        resumed = NetemPair(setup)
-        fast.hand_to(resumed)
-        assert states(resumed) == states(reference)
+        # Handed over in every state the models can be in: Gilbert-Elliott's bad one, a trace midway.
+        if name == "every impairment, both ways":
+            assert {(0, 1, False), (1, 1, False)} <= remembered
+        else:
+            assert (0, 0, True) in remembered
+        # A pair handed the loop's state goes on as the reference does.
         later = time.monotonic_ns() - t0 + 5_000_000
         assert go_on(resumed, later) == go_on(copy.deepcopy(reference), later)
 

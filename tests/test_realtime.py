@@ -22,6 +22,7 @@ from rich.cells import cell_len
 
 from common.recording import read_columns
 from telemu.config import load_config
+from tests.harness import check_netem_records
 from master.ideal import ideal_trajectory
 
 DURATION_S = 6.0
@@ -414,6 +415,11 @@ def test_netem_impairments_change_live_through_the_control_endpoint(tmp_path):
     states = read_columns(run / "slave.csv")["state"]
     # Running, then held while nothing arrived, then running again once samples flowed.
     assert state_changes(states) == ["RUNNING", "SAFE_HOLD", "RUNNING"]
+    # netem's compiled loop handed its links over to Python at the first change, nothing lost.
+    loop = json.loads((run / "netem_stats.json").read_text())["loop"]
+    assert loop["python_because"] in ("a live control request changed a link",
+                                      "numba is not installed (pip install 'telemu[fast]')"), loop
+    check_netem_records(run)
 
 
 def test_restarting_netem_mid_run_resumes_the_run(tmp_path):
