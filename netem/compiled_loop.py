@@ -8,17 +8,19 @@ datagram waiting, at its kernel stamp; schedules each with
 netem/compiled.py (the link's own Generator, in the link's order) and sends
 what is due, with libc's calls (common/compiled_io.py).
 
-Every wake is logged as events (each arrival, then one release time and how
-many fates each direction has decided by then). From those the shell writes
-the fates in the order the NetemPair would take them (`fates_in_order`); in
-run.loop = "checked" it hands the events to the pair instead, which decides
-each fate again, and each must be the loop's, field for field, or the run
-goes on in Python. When the Python loop takes over, the pair carries on
-from the loop's state (`hand_to`: each direction's queue, counters, models
-and generator, as netem/link.py's `LinkState`).
+Every wake is logged as events (each arrival, then one release time), and
+at each release the fates decided are gathered in the order the NetemPair
+would take them; the shell writes those (`fates_in_order`). With run.loop =
+"checked" it hands the events to the pair as well, which decides each fate
+again, and each must be the loop's, field for field, or the run goes on in
+Python. When the Python loop takes over, the pair carries on from the
+loop's state (`hand_to`: each direction's queue, counters, models and
+generator, as netem/link.py's `LinkState`).
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -41,12 +43,30 @@ POOL = 4096
 links hold up to MAX_IN_FLIGHT."""
 EVENTS = 4096
 """Events logged per batch; a batch ends early when a wake might not fit."""
-HAND_OVER_NS, HAND_OVER_PER_EVENT_NS = 300_000, 10_000
-"""What handing a batch to the pair takes in Python, generously (7 µs an event measured): a batch
-ends where the next release is further away than that, so no release waits for it."""
-SOFT_EVENTS, HARD_EVENTS = 32, 64
-"""A batch looks for such a gap from SOFT_EVENTS events on, and ends at HARD_EVENTS regardless
-(about half a ms of Python), so that at a high rate no release waits long for a hand-over."""
+FATES = 2 * POOL + 4 * DRAIN_LIMIT
+"""Fates held per direction and batch: a batch ends once POOL are decided, and a wake decides at
+most two a datagram read and one a copy released."""
+
+
+class Pace(NamedTuple):
+    """How long a batch runs before the shell takes it, and what taking it costs in Python."""
+
+    batch_ns: int
+    """About how long a batch serves (the shell's soft end)."""
+    soft_events: int
+    """From this many events on, a batch looks for a gap before the next release..."""
+    hard_events: int
+    """...and ends at this many regardless, so that at a high rate no release waits long."""
+    hand_over_ns: int
+    per_event_ns: int
+    """What the shell takes, generously: a batch ends where the next release is further away than
+    hand_over_ns + per_event_ns an event, so no release waits for it."""
+
+
+PACE = Pace(25_000_000, 96, 128, 300_000, 4_000)
+"""Writing a batch's fates: about 3 µs an event measured, and 150 µs a batch (docs/performance.md)."""
+CHECKED_PACE = Pace(10_000_000, 32, 64, 300_000, 10_000)
+"""run.loop = "checked": the pair decides every fate again, about 7 µs an event."""
 SOL_SOCKET, SO_TIMESTAMPNS = 1, 35
 _OUTCOME = tuple(Outcome(o) for o in OUTCOMES)
 """The compiled path's outcome numbers, as the Link's Outcomes."""
@@ -60,9 +80,8 @@ class Buffers:
     """What the loop fills between two returns: the wake's events, the datagrams read, counts."""
 
     def __init__(self):
-        self.events = np.zeros((EVENTS, 5), np.int64)
-        """Per event: ARRIVAL or RELEASE, the sender (0 master, 1 slave) or -1, the time (ns since the
-        epoch); a release, the fates each direction had decided after it (the pair takes them then)."""
+        self.events = np.zeros((EVENTS, 3), np.int64)
+        """Per event: ARRIVAL or RELEASE, the sender (0 master, 1 slave) or -1, the time (ns since the epoch)."""
         self.arrivals = views(np.zeros((EVENTS, MAX_DATAGRAM // 8)))
         self.sizes = np.zeros(EVENTS, np.int64)
         self.counts = np.zeros(C_SIZE, np.int64)
@@ -73,10 +92,15 @@ class Buffers:
         self.control = np.zeros(8, np.int64)
         self.address = np.zeros(16, np.uint8)
         self.scratch = np.zeros(8, np.int64)
+        self.fated = np.zeros((2 * FATES, 7), np.int64)
+        """The fates decided, in the order the pair takes them: at each release, master_to_slave's
+        since the last, then slave_to_master's (netem/pair.py); [direction, *the fate's]."""
+        self.fated_counts = np.zeros(3, np.int64)
+        """Each direction's fates taken into `fated` so far, and its rows."""
 
     def as_tuple(self) -> tuple:
         return (self.events, self.arrivals, self.sizes, self.counts, self.msghdr, self.iovec, self.control,
-                self.address, self.scratch)
+                self.address, self.scratch, self.fated, self.fated_counts)
 
     def arrival(self, i: int) -> bytes:
         return self.arrivals[0][i, :self.sizes[i]].tobytes()
@@ -87,7 +111,7 @@ def _read(fd, peer, sender, clock, t0, to_clock, buffers, link):
     """Every datagram waiting on fd from `peer` (at most DRAIN_LIMIT), each logged and scheduled;
     False if the last one logged is left to Python (a sequence id beyond 2^63, an empty
     datagram, or no free slot for its copies)."""
-    events, arrivals, sizes, counts, msghdr, iovec, control, address, scratch = buffers
+    events, arrivals, sizes, counts, msghdr, iovec, control, address, scratch, _, _ = buffers
     rng, lp, li, lf, heap, copies, bottleneck, fates, pool, pool_sizes, due = link
     u8, i64 = arrivals[0], arrivals[2]
     for _ in range(DRAIN_LIMIT):
@@ -143,10 +167,10 @@ def _release(fd, peer, link, now, counts):
 
 
 @numba.njit(cache=True)
-def run_until(soft_ns, hard_ns, ahead_ns, idle_ns, io, buffers, m2s, s2m):
-    """Serve both directions until a wake after `soft_ns` (or SOFT_EVENTS events) leaves time to
-    hand the batch over before the next release, or until `hard_ns` (both on the clock) or
-    HARD_EVENTS events. It wakes at least every `ahead_ns` (arrivals read at their stamps) or, if
+def run_until(soft_ns, hard_ns, ahead_ns, idle_ns, pace, io, buffers, m2s, s2m):
+    """Serve both directions until a wake after `soft_ns` (or `pace`'s soft_events events) leaves
+    time to hand the batch over before the next release, or until `hard_ns` (both on the clock) or
+    its hard_events events. It wakes at least every `ahead_ns` (arrivals read at their stamps) or, if
     that is 0, for each arrival and at least every `idle_ns`. Returns why it stopped: BATCH_END,
     SIDE (a live control request waits) or PYTHON (the last arrival logged is left to the pair)."""
     master_fd, master, slave_fd, slave, control_fd, clock, t0 = io
@@ -173,17 +197,31 @@ def run_until(soft_ns, hard_ns, ahead_ns, idle_ns, io, buffers, m2s, s2m):
         counts[C_EVENTS] = e + 1
         _release(slave_fd, slave, m2s, now, counts)  # master_to_slave leaves towards the slave
         _release(master_fd, master, s2m, now, counts)
-        events[e, 3], events[e, 4] = m2s[2][L_NFATES], s2m[2][L_NFATES]
+        _take_fates(m2s, 0, buffers[9], buffers[10])
+        _take_fates(s2m, 1, buffers[9], buffers[10])
         if control_fd >= 0 and readable(control_fd, scratch):
             return SIDE
         if counts[C_EVENTS] + 2 * DRAIN_LIMIT + 2 >= len(events) or max(m2s[2][L_NFATES], s2m[2][L_NFATES]) >= POOL:
             return BATCH_END
-        if counts[C_EVENTS] >= HARD_EVENTS:
+        soft_events, hard_events, hand_over_ns, per_event_ns = pace
+        if counts[C_EVENTS] >= hard_events:
             return BATCH_END  # at a high rate there is no gap: hand over while it is still short
-        if now + t0 >= soft_ns or counts[C_EVENTS] >= SOFT_EVENTS:
-            budget = HAND_OVER_NS + HAND_OVER_PER_EVENT_NS * counts[C_EVENTS]
+        if now + t0 >= soft_ns or counts[C_EVENTS] >= soft_events:
+            budget = hand_over_ns + per_event_ns * counts[C_EVENTS]
             if _next_release(m2s, s2m, t0, hard_ns) - (now + t0) >= budget:
                 return BATCH_END
+
+
+@numba.njit(cache=True)
+def _take_fates(link, d, fated, fated_counts):
+    """Direction d's fates since it was last taken, onto `fated`."""
+    fates, decided = link[7], link[2][L_NFATES]
+    at = fated_counts[2]
+    for i in range(fated_counts[d], decided):
+        fated[at, 0] = d
+        fated[at, 1:] = fates[i]
+        at += 1
+    fated_counts[d], fated_counts[2] = decided, at
 
 
 @numba.njit(cache=True)
@@ -200,7 +238,8 @@ def _next_release(m2s, s2m, t0, otherwise):
 class CompiledNetem:
     """Both directions' arrays and netem's I/O; `run` serves until a time."""
 
-    def __init__(self, pair, wires, clock: str, t0: int):
+    def __init__(self, pair, wires, clock: str, t0: int, checked: bool = False):
+        self.pace = CHECKED_PACE if checked else PACE
         self.buffers = Buffers()
         self.configs = tuple(pair.links[d].config for d in DIRECTIONS)
         self.links = tuple(self._link(pair.links[d].config, pair.links[d].seed) for d in DIRECTIONS)
@@ -216,13 +255,13 @@ class CompiledNetem:
         heap = numba.typed.List.empty_list(types.UniTuple(types.int64, 3))
         return (np.random.default_rng(seed), link_params(cfg), li, np.zeros(F_SIZE), heap,
                 np.zeros((POOL, 5), np.int64), np.zeros(max(1, cfg.queue_limit), np.int64),
-                np.zeros((2 * POOL + 4 * DRAIN_LIMIT, 6), np.int64), np.zeros((POOL, MAX_DATAGRAM), np.uint8),
+                np.zeros((FATES, 6), np.int64), np.zeros((POOL, MAX_DATAGRAM), np.uint8),
                 np.full(POOL, -1, np.int64), np.zeros(POOL, np.int64))
         # (rng, params, ints, floats, heap, copies, bottleneck, fates, pool, pool sizes (-1: free), due)
 
     def prepare(self) -> None:
         """Load the loop from numba's cache (or compile it) with a call that serves nothing."""
-        self._arguments = (self._io, self.buffers.as_tuple(), *self.links)
+        self._arguments = (tuple(self.pace[1:]), self._io, self.buffers.as_tuple(), *self.links)
         self._run = compiled_entry(run_until, (0, 0, 0, 0, *self._arguments))
 
     def run(self, soft_ns: int, hard_ns: int, ahead_ns: int, idle_ns: int) -> int:
@@ -239,17 +278,9 @@ class CompiledNetem:
     def fates_in_order(self) -> list[Fate]:
         """The batch's fates up to its last release, in the order the pair takes them: at each
         release, master_to_slave's since the last, then slave_to_master's (netem/pair.py)."""
-        events = self._events()
-        ends = events[events[:, 0] == RELEASE, 3:5].tolist()
-        rows = [self.fates(d).tolist() for d in range(len(DIRECTIONS))]
-        taken, out = [0, 0], []
-        for end in ends:
-            for d, direction in enumerate(DIRECTIONS):
-                if end[d] > taken[d]:
-                    out.extend([Fate(direction, n, seq, arrival, scheduled, released, _OUTCOME[o])
-                                for n, seq, arrival, scheduled, released, o in rows[d][taken[d]:end[d]]])
-                    taken[d] = end[d]
-        return out
+        rows = self.buffers.fated[:self.buffers.fated_counts[2]].tolist()
+        return [Fate(DIRECTIONS[d], n, seq, arrival, scheduled, released, _OUTCOME[o])
+                for d, n, seq, arrival, scheduled, released, o in rows]
 
     def replay(self, pair, why: int) -> list[Fate]:
         """run.loop = "checked": the batch's events handed to the pair in order (each arrival
@@ -257,7 +288,7 @@ class CompiledNetem:
         by leaving its last arrival to the pair ends with the pair given that arrival too."""
         events = self._events().tolist()
         decided = []
-        for i, (kind, sender, at, _, _) in enumerate(events):
+        for i, (kind, sender, at) in enumerate(events):
             if kind == ARRIVAL:
                 pair.submit("master" if sender == 0 else "slave", self.buffers.arrival(i), at)
             else:
@@ -277,9 +308,7 @@ class CompiledNetem:
                 data[bit // 8] ^= 1 << (bit % 8)
             queue.append((release, order, n, seq, arrival, bytes(data), _OUTCOME[outcome]))
         head, size = int(li[L_BN_HEAD]), len(bottleneck)
-        releases = self._events()[self._events()[:, 0] == RELEASE]
-        taken = int(releases[-1, 3 + d]) if len(releases) else 0
-        direction = DIRECTIONS[d]
+        taken, direction = int(self.buffers.fated_counts[d]), DIRECTIONS[d]
         return LinkState(
             self.configs[d], rng.bit_generator.state, int(li[L_COUNT]), int(li[L_ORDER]), int(li[L_LAST_SCHED]),
             int(li[L_NEWEST_REL]), int(li[L_FREE_NS]),
@@ -291,9 +320,10 @@ class CompiledNetem:
 
     def link_stats(self, d: int) -> LinkStats:
         """Direction d's counts, as its Link's `stats`."""
-        li, lf, heap = self.links[d][2], self.links[d][3], self.links[d][4]
+        li, lf = self.links[d][2], self.links[d][3]
+        queued = int(li[L_NCOPIES] - li[L_DELIVERED])  # every copy queued, less those released (len(heap))
         return LinkStats(int(li[L_RECEIVED]), int(li[L_DELIVERED]), int(li[L_LOST]), int(li[L_DUPLICATED]),
-                         int(li[L_CORRUPTED]), int(li[L_DROPPED]), int(li[L_REORDERED]), len(heap),
+                         int(li[L_CORRUPTED]), int(li[L_DROPPED]), int(li[L_REORDERED]), queued,
                          float(lf[F_LAST_MS]), float(lf[F_MIN_MS]), float(lf[F_MAX_MS]), float(lf[F_SUM_MS]))
 
     def share_stats(self, pair) -> None:
@@ -308,16 +338,17 @@ class CompiledNetem:
             pair.links[direction].resume(self.link_state(d))
         if last_arrival:
             i = len(self._events()) - 1
-            _, sender, at, _, _ = self._events()[i].tolist()
+            _, sender, at = self._events()[i].tolist()
             pair.submit("master" if sender == 0 else "slave", self.buffers.arrival(i), at)
 
     def clear(self) -> None:
         for link in self.links:
             link[2][L_NFATES] = 0
         self.buffers.counts[C_EVENTS] = 0
+        self.buffers.fated_counts[:] = 0
 
 
-def compiled_netem(pair, wires, clock: str, t0: int) -> CompiledNetem | str:
+def compiled_netem(pair, wires, clock: str, t0: int, checked: bool = False) -> CompiledNetem | str:
     """netem's compiled loop for a pair that has seen no packet yet, or why the Python loop runs."""
     from common.compiled_side import unsupported
 
@@ -328,4 +359,4 @@ def compiled_netem(pair, wires, clock: str, t0: int) -> CompiledNetem | str:
         what = not_compiled(direction, pair.links[direction].config)
         if what is not None:
             return f"{what}: it runs only in Python"
-    return CompiledNetem(pair, wires, clock, t0)
+    return CompiledNetem(pair, wires, clock, t0, checked)

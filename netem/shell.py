@@ -40,9 +40,6 @@ TELEMETRY_PERIOD_NS = 1_000_000_000 // TELEMETRY_HZ
 IDLE_WAIT_NS = 5_000_000
 COALESCE_MIN_NS = 2_000_000
 """Below this delay floor netem wakes for each arrival (see `plan` in `serve`)."""
-BATCH_NS = 10_000_000
-"""About how long netem's compiled loop serves before handing its events to the pair (at 2000
-datagrams/s about 40 of them, a third of a millisecond of Python; netem/compiled_loop.py)."""
 CONTROL_PER_WAKE = 8
 """Control requests read per readable event; the token bucket bounds how many are served."""
 
@@ -205,18 +202,19 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
     next_telemetry = clock()
     watch = Watch()
     plan()
-    fast = ('run.loop = "python"' if loop_mode == "python"
-            else load_before_epoch(lambda: compiled_netem(pair, wires, args.clock, t0), clock, t0))
-    loop = LoopReport(fast)
     checked = loop_mode == "checked"
+    fast = ('run.loop = "python"' if loop_mode == "python"
+            else load_before_epoch(lambda: compiled_netem(pair, wires, args.clock, t0, checked), clock, t0))
+    loop = LoopReport(fast)
     batches = 0
     try:
         while not shutdown.requested and (stop_at is None or clock() < stop_at):
             if loop.compiled:
-                # A batch ends where the next release leaves time to hand it over, about every
-                # BATCH_NS; at the latest a little after the telemetry is due.
-                soft = min(clock() + BATCH_NS, next_telemetry)
-                hard = soft + BATCH_NS if stop_at is None else min(soft + BATCH_NS, stop_at)
+                # A batch ends where the next release leaves time to write it, about every
+                # batch_ns (netem/compiled_loop.py); at the latest a little after the telemetry is due.
+                batch_ns = fast.pace.batch_ns
+                soft = min(clock() + batch_ns, next_telemetry)
+                hard = soft + batch_ns if stop_at is None else min(soft + batch_ns, stop_at)
                 why = fast.run(soft, hard, watch.ahead_ns, IDLE_WAIT_NS)
                 batches += 1
                 now_s = (clock() - t0) / 1e9
@@ -305,11 +303,11 @@ def main(argv: list[str] | None = None, prog: str = "python -m netem") -> int:
                      started.file_format, started.loop))
 
 
-def compiled_netem(pair: NetemPair, wires: Wires, clock: str, t0: int) -> Any:
+def compiled_netem(pair: NetemPair, wires: Wires, clock: str, t0: int, checked: bool) -> Any:
     """netem's compiled loop (netem/compiled_loop.py), or why not; numba loads only when it may run."""
     why = unsupported(None, "fixed", wires.master_side, wires.slave_side)
     if why is not None:
         return why
     from netem.compiled_loop import compiled_netem as build
 
-    return build(pair, wires, clock, t0)
+    return build(pair, wires, clock, t0, checked)

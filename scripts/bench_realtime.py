@@ -153,7 +153,9 @@ def report_one(args: argparse.Namespace, summary: dict, ref: dict) -> dict:
     print("\ntargets")
     for name, target in CPU_TARGETS.items():
         cpu = summary["cpu_fraction"][name]
-        beside = f"   (the I/O floor alone {100 * io_cpu:.1f}%)" if name != "netem" else ""
+        # netem wakes once a release, twice as often as an endpoint ticks: twice the I/O floor.
+        beside = (f"   (the I/O floor alone {100 * io_cpu:.1f}%)" if name != "netem"
+                  else f"   (twice the I/O floor, its wake-ups alone: {200 * io_cpu:.1f}%)")
         print(f"  {name:7s} CPU {100 * cpu:5.1f}%   target <= {100 * target:.0f}%   "
               f"{'met' if cpu <= target else 'NOT MET'}{beside}")
     for name, r in report["ratios"].items():

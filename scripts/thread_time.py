@@ -31,7 +31,8 @@ WRAPPED = {
     "common.recording": [("CsvLog", "write", "rows write"), ("CsvLog", "write_many", "rows write_many")],
     "common.ticker": [("Lateness", "add", "lateness"), ("Lateness", "add_many", "lateness")],
     "common.process": [("Telemetry", "send", "telemetry send")],
-    "netem.compiled_loop": [("CompiledNetem", "run", "compiled loop")],
+    "netem.compiled_loop": [("CompiledNetem", "run", "compiled loop"), ("CompiledNetem", "fates_in_order", "fates"),
+                            ("CompiledNetem", "share_stats", "stats")],
     "netem.pair": [("NetemPair", "submit", "pair submit"), ("NetemPair", "release_due", "pair release_due")],
 }
 
