@@ -225,6 +225,16 @@ def _take_fates(link, d, fated, fated_counts):
 
 
 @numba.njit(cache=True)
+def heap_rows(heap):
+    """A queue's heap as an array, in its order: the interpreter reads a typed list at about 60 µs
+    an item, which would stall a hand-over of thousands for a quarter of a second."""
+    out = np.empty((len(heap), 3), np.int64)
+    for j in range(len(heap)):
+        out[j, 0], out[j, 1], out[j, 2] = heap[j]
+    return out
+
+
+@numba.njit(cache=True)
 def _next_release(m2s, s2m, t0, otherwise):
     """The earliest release queued (on the clock), or `otherwise`."""
     out = otherwise
@@ -263,6 +273,7 @@ class CompiledNetem:
         """Load the loop from numba's cache (or compile it) with a call that serves nothing."""
         self._arguments = (tuple(self.pace[1:]), self._io, self.buffers.as_tuple(), *self.links)
         self._run = compiled_entry(run_until, (0, 0, 0, 0, *self._arguments))
+        heap_rows(self.links[0][4])  # loaded now, not when a hand-over needs it
 
     def run(self, soft_ns: int, hard_ns: int, ahead_ns: int, idle_ns: int) -> int:
         return self._run(soft_ns, hard_ns, ahead_ns, idle_ns, *self._arguments)
@@ -301,7 +312,7 @@ class CompiledNetem:
         the batch's last release."""
         rng, _, li, lf, heap, copies, bottleneck, _, pool, pool_sizes, _ = self.links[d]
         queue = []
-        for release, order, i in heap:
+        for release, order, i in heap_rows(heap).tolist():
             n, seq, arrival, outcome, bit = copies[i].tolist()
             data = bytearray(pool[i, :pool_sizes[i]].tobytes())
             if bit >= 0:  # the loop flips it on the way out, the Link on the way in

@@ -26,7 +26,8 @@ from common.config import RunConfig
 from common.directions import DIRECTIONS
 from common.process import SO_TIMESTAMPNS
 from netem.config import LinkConfig, NetemConfig, netem_setup
-from netem.models import BernoulliLoss, GilbertElliottLoss, NormalDelay, ParetoDelay, TraceDelay, UniformDelay
+from netem.models import (BernoulliLoss, ConstantDelay, GilbertElliottLoss, NormalDelay, ParetoDelay, TraceDelay,
+                          UniformDelay)
 from netem.pair import NetemPair
 
 pytest.importorskip("numba", reason="the compiled loops need numba (pip install 'telemu[fast]')")
@@ -190,5 +191,29 @@ def test_an_arrival_left_to_the_pair_is_the_pairs_first(tmp_path):
         assert resumed.links["master_to_slave"].stats.received == reference.links["master_to_slave"].stats.received
         later = time.monotonic_ns() - t0 + 5_000_000
         assert go_on(resumed, later) == go_on(reference, later)
+    finally:
+        stream.close()
+
+
+def test_handing_over_thousands_of_queued_datagrams_takes_milliseconds():
+    """The Python loop takes over a full queue without stalling the releases: read through the
+    interpreter item by item, the loop's heap took about 60 µs a datagram (0.3 s for these)."""
+    setup = netem_setup(RunConfig(), NetemConfig(LinkConfig(delay=ConstantDelay(60_000.0), seed=1),
+                                                 LinkConfig(delay=ConstantDelay(60_000.0), seed=2)))
+    stream = Stream()
+    fast = compiled_netem(NetemPair(setup), stream.wires, "monotonic", time.monotonic_ns())
+    fast.prepare()
+    try:
+        for _ in range(800):
+            stream.send()
+            now = time.monotonic_ns()
+            fast.run(now + 1_000_000, now + 2_000_000, 0, 500_000)
+            fast.clear()
+        assert [fast.link_stats(d).queued for d in range(2)] == [2400, 2400]
+        resumed = NetemPair(setup)
+        started = time.perf_counter()
+        fast.hand_to(resumed)
+        took_s = time.perf_counter() - started
+        assert [len(s.queue) for s in states(resumed)] == [2400, 2400] and took_s < 0.1, took_s
     finally:
         stream.close()
