@@ -226,8 +226,9 @@ def _take_fates(link, d, fated, fated_counts):
 
 @numba.njit(cache=True)
 def heap_rows(heap):
-    """A queue's heap as an array, in its order: the interpreter reads a typed list at about 60 µs
-    an item, which would stall a hand-over of thousands for a quarter of a second."""
+    """A queue's heap as an array, in its order. Read from the interpreter, a typed list first has
+    numba compile its iterator, a quarter of a second that would stall the releases at the
+    hand-over; this is cached, and loaded by `prepare`."""
     out = np.empty((len(heap), 3), np.int64)
     for j in range(len(heap)):
         out[j, 0], out[j, 1], out[j, 2] = heap[j]

@@ -14,8 +14,11 @@ from __future__ import annotations
 
 import copy
 import socket
+import subprocess
+import sys
 import time
 from dataclasses import replace
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
@@ -26,8 +29,7 @@ from common.config import RunConfig
 from common.directions import DIRECTIONS
 from common.process import SO_TIMESTAMPNS
 from netem.config import LinkConfig, NetemConfig, netem_setup
-from netem.models import (BernoulliLoss, ConstantDelay, GilbertElliottLoss, NormalDelay, ParetoDelay, TraceDelay,
-                          UniformDelay)
+from netem.models import BernoulliLoss, GilbertElliottLoss, NormalDelay, ParetoDelay, TraceDelay, UniformDelay
 from netem.pair import NetemPair
 
 pytest.importorskip("numba", reason="the compiled loops need numba (pip install 'telemu[fast]')")
@@ -195,25 +197,38 @@ def test_an_arrival_left_to_the_pair_is_the_pairs_first(tmp_path):
         stream.close()
 
 
+HAND_OVER_SCRIPT = """
+import time
+from common.config import RunConfig
+from netem.compiled_loop import compiled_netem
+from netem.config import LinkConfig, NetemConfig, netem_setup
+from netem.models import ConstantDelay
+from netem.pair import NetemPair
+from tests.test_netem_compiled_loop import Stream
+
+setup = netem_setup(RunConfig(), NetemConfig(LinkConfig(delay=ConstantDelay(60_000.0), seed=1),
+                                             LinkConfig(delay=ConstantDelay(60_000.0), seed=2)))
+stream = Stream()
+fast = compiled_netem(NetemPair(setup), stream.wires, "monotonic", time.monotonic_ns())
+fast.prepare()
+for _ in range(800):
+    stream.send()
+    now = time.monotonic_ns()
+    fast.run(now + 1_000_000, now + 2_000_000, 0, 500_000)
+    fast.clear()
+resumed = NetemPair(setup)
+started = time.perf_counter()
+fast.hand_to(resumed)
+print(time.perf_counter() - started, *(len(resumed.links[d].state().queue) for d in resumed.links))
+"""
+
+
 def test_handing_over_thousands_of_queued_datagrams_takes_milliseconds():
-    """The Python loop takes over a full queue without stalling the releases: read through the
-    interpreter item by item, the loop's heap took about 60 µs a datagram (0.3 s for these)."""
-    setup = netem_setup(RunConfig(), NetemConfig(LinkConfig(delay=ConstantDelay(60_000.0), seed=1),
-                                                 LinkConfig(delay=ConstantDelay(60_000.0), seed=2)))
-    stream = Stream()
-    fast = compiled_netem(NetemPair(setup), stream.wires, "monotonic", time.monotonic_ns())
-    fast.prepare()
-    try:
-        for _ in range(800):
-            stream.send()
-            now = time.monotonic_ns()
-            fast.run(now + 1_000_000, now + 2_000_000, 0, 500_000)
-            fast.clear()
-        assert [fast.link_stats(d).queued for d in range(2)] == [2400, 2400]
-        resumed = NetemPair(setup)
-        started = time.perf_counter()
-        fast.hand_to(resumed)
-        took_s = time.perf_counter() - started
-        assert [len(s.queue) for s in states(resumed)] == [2400, 2400] and took_s < 0.1, took_s
-    finally:
-        stream.close()
+    """In a netem process that has not handed over yet, as a real one has not, the Python loop
+    takes over 4800 queued datagrams without stalling the releases (reading the loop's heap
+    through the interpreter had numba compile its iterator then: a quarter of a second)."""
+    done = subprocess.run([sys.executable, "-c", HAND_OVER_SCRIPT], capture_output=True, text=True, timeout=120,
+                          cwd=Path(__file__).resolve().parent.parent)
+    assert done.returncode == 0, done.stderr
+    took_s, *queued = done.stdout.split()
+    assert queued == ["2400", "2400"] and float(took_s) < 0.1, done.stdout
