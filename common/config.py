@@ -48,8 +48,8 @@ class RunConfig:
     loop: Literal["auto", "checked", "python"] = "auto"
     """Real time: "auto" runs each process on its compiled loop where it can (numba, no key, a
     built-in controller; docs/realtime.md), writing its own records; "checked" also hands every
-    batch to the cores, which must write the same rows and send the same datagrams (for tests and
-    doubts: it costs the cores' CPU); "python" always runs the cores' Python loop."""
+    batch to the cores, which must write the same rows and fates and send the same datagrams (for
+    tests and doubts: it costs the cores' CPU); "python" always runs the cores' Python loop."""
 
     def check(self) -> None:
         require(0 < self.duration_s <= MAX_DURATION_S, "duration_s",
