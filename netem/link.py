@@ -113,7 +113,7 @@ class LinkState(NamedTuple):
     last_delay_s: float | None
     loss_state: int
     delay_state: int
-    """The models' states (netem/models.py, `state`)."""
+    """What the models remember (netem/models.py, `remembered`)."""
     stats: LinkStats
     fates: tuple[Fate, ...]
     """Fates decided and not yet taken."""
@@ -294,7 +294,7 @@ class Link:
             raise ValueError("a link of tc semantics keeps state LinkState does not hold")
         return LinkState(self.config, self.rng.bit_generator.state, self._count, self._order, self._last_scheduled,
                          self._newest_released, self._bottleneck_free_ns, tuple(self._bottleneck),
-                         tuple(self._queue), self._last_delay_s, self._loss.state, self._delay.state,
+                         tuple(self._queue), self._last_delay_s, self._loss.remembered(), self._delay.remembered(),
                          dataclasses.replace(self.stats), tuple(self.fates))
 
     def resume(self, state: LinkState) -> None:

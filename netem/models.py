@@ -33,16 +33,15 @@ class DelayProcess:
         """One packet's delay, s."""
         raise NotImplementedError
 
-    @property
-    def state(self) -> int:
+    def remembered(self) -> int:
         """What the process remembers between packets, as one int, as the compiled path keeps
         it (netem/compiled.py); 0 for a model that remembers nothing."""
         return 0
 
-    def restore(self, state: int) -> None:
-        """Carry on from `state` (netem's compiled loop handing a link over, netem/link.py)."""
-        if state != 0:
-            raise ValueError(f"{type(self).__name__} remembers nothing, not {state}")
+    def restore(self, remembered: int) -> None:
+        """Carry on from `remembered` (netem's compiled loop handing a link over, netem/link.py)."""
+        if remembered != 0:
+            raise ValueError(f"{type(self).__name__} remembers nothing, not {remembered}")
 
 
 class DelayModel(Tagged):
@@ -173,19 +172,18 @@ class _TraceProcess(DelayProcess):
         self._next = (self._next + 1) % len(self._values)
         return d / 1000.0
 
-    @property
-    def state(self) -> int:
+    def remembered(self) -> int:
         return self._next  # the next value's index
 
-    def restore(self, state: int) -> None:
-        self._next = state % len(self._values)
+    def restore(self, remembered: int) -> None:
+        self._next = remembered % len(self._values)
 
 
 class LossProcess:
     def lost(self, rng: np.random.Generator) -> bool:
         raise NotImplementedError
 
-    state = DelayProcess.state
+    remembered = DelayProcess.remembered
     restore = DelayProcess.restore
 
 
@@ -251,9 +249,8 @@ class _GilbertElliottProcess(LossProcess):
         self.bad = (rng.random() >= m.r) if self.bad else (rng.random() < m.p)
         return rng.random() >= (m.h if self.bad else m.k)
 
-    @property
-    def state(self) -> int:
+    def remembered(self) -> int:
         return int(self.bad)
 
-    def restore(self, state: int) -> None:
-        self.bad = bool(state)
+    def restore(self, remembered: int) -> None:
+        self.bad = bool(remembered)
