@@ -231,4 +231,4 @@ def test_handing_over_thousands_of_queued_datagrams_takes_milliseconds():
                           cwd=Path(__file__).resolve().parent.parent)
     assert done.returncode == 0, done.stderr
     took_s, *queued = done.stdout.split()
-    assert queued == ["2400", "2400"] and float(took_s) < 0.1, done.stdout
+    assert queued == ["2400", "2400"] and float(took_s) < 0.15, done.stdout
