@@ -68,6 +68,8 @@ PACE = Pace(25_000_000, 96, 128, 300_000, 4_000)
 CHECKED_PACE = Pace(10_000_000, 32, 64, 300_000, 10_000)
 """run.loop = "checked": the pair decides every fate again, about 7 µs an event."""
 SOL_SOCKET, SO_TIMESTAMPNS = 1, 35
+SENDERS = ("master", "slave")
+"""An arrival event's sender, by number."""
 _OUTCOME = tuple(Outcome(o) for o in OUTCOMES)
 """The compiled path's outcome numbers, as the Link's Outcomes."""
 
@@ -302,7 +304,7 @@ class CompiledNetem:
         decided = []
         for i, (kind, sender, at) in enumerate(events):
             if kind == ARRIVAL:
-                pair.submit("master" if sender == 0 else "slave", self.buffers.arrival(i), at)
+                pair.submit(SENDERS[sender], self.buffers.arrival(i), at)
             else:
                 pair.release_due(at)
                 decided.extend(pair.take_fates())
@@ -351,7 +353,7 @@ class CompiledNetem:
         if last_arrival:
             i = len(self._events()) - 1
             _, sender, at = self._events()[i].tolist()
-            pair.submit("master" if sender == 0 else "slave", self.buffers.arrival(i), at)
+            pair.submit(SENDERS[sender], self.buffers.arrival(i), at)
 
     def clear(self) -> None:
         for link in self.links:
