@@ -4,10 +4,11 @@ and the anti-replay window.
 One shared secret (a file, or $TELEMU_KEY) is never used directly. Each use
 gets its own key, HMAC-SHA256(secret, label):
 
-- `data`: the master-slave datagrams, bound to the run's epoch, so that a
-  datagram recorded in another run never authenticates in this one;
-- `local`: the launcher's operator commands and the processes' telemetry,
-  also bound to the epoch;
+- `data`: the master-slave datagrams, bound to the run (its run id, which
+  `telemu run` draws at random, or else its epoch), so that a datagram
+  recorded in another run never authenticates in this one;
+- `local`: the launcher's operator commands, the processes' telemetry and
+  the start's ready and go (common/readiness.py), also bound to the run;
 - `control`: netem's live control requests and replies (`telemu ctl`
   does not know the epoch; its requests carry a time and a nonce instead).
 
@@ -51,11 +52,17 @@ def read_key(path: Path | None) -> bytes | None:
     return key
 
 
-def derive(secret: bytes | None, purpose: str, epoch_ns: int | None = None) -> bytes | None:
-    """The key for one purpose (and one run, given its epoch); None without a secret."""
+def derive(secret: bytes | None, purpose: str, epoch_ns: int | None = None,
+           run_id: str | None = None) -> bytes | None:
+    """The key for one purpose (and one run, given its run id or else its epoch); None without
+    a secret."""
     if secret is None:
         return None
-    label = f"telemu/{purpose}" + ("" if epoch_ns is None else f"/epoch={epoch_ns}")
+    label = f"telemu/{purpose}"
+    if run_id is not None:
+        label += f"/run={run_id}"
+    elif epoch_ns is not None:
+        label += f"/epoch={epoch_ns}"
     return hmac.new(secret, label.encode(), hashlib.sha256).digest()
 
 

@@ -4,7 +4,7 @@ A `CompiledSide` holds one endpoint's arrays and calls its compiled
 `run_ticks`; `unsupported` says why no compiled loop can run a setup. The
 driver (common/realtime_driver.py) calls `run`, reads `batch`, and takes the
 records from the endpoint's subclass (common/compiled_records.py).
-`load_before_epoch` and `LoopReport` serve netem's shell too. Nothing here
+`load_compiled` and `LoopReport` serve netem's shell too. Nothing here
 needs numba until `run_ticks` is called.
 """
 
@@ -15,10 +15,6 @@ import sys
 from typing import Any, Callable
 
 from common.compiled_batch import CLOCKS, Batch, sockaddr
-
-READY_BEFORE_NS = 50_000_000
-"""A compiled loop must be loaded this long before the epoch, or the Python loop runs."""
-
 
 def unsupported(key: bytes | None, mode: str, *socks: socket.socket) -> str | None:
     """Why no compiled loop can run here, or None: what every side needs."""
@@ -57,6 +53,10 @@ class CompiledSide:
         self._run_ticks = compiled_entry(self._run_ticks, (0, 0, 0, 0, self._io, self.batch.as_tuple(),
                                                            *self._arguments))
 
+    def set_epoch(self, t0: int) -> None:
+        """The run's epoch, once the go has fixed it (common/readiness.py)."""
+        self._io = (*self._io[:4], t0, self._io[5])
+
     def run(self, k: int, k_end: int, phase: int, late: int) -> tuple[int, int, int]:
         """Ticks k..k_end-1 at their deadlines: (next tick, why it returned, that tick's lateness)."""
         reached, why, late = self._call(k, k_end, phase, late)
@@ -67,9 +67,10 @@ class CompiledSide:
         return self._run_ticks(k, k_end, phase, late, self._io, self.batch.as_tuple(), *self._arguments)
 
 
-def load_before_epoch(make: Callable[[], Any], clock: Callable[[], int], t0: int) -> Any:
-    """The compiled loop `make` builds, loaded from numba's cache (or compiled) before the epoch;
-    else why the Python loop runs, a string (`make` may return one itself)."""
+def load_compiled(make: Callable[[], Any]) -> Any:
+    """The compiled loop `make` builds, loaded from numba's cache (or compiled); else why the
+    Python loop runs, a string (`make` may return one itself). A process calls this before it
+    says it is ready (common/readiness.py), so the choice is made before the epoch."""
     try:
         fast = make()
         if isinstance(fast, str):
@@ -77,8 +78,6 @@ def load_before_epoch(make: Callable[[], Any], clock: Callable[[], int], t0: int
         fast.prepare()
     except Exception as e:  # numba's own failure: the Python loop still runs the core
         return f"the compiled loop could not be built: {type(e).__name__}: {e}"
-    if clock() > t0 - READY_BEFORE_NS:
-        return "the compiled loop was not loaded before the epoch"
     return fast
 
 

@@ -51,6 +51,17 @@ class RunConfig:
     batch to the cores, which must write the same rows and fates and send the same datagrams (for
     tests and doubts: it costs the cores' CPU); "python" always runs the cores' Python loop."""
 
+    ready_timeout_s: float = 120.0
+    """Real time: how long `telemu run` waits for its processes to be ready (imports, sockets,
+    files, compiled loops loaded from numba's cache or, the first time, compiled) before it stops
+    the run, and how long a ready process waits for the go (docs/realtime.md)."""
+
+    realtime_priority: int = 10
+    """Real time: run master, slave and netem under SCHED_FIFO at this priority (1-99) where the
+    system permits it (as root, or with CAP_SYS_NICE), else say so and run at normal priority;
+    0: never ask. Beside a busy process it cuts tick lateness p99 about tenfold
+    (common/realtime_os.py, docs/realtime.md)."""
+
     def check(self) -> None:
         require(0 < self.duration_s <= MAX_DURATION_S, "duration_s",
                 f"must be in (0, {MAX_DURATION_S:g}] s")
@@ -59,6 +70,8 @@ class RunConfig:
         require(0 <= self.seed < 2**63, "seed", "must be in [0, 2^63)")
         require(0 <= self.settle_s <= MAX_DURATION_S, "settle_s", f"must be in [0, {MAX_DURATION_S:g}] s")
         require(0 <= self.late_tick_limit <= 1, "late_tick_limit", "must be in [0, 1]")
+        require(1 <= self.ready_timeout_s <= 3600, "ready_timeout_s", "must be in [1, 3600] s")
+        require(0 <= self.realtime_priority <= 99, "realtime_priority", "must be in [0, 99] (0: off)")
         if self.file_format == "parquet":
             from common.parquet_log import available
 

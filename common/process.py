@@ -18,13 +18,14 @@ import socket
 import struct
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterator, Union
 
 import msgpack
 
 from common import auth
+from common.readiness import PREPARING, READY_MARGIN_NS, check_ahead, wait_for_go
 
 if TYPE_CHECKING:  # asyncio and the ticker load only in a process that runs a loop
     import asyncio
@@ -196,6 +197,12 @@ class Telemetry:
         except (OSError, ValueError, TypeError):
             self.dropped += 1
 
+    def socket(self) -> socket.socket:
+        """The socket telemetry leaves from, where the starter's go arrives (--wait-for-go)."""
+        if self._sock is None:
+            raise ValueError("no telemetry address")
+        return self._sock
+
     def close(self) -> None:
         if self._sock is not None:
             self._sock.close()
@@ -207,9 +214,9 @@ def clock_for(name: str) -> Callable[[], int]:
 
 
 def default_epoch(clock: Callable[[], int]) -> int:
-    """The next whole second plus 2 s, for a process started alone without --epoch-ns."""
-    now = clock()
-    return (now // 1_000_000_000 + 3) * 1_000_000_000
+    """For a process started alone without --epoch-ns, once it is ready: the next whole second
+    at least 2 s ahead (on several hosts, processes started within the same second agree)."""
+    return (clock() // 1_000_000_000 + 3) * 1_000_000_000
 
 
 def add_common_arguments(p: argparse.ArgumentParser, runs_until: str) -> None:
@@ -225,8 +232,18 @@ def add_common_arguments(p: argparse.ArgumentParser, runs_until: str) -> None:
                    help="monotonic on one host (telemu run's choice); wall across hosts, "
                         "synchronised by NTP or PTP (default: wall)")
     p.add_argument("--epoch-ns", type=int, default=None, metavar="NS",
-                   help="t0 on --clock, in ns, shared by all processes "
-                        "(default: the next whole second + 2 s)")
+                   help="t0 on --clock, in ns, shared by all processes; a process not ready "
+                        f"{READY_MARGIN_NS // 1_000_000} ms before it exits 1 "
+                        "(default: the next whole second at least 2 s after it is ready)")
+    p.add_argument("--wait-for-go", action="store_true",
+                   help="once ready, say so to --telemetry and take the epoch from its go "
+                        "(how telemu run starts its processes; docs/realtime.md)")
+    p.add_argument("--rejoin", action="store_true",
+                   help="the run of --epoch-ns is under way (a process restarted after it died): "
+                        "start at once, its missed ticks run late to catch up")
+    p.add_argument("--run-id", default=None, metavar="ID",
+                   help="the run's identity, the same for all its processes: keys are bound to it "
+                        "(default: the epoch)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help=f"run for S seconds (default: {runs_until})")
     p.add_argument("--out", type=Path, default=Path("."), metavar="DIR",
@@ -283,21 +300,35 @@ class Started:
     """The run's config table (each process builds its own setup from it)."""
     secret: bytes | None
     clock: Callable[[], int]
-    t0: int
-    """The epoch, ns on `clock`."""
+    t0: int | None
+    """The epoch, ns on `clock`: given by --epoch-ns, else fixed by `go` once the process is ready."""
+    run_id: str | None
+    """--run-id: what the run's keys are bound to, if not the epoch."""
     telemetry: Telemetry
     file_format: str = "csv"
     """run.file_format: how this process writes its run files."""
     loop: str = "auto"
     """run.loop: whether master and slave may run their compiled loops."""
+    ready_timeout_s: float = 120.0
+    """run.ready_timeout_s: how long to wait for the starter's go, once ready."""
+    run: Any = None
+    """The run's RunConfig (common/config.py): its scheduling settings."""
+    refused_before_go: dict[str, int] = field(default_factory=dict)
+    """What arrived while it waited for the go and was not the go: foreign, refused."""
 
     def key(self, purpose: str, per_run: bool = True) -> bytes | None:
-        """The key for one purpose (common/auth.py), bound to this run's epoch unless not `per_run`."""
-        return auth.derive(self.secret, purpose, self.t0 if per_run else None)
+        """The key for one purpose (common/auth.py), bound to this run unless not `per_run`."""
+        if not per_run:
+            return auth.derive(self.secret, purpose)
+        return auth.derive(self.secret, purpose, self.t0, self.run_id)
+
+    def doing(self, name: str, what: str) -> None:
+        """Tell the starter what this process is preparing (shown while it waits)."""
+        self.telemetry.send({"p": name, "event": PREPARING, "what": what})
 
 
 def start(args: argparse.Namespace) -> Started:
-    """The start-up every process shares: key, config, clock and epoch, --out, telemetry.
+    """The start-up every process shares: key, config, clock, --out, telemetry.
     Raises StartupError or ConfigError, each one line naming the flag or the key."""
     from common.config import RunConfig
     from common.config_files import load_table, overrides_from, section
@@ -307,16 +338,56 @@ def start(args: argparse.Namespace) -> Started:
         secret = auth.read_key(args.key_file)
     except ValueError as e:
         raise StartupError("--key-file", str(e)) from None
+    if args.wait_for_go and (args.telemetry is None or args.run_id is None):
+        raise StartupError("--wait-for-go", "needs --telemetry (whom to tell) and --run-id")
+    if args.rejoin and args.epoch_ns is None:
+        raise StartupError("--rejoin", "needs --epoch-ns, the epoch of the run it rejoins")
+    if args.wait_for_go and args.epoch_ns is not None:
+        raise StartupError("--epoch-ns", "cannot go with --wait-for-go, whose go gives the epoch")
+    if secret is not None and args.epoch_ns is None and args.run_id is None:
+        raise StartupError("--key-file", "a keyed process needs --epoch-ns or --run-id, the same on "
+                                         "every process of the run: its keys are bound to it")
+    if args.run_id is not None and not (0 < len(args.run_id) <= 64 and args.run_id.isprintable()):
+        raise StartupError("--run-id", "must be 1 to 64 printable characters")
     table = load_table(args.config, overrides_from(args))
     run_config = build(RunConfig, section(table, "run"), "run")
     clock = clock_for(args.clock)
-    t0 = args.epoch_ns if args.epoch_ns is not None else default_epoch(clock)
     check_writable(args.out)
-    telemetry = Telemetry(
-        resolve(args.telemetry, "--telemetry") if args.telemetry else None,
-        auth.derive(secret, "local", t0),
-        udp_socket(args.telemetry_from, "--telemetry-from") if args.telemetry_from is not None else None)
-    return Started(table, secret, clock, t0, telemetry, run_config.file_format, run_config.loop)
+    started = Started(table, secret, clock, args.epoch_ns, args.run_id, Telemetry(
+        resolve(args.telemetry, "--telemetry") if args.telemetry else None, None,
+        udp_socket(args.telemetry_from, "--telemetry-from") if args.telemetry_from is not None else None),
+        run_config.file_format, run_config.loop, run_config.ready_timeout_s, run_config)
+    if args.run_id is not None or args.epoch_ns is not None:
+        started.telemetry.key = started.key("local")
+    return started
+
+
+def go(started: Started, args: argparse.Namespace, name: str, loop: str) -> int:
+    """Once everything is prepared: the epoch. With --wait-for-go, tell the starter this process
+    is ready (and which loop it will run) and take the epoch from its go; with --epoch-ns, check
+    that it still lies ahead; else choose one. Raises NotReady (common/readiness.py)."""
+    from common.realtime_os import apply
+
+    notes = apply(started.run.realtime_priority)
+    for note in notes:
+        say(name, note)
+    if args.wait_for_go:
+        telemetry = started.telemetry
+        t0, refused = wait_for_go(telemetry.socket(), telemetry.address, telemetry.send,
+                                  telemetry.key, started.run_id, started.clock,
+                                  round(started.ready_timeout_s * 1e9), name,
+                                  {"pid": os.getpid(), "loop": loop, **({"note": "; ".join(notes)} if notes else {})})
+        started.refused_before_go = refused
+    elif started.t0 is not None:
+        if not args.rejoin:
+            check_ahead(started.t0, started.clock())
+        t0 = started.t0
+    else:
+        t0 = default_epoch(started.clock)
+    started.t0 = t0
+    if started.run_id is None:
+        started.telemetry.key = started.key("local")
+    return t0
 
 
 def refuse(prog: str, error: Exception, args: argparse.Namespace) -> int:
@@ -334,6 +405,13 @@ def say(prog: str, message: str) -> None:
         print(f"{prog}: {message}", file=sys.stderr, flush=True)
     except (OSError, ValueError):
         pass
+
+
+def prepare_event_loop() -> None:
+    """Import what `run` needs, as part of a process's preparation (nothing loads after the go)."""
+    import asyncio  # noqa: F401
+
+    import uvloop  # noqa: F401
 
 
 def run(main_coro) -> int:

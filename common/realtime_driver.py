@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import gc
-import os
 import secrets
 import socket
 import time
@@ -26,12 +25,13 @@ from typing import Any, Callable, Protocol
 from common import recording as rec
 from common.compiled_batch import BATCH_TICKS, C_ARRIVALS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, SIDE
 from common.compiled_codes import A_LENGTH
-from common.compiled_side import LoopReport, load_before_epoch
+from common.compiled_side import LoopReport, load_compiled
 from common.config import LoopTiming
 from common.endpoint import Arrival, Endpoint
 from common.process import (TELEMETRY_HZ, Address, Shutdown, StartupError, Telemetry,
-                            DatagramReader, add_common_arguments, parse_address, parse_bind, refuse,
-                            resolve, run, say, start, udp_socket)
+                            DatagramReader, add_common_arguments, go, parse_address, parse_bind,
+                            prepare_event_loop, refuse, resolve, run, say, start, udp_socket)
+from common.readiness import NotReady
 from common.schema import ConfigError
 from common.ticker import DeadlineWaiter, Lateness
 
@@ -68,8 +68,13 @@ class Wiring:
     out: Path
     telemetry: Telemetry
     parent_pid: int | None
+    rows: Any
+    """The per-tick rows, opened before the run (and `lateness_us` last)."""
+    arrivals: Any
+    """The arrival log, opened before the run."""
     side: list[SideInput] = field(default_factory=list)
-    file_format: str = "csv"
+    refused_before_go: dict[str, int] = field(default_factory=dict)
+    """What arrived on the telemetry socket before the go and was not it (common/readiness.py)."""
 
 
 async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
@@ -92,8 +97,7 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
     shutdown = Shutdown(wire.parent_pid)
     shutdown.install(asyncio.get_running_loop())
     clock, t0, sock, peer, telemetry = wire.clock, wire.t0, wire.sock, wire.peer, wire.telemetry
-    rows = rec.open_log(wire.out, name, core.Row, wire.file_format, ((rec.LATENESS_COLUMN, float),))
-    arrivals = rec.open_log(wire.out, rec.ARRIVALS[name], Arrival, wire.file_format)
+    rows, arrivals = wire.rows, wire.arrivals
     lateness = Lateness(period_ns)
     waiter = DeadlineWaiter(clock)
     counts = {"foreign": 0, "send_errors": 0, "recv_errors": 0}
@@ -205,7 +209,6 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
             counts[key] += int(batch.counts[index])
         batch.counts[:] = 0
 
-    telemetry.send({"p": name, "event": "ready", "pid": os.getpid()})
     k = phase = late = 0
     gc.freeze()  # what start-up made lives for the run: the collector need not scan it each pass
     try:
@@ -261,6 +264,7 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
             "overruns": lateness.overruns, "cpu_s": cpu, "wall_s": wall, **counts, **side_counts,
             "loop": {**loop.stats(("compiled_ticks", fast.ticks if loop.started else 0), "fallback_tick"),
                      "checked": checked},
+            "refused_before_go": wire.refused_before_go,
         }
         try:
             rec.write_json(wire.out / f"{name}_stats.json", stats)
@@ -310,35 +314,60 @@ def endpoint_arguments(prog: str, description: str) -> argparse.ArgumentParser:
     return p
 
 
-def launch_endpoint(prog: str, args: argparse.Namespace, make_core: MakeCore,
+def launch_endpoint(name: str, prog: str, args: argparse.Namespace, make_core: MakeCore,
                     make_side: MakeSide | None = None,
                     telemetry_phase: Callable[[Any], int] = lambda core: 0,
                     make_fast: MakeFast | None = None) -> int:
-    """Everything an endpoint process does: check what it was given, then drive its core.
+    """Everything an endpoint process does: check what it was given, prepare everything the run
+    needs (its core, sockets, files and loop), wait for the go (common/readiness.py), then drive
+    its core.
 
-    A bad config, key, directory or address is one line on stderr and exit 2,
-    before anything runs.
+    A bad config, key, directory or address is one line on stderr and exit 2, before anything
+    runs; a process that cannot be ready in time for its epoch is one line and exit 1.
     """
     try:
         started = start(args)
+        started.doing(name, "building its core")
         core, timing = make_core(started.table, secrets.randbits(32), started.key("data"))
+        started.doing(name, "opening its sockets and files")
         sock = udp_socket(args.bind, "--bind")
         peer = resolve(args.peer, "--peer")
         side = make_side(core, started.key("local")) if make_side else []
+        rows, arrivals = open_logs(args.out, core, started.file_format)
     except (ConfigError, StartupError) as e:
         return refuse(prog, e, args)
-    wiring = Wiring(prog, sock, peer, started.clock, args.clock, started.t0, args.out, started.telemetry,
-                    args.parent_pid, side, started.file_format)
     fast = fast_loop(make_fast, core, started, dict(sock=sock, peer=peer, side=side[0].sock if side else None,
-                                                      clock=args.clock, t0=started.t0, period_ns=timing.T_ns))
+                                                      clock=args.clock, t0=0, period_ns=timing.T_ns))
+    prepare_event_loop()
+    try:
+        t0 = go(started, args, name, "Python: " + fast if isinstance(fast, str) else "compiled")
+    except NotReady as e:
+        say(prog, str(e))
+        for log in (rows, arrivals):
+            log.close()
+        return EXIT_FAILED
+    if not isinstance(fast, str):
+        fast.set_epoch(t0)
+    wiring = Wiring(prog, sock, peer, started.clock, args.clock, t0, args.out, started.telemetry,
+                    args.parent_pid, rows, arrivals, side, started.refused_before_go)
     return run(drive(core, wiring, timing.ticks, timing.T_ns, lambda: telemetry_phase(core), fast,
                      checked=started.loop == "checked"))
 
 
+def open_logs(out: Path, core: Endpoint, file_format: str) -> tuple[Any, Any]:
+    """An endpoint's rows (with their lateness) and arrival log, opened; StartupError if not."""
+    try:
+        return (rec.open_log(out, core.name, core.Row, file_format, ((rec.LATENESS_COLUMN, float),)),
+                rec.open_log(out, rec.ARRIVALS[core.name], Arrival, file_format))
+    except OSError as e:
+        raise StartupError("--out", f"cannot write to {out}: {e.strerror or e}") from None
+
+
 def fast_loop(make_fast: MakeFast | None, core: Endpoint, started: Any, io: dict[str, Any]) -> "FastLoop | str":
-    """The compiled loop run.loop asks for, loaded before the epoch; or why the Python loop runs."""
+    """The compiled loop run.loop asks for, loaded (or compiled) now; or why the Python loop runs."""
     if started.loop == "python":
         return 'run.loop = "python"'
     if make_fast is None:
         return "this process has no compiled loop"
-    return load_before_epoch(lambda: make_fast(core, started.key("data"), io), started.clock, started.t0)
+    started.doing(core.name, "loading its compiled loop")
+    return load_compiled(lambda: make_fast(core, started.key("data"), io))

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 from array import array
 from pathlib import Path
 from typing import Any, Iterable, Sequence
@@ -147,7 +148,23 @@ def row_format(row: Sequence[Any]) -> str:
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:
-    path.write_text(json.dumps(data, indent=2, sort_keys=True, default=_jsonable) + "\n")
+    """`data` as JSON at `path`, written to a new temporary file beside it and renamed into place,
+    so that a reader sees the old file or the new one, never half of one."""
+    text = (json.dumps(data, indent=2, sort_keys=True, default=_jsonable) + "\n").encode()
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW
+    try:
+        fd = os.open(temporary, flags, 0o644)
+    except FileExistsError:  # left by a process of the same pid that died: ours to remove
+        temporary.unlink()
+        fd = os.open(temporary, flags, 0o644)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(text)
+        os.replace(temporary, path)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
 
 
 def _jsonable(value: Any) -> Any:

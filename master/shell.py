@@ -82,4 +82,4 @@ def main(argv: list[str] | None = None, prog: str = "python -m master") -> int:
                              resolve(args.operator_peer, "--operator-peer"),
                              OperatorCommands(local_key), core)]
 
-    return launch_endpoint(prog, args, make_core, make_side, make_fast=make_fast)
+    return launch_endpoint("master", prog, args, make_core, make_side, make_fast=make_fast)

@@ -278,6 +278,11 @@ class CompiledNetem:
         self._run = compiled_entry(run_until, (0, 0, 0, 0, *self._arguments))
         heap_rows(self.links[0][4])  # loaded now, not when a hand-over needs it
 
+    def set_epoch(self, t0: int) -> None:
+        """The run's epoch, once the go has fixed it (common/readiness.py)."""
+        self._io = (*self._io[:6], t0)
+        self._arguments = (self._arguments[0], self._io, *self._arguments[2:])
+
     def run(self, soft_ns: int, hard_ns: int, ahead_ns: int, idle_ns: int) -> int:
         return self._run(soft_ns, hard_ns, ahead_ns, idle_ns, *self._arguments)
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import os
 import socket
 import time
 from pathlib import Path
@@ -24,11 +23,13 @@ from typing import Any
 
 from common import recording as rec
 from common.compiled_batch import C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, PYTHON, SIDE
-from common.compiled_side import LoopReport, load_before_epoch, unsupported
+from common.compiled_side import LoopReport, load_compiled, unsupported
 from common.directions import DIRECTIONS
 from common.process import (MAX_DATAGRAM, TELEMETRY_HZ, Address, Shutdown, StartupError,
-                            DatagramReader, Telemetry, add_common_arguments, clock_for, is_loopback,
-                            parse_address, parse_bind, refuse, resolve, run, say, start, udp_socket)
+                            DatagramReader, Telemetry, add_common_arguments, clock_for, go, is_loopback,
+                            parse_address, parse_bind, prepare_event_loop, refuse, resolve, run, say,
+                            start, udp_socket)
+from common.readiness import NotReady
 from common.schema import ConfigError
 from common.ticker import DeadlineWaiter, Lateness
 from netem.config import setup_from_table
@@ -90,13 +91,15 @@ class Wires:
 
 async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wires,
                 control: ControlEndpoint, telemetry: Telemetry, t0: int, T_ns: int,
-                file_format: str = "csv", loop_mode: str = "auto") -> int:
+                fates: Any, fast: Any, loop_mode: str = "auto",
+                refused_before_go: dict[str, int] | None = None) -> int:
+    """Serve both directions from the epoch t0 until the duration or a signal; the exit status.
+    `fates` is the open fate log, `fast` the compiled loop (or why the Python loop runs)."""
     shutdown = Shutdown(args.parent_pid)
     shutdown.install(asyncio.get_running_loop())
     clock = clock_for(args.clock)
     stop_at = t0 + round(args.duration * 1e9) if args.duration is not None else None
     out: Path = args.out
-    fates = rec.open_log(out, rec.NETEM, Fate, file_format)
     release_lateness = Lateness(T_ns)
     counts = {"foreign": 0, "send_errors": 0, "recv_errors": 0, "early": 0, "control_requests": 0}
     # No spin: netem waits once per release, not once per tick, and the VM's ~50 µs
@@ -198,13 +201,10 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
         fast.clear()
         return same
 
-    telemetry.send({"p": "netem", "event": "ready", "pid": os.getpid()})
     next_telemetry = clock()
     watch = Watch()
     plan()
     checked = loop_mode == "checked"
-    fast = ('run.loop = "python"' if loop_mode == "python"
-            else load_before_epoch(lambda: compiled_netem(pair, wires, args.clock, t0, checked), clock, t0))
     loop = LoopReport(fast)
     batches = 0
     try:
@@ -273,7 +273,8 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
             "cpu_s": time.process_time() - started_cpu if started_cpu is not None else 0.0,
             "wall_s": time.monotonic() - started_wall if started_wall is not None else 0.0,
             "control": control.counts, **counts,
-            "loop": {**loop.stats(("compiled_batches", batches), "fallback_s"), "checked": checked}}
+            "loop": {**loop.stats(("compiled_batches", batches), "fallback_s"), "checked": checked},
+            "refused_before_go": refused_before_go or {}}
         try:
             rec.write_json(out / "netem_stats.json", stats)
         except OSError as e:
@@ -290,17 +291,43 @@ def main(argv: list[str] | None = None, prog: str = "python -m netem") -> int:
     args = arguments(prog).parse_args(argv)
     try:
         started = start(args)
+        started.doing("netem", "building its core")
         setup = setup_from_table(started.table)
         wires = Wires(args)
         if wires.control is not None and started.secret is None and not is_loopback(wires.control):
             raise StartupError("--control", "without a key, live control is only offered on a "
                                             "loopback address (docs/security.md)")
+        pair = NetemPair(setup)
+        started.doing("netem", "opening its files")
+        fates = open_fates(args.out, started.file_format)
     except (ConfigError, StartupError) as e:
         return refuse(prog, e, args)
-    pair = NetemPair(setup)
     control = ControlEndpoint(pair, started.key("control", per_run=False))
-    return run(serve(prog, args, pair, wires, control, started.telemetry, started.t0, setup.T_ns,
-                     started.file_format, started.loop))
+    checked = started.loop == "checked"
+    if started.loop == "python":
+        fast: Any = 'run.loop = "python"'
+    else:
+        started.doing("netem", "loading its compiled loop")
+        fast = load_compiled(lambda: compiled_netem(pair, wires, args.clock, 0, checked))
+    prepare_event_loop()
+    try:
+        t0 = go(started, args, "netem", "Python: " + fast if isinstance(fast, str) else "compiled")
+    except NotReady as e:
+        say(prog, str(e))
+        fates.close()
+        return 1
+    if not isinstance(fast, str):
+        fast.set_epoch(t0)
+    return run(serve(prog, args, pair, wires, control, started.telemetry, t0, setup.T_ns, fates, fast,
+                     started.loop, started.refused_before_go))
+
+
+def open_fates(out: Path, file_format: str) -> Any:
+    """netem's fate log, opened; StartupError if it cannot be."""
+    try:
+        return rec.open_log(out, rec.NETEM, Fate, file_format)
+    except OSError as e:
+        raise StartupError("--out", f"cannot write to {out}: {e.strerror or e}") from None
 
 
 def compiled_netem(pair: NetemPair, wires: Wires, clock: str, t0: int, checked: bool) -> Any:

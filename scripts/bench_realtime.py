@@ -29,6 +29,8 @@ REFERENCES = ("floor", "naive", "uvloop", "io-a", "io-b")
 """io-a and io-b are one pair of the `io` ticker, sending to each other: an endpoint's bare I/O."""
 CPU_TARGETS = {"master": 0.08, "slave": 0.08, "netem": 0.10}
 """Of one core, at 1 kHz and 2000 datagrams/s (docs/performance.md)."""
+REFERENCE_LAG_NS = 1_000_000_000
+"""The reference tickers start this long after the run's epoch and stop as long before its end."""
 
 
 def free_ports(n: int) -> list[int]:
@@ -43,6 +45,21 @@ def free_ports(n: int) -> list[int]:
     return ports
 
 
+def run_epoch(run: Path, launcher: subprocess.Popen) -> int:
+    """The epoch of a `telemu run`, once it has fixed it (processes.json says so): the run starts
+    only when its processes are ready (docs/realtime.md)."""
+    while True:
+        if launcher.poll() is not None:
+            raise SystemExit(f"telemu run failed: {launcher.stderr.read()}")
+        try:
+            info = json.loads((run / "processes.json").read_text())
+        except (OSError, ValueError):  # not written yet, or being written
+            info = {}
+        if "epoch_ns" in info:
+            return int(info["epoch_ns"])
+        time.sleep(0.02)
+
+
 def measure(preset: str, duration: float, overrides: tuple[str, ...] = (),
             references: tuple[str, ...] = REFERENCES, period_ns: int = 1_000_000) -> tuple[dict, dict]:
     """A headless `telemu run` and, on its epoch and for as long, each reference ticker in its own
@@ -53,17 +70,14 @@ def measure(preset: str, duration: float, overrides: tuple[str, ...] = (),
         launcher = subprocess.Popen([sys.executable, "-m", "telemu.cli", "run", preset, *sets,
                                      "--headless", "--duration", str(duration), "--out", str(run)],
                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=ROOT)
-        while not (run / "processes.json").is_file():
-            if launcher.poll() is not None:
-                raise SystemExit(f"telemu run failed: {launcher.stderr.read()}")
-            time.sleep(0.02)
-        time.sleep(0.05)
-        commands = json.loads((run / "processes.json").read_text())["commands"]["master"]
-        epoch = int(commands[commands.index("--epoch-ns") + 1])
+        epoch = run_epoch(run, launcher)
         ports = dict(zip(("io-a", "io-b"), free_ports(2)))
         peers = {"io-a": ports["io-b"], "io-b": ports["io-a"]}
+        # The references tick beside the run from 1 s after its epoch (time for their own
+        # interpreters to start) to 1 s before its end.
         refs = {kind: subprocess.Popen([sys.executable, str(ROOT / "scripts" / "tickers.py"), kind.split("-")[0],
-                                        "--epoch-ns", str(epoch), "--duration", str(duration),
+                                        "--epoch-ns", str(epoch + REFERENCE_LAG_NS),
+                                        "--duration", str(duration - 2 * REFERENCE_LAG_NS / 1e9),
                                         "--period-ns", str(period_ns),
                                         "--json", str(Path(tmp) / f"{kind}.json"),
                                         *(["--port", str(ports[kind]), "--peer-port", str(peers[kind])]

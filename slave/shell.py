@@ -35,5 +35,5 @@ def main(argv: list[str] | None = None, prog: str = "python -m slave") -> int:
 
         return compiled_slave(core, setups[0], key, **io)
 
-    return launch_endpoint(prog, args, make_core, telemetry_phase=lambda core: core.regulator.delay_ticks,
+    return launch_endpoint("slave", prog, args, make_core, telemetry_phase=lambda core: core.regulator.delay_ticks,
                            make_fast=make_fast)

@@ -108,9 +108,17 @@ def cmd_run(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise StartupError("--key-file", str(e)) from None
     out = args.out or rundir.default_out(str(args.config or "paper-asp-noload"), "run")
+    made = not out.exists()
     rundir.prepare(out, args.force)
-    realtime_loops.prepare(config, keyed=secret is not None)
-    summary = launcher.run(config, out, args.headless, sys.argv, args.key_file)
+    before = set(os.listdir(out))
+    interactive = not args.headless and sys.stdout.isatty()
+    realtime_loops.prepare(config, keyed=secret is not None, spinner=interactive)
+    try:
+        summary = launcher.run(config, out, args.headless, sys.argv, args.key_file)
+    except launcher.StartFailed as e:
+        rundir.remove_new(out, before, made)  # no run was made: nothing may look like one
+        print(f"telemu: the run did not start: {e}", file=sys.stderr)
+        return EXIT_STOPPED.get(e.stopped_by, EXIT_FAILED)
     print_summary(summary, title=f"telemu run: {config.master.configuration}, "
                                  f"{summary['duration_s']:.1f} s in real time "
                                  f"(stopped by {summary['stopped_by']})")

@@ -79,6 +79,8 @@ class Board:
     """The key help line, when keys are read."""
     control: str = ""
     """netem's live control address, for `telemu ctl`."""
+    loops: dict[str, str] = field(default_factory=dict)
+    """The loop each process said it runs, as it said it when ready: "compiled", or "Python: why"."""
     live_L: dict[str, int] = field(default_factory=lambda: {"master": 0, "slave": 0})
     """The regulated delay each side reports now (the adaptive regulator moves it); 0 until heard."""
 
@@ -250,7 +252,7 @@ def render(board: Board, width: int = 80, now: float | None = None) -> Group:
         status = Text(" starting: waiting for the processes to report", style="dim", no_wrap=True)
 
     procs = Table(box=None, pad_edge=False, expand=True, show_edge=False)
-    for col, just in (("process", "left"), ("tick Hz", "right"), ("late p99 µs", "right"),
+    for col, just in (("process", "left"), ("loop", "left"), ("tick Hz", "right"), ("late p99 µs", "right"),
                       ("overruns 1 s/all", "right"), ("state", "left")):
         procs.add_column(col, justify=just)
     for name in ("master", "slave"):
@@ -261,14 +263,14 @@ def render(board: Board, width: int = 80, now: float | None = None) -> Group:
         under = board.over_last_second(name, "underruns")
         row_style = ("red" if name in board.silent(now) or (over and over[0] > 0.05 * 1000 / T)
                      else "yellow" if (over and over[0] > 0) or (under and under[0] > 0) else None)
-        procs.add_row(name, _num(board.tick_rate(name), ".0f"), _num(p.get("late_p99_us"), ".0f"),
+        procs.add_row(name, _loop(board, name), _num(board.tick_rate(name), ".0f"), _num(p.get("late_p99_us"), ".0f"),
                       f"{_num(over[0] if over else None, '.0f')}/{_num(p.get('overruns'), 'd')}",
                       Text(state, style=style), style=row_style)
     netem_silent = "netem" in board.silent(now)
     early = n.get("early")
     netem_state = (Text("starting", style="dim") if not n else Text("SILENT", style="bold red") if netem_silent
                    else Text(f"RUNNING, {_num(early, 'd')} early", style="bold red" if early else "green"))
-    procs.add_row("netem", DASH, _num(n.get("release_p99_us"), ".0f"), DASH, netem_state,
+    procs.add_row("netem", _loop(board, "netem"), DASH, _num(n.get("release_p99_us"), ".0f"), DASH, netem_state,
                   style="red" if netem_silent or early else None)
 
     trend_width = max(8, (width * 3) // 5 - 26)
@@ -323,6 +325,12 @@ def render(board: Board, width: int = 80, now: float | None = None) -> Group:
                 overflow="ellipsis", style="dim")
     return Group(head, status, Panel(procs, title="processes", padding=(0, 1)), middle,
                  Panel(net, title=net_title, padding=(0, 1)), foot)
+
+
+def _loop(board: Board, name: str) -> str:
+    """Which loop a process runs: compiled, or Python (why: in the summary and the stats)."""
+    said = board.loops.get(name, "")
+    return said.split(":")[0] if said else DASH
 
 
 def _ratio(board: Board, link: dict[str, Any], d: str, part: str, whole: str) -> str:

@@ -3,10 +3,12 @@
 The launcher binds every socket of the run itself and hands each child its
 own (as `fd:N`), so no other local process can take a port in between, and
 it knows every address it must hear from: telemetry is accepted only from
-the three sockets it gave its children (docs/security.md). It picks a shared
-monotonic epoch, starts the processes with the resolved config of the run
-directory, shows the live dashboard, and when the run ends (its duration,
-`q`, Ctrl-C or SIGTERM) stops them cleanly and writes the summary.
+the three sockets it gave its children (docs/security.md). It starts the
+processes with the resolved config of the run directory, waits until each
+says it is ready, then fixes a shared monotonic epoch and sends it to them
+(common/readiness.py); it shows the live dashboard, and when the run ends
+(its duration, `q`, Ctrl-C or SIGTERM) stops them cleanly and writes the
+summary.
 
 Each child's output goes to `<name>.log` and through the launcher, which
 keeps the last lines: if a child dies, even on a full disk, its last words
@@ -20,6 +22,7 @@ import asyncio
 import io
 import json
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -29,13 +32,17 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
-from rich.console import Console
+from rich.console import Console, Group
 from rich.live import Live
+from rich.spinner import Spinner
+from rich.text import Text
 
 from common import auth
 from common import recording as rec
 from common.directions import DIRECTIONS
+from common.readiness import START_MARGIN_NS, StartGate, go_message
 from telemu.config import Config
 from telemu.dashboard import Board, plain_line, render
 from telemu.keyboard import Keyboard
@@ -45,9 +52,9 @@ from telemu.summary import summarize
 from telemu.metrics import MASTER_COLUMNS, SLAVE_COLUMNS
 from telemu.telemetry import decode as decode_telemetry
 
-STARTUP_S = 2.0
-"""Time from launch to the epoch: three interpreters import numpy on two cores meanwhile."""
 STOP_GRACE_S = 5.0
+GO_CONFIRM_NS = 1_000_000_000
+"""A child that has not confirmed the go this long after the epoch failed to start."""
 PROCESSES = ("netem", "slave", "master")
 TAIL_LINES = 20
 
@@ -88,12 +95,13 @@ class Sockets:
             s.close()
 
 
-def commands(run_dir: Path, s: Sockets, epoch_ns: int, telemetry_port: int,
+def commands(run_dir: Path, s: Sockets, run_id: str, telemetry_port: int,
              key_file: Path | None = None) -> dict[str, tuple[list[str], tuple[int, ...]]]:
-    """Each child's command line, and the fds it inherits."""
+    """Each child's command line, and the fds it inherits. Each says when it is ready and waits
+    for the launcher's go, which gives the epoch (common/readiness.py)."""
     def common(name: str) -> list[str]:
         return ["--config", str(run_dir / rec.CONFIG_TOML), "--clock", "monotonic",
-                "--epoch-ns", str(epoch_ns), "--out", str(run_dir),
+                "--wait-for-go", "--run-id", run_id, "--out", str(run_dir),
                 "--telemetry", f"127.0.0.1:{telemetry_port}", "--telemetry-from", s.fd(f"telemetry_{name}"),
                 "--parent-pid", str(os.getpid())]
 
@@ -112,9 +120,10 @@ def commands(run_dir: Path, s: Sockets, epoch_ns: int, telemetry_port: int,
     }
 
 
-def restart_command(command: list[str], s: Sockets) -> list[str]:
+def restart_command(command: list[str], s: Sockets, epoch_ns: int) -> list[str]:
     """A child's command line to start it again by hand after it died: its sockets by address
-    (the launcher's handed-down ones are gone with it), and not tied to the launcher."""
+    (the launcher's handed-down ones are gone with it), not tied to the launcher, and rejoining
+    the run under way at its epoch (the run id, which its keys are bound to, stays)."""
     by_fd = {s.fd(name): s.at(name) for name in Sockets.CHILD}
     out, skip = [], False
     for arg in command:
@@ -124,18 +133,26 @@ def restart_command(command: list[str], s: Sockets) -> list[str]:
         if arg in ("--parent-pid", "--telemetry-from", "--telemetry"):
             skip = True
             continue
+        if arg == "--wait-for-go":
+            out += ["--epoch-ns", str(epoch_ns), "--rejoin"]
+            continue
         out.append(by_fd.get(arg, arg))
     return out
 
 
 class _TelemetryProtocol(asyncio.DatagramProtocol):
-    def __init__(self, board: Board, sources: dict[tuple[str, int], str], key: bytes | None):
+    def __init__(self, board: Board, gate: StartGate, sources: dict[tuple[str, int], str], key: bytes | None):
         self.board = board
+        self.gate = gate
         self.sources = sources
         """The children's telemetry addresses, and whose each is."""
         self.key = key
         self.bad = 0
         """Datagrams on the telemetry port that were not telemetry from a child."""
+        self.transport: Any = None
+
+    def connection_made(self, transport: Any) -> None:
+        self.transport = transport
 
     def datagram_received(self, data: bytes, addr: Any) -> None:
         sender = self.sources.get(addr)
@@ -143,7 +160,12 @@ class _TelemetryProtocol(asyncio.DatagramProtocol):
         if message is None or message["p"] != sender:
             self.bad += 1
             return
+        if "event" in message:
+            self.gate.heard(sender, message, time.monotonic_ns())
         self.board.update(message)
+
+    def send(self, message: dict[str, Any], to: tuple[str, int]) -> None:
+        self.transport.sendto(auth.seal(self.key, msgpack.packb(message, use_bin_type=True)), to)
 
 
 class ChildOutput:
@@ -200,122 +222,251 @@ def dashboard_text(board: Board, width: int = 80, height: int = 24, now: float |
     return console.export_text(styles=styles)
 
 
-async def launch(config: Config, run_dir: Path, headless: bool, argv: list[str],
-                 key_file: Path | None = None) -> dict[str, Any]:
-    write_config(run_dir, config)
-    loop = asyncio.get_running_loop()
-    secret = auth.read_key(key_file)
-    epoch_ns = time.monotonic_ns() + round(STARTUP_S * 1e9)
-    local_key = auth.derive(secret, "local", epoch_ns)
-    board = Board(config.description or "run", config.master.configuration, config.run.duration_s,
-                  config.control_ticks, config.feedback_ticks, config.run.tick_ms,
-                  round(config.run.settle_s / config.T))
-    sockets = Sockets()
-    sources = {("127.0.0.1", sockets.port[f"telemetry_{n}"]): n for n in PROCESSES}
-    transport, protocol = await loop.create_datagram_endpoint(
-        lambda: _TelemetryProtocol(board, sources, local_key), local_addr=("127.0.0.1", 0))
-    telemetry_port = transport.get_extra_info("sockname")[1]
-    board.control = sockets.at("netem_control")
-    cmds = commands(run_dir, sockets, epoch_ns, telemetry_port, key_file)
-    stop = asyncio.Event()
-    stop_reason = {"why": "duration"}
+class StartFailed(Exception):
+    """The run could not start: one line naming the process and what it was waiting for."""
 
-    def request_stop(why: str) -> None:
-        stop_reason["why"] = stop_reason["why"] if stop.is_set() else why
-        stop.set()
+    def __init__(self, message: str, stopped_by: str = ""):
+        super().__init__(message)
+        self.stopped_by = stopped_by
+        """The signal or key that stopped it, if it was stopped rather than failed."""
 
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, request_stop, signal.Signals(sig).name)
 
-    procs: dict[str, subprocess.Popen] = {}
-    outputs: dict[str, ChildOutput] = {}
-    for name in PROCESSES:
-        command, fds = cmds[name]
-        procs[name] = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                       stdin=subprocess.DEVNULL, cwd=os.getcwd(), pass_fds=fds)
-        outputs[name] = ChildOutput(name, procs[name].stdout, run_dir / f"{name}.log")
-        loop.add_reader(procs[name].stdout.fileno(), outputs[name].read)
-    sockets.close_children()
-    rec.write_json(run_dir / "processes.json", {
-        "launcher": os.getpid(), **{n: p.pid for n, p in procs.items()},
-        "ports": sockets.port, "telemetry_port": telemetry_port,
-        "commands": {n: c for n, (c, _) in cmds.items()},
-        "restart_commands": {n: restart_command(c, sockets) for n, (c, _) in cmds.items()}})
+class Launch:
+    """One `telemu run`: its sockets, keys and children, their start, and their end."""
 
-    interactive = not headless and sys.stdout.isatty()
-    console = StdoutConsole()
-    keyboard = Keyboard(board, sockets.keyboard, ("127.0.0.1", sockets.port["operator"]),
-                        request_stop, local_key)
-    endpoints = (procs["master"], procs["slave"])
+    def __init__(self, config: Config, run_dir: Path, key_file: Path | None):
+        self.config = config
+        self.run_dir = run_dir
+        self.key_file = key_file
+        self.run_id = secrets.token_hex(16)
+        """What the run's keys are bound to (common/auth.py), drawn afresh for every run."""
+        self.local_key = auth.derive(auth.read_key(key_file), "local", run_id=self.run_id)
+        self.board = Board(config.description or "run", config.master.configuration, config.run.duration_s,
+                           config.control_ticks, config.feedback_ticks, config.run.tick_ms,
+                           round(config.run.settle_s / config.T))
+        self.sockets = Sockets()
+        self.gate = StartGate(PROCESSES, self.run_id, time.monotonic_ns())
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.outputs: dict[str, ChildOutput] = {}
+        self.stop = asyncio.Event()
+        self.stop_reason = "duration"
+        self.protocol: _TelemetryProtocol | None = None
+        self._transport: Any = None
+        self._processes: dict[str, Any] = {}
 
-    async def watch() -> None:
-        last_line = 0.0
-        waiting_said = False
-        while not stop.is_set():
-            if all(p.poll() is not None for p in endpoints):
-                return
-            if not interactive and time.monotonic() - last_line >= 1.0:
-                last_line = time.monotonic()
-                if board.processes:
-                    print(plain_line(board), flush=True)
-                elif not waiting_said:
-                    waiting_said = True
-                    print("waiting for the processes to report (the run starts "
-                          f"{STARTUP_S:g} s after launch)", flush=True)
-            await asyncio.sleep(0.1)
+    def request_stop(self, why: str) -> None:
+        if not self.stop.is_set():
+            self.stop_reason = why
+        self.stop.set()
 
-    def frame():
-        return render(board, width=console.width)
+    async def listen(self) -> None:
+        """The launcher's telemetry socket: it hears only the three sockets it hands down."""
+        loop = asyncio.get_running_loop()
+        s = self.sockets
+        sources = {("127.0.0.1", s.port[f"telemetry_{n}"]): n for n in PROCESSES}
+        self._transport, self.protocol = await loop.create_datagram_endpoint(
+            lambda: _TelemetryProtocol(self.board, self.gate, sources, self.local_key),
+            local_addr=("127.0.0.1", 0))
+        self.board.control = s.at("netem_control")
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, self.request_stop, signal.Signals(sig).name)
 
-    try:
-        if interactive:
-            with Live(frame(), console=console, refresh_per_second=4, transient=False) as live, \
-                    keyboard.attached(loop):
-                task = asyncio.ensure_future(watch())
-                while not task.done():
-                    keyboard.resend()
-                    live.update(frame())
-                    await asyncio.sleep(0.25)
-                live.update(frame())
-        else:
-            await watch()
-    finally:
-        if stop.is_set():
+    def spawn(self) -> None:
+        """Start the three children, each told to say when it is ready and wait for the go."""
+        loop = asyncio.get_running_loop()
+        telemetry_port = self._transport.get_extra_info("sockname")[1]
+        cmds = commands(self.run_dir, self.sockets, self.run_id, telemetry_port, self.key_file)
+        self.gate.launched_ns = time.monotonic_ns()
+        for name in PROCESSES:
+            command, fds = cmds[name]
+            proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.DEVNULL, cwd=os.getcwd(), pass_fds=fds)
+            self.procs[name] = proc
+            self.outputs[name] = ChildOutput(name, proc.stdout, self.run_dir / f"{name}.log")
+            loop.add_reader(proc.stdout.fileno(), self.outputs[name].read)
+        self.sockets.close_children()
+        self._processes = {
+            "launcher": os.getpid(), **{n: p.pid for n, p in self.procs.items()},
+            "ports": self.sockets.port, "telemetry_port": telemetry_port, "run_id": self.run_id,
+            "commands": {n: c for n, (c, _) in cmds.items()}}
+        rec.write_json(self.run_dir / "processes.json", self._processes)
+
+    async def start(self, on_progress: Any) -> int:
+        """Wait until all three are ready, fix the epoch and send the go until each confirms it;
+        the epoch. Raises StartFailed if a child exits first, or is not ready in time."""
+        bound_ns = round(self.config.run.ready_timeout_s * 1e9)
+        gate = self.gate
+        while not gate.all_ready:
+            now = time.monotonic_ns()
+            for name, proc in self.procs.items():
+                if proc.poll() is not None and gate.progress[name].ready_ns is None:
+                    raise StartFailed(f"{name} exited with {proc.returncode} before it was ready "
+                                      f"(it was {gate.progress[name].doing})")
+            if now - gate.launched_ns > bound_ns:
+                late = ", ".join(f"{n} ({doing})" for n, doing in gate.waiting_for())
+                raise StartFailed(f"not ready within {bound_ns / 1e9:g} s (run.ready_timeout_s): {late}")
+            if self.stop.is_set():
+                raise StartFailed(f"stopped by {self.stop_reason} before the run started",
+                                  stopped_by=self.stop_reason)
+            on_progress()
+            await asyncio.sleep(0.05)
+        epoch = gate.fix_epoch(time.monotonic_ns())
+        self.board.loops = {n: p.loop for n, p in gate.progress.items()}
+        self._processes["epoch_ns"] = epoch
+        self._processes["ready_after_s"] = gate.ready_after_s()
+        self._processes["restart_commands"] = {n: restart_command(c, self.sockets, epoch)
+                                               for n, c in self._processes["commands"].items()}
+        rec.write_json(self.run_dir / "processes.json", self._processes)
+        on_progress()
+        while not all(p.armed for p in gate.progress.values()):
+            now = time.monotonic_ns()
+            if now > epoch + GO_CONFIRM_NS:
+                silent = [n for n, p in gate.progress.items() if not p.armed]
+                raise StartFailed(f"{', '.join(silent)} never confirmed the go")
+            for name in gate.to_send(now):
+                self.protocol.send(go_message(self.run_id, epoch),
+                                   ("127.0.0.1", self.sockets.port[f"telemetry_{name}"]))
+            await asyncio.sleep(0.005)
+        return epoch
+
+    def endpoints_done(self) -> bool:
+        return all(self.procs[n].poll() is not None for n in ("master", "slave"))
+
+    async def end(self, started: bool) -> None:
+        """Stop the children: master and slave first (at the end of their duration they stop
+        themselves), then netem; whatever does not stop is killed."""
+        endpoints = (self.procs["master"], self.procs["slave"])
+        if self.stop.is_set() or not started:
             for p in endpoints:
                 if p.poll() is None:
                     p.send_signal(signal.SIGTERM)
-        await _wait_all(endpoints, STOP_GRACE_S + (0 if stop.is_set() else 2 * STARTUP_S))
-        if procs["netem"].poll() is None:
-            procs["netem"].send_signal(signal.SIGTERM)
-        await _wait_all((procs["netem"],), STOP_GRACE_S)
-        for out in outputs.values():
+        await _wait_all(endpoints, STOP_GRACE_S)
+        if self.procs["netem"].poll() is None:
+            self.procs["netem"].send_signal(signal.SIGTERM)
+        await _wait_all((self.procs["netem"],), STOP_GRACE_S)
+        for out in self.outputs.values():
             out.read()
             out.close()
-        transport.close()
-        sockets.keyboard.close()
+        self._transport.close()
+        self.sockets.keyboard.close()
 
-    exit_codes = {n: p.returncode for n, p in procs.items()}
-    for name, code in exit_codes.items():
-        if code != 0 and outputs[name].tail:
-            print(f"telemu: {name} exited with {code}; its last words:\n  "
-                  + "\n  ".join(outputs[name].tail), file=sys.stderr)
-    summary = realtime_summary(config, run_dir, exit_codes)
-    ended_early = any(exit_codes[n] != 0 for n in ("master", "slave"))
-    summary["stopped_by"] = stop_reason["why"] if stop.is_set() or not ended_early else "process failure"
-    summary["telemetry_rejected"] = protocol.bad
-    summary["dashboard"] = dashboard_text(board)
+    def last_words(self) -> list[str]:
+        """For each child that exited abnormally, its last lines."""
+        return [f"{name} exited with {p.returncode}; its last words:\n  " + "\n  ".join(self.outputs[name].tail)
+                for name, p in self.procs.items() if p.returncode != 0 and self.outputs[name].tail]
+
+    def summary(self, argv: list[str], epoch: int) -> dict[str, Any]:
+        """summary.json, dashboard.txt and meta.json, written; the summary."""
+        exit_codes = {n: p.returncode for n, p in self.procs.items()}
+        summary = realtime_summary(self.config, self.run_dir, exit_codes)
+        ended_early = any(exit_codes[n] != 0 for n in ("master", "slave"))
+        summary["stopped_by"] = self.stop_reason if self.stop.is_set() or not ended_early else "process failure"
+        summary["telemetry_rejected"] = self.protocol.bad
+        summary["start"] = {"ready_after_s": self.gate.ready_after_s(),
+                            "loops": {n: p.loop for n, p in self.gate.progress.items()},
+                            "notes": {n: p.note for n, p in self.gate.progress.items() if p.note}}
+        try:
+            (self.run_dir / "dashboard.txt").write_text(dashboard_text(self.board))
+            rec.write_json(self.run_dir / rec.SUMMARY_JSON, summary)
+            stats = _stats(self.run_dir)
+            rec.write_json(self.run_dir / rec.META_JSON, meta(
+                self.config, "realtime", stats.get("netem", {}).get("seeds", {}),
+                {n: stats.get(n, {}).get("session") for n in ("master", "slave")},
+                {"kind": "monotonic", "t0_ns": epoch, "run_id": self.run_id,
+                 "ready_after_s": self.gate.ready_after_s(), "start_margin_s": START_MARGIN_NS / 1e9}, argv))
+        except OSError as e:
+            summary.setdefault("warnings", []).append(
+                f"cannot write the summary into {self.run_dir}: {e.strerror or e}")
+        return summary
+
+
+class View:
+    """What the operator sees: the start's progress, then the dashboard (or plain lines)."""
+
+    def __init__(self, launch: Launch, interactive: bool):
+        self.launch = launch
+        self.interactive = interactive
+        self.console = StdoutConsole()
+        self._said: set[str] = set()
+        self._last_line = 0.0
+
+    def frame(self) -> Any:
+        gate = self.launch.gate
+        if gate.epoch_ns is None:
+            return Group(Spinner("dots", text=Text("getting ready: " + gate.describe(time.monotonic_ns()))),
+                         Text("the run starts once all three are ready; q or Ctrl-C stops it", style="dim"))
+        return render(self.launch.board, width=self.console.width)
+
+    def progress(self) -> None:
+        """In plain mode, one line for each thing that changed in the start."""
+        if self.interactive:
+            return
+        gate = self.launch.gate
+        lines = []
+        if "waiting" not in self._said:
+            lines.append(("waiting", f"telemu: getting ready: waiting for {', '.join(gate.names)} "
+                                     "to be ready (imports, sockets, files, compiled loops)"))
+        for name, p in gate.progress.items():
+            if p.ready_ns is not None:
+                lines.append((f"ready {name}", f"telemu: {name} ready after "
+                              f"{(p.ready_ns - gate.launched_ns) / 1e9:.1f} s ({p.loop or 'its loop'})"
+                              + (f"; {p.note}" if p.note else "")))
+        if gate.epoch_ns is not None:
+            lines.append(("epoch", f"telemu: all ready; the run starts in {START_MARGIN_NS / 1e9:g} s"))
+        for key, line in lines:
+            if key not in self._said:
+                self._said.add(key)
+                print(line, flush=True)
+
+    def tick(self) -> None:
+        """In plain mode, a line a second once the processes report."""
+        if self.interactive or time.monotonic() - self._last_line < 1.0:
+            return
+        self._last_line = time.monotonic()
+        if self.launch.board.processes:
+            print(plain_line(self.launch.board), flush=True)
+
+
+async def launch(config: Config, run_dir: Path, headless: bool, argv: list[str],
+                 key_file: Path | None = None) -> dict[str, Any]:
+    """Run the three processes: start them, wait until all are ready, fix the epoch, show the
+    run, stop them and write the summary. Raises StartFailed if the run could not start."""
+    write_config(run_dir, config)
+    run = Launch(config, run_dir, key_file)
+    await run.listen()
+    run.spawn()
+    view = View(run, interactive=not headless and sys.stdout.isatty())
+    keyboard = Keyboard(run.board, run.sockets.keyboard, ("127.0.0.1", run.sockets.port["operator"]),
+                        run.request_stop, run.local_key)
+    epoch = None
+
+    async def until_done() -> None:
+        nonlocal epoch
+        epoch = await run.start(view.progress)
+        while not run.stop.is_set() and not run.endpoints_done():
+            view.tick()
+            await asyncio.sleep(0.1)
+
     try:
-        (run_dir / "dashboard.txt").write_text(summary.pop("dashboard"))
-        rec.write_json(run_dir / rec.SUMMARY_JSON, summary)
-        stats = _stats(run_dir)
-        rec.write_json(run_dir / rec.META_JSON, meta(
-            config, "realtime", stats.get("netem", {}).get("seeds", {}),
-            {n: stats.get(n, {}).get("session") for n in ("master", "slave")},
-            {"kind": "monotonic", "t0_ns": epoch_ns, "startup_s": STARTUP_S}, argv))
-    except OSError as e:
-        summary.setdefault("warnings", []).append(
-            f"cannot write the summary into {run_dir}: {e.strerror or e}")
-    return summary
+        if view.interactive:
+            loop = asyncio.get_running_loop()
+            with Live(view.frame(), console=view.console, refresh_per_second=4, transient=False) as live, \
+                    keyboard.attached(loop):
+                task = asyncio.ensure_future(until_done())
+                while not task.done():
+                    keyboard.resend()
+                    live.update(view.frame())
+                    await asyncio.sleep(0.25)
+                if epoch is not None:
+                    live.update(view.frame())
+                task.result()
+        else:
+            await until_done()
+    finally:
+        await run.end(started=epoch is not None)
+    for words in run.last_words():
+        print(f"telemu: {words}", file=sys.stderr)
+    return run.summary(argv, epoch)
 
 
 async def _wait_all(procs, timeout_s: float) -> None:

@@ -3,16 +3,19 @@
 Master, slave and netem each load their compiled loop from numba's cache
 before the epoch (master/compiled_loop.py, slave/compiled_loop.py,
 netem/compiled_loop.py).
-The first time on a machine numba compiles them, which takes longer than
-the launcher's start-up allows; so the launcher compiles them first, once,
-and says so.
+The first time on a machine numba compiles them; the launcher does that
+first, once, and says so, so that its three processes then load them from
+the cache instead of compiling them three times over on the same cores.
 """
 
 from __future__ import annotations
 
 import socket
 import sys
+from contextlib import ExitStack
 from types import SimpleNamespace
+
+from rich.console import Console
 
 from telemu.config import Config
 
@@ -20,9 +23,10 @@ COMPILING = ("compiling the real-time loops for this machine, once (about 15 s; 
              "from numba's cache)")
 
 
-def prepare(config: Config, keyed: bool) -> str | None:
+def prepare(config: Config, keyed: bool, spinner: bool = False) -> str | None:
     """Load (or compile) the loops `config` will run; None if master and slave will run theirs,
-    else why the Python loop will."""
+    else why the Python loop will. If numba compiles, it says so once on stderr (and, with
+    `spinner`, shows a spinner on the terminal until done)."""
     from common.compiled_side import unsupported
 
     if config.run.loop == "python":
@@ -48,7 +52,13 @@ def prepare(config: Config, keyed: bool) -> str | None:
         if endpoints is None:
             loops += [compiled_master(MasterCore(config.master_setup, 0), config.master_setup, None, **io),
                       compiled_slave(SlaveCore(config.slave_setup, 0), config.slave_setup, None, **io)]
-        with compile_notice(lambda text: print(f"telemu: {text}", file=sys.stderr, flush=True), COMPILING):
+        with ExitStack() as stack:
+            def say(text: str) -> None:
+                print(f"telemu: {text}", file=sys.stderr, flush=True)
+                if spinner:
+                    stack.enter_context(Console(stderr=True).status("compiling the real-time loops"))
+
+            stack.enter_context(compile_notice(say, COMPILING))
             for loop in loops:
                 if not isinstance(loop, str):
                     loop.prepare()

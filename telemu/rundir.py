@@ -57,6 +57,23 @@ def prepare(out: Path, force: bool = False) -> None:
     check_writable(out)
 
 
+def remove_new(out: Path, before: set[str], made: bool) -> None:
+    """Undo a run that never started: remove the files that appeared in `out` since `before`
+    (its listing once prepared), and `out` itself if it was `made` for the run and is now empty."""
+    for name in set(os.listdir(out)) - before:
+        path = out / name
+        try:
+            if path.is_file() or path.is_symlink():
+                path.unlink()
+        except OSError:
+            pass
+    if made:
+        try:
+            out.rmdir()
+        except OSError:
+            pass
+
+
 def write_config(run_dir: Path, config: Config) -> None:
     (run_dir / rec.CONFIG_TOML).write_text(to_toml(config.table()))
 

@@ -21,7 +21,8 @@ from common.directions import DIRECTIONS
 MAX_BYTES = 4096
 PROCESSES = ("master", "slave", "netem")
 STATES = frozenset({"RUNNING", "DEGRADED", "SAFE_HOLD"})
-EVENTS = frozenset({"ready", "done"})
+EVENTS = frozenset({"preparing", "ready", "armed", "done"})
+"""The start's events (common/readiness.py), and a process's last word."""
 MAX_INT = 2**63
 
 
@@ -33,8 +34,9 @@ def _float(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
-def _short_text(v: Any) -> bool:
-    return isinstance(v, str) and len(v) <= 64
+def _line(v: Any) -> bool:
+    """One line of text for the operator (what a process is preparing, which loop it runs)."""
+    return isinstance(v, str) and len(v) <= 240 and v.isprintable()
 
 
 LINK_KEYS = frozenset({"seed", "received", "delivered", "lost", "duplicated", "corrupted", "dropped",
@@ -57,7 +59,7 @@ FIELDS: dict[str, Callable[[Any], bool]] = {
     "theta_ideal": _float, "operator": lambda v: v is None or _float(v),
     "u_slv": _float, "theta_model": _float, "theta_act": _float, "u_aux": _float, "load": _float,
     "mtc_rms": _float, "release_p99_us": _float, "early": _int, "foreign": _int, "control": _int,
-    "links": _links,
+    "links": _links, "what": _line, "loop": _line, "note": _line,
 }
 """Every field a process may send, and what its value must be."""
 

@@ -29,9 +29,9 @@ import numpy as np
 
 from common.recording import read_columns
 from telemu.config import load_config
+from telemu.starter import Starter, StartFailed
 from telemu.virtual_driver import simulate
 
-STARTUP_S = 2.5
 # The relay adds a hop: keep the drawn delays clear of the 400 ms regulated delay.
 P1_MARGIN = ["netem.master_to_slave.delay.max_ms=350.0", "netem.slave_to_master.delay.max_ms=350.0"]
 
@@ -121,9 +121,11 @@ class Session:
             if name != "relay":
                 s.close()  # the processes bind these themselves, by address
         self.relay = Relay(socks["relay"], self.at("netem_slave"), self.at("slave"))
-        self.epoch_ns = time.monotonic_ns() + round(STARTUP_S * 1e9)
+        self.starter = Starter(("netem", "slave", "master"), key_file)
+        self.epoch_ns = 0
+        """Fixed by `start`, once every process is ready."""
         common = ["--config", config, "--duration", str(duration_s), "--clock", "monotonic",
-                  "--epoch-ns", str(self.epoch_ns), *[a for o in overrides for a in ("--set", o)]]
+                  *[a for o in overrides for a in ("--set", o)]]
         keyed = ["--key-file", str(key_file)] if key_file is not None else []
         port = lambda n: f"127.0.0.1:{self.ports[n]}"  # noqa: E731
         self.commands = {
@@ -135,18 +137,24 @@ class Session:
         }
         for name, command in self.commands.items():
             command[1:1] = common if name != "netem" else common[:2] + common[4:]
-            command.extend(keyed + ["--out", str(out / name)])
+            command.extend(keyed + ["--out", str(out / name)] + self.starter.arguments(name))
         self.procs: dict[str, subprocess.Popen] = {}
 
     def at(self, name: str) -> tuple[str, int]:
         return "127.0.0.1", self.ports[name]
 
     def start(self) -> "Session":
+        """Start the three and return once each is ready and has its go (telemu/starter.py)."""
         self.relay.start()
         for name in ("netem", "slave", "master"):
             self.procs[name] = subprocess.Popen(
                 [sys.executable, "-m", *self.commands[name]], stdout=subprocess.PIPE,
                 stderr=subprocess.STDOUT, text=True)
+        try:
+            self.epoch_ns = self.starter.go(self.procs)
+        except StartFailed:
+            self.kill()
+            raise
         return self
 
     def seconds_in(self) -> float:
@@ -168,6 +176,7 @@ class Session:
             netem.send_signal(signal.SIGTERM)
         codes["netem"] = netem.wait(timeout=timeout_s)
         self.relay.stop()
+        self.starter.close()
         return codes
 
     def output(self, name: str) -> str:

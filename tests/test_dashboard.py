@@ -70,7 +70,15 @@ def test_a_frame_in_80x24_shows_what_the_telemetry_said():
                   "2747289281/2747289282", "250/100/250/399", "275", "RUNNING, 0 early",
                   "ctl 127.0.0.1:54321"):
         assert shown in text, shown
-    assert 990 <= float(row(text, "master").split()[2]) <= 1010
+    assert 990 <= float(row(text, "master").split()[3]) <= 1010
+
+
+def test_each_process_shows_the_loop_it_said_it_runs():
+    b = feed(board())
+    assert row(frame(b), "master").split()[2] == "—"  # not said yet
+    b.loops = {"master": "compiled", "slave": 'Python: run.loop = "python"', "netem": "compiled"}
+    text = frame(b)
+    assert [row(text, name).split()[2] for name in ("master", "slave", "netem")] == ["compiled", "Python", "compiled"]
 
 
 def test_the_angles_share_one_labelled_scale_over_seconds():

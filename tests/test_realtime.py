@@ -137,7 +137,8 @@ def test_dashboard_frame_fits_80x24_with_every_panel_and_live_numbers(p1_run):
                    "under", "late", f"ctl 127.0.0.1:{ports['netem_control']}"):
         assert needed in text, needed
     master_row = next(l for l in frame if l.startswith("│ master"))
-    rate = float(master_row.split()[2])
+    assert master_row.split()[2] in ("compiled", "Python")  # the loop it said it runs
+    rate = float(master_row.split()[3])
     assert 500 < rate < 1500  # a live tick rate (1 kHz), not a placeholder
     assert "—" not in next(l for l in frame if "│ m→s" in l)
     # The live transparency error under P1: the paired samples agree to rounding.
