@@ -29,6 +29,8 @@ from pathlib import Path
 
 from bench_realtime import ROOT, measure
 
+from telemu.starter import Starter
+
 RELEASE_P99_LIMIT_US = 1000.0
 BURSTS_PER_S = 1000
 """The generator sends in bursts, one per millisecond, as a 1 kHz pair would."""
@@ -71,15 +73,17 @@ def netem_under_load(preset: str, duration: float, rate: int) -> dict:
     bind, slave_bind = loopback(), loopback()  # netem's sockets, handed down
     per_burst = rate / 2 / BURSTS_PER_S
     targets = (bind.getsockname(), slave_bind.getsockname())
+    starter = Starter(("netem",))  # netem starts when it is ready (docs/realtime.md)
     with tempfile.TemporaryDirectory() as tmp:
-        epoch = time.monotonic_ns() + 2_000_000_000
         netem = subprocess.Popen(
             [sys.executable, "-m", "netem", "--bind", f"fd:{bind.fileno()}", "--peer", address(master),
              "--slave-bind", f"fd:{slave_bind.fileno()}", "--slave-peer", address(slave),
-             "--config", preset, "--clock", "monotonic", "--epoch-ns", str(epoch),
+             "--config", preset, "--clock", "monotonic", *starter.arguments("netem"),
              "--duration", str(duration), "--out", tmp],
             pass_fds=(bind.fileno(), slave_bind.fileno()), cwd=ROOT, stderr=subprocess.PIPE)
         bind.close(), slave_bind.close()
+        epoch = starter.go({"netem": netem})
+        starter.close()
         sent = received = 0
         owed = 0.0
         k = 0
