@@ -24,7 +24,7 @@ import math
 from collections import deque
 from typing import NamedTuple
 
-from common.config import AdaptiveConfig
+from telemu.common.config import AdaptiveConfig
 
 NONE = -1
 """The schedule block's `tick` when there is no switch to announce or acknowledge."""

@@ -13,7 +13,7 @@ import struct
 
 import numpy as np
 
-from common.compiled_codes import A_SIZE
+from telemu.common.compiled_codes import A_SIZE
 
 CLOCKS = {"monotonic": 1, "wall": 0}
 """CLOCK_MONOTONIC (time.monotonic_ns) and CLOCK_REALTIME (time.time_ns)."""

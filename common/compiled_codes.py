@@ -7,8 +7,8 @@ back into the cores' records.
 
 from __future__ import annotations
 
-from common.codec import Reason
-from common.endpoint import Status
+from telemu.common.codec import Reason
+from telemu.common.endpoint import Status
 
 STATUSES = (Status.OK.value, Status.DUPLICATE.value, Status.IMPLAUSIBLE.value, Status.NOT_FRESH.value,
             *(r.value for r in Reason), Status.WRONG_KIND.value, Status.OLD_SESSION.value,

@@ -21,7 +21,7 @@ import math
 import numba
 import numpy as np
 
-from common.plant import zoh
+from telemu.common.plant import zoh
 
 EMPTY = -1
 # States and their events (common/states.py).

@@ -14,7 +14,7 @@ import socket
 import sys
 from typing import Any, Callable
 
-from common.compiled_batch import CLOCKS, Batch, sockaddr
+from telemu.common.compiled_batch import CLOCKS, Batch, sockaddr
 
 def unsupported(key: bytes | None, mode: str, *socks: socket.socket) -> str | None:
     """Why no compiled loop can run here, or None: what every side needs."""
@@ -48,7 +48,7 @@ class CompiledSide:
 
     def prepare(self) -> None:
         """Load the loop from numba's cache (or compile it) with a call that runs no tick."""
-        from common.compiled_io import compiled_entry
+        from telemu.common.compiled_io import compiled_entry
 
         self._run_ticks = compiled_entry(self._run_ticks, (0, 0, 0, 0, self._io, self.batch.as_tuple(),
                                                            *self._arguments))

@@ -23,10 +23,10 @@ import math
 import numba
 import numpy as np
 
-from common.codec import Reason
-from common.compiled_codes import A_DELAY, A_SEQ, A_SESSION, A_STATUS, STATUSES
-from common.compiled_core import R_DUP, reset, store
-from common.endpoint import RETIRED_SESSIONS as RETIRED, TAKEOVER_DATAGRAMS, Status
+from telemu.common.codec import Reason
+from telemu.common.compiled_codes import A_DELAY, A_SEQ, A_SESSION, A_STATUS, STATUSES
+from telemu.common.compiled_core import R_DUP, reset, store
+from telemu.common.endpoint import RETIRED_SESSIONS as RETIRED, TAKEOVER_DATAGRAMS, Status
 
 VERSION, FLAG_TAG, FLAG_SCHEDULE, KNOWN_FLAGS = 2, 0x02, 0x04, 0x06
 HEADER_BYTES, MAX_SAMPLES, MAX_DATAGRAM_BYTES, TAG_BYTES, SCHEDULE_BYTES = 24, 32, 1400, 16, 16

@@ -15,8 +15,8 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from common.plant import ArmParams
-from common.schema import ConfigError, require
+from telemu.common.plant import ArmParams
+from telemu.common.schema import ConfigError, require
 
 SECTIONS = ("description", "run", "plant", "master", "slave", "regulator", "netem")
 """The top-level keys of a run's config file."""
@@ -73,7 +73,7 @@ class RunConfig:
         require(1 <= self.ready_timeout_s <= 3600, "ready_timeout_s", "must be in [1, 3600] s")
         require(0 <= self.realtime_priority <= 99, "realtime_priority", "must be in [0, 99] (0: off)")
         if self.file_format == "parquet":
-            from common.parquet_log import available
+            from telemu.common.parquet_log import available
 
             why = available()
             require(why is None, "file_format", f'"parquet" {why}')

@@ -22,8 +22,8 @@ from typing import Any
 
 import tomli_w
 
-from common.config import SECTIONS
-from common.schema import ConfigError
+from telemu.common.config import SECTIONS
+from telemu.common.schema import ConfigError
 
 MAX_FILE_BYTES = 1 << 20
 MAX_BASE_DEPTH = 8
@@ -31,7 +31,7 @@ MAX_NESTING = 16
 """Tables and arrays nested deeper than this are refused (no config needs more than 5)."""
 DEFAULT_PRESET = "paper-asp-noload"
 
-_PRESETS = importlib.resources.files("configs")
+_PRESETS = importlib.resources.files("telemu.configs")
 _BASES = _PRESETS / "bases"
 
 

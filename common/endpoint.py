@@ -20,13 +20,13 @@ import enum
 from collections import Counter, deque
 from typing import Any, NamedTuple, Protocol, Sequence
 
-from common import codec
-from common.adaptive import AvailabilityWindow
-from common.auth import ReplayWindow
-from common.codec import Kind, Rejection
-from common.config import Inbound
-from common.regulator import DelayRegulator, Playout
-from common.states import Event, State, StateMachine, Watchdog
+from telemu.common import codec
+from telemu.common.adaptive import AvailabilityWindow
+from telemu.common.auth import ReplayWindow
+from telemu.common.codec import Kind, Rejection
+from telemu.common.config import Inbound
+from telemu.common.regulator import DelayRegulator, Playout
+from telemu.common.states import Event, State, StateMachine, Watchdog
 
 
 class Status(enum.StrEnum):

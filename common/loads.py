@@ -10,8 +10,8 @@ import math
 from dataclasses import dataclass
 from typing import ClassVar
 
-from common.schema import Tagged, require_in
-from common.tables import check_points, interpolate
+from telemu.common.schema import Tagged, require_in
+from telemu.common.tables import check_points, interpolate
 
 MAX_TORQUE_NM = 1e4
 MAX_TIME_S = 1e6

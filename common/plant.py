@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from common.loads import Load
+from telemu.common.loads import Load
 
 
 @dataclass(frozen=True)

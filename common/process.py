@@ -24,8 +24,8 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator, Union
 
 import msgpack
 
-from common import auth
-from common.readiness import PREPARING, READY_MARGIN_NS, check_ahead, wait_for_go
+from telemu.common import auth
+from telemu.common.readiness import PREPARING, READY_MARGIN_NS, check_ahead, wait_for_go
 
 if TYPE_CHECKING:  # asyncio and the ticker load only in a process that runs a loop
     import asyncio
@@ -264,7 +264,7 @@ class Shutdown:
         self.reason = ""
         self.parent_pid = parent_pid
         if parent_pid is not None:
-            from common.ticker import die_with_parent
+            from telemu.common.ticker import die_with_parent
 
             die_with_parent(signal.SIGTERM)
 
@@ -330,9 +330,9 @@ class Started:
 def start(args: argparse.Namespace) -> Started:
     """The start-up every process shares: key, config, clock, --out, telemetry.
     Raises StartupError or ConfigError, each one line naming the flag or the key."""
-    from common.config import RunConfig
-    from common.config_files import load_table, overrides_from, section
-    from common.schema import build
+    from telemu.common.config import RunConfig
+    from telemu.common.config_files import load_table, overrides_from, section
+    from telemu.common.schema import build
 
     try:
         secret = auth.read_key(args.key_file)
@@ -366,7 +366,7 @@ def go(started: Started, args: argparse.Namespace, name: str, loop: str) -> int:
     """Once everything is prepared: the epoch. With --wait-for-go, tell the starter this process
     is ready (and which loop it will run) and take the epoch from its go; with --epoch-ns, check
     that it still lies ahead; else choose one. Raises NotReady (common/readiness.py)."""
-    from common.realtime_os import apply
+    from telemu.common.realtime_os import apply
 
     notes = apply(started.run.realtime_priority)
     for note in notes:
@@ -392,8 +392,8 @@ def go(started: Started, args: argparse.Namespace, name: str, loop: str) -> int:
 
 def refuse(prog: str, error: Exception, args: argparse.Namespace) -> int:
     """A process that cannot start: one line naming the flag or key, and exit status 2."""
-    from common.config_files import blame_flag
-    from common.schema import ConfigError
+    from telemu.common.config_files import blame_flag
+    from telemu.common.schema import ConfigError
 
     say(prog, str(blame_flag(error, args) if isinstance(error, ConfigError) else error))
     return EXIT_USAGE
@@ -418,7 +418,7 @@ def run(main_coro) -> int:
     """Run a shell's main coroutine on uvloop; returns its exit status."""
     import uvloop
 
-    from common.ticker import set_timer_slack
+    from telemu.common.ticker import set_timer_slack
 
     set_timer_slack(1)
     return uvloop.run(main_coro)

@@ -27,7 +27,7 @@ from typing import Any, Callable, Iterable
 
 import msgpack
 
-from common import auth
+from telemu.common import auth
 
 PREPARING, READY, GO, ARMED = "preparing", "ready", "go", "armed"
 START_MARGIN_NS = 300_000_000

@@ -22,18 +22,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Protocol
 
-from common import recording as rec
-from common.compiled_batch import BATCH_TICKS, C_ARRIVALS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, SIDE
-from common.compiled_codes import A_LENGTH
-from common.compiled_side import LoopReport, load_compiled
-from common.config import LoopTiming
-from common.endpoint import Arrival, Endpoint
-from common.process import (TELEMETRY_HZ, Address, Shutdown, StartupError, Telemetry,
+from telemu.common import recording as rec
+from telemu.common.compiled_batch import BATCH_TICKS, C_ARRIVALS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, SIDE
+from telemu.common.compiled_codes import A_LENGTH
+from telemu.common.compiled_side import LoopReport, load_compiled
+from telemu.common.config import LoopTiming
+from telemu.common.endpoint import Arrival, Endpoint
+from telemu.common.process import (TELEMETRY_HZ, Address, Shutdown, StartupError, Telemetry,
                             DatagramReader, add_common_arguments, go, parse_address, parse_bind,
                             prepare_event_loop, refuse, resolve, run, say, start, udp_socket)
-from common.readiness import NotReady
-from common.schema import ConfigError
-from common.ticker import DeadlineWaiter, Lateness
+from telemu.common.readiness import NotReady
+from telemu.common.schema import ConfigError
+from telemu.common.ticker import DeadlineWaiter, Lateness
 
 EXIT_OK, EXIT_FAILED = 0, 1
 

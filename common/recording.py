@@ -55,7 +55,7 @@ def open_log(run_dir: Path, stem: str, record: type, file_format: str = "csv",
     """A log of `record`s (and the `extra` columns a driver appends) as run file `stem`:
     a CsvLog, or a ParquetLog with the same interface."""
     if file_format == "parquet":
-        from common.parquet_log import ParquetLog, column_types
+        from telemu.common.parquet_log import ParquetLog, column_types
 
         return ParquetLog(run_dir / f"{stem}.parquet", column_types(record, extra))
     return CsvLog(run_dir / f"{stem}.csv", columns_of(record, [name for name, _ in extra]))
@@ -211,7 +211,7 @@ def read_columns(path: Path, names: Sequence[str] | None = None) -> dict[str, np
     A .parquet file is read by common/parquet_log.py into the same arrays.
     """
     if path.suffix == FILE_FORMATS["parquet"]:
-        from common.parquet_log import read_columns as read_parquet
+        from telemu.common.parquet_log import read_columns as read_parquet
 
         return read_parquet(path, names, BadRunFile)
     try:

@@ -30,7 +30,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Sequence
 
-from common.adaptive import AvailabilityWindow, Playhead
+from telemu.common.adaptive import AvailabilityWindow, Playhead
 
 EMPTY = -1
 MODES = ("fixed", "threshold", "latest", "adaptive")

@@ -15,7 +15,7 @@ import stat
 from operator import itemgetter
 from pathlib import Path
 
-from common.schema import FieldError, require
+from telemu.common.schema import FieldError, require
 
 MAX_POINTS = 1_000_000
 MAX_FILE_BYTES = 64 << 20

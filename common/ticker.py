@@ -27,7 +27,7 @@ import socket
 import time
 from typing import Callable, Sequence
 
-from common.histogram import LogHistogram
+from telemu.common.histogram import LogHistogram
 
 PR_SET_TIMERSLACK = 29
 PR_SET_PDEATHSIG = 1

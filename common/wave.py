@@ -20,8 +20,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from common.config import PlantConfig
-from common.schema import require
+from telemu.common.config import PlantConfig
+from telemu.common.schema import require
 
 MAX_IMPEDANCE = 1e4
 

@@ -23,9 +23,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from common.adaptive import NONE, AdaptivePolicy, Playhead
-from common.regulator import DelayRegulator
-from master.config import MasterSetup
+from telemu.common.adaptive import NONE, AdaptivePolicy, Playhead
+from telemu.common.regulator import DelayRegulator
+from telemu.master.config import MasterSetup
 
 KEPT_TICKS = 4096
 """Model outputs kept: more than the largest L_rt (cells <= 1024 each way) plus an outage's hold."""

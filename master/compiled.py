@@ -19,7 +19,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from common.compiled_core import RUNNING, fire, model_step, pid_update, play, saturate, watchdog, zoh_array
+from telemu.common.compiled_core import RUNNING, fire, model_step, pid_update, play, saturate, watchdog, zoh_array
 
 PID, SP, ASP, SMO = 0, 1, 2, 3
 CONFIGURATIONS = {"pid": PID, "sp": SP, "asp": ASP, "smo": SMO}

@@ -16,18 +16,18 @@ from typing import Any
 import numba
 import numpy as np
 
-from common.codec import Kind
-from common.compiled_batch import BATCH_END, BATCH_TICKS
-from common.compiled_codes import STATES
-from common.compiled_core import model_step, pid_update, receiver
-from common.compiled_io import begin_tick, end_tick, note_row, now_ns
-from common.compiled_records import CompiledEndpoint
-from common.compiled_side import unsupported
-from common.compiled_wire import session_state
-from common.endpoint import watchdog_ticks
-from master.compiled import CONFIGURATIONS, controller_params, master_tick, new_state
-from master.config import MasterSetup
-from master.core import MasterCore, MasterRow
+from telemu.common.codec import Kind
+from telemu.common.compiled_batch import BATCH_END, BATCH_TICKS
+from telemu.common.compiled_codes import STATES
+from telemu.common.compiled_core import model_step, pid_update, receiver
+from telemu.common.compiled_io import begin_tick, end_tick, note_row, now_ns
+from telemu.common.compiled_records import CompiledEndpoint
+from telemu.common.compiled_side import unsupported
+from telemu.common.compiled_wire import session_state
+from telemu.common.endpoint import watchdog_ticks
+from telemu.master.compiled import CONFIGURATIONS, controller_params, master_tick, new_state
+from telemu.master.config import MasterSetup
+from telemu.master.core import MasterCore, MasterRow
 
 
 @numba.njit(cache=True)

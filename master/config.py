@@ -5,11 +5,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
-from common.config import LoopTiming, PlantConfig, RegulatorConfig, RunConfig, loop_timing
-from common.config_files import section
-from common.schema import ConfigError, build, require
-from common.wave import WaveConfig
-from master.references import Reference, Trapezoid
+from telemu.common.config import LoopTiming, PlantConfig, RegulatorConfig, RunConfig, loop_timing
+from telemu.common.config_files import section
+from telemu.common.schema import ConfigError, build, require
+from telemu.common.wave import WaveConfig
+from telemu.master.references import Reference, Trapezoid
 
 MAX_GAIN = 1e6
 
@@ -149,7 +149,7 @@ def master_setup(run: RunConfig, plant: PlantConfig, regulator: RegulatorConfig,
                           f"{', '.join(ADAPTIVE_CONFIGURATIONS)}: {master.configuration!r} assumes a fixed "
                           "round trip (docs/adaptive.md)")
     if master.configuration == "plugin":
-        from master.plugins import build_plugin
+        from telemu.master.plugins import build_plugin
 
         build_plugin(setup)
     return setup

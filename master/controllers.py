@@ -11,11 +11,11 @@ from __future__ import annotations
 import math
 from collections import deque
 
-from common.plant import ArmParams, LinearModel, saturate
-from common.wave import clamp, wave_bound
-from master.config import MasterSetup
-from master.pid import PID
-from master.plugins import build_plugin
+from telemu.common.plant import ArmParams, LinearModel, saturate
+from telemu.common.wave import clamp, wave_bound
+from telemu.master.config import MasterSetup
+from telemu.master.pid import PID
+from telemu.master.plugins import build_plugin
 
 
 class _Delayed:

@@ -11,14 +11,14 @@ from __future__ import annotations
 import math
 from typing import Any, NamedTuple
 
-from common.codec import Kind
-from common.endpoint import EndpointCore, watchdog_ticks
-from common.states import MASTER_TRANSITIONS
-from common.wave import wave_bound
-from master.adaptive import ScheduleLeader, scheduled_delay_for
-from master.config import MasterSetup
-from master.controllers import make_controller
-from master.ideal import IdealLoop
+from telemu.common.codec import Kind
+from telemu.common.endpoint import EndpointCore, watchdog_ticks
+from telemu.common.states import MASTER_TRANSITIONS
+from telemu.common.wave import wave_bound
+from telemu.master.adaptive import ScheduleLeader, scheduled_delay_for
+from telemu.master.config import MasterSetup
+from telemu.master.controllers import make_controller
+from telemu.master.ideal import IdealLoop
 
 
 class MasterRow(NamedTuple):

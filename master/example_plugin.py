@@ -2,7 +2,7 @@
 
     [master]
     configuration = "plugin"
-    plugin = "master.example_plugin:SmithPD"
+    plugin = "telemu.master.example_plugin:SmithPD"
     plugin_args = { kp = 8.0, kd = 0.6 }
 
 A plugin is any callable that takes the master's `MasterSetup` and returns an object
@@ -13,8 +13,8 @@ theta_fb and omega_fb are the slave model's state L_rt ticks ago.
 
 from __future__ import annotations
 
-from common.plant import LinearModel
-from master.config import MasterSetup
+from telemu.common.plant import LinearModel
+from telemu.master.config import MasterSetup
 
 
 class SmithPD:

@@ -14,10 +14,10 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from common.plant import LinearModel
-from master.config import MasterSetup
-from master.controllers import PluginController, make_pid
-from master.plugins import build_plugin
+from telemu.common.plant import LinearModel
+from telemu.master.config import MasterSetup
+from telemu.master.controllers import PluginController, make_pid
+from telemu.master.plugins import build_plugin
 
 
 def ideal_trajectory(setup: MasterSetup, reference: Iterable[float]) -> np.ndarray:

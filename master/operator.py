@@ -15,7 +15,7 @@ from typing import Any
 
 import msgpack
 
-from common import auth
+from telemu.common import auth
 
 MAX_OPERATOR_RAD = 100.0
 """Operator references beyond this many rad are refused."""

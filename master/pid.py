@@ -3,7 +3,7 @@ anti-windup (paper §4, gains kPC, kIC, kDC of §6)."""
 
 from __future__ import annotations
 
-from common.plant import saturate
+from telemu.common.plant import saturate
 
 
 class PID:

@@ -3,9 +3,36 @@
 from __future__ import annotations
 
 import importlib
+import importlib.util
+from pathlib import Path
 from typing import Any
 
-from common.schema import ConfigError
+from telemu.common.schema import ConfigError
+
+OLD_PACKAGES = ("common", "master", "slave", "netem", "configs")
+"""What telemu's packages were called before they moved under telemu.*."""
+
+
+def _spec(module: str) -> Any:
+    try:
+        return importlib.util.find_spec(module)
+    except (ImportError, ValueError):
+        return None
+
+
+def renamed(module: str) -> str | None:
+    """The new spelling of `module` if it names one of telemu's own modules by its old name
+    ("master.example_plugin" is now "telemu.master.example_plugin"), else None. A user's own
+    package that happens to share an old name (it is found elsewhere) keeps its name."""
+    if module.split(".")[0] not in OLD_PACKAGES:
+        return None
+    new = _spec(f"telemu.{module}")
+    if new is None or new.origin is None:
+        return None
+    old = _spec(module)
+    if old is None or old.origin is None or Path(old.origin).resolve() == Path(new.origin).resolve():
+        return f"telemu.{module}"
+    return None
 
 
 def load_plugin(spec: str) -> Any:
@@ -13,6 +40,9 @@ def load_plugin(spec: str) -> Any:
     module, sep, name = spec.partition(":")
     if not sep or not module or not name:
         raise ValueError('expected "module.path:factory"')
+    new = renamed(module)
+    if new is not None:
+        raise ValueError(f"telemu's modules moved under telemu.*: write {new}:{name}")
     factory = getattr(importlib.import_module(module), name)
     if not callable(factory):
         raise ValueError(f"{name} is not callable")

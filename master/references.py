@@ -11,8 +11,8 @@ from dataclasses import dataclass
 from functools import cached_property
 from typing import ClassVar
 
-from common.schema import Tagged, require, require_in
-from common.tables import check_points, interpolate, read_numbers_for
+from telemu.common.schema import Tagged, require, require_in
+from telemu.common.tables import check_points, interpolate, read_numbers_for
 
 MAX_ANGLE_RAD = 1e3
 MAX_TIME_S = 1e6

@@ -1,4 +1,4 @@
-"""The master process, `python -m master` or `telemu master` (docs/realtime.md).
+"""The master process, `python -m telemu.master` or `telemu master` (docs/realtime.md).
 
 The shared real-time driver (common/realtime_driver.py) runs the master core;
 this shell adds the operator port, where the launcher's keyboard sends
@@ -11,12 +11,12 @@ from __future__ import annotations
 import socket
 from typing import Any
 
-from common.compiled_side import unsupported
-from common.process import Address, DatagramReader, parse_address, parse_bind, resolve, udp_socket
-from common.realtime_driver import endpoint_arguments, launch_endpoint
-from master.config import setup_from_table
-from master.core import MasterCore
-from master.operator import HOLD, INVALID, OperatorCommands
+from telemu.common.compiled_side import unsupported
+from telemu.common.process import Address, DatagramReader, parse_address, parse_bind, resolve, udp_socket
+from telemu.common.realtime_driver import endpoint_arguments, launch_endpoint
+from telemu.master.config import setup_from_table
+from telemu.master.core import MasterCore
+from telemu.master.operator import HOLD, INVALID, OperatorCommands
 
 DESCRIPTION = "The master: the operator's reference, controller C and its predictor, ticking in real time."
 
@@ -47,7 +47,7 @@ class OperatorPort:
                 "operator_foreign": self.counts["foreign"]}
 
 
-def main(argv: list[str] | None = None, prog: str = "python -m master") -> int:
+def main(argv: list[str] | None = None, prog: str = "python -m telemu.master") -> int:
     parser = endpoint_arguments(prog, DESCRIPTION)
     parser.add_argument("--operator", type=parse_bind, default=None, metavar="HOST:PORT",
                         help="a local UDP address for operator commands (telemu run's keyboard), "
@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None, prog: str = "python -m master") -> int:
         why = unsupported(key, setups[0].timing.regulator.mode, io["sock"])
         if why is not None:
             return why
-        from master.compiled_loop import compiled_master  # numba loads only when it may run
+        from telemu.master.compiled_loop import compiled_master  # numba loads only when it may run
 
         return compiled_master(core, setups[0], key, **io)
 

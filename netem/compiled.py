@@ -21,9 +21,9 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from netem.config import LinkConfig
-from netem.link import OUTCOMES  # noqa: F401  (their numbering, read through this module)
-from netem.models import (MAX_DELAY_MS, BernoulliLoss, ConstantDelay, GilbertElliottLoss, NormalDelay,
+from telemu.netem.config import LinkConfig
+from telemu.netem.link import OUTCOMES  # noqa: F401  (their numbering, read through this module)
+from telemu.netem.models import (MAX_DELAY_MS, BernoulliLoss, ConstantDelay, GilbertElliottLoss, NormalDelay,
                           ParetoDelay, TraceDelay, UniformDelay)
 
 # Fate outcomes (netem/link.py's Outcome), as the compiled engines number them.

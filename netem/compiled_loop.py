@@ -26,17 +26,17 @@ import numba
 import numpy as np
 from numba import types
 
-from common.compiled_batch import (ARRIVAL, BATCH_END, C_EVENTS, C_FOREIGN, C_SEND_ERRORS, C_SIZE, CLOCKS,
+from telemu.common.compiled_batch import (ARRIVAL, BATCH_END, C_EVENTS, C_FOREIGN, C_SEND_ERRORS, C_SIZE, CLOCKS,
                                    DRAIN_LIMIT, MAX_DATAGRAM, PYTHON, RELEASE, SIDE, sockaddr, views)
-from common.compiled_io import (MSG_DONTWAIT, compiled_entry, count_read_error, now_ns, poll_fds, readable,
+from telemu.common.compiled_io import (MSG_DONTWAIT, compiled_entry, count_read_error, now_ns, poll_fds, readable,
                                 same_peer, wait_readable, wait_until)
-from common.directions import DIRECTIONS
-from netem.compiled import (F_LAST_DELAY_S, F_LAST_MS, F_MAX_MS, F_MIN_MS, F_SIZE, F_SUM_MS, L_BAD, L_BN_HEAD,
+from telemu.common.directions import DIRECTIONS
+from telemu.netem.compiled import (F_LAST_DELAY_S, F_LAST_MS, F_MAX_MS, F_MIN_MS, F_SIZE, F_SUM_MS, L_BAD, L_BN_HEAD,
                             L_BN_LEN, L_CORRUPTED, L_COUNT, L_DELIVERED, L_DROPPED, L_DUPLICATED, L_FREE_NS,
                             L_HAS_LAST, L_LAST_SCHED, L_LOST, L_NCOPIES, L_NEWEST_REL, L_NFATES, L_ORDER,
                             L_RECEIVED, L_REORDERED, L_SIZE, L_TRACE_AT, link_params, not_compiled, release_due,
                             submit)
-from netem.link import MAX_IN_FLIGHT, OUTCOMES, Fate, LinkState, LinkStats, Outcome
+from telemu.netem.link import MAX_IN_FLIGHT, OUTCOMES, Fate, LinkState, LinkStats, Outcome
 
 POOL = 4096
 """Datagrams held per direction. A wake that could need more hands the run to Python, whose
@@ -369,7 +369,7 @@ class CompiledNetem:
 
 def compiled_netem(pair, wires, clock: str, t0: int, checked: bool = False) -> CompiledNetem | str:
     """netem's compiled loop for a pair that has seen no packet yet, or why the Python loop runs."""
-    from common.compiled_side import unsupported
+    from telemu.common.compiled_side import unsupported
 
     why = unsupported(None, "fixed", wires.master_side, wires.slave_side)  # numba, Linux, IPv4
     if why is not None:

@@ -7,12 +7,12 @@ from typing import Any, Literal
 
 import numpy as np
 
-from common.config import MAX_DURATION_S, RunConfig
-from common.config_files import section
-from common.directions import DIRECTIONS, MASTER_TO_SLAVE, SLAVE_TO_MASTER
-from common.schema import ConfigError, build, require
-from netem import tc_models  # noqa: F401  # registers the tc kinds of delay and loss
-from netem.models import MAX_DELAY_MS, BernoulliLoss, DelayModel, LossModel, UniformDelay
+from telemu.common.config import MAX_DURATION_S, RunConfig
+from telemu.common.config_files import section
+from telemu.common.directions import DIRECTIONS, MASTER_TO_SLAVE, SLAVE_TO_MASTER
+from telemu.common.schema import ConfigError, build, require
+from telemu.netem import tc_models  # noqa: F401  # registers the tc kinds of delay and loss
+from telemu.netem.models import MAX_DELAY_MS, BernoulliLoss, DelayModel, LossModel, UniformDelay
 
 MAX_RATE_KBPS = 1e7
 """10 Gbit/s; the smallest rate is 1 kbit/s, at which one 1400-byte datagram takes 11 s."""
@@ -41,7 +41,7 @@ class Slot:
     bytes: int = 0
 
     def check(self) -> None:
-        from netem.models import MAX_DELAY_MS
+        from telemu.netem.models import MAX_DELAY_MS
 
         for name in ("min_ms", "max_ms", "delay_ms", "jitter_ms"):
             require(0 <= getattr(self, name) <= MAX_DELAY_MS, name, f"must be in [0, {MAX_DELAY_MS:g}] ms")
@@ -49,7 +49,7 @@ class Slot:
         require(0 <= self.packets <= 2**31 - 1 and 0 <= self.bytes <= 2**31 - 1, "packets",
                 "packets and bytes must be in [0, 2^31)")
         if self.distribution:
-            from netem.tc_models import TcDelay
+            from telemu.netem.tc_models import TcDelay
 
             TcDelay(delay_ms=self.delay_ms, jitter_ms=self.jitter_ms, distribution=self.distribution).check()
             require(self.delay_ms > 0 or self.jitter_ms > 0, "delay_ms", "a slot distribution needs a delay")
@@ -105,7 +105,7 @@ class LinkConfig:
         """A `tc` line in place of the keys it stands for (netem/tc.py); only `seed` may go with it."""
         if "tc" not in table:
             return table
-        from netem.tc import parse_line
+        from telemu.netem.tc import parse_line
 
         line = table["tc"]
         if not isinstance(line, str):

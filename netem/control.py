@@ -33,12 +33,12 @@ from collections import OrderedDict
 from dataclasses import replace
 from typing import Any
 
-from common import auth
-from common.config_files import merge
-from common.schema import ConfigError, build, to_table
-from netem.config import LinkConfig
-from netem.dist_tables import without_files
-from netem.pair import NetemPair
+from telemu.common import auth
+from telemu.common.config_files import merge
+from telemu.common.schema import ConfigError, build, to_table
+from telemu.netem.config import LinkConfig
+from telemu.netem.dist_tables import without_files
+from telemu.netem.pair import NetemPair
 
 MAX_REQUEST_BYTES = 1400
 RATE_PER_S = 20.0
@@ -157,7 +157,7 @@ class ControlEndpoint:
 
     @staticmethod
     def _from_tc_line(change: dict[str, Any], key: str) -> dict[str, Any]:
-        from netem.tc import parse_line
+        from telemu.netem.tc import parse_line
 
         if set(change) != {"tc"}:
             raise ValueError("tc stands for the whole direction; send it alone")

@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from common.tables import read_regular_file
-from netem.tc_random import NETEM_DIST_SCALE
+from telemu.common.tables import read_regular_file
+from telemu.netem.tc_random import NETEM_DIST_SCALE
 
 MAX_ENTRIES = 65_536
 """The kernel refuses a larger table."""

@@ -20,10 +20,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from common.codec import peek_seq
-from netem.config import LinkConfig
-from netem.models import MAX_DELAY_NS
-from netem.tc_link import TcPath
+from telemu.common.codec import peek_seq
+from telemu.netem.config import LinkConfig
+from telemu.netem.models import MAX_DELAY_NS
+from telemu.netem.tc_link import TcPath
 
 MAX_IN_FLIGHT = 100_000
 """Packets held per direction at most (bottleneck and delay queue together); more are dropped."""

@@ -19,8 +19,8 @@ from typing import ClassVar
 
 import numpy as np
 
-from common.schema import Tagged, require, require_in
-from common.tables import read_numbers_for
+from telemu.common.schema import Tagged, require, require_in
+from telemu.common.tables import read_numbers_for
 
 MAX_DELAY_MS = 600_000.0
 """Ten minutes: no delay, drawn or configured, is longer."""

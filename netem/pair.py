@@ -13,9 +13,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from common.directions import DIRECTIONS, MASTER_TO_SLAVE, RECEIVER, SLAVE_TO_MASTER
-from netem.config import LinkConfig, NetemSetup
-from netem.link import Fate, Link
+from telemu.common.directions import DIRECTIONS, MASTER_TO_SLAVE, RECEIVER, SLAVE_TO_MASTER
+from telemu.netem.config import LinkConfig, NetemSetup
+from telemu.netem.link import Fate, Link
 
 _SENDS_ON = {"master": MASTER_TO_SLAVE, "slave": SLAVE_TO_MASTER}
 

@@ -1,4 +1,4 @@
-"""The netem process, `python -m netem` or `telemu netem`: real UDP around the netem core.
+"""The netem process, `python -m telemu.netem` or `telemu netem`: real UDP around the netem core.
 
     master --> [bind]  netem  [slave-bind] --> slave
     master <-- [bind]  netem  [slave-bind] <-- slave
@@ -21,21 +21,21 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common import recording as rec
-from common.compiled_batch import C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, PYTHON, SIDE
-from common.compiled_side import LoopReport, load_compiled, unsupported
-from common.directions import DIRECTIONS
-from common.process import (MAX_DATAGRAM, TELEMETRY_HZ, Address, Shutdown, StartupError,
+from telemu.common import recording as rec
+from telemu.common.compiled_batch import C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, PYTHON, SIDE
+from telemu.common.compiled_side import LoopReport, load_compiled, unsupported
+from telemu.common.directions import DIRECTIONS
+from telemu.common.process import (MAX_DATAGRAM, TELEMETRY_HZ, Address, Shutdown, StartupError,
                             DatagramReader, Telemetry, add_common_arguments, clock_for, go, is_loopback,
                             parse_address, parse_bind, prepare_event_loop, refuse, resolve, run, say,
                             start, udp_socket)
-from common.readiness import NotReady
-from common.schema import ConfigError
-from common.ticker import DeadlineWaiter, Lateness
-from netem.config import setup_from_table
-from netem.control import MAX_REQUEST_BYTES, ControlEndpoint
-from netem.link import Fate
-from netem.pair import NetemPair
+from telemu.common.readiness import NotReady
+from telemu.common.schema import ConfigError
+from telemu.common.ticker import DeadlineWaiter, Lateness
+from telemu.netem.config import setup_from_table
+from telemu.netem.control import MAX_REQUEST_BYTES, ControlEndpoint
+from telemu.netem.link import Fate
+from telemu.netem.pair import NetemPair
 
 TELEMETRY_PERIOD_NS = 1_000_000_000 // TELEMETRY_HZ
 IDLE_WAIT_NS = 5_000_000
@@ -287,7 +287,7 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
     return 1 if failure else 0
 
 
-def main(argv: list[str] | None = None, prog: str = "python -m netem") -> int:
+def main(argv: list[str] | None = None, prog: str = "python -m telemu.netem") -> int:
     args = arguments(prog).parse_args(argv)
     try:
         started = start(args)
@@ -335,6 +335,6 @@ def compiled_netem(pair: NetemPair, wires: Wires, clock: str, t0: int, checked: 
     why = unsupported(None, "fixed", wires.master_side, wires.slave_side)
     if why is not None:
         return why
-    from netem.compiled_loop import compiled_netem as build
+    from telemu.netem.compiled_loop import compiled_netem as build
 
     return build(pair, wires, clock, t0, checked)

@@ -18,7 +18,7 @@ from __future__ import annotations
 from decimal import Decimal
 from typing import Any
 
-from common.schema import ConfigError
+from telemu.common.schema import ConfigError
 
 TC_DEFAULT_LIMIT = 1000
 """tc-netem's default queue limit, in packets (also telemu's queue_limit default)."""

@@ -30,12 +30,12 @@ from __future__ import annotations
 import heapq
 from typing import TYPE_CHECKING
 
-from netem.models import MAX_DELAY_NS
-from netem.tc_models import TcDelay
-from netem.tc_random import CRandom, draw_u32, happens, percent_u32, tabledist
+from telemu.netem.models import MAX_DELAY_NS
+from telemu.netem.tc_models import TcDelay
+from telemu.netem.tc_random import CRandom, draw_u32, happens, percent_u32, tabledist
 
 if TYPE_CHECKING:
-    from netem.link import Link
+    from telemu.netem.link import Link
 
 HEADER_BYTES = 42
 """Ethernet (14), IPv4 (20) and UDP (8): what the kernel counts of a datagram on Ethernet."""
@@ -59,7 +59,7 @@ class TcPath:
         self.slots = Slots(cfg.slot) if cfg.slot is not None else None
 
     def submit(self, link: Link, datagram: bytes, now_ns: int, n: int, seq: int) -> None:
-        from netem.link import Fate, Outcome
+        from telemu.netem.link import Fate, Outcome
 
         rng = link.rng
         if self.slots is not None and self.slots.next_ns is None:
@@ -78,7 +78,7 @@ class TcPath:
         self._enqueue(link, datagram, now_ns, n, seq, Outcome.DELIVERED)
 
     def _enqueue(self, link: Link, data: bytes, now_ns: int, n: int, seq: int, outcome) -> None:
-        from netem.link import Fate, Outcome, flip_bit
+        from telemu.netem.link import Fate, Outcome, flip_bit
 
         rng, cfg, st = link.rng, link.config, link.stats
         if self.corrupt and happens(self.corrupt, self.corrupt_source, rng):

@@ -15,10 +15,10 @@ from typing import ClassVar
 
 import numpy as np
 
-from common.schema import FieldError, require, require_in
-from netem import dist_tables
-from netem.models import MAX_DELAY_MS, MAX_DELAY_NS, DelayModel, DelayProcess, LossModel, LossProcess
-from netem.tc_random import INT32_MAX, CRandom, draw_u32, happens, percent_u32, tabledist
+from telemu.common.schema import FieldError, require, require_in
+from telemu.netem import dist_tables
+from telemu.netem.models import MAX_DELAY_MS, MAX_DELAY_NS, DelayModel, DelayProcess, LossModel, LossProcess
+from telemu.netem.tc_random import INT32_MAX, CRandom, draw_u32, happens, percent_u32, tabledist
 
 
 

@@ -5,7 +5,7 @@
    slave and netem, and tick lateness p50/p99 against the floor's. (The
    preset's gains stay as they are; the loop is what is measured, not the
    tracking.)
-2. Datagram rate. netem alone (`python -m netem`, the preset's 100-400 ms
+2. Datagram rate. netem alone (`python -m telemu.netem`, the preset's 100-400 ms
    delay), fed by a load generator in this process that sends half the rate
    each way from the two peers' sockets and drains what netem sends back:
    netem's CPU, its release lateness p50/p99 and its early releases at each
@@ -76,7 +76,7 @@ def netem_under_load(preset: str, duration: float, rate: int) -> dict:
     starter = Starter(("netem",))  # netem starts when it is ready (docs/realtime.md)
     with tempfile.TemporaryDirectory() as tmp:
         netem = subprocess.Popen(
-            [sys.executable, "-m", "netem", "--bind", f"fd:{bind.fileno()}", "--peer", address(master),
+            [sys.executable, "-m", "telemu.netem", "--bind", f"fd:{bind.fileno()}", "--peer", address(master),
              "--slave-bind", f"fd:{slave_bind.fileno()}", "--slave-peer", address(slave),
              "--config", preset, "--clock", "monotonic", *starter.arguments("netem"),
              "--duration", str(duration), "--out", tmp],

@@ -35,7 +35,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from netem.models import UniformDelay  # noqa: E402
+from telemu.netem.models import UniformDelay  # noqa: E402
 from telemu import compiled_driver  # noqa: E402
 from telemu.config import Config, load_config  # noqa: E402
 from telemu.virtual_driver import simulate  # noqa: E402

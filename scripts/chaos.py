@@ -38,11 +38,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from common import auth, codec  # noqa: E402
-from common.codec import Kind  # noqa: E402
-from common.endpoint import Status  # noqa: E402
-from common.recording import read_columns  # noqa: E402
-from master.operator import encode as operator_command  # noqa: E402
+from telemu.common import auth, codec  # noqa: E402
+from telemu.common.codec import Kind  # noqa: E402
+from telemu.common.endpoint import Status  # noqa: E402
+from telemu.common.recording import read_columns  # noqa: E402
+from telemu.master.operator import encode as operator_command  # noqa: E402
 from telemu.ctl import request_bytes  # noqa: E402
 from tests.harness import P1_MARGIN, Session, pause, rss_kib, unattacked, write_config  # noqa: E402
 

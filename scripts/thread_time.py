@@ -22,18 +22,18 @@ import tempfile
 from pathlib import Path
 
 WRAPPED = {
-    "common.compiled_side": [("CompiledSide", "_call", "compiled loop")],
-    "common.compiled_records": [("CompiledEndpoint", "arrival_records", "arrival records"),
+    "telemu.common.compiled_side": [("CompiledSide", "_call", "compiled loop")],
+    "telemu.common.compiled_records": [("CompiledEndpoint", "arrival_records", "arrival records"),
                                 ("CompiledEndpoint", "row_records", "row records")],
-    "common.endpoint": [("EndpointCore", "receive", "core receive")],
-    "master.core": [("MasterCore", "tick", "core tick")],
-    "slave.core": [("SlaveCore", "tick", "core tick")],
-    "common.recording": [("CsvLog", "write", "rows write"), ("CsvLog", "write_many", "rows write_many")],
-    "common.ticker": [("Lateness", "add", "lateness"), ("Lateness", "add_many", "lateness")],
-    "common.process": [("Telemetry", "send", "telemetry send")],
-    "netem.compiled_loop": [("CompiledNetem", "run", "compiled loop"), ("CompiledNetem", "fates_in_order", "fates"),
+    "telemu.common.endpoint": [("EndpointCore", "receive", "core receive")],
+    "telemu.master.core": [("MasterCore", "tick", "core tick")],
+    "telemu.slave.core": [("SlaveCore", "tick", "core tick")],
+    "telemu.common.recording": [("CsvLog", "write", "rows write"), ("CsvLog", "write_many", "rows write_many")],
+    "telemu.common.ticker": [("Lateness", "add", "lateness"), ("Lateness", "add_many", "lateness")],
+    "telemu.common.process": [("Telemetry", "send", "telemetry send")],
+    "telemu.netem.compiled_loop": [("CompiledNetem", "run", "compiled loop"), ("CompiledNetem", "fates_in_order", "fates"),
                             ("CompiledNetem", "share_stats", "stats")],
-    "netem.pair": [("NetemPair", "submit", "pair submit"), ("NetemPair", "release_due", "pair release_due")],
+    "telemu.netem.pair": [("NetemPair", "submit", "pair submit"), ("NetemPair", "release_due", "pair release_due")],
 }
 
 SITECUSTOMIZE = '''

@@ -16,10 +16,10 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from common.compiled_core import (INVALID, RUNNING, SAFE_HOLD, arm_step, fire, load_torque, model_step, play,
+from telemu.common.compiled_core import (INVALID, RUNNING, SAFE_HOLD, arm_step, fire, load_torque, model_step, play,
                                   saturate, watchdog, zoh_array)
-from common.loads import GravityLoad, NoLoad, SineLoad, StepLoad, TableLoad
-from common.plant import zoh
+from telemu.common.loads import GravityLoad, NoLoad, SineLoad, StepLoad, TableLoad
+from telemu.common.plant import zoh
 
 CORRECTED, PAPER_EQ57, OFF = 0, 1, 2
 LAWS = {"corrected": CORRECTED, "paper-eq57": PAPER_EQ57, "off": OFF}

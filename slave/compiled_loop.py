@@ -8,18 +8,18 @@ from typing import Any
 import numba
 import numpy as np
 
-from common.codec import Kind
-from common.compiled_batch import BATCH_END
-from common.compiled_codes import STATES
-from common.compiled_core import receiver
-from common.compiled_io import begin_tick, end_tick, note_row, now_ns
-from common.compiled_records import CompiledEndpoint
-from common.compiled_side import unsupported
-from common.compiled_wire import session_state
-from common.endpoint import watchdog_ticks
-from slave.compiled import new_state, slave_params, slave_tick
-from slave.config import SlaveSetup
-from slave.core import SlaveCore
+from telemu.common.codec import Kind
+from telemu.common.compiled_batch import BATCH_END
+from telemu.common.compiled_codes import STATES
+from telemu.common.compiled_core import receiver
+from telemu.common.compiled_io import begin_tick, end_tick, note_row, now_ns
+from telemu.common.compiled_records import CompiledEndpoint
+from telemu.common.compiled_side import unsupported
+from telemu.common.compiled_wire import session_state
+from telemu.common.endpoint import watchdog_ticks
+from telemu.slave.compiled import new_state, slave_params, slave_tick
+from telemu.slave.config import SlaveSetup
+from telemu.slave.core import SlaveCore
 
 
 @numba.njit(cache=True)

@@ -5,12 +5,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from common.config import LoopTiming, PlantConfig, RegulatorConfig, RunConfig, loop_timing
-from common.config_files import section
-from common.loads import Load, NoLoad
-from common.plant import ArmParams
-from common.schema import ConfigError, build, require, require_in
-from common.wave import WaveConfig
+from telemu.common.config import LoopTiming, PlantConfig, RegulatorConfig, RunConfig, loop_timing
+from telemu.common.config_files import section
+from telemu.common.loads import Load, NoLoad
+from telemu.common.plant import ArmParams
+from telemu.common.schema import ConfigError, build, require, require_in
+from telemu.common.wave import WaveConfig
 
 RK4_STABLE_HA = 2.5
 """RK4's stability interval on the real axis ends at h a = 2.785; stay inside it."""

@@ -18,16 +18,16 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
-from common.adaptive import NONE, furthest_switch
-from common.codec import Kind
-from common.config import LoopTiming
-from common.endpoint import EndpointCore, watchdog_ticks
-from common.plant import Arm, LinearModel, saturate
-from common.states import SLAVE_TRANSITIONS, State
-from common.wave import wave_bound
-from slave.config import SlaveSetup
-from slave.mtc import ModelTrackingControl
-from slave.wave import WavePort
+from telemu.common.adaptive import NONE, furthest_switch
+from telemu.common.codec import Kind
+from telemu.common.config import LoopTiming
+from telemu.common.endpoint import EndpointCore, watchdog_ticks
+from telemu.common.plant import Arm, LinearModel, saturate
+from telemu.common.states import SLAVE_TRANSITIONS, State
+from telemu.common.wave import wave_bound
+from telemu.slave.config import SlaveSetup
+from telemu.slave.mtc import ModelTrackingControl
+from telemu.slave.wave import WavePort
 
 
 class SlaveRow(NamedTuple):

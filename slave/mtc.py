@@ -16,7 +16,7 @@ that (docs/paper-notes.md).
 
 from __future__ import annotations
 
-from common.plant import ArmParams, zoh
+from telemu.common.plant import ArmParams, zoh
 
 
 class ModelTrackingControl:

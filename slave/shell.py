@@ -1,4 +1,4 @@
-"""The slave process, `python -m slave` or `telemu slave` (docs/realtime.md).
+"""The slave process, `python -m telemu.slave` or `telemu slave` (docs/realtime.md).
 
 The shared real-time driver (common/realtime_driver.py) runs the slave core.
 Its telemetry goes out on the ticks k that are L_c after the master's, so
@@ -10,15 +10,15 @@ from __future__ import annotations
 
 from typing import Any
 
-from common.compiled_side import unsupported
-from common.realtime_driver import endpoint_arguments, launch_endpoint
-from slave.config import setup_from_table
-from slave.core import SlaveCore
+from telemu.common.compiled_side import unsupported
+from telemu.common.realtime_driver import endpoint_arguments, launch_endpoint
+from telemu.slave.config import setup_from_table
+from telemu.slave.core import SlaveCore
 
 DESCRIPTION = "The slave: the regulated u, the slave model, the MTC and the arm, ticking in real time."
 
 
-def main(argv: list[str] | None = None, prog: str = "python -m slave") -> int:
+def main(argv: list[str] | None = None, prog: str = "python -m telemu.slave") -> int:
     args = endpoint_arguments(prog, DESCRIPTION).parse_args(argv)
 
     setups = []
@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None, prog: str = "python -m slave") -> int:
         why = unsupported(key, setups[0].timing.regulator.mode, io["sock"])
         if why is not None:
             return why
-        from slave.compiled_loop import compiled_slave  # numba loads only when it may run
+        from telemu.slave.compiled_loop import compiled_slave  # numba loads only when it may run
 
         return compiled_slave(core, setups[0], key, **io)
 

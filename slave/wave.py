@@ -20,8 +20,8 @@ from __future__ import annotations
 
 import math
 
-from common.plant import ArmParams, saturate
-from common.wave import WaveConfig, clamp
+from telemu.common.plant import ArmParams, saturate
+from telemu.common.wave import WaveConfig, clamp
 
 
 class WavePort:

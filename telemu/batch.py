@@ -24,7 +24,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from common.directions import DIRECTIONS
+from telemu.common.directions import DIRECTIONS
 from telemu import compiled_driver
 from telemu.config import Config
 from telemu.metrics import control_delays

@@ -10,10 +10,10 @@ import signal
 import sys
 from pathlib import Path
 
-from common.config_files import blame_flag, overrides_from
-from common.process import StartupError
-from common.recording import BadRunFile, NotARunDirectory
-from common.schema import ConfigError
+from telemu.common.config_files import blame_flag, overrides_from
+from telemu.common.process import StartupError
+from telemu.common.recording import BadRunFile, NotARunDirectory
+from telemu.common.schema import ConfigError
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 EXIT_STOPPED = {"SIGINT": 128 + 2, "SIGTERM": 128 + 15}
@@ -22,7 +22,7 @@ its files are complete all the same."""
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
-    from common.config_files import preset_names
+    from telemu.common.config_files import preset_names
 
     p.add_argument("config", nargs="?", default=None, metavar="CONFIG",
                    help="a TOML file or a preset: " + ", ".join(preset_names())
@@ -54,7 +54,7 @@ The run directory is complete in every case (docs/realtime.md).
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    from common.recording import CONFIG_TOML
+    from telemu.common.recording import CONFIG_TOML
     from telemu import rundir
     from telemu.config import load_config
     from telemu.report import print_summary
@@ -97,7 +97,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from common import auth
+    from telemu.common import auth
     from telemu import launcher, realtime_loops, rundir
     from telemu.config import load_config
     from telemu.report import print_summary
@@ -210,7 +210,7 @@ def cmd_design(args: argparse.Namespace) -> int:
 
 def cmd_config(args: argparse.Namespace) -> int:
     """`telemu config show`: the resolved config as TOML, every value (what config.toml holds)."""
-    from common.config_files import to_toml
+    from telemu.common.config_files import to_toml
     from telemu.config import load_config
 
     config = load_config(args.config, overrides_from(args))
@@ -220,8 +220,8 @@ def cmd_config(args: argparse.Namespace) -> int:
 
 def cmd_maketable(args: argparse.Namespace) -> int:
     """`telemu maketable TRACE`: a tc-netem distribution table from measured values."""
-    from common.tables import read_numbers
-    from netem.dist_tables import format_table, make_table
+    from telemu.common.tables import read_numbers
+    from telemu.netem.dist_tables import format_table, make_table
 
     try:
         values = [row[0] for row in read_numbers(args.trace, 1)]
@@ -420,10 +420,10 @@ PROCESS_COMMANDS = ("master", "slave", "netem")
 
 
 def run_process(name: str, argv: list[str]) -> int:
-    """`telemu master|slave|netem ...`: the same as `python -m master|slave|netem ...`."""
+    """`telemu master|slave|netem ...`: the same as `python -m telemu.master|slave|netem ...`."""
     import importlib
 
-    shell = importlib.import_module(f"{name}.shell")
+    shell = importlib.import_module(f"telemu.{name}.shell")
     return shell.main(argv, prog=f"telemu {name}")
 
 

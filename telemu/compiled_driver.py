@@ -19,15 +19,15 @@ from typing import Any, Callable
 
 import numpy as np
 
-from common import codec
-from common.codec import Kind, Rejection
-from common.compiled_codes import STATES, STATUSES
-from common.directions import DIRECTIONS
-from common.endpoint import Arrival, Status
-from master.core import MasterRow
-from master.references import Chirp, CsvReference, Reference, Sine, StepSequence, Trapezoid, Waypoints
-from netem.link import MAX_IN_FLIGHT, OUTCOMES, Fate
-from slave.core import SlaveRow
+from telemu.common import codec
+from telemu.common.codec import Kind, Rejection
+from telemu.common.compiled_codes import STATES, STATUSES
+from telemu.common.directions import DIRECTIONS
+from telemu.common.endpoint import Arrival, Status
+from telemu.master.core import MasterRow
+from telemu.master.references import Chirp, CsvReference, Reference, Sine, StepSequence, Trapezoid, Waypoints
+from telemu.netem.link import MAX_IN_FLIGHT, OUTCOMES, Fate
+from telemu.slave.core import SlaveRow
 from telemu.config import Config
 from telemu.summary import summarize
 from telemu.virtual_driver import MemorySink, RecordsByName, sessions_for
@@ -50,8 +50,8 @@ def supports(config: Config) -> str | None:
     missing = available()
     if missing:
         return missing
-    from master.compiled import CONFIGURATIONS  # numba: only once it is known to be there
-    from netem.compiled import not_compiled
+    from telemu.master.compiled import CONFIGURATIONS  # numba: only once it is known to be there
+    from telemu.netem.compiled import not_compiled
 
     if config.master.configuration not in CONFIGURATIONS:
         return f"master.configuration = {config.master.configuration!r} runs only on the cores"
@@ -251,9 +251,9 @@ def warm_up() -> None:
 
 def simulate(config: Config, sessions: dict[str, int] | None = None) -> CompiledRun:
     """Run `config` in virtual time on the kernel."""
-    from master.compiled import controller_params, new_state as master_state
-    from netem.compiled import link_params
-    from slave.compiled import new_state as slave_state, slave_params
+    from telemu.master.compiled import controller_params, new_state as master_state
+    from telemu.netem.compiled import link_params
+    from telemu.slave.compiled import new_state as slave_state, slave_params
     from telemu import compiled_kernel as kernel
 
     global _CORRUPTION
@@ -271,7 +271,7 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
     ctl = controller_params(config.master, config.plant, timing, sessions["master"])
     sl = slave_params(config.slave_setup, sessions["slave"])
     inbound = timing.inbound(0)
-    from common.endpoint import watchdog_ticks
+    from telemu.common.endpoint import watchdog_ticks
 
     reg = (timing.regulator.cells, timing.control_ticks, timing.feedback_ticks, timing.regulator.mode == "fixed",
            inbound.fresh_ns, watchdog_ticks(config.slave.watchdog_ms, timing.tick_ms),

@@ -24,18 +24,18 @@ import math
 import numba
 import numpy as np
 
-from common.compiled_core import (  # noqa: F401  (the regulator's indices are read through this module)
+from telemu.common.compiled_core import (  # noqa: F401  (the regulator's indices are read through this module)
     EMPTY, EXPIRED, FRESH, INVALID, MISSING, R_ADOPTED, R_AHEAD, R_DUP, R_KNOWN, R_LATE, R_LOWEST, R_LOWEST_SET,
     R_MAXOCC, R_MISSED_N, R_NEXT, R_OCC, R_PACKETS, R_PLAYED, R_RESCUED, R_SIZE, R_STALE, R_STARTED, R_STORED,
     R_UNDERRUNS, RUNNING, SAFE_HOLD, arm_step, fire, interpolate, load_torque, model_step, pid_update, play,
     saturate, store, watchdog)
-from master.compiled import master_tick
-from netem.compiled import (  # noqa: F401  (the link's indices are read through this module)
+from telemu.master.compiled import master_tick
+from telemu.netem.compiled import (  # noqa: F401  (the link's indices are read through this module)
     CORRUPTED, DELIVERED, DROPPED, EXTRA_COPY, F_LAST_DELAY_S, F_LAST_MS, F_MAX_MS, F_MIN_MS, F_SIZE, F_SUM_MS,
     L_BAD, L_BN_HEAD, L_BN_LEN, L_COUNT, L_CORRUPTED, L_DELIVERED, L_DROPPED, L_DUPLICATED, L_FREE_NS, L_HAS_LAST,
     L_LAST_SCHED, L_LOST, L_NCOPIES, L_NEWEST_REL, L_NFATES, L_ORDER, L_RECEIVED, L_REORDERED, L_SIZE, L_TRACE_AT,
     LOST, release_due, submit)
-from slave.compiled import slave_tick
+from telemu.slave.compiled import slave_tick
 
 # Arrival statuses; the codec's reasons follow from FIRST_REASON (telemu/compiled_driver.py).
 OK, DUP, IMPLAUSIBLE, NOT_FRESH, FIRST_REASON = 0, 1, 2, 3, 4

@@ -14,12 +14,12 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
-from common.config import LoopTiming, PlantConfig, RegulatorConfig, RunConfig, loop_timing
-from common.config_files import load_table
-from common.schema import build, require, to_table
-from master.config import MasterConfig, MasterSetup, master_setup
-from netem.config import NetemConfig, NetemSetup, netem_setup
-from slave.config import SlaveConfig, SlaveSetup, slave_setup
+from telemu.common.config import LoopTiming, PlantConfig, RegulatorConfig, RunConfig, loop_timing
+from telemu.common.config_files import load_table
+from telemu.common.schema import build, require, to_table
+from telemu.master.config import MasterConfig, MasterSetup, master_setup
+from telemu.netem.config import NetemConfig, NetemSetup, netem_setup
+from telemu.slave.config import SlaveConfig, SlaveSetup, slave_setup
 
 
 @dataclass(frozen=True)

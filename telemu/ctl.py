@@ -16,9 +16,9 @@ import sys
 import time
 from pathlib import Path
 
-from common import auth
-from common.config_files import apply_overrides
-from common.process import StartupError, parse_address
+from telemu.common import auth
+from telemu.common.config_files import apply_overrides
+from telemu.common.process import StartupError, parse_address
 
 PAD_TO_BYTES = 1200
 """Unkeyed requests are padded to this size: netem answers at most 3x a request's size."""

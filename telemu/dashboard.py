@@ -22,8 +22,8 @@ from rich.panel import Panel
 from rich.table import Table
 from rich.text import Text
 
-from common.directions import DIRECTIONS, LABEL, RECEIVER, SENDER
-from common.process import TELEMETRY_HZ
+from telemu.common.directions import DIRECTIONS, LABEL, RECEIVER, SENDER
+from telemu.common.process import TELEMETRY_HZ
 
 SPARK = "▁▂▃▄▅▆▇█"
 HISTORY_S = 60.0

@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.plant import ArmParams, zoh
-from common.process import StartupError
+from telemu.common.plant import ArmParams, zoh
+from telemu.common.process import StartupError
 from telemu.config import Config
 
 Poly = np.ndarray

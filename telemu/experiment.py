@@ -25,9 +25,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
-from common.config_files import apply_overrides, check_sections, load_table, parse_override
-from common.process import StartupError
-from common.schema import build
+from telemu.common.config_files import apply_overrides, check_sections, load_table, parse_override
+from telemu.common.process import StartupError
+from telemu.common.schema import build
 from telemu.config import Config
 
 RESULTS_CSV = "results.csv"

@@ -11,7 +11,7 @@ import termios
 import tty
 from typing import Callable
 
-from master import operator
+from telemu.master import operator
 from telemu.dashboard import Board
 
 

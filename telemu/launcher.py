@@ -39,10 +39,10 @@ from rich.live import Live
 from rich.spinner import Spinner
 from rich.text import Text
 
-from common import auth
-from common import recording as rec
-from common.directions import DIRECTIONS
-from common.readiness import START_MARGIN_NS, StartGate, go_message
+from telemu.common import auth
+from telemu.common import recording as rec
+from telemu.common.directions import DIRECTIONS
+from telemu.common.readiness import START_MARGIN_NS, StartGate, go_message
 from telemu.config import Config
 from telemu.dashboard import Board, plain_line, render
 from telemu.keyboard import Keyboard
@@ -108,13 +108,13 @@ def commands(run_dir: Path, s: Sockets, run_id: str, telemetry_port: int,
     py = [sys.executable, "-m"]
     keyed = ["--key-file", str(key_file.resolve())] if key_file is not None else []
     return {
-        "netem": (py + ["netem", "--bind", s.fd("netem_master"), "--peer", s.at("master"),
+        "netem": (py + ["telemu.netem", "--bind", s.fd("netem_master"), "--peer", s.at("master"),
                         "--slave-bind", s.fd("netem_slave"), "--slave-peer", s.at("slave"),
                         "--control", s.fd("netem_control")] + keyed + common("netem"),
                   s.fds("netem_master", "netem_slave", "netem_control", "telemetry_netem")),
-        "slave": (py + ["slave", "--bind", s.fd("slave"), "--peer", s.at("netem_slave")]
+        "slave": (py + ["telemu.slave", "--bind", s.fd("slave"), "--peer", s.at("netem_slave")]
                   + keyed + common("slave"), s.fds("slave", "telemetry_slave")),
-        "master": (py + ["master", "--bind", s.fd("master"), "--peer", s.at("netem_master"),
+        "master": (py + ["telemu.master", "--bind", s.fd("master"), "--peer", s.at("netem_master"),
                          "--operator", s.fd("operator"), "--operator-peer", s.at("keyboard")]
                    + keyed + common("master"), s.fds("master", "operator", "telemetry_master")),
     }

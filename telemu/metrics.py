@@ -17,7 +17,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from master.ideal import ideal_trajectory
+from telemu.master.ideal import ideal_trajectory
 from telemu.config import Config
 
 ERRORS = ("transparency", "tracking", "mtc")

@@ -22,8 +22,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from common import recording as rec  # noqa: E402
-from netem.link import RELEASED  # noqa: E402
+from telemu.common import recording as rec  # noqa: E402
+from telemu.netem.link import RELEASED  # noqa: E402
 from telemu.metrics import control_delays, delayed, error_series, measured_from, scheduled_delays  # noqa: E402
 from telemu.report import run_config  # noqa: E402
 

@@ -27,19 +27,19 @@ def prepare(config: Config, keyed: bool, spinner: bool = False) -> str | None:
     """Load (or compile) the loops `config` will run; None if master and slave will run theirs,
     else why the Python loop will. If numba compiles, it says so once on stderr (and, with
     `spinner`, shows a spinner on the terminal until done)."""
-    from common.compiled_side import unsupported
+    from telemu.common.compiled_side import unsupported
 
     if config.run.loop == "python":
         return 'run.loop = "python"'
     why = unsupported(None, "fixed")  # numba, and little-endian Linux
     if why is not None:
         return why
-    from master.compiled_loop import compiled_master
-    from master.core import MasterCore
-    from netem.compiled_loop import compiled_netem
-    from netem.pair import NetemPair
-    from slave.compiled_loop import compiled_slave
-    from slave.core import SlaveCore
+    from telemu.master.compiled_loop import compiled_master
+    from telemu.master.core import MasterCore
+    from telemu.netem.compiled_loop import compiled_netem
+    from telemu.netem.pair import NetemPair
+    from telemu.slave.compiled_loop import compiled_slave
+    from telemu.slave.core import SlaveCore
     from telemu.compiled_driver import compile_notice
 
     endpoints = unsupported(b"key" if keyed else None, config.regulator.mode)  # netem runs compiled keyed too

@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from common import recording as rec
-from common.endpoint import DELIVERED
-from master.references import RecordedReference
+from telemu.common import recording as rec
+from telemu.common.endpoint import DELIVERED
+from telemu.master.references import RecordedReference
 from telemu.config import Config
 from telemu.virtual_driver import Deliveries, NotReplayable, VirtualRun, replay
 
@@ -93,7 +93,7 @@ def read_deliveries(path: Path) -> tuple[Deliveries, set[int]]:
 
 
 def _read_parquet_deliveries(path: Path, names: list[str]) -> tuple[Deliveries, set[int]]:
-    from common.parquet_log import row_groups
+    from telemu.common.parquet_log import row_groups
 
     ticks, seqs, codes = array("i"), array("i"), array("b")
     sessions: set[int] = set()

@@ -10,8 +10,8 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from common import recording as rec
-from common.directions import LABEL
+from telemu.common import recording as rec
+from telemu.common.directions import LABEL
 from telemu.config import load_config
 from telemu.metrics import MASTER_COLUMNS, SLAVE_COLUMNS, control_delays, trajectory_metrics
 

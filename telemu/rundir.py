@@ -13,16 +13,16 @@ from typing import Any
 
 import numpy as np
 
-from common import recording as rec
-from common.config_files import to_toml
-from common.directions import DIRECTIONS
-from common.endpoint import Arrival
-from common.parquet_log import row_groups
-from common.process import StartupError, check_writable, say
-from common.states import State
-from master.core import MasterRow
-from netem.link import Fate
-from slave.core import SlaveRow
+from telemu.common import recording as rec
+from telemu.common.config_files import to_toml
+from telemu.common.directions import DIRECTIONS
+from telemu.common.endpoint import Arrival
+from telemu.common.parquet_log import row_groups
+from telemu.common.process import StartupError, check_writable, say
+from telemu.common.states import State
+from telemu.master.core import MasterRow
+from telemu.netem.link import Fate
+from telemu.slave.core import SlaveRow
 from telemu import __version__
 from telemu.config import Config
 from telemu.virtual_driver import simulate

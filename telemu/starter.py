@@ -19,8 +19,8 @@ from typing import Any
 
 import msgpack
 
-from common import auth
-from common.readiness import StartGate, go_message
+from telemu.common import auth
+from telemu.common.readiness import StartGate, go_message
 from telemu.telemetry import decode as decode_telemetry
 
 

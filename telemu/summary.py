@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
-from common.directions import DIRECTIONS, RECEIVER, SENDER
+from telemu.common.directions import DIRECTIONS, RECEIVER, SENDER
 from telemu.config import Config
 from telemu.metrics import control_delays, trajectory_metrics
 

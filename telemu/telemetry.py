@@ -15,8 +15,8 @@ from typing import Any, Callable
 
 import msgpack
 
-from common import auth
-from common.directions import DIRECTIONS
+from telemu.common import auth
+from telemu.common.directions import DIRECTIONS
 
 MAX_BYTES = 4096
 PROCESSES = ("master", "slave", "netem")

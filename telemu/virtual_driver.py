@@ -22,13 +22,13 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from common.directions import DIRECTIONS
-from common.endpoint import Arrival, Endpoint
-from master.core import MasterCore, MasterRow
-from master.references import Reference
-from netem.link import Fate
-from netem.pair import NetemPair
-from slave.core import SlaveCore, SlaveRow
+from telemu.common.directions import DIRECTIONS
+from telemu.common.endpoint import Arrival, Endpoint
+from telemu.master.core import MasterCore, MasterRow
+from telemu.master.references import Reference
+from telemu.netem.link import Fate
+from telemu.netem.pair import NetemPair
+from telemu.slave.core import SlaveCore, SlaveRow
 from telemu.config import Config
 from telemu.summary import summarize
 

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.recording import read_columns
+from telemu.common.recording import read_columns
 from telemu.config import load_config
 from telemu.starter import Starter, StartFailed
 from telemu.virtual_driver import simulate
@@ -129,11 +129,11 @@ class Session:
         keyed = ["--key-file", str(key_file)] if key_file is not None else []
         port = lambda n: f"127.0.0.1:{self.ports[n]}"  # noqa: E731
         self.commands = {
-            "netem": ["netem", "--bind", port("netem_master"), "--peer", port("master"),
+            "netem": ["telemu.netem", "--bind", port("netem_master"), "--peer", port("master"),
                       "--slave-bind", port("netem_slave"), "--slave-peer", port("relay"),
                       "--control", port("control"), "--duration", str(duration_s + 1)],
-            "slave": ["slave", "--bind", port("slave"), "--peer", port("relay")],
-            "master": ["master", "--bind", port("master"), "--peer", port("netem_master")],
+            "slave": ["telemu.slave", "--bind", port("slave"), "--peer", port("relay")],
+            "master": ["telemu.master", "--bind", port("master"), "--peer", port("netem_master")],
         }
         for name, command in self.commands.items():
             command[1:1] = common if name != "netem" else common[:2] + common[4:]
@@ -197,7 +197,7 @@ class Session:
 
 def write_config(session_dir: Path, name: str, overrides: list[str]) -> Path:
     """The resolved config of a session, as the sim will read it."""
-    from common.config_files import to_toml
+    from telemu.common.config_files import to_toml
 
     config = load_config(name, overrides)
     path = session_dir / "config.toml"

@@ -15,14 +15,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common import codec
-from common.adaptive import NONE, AdaptivePolicy, AvailabilityWindow, Playhead
-from common.codec import Kind
-from common.config import AdaptiveConfig
-from common.schema import ConfigError
-from master.adaptive import ScheduledDelay
-from master.ideal import ideal_trajectory
-from slave.core import SlaveCore
+from telemu.common import codec
+from telemu.common.adaptive import NONE, AdaptivePolicy, AvailabilityWindow, Playhead
+from telemu.common.codec import Kind
+from telemu.common.config import AdaptiveConfig
+from telemu.common.schema import ConfigError
+from telemu.master.adaptive import ScheduledDelay
+from telemu.master.ideal import ideal_trajectory
+from telemu.slave.core import SlaveCore
 from telemu.metrics import control_delays, error_series
 from telemu.virtual_driver import simulate
 from tests.conftest import preset

@@ -23,10 +23,10 @@ import msgpack
 import numpy as np
 import pytest
 
-from common import codec
-from common.codec import Kind
-from common.recording import read_columns
-from master.operator import encode as operator_command
+from telemu.common import codec
+from telemu.common.codec import Kind
+from telemu.common.recording import read_columns
+from telemu.master.operator import encode as operator_command
 from tests.harness import P1_MARGIN, Session, pause, unattacked, write_config
 
 DURATION_S = 4.0

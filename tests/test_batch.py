@@ -41,7 +41,7 @@ def test_every_configuration_the_kernel_runs_comes_out_as_its_single_run():
 
 def test_what_cannot_be_batched_falls_back_and_is_said():
     plugin = preset("paper-asp-noload", "run.duration_s=2.0", "master.configuration='plugin'",
-                    "master.plugin='master.example_plugin:SmithPD'")
+                    "master.plugin='telemu.master.example_plugin:SmithPD'")
     configs = [plugin, preset("paper-asp-noload", "run.duration_s=2.0")]
     done = batch.run_batch(configs, workers=1, trajectories=True)
     assert done.results[0].engine == "cores" and "runs only on the cores" in done.results[0].why_cores

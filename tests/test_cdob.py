@@ -12,9 +12,9 @@ import sys
 import numpy as np
 import pytest
 
-from common.plant import ArmParams
-from master.controllers import CommunicationDisturbanceObserver, PidOnFeedback
-from master.pid import PID
+from telemu.common.plant import ArmParams
+from telemu.master.controllers import CommunicationDisturbanceObserver, PidOnFeedback
+from telemu.master.pid import PID
 from telemu import batch, design
 from telemu.virtual_driver import simulate
 from tests.conftest import preset

@@ -207,8 +207,16 @@ def test_help_is_complete_with_units():
     for process in ("master", "slave"):
         text = telemu(process, "--help").stdout
         assert text.startswith(f"usage: telemu {process}") and "until a signal" not in text
-    assert subprocess.run([sys.executable, "-m", "master", "--help"], capture_output=True,
-                          text=True).stdout.startswith("usage: python -m master")
+    assert subprocess.run([sys.executable, "-m", "telemu.master", "--help"], capture_output=True,
+                          text=True).stdout.startswith("usage: python -m telemu.master")
+
+
+def test_the_old_spelling_of_a_process_says_the_new_one_in_one_line():
+    root = Path(__file__).resolve().parent.parent  # in a checkout, `python -m master` finds master/
+    for name in ("master", "slave", "netem"):
+        done = subprocess.run([sys.executable, "-m", name, "--help"], capture_output=True, text=True, cwd=root)
+        assert done.returncode == 2 and done.stdout == ""
+        assert done.stderr == f"python -m {name} is now: python -m telemu.{name} (or: telemu {name})\n"
 
 
 def test_ctl_into_a_closed_pipe_is_quiet(tmp_path):
@@ -222,7 +230,7 @@ def test_ctl_into_a_closed_pipe_is_quiet(tmp_path):
     bind, slave_bind, control, peer, slave_peer = (f"127.0.0.1:{s.getsockname()[1]}" for s in ports)
     for s in ports[:3]:
         s.close()
-    netem = subprocess.Popen([sys.executable, "-m", "netem", "--bind", bind, "--peer", peer, "--slave-bind",
+    netem = subprocess.Popen([sys.executable, "-m", "telemu.netem", "--bind", bind, "--peer", peer, "--slave-bind",
                               slave_bind, "--slave-peer", slave_peer, "--control", control, "--duration",
                               "20", "--out", str(tmp_path)])
     try:

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common import codec
-from common.codec import Datagram, Kind, Reason, Rejection
+from telemu.common import codec
+from telemu.common.codec import Datagram, Kind, Reason, Rejection
 
 # A feedback datagram (docs/protocol.md): session 0x01020304, seq 5, sent at 123 ns,
 # the samples of ticks 5 and 4 as (theta, omega).

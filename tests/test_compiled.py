@@ -65,7 +65,7 @@ def test_the_records_and_stats_are_the_cores(tmp_path):
 
 def test_what_the_kernel_cannot_run_is_said():
     config = preset("paper-asp-noload", "master.configuration='plugin'",
-                    "master.plugin='master.example_plugin:SmithPD'")
+                    "master.plugin='telemu.master.example_plugin:SmithPD'")
     assert "runs only on the cores" in compiled_driver.supports(config)
 
 

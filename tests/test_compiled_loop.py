@@ -25,22 +25,22 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common import codec
-from common.codec import Kind
-from common.recording import read_columns
-from common.regulator import RegulatorStats
-from master.core import MasterCore
-from slave.core import SlaveCore
+from telemu.common import codec
+from telemu.common.codec import Kind
+from telemu.common.recording import read_columns
+from telemu.common.regulator import RegulatorStats
+from telemu.master.core import MasterCore
+from telemu.slave.core import SlaveCore
 from tests.conftest import preset
 from tests.harness import P1_MARGIN, Session, check_netem_records, unattacked, write_config
 
 numba = pytest.importorskip("numba", reason="the compiled loops need numba (pip install 'telemu[fast]')")
 
-from common.compiled_batch import views  # noqa: E402
-from common.compiled_codes import A_DELAY, A_SEQ, A_SESSION, A_SIZE, A_STATUS, STATUSES  # noqa: E402
-from common.compiled_core import play, receiver  # noqa: E402
-from common.compiled_records import REGULATOR_FIELDS as COUNTERS  # noqa: E402
-from common.compiled_wire import (S_COUNTS, S_PEER, S_RESYNCS, accept, crc32, encode,  # noqa: E402
+from telemu.common.compiled_batch import views  # noqa: E402
+from telemu.common.compiled_codes import A_DELAY, A_SEQ, A_SESSION, A_SIZE, A_STATUS, STATUSES  # noqa: E402
+from telemu.common.compiled_core import play, receiver  # noqa: E402
+from telemu.common.compiled_records import REGULATOR_FIELDS as COUNTERS  # noqa: E402
+from telemu.common.compiled_wire import (S_COUNTS, S_PEER, S_RESYNCS, accept, crc32, encode,  # noqa: E402
                                   session_state)
 
 assert set(COUNTERS) == set(RegulatorStats.__dataclass_fields__)
@@ -245,7 +245,7 @@ def test_only_the_last_16_replaced_sessions_are_remembered_as_the_core_remembers
 
 def test_checked_records_must_be_written_alike_not_only_equal():
     """run.loop = "checked" compares records as a CSV would show them: 0 == 0.0, but not there."""
-    from common.realtime_driver import identical
+    from telemu.common.realtime_driver import identical
 
     assert identical([(1, 0.5, "ok")], [(1, 0.5, "ok")])
     assert not identical([(1, 0.0, "ok")], [(1, 0, "ok")])  # "0.0" against "0" in the file

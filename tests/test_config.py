@@ -6,8 +6,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.config_files import preset_names, read_table, to_toml
-from common.schema import ConfigError, build
+from telemu.common.config_files import preset_names, read_table, to_toml
+from telemu.common.schema import ConfigError, build
 from telemu.config import Config, load_config
 
 PRESETS = preset_names()

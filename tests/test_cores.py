@@ -4,11 +4,11 @@ The session and plausibility rules themselves are in tests/test_endpoint.py."""
 
 import numpy as np
 
-from common import codec
-from common.codec import Kind
-from common.states import State
-from master.core import MasterCore
-from slave.core import SlaveCore
+from telemu.common import codec
+from telemu.common.codec import Kind
+from telemu.common.states import State
+from telemu.master.core import MasterCore
+from telemu.slave.core import SlaveCore
 from tests.conftest import preset
 
 T_NS = 1_000_000

@@ -11,13 +11,13 @@ import math
 
 import pytest
 
-from common import auth, codec
-from common.auth import ReplayWindow
-from common.codec import Kind
-from common.endpoint import TAKEOVER_DATAGRAMS, Status
-from common.states import State
-from master.core import MasterCore
-from slave.core import SlaveCore
+from telemu.common import auth, codec
+from telemu.common.auth import ReplayWindow
+from telemu.common.codec import Kind
+from telemu.common.endpoint import TAKEOVER_DATAGRAMS, Status
+from telemu.common.states import State
+from telemu.master.core import MasterCore
+from telemu.slave.core import SlaveCore
 from tests.conftest import preset
 
 T_NS = 1_000_000

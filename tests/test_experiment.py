@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from common.process import StartupError
+from telemu.common.process import StartupError
 from telemu import experiment as ex
 from telemu import experiment_report as report
 from telemu.verdict import verdict

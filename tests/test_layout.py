@@ -1,10 +1,16 @@
 """The rooms and their doors (docs/design.md), checked by walking every module's imports.
 
+- everything is imported as telemu.*: no bare `common`, `master`, `slave`,
+  `netem` or `configs` anywhere (they live at the repository's top level and
+  install as telemu.common and so on);
 - `common` imports no sibling package;
 - a core module (sans-I/O) imports no shell, no driver, and nothing that
   reads a clock or a socket;
-- the process packages never import one another: `telemu`, the front-end,
-  is the only package that imports from master, slave and netem.
+- the process packages never import one another: the front-end (telemu's
+  own modules) is the only package that imports from master, slave and netem.
+
+Modules are named here by their room: "common.codec" is telemu.common.codec
+(common/codec.py), "telemu.cli" the front-end's telemu/cli.py.
 """
 
 from __future__ import annotations
@@ -15,9 +21,13 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("common", "master", "slave", "netem", "telemu")
+ROOMS = ("common", "master", "slave", "netem")
+PACKAGES = ROOMS + ("telemu",)
+OLD_TOP_LEVEL = ROOMS + ("configs",)
+"""Importable only as telemu.<name>."""
 PROCESSES = ("master", "slave", "netem")
-SHELLS = {"common.process", "common.realtime_driver", "common.ticker", "master.shell", "slave.shell",
+SHELLS = {"common.process", "common.realtime_driver", "common.ticker", "common.readiness", "common.realtime_os",
+          "master.shell", "slave.shell",
           "netem.shell", "common.compiled_io", "common.compiled_batch", "common.compiled_side",
           "common.compiled_records", "master.compiled_loop", "slave.compiled_loop", "netem.compiled_loop"}
 """I/O: sockets, deadlines, signals, files of a live run."""
@@ -40,6 +50,7 @@ CORES = [
 
 
 def modules() -> dict[str, Path]:
+    """Every module of the package, by its room's name."""
     out = {}
     for package in PACKAGES:
         for path in (ROOT / package).glob("*.py"):
@@ -48,8 +59,16 @@ def modules() -> dict[str, Path]:
     return out
 
 
-def imports(path: Path) -> set[str]:
-    """Every module a file imports, at any depth of the file (functions included)."""
+def room_name(module: str) -> str:
+    """An imported module's name as the rooms call it: telemu.common.codec is common.codec."""
+    parts = module.split(".")
+    if parts[0] == "telemu" and len(parts) > 1 and parts[1] in ROOMS:
+        return ".".join(parts[1:])
+    return module
+
+
+def raw_imports(path: Path) -> set[str]:
+    """Every module a file imports, as written, at any depth of the file (functions included)."""
     found = set()
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
@@ -60,12 +79,35 @@ def imports(path: Path) -> set[str]:
     return found
 
 
+def imports(path: Path) -> set[str]:
+    """Every module a file imports, by the rooms' names."""
+    return {room_name(i) for i in raw_imports(path)}
+
+
 ALL = modules()
+
+
+def python_files() -> list[Path]:
+    """Every Python file of the repository: the package, the tests and the scripts."""
+    return sorted(p for p in ROOT.rglob("*.py") if not {".venv", "build", ".git"} & set(p.relative_to(ROOT).parts)
+                  and not (p.relative_to(ROOT).parts[0] == "telemu" and p.relative_to(ROOT).parts[1] in OLD_TOP_LEVEL))
+
+
+def test_nothing_imports_a_bare_common_master_slave_netem_or_configs():
+    bare = {f"{path.relative_to(ROOT)}: {i}" for path in python_files() for i in raw_imports(path)
+            if i.split(".")[0] in OLD_TOP_LEVEL}
+    assert bare == set(), "import these as telemu.<name>: " + ", ".join(sorted(bare))
+
+
+def test_telemu_holds_each_room_as_a_link_to_its_top_level_folder():
+    for name in OLD_TOP_LEVEL:
+        link = ROOT / "telemu" / name
+        assert link.is_symlink() and link.resolve() == (ROOT / name).resolve(), link
 
 
 def test_every_core_module_is_listed_and_exists():
     assert set(CORES) <= set(ALL)
-    unclassified = set(ALL) - set(CORES) - SHELLS - {p for p in PACKAGES} - {
+    unclassified = set(ALL) - set(CORES) - SHELLS - set(PACKAGES) - {
         f"{p}.__main__" for p in PACKAGES} - {m for m in ALL if m.startswith("telemu.")}
     assert unclassified == set(), "a new module: say whether it is a core or a shell"
 

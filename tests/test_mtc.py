@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from common.loads import StepLoad
-from common.plant import Arm, ArmParams
-from slave.mtc import ModelTrackingControl
+from telemu.common.loads import StepLoad
+from telemu.common.plant import Arm, ArmParams
+from telemu.slave.mtc import ModelTrackingControl
 
 NOMINAL = ArmParams(2.0, 0.012, 0.207)
 T = 1e-3

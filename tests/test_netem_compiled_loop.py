@@ -23,18 +23,18 @@ from types import SimpleNamespace
 
 import pytest
 
-from common import codec
-from common.compiled_batch import PYTHON
-from common.config import RunConfig
-from common.directions import DIRECTIONS
-from common.process import SO_TIMESTAMPNS
-from netem.config import LinkConfig, NetemConfig, netem_setup
-from netem.models import BernoulliLoss, GilbertElliottLoss, NormalDelay, ParetoDelay, TraceDelay, UniformDelay
-from netem.pair import NetemPair
+from telemu.common import codec
+from telemu.common.compiled_batch import PYTHON
+from telemu.common.config import RunConfig
+from telemu.common.directions import DIRECTIONS
+from telemu.common.process import SO_TIMESTAMPNS
+from telemu.netem.config import LinkConfig, NetemConfig, netem_setup
+from telemu.netem.models import BernoulliLoss, GilbertElliottLoss, NormalDelay, ParetoDelay, TraceDelay, UniformDelay
+from telemu.netem.pair import NetemPair
 
 pytest.importorskip("numba", reason="the compiled loops need numba (pip install 'telemu[fast]')")
 
-from netem.compiled_loop import compiled_netem  # noqa: E402
+from telemu.netem.compiled_loop import compiled_netem  # noqa: E402
 
 
 def harsh(**extra) -> LinkConfig:
@@ -199,11 +199,11 @@ def test_an_arrival_left_to_the_pair_is_the_pairs_first(tmp_path):
 
 HAND_OVER_SCRIPT = """
 import time
-from common.config import RunConfig
-from netem.compiled_loop import compiled_netem
-from netem.config import LinkConfig, NetemConfig, netem_setup
-from netem.models import ConstantDelay
-from netem.pair import NetemPair
+from telemu.common.config import RunConfig
+from telemu.netem.compiled_loop import compiled_netem
+from telemu.netem.config import LinkConfig, NetemConfig, netem_setup
+from telemu.netem.models import ConstantDelay
+from telemu.netem.pair import NetemPair
 from tests.test_netem_compiled_loop import Stream
 
 setup = netem_setup(RunConfig(), NetemConfig(LinkConfig(delay=ConstantDelay(60_000.0), seed=1),

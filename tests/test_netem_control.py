@@ -6,14 +6,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common import auth, codec
-from netem import control
-from netem.config import LinkConfig, NetemConfig, netem_setup
-from netem.control import ControlEndpoint
-from netem.link import Outcome
-from netem.models import BernoulliLoss, ConstantDelay
-from netem.pair import NetemPair
-from common.config import RunConfig
+from telemu.common import auth, codec
+from telemu.netem import control
+from telemu.netem.config import LinkConfig, NetemConfig, netem_setup
+from telemu.netem.control import ControlEndpoint
+from telemu.netem.link import Outcome
+from telemu.netem.models import BernoulliLoss, ConstantDelay
+from telemu.netem.pair import NetemPair
+from telemu.common.config import RunConfig
 
 PADDED = 1200
 

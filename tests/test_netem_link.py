@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from common import codec
-from netem.config import LinkConfig
-from netem.link import Link, Outcome
-from netem.models import (BernoulliLoss, ConstantDelay, GilbertElliottLoss, NormalDelay, ParetoDelay,
+from telemu.common import codec
+from telemu.netem.config import LinkConfig
+from telemu.netem.link import Link, Outcome
+from telemu.netem.models import (BernoulliLoss, ConstantDelay, GilbertElliottLoss, NormalDelay, ParetoDelay,
                           TraceDelay, UniformDelay)
 
 MS = 1_000_000

@@ -5,8 +5,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common import auth
-from master.operator import HOLD, INVALID, OperatorCommands, encode
+from telemu.common import auth
+from telemu.master.operator import HOLD, INVALID, OperatorCommands, encode
 
 
 @pytest.mark.parametrize("r, expected", [(0.5, 0.5), (-2, -2.0), (None, None), ("hold", HOLD)])

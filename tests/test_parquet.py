@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import recording as rec
-from common.endpoint import Arrival
-from common.parquet_log import ROW_GROUP, ParquetLog, column_types
-from common.schema import ConfigError
+from telemu.common import recording as rec
+from telemu.common.endpoint import Arrival
+from telemu.common.parquet_log import ROW_GROUP, ParquetLog, column_types
+from telemu.common.schema import ConfigError
 from telemu import rundir
 from tests.conftest import preset
 

@@ -2,7 +2,7 @@
 
 import pytest
 
-from master.pid import PID
+from telemu.master.pid import PID
 
 
 def test_first_update_has_no_derivative_kick():

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from common.loads import GravityLoad, NoLoad, SineLoad, StepLoad, TableLoad
-from common.plant import Arm, ArmParams, LinearModel, saturate
+from telemu.common.loads import GravityLoad, NoLoad, SineLoad, StepLoad, TableLoad
+from telemu.common.plant import Arm, ArmParams, LinearModel, saturate
 
 TABLE1 = ArmParams(Kt=2.0, J=0.012, B=0.207)
 T = 1e-3

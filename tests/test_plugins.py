@@ -5,12 +5,12 @@ import math
 import numpy as np
 import pytest
 
-from common.schema import ConfigError
-from master.ideal import ideal_trajectory
+from telemu.common.schema import ConfigError
+from telemu.master.ideal import ideal_trajectory
 from telemu.virtual_driver import simulate
 from tests.conftest import preset
 
-EXAMPLE = ["master.configuration='plugin'", "master.plugin='master.example_plugin:SmithPD'",
+EXAMPLE = ["master.configuration='plugin'", "master.plugin='telemu.master.example_plugin:SmithPD'",
            "master.plugin_args={kp = 8.0, kd = 0.6}"]
 
 
@@ -45,11 +45,18 @@ def test_a_plugin_cannot_put_nan_or_too_much_current_on_the_wire():
     assert result.slave.inbox.rejected() == {}  # every datagram was valid
 
 
-@pytest.mark.parametrize("spec", ["nope:X", "master.example_plugin:Nope", "no-colon", ":X"])
+@pytest.mark.parametrize("spec", ["nope:X", "telemu.master.example_plugin:Nope", "no-colon", ":X"])
 def test_a_bad_plugin_name_is_a_config_error_naming_the_key(spec):
     with pytest.raises(ConfigError) as info:
         preset("paper-asp-noload", "master.configuration='plugin'", f"master.plugin='{spec}'")
     assert info.value.key == "master.plugin"
+
+
+def test_the_old_spelling_of_a_plugin_says_the_new_one():
+    with pytest.raises(ConfigError) as info:
+        preset("paper-asp-noload", "master.configuration='plugin'", "master.plugin='master.example_plugin:SmithPD'")
+    assert info.value.key == "master.plugin"
+    assert "write telemu.master.example_plugin:SmithPD" in info.value.message
 
 
 class NoUpdate:

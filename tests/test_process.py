@@ -5,8 +5,8 @@ import os
 
 import pytest
 
-from common.auth import KEY_ENV, read_key
-from common.process import StartupError, parse_address, parse_bind, udp_socket
+from telemu.common.auth import KEY_ENV, read_key
+from telemu.common.process import StartupError, parse_address, parse_bind, udp_socket
 
 
 def test_addresses():
@@ -68,7 +68,7 @@ def _pair():
 def test_a_reader_hears_only_its_peer_and_an_empty_socket_is_no_error():
     import socket
 
-    from common.process import DatagramReader
+    from telemu.common.process import DatagramReader
 
     peer, sock = _pair()
     stranger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -90,7 +90,7 @@ def test_a_reader_hears_only_its_peer_and_an_empty_socket_is_no_error():
 def test_a_stamped_reader_knows_when_a_datagram_came_however_late_it_reads():
     import time
 
-    from common.process import DatagramReader
+    from telemu.common.process import DatagramReader
 
     peer, sock = _pair()
     reader = DatagramReader(sock, peer.getsockname(), {"foreign": 0, "recv_errors": 0}, stamped=True)

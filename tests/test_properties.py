@@ -5,7 +5,7 @@ import filecmp
 import numpy as np
 import pytest
 
-from master.ideal import ideal_trajectory
+from telemu.master.ideal import ideal_trajectory
 from telemu.replay import replay_run
 from telemu.rundir import simulate_into
 from telemu.virtual_driver import simulate

@@ -21,16 +21,16 @@ from pathlib import Path
 import msgpack
 import pytest
 
-from common import auth
-from common.readiness import (GO_RESEND_NS, READY_MARGIN_NS, START_MARGIN_NS, NotReady, StartGate,
+from telemu.common import auth
+from telemu.common.readiness import (GO_RESEND_NS, READY_MARGIN_NS, START_MARGIN_NS, NotReady, StartGate,
                               check_ahead, go_message, read_go)
-from common.recording import read_columns
+from telemu.common.recording import read_columns
 
 SLOW_PLUGIN = '''
 import sys
 import time
 
-from master.example_plugin import SmithPD
+from telemu.master.example_plugin import SmithPD
 
 
 def slow(setup):
@@ -168,7 +168,7 @@ def _slave(out: Path, *extra: str) -> list[str]:
     peer.bind(("127.0.0.1", 0))
     port = peer.getsockname()[1]
     peer.close()
-    return [sys.executable, "-m", "slave", "--bind", "127.0.0.1:0", "--peer", f"127.0.0.1:{port}",
+    return [sys.executable, "-m", "telemu.slave", "--bind", "127.0.0.1:0", "--peer", f"127.0.0.1:{port}",
             "--config", "paper-asp-noload", "--clock", "monotonic", "--duration", "1", "--out", str(out), *extra]
 
 

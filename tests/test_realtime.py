@@ -20,10 +20,10 @@ import numpy as np
 import pytest
 from rich.cells import cell_len
 
-from common.recording import read_columns
+from telemu.common.recording import read_columns
 from telemu.config import load_config
 from tests.harness import check_netem_records
-from master.ideal import ideal_trajectory
+from telemu.master.ideal import ideal_trajectory
 
 DURATION_S = 6.0
 

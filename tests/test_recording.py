@@ -5,9 +5,9 @@ from __future__ import annotations
 import csv
 import io
 
-from common import recording as rec
-from common.endpoint import Arrival, Status
-from master.core import MasterRow
+from telemu.common import recording as rec
+from telemu.common.endpoint import Arrival, Status
+from telemu.master.core import MasterRow
 
 
 def rows(n):

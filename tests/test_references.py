@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from common.schema import ConfigError, build
-from master.references import (Chirp, CsvReference, RecordedReference, Reference, Sine, StepSequence,
+from telemu.common.schema import ConfigError, build
+from telemu.master.references import (Chirp, CsvReference, RecordedReference, Reference, Sine, StepSequence,
                              Trapezoid, Waypoints)
 
 

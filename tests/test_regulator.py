@@ -8,7 +8,7 @@ patterns are written out as {receiver tick: [packet seqs arriving]}.
 import numpy as np
 import pytest
 
-from common.regulator import DelayRegulator
+from telemu.common.regulator import DelayRegulator
 
 L = 400
 

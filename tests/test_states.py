@@ -2,7 +2,7 @@
 
 import pytest
 
-from common.states import (MASTER_TRANSITIONS, SLAVE_TRANSITIONS, Event, IllegalTransition, State,
+from telemu.common.states import (MASTER_TRANSITIONS, SLAVE_TRANSITIONS, Event, IllegalTransition, State,
                            StateMachine, Watchdog)
 
 

@@ -2,7 +2,7 @@
 
 import pytest
 
-from common.tables import read_numbers
+from telemu.common.tables import read_numbers
 
 
 def test_read_numbers_skips_a_header_comments_and_blank_lines(tmp_path):

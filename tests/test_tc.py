@@ -14,14 +14,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-from common.schema import ConfigError, build, to_table
-from netem import dist_tables
-from netem.config import LinkConfig
-from netem.control import ControlEndpoint
-from netem.link import Link, Outcome
-from netem.tc import format_line, parse_line
-from netem.tc_models import TcDelay, TcGemodelLoss, TcStateLoss
-from netem.tc_random import NETEM_DIST_SCALE, CRandom, tabledist
+from telemu.common.schema import ConfigError, build, to_table
+from telemu.netem import dist_tables
+from telemu.netem.config import LinkConfig
+from telemu.netem.control import ControlEndpoint
+from telemu.netem.link import Link, Outcome
+from telemu.netem.tc import format_line, parse_line
+from telemu.netem.tc_models import TcDelay, TcGemodelLoss, TcStateLoss
+from telemu.netem.tc_random import NETEM_DIST_SCALE, CRandom, tabledist
 from tests.conftest import preset
 from tests.test_netem_control import ask, pair
 

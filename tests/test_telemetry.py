@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common import auth
+from telemu.common import auth
 from telemu.dashboard import Board, plain_line
 from telemu.launcher import dashboard_text
 from telemu.telemetry import FIELDS, decode

@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from common.ticker import DeadlineWaiter, Lateness, set_timer_slack
+from telemu.common.ticker import DeadlineWaiter, Lateness, set_timer_slack
 
 
 @pytest.mark.asyncio

@@ -17,11 +17,11 @@ import math
 import numpy as np
 import pytest
 
-from common.plant import ArmParams, LinearModel
-from common.schema import ConfigError
-from common.wave import WaveConfig, wave_bound
-from master.controllers import WaveVariables
-from slave.wave import WavePort
+from telemu.common.plant import ArmParams, LinearModel
+from telemu.common.schema import ConfigError
+from telemu.common.wave import WaveConfig, wave_bound
+from telemu.master.controllers import WaveVariables
+from telemu.slave.wave import WavePort
 from telemu.batch import run_one
 from telemu.config import PlantConfig
 from telemu.virtual_driver import simulate
@@ -119,9 +119,9 @@ def test_a_wave_channel_needs_both_ports_and_one_impedance(overrides, key):
 
 
 def test_an_implausible_wave_is_refused_by_both_ports():
-    from common import codec
-    from common.codec import Kind
-    from slave.core import SlaveCore
+    from telemu.common import codec
+    from telemu.common.codec import Kind
+    from telemu.slave.core import SlaveCore
 
     config = preset("baseline-wave")
     bound = wave_bound(1.0, config.plant)
