@@ -52,7 +52,7 @@ class Playhead:
     plays at tick k, as in fixed mode.
     """
 
-    __slots__ = ("delay", "_pending", "_hold_until", "switches", "switch_count")
+    __slots__ = ("_hold_until", "_pending", "delay", "switch_count", "switches")
 
     def __init__(self, delay: int):
         self.delay = delay
@@ -94,7 +94,7 @@ class AvailabilityWindow:
     suggest. A delay is clipped to `cap` ticks, so the histogram is bounded.
     """
 
-    __slots__ = ("_ring", "_counts", "_cap")
+    __slots__ = ("_cap", "_counts", "_ring")
 
     def __init__(self, size: int, cap: int):
         self._ring: deque[int] = deque(maxlen=size)

@@ -96,7 +96,7 @@ class ReplayWindow:
 
     NEW, DUPLICATE, TOO_OLD = "new", "duplicate", "too_old"
 
-    __slots__ = ("size", "highest", "_seen", "_full")
+    __slots__ = ("_full", "_seen", "highest", "size")
 
     def __init__(self, size: int):
         self.size = size

@@ -28,8 +28,9 @@ import hmac
 import math
 import struct
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import NamedTuple, Sequence
+from typing import NamedTuple
 
 VERSION = 2
 MAX_SAMPLES = 32

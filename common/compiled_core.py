@@ -53,7 +53,7 @@ def receiver(cells: int, width: int, fixed: bool) -> tuple:
 def reset(rx, fixed):
     """DelayRegulator.reset: forget every sample (a new sender session); the counts go on. The
     state is then receiver()'s, but for the counts and R_ADOPTED."""
-    ri, cell_seq, cell_value, own_arrived, packet_seen, missed, held = rx
+    ri, cell_seq, cell_value, own_arrived, packet_seen, _missed, held = rx
     cell_seq[:] = EMPTY
     cell_value[:] = 0.0  # both receivers' initial value
     own_arrived[:] = EMPTY

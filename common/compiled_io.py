@@ -18,8 +18,16 @@ import numba
 import numpy as np
 from numba import types
 
-from telemu.common.compiled_batch import (BATCH_END, C_ARRIVALS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, DRAIN_LIMIT,
-                                   MAX_DATAGRAM, SIDE)
+from telemu.common.compiled_batch import (
+    BATCH_END,
+    C_ARRIVALS,
+    C_FOREIGN,
+    C_RECV_ERRORS,
+    C_SEND_ERRORS,
+    DRAIN_LIMIT,
+    MAX_DATAGRAM,
+    SIDE,
+)
 from telemu.common.compiled_codes import A_AT, A_LENGTH, A_TICK
 from telemu.common.compiled_core import R_OCC, R_UNDERRUNS
 from telemu.common.compiled_wire import CONTROL, FEEDBACK, accept, encode

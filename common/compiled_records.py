@@ -15,10 +15,21 @@ from typing import Any
 
 from telemu.common.compiled_batch import C_ARRIVALS
 from telemu.common.compiled_codes import A_SIZE, STATES, STATUSES
-from telemu.common.compiled_core import (R_AHEAD, R_DUP, R_LATE, R_MAXOCC, R_OCC, R_PACKETS, R_PLAYED, R_RESCUED,
-                                  R_STALE, R_STORED, R_UNDERRUNS)
+from telemu.common.compiled_core import (
+    R_AHEAD,
+    R_DUP,
+    R_LATE,
+    R_MAXOCC,
+    R_OCC,
+    R_PACKETS,
+    R_PLAYED,
+    R_RESCUED,
+    R_STALE,
+    R_STORED,
+    R_UNDERRUNS,
+)
 from telemu.common.compiled_side import CompiledSide
-from telemu.common.compiled_wire import (DUP, HEADER_BYTES, OK, S_ADOPTED, S_COUNTS, S_LAST_DELAY, S_PEER, S_RESYNCS)
+from telemu.common.compiled_wire import DUP, HEADER_BYTES, OK, S_ADOPTED, S_COUNTS, S_LAST_DELAY, S_PEER, S_RESYNCS
 from telemu.common.endpoint import DELIVERED
 
 REGULATOR_FIELDS = {"packets": R_PACKETS, "duplicate_packets": R_DUP, "stored": R_STORED, "played": R_PLAYED,

@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import socket
 import sys
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from telemu.common.compiled_batch import CLOCKS, Batch, sockaddr
+
 
 def unsupported(key: bytes | None, mode: str, *socks: socket.socket) -> str | None:
     """Why no compiled loop can run here, or None: what every side needs."""

@@ -26,7 +26,8 @@ import numpy as np
 from telemu.common.codec import Reason
 from telemu.common.compiled_codes import A_DELAY, A_SEQ, A_SESSION, A_STATUS, STATUSES
 from telemu.common.compiled_core import R_DUP, reset, store
-from telemu.common.endpoint import RETIRED_SESSIONS as RETIRED, TAKEOVER_DATAGRAMS, Status
+from telemu.common.endpoint import RETIRED_SESSIONS as RETIRED
+from telemu.common.endpoint import TAKEOVER_DATAGRAMS, Status
 
 VERSION, FLAG_TAG, FLAG_SCHEDULE, KNOWN_FLAGS = 2, 0x02, 0x04, 0x06
 HEADER_BYTES, MAX_SAMPLES, MAX_DATAGRAM_BYTES, TAG_BYTES, SCHEDULE_BYTES = 24, 32, 1400, 16, 16
@@ -171,7 +172,7 @@ def _judge(u8, f64, sender, seq, sent_at, now_ns, kind, limits, fresh_ns, takeov
         verdict = _new_session(sender, seq, sent_at, now_ns, fresh_ns, takeover_ns, session, rx, fixed)
         if verdict >= 0:
             return verdict
-    ri, cell_seq, cell_value, own, seen, missed, held = rx
+    ri, cell_seq, cell_value, own, seen, missed, _held = rx
     before = ri[R_DUP]
     store(ri, cell_seq, cell_value, own, seen, missed, f64[3:3 + count * width].reshape((count, width)), seq, count)
     return DUP if ri[R_DUP] != before else OK

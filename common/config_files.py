@@ -139,7 +139,8 @@ def merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
         old = out.get(key)
         if isinstance(value, dict) and "tc" in value:
             out[key] = value
-        elif isinstance(old, dict) and isinstance(value, dict) and old.get("kind") == value.get("kind", old.get("kind")):
+        elif (isinstance(old, dict) and isinstance(value, dict)
+              and old.get("kind") == value.get("kind", old.get("kind"))):
             out[key] = merge(old, value)
         else:
             out[key] = value

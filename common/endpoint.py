@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import enum
 from collections import Counter, deque
-from typing import Any, NamedTuple, Protocol, Sequence
+from collections.abc import Sequence
+from typing import Any, NamedTuple, Protocol
 
 from telemu.common import codec
 from telemu.common.adaptive import AvailabilityWindow

@@ -37,7 +37,7 @@ def upper_edge(bucket: int) -> int:
 
 
 class LogHistogram:
-    __slots__ = ("counts", "count", "total", "max", "negative")
+    __slots__ = ("count", "counts", "max", "negative", "total")
 
     def __init__(self) -> None:
         self.counts = [0] * BUCKETS

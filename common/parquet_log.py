@@ -18,9 +18,10 @@ from __future__ import annotations
 
 import typing
 from array import array
+from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -100,7 +101,8 @@ class ParquetLog:
         self._finish_group()
         n = len(columns[0]) if columns else 0
         for start in range(0, n, self._row_group):
-            parts = [self._array(c[start:start + self._row_group], t) for c, t in zip(columns, self._types)]
+            parts = [self._array(c[start:start + self._row_group], t)
+                     for c, t in zip(columns, self._types, strict=True)]
             self._submit(parts)
         self.rows += n
 
@@ -112,7 +114,7 @@ class ParquetLog:
     def _transpose(self, rows: list[Sequence[Any]]) -> None:
         if not rows:
             return
-        for buffer, values in zip(self._buffers, zip(*rows)):
+        for buffer, values in zip(self._buffers, zip(*rows, strict=True), strict=True):
             try:
                 buffer.extend(values)
             except OverflowError:  # a label peeked from a forged header: see `saturated`
@@ -137,7 +139,7 @@ class ParquetLog:
         if self._buffered:
             parts = [self._array(np.frombuffer(b, dtype=np.float64 if b.typecode == "d" else np.int64).copy()
                                  if isinstance(b, array) else b, t)
-                     for b, t in zip(self._buffers, self._types)]
+                     for b, t in zip(self._buffers, self._types, strict=True)]
             self._buffers, self._buffered = self._empty_buffers(), 0
             self._submit(parts)
 

@@ -42,7 +42,7 @@ def zoh(a: float, b: float, T: float) -> tuple[float, float, float, float]:
 class LinearModel:
     """A nominal arm model, theta' = omega, omega' = (Kt u - B omega)/J, stepped exactly."""
 
-    __slots__ = ("theta", "omega", "_p12", "_p22", "_g1", "_g2", "T", "a")
+    __slots__ = ("T", "_g1", "_g2", "_p12", "_p22", "a", "omega", "theta")
 
     def __init__(self, params: ArmParams, T: float, theta: float = 0.0, omega: float = 0.0):
         self.a = params.B / params.J
@@ -68,7 +68,7 @@ class LinearModel:
 class Arm:
     """The actual arm: RK4 with `substeps` per tick, current held over the tick."""
 
-    __slots__ = ("theta", "omega", "params", "load", "T", "substeps", "_h")
+    __slots__ = ("T", "_h", "load", "omega", "params", "substeps", "theta")
 
     def __init__(self, params: ArmParams, load: Load, T: float, substeps: int = 4,
                  theta: float = 0.0, omega: float = 0.0):

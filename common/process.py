@@ -18,9 +18,10 @@ import socket
 import struct
 import sys
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterator, Union
+from typing import TYPE_CHECKING, Any
 
 import msgpack
 
@@ -40,7 +41,7 @@ EXIT_USAGE = 2
 
 Address = tuple[str, int]
 Inherited = int
-Where = Union[Address, Inherited]
+Where = Address | Inherited
 """Where to bind: an address, or the fd of a socket handed down by the launcher."""
 
 

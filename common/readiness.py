@@ -22,8 +22,9 @@ from __future__ import annotations
 import math
 import select
 import socket
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable
+from typing import Any
 
 import msgpack
 

@@ -18,9 +18,10 @@ import gc
 import secrets
 import socket
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 from telemu.common import recording as rec
 from telemu.common.compiled_batch import BATCH_TICKS, C_ARRIVALS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, SIDE
@@ -28,9 +29,25 @@ from telemu.common.compiled_codes import A_LENGTH
 from telemu.common.compiled_side import LoopReport, load_compiled
 from telemu.common.config import LoopTiming
 from telemu.common.endpoint import Arrival, Endpoint
-from telemu.common.process import (TELEMETRY_HZ, Address, Shutdown, StartupError, Telemetry,
-                            DatagramReader, add_common_arguments, go, parse_address, parse_bind,
-                            prepare_event_loop, refuse, resolve, run, say, start, udp_socket)
+from telemu.common.process import (
+    TELEMETRY_HZ,
+    Address,
+    DatagramReader,
+    Shutdown,
+    StartupError,
+    Telemetry,
+    add_common_arguments,
+    go,
+    parse_address,
+    parse_bind,
+    prepare_event_loop,
+    refuse,
+    resolve,
+    run,
+    say,
+    start,
+    udp_socket,
+)
 from telemu.common.readiness import NotReady
 from telemu.common.schema import ConfigError
 from telemu.common.ticker import DeadlineWaiter, Lateness
@@ -78,7 +95,7 @@ class Wiring:
 
 
 async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
-                telemetry_phase: Callable[[], int] = lambda: 0, fast: "FastLoop | str | None" = None,
+                telemetry_phase: Callable[[], int] = lambda: 0, fast: FastLoop | str | None = None,
                 checked: bool = False) -> int:
     """Tick `core` in real time until the duration ends or a signal arrives; the exit status.
 
@@ -283,7 +300,7 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
 def identical(ours: list[tuple], theirs: list[tuple]) -> bool:
     """Equal records that a run file writes alike: 0 and 0.0 are equal, but not in a CSV."""
     return ours == theirs and all([type(v) is float for v in a] == [type(v) is float for v in b]
-                                  for a, b in zip(ours, theirs))
+                                  for a, b in zip(ours, theirs, strict=True))
 
 
 class FastLoop(Protocol):
@@ -336,8 +353,8 @@ def launch_endpoint(name: str, prog: str, args: argparse.Namespace, make_core: M
         rows, arrivals = open_logs(args.out, core, started.file_format)
     except (ConfigError, StartupError) as e:
         return refuse(prog, e, args)
-    fast = fast_loop(make_fast, core, started, dict(sock=sock, peer=peer, side=side[0].sock if side else None,
-                                                      clock=args.clock, t0=0, period_ns=timing.T_ns))
+    fast = fast_loop(make_fast, core, started, {"sock": sock, "peer": peer, "side": side[0].sock if side else None,
+                                                      "clock": args.clock, "t0": 0, "period_ns": timing.T_ns})
     prepare_event_loop()
     try:
         t0 = go(started, args, name, "Python: " + fast if isinstance(fast, str) else "compiled")
@@ -363,7 +380,7 @@ def open_logs(out: Path, core: Endpoint, file_format: str) -> tuple[Any, Any]:
         raise StartupError("--out", f"cannot write to {out}: {e.strerror or e}") from None
 
 
-def fast_loop(make_fast: MakeFast | None, core: Endpoint, started: Any, io: dict[str, Any]) -> "FastLoop | str":
+def fast_loop(make_fast: MakeFast | None, core: Endpoint, started: Any, io: dict[str, Any]) -> FastLoop | str:
     """The compiled loop run.loop asks for, loaded (or compiled) now; or why the Python loop runs."""
     if started.loop == "python":
         return 'run.loop = "python"'

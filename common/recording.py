@@ -17,8 +17,9 @@ import csv
 import json
 import os
 from array import array
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -78,7 +79,7 @@ class CsvLog:
 
     def __init__(self, path: Path, columns: Sequence[str], flush_s: float = 0.5, batch: int = 32):
         self.path = path
-        self._file = open(path, "w", newline="")
+        self._file = open(path, "w", newline="")  # noqa: SIM115 (open for the run, closed by close())
         csv.writer(self._file).writerow(columns)
         self._file.flush()
         self.rows = 0
@@ -121,7 +122,7 @@ class CsvLog:
         """Rows given as columns (lists of equal length), in chunks of `chunk` rows."""
         n = len(columns[0]) if columns else 0
         for start in range(0, n, chunk):
-            self.write_many(list(zip(*(c[start:start + chunk] for c in columns))))
+            self.write_many(list(zip(*(c[start:start + chunk] for c in columns), strict=True)))
 
     def maybe_flush(self, now_s: float) -> None:
         """Flush if `flush_s` of the caller's clock has passed since the last flush."""

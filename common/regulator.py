@@ -27,8 +27,8 @@ The regulator is sans-I/O: ticks and samples come in as arguments.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 from telemu.common.adaptive import AvailabilityWindow, Playhead
 

@@ -22,7 +22,7 @@ class ConfigError(ValueError):
         self.key = key
         self.message = message
 
-    def for_flag(self, flag: str) -> "ConfigError":
+    def for_flag(self, flag: str) -> ConfigError:
         """The same error, named after the command-line flag that set the value."""
         return ConfigError(flag, self.message)
 
@@ -154,7 +154,7 @@ def _convert(tp: Any, value: Any, key: str) -> Any:
         if origin is tuple:
             if len(value) != len(args):
                 raise ConfigError(key, f"expected {len(args)} items, got {len(value)}")
-            return tuple(_convert(a, v, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+            return tuple(_convert(a, v, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True)))
         return [_convert(args[0], v, f"{key}[{i}]") for i, v in enumerate(value)]
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):

@@ -63,7 +63,7 @@ class IllegalTransition(RuntimeError):
 
 
 class StateMachine:
-    __slots__ = ("table", "state", "transitions", "_moves")
+    __slots__ = ("_moves", "state", "table", "transitions")
 
     def __init__(self, table: dict[State, dict[Event, State]], initial: State = State.RUNNING):
         self.table = table

@@ -12,6 +12,7 @@ import csv
 import io
 import os
 import stat
+from itertools import pairwise
 from operator import itemgetter
 from pathlib import Path
 
@@ -26,7 +27,7 @@ def check_points(points: tuple[tuple[float, float], ...], field: str, max_t: flo
     """A piecewise-linear table: 1 to MAX_POINTS [t, value] points, times increasing, each bounded."""
     require(1 <= len(points) <= MAX_POINTS, field, f"needs 1 to {MAX_POINTS} [t, value] points")
     times = [p[0] for p in points]
-    require(all(a < b for a, b in zip(times, times[1:])), field, "times must increase")
+    require(all(a < b for a, b in pairwise(times)), field, "times must increase")
     require(all(abs(t) <= max_t for t in times), field, f"times must be within +-{max_t:g} s")
     require(all(abs(p[1]) <= max_value for p in points), field, f"values must be within +-{max_value:g}")
 

@@ -25,7 +25,7 @@ import ctypes.util
 import select
 import socket
 import time
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 from telemu.common.histogram import LogHistogram
 

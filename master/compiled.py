@@ -65,7 +65,7 @@ def master_tick(k, T, ctl, state, rx, delay, fixed, wd, r_k, row):
     """Tick k: play the feedback (rx, the receiver's arrays), run the controller on r_k; returns
     (played seq, u). row = [t, r, y_fb, theta_hat, u, omega_fb] (MasterRow's floats)."""
     ints, floats, pid, model_m, observer, delayed_y, delayed_x, delayed_u = state
-    ri, cell_seq, cell_value, own, seen, missed, held = rx
+    ri, cell_seq, cell_value, own, _seen, missed, held = rx
     played, underrun = play(ri, cell_seq, cell_value, own, missed, held, k, delay, fixed)
     ints[1], event = watchdog(underrun, ints[1], wd)
     new = fire(ints[0], event, False)

@@ -128,7 +128,7 @@ class MasterSetup:
         """L_rt = L_c + L_f: how old the feedback is when the master plays it, plus L_c."""
         return self.timing.round_trip_ticks
 
-    def undelayed(self) -> "MasterSetup":
+    def undelayed(self) -> MasterSetup:
         """The same master with no regulated delay: the ideal loop's controller."""
         return replace(self, timing=replace(self.timing, control_ticks=0, feedback_ticks=0))
 

@@ -10,7 +10,7 @@ actually used, so keyboard runs have an ideal too.
 
 from __future__ import annotations
 
-from typing import Callable, Iterable
+from collections.abc import Callable, Iterable
 
 import numpy as np
 

@@ -14,7 +14,7 @@ class PID:
     The derivative is zero on the first update after `reset`.
     """
 
-    __slots__ = ("kp", "ki", "kd", "T", "limit", "integral", "_last_e", "p", "i", "d")
+    __slots__ = ("T", "_last_e", "d", "i", "integral", "kd", "ki", "kp", "limit", "p")
 
     def __init__(self, kp: float, ki: float, kd: float, T: float, limit: float):
         if T <= 0:

@@ -6,6 +6,6 @@ if __spec__ is not None and not __spec__.name.startswith("telemu."):  # `python 
     print("python -m netem is now: python -m telemu.netem (or: telemu netem)", file=sys.stderr)
     sys.exit(2)
 
-from telemu.netem.shell import main  # noqa: E402
+from telemu.netem.shell import main
 
 sys.exit(main(sys.argv[1:]))

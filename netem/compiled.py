@@ -23,8 +23,16 @@ import numpy as np
 
 from telemu.netem.config import LinkConfig
 from telemu.netem.link import OUTCOMES  # noqa: F401  (their numbering, read through this module)
-from telemu.netem.models import (MAX_DELAY_MS, BernoulliLoss, ConstantDelay, GilbertElliottLoss, NormalDelay,
-                          ParetoDelay, TraceDelay, UniformDelay)
+from telemu.netem.models import (
+    MAX_DELAY_MS,
+    BernoulliLoss,
+    ConstantDelay,
+    GilbertElliottLoss,
+    NormalDelay,
+    ParetoDelay,
+    TraceDelay,
+    UniformDelay,
+)
 
 # Fate outcomes (netem/link.py's Outcome), as the compiled engines number them.
 DELIVERED, EXTRA_COPY, CORRUPTED, LOST, DROPPED = 0, 1, 2, 3, 4

@@ -26,16 +26,66 @@ import numba
 import numpy as np
 from numba import types
 
-from telemu.common.compiled_batch import (ARRIVAL, BATCH_END, C_EVENTS, C_FOREIGN, C_SEND_ERRORS, C_SIZE, CLOCKS,
-                                   DRAIN_LIMIT, MAX_DATAGRAM, PYTHON, RELEASE, SIDE, sockaddr, views)
-from telemu.common.compiled_io import (MSG_DONTWAIT, compiled_entry, count_read_error, now_ns, poll_fds, readable,
-                                same_peer, wait_readable, wait_until)
+from telemu.common.compiled_batch import (
+    ARRIVAL,
+    BATCH_END,
+    C_EVENTS,
+    C_FOREIGN,
+    C_SEND_ERRORS,
+    C_SIZE,
+    CLOCKS,
+    DRAIN_LIMIT,
+    MAX_DATAGRAM,
+    PYTHON,
+    RELEASE,
+    SIDE,
+    sockaddr,
+    views,
+)
+from telemu.common.compiled_io import (
+    MSG_DONTWAIT,
+    compiled_entry,
+    count_read_error,
+    now_ns,
+    poll_fds,
+    readable,
+    same_peer,
+    wait_readable,
+    wait_until,
+)
 from telemu.common.directions import DIRECTIONS
-from telemu.netem.compiled import (F_LAST_DELAY_S, F_LAST_MS, F_MAX_MS, F_MIN_MS, F_SIZE, F_SUM_MS, L_BAD, L_BN_HEAD,
-                            L_BN_LEN, L_CORRUPTED, L_COUNT, L_DELIVERED, L_DROPPED, L_DUPLICATED, L_FREE_NS,
-                            L_HAS_LAST, L_LAST_SCHED, L_LOST, L_NCOPIES, L_NEWEST_REL, L_NFATES, L_ORDER,
-                            L_RECEIVED, L_REORDERED, L_SIZE, L_TRACE_AT, link_params, not_compiled, release_due,
-                            submit)
+from telemu.netem.compiled import (
+    F_LAST_DELAY_S,
+    F_LAST_MS,
+    F_MAX_MS,
+    F_MIN_MS,
+    F_SIZE,
+    F_SUM_MS,
+    L_BAD,
+    L_BN_HEAD,
+    L_BN_LEN,
+    L_CORRUPTED,
+    L_COUNT,
+    L_DELIVERED,
+    L_DROPPED,
+    L_DUPLICATED,
+    L_FREE_NS,
+    L_HAS_LAST,
+    L_LAST_SCHED,
+    L_LOST,
+    L_NCOPIES,
+    L_NEWEST_REL,
+    L_NFATES,
+    L_ORDER,
+    L_RECEIVED,
+    L_REORDERED,
+    L_SIZE,
+    L_TRACE_AT,
+    link_params,
+    not_compiled,
+    release_due,
+    submit,
+)
 from telemu.netem.link import MAX_IN_FLIGHT, OUTCOMES, Fate, LinkState, LinkStats, Outcome
 
 POOL = 4096
@@ -114,7 +164,7 @@ def _read(fd, peer, sender, clock, t0, to_clock, buffers, link):
     False if the last one logged is left to Python (a sequence id beyond 2^63, an empty
     datagram, or no free slot for its copies)."""
     events, arrivals, sizes, counts, msghdr, iovec, control, address, scratch, _, _ = buffers
-    rng, lp, li, lf, heap, copies, bottleneck, fates, pool, pool_sizes, due = link
+    rng, lp, li, lf, heap, copies, bottleneck, fates, pool, pool_sizes, _due = link
     u8, i64 = arrivals[0], arrivals[2]
     for _ in range(DRAIN_LIMIT):
         e = counts[C_EVENTS]
@@ -154,7 +204,7 @@ def _read(fd, peer, sender, clock, t0, to_clock, buffers, link):
 @numba.njit(cache=True)
 def _release(fd, peer, link, now, counts):
     """Send every copy of one direction due by `now`, a flipped bit flipped, as Link.release_due."""
-    rng, lp, li, lf, heap, copies, bottleneck, fates, pool, pool_sizes, due = link
+    _rng, _lp, li, lf, heap, copies, _bottleneck, fates, pool, pool_sizes, due = link
     if len(heap) == 0 or heap[0][0] > now:
         return
     m = release_due(li, lf, heap, copies, fates, now, due)

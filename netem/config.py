@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import pairwise
 from typing import Any, Literal
 
 import numpy as np
@@ -144,7 +145,7 @@ class LinkConfig:
             times = [p[0] for p in points]
             require(all(0 <= t <= MAX_DURATION_S for t in times), "delay_drift",
                     f"times must be in [0, {MAX_DURATION_S:g}] s")
-            require(all(a < b for a, b in zip(times, times[1:])), "delay_drift", "times must increase")
+            require(all(a < b for a, b in pairwise(times)), "delay_drift", "times must increase")
             require(all(0 <= p[1] <= MAX_DELAY_MS for p in points), "delay_drift",
                     f"offsets must be in [0, {MAX_DELAY_MS:g}] ms")
             require(all(0 <= p[2] <= 100 for p in points if len(p) == 3), "delay_drift",

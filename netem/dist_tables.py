@@ -58,8 +58,7 @@ def parse(text: str) -> np.ndarray:
 def format_table(table: np.ndarray, name: str) -> str:
     """A table as iproute2 writes one: a comment line, then eight entries a line."""
     lines = [f"# This is the distribution table for the {name} distribution."]
-    for start in range(0, len(table), 8):
-        lines.append(" ".join(str(int(v)) for v in table[start:start + 8]))
+    lines += [" ".join(str(int(v)) for v in table[start:start + 8]) for start in range(0, len(table), 8)]
     return "\n".join(lines) + "\n"
 
 
@@ -83,7 +82,7 @@ def _pareto_value(i: int) -> int:
     return int(np.rint(min(d, 32767.0)))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def generate(name: str) -> np.ndarray:
     """One of iproute2's standard tables, built as iproute2 builds it (once: read-only)."""
     table = _generate(name)

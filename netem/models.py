@@ -148,7 +148,7 @@ class TraceDelay(DelayModel):
 
     def check(self) -> None:
         require(len(self.values_ms) > 0, "path", "holds no delays")
-        require(0 <= min(self.values_ms) and max(self.values_ms) <= MAX_DELAY_MS, "path",
+        require(min(self.values_ms) >= 0 and max(self.values_ms) <= MAX_DELAY_MS, "path",
                 f"holds a delay outside [0, {MAX_DELAY_MS:g}] ms")
 
     @cached_property

@@ -25,10 +25,28 @@ from telemu.common import recording as rec
 from telemu.common.compiled_batch import C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, PYTHON, SIDE
 from telemu.common.compiled_side import LoopReport, load_compiled, unsupported
 from telemu.common.directions import DIRECTIONS
-from telemu.common.process import (MAX_DATAGRAM, TELEMETRY_HZ, Address, Shutdown, StartupError,
-                            DatagramReader, Telemetry, add_common_arguments, clock_for, go, is_loopback,
-                            parse_address, parse_bind, prepare_event_loop, refuse, resolve, run, say,
-                            start, udp_socket)
+from telemu.common.process import (
+    MAX_DATAGRAM,
+    TELEMETRY_HZ,
+    Address,
+    DatagramReader,
+    Shutdown,
+    StartupError,
+    Telemetry,
+    add_common_arguments,
+    clock_for,
+    go,
+    is_loopback,
+    parse_address,
+    parse_bind,
+    prepare_event_loop,
+    refuse,
+    resolve,
+    run,
+    say,
+    start,
+    udp_socket,
+)
 from telemu.common.readiness import NotReady
 from telemu.common.schema import ConfigError
 from telemu.common.ticker import DeadlineWaiter, Lateness

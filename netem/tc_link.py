@@ -71,10 +71,10 @@ class TcPath:
             link.stats.lost += 1
             link.fates.append(Fate(link.direction, n, seq, now_ns, -1, -1, Outcome.LOST))
             return
-        if count == 2:  # the clone passes netem on its own, duplication off (sch_netem.c)
-            if not link._loss.lost(rng):
-                link.stats.duplicated += 1
-                self._enqueue(link, datagram, now_ns, n, seq, Outcome.EXTRA_COPY)
+        # The clone passes netem on its own, duplication off (sch_netem.c).
+        if count == 2 and not link._loss.lost(rng):
+            link.stats.duplicated += 1
+            self._enqueue(link, datagram, now_ns, n, seq, Outcome.EXTRA_COPY)
         self._enqueue(link, datagram, now_ns, n, seq, Outcome.DELIVERED)
 
     def _enqueue(self, link: Link, data: bytes, now_ns: int, n: int, seq: int, outcome) -> None:

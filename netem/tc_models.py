@@ -21,7 +21,6 @@ from telemu.netem.models import MAX_DELAY_MS, MAX_DELAY_NS, DelayModel, DelayPro
 from telemu.netem.tc_random import INT32_MAX, CRandom, draw_u32, happens, percent_u32, tabledist
 
 
-
 def _check_pct(model, *names: str) -> None:
     for name in names:
         require(0.0 <= getattr(model, name) <= 100.0, name, "must be in [0, 100] %")

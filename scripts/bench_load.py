@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_realtime import measure  # noqa: E402
+from bench_realtime import measure
 
 SETTINGS = ("realtime_priority=0", "realtime_priority=10")
 """`run.*` settings measured, one at a time (common/realtime_os.py): SCHED_FIFO off, and at the

@@ -71,7 +71,7 @@ def measure(preset: str, duration: float, overrides: tuple[str, ...] = (),
                                      "--headless", "--duration", str(duration), "--out", str(run)],
                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=ROOT)
         epoch = run_epoch(run, launcher)
-        ports = dict(zip(("io-a", "io-b"), free_ports(2)))
+        ports = dict(zip(("io-a", "io-b"), free_ports(2), strict=True))
         peers = {"io-a": ports["io-b"], "io-b": ports["io-a"]}
         # The references tick beside the run from 1 s after its epoch (time for their own
         # interpreters to start) to 1 s before its end.

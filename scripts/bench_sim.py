@@ -35,9 +35,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from telemu.netem.models import UniformDelay  # noqa: E402
 from telemu import compiled_driver  # noqa: E402
 from telemu.config import Config, load_config  # noqa: E402
+from telemu.netem.models import UniformDelay  # noqa: E402
 from telemu.virtual_driver import simulate  # noqa: E402
 
 COMMAND_TARGET_X = 60.0
@@ -94,7 +94,7 @@ def reference_loop(config: Config) -> list[float]:
         t = k * T
         # master: the feedback played at k, the reference, the ASP (eq. 11-13 for M)
         for seq, y in to_master.pop(k, ()):
-            y_got[seq] = y
+            y_got[seq] = y  # noqa: PERF403 (the reference loop stays as plainly written as a user would)
         y_held = y_got.pop(k - L_f, y_held)
         r = reference(t)
         history.append(ym)
@@ -116,7 +116,7 @@ def reference_loop(config: Config) -> list[float]:
         to_slave.setdefault(k + math.ceil(rng.uniform(lo_c, hi_c) / T), []).append((k, u))
         # slave: the command played at k, the MTC (eq. 44-56, corrected), the arm by RK4
         for seq, value in to_slave.pop(k, ()):
-            u_got[seq] = value
+            u_got[seq] = value  # noqa: PERF403 (the reference loop, as above)
         u_held = u_got.pop(k - L_c, u_held)
         err = ta - tm
         u_aux = -gain * (2.0 * err + k_mtc * z)
@@ -211,7 +211,7 @@ def main() -> int:
     engine = medians.get("compiled engine", medians["cores engine"])
     theta_ref = reference_loop(config)
     theta = [row.theta_act for row in simulate(config).slave_rows]
-    gap = max(abs(a - b) for a, b in zip(theta_ref, theta))
+    gap = max(abs(a - b) for a, b in zip(theta_ref, theta, strict=True))
     print("\ntargets")
     print(f"  whole command (default engine)  {command_x:6.1f}x real time   target >= {COMMAND_TARGET_X:g}x   "
           f"{'met' if command_x >= COMMAND_TARGET_X else 'NOT MET'}")
@@ -237,7 +237,7 @@ def main() -> int:
             "preset": args.preset, "duration_s": args.duration, "repeat": args.repeat,
             "times_s": figures, "medians_s": medians, "command_x_real_time": command_x,
             "engine_vs_reference_loop": ref / engine, "reference_loop_gap_rad": gap,
-            "phases_s": dict(zip(names, (statistics.median(p[j] for p in phases) for j in range(4))))},
+            "phases_s": dict(zip(names, (statistics.median(p[j] for p in phases) for j in range(4)), strict=True))},
             indent=2))
     return 0
 

@@ -24,9 +24,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from telemu import batch  # noqa: E402
-from telemu.config import load_config  # noqa: E402
-from telemu.virtual_driver import simulate  # noqa: E402
+from telemu import batch
+from telemu.config import load_config
+from telemu.virtual_driver import simulate
 
 CONFIGURATIONS = ("paper-asp-noload", "paper-asp-gravity", "paper-smo-gravity", "baseline-sp")
 LOSSES = (0.0, 0.1, 0.3, 0.5, 0.9)
@@ -70,7 +70,7 @@ def main() -> int:
     checked = rng.sample(range(len(configs)), min(args.sample, len(configs)))
     sampled = batch.run_batch([configs[i] for i in checked], workers=cores, trajectories=True)
     equal, gap = 0, 0.0
-    for result, i in zip(sampled.results, checked):
+    for result, i in zip(sampled.results, checked, strict=True):
         run = simulate(configs[i])
         theta = np.array([row.theta_act for row in run.slave_rows])
         gap = max(gap, float(np.max(np.abs(result.theta_act - theta))))

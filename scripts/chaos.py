@@ -38,13 +38,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from telemu.common import auth, codec  # noqa: E402
-from telemu.common.codec import Kind  # noqa: E402
-from telemu.common.endpoint import Status  # noqa: E402
-from telemu.common.recording import read_columns  # noqa: E402
-from telemu.master.operator import encode as operator_command  # noqa: E402
-from telemu.ctl import request_bytes  # noqa: E402
-from tests.harness import P1_MARGIN, Session, pause, rss_kib, unattacked, write_config  # noqa: E402
+from telemu.common import auth, codec
+from telemu.common.codec import Kind
+from telemu.common.endpoint import Status
+from telemu.common.recording import read_columns
+from telemu.ctl import request_bytes
+from telemu.master.operator import encode as operator_command
+from tests.harness import P1_MARGIN, Session, pause, rss_kib, unattacked, write_config
 
 ROWS: list[dict] = []
 
@@ -159,8 +159,9 @@ def network_session(tmp: Path, duration: float, key_file: Path) -> None:
         fifo = tmp / "fifo"
         os.mkfifo(fifo)
         refused = 0
-        for change in ({"delay": {"kind": "constant", "delay_ms": 1e308}}, {"delay": {"kind": "pareto", "shape": 0.001}},
-                       {"rate_kbps": 1e-300}, {"queue_limit": 10**12}, {"delay": {"kind": "trace", "path": str(fifo)}},
+        for change in ({"delay": {"kind": "constant", "delay_ms": 1e308}},
+                       {"delay": {"kind": "pareto", "shape": 0.001}}, {"rate_kbps": 1e-300}, {"queue_limit": 10**12},
+                       {"delay": {"kind": "trace", "path": str(fifo)}},
                        {"delay": {"kind": "trace", "path": "/etc/shadow"}}):
             ctl.sendto(request_bytes({"op": "set", "direction": "master_to_slave", "config": change}, control),
                        s.at("control"))
@@ -184,8 +185,10 @@ def network_session(tmp: Path, duration: float, key_file: Path) -> None:
     netem = stats(out / "netem" / "netem_stats.json")
     lost = sum(rows_lost(out / n, (n,)) for n in ("master", "slave"))
     crashed = sum(c != 0 for c in codes.values())
-    accepted = (accepted_foreign(out / "slave" / "slave_arrivals.csv", master.get("session", -1), master.get("sent", 0))
-                + accepted_foreign(out / "master" / "master_arrivals.csv", slave.get("session", -1), slave.get("sent", 0)))
+    accepted = (accepted_foreign(out / "slave" / "slave_arrivals.csv", master.get("session", -1),
+                                 master.get("sent", 0))
+                + accepted_foreign(out / "master" / "master_arrivals.csv", slave.get("session", -1),
+                                   slave.get("sent", 0)))
     row("datagrams recorded in an earlier keyed run, both ways",
         f"{slave['rejected'].get('bad_tag', 0) + master['rejected'].get('bad_tag', 0)} bad_tag in all "
         "(they do not authenticate in this run)", completed, d, lost, growth, accepted, crashed)
@@ -281,7 +284,7 @@ def local_ports(tmp: Path, key_file: Path, duration: float) -> None:
         stranger.sendto(b"[" * 5000, ("127.0.0.1", info["ports"]["netem_control"]))
         n += 1
         time.sleep(0.001)
-    _, stderr = proc.communicate(timeout=duration + 60)
+    _, _stderr = proc.communicate(timeout=duration + 60)
     growth = memory.growth_mib()
     summary = stats(run / "summary.json")
     master, netem = stats(run / "master_stats.json"), stats(run / "netem_stats.json")
@@ -297,7 +300,8 @@ def local_ports(tmp: Path, key_file: Path, duration: float) -> None:
         completed, d, lost, growth, master.get("operator_commands", "?"), 0)
     row(f"control-port junk ({n} x 5000 bytes of '[')",
         f"{netem.get('control', {}).get('rate_limited')} rate-limited, the other "
-        f"{netem.get('control', {}).get('unauthenticated')} unauthenticated; none served", completed, d, lost, growth, 0, 0)
+        f"{netem.get('control', {}).get('unauthenticated')} unauthenticated; none served",
+        completed, d, lost, growth, 0, 0)
 
 
 def faults(tmp: Path, key_file: Path, duration: float) -> None:

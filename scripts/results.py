@@ -97,7 +97,7 @@ class Sweep:
         scenarios = [s for group in self.groups.values() for s in group]
         done = batch.run_batch([s.config for s in scenarios])
         rows = iter([ex.flatten(r.summary) | {"config": s.configuration, "unstable": r.unstable}
-                     for s, r in zip(scenarios, done.results)])
+                     for s, r in zip(scenarios, done.results, strict=True)])
         return {name: [next(rows) for _ in group] for name, group in self.groups.items()}, done
 
 
@@ -184,7 +184,7 @@ def write(args: argparse.Namespace) -> str:
              f"{args.seeds} --duration {args.duration:g}` ({datetime.date.today().isoformat()}, "
              f"{len(done.results)} runs in {elapsed:.0f} s on {done.workers} worker(s) of this machine). "
              "Unless a table says otherwise: U[100, 400] ms both ways regulated to 400 ms, the "
-             "bidirectional trapezoid of `configs/paper-base.toml`, errors measured after L_c + 1 s, "
+             "bidirectional trapezoid of `configs/bases/paper-base.toml`, errors measured after L_c + 1 s, "
              "seeds 1, 2, …; a cell is the mean over its stable seeds ± the 95 % interval of the mean "
              "(Student's t), and a run judged unstable (telemu/verdict.py) is counted apart, not "
              "averaged in. The runs are deterministic: the same command writes the same numbers.", "",

@@ -26,7 +26,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from tests.harness import rss_kib  # noqa: E402
+from tests.harness import rss_kib
 
 WARM_UP_S = 60.0
 TARGET_MIB = 10.0

@@ -31,8 +31,9 @@ WRAPPED = {
     "telemu.common.recording": [("CsvLog", "write", "rows write"), ("CsvLog", "write_many", "rows write_many")],
     "telemu.common.ticker": [("Lateness", "add", "lateness"), ("Lateness", "add_many", "lateness")],
     "telemu.common.process": [("Telemetry", "send", "telemetry send")],
-    "telemu.netem.compiled_loop": [("CompiledNetem", "run", "compiled loop"), ("CompiledNetem", "fates_in_order", "fates"),
-                            ("CompiledNetem", "share_stats", "stats")],
+    "telemu.netem.compiled_loop": [("CompiledNetem", "run", "compiled loop"),
+                                   ("CompiledNetem", "fates_in_order", "fates"),
+                                   ("CompiledNetem", "share_stats", "stats")],
     "telemu.netem.pair": [("NetemPair", "submit", "pair submit"), ("NetemPair", "release_due", "pair release_due")],
 }
 

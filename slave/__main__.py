@@ -6,6 +6,6 @@ if __spec__ is not None and not __spec__.name.startswith("telemu."):  # `python 
     print("python -m slave is now: python -m telemu.slave (or: telemu slave)", file=sys.stderr)
     sys.exit(2)
 
-from telemu.slave.shell import main  # noqa: E402
+from telemu.slave.shell import main
 
 sys.exit(main(sys.argv[1:]))

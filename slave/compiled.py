@@ -16,8 +16,19 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from telemu.common.compiled_core import (INVALID, RUNNING, SAFE_HOLD, arm_step, fire, load_torque, model_step, play,
-                                  saturate, watchdog, zoh_array)
+from telemu.common.compiled_core import (
+    INVALID,
+    RUNNING,
+    SAFE_HOLD,
+    arm_step,
+    fire,
+    load_torque,
+    model_step,
+    play,
+    saturate,
+    watchdog,
+    zoh_array,
+)
 from telemu.common.loads import GravityLoad, NoLoad, SineLoad, StepLoad, TableLoad
 from telemu.common.plant import zoh
 
@@ -85,7 +96,7 @@ def slave_tick(k, T, sl, state, rx, delay, fixed, wd, row, sample):
     arm; returns the played seq. row = SlaveRow's floats [t, u_slv, theta_model, omega_model,
     theta_act, omega_act, u_aux, load, u_arm]; sample = the feedback sample to send."""
     ints, mtc, model_s, arm = state
-    ri, cell_seq, cell_value, own, seen, missed, held = rx
+    ri, cell_seq, cell_value, own, _seen, missed, held = rx
     lim, spd = sl.max_angle, sl.max_speed
     valid = (abs(model_s[0]) <= lim and abs(model_s[1]) <= spd and abs(arm[0]) <= lim
              and abs(arm[1]) <= spd)
@@ -116,7 +127,7 @@ def slave_tick(k, T, sl, state, rx, delay, fixed, wd, row, sample):
     else:
         u_aux = 0.0
     u_arm = saturate(u_slv + u_aux, sl.i_max)
-    if not (u_arm != u_slv + u_aux):
+    if u_arm == u_slv + u_aux:
         mtc[0], mtc[1] = z + sl.mtc_zoh[0] * z_dot + sl.mtc_zoh[2] * e, sl.mtc_zoh[1] * z_dot + sl.mtc_zoh[3] * e
     load_now = load_torque(sl.load, sl.table, t, theta_a)
     if sl.send_actual:

@@ -54,7 +54,7 @@ class CompiledSlave(CompiledEndpoint):
         return [(k, t, u_slv, theta_m, omega_m, theta_a, omega_a, u_aux, load, STATES[state], u_arm, seq,
                  occupancy, underruns, late)
                 for k, (t, u_slv, theta_m, omega_m, theta_a, omega_a, u_aux, load, u_arm),
-                (state, seq, occupancy, underruns), late in zip(ticks, floats, ints, lateness_us)]
+                (state, seq, occupancy, underruns), late in zip(ticks, floats, ints, lateness_us, strict=True)]
 
     def side_telemetry(self) -> dict[str, Any]:
         out: dict[str, Any] = {}

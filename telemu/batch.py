@@ -19,13 +19,14 @@ import multiprocessing
 import os
 import time
 from collections import Counter
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
-from telemu.common.directions import DIRECTIONS
 from telemu import compiled_driver
+from telemu.common.directions import DIRECTIONS
 from telemu.config import Config
 from telemu.metrics import control_delays
 from telemu.verdict import trace_digest, verdict

@@ -54,8 +54,8 @@ The run directory is complete in every case (docs/realtime.md).
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    from telemu.common.recording import CONFIG_TOML
     from telemu import rundir
+    from telemu.common.recording import CONFIG_TOML
     from telemu.config import load_config
     from telemu.report import print_summary
 
@@ -97,8 +97,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from telemu.common import auth
     from telemu import launcher, realtime_loops, rundir
+    from telemu.common import auth
     from telemu.config import load_config
     from telemu.report import print_summary
 
@@ -140,7 +140,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     summaries = [load_summary(d) for d in args.run_dirs]
     if args.json:
         print(json.dumps(summaries[0] if len(summaries) == 1 else
-                         {str(d): s for d, s in zip(args.run_dirs, summaries)}, indent=2, sort_keys=True))
+                         {str(d): s for d, s in zip(args.run_dirs, summaries, strict=True)}, indent=2, sort_keys=True))
     elif len(summaries) == 1:
         print_summary(summaries[0], title=f"telemu report: {args.run_dirs[0]}")
     else:
@@ -284,7 +284,7 @@ def _overlay(scenarios, axes, configurations, cell_index: int, out: Path) -> Pat
         raise StartupError("--overlay", f"must be a cell index in [0, {len(cells) - 1}]")
     chosen = cells[cell_index]
     runs = {s.configuration: ex.trajectories(s) for s in scenarios if s.cell == chosen and s.seed == 1}
-    where = ", ".join(f"{a.key} = {v}" for a, v in zip(axes, chosen)) or "the base config"
+    where = ", ".join(f"{a.key} = {v}" for a, v in zip(axes, chosen, strict=True)) or "the base config"
     return report.overlay(runs, f"{where}, seed 1: every configuration on the same network trace",
                           out / "overlay.png")
 
@@ -319,7 +319,11 @@ def _add_experiment_args(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from telemu import version
+
     parser = argparse.ArgumentParser(prog="telemu", description=__doc__)
+    parser.add_argument("--version", action="version", version=version.line(),
+                        help="telemu's version (and its git commit, run from a checkout)")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("run", help="run master, slave and netem as three processes, with a dashboard",

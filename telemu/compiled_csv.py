@@ -12,8 +12,9 @@ holds the result to repr on millions of doubles, and to csv.writer's bytes.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import NamedTuple, Sequence
+from typing import NamedTuple
 
 import numba
 import numpy as np

@@ -12,10 +12,11 @@ for what the kernel does not cover, `telemu sim` runs the cores and says so.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -24,11 +25,11 @@ from telemu.common.codec import Kind, Rejection
 from telemu.common.compiled_codes import STATES, STATUSES
 from telemu.common.directions import DIRECTIONS
 from telemu.common.endpoint import Arrival, Status
+from telemu.config import Config
 from telemu.master.core import MasterRow
 from telemu.master.references import Chirp, CsvReference, Reference, Sine, StepSequence, Trapezoid, Waypoints
 from telemu.netem.link import MAX_IN_FLIGHT, OUTCOMES, Fate
 from telemu.slave.core import SlaveRow
-from telemu.config import Config
 from telemu.summary import summarize
 from telemu.virtual_driver import MemorySink, RecordsByName, sessions_for
 
@@ -178,7 +179,7 @@ class CompiledRun(RecordsByName):
             f, i = a[f"{name}_f"], a[f"{name}_i"]
             layout = [ints[0], *floats[:nf], (TEXT, 1), floats[nf], *ints[2:]]  # k, .., state, .., counts
             out[name] = [Table(layout, f, np.column_stack([np.arange(n), i]), STATES)]
-        for d, direction in enumerate(DIRECTIONS):
+        for direction in DIRECTIONS:
             f = a[f"fates:{direction}"]
             names = (*OUTCOMES, direction)
             layout = [(TEXT, 0), *((INT, j) for j in range(1, 6)), (TEXT, 6)]
@@ -194,12 +195,12 @@ class CompiledRun(RecordsByName):
     def into(self, sink: Any) -> None:
         """Hand every record to `sink`, as the cores' driver does."""
         cols = self.record_columns()
-        sink.rows("master", [MasterRow(*row) for row in zip(*cols["master"])])
-        sink.rows("slave", [SlaveRow(*row) for row in zip(*cols["slave"])])
+        sink.rows("master", [MasterRow(*row) for row in zip(*cols["master"], strict=True)])
+        sink.rows("slave", [SlaveRow(*row) for row in zip(*cols["slave"], strict=True)])
         for direction in DIRECTIONS:
-            sink.fates(direction, [Fate(*row) for row in zip(*cols[direction])])
+            sink.fates(direction, [Fate(*row) for row in zip(*cols[direction], strict=True)])
         for receiver in ("slave", "master"):
-            sink.arrivals(receiver, [Arrival(*row) for row in zip(*cols[f"arrivals:{receiver}"])])
+            sink.arrivals(receiver, [Arrival(*row) for row in zip(*cols[f"arrivals:{receiver}"], strict=True)])
 
     def columns(self, name: str) -> dict[str, np.ndarray]:
         """An endpoint's columns as numpy arrays (text as object arrays)."""
@@ -251,10 +252,12 @@ def warm_up() -> None:
 
 def simulate(config: Config, sessions: dict[str, int] | None = None) -> CompiledRun:
     """Run `config` in virtual time on the kernel."""
-    from telemu.master.compiled import controller_params, new_state as master_state
-    from telemu.netem.compiled import link_params
-    from telemu.slave.compiled import new_state as slave_state, slave_params
     from telemu import compiled_kernel as kernel
+    from telemu.master.compiled import controller_params
+    from telemu.master.compiled import new_state as master_state
+    from telemu.netem.compiled import link_params
+    from telemu.slave.compiled import new_state as slave_state
+    from telemu.slave.compiled import slave_params
 
     global _CORRUPTION
     why = supports(config)
@@ -293,7 +296,7 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
               "ideal": ideal}
     endpoint_stats = _endpoint_stats(tallies, statuses, sessions, n, kernel)
     link_stats = {d: _link_stats(tallies[2 + i], lf, seeds[d], kernel)
-                  for i, (d, lf) in enumerate(zip(DIRECTIONS, (lf_m2s, lf_s2m)))}
+                  for i, (d, lf) in enumerate(zip(DIRECTIONS, (lf_m2s, lf_s2m), strict=True))}
     return CompiledRun(config, sessions, dict(seeds), n, endpoint_stats, link_stats, arrays)
 
 
@@ -303,9 +306,9 @@ def _endpoint_stats(tallies, statuses, sessions, n, kernel) -> dict[str, dict[st
         ri = tallies[r]
         counts = {STATUSES[i]: int(c) for i, c in enumerate(statuses[r]) if c}
         delivered = {Status.OK.value, Status.DUPLICATE.value}
-        regulator = {f: int(ri[i]) for f, i in zip(REGULATOR_FIELDS, (
-            kernel.R_PACKETS, kernel.R_DUP, kernel.R_STORED, kernel.R_PLAYED, kernel.R_RESCUED,
-            kernel.R_UNDERRUNS, kernel.R_LATE, kernel.R_STALE, kernel.R_AHEAD, kernel.R_OCC, kernel.R_MAXOCC))}
+        slots = (kernel.R_PACKETS, kernel.R_DUP, kernel.R_STORED, kernel.R_PLAYED, kernel.R_RESCUED,
+                 kernel.R_UNDERRUNS, kernel.R_LATE, kernel.R_STALE, kernel.R_AHEAD, kernel.R_OCC, kernel.R_MAXOCC)
+        regulator = {f: int(ri[i]) for f, i in zip(REGULATOR_FIELDS, slots, strict=True)}
         stats = {
             "session": sessions[name], "peer_session": sessions[peer] if ri[kernel.R_ADOPTED] else None,
             "sent": n, "received": sum(counts.get(s, 0) for s in delivered),

@@ -66,7 +66,7 @@ def ctl(args: argparse.Namespace) -> int:
         try:
             sock.sendto(request_bytes(request, key), args.address)
             data = sock.recv(65536)
-        except socket.timeout:
+        except TimeoutError:
             print(f"telemu ctl: no reply from {args.address[0]}:{args.address[1]} in {args.timeout} s",
                   file=sys.stderr)
             return 1

@@ -151,7 +151,7 @@ class Board:
         if not past or len(past) < 2:
             return None
         t_now, newest = past[-1]
-        for t_then, older in past:
+        for t_then, older in past:  # noqa: B007 (the first within the window is the one kept)
             if t_now - t_then <= RATE_S * 1.05:
                 break
         a, b = _dig(older, path), _dig(newest, path)

@@ -226,12 +226,14 @@ def nyquist(config: Config, path, ns: float = 1.5) -> None:
     fig, ax = plt.subplots(figsize=(7, 6.5))
     circle = np.exp(1j * np.linspace(0, 2 * math.pi, 400))
     ax.plot(circle.real, circle.imag, ":", color="0.6", lw=0.8, label="unit circle")
-    ax.plot(-1 + circle.real / ns, circle.imag / ns, "--", color="tab:red", lw=0.8, label=f"1/N_s around -1 (N_s = {ns:g})")
+    ax.plot(-1 + circle.real / ns, circle.imag / ns, "--", color="tab:red", lw=0.8,
+            label=f"1/N_s around -1 (N_s = {ns:g})")
     ax.plot([-1], [0], "+", color="tab:red", ms=12, mew=2)
     for label, m in curves:
         L = m.response(w)
         name = label if label.startswith("eq.") else f"{m.name}: {m.what.split(':')[0]}"
-        ax.plot(L.real, L.imag, lw=1.0, label=f"{name} (GM {m.gain_margin:.3g}, {'stable' if m.stable else 'UNSTABLE'})")
+        verdict = "stable" if m.stable else "UNSTABLE"
+        ax.plot(L.real, L.imag, lw=1.0, label=f"{name} (GM {m.gain_margin:.3g}, {verdict})")
     ax.set_xlim(-3, 1.5)
     ax.set_ylim(-2.5, 2.0)
     ax.set_aspect("equal")

@@ -21,9 +21,10 @@ import csv
 import itertools
 import json
 import os
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any
 
 from telemu.common.config_files import apply_overrides, check_sections, load_table, parse_override
 from telemu.common.process import StartupError
@@ -89,7 +90,7 @@ def plan(configurations: Sequence[str], axes: Sequence[Axis], seeds: int,
         base = load_table(name, list(overrides))
         for cell in cells:
             for seed in range(1, seeds + 1):
-                sets = [*(f"{a.key}={v}" for a, v in zip(axes, cell)), f"run.seed={seed}"]
+                sets = [*(f"{a.key}={v}" for a, v in zip(axes, cell, strict=True)), f"run.seed={seed}"]
                 table = apply_overrides(base, sets)
                 check_sections(table)
                 config = build(Config, table, "")  # every scenario checked before any runs
@@ -112,7 +113,7 @@ def check_same_network(scenarios: Sequence[Scenario]) -> None:
 
 def result_row(scenario: Scenario, axes: Sequence[Axis], result: Any) -> dict[str, Any]:
     row: dict[str, Any] = {"config": scenario.configuration}
-    row.update({a.key: v for a, v in zip(axes, scenario.cell)})
+    row.update({a.key: v for a, v in zip(axes, scenario.cell, strict=True)})
     row.update({"seed": scenario.seed, "engine": result.engine, "stable": not result.unstable,
                 "why_unstable": result.unstable, "trace_sha256": result.trace_sha256})
     row.update({k: v for k, v in flatten(result.summary).items() if k not in row})

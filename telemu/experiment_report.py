@@ -9,8 +9,9 @@ counted, never averaged in.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from telemu.experiment import Axis
 
@@ -102,7 +103,7 @@ def figures(rows: Sequence[dict[str, Any]], axes: Sequence[Axis], configurations
     for axis in axes:
         fig, panels = plt.subplots(1, len(METRICS), figsize=(4 * len(METRICS), 3.6), squeeze=False)
         positions = range(len(axis.values))
-        for panel, name in zip(panels[0], METRICS):
+        for panel, name in zip(panels[0], METRICS, strict=True):
             plotted: list[float] = []
             for configuration in configurations:
                 means, halves = [], []

@@ -9,10 +9,10 @@ import socket
 import sys
 import termios
 import tty
-from typing import Callable
+from collections.abc import Callable
 
-from telemu.master import operator
 from telemu.dashboard import Board
+from telemu.master import operator
 
 
 class Keyboard:

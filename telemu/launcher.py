@@ -46,10 +46,10 @@ from telemu.common.readiness import START_MARGIN_NS, StartGate, go_message
 from telemu.config import Config
 from telemu.dashboard import Board, plain_line, render
 from telemu.keyboard import Keyboard
+from telemu.metrics import MASTER_COLUMNS, SLAVE_COLUMNS
 from telemu.report import StdoutConsole
 from telemu.rundir import meta, write_config
 from telemu.summary import summarize
-from telemu.metrics import MASTER_COLUMNS, SLAVE_COLUMNS
 from telemu.telemetry import decode as decode_telemetry
 
 STOP_GRACE_S = 5.0
@@ -177,7 +177,7 @@ class ChildOutput:
         self.tail: deque[str] = deque(maxlen=TAIL_LINES)
         self._partial = b""
         try:
-            self._log: Any = open(log_path, "ab")
+            self._log: Any = open(log_path, "ab")  # noqa: SIM115 (open while the child runs, closed by close())
         except OSError:
             self._log = None
         os.set_blocking(pipe.fileno(), False)
@@ -532,10 +532,8 @@ def realtime_summary(config: Config, run_dir: Path, exit_codes: dict[str, int]) 
     if netem:
         summary["netem_release_lateness_us"] = netem["release_lateness_us"]
         summary["netem_early_releases"] = netem["early"]
-    for n in PROCESSES:
-        if n not in stats:
-            warnings.append(f"{n} left no stats ({summary['processes'][n]['stopped_by']}): "
-                            "its counts are missing from this summary")
+    warnings += [f"{n} left no stats ({summary['processes'][n]['stopped_by']}): its counts are missing "
+                 "from this summary" for n in PROCESSES if n not in stats]
     late = []
     for n in ("master", "slave"):
         done, over = ticks[n], summary["overruns"].get(n, 0)

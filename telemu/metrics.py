@@ -13,12 +13,13 @@ A run too short to have a measured window has no error figures (None, and
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
-from telemu.master.ideal import ideal_trajectory
 from telemu.config import Config
+from telemu.master.ideal import ideal_trajectory
 
 ERRORS = ("transparency", "tracking", "mtc")
 MASTER_COLUMNS = ("r", "state")

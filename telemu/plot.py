@@ -19,13 +19,13 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from telemu.common import recording as rec  # noqa: E402
-from telemu.netem.link import RELEASED  # noqa: E402
-from telemu.metrics import control_delays, delayed, error_series, measured_from, scheduled_delays  # noqa: E402
-from telemu.report import run_config  # noqa: E402
+from telemu.common import recording as rec
+from telemu.metrics import control_delays, delayed, error_series, measured_from, scheduled_delays
+from telemu.netem.link import RELEASED
+from telemu.report import run_config
 
 LOG_FLOOR_US = 0.1
 """On log axes, a lateness of 0 is drawn here."""
@@ -126,10 +126,10 @@ def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Pat
     fig, axes = plt.subplots(2, 1, figsize=(10, 8))
     window = zoom or _zoom_window(t, r, delay_s)
     inside = (t >= window[0]) & (t <= window[1])
-    for ax, label in zip(axes, ("(a)", "(b) zoom")):
+    for ax, label in zip(axes, ("(a)", "(b) zoom"), strict=True):
         sel = inside if label.startswith("(b)") else slice(None)
 
-        def line(y, **style):
+        def line(y, ax=ax, sel=sel, **style):
             ax.plot(*thin(t[sel], y[sel]), **style)
 
         line(r, color="0.6", lw=1.0, label="r, the master's reference")
@@ -159,7 +159,7 @@ def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Pat
     fig, axes = plt.subplots(3, 1, figsize=(10, 7.5), sharex=True)
     te = errors["k"] * config.T
     for ax, name, label in zip(axes, ("transparency", "tracking", "mtc"),
-                               ("θ_act − θ_ideal(k−L_c)", "θ_act − r(k−L_c)", "θ_act − θ_model")):
+                               ("θ_act − θ_ideal(k−L_c)", "θ_act − r(k−L_c)", "θ_act − θ_model"), strict=True):
         e = errors[name]
         rms = f"RMS {float(np.sqrt(np.mean(e * e))):.3e} rad" if len(e) else "not measured"
         ax.plot(*thin(te, e), lw=0.8)

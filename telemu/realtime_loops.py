@@ -34,19 +34,19 @@ def prepare(config: Config, keyed: bool, spinner: bool = False) -> str | None:
     why = unsupported(None, "fixed")  # numba, and little-endian Linux
     if why is not None:
         return why
+    from telemu.compiled_driver import compile_notice
     from telemu.master.compiled_loop import compiled_master
     from telemu.master.core import MasterCore
     from telemu.netem.compiled_loop import compiled_netem
     from telemu.netem.pair import NetemPair
     from telemu.slave.compiled_loop import compiled_slave
     from telemu.slave.core import SlaveCore
-    from telemu.compiled_driver import compile_notice
 
     endpoints = unsupported(b"key" if keyed else None, config.regulator.mode)  # netem runs compiled keyed too
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.bind(("127.0.0.1", 0))
-        io = dict(sock=sock, peer=("127.0.0.1", 9), side=None, clock="monotonic", t0=0,
-                  period_ns=config.timing.T_ns)
+        io = {"sock": sock, "peer": ("127.0.0.1", 9), "side": None, "clock": "monotonic", "t0": 0,
+                  "period_ns": config.timing.T_ns}
         wires = SimpleNamespace(master_side=sock, slave_side=sock, master=io["peer"], slave=io["peer"], control=sock)
         loops = [compiled_netem(NetemPair(config.netem_setup), wires, "monotonic", 0)]
         if endpoints is None:

@@ -22,8 +22,8 @@ import numpy as np
 
 from telemu.common import recording as rec
 from telemu.common.endpoint import DELIVERED
-from telemu.master.references import RecordedReference
 from telemu.config import Config
+from telemu.master.references import RecordedReference
 from telemu.virtual_driver import Deliveries, NotReplayable, VirtualRun, replay
 
 ARRIVAL_COLUMNS = ("tick", "seq", "session", "status")
@@ -134,7 +134,7 @@ def replay_run(run_dir: Path, config: Config, out: Path | None = None) -> Replay
     ticks = {"master": len(master["r"]), "slave": len(rec.read_columns(rec.run_file(run_dir, rec.SLAVE), ("k",))["k"])}
     reference = RecordedReference(master["r"], config.T)
     del master
-    kwargs = dict(deliveries=deliveries, ticks=ticks, sessions=sessions, reference=reference)
+    kwargs = {"deliveries": deliveries, "ticks": ticks, "sessions": sessions, "reference": reference}
     del deliveries
     if out is None:
         result = replay(config, **kwargs)

@@ -128,7 +128,7 @@ def print_comparison(run_dirs: list[Path], summaries: list[dict[str, Any]],
     table = Table(title="telemu report (rad)", title_justify="left")
     for col in ("run", "config", "transparency RMS", "tracking RMS", "MTC max", "underruns m→s/s→m"):
         table.add_column(col, justify="left" if col in ("run", "config") else "right")
-    for run_dir, s in zip(run_dirs, summaries):
+    for run_dir, s in zip(run_dirs, summaries, strict=True):
         d = s.get("directions", {})
         under = "/".join(str(d.get(k, {}).get("underruns", "—")) for k in ("master_to_slave", "slave_to_master"))
         table.add_row(run_dir.name, s.get("configuration", "?"), _rad(s["transparency_rms_rad"]),

@@ -9,10 +9,11 @@ import shutil
 import sys
 from array import array
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
+from telemu import __version__, version
 from telemu.common import recording as rec
 from telemu.common.config_files import to_toml
 from telemu.common.directions import DIRECTIONS
@@ -20,11 +21,10 @@ from telemu.common.endpoint import Arrival
 from telemu.common.parquet_log import row_groups
 from telemu.common.process import StartupError, check_writable, say
 from telemu.common.states import State
+from telemu.config import Config
 from telemu.master.core import MasterRow
 from telemu.netem.link import Fate
 from telemu.slave.core import SlaveRow
-from telemu import __version__
-from telemu.config import Config
 from telemu.virtual_driver import simulate
 
 WRITTEN = ("*.csv", "*.parquet", "*.json", "*.log", "*.png", "config.toml", "dashboard.txt")
@@ -83,6 +83,7 @@ def meta(config: Config, mode: str, seeds: dict[str, int], sessions: dict[str, A
     return {
         "mode": mode,
         "telemu_version": __version__,
+        "telemu": version.describe(),
         "python": sys.version.split()[0],
         "numpy": np.__version__,
         "platform": platform.platform(),
@@ -109,7 +110,8 @@ class RunDirSink:
     other, as a whole: the second goes to a side file until `close`.
     """
 
-    METRICS = {"master": ("r", "state"), "slave": ("theta_act", "theta_model", "state")}
+    METRICS: ClassVar[dict[str, tuple[str, ...]]] = {"master": ("r", "state"),
+                                                     "slave": ("theta_act", "theta_model", "state")}
 
     def __init__(self, run_dir: Path, file_format: str = "csv"):
         self.run_dir = run_dir

@@ -51,8 +51,8 @@ class Starter:
         """The command-line arguments that make process `name` wait for this starter's go."""
         address = next(a for a, n in self._sources.items() if n == name)
         return ["--wait-for-go", "--run-id", self.run_id,
-                "--telemetry", "127.0.0.1:%d" % self.sock.getsockname()[1],
-                "--telemetry-from", "%s:%d" % address]
+                "--telemetry", f"127.0.0.1:{self.sock.getsockname()[1]}",
+                "--telemetry-from", f"{address[0]}:{address[1]}"]
 
     def go(self, procs: dict[str, subprocess.Popen], bound_s: float = 120.0) -> int:
         """Wait until every process is ready, then send the go until each confirms it; the epoch.
@@ -65,7 +65,7 @@ class Starter:
                 if proc.poll() is not None and gate.progress[name].ready_ns is None:
                     raise StartFailed(f"{name} exited with {proc.returncode} before it was ready")
             if time.monotonic_ns() > give_up:
-                raise StartFailed("not ready within %g s: %s" % (bound_s, gate.describe(time.monotonic_ns())))
+                raise StartFailed(f"not ready within {bound_s:g} s: {gate.describe(time.monotonic_ns())}")
             self._hear(0.05)
         epoch = gate.fix_epoch(time.monotonic_ns())
         while not all(p.armed for p in gate.progress.values()):

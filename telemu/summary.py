@@ -8,7 +8,8 @@ trajectory metrics come from the per-tick columns (telemu/metrics.py).
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 from telemu.common.directions import DIRECTIONS, RECEIVER, SENDER
 from telemu.config import Config

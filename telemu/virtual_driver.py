@@ -24,14 +24,13 @@ import numpy as np
 
 from telemu.common.directions import DIRECTIONS
 from telemu.common.endpoint import Arrival, Endpoint
+from telemu.config import Config
 from telemu.master.core import MasterCore, MasterRow
 from telemu.master.references import Reference
 from telemu.netem.link import Fate
 from telemu.netem.pair import NetemPair
 from telemu.slave.core import SlaveCore, SlaveRow
-from telemu.config import Config
 from telemu.summary import summarize
-
 
 CHUNK_TICKS = 4096
 """Rows go to the sink this many ticks at a time: memory stays bounded however long the run."""

@@ -25,3 +25,11 @@ def compiled_loops_loaded():
     from telemu import realtime_loops
 
     realtime_loops.prepare(preset("paper-asp-noload"), keyed=False)
+
+
+def pytest_collection_modifyitems(items):
+    """The tests that start real processes share one xdist group: one runs at a time, beside
+    whatever computes on the other workers (pyproject.toml's addopts)."""
+    for item in items:
+        if item.get_closest_marker("realtime") is not None:
+            item.add_marker(pytest.mark.xdist_group("realtime"))

@@ -143,7 +143,7 @@ class Session:
     def at(self, name: str) -> tuple[str, int]:
         return "127.0.0.1", self.ports[name]
 
-    def start(self) -> "Session":
+    def start(self) -> Session:
         """Start the three and return once each is ready and has its go (telemu/starter.py)."""
         self.relay.start()
         for name in ("netem", "slave", "master"):

@@ -22,8 +22,8 @@ from telemu.common.config import AdaptiveConfig
 from telemu.common.schema import ConfigError
 from telemu.master.adaptive import ScheduledDelay
 from telemu.master.ideal import ideal_trajectory
-from telemu.slave.core import SlaveCore
 from telemu.metrics import control_delays, error_series
+from telemu.slave.core import SlaveCore
 from telemu.virtual_driver import simulate
 from tests.conftest import preset
 
@@ -135,7 +135,7 @@ def test_the_predictors_model_delay_follows_the_slaves_schedule_input_for_input(
     L_c, L_f, n = 300, 200, 6000
     switches = [(1000, 450), (3000, 350), (4500, 500)]
     delayed = ScheduledDelay(L_c)
-    head = {at: delay for at, delay in switches}
+    head = dict(switches)
     got, taken, played, L, hold_until = [], [], -1 - L_c, L_c, 0
     for k in range(n):
         if k in head:
@@ -229,8 +229,8 @@ def test_schedule_blocks_out_of_range_or_where_none_belongs_are_refused():
 ])
 def test_adaptive_and_drift_settings_out_of_range_name_their_key(overrides, key):
     with pytest.raises(ConfigError) as e:
-        preset("paper-asp-noload", *overrides).master_setup
-        preset("paper-asp-noload", *overrides).netem_setup
+        config = preset("paper-asp-noload", *overrides)
+        _ = config.master_setup, config.netem_setup  # building either setup checks its keys
     assert e.value.key == key
 
 

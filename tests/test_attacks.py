@@ -29,6 +29,8 @@ from telemu.common.recording import read_columns
 from telemu.master.operator import encode as operator_command
 from tests.harness import P1_MARGIN, Session, pause, unattacked, write_config
 
+pytestmark = pytest.mark.realtime  # every test here starts real processes
+
 DURATION_S = 4.0
 
 
@@ -213,7 +215,7 @@ def test_local_ports_refuse_every_stranger(tmp_path):
         stranger.settimeout(0.5)
         with pytest.raises(socket.timeout):
             stranger.recv(65536)  # keyed: no reply to a stranger at all
-        stdout, stderr = proc.communicate(timeout=60)
+        _stdout, stderr = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -258,9 +260,9 @@ def test_netem_control_refuses_what_it_cannot_run_and_a_flood_starves_nothing(tm
         try:
             while True:
                 replies.append(flood.recv(65536))
-        except socket.timeout:
+        except TimeoutError:
             pass
-        stdout, stderr = proc.communicate(timeout=60)
+        _stdout, stderr = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -336,7 +338,7 @@ def small_disk(tmp_path):
 def test_a_full_disk_ends_the_run_cleanly_and_says_why(small_disk):
     run = small_disk / "run"
     proc = launch(run, "paper-asp-noload", "--duration", "40")
-    stdout, stderr = proc.communicate(timeout=90)
+    _stdout, stderr = proc.communicate(timeout=90)
     assert proc.returncode == 1
     assert "No space left on device" in stderr and "Traceback" not in stderr
     # What could be written is kept: complete rows up to the failure.

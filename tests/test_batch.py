@@ -35,7 +35,7 @@ def test_every_configuration_the_kernel_runs_comes_out_as_its_single_run():
     done = batch.run_batch(configs, workers=2, trajectories=True)
     assert [r.index for r in done.results] == list(range(len(configs)))
     assert {r.engine for r in done.results} == {"compiled"} and done.note() == ""
-    for result, config in zip(done.results, configs):
+    for result, config in zip(done.results, configs, strict=True):
         same(result, config)
 
 
@@ -46,7 +46,7 @@ def test_what_cannot_be_batched_falls_back_and_is_said():
     done = batch.run_batch(configs, workers=1, trajectories=True)
     assert done.results[0].engine == "cores" and "runs only on the cores" in done.results[0].why_cores
     assert "1 scenario(s) ran on the cores engine" in done.note()
-    for result, config in zip(done.results, configs):
+    for result, config in zip(done.results, configs, strict=True):
         same(result, config)
     forced = batch.run_batch(configs[1:], workers=1, engine="cores")
     assert forced.results[0].engine == "cores" and forced.note() == ""  # asked for: nothing to say
@@ -63,5 +63,5 @@ def test_a_random_sweep_is_its_single_runs(name, m2s, s2m, seeds, k, mode):
         base += [f"netem.{direction}.{key}={value}" for key, value in link.items()]
     configs = [preset(name, *base, f"run.seed={seed}") for seed in seeds]
     done = batch.run_batch(configs, workers=2, trajectories=True)
-    for result, config in zip(done.results, configs):
+    for result, config in zip(done.results, configs, strict=True):
         same(result, config)

@@ -12,10 +12,10 @@ import sys
 import numpy as np
 import pytest
 
+from telemu import batch, design
 from telemu.common.plant import ArmParams
 from telemu.master.controllers import CommunicationDisturbanceObserver, PidOnFeedback
 from telemu.master.pid import PID
-from telemu import batch, design
 from telemu.virtual_driver import simulate
 from tests.conftest import preset
 

@@ -23,6 +23,20 @@ def sim_run(tmp_path_factory):
     return out
 
 
+def test_the_version_is_one_line_and_every_run_records_it(sim_run: Path):
+    from telemu import __version__
+
+    done = telemu("--version")
+    assert done.returncode == 0 and done.stdout.startswith(f"telemu {__version__}") and done.stdout.count("\n") == 1
+    recorded = json.loads((sim_run / "meta.json").read_text())["telemu"]
+    assert recorded["version"] == __version__
+    root = Path(__file__).resolve().parent.parent
+    head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True)
+    if head.returncode == 0:  # run from a checkout: the commit, and whether it was clean
+        assert recorded["commit"] == head.stdout.strip() and isinstance(recorded["dirty"], bool)
+        assert f"commit {recorded['commit'][:12]}" in done.stdout
+
+
 def test_sim_writes_the_whole_run_directory(sim_run: Path):
     for name in ("config.toml", "meta.json", "master.csv", "slave.csv", "netem.csv",
                  "master_arrivals.csv", "slave_arrivals.csv", "summary.json"):
@@ -219,6 +233,7 @@ def test_the_old_spelling_of_a_process_says_the_new_one_in_one_line():
         assert done.stderr == f"python -m {name} is now: python -m telemu.{name} (or: telemu {name})\n"
 
 
+@pytest.mark.realtime
 def test_ctl_into_a_closed_pipe_is_quiet(tmp_path):
     import socket
 

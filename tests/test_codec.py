@@ -21,8 +21,8 @@ GOLDEN_KEY = b"telemu-test-key"
 
 
 def golden_fields():
-    return dict(kind=Kind.FEEDBACK, session=0x01020304, seq=5, send_time_ns=123,
-                samples=[1.0, 2.0, 3.0, 4.0])
+    return {"kind": Kind.FEEDBACK, "session": 0x01020304, "seq": 5, "send_time_ns": 123,
+                "samples": [1.0, 2.0, 3.0, 4.0]}
 
 
 def test_golden_vector_encodes_byte_for_byte():

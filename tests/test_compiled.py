@@ -71,7 +71,8 @@ def test_what_the_kernel_cannot_run_is_said():
 
 links = st.fixed_dictionaries({
     "delay": st.sampled_from(["{kind='uniform', min_ms=10.0, max_ms=300.0}", "{kind='constant', delay_ms=120.0}",
-                              "{kind='normal', mean_ms=150.0, std_ms=80.0}", "{kind='pareto', scale_ms=20.0, shape=1.2}"]),
+                              "{kind='normal', mean_ms=150.0, std_ms=80.0}",
+                              "{kind='pareto', scale_ms=20.0, shape=1.2}"]),
     "loss": st.sampled_from(["{kind='bernoulli', p=0.0}", "{kind='bernoulli', p=0.4}",
                              "{kind='gilbert_elliott', p=0.05, r=0.2, h=0.1, k=0.95}"]),
     "duplicate": st.sampled_from([0.0, 0.1]), "corrupt": st.sampled_from([0.0, 0.05]),

@@ -14,8 +14,8 @@ from hypothesis import strategies as st
 
 pytest.importorskip("numba")
 
-from telemu import compiled_csv  # noqa: E402
-from telemu.compiled_csv import FLOAT, INT, TEXT, UINT, Table, float_repr, write_csv  # noqa: E402
+from telemu import compiled_csv
+from telemu.compiled_csv import FLOAT, INT, TEXT, UINT, Table, float_repr, write_csv
 
 EDGES = [0.0, -0.0, 0.5, 1.0, 0.1, 0.2, 0.1 + 0.2, 1e-4, 1e-5, 9.999999999999999e-5, 1e15, 1e16, 1e17,
          9999999999999998.0, 2.0 ** 53, 2.0 ** 53 + 2, 2.0 ** 60, 5e-324, 2.2250738585072014e-308,
@@ -40,7 +40,7 @@ def test_a_million_random_bit_patterns():
     values = values[np.isfinite(values)]
     got = float_repr(values)
     want = [repr(x) for x in values.tolist()]
-    bad = [(w, g) for w, g in zip(want, got) if w != g]
+    bad = [(w, g) for w, g in zip(want, got, strict=True) if w != g]
     assert not bad, bad[:5]
 
 

@@ -40,8 +40,7 @@ from telemu.common.compiled_batch import views  # noqa: E402
 from telemu.common.compiled_codes import A_DELAY, A_SEQ, A_SESSION, A_SIZE, A_STATUS, STATUSES  # noqa: E402
 from telemu.common.compiled_core import play, receiver  # noqa: E402
 from telemu.common.compiled_records import REGULATOR_FIELDS as COUNTERS  # noqa: E402
-from telemu.common.compiled_wire import (S_COUNTS, S_PEER, S_RESYNCS, accept, crc32, encode,  # noqa: E402
-                                  session_state)
+from telemu.common.compiled_wire import S_COUNTS, S_PEER, S_RESYNCS, accept, crc32, encode, session_state  # noqa: E402
 
 assert set(COUNTERS) == set(RegulatorStats.__dataclass_fields__)
 
@@ -176,7 +175,7 @@ class receiver_pair:
         assert STATUSES[int(record[A_STATUS])] == ours[2]
         stats, inbox = core.regulator.stats, core.inbox
         assert {f: int(self.rx[0][i]) for f, i in COUNTERS.items()} == {f: getattr(stats, f) for f in COUNTERS}
-        assert {s: int(n) for s, n in zip(STATUSES, self.session[S_COUNTS:]) if n} == dict(inbox.counts)
+        assert {s: int(n) for s, n in zip(STATUSES, self.session[S_COUNTS:], strict=True) if n} == dict(inbox.counts)
         assert (int(self.session[S_PEER]), int(self.session[S_RESYNCS])) == (inbox.peer_session or 0, inbox.resyncs)
         return (arrival.seq, arrival.session, str(arrival.status), arrival.delay_ns), ours
 
@@ -261,6 +260,7 @@ def loop_stats(run, name: str) -> dict:
     return json.loads((run / f"{name}_stats.json").read_text())
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("loop", ["auto", "checked"])
 def test_telemu_run_runs_all_three_compiled_and_replays_exactly(tmp_path, loop):
     """Every impairment at once, and netem asked for its stats twice while it runs: the three
@@ -311,6 +311,7 @@ def wait_for_ticks(run, ticks: int, timeout_s: float = 40.0) -> None:
     raise AssertionError(f"{run} never reached {ticks} ticks")
 
 
+@pytest.mark.realtime
 def test_run_loop_python_runs_the_cores_loop_and_says_so(tmp_path):
     run = tmp_path / "run"
     done = telemu("run", "--headless", "--duration", "2", "--set", "run.late_tick_limit=1.0",
@@ -322,6 +323,7 @@ def test_run_loop_python_runs_the_cores_loop_and_says_so(tmp_path):
     assert 'master Python (run.loop = "python")' in done.stdout
 
 
+@pytest.mark.realtime
 def test_a_forged_sequence_id_is_refused_by_the_loop_and_an_empty_datagram_hands_netem_over(tmp_path):
     """From the live session, a sequence id beyond 2^63 to the slave, and an empty datagram to
     netem: the slave's loop refuses the first as implausible, as the cores do, and runs on
@@ -357,6 +359,7 @@ def test_a_forged_sequence_id_is_refused_by_the_loop_and_an_empty_datagram_hands
     assert math.isfinite(float(s["theta_act"][-1]))
 
 
+@pytest.mark.realtime
 def test_without_numba_sim_and_run_work_on_the_cores_and_say_why(tmp_path):
     """As after a plain `pip install -e .`: numba cannot be imported in any process (a
     sitecustomize blocks it), and `telemu sim` and `telemu run` still work, on the cores engine and

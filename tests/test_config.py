@@ -162,7 +162,7 @@ def test_a_file_that_cannot_be_parsed_is_never_echoed(tmp_path):
     secret = tmp_path / "secret.csv"
     secret.write_text("t,theta\n0,0\nhunter2:x:0:0:hunter2:/home:/bin/bash\n")
     with pytest.raises(ConfigError) as info:
-        load_config("paper-asp-noload", ['master.reference={kind="csv", path="%s"}' % secret])
+        load_config("paper-asp-noload", [f'master.reference={{kind="csv", path="{secret}"}}'])
     assert info.value.key == "master.reference.path" and "hunter2" not in str(info.value)
 
 def test_resolved_config_round_trips_through_toml(tmp_path: Path):

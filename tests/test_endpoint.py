@@ -42,8 +42,7 @@ def run_with_master(core, ticks, session=7, key=None, start=0, inject=None):
     for k in range(start, start + ticks):
         core.receive(control(session, k, key=key), k * T_NS)
         if inject is not None:
-            for data in inject(k):
-                statuses.append(core.receive(data, k * T_NS).status)
+            statuses += [core.receive(data, k * T_NS).status for data in inject(k)]
         core.tick(k, k * T_NS)
     return statuses
 

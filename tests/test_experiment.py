@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from telemu.common.process import StartupError
 from telemu import experiment as ex
 from telemu import experiment_report as report
+from telemu.common.process import StartupError
 from telemu.verdict import verdict
 from telemu.virtual_driver import simulate
 from tests.conftest import preset

@@ -34,7 +34,7 @@ from telemu.netem.pair import NetemPair
 
 pytest.importorskip("numba", reason="the compiled loops need numba (pip install 'telemu[fast]')")
 
-from telemu.netem.compiled_loop import compiled_netem  # noqa: E402
+from telemu.netem.compiled_loop import compiled_netem
 
 
 def harsh(**extra) -> LinkConfig:

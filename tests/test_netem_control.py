@@ -7,13 +7,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from telemu.common import auth, codec
+from telemu.common.config import RunConfig
 from telemu.netem import control
 from telemu.netem.config import LinkConfig, NetemConfig, netem_setup
 from telemu.netem.control import ControlEndpoint
 from telemu.netem.link import Outcome
 from telemu.netem.models import BernoulliLoss, ConstantDelay
 from telemu.netem.pair import NetemPair
-from telemu.common.config import RunConfig
 
 PADDED = 1200
 

@@ -7,8 +7,15 @@ from scipy import stats
 from telemu.common import codec
 from telemu.netem.config import LinkConfig
 from telemu.netem.link import Link, Outcome
-from telemu.netem.models import (BernoulliLoss, ConstantDelay, GilbertElliottLoss, NormalDelay, ParetoDelay,
-                          TraceDelay, UniformDelay)
+from telemu.netem.models import (
+    BernoulliLoss,
+    ConstantDelay,
+    GilbertElliottLoss,
+    NormalDelay,
+    ParetoDelay,
+    TraceDelay,
+    UniformDelay,
+)
 
 MS = 1_000_000
 
@@ -170,7 +177,7 @@ def test_rate_limit_serialises_packets_and_drops_at_the_queue_limit():
 def test_no_packet_leaves_sooner_than_the_model_s_floor(model, rho):
     """The real-time shell lets arrivals wait unread for half this floor (netem/shell.py)."""
     config = LinkConfig(delay=model, delay_correlation=rho)
-    link, released = run_link(config, n=3000)
+    link, _released = run_link(config, n=3000)
     floor = Link("master_to_slave", config, 1).min_delay_ns()
     delays = [f.scheduled_ns - f.arrival_ns for f in link.fates if f.scheduled_ns >= 0]
     assert min(delays) >= floor

@@ -45,7 +45,8 @@ def test_with_a_key_only_sealed_commands_count():
 @settings(max_examples=500)
 @given(st.binary(max_size=400) | st.builds(lambda n, r: msgpack.packb({"n": n, "r": r}),
                                             st.integers(-2**63, 2**64 - 1) | st.floats() | st.none(),
-                                            st.floats() | st.integers(-2**63, 2**64 - 1) | st.text(max_size=8) | st.none()))
+                                            st.floats() | st.integers(-2**63, 2**64 - 1) | st.text(max_size=8)
+                                            | st.none()))
 def test_fuzzed_commands_never_raise_and_never_give_an_absurd_r(data):
     command = OperatorCommands().decode(data)
     assert command is INVALID or command is None or command == HOLD or abs(command) <= 100.0

@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from telemu import rundir
 from telemu.common import recording as rec
 from telemu.common.endpoint import Arrival
 from telemu.common.parquet_log import ROW_GROUP, ParquetLog, column_types
 from telemu.common.schema import ConfigError
-from telemu import rundir
 from tests.conftest import preset
 
 pytest.importorskip("pyarrow")
@@ -67,6 +67,7 @@ def test_plot_reads_parquet(tmp_path):
     assert {Path(p).name for p in written} >= {"tracking.png", "errors.png", "network.png"}
 
 
+@pytest.mark.realtime
 def test_a_real_time_run_in_parquet_replays_exactly(tmp_path):
     run = tmp_path / "rt"
     telemu("run", "paper-asp-noload", "--headless", "--duration", "4", "--file-format", "parquet",
@@ -87,7 +88,7 @@ def test_rows_are_kept_across_row_groups_whatever_way_they_come(tmp_path):
     for row in rows[:1700]:
         log.write(row)
     log.write_many(rows[1700:2100])
-    log.write_columns([list(c) for c in zip(*rows[2100:])])
+    log.write_columns([list(c) for c in zip(*rows[2100:], strict=True)])
     log.close()
     back = rec.read_columns(tmp_path / "a.parquet")
     assert back["tick"].tolist() == list(range(2500))

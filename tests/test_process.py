@@ -86,7 +86,7 @@ def test_a_reader_hears_only_its_peer_and_an_empty_socket_is_no_error():
     assert list(reader.read()) == []
 
 
-@pytest.mark.skipif(not os.uname().sysname == "Linux", reason="SO_TIMESTAMPNS is Linux's")
+@pytest.mark.skipif(os.uname().sysname != "Linux", reason="SO_TIMESTAMPNS is Linux's")
 def test_a_stamped_reader_knows_when_a_datagram_came_however_late_it_reads():
     import time
 

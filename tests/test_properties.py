@@ -60,7 +60,7 @@ def test_p2_mtc_error_shrinks_with_a_stiffer_k_and_stays_bounded():
 
 def test_p2_the_literal_eq57_is_unstable_in_the_loop():
     config = preset("paper-asp-gravity", "run.duration_s=5.0", "slave.mtc.law='paper-eq57'")
-    m, s = trajectories(simulate(config))
+    _m, s = trajectories(simulate(config))
     e = np.abs(s["theta_act"] - s["theta_model"])
     assert e[-1] > 10.0 and e[-1] > 100 * e[1000]
 
@@ -132,6 +132,7 @@ def test_other_seeds_other_fates_same_trajectory_under_p1():
     assert np.array_equal(theta[0], theta[1])
 
 
+@pytest.mark.realtime
 def test_replaying_a_recorded_run_reproduces_it(tmp_path):
     from telemu.config import load_config
 

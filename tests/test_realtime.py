@@ -22,8 +22,10 @@ from rich.cells import cell_len
 
 from telemu.common.recording import read_columns
 from telemu.config import load_config
-from tests.harness import check_netem_records
 from telemu.master.ideal import ideal_trajectory
+from tests.harness import check_netem_records
+
+pytestmark = pytest.mark.realtime  # every test here starts real processes
 
 DURATION_S = 6.0
 
@@ -103,9 +105,9 @@ def test_replay_reproduces_the_real_time_run(p1_run, tmp_path):
 
 def test_headless_prints_plain_lines_and_a_summary(p1_run):
     _, stdout = p1_run
-    lines = [l for l in stdout.splitlines() if l.startswith("t=")]
+    lines = [line for line in stdout.splitlines() if line.startswith("t=")]
     assert len(lines) >= DURATION_S - 1
-    assert any("master=RUNNING slave=RUNNING" in l for l in lines)
+    assert any("master=RUNNING slave=RUNNING" in line for line in lines)
     assert "transparency" in stdout and "run directory" in stdout
 
 
@@ -126,7 +128,7 @@ def test_the_files_say_what_ran(p1_run):
 def test_dashboard_frame_fits_80x24_with_every_panel_and_live_numbers(p1_run):
     run, _ = p1_run
     frame = (run / "dashboard.txt").read_text().rstrip("\n").splitlines()
-    assert len(frame) <= 24 and max(cell_len(l) for l in frame) <= 80
+    assert len(frame) <= 24 and max(cell_len(line) for line in frame) <= 80
     text = "\n".join(frame)
     ports = json.loads((run / "processes.json").read_text())["ports"]
     for needed in ("processes", "angles (rad), one scale", "errors (rad), drive", "network",
@@ -136,13 +138,13 @@ def test_dashboard_frame_fits_80x24_with_every_panel_and_live_numbers(p1_run):
                    "m→s", "s→m", "loss %", "dup", "reord %", "ms now/min/mean/max", "occ",
                    "under", "late", f"ctl 127.0.0.1:{ports['netem_control']}"):
         assert needed in text, needed
-    master_row = next(l for l in frame if l.startswith("│ master"))
+    master_row = next(line for line in frame if line.startswith("│ master"))
     assert master_row.split()[2] in ("compiled", "Python")  # the loop it said it runs
     rate = float(master_row.split()[3])
     assert 500 < rate < 1500  # a live tick rate (1 kHz), not a placeholder
-    assert "—" not in next(l for l in frame if "│ m→s" in l)
+    assert "—" not in next(line for line in frame if "│ m→s" in line)
     # The live transparency error under P1: the paired samples agree to rounding.
-    transparency = next(l for l in frame if "transp." in l).split("transp.")[1].split()
+    transparency = next(line for line in frame if "transp." in line).split("transp.")[1].split()
     assert abs(float(transparency[0])) < 1e-9 and float(transparency[1]) < 1e-9
 
 
@@ -162,7 +164,7 @@ def test_a_signal_ends_the_run_with_complete_files(tmp_path, sig):
     proc = launch(run, "paper-smo-gravity", "--duration", "60")
     _wait_for_ticks(run, "slave", 1500)
     proc.send_signal(sig)
-    stdout, stderr = proc.communicate(timeout=30)
+    _stdout, stderr = proc.communicate(timeout=30)
     assert proc.returncode == 128 + sig, stderr  # 130 for Ctrl-C, as shells report it
     summary = json.loads((run / "summary.json").read_text())
     assert summary["stopped_by"] == signal.Signals(sig).name
@@ -230,7 +232,7 @@ class Terminal:
         subprocess.run(["tmux", "new-session", "-d", "-s", self.session, "-x", "80", "-y", "24",
                         f"cd {os.getcwd()} && {command}; sleep 30"], check=True)
 
-    def __enter__(self) -> "Terminal":
+    def __enter__(self) -> Terminal:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -264,7 +266,7 @@ def test_the_dashboard_in_an_80x24_terminal_and_its_warning_when_the_control_pat
         _wait_for_ticks(run, "slave", 3000)
         screen = terminal.wait_for("healthy")
         lines = screen.rstrip("\n").splitlines()
-        assert len(lines) <= 24 and max(cell_len(l) for l in lines) <= 80
+        assert len(lines) <= 24 and max(cell_len(line) for line in lines) <= 80
         ports = json.loads((run / "processes.json").read_text())["ports"]
         for needed in ("processes", "angles (rad), one scale", "errors (rad), drive", "RUNNING",
                        "m→s", "L_c 400 ms", "transp.", "loss %", f"ctl 127.0.0.1:{ports['netem_control']}"):
@@ -275,7 +277,7 @@ def test_the_dashboard_in_an_80x24_terminal_and_its_warning_when_the_control_pat
         terminal.wait_for("⚠ slave SAFE_HOLD")
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline:  # once a whole second has passed since the cut
-            words = next(l for l in terminal.screen().splitlines() if "│ m→s" in l).split()
+            words = next(line for line in terminal.screen().splitlines() if "│ m→s" in line).split()
             loss = words[words.index("m→s") + 2]
             if loss.startswith("100/"):
                 break
@@ -322,7 +324,7 @@ def test_killing_netem_mid_run_puts_the_slave_in_safe_hold_and_both_keep_ticking
     _wait_for_ticks(run, "slave", 1500)
     netem = json.loads((run / "processes.json").read_text())["netem"]
     os.kill(netem, signal.SIGKILL)
-    stdout, stderr = proc.communicate(timeout=60)
+    _stdout, _stderr = proc.communicate(timeout=60)
     m, s = columns(run)
     # Both ran to the end of the duration, and ended cleanly.
     assert len(s["k"]) == len(m["k"]) == 5000

@@ -6,8 +6,16 @@ import numpy as np
 import pytest
 
 from telemu.common.schema import ConfigError, build
-from telemu.master.references import (Chirp, CsvReference, RecordedReference, Reference, Sine, StepSequence,
-                             Trapezoid, Waypoints)
+from telemu.master.references import (
+    Chirp,
+    CsvReference,
+    RecordedReference,
+    Reference,
+    Sine,
+    StepSequence,
+    Trapezoid,
+    Waypoints,
+)
 
 
 def test_step_sequence():

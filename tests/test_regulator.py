@@ -122,7 +122,7 @@ def test_samples_arriving_after_their_playout_are_counted_late_once():
     arrivals = constant_delay(1200, 100, lost=held)
     for seq in held:
         arrivals.setdefault(seq + L + 40, []).append(seq)
-    reg, played = run(arrivals, 1200)
+    reg, _played = run(arrivals, 1200)
     assert reg.stats.underruns == 1  # only sample 500 had no later carrier in time
     assert reg.stats.late == 1
 
@@ -164,7 +164,7 @@ def test_threshold_mode_starts_once_the_buffer_spans_L_then_plays_one_per_tick()
 
 def test_threshold_mode_takes_the_oldest_samples_even_when_they_arrive_last():
     # The first packets overtake the very first ones: 40..60 arrive before 0..20.
-    arrivals = {100 + i: [seq] for i, seq in enumerate(list(range(40, 61)) + list(range(0, 40)))}
+    arrivals = {100 + i: [seq] for i, seq in enumerate(list(range(40, 61)) + list(range(40)))}
     for seq in range(61, 400):
         arrivals.setdefault(seq + 100, []).append(seq)
     reg, played = run(arrivals, 599, delay=100, mode="threshold")  # the sender stops at 399

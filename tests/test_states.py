@@ -2,8 +2,15 @@
 
 import pytest
 
-from telemu.common.states import (MASTER_TRANSITIONS, SLAVE_TRANSITIONS, Event, IllegalTransition, State,
-                           StateMachine, Watchdog)
+from telemu.common.states import (
+    MASTER_TRANSITIONS,
+    SLAVE_TRANSITIONS,
+    Event,
+    IllegalTransition,
+    State,
+    StateMachine,
+    Watchdog,
+)
 
 
 @pytest.mark.parametrize("table", [SLAVE_TRANSITIONS, MASTER_TRANSITIONS])

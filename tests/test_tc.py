@@ -19,7 +19,7 @@ from telemu.netem import dist_tables
 from telemu.netem.config import LinkConfig
 from telemu.netem.control import ControlEndpoint
 from telemu.netem.link import Link, Outcome
-from telemu.netem.tc import format_line, parse_line
+from telemu.netem.tc import format_line
 from telemu.netem.tc_models import TcDelay, TcGemodelLoss, TcStateLoss
 from telemu.netem.tc_random import NETEM_DIST_SCALE, CRandom, tabledist
 from tests.conftest import preset
@@ -227,7 +227,7 @@ def test_a_table_file_is_read_safely():
     with pytest.raises(ConfigError, match="not an integer") as e:
         link_of("delay 50ms 5ms distribution /etc/passwd")
     assert "root" not in str(e.value)  # never echoed
-    with pytest.raises(ConfigError, match="no table nothere.dist"):
+    with pytest.raises(ConfigError, match=r"no table nothere\.dist"):
         link_of("delay 50ms 5ms distribution nothere")
 
 
@@ -411,12 +411,14 @@ def test_slots_let_packets_out_in_bursts_of_their_allowance():
 
 # -- end to end ------------------------------------------------------------------------------------
 
+@pytest.mark.realtime
 def test_a_real_time_run_given_only_tc_lines_runs_and_replays_exactly(tmp_path):
     run = tmp_path / "run"
     lines = {"master_to_slave": "delay 150ms 50ms 25% distribution paretonormal loss 0.3% 25% duplicate 1%",
              "slave_to_master": "delay 200ms 20ms distribution normal loss gemodel 1% 30% 70% 0.1% reorder 5% gap 3"}
     sets = [a for d, line in lines.items() for a in ("--set", f'netem.{d}.tc="{line}"')]
-    done = subprocess.run([sys.executable, "-m", "telemu.cli", "run", "paper-asp-noload", "--headless", "--set", "run.late_tick_limit=1.0",
+    done = subprocess.run([sys.executable, "-m", "telemu.cli", "run", "paper-asp-noload", "--headless",
+                           "--set", "run.late_tick_limit=1.0",
                            "--duration", "5", "--out", str(run), "--set", "regulator.control_delay_ms=400",
                            *sets], capture_output=True, text=True, timeout=90)
     assert done.returncode == 0, done.stderr + done.stdout

@@ -47,7 +47,8 @@ def test_with_a_key_only_sealed_messages_count():
     assert decode(packed(message, key), key) == message
 
 
-values = st.none() | st.booleans() | st.integers(-2**63, 2**64 - 1) | st.floats() | st.text(max_size=10) | st.binary(max_size=10)
+values = (st.none() | st.booleans() | st.integers(-2**63, 2**64 - 1) | st.floats() | st.text(max_size=10)
+          | st.binary(max_size=10))
 
 
 @settings(max_examples=500, deadline=None)

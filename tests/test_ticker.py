@@ -49,7 +49,7 @@ async def test_never_returns_before_the_deadline_and_serves_datagrams_meanwhile(
     thread.join()
     assert len(got) == len(sent_at) == 10
     # Handed over by the wait itself, promptly (a loose sanity bound, not a figure).
-    assert all(0 <= g[0] - s < 5_000_000 for g, s in zip(got, sent_at))
+    assert all(0 <= g[0] - s < 5_000_000 for g, s in zip(got, sent_at, strict=True))
     assert sorted(lateness)[len(lateness) // 2] < 1_000_000  # p50 well under a tick
     rx.close()
     tx.close()

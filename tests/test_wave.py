@@ -17,13 +17,13 @@ import math
 import numpy as np
 import pytest
 
+from telemu.batch import run_one
 from telemu.common.plant import ArmParams, LinearModel
 from telemu.common.schema import ConfigError
 from telemu.common.wave import WaveConfig, wave_bound
+from telemu.config import PlantConfig
 from telemu.master.controllers import WaveVariables
 from telemu.slave.wave import WavePort
-from telemu.batch import run_one
-from telemu.config import PlantConfig
 from telemu.virtual_driver import simulate
 from tests.conftest import preset
 
@@ -83,7 +83,7 @@ def _rest_errors(config) -> np.ndarray:
     r_then = np.concatenate([np.full(L, r[0]), r[:-L]])
     changes = np.nonzero(np.diff(r_then) != 0)[0]
     starts, ends = np.r_[0, changes + 1], np.r_[changes, len(r) - 1]
-    return np.array([theta[e] - r_then[e] for s, e in zip(starts, ends) if e - s >= 1500])
+    return np.array([theta[e] - r_then[e] for s, e in zip(starts, ends, strict=True) if e - s >= 1500])
 
 
 BURSTS = [f"netem.{d}.loss={{kind='gilbert_elliott', p=0.002, r=0.02, h=0.0, k=1.0}}"
