@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 import msgpack
 
 from telemu.common import auth
+from telemu.common.config_files import DEFAULT_PRESET
 from telemu.common.readiness import PREPARING, READY_MARGIN_NS, check_ahead, wait_for_go
 
 if TYPE_CHECKING:  # asyncio and the ticker load only in a process that runs a loop
@@ -223,7 +224,7 @@ def default_epoch(clock: Callable[[], int]) -> int:
 def add_common_arguments(p: argparse.ArgumentParser, runs_until: str) -> None:
     """The options every process takes, besides its addresses."""
     p.add_argument("--config", default=None, metavar="CONFIG",
-                   help="a TOML file or preset name (default: paper-asp-noload)")
+                   help=f"a TOML file or preset name (default: {DEFAULT_PRESET})")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="override a config value, e.g. --set run.tick_ms=2; repeatable")
     p.add_argument("--key-file", type=Path, default=None, metavar="PATH",

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import signal
 import sys
 from pathlib import Path
 
-from telemu.common.config_files import blame_flag, overrides_from
+from telemu.common.config_files import DEFAULT_PRESET, blame_flag, overrides_from
 from telemu.common.process import StartupError
 from telemu.common.recording import BadRunFile, NotARunDirectory
 from telemu.common.schema import ConfigError
@@ -26,7 +25,7 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("config", nargs="?", default=None, metavar="CONFIG",
                    help="a TOML file or a preset: " + ", ".join(preset_names())
-                        + " (default: paper-asp-noload)")
+                        + f" (default: {DEFAULT_PRESET})")
     p.add_argument("--duration", type=float, metavar="S", help="run for S seconds (default: the config's)")
     p.add_argument("--seed", type=int, metavar="N",
                    help="the run seed; netem's per-direction seeds derive from it (default: the config's)")
@@ -84,7 +83,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         return EXIT_OK if not replayed.mismatch_count else EXIT_FAILED
     config = load_config(args.config, overrides_from(args))
     engine, note = rundir.engine_for(config, args.engine)
-    out = args.out or rundir.default_out(str(args.config or "paper-asp-noload"), "sim")
+    out = args.out or rundir.default_out(str(args.config or DEFAULT_PRESET), "sim")
     rundir.prepare(out, args.force)
     (_, summary), elapsed = _timed(rundir.simulate_into, out, config, engine=engine)
     print_summary(summary, title=f"telemu sim: {config.master.configuration}, "
@@ -107,7 +106,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         secret = auth.read_key(args.key_file)
     except ValueError as e:
         raise StartupError("--key-file", str(e)) from None
-    out = args.out or rundir.default_out(str(args.config or "paper-asp-noload"), "run")
+    out = args.out or rundir.default_out(str(args.config or DEFAULT_PRESET), "run")
     made = not out.exists()
     rundir.prepare(out, args.force)
     before = set(os.listdir(out))
@@ -165,47 +164,22 @@ def cmd_ctl(args: argparse.Namespace) -> int:
 
 def cmd_design(args: argparse.Namespace) -> int:
     """`telemu design`: each loop's margins, exact delay; eq. 11's M gains; the Nyquist figure."""
-    from telemu import design
+    from telemu import design, design_view
     from telemu.config import load_config
     from telemu.report import StdoutConsole
 
     if not 1.0 < args.ns <= 10.0:
         raise StartupError("--ns", "must be in (1, 10]")
     config = load_config(args.config, overrides_from(args))
+    report = design.report(config, args.config or DEFAULT_PRESET, args.ns)
     console = StdoutConsole()
-    loops = design.loops(config)
-    console.print(f"telemu design: {args.config or 'paper-asp-noload'} (T = {config.T * 1e3:g} ms, "
-                  f"round trip {config.round_trip_ticks} ticks)\n")
-    console.print(f"{'loop':12s}{'GM':>7s}{'at rad/s':>9s}{'PM deg':>7s}{'at rad/s':>9s}{'DM s':>7s}"
-                  f"{'peak|S|':>8s}{'max|pole|':>10s}  verdict", highlight=False)
-    for m in loops:
-        verdict = "stable" if m.stable else "[bold red]UNSTABLE[/]"
-        console.print(f"{m.name:12s}{m.gain_margin:7.3g}{m.phase_crossover_rad_s:9.3g}{m.phase_margin_deg:7.3g}"
-                      f"{m.gain_crossover_rad_s:9.3g}{m.delay_margin_s:7.2g}{m.peak_sensitivity:8.3g}"
-                      f"{m.max_pole:10.6f}  {verdict}", highlight=False)
-    console.print("  GM: the gain margin at the worst -180 deg crossing; PM: the phase margin at the gain "
-                  "crossover; DM: the extra delay the loop tolerates; verdict: from the closed loop's poles")
-    for m in loops:
-        console.print(f"  {m.name}: {m.what}")
-    unanalysed = {"wave": "wave variables are passive at any constant delay; their loop is not a linear "
-                          "one this analysis covers (docs/controllers.md)",
-                  "plugin": "a plugin's own loop is not analysed"}.get(config.master.configuration)
-    if unanalysed:
-        console.print(f"  not analysed: {unanalysed}")
-    kpm, kdm = design.eq11_gains(config.plant.params, config.round_trip_ticks * config.T, args.ns)
-    console.print(f"eq. 11 for N_s = {args.ns:g}, L = {config.round_trip_ticks * config.T:g} s: "
-                  f"kPM = {kpm:.4g}, kDM = {kdm:.4g}  (--set master.asp.kpm={kpm:.4g} --set master.asp.kdm={kdm:.4g})")
-    out = args.out or Path("runs") / f"design-{Path(args.config or 'paper-asp-noload').stem}"
+    design_view.show(console, report)
+    out = args.out or Path("runs") / f"design-{Path(args.config or DEFAULT_PRESET).stem}"
     out.mkdir(parents=True, exist_ok=True)
     design.nyquist(config, out / "nyquist.png", args.ns)
     console.print(f"Nyquist figure: {out / 'nyquist.png'}")
-    unstable = [m.name for m in loops if not m.stable]
-    for name in unstable:
-        m = next(m for m in loops if m.name == name)
-        console.print(f"[bold red]WARNING[/]: the {name} loop is unstable for this config's gains and delay "
-                      f"(largest closed-loop pole |z| = {m.max_pole:.6f}: it grows "
-                      f"{math.log(m.max_pole) / config.T:.3g} /s; |L| = {1 / m.gain_margin:.3g} at -180 deg)")
-    return 1 if unstable else 0
+    design_view.warn_unstable(console, report)
+    return 1 if report.unstable else 0
 
 
 def cmd_config(args: argparse.Namespace) -> int:
@@ -240,7 +214,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from telemu import experiment_report as report
     from telemu.report import StdoutConsole
 
-    configurations = args.configs if args.command == "compare" else [args.config or "paper-asp-noload"]
+    configurations = args.configs if args.command == "compare" else [args.config or DEFAULT_PRESET]
     if len(set(configurations)) != len(configurations) or (args.command == "compare" and len(configurations) < 2):
         raise StartupError("CONFIG", "compare needs two or more different configurations")
     axes = ex.parse_vary(args.vary)
@@ -363,7 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run every combination of the --vary values, for --seeds seeds "
                                    "each, in virtual time; write results.csv, results.md and figures.")
     p.add_argument("config", nargs="?", default=None, metavar="CONFIG",
-                   help="a TOML file or a preset (default: paper-asp-noload)")
+                   help=f"a TOML file or a preset (default: {DEFAULT_PRESET})")
     _add_experiment_args(p)
     p.set_defaults(func=cmd_sweep)
 
@@ -382,7 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "stability; the ASP's M gains by eq. 11; the Nyquist figure (fig. 4). "
                                    "Exit status 1 when a loop is unstable (docs/design-analysis.md).")
     p.add_argument("config", nargs="?", default=None, metavar="CONFIG",
-                   help="a TOML file or a preset (default: paper-asp-noload)")
+                   help=f"a TOML file or a preset (default: {DEFAULT_PRESET})")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="override a config value; repeatable")
     p.add_argument("--ns", type=float, default=1.5, metavar="N_S",
@@ -393,7 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("config", help="print a config as it resolves: every key, a tc line's keys too")
     p.add_argument("action", choices=("show",), help="show: print the resolved config as TOML")
     p.add_argument("config", nargs="?", default=None, metavar="CONFIG",
-                   help="a TOML file or a preset (default: paper-asp-noload)")
+                   help=f"a TOML file or a preset (default: {DEFAULT_PRESET})")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="override a config value, e.g. --set netem.master_to_slave.tc=\"delay 100ms 10ms\"")
     p.set_defaults(func=cmd_config)

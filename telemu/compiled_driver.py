@@ -242,9 +242,10 @@ def _reference(reference: Reference, n: int, T: float, kernel) -> np.ndarray:
 
 def warm_up() -> None:
     """Load (or compile) the kernel and its CSV writer now, with a run of 10 ms."""
+    from telemu.common.config_files import DEFAULT_PRESET
     from telemu.config import load_config
 
-    run = simulate(load_config("paper-asp-noload", ["run.duration_s=0.01"]))
+    run = simulate(load_config(DEFAULT_PRESET, ["run.duration_s=0.01"]))
     from telemu.compiled_csv import write_csv
 
     write_csv(Path(os.devnull), ("k",), run.csv_tables()["master"][:1])

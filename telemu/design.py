@@ -206,6 +206,40 @@ def loops(config: Config) -> list[Margins]:
     return [analyse(loop) for loop in out]
 
 
+NOT_ANALYSED = {
+    "wave": "wave variables are passive at any constant delay; their loop is not a linear one this "
+            "analysis covers (docs/controllers.md)",
+    "plugin": "a plugin's own loop is not analysed",
+}
+
+
+@dataclass
+class Report:
+    """What `telemu design` says of a config: every loop analysed, what is not, and eq. 11's M gains."""
+
+    name: str
+    """The config as the user named it."""
+    T: float
+    round_trip_ticks: int
+    ns: float
+    loops: list[Margins]
+    not_analysed: str
+    eq11: tuple[float, float]
+    """(kPM, kDM) of eq. 11 for N_s = ns at this round trip."""
+
+    @property
+    def unstable(self) -> list[Margins]:
+        return [m for m in self.loops if not m.stable]
+
+
+def report(config: Config, name: str, ns: float) -> Report:
+    """Analyse every loop of `config` (named `name`), and eq. 11's gains for N_s = ns."""
+    round_trip = config.round_trip_ticks
+    return Report(name, config.T, round_trip, ns, loops(config),
+                  NOT_ANALYSED.get(config.master.configuration, ""),
+                  eq11_gains(config.plant.params, round_trip * config.T, ns))
+
+
 def nyquist(config: Config, path, ns: float = 1.5) -> None:
     """The paper's figure 4: the loop around the delay (the ASP's M P e^-jwL, or the PID's C P e^-jwL)
     in the complex plane, with -1, the unit circle and the N_s circle of radius 1/N_s around -1;

@@ -1,0 +1,41 @@
+"""`telemu design` on a terminal: its report (telemu/design.py) as a table and notes, and nothing else."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from telemu.design import Report
+
+NOTE = ("  GM: the gain margin at the worst -180 deg crossing; PM: the phase margin at the gain crossover; "
+        "DM: the extra delay the loop tolerates; verdict: from the closed loop's poles")
+
+
+def show(console: Any, report: Report) -> None:
+    """Print `report`: the header, one row per loop, what each loop is, eq. 11, and a warning for
+    each unstable loop."""
+    console.print(f"telemu design: {report.name} (T = {report.T * 1e3:g} ms, "
+                  f"round trip {report.round_trip_ticks} ticks)\n")
+    console.print(f"{'loop':12s}{'GM':>7s}{'at rad/s':>9s}{'PM deg':>7s}{'at rad/s':>9s}{'DM s':>7s}"
+                  f"{'peak|S|':>8s}{'max|pole|':>10s}  verdict", highlight=False)
+    for m in report.loops:
+        verdict = "stable" if m.stable else "[bold red]UNSTABLE[/]"
+        console.print(f"{m.name:12s}{m.gain_margin:7.3g}{m.phase_crossover_rad_s:9.3g}{m.phase_margin_deg:7.3g}"
+                      f"{m.gain_crossover_rad_s:9.3g}{m.delay_margin_s:7.2g}{m.peak_sensitivity:8.3g}"
+                      f"{m.max_pole:10.6f}  {verdict}", highlight=False)
+    console.print(NOTE)
+    for m in report.loops:
+        console.print(f"  {m.name}: {m.what}")
+    if report.not_analysed:
+        console.print(f"  not analysed: {report.not_analysed}")
+    kpm, kdm = report.eq11
+    console.print(f"eq. 11 for N_s = {report.ns:g}, L = {report.round_trip_ticks * report.T:g} s: "
+                  f"kPM = {kpm:.4g}, kDM = {kdm:.4g}  (--set master.asp.kpm={kpm:.4g} --set master.asp.kdm={kdm:.4g})")
+
+
+def warn_unstable(console: Any, report: Report) -> None:
+    """One warning line for each unstable loop: its largest pole, its growth, |L| at -180 deg."""
+    for m in report.unstable:
+        console.print(f"[bold red]WARNING[/]: the {m.name} loop is unstable for this config's gains and delay "
+                      f"(largest closed-loop pole |z| = {m.max_pole:.6f}: it grows "
+                      f"{math.log(m.max_pole) / report.T:.3g} /s; |L| = {1 / m.gain_margin:.3g} at -180 deg)")
