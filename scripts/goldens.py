@@ -1,0 +1,92 @@
+"""Golden run directories: the digest of every file a preset's run writes, on each engine.
+
+    python scripts/goldens.py record FILE [--duration S] [--presets a,b]   write the digests
+    python scripts/goldens.py check FILE                                   rerun and compare
+
+`record` runs every preset (`telemu sim PRESET --engine E`) on each engine that
+can run it, for its own duration or --duration, and writes the SHA-256 of each
+file of its run directory; meta.json is compared without the fields that name
+the machine or the command line (argv, versions, platform). `check` reruns
+what FILE recorded and lists every file that differs. A change that must not
+change results (a speed-up, a refactoring) is checked against the digests
+recorded before it (docs/performance.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ENGINES = ("cores", "compiled")
+VOLATILE_META = ("argv", "numpy", "platform", "python", "telemu", "telemu_version")
+"""meta.json's fields that say where and how a run was made, not what it computed."""
+
+
+def digest(path: Path) -> str:
+    if path.name == "meta.json":
+        meta = json.loads(path.read_text())
+        for key in VOLATILE_META:
+            meta.pop(key, None)
+        data = json.dumps(meta, sort_keys=True).encode()
+    else:
+        data = path.read_bytes()
+    return hashlib.sha256(data).hexdigest()
+
+
+def run_digests(preset: str, engine: str, duration: float | None) -> dict[str, str] | str:
+    """{file: digest} of the preset's run on `engine`, or why that engine cannot run it."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "run"
+        args = [sys.executable, "-m", "telemu.cli", "sim", preset, "--engine", engine, "--out", str(out)]
+        if duration is not None:
+            args += ["--duration", str(duration)]
+        done = subprocess.run(args, capture_output=True, text=True)
+        if done.returncode != 0:
+            return f"exit {done.returncode}: {done.stderr.strip().splitlines()[-1:]}"
+        return {p.name: digest(p) for p in sorted(out.iterdir()) if p.is_file()}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("action", choices=("record", "check"))
+    p.add_argument("file", type=Path)
+    p.add_argument("--duration", type=float, default=None, help="every run this long (default: each preset's)")
+    p.add_argument("--presets", default=None, help="comma-separated (default: every preset)")
+    args = p.parse_args()
+    if args.action == "record":
+        from telemu.common.config_files import preset_names
+
+        presets = args.presets.split(",") if args.presets else preset_names()
+        goldens = {"duration_s": args.duration, "runs": {}}
+        for preset in presets:
+            for engine in ENGINES:
+                result = run_digests(preset, engine, args.duration)
+                goldens["runs"][f"{preset}/{engine}"] = result
+                print(f"{preset:28s} {engine:9s} {'ok' if isinstance(result, dict) else result}", flush=True)
+        args.file.write_text(json.dumps(goldens, indent=1, sort_keys=True) + "\n")
+        return 0
+    goldens = json.loads(args.file.read_text())
+    differ = 0
+    for name, want in goldens["runs"].items():
+        preset, engine = name.split("/")
+        got = run_digests(preset, engine, goldens["duration_s"])
+        if got == want:
+            print(f"{name:40s} identical", flush=True)
+            continue
+        differ += 1
+        if isinstance(want, str) or isinstance(got, str):
+            print(f"{name:40s} was {want!r}, now {got!r}", flush=True)
+            continue
+        changed = sorted(f for f in set(want) | set(got) if want.get(f) != got.get(f))
+        print(f"{name:40s} DIFFERS: {', '.join(changed)}", flush=True)
+    print(f"{differ} of {len(goldens['runs'])} differ")
+    return 1 if differ else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
