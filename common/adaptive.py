@@ -94,9 +94,10 @@ class AvailabilityWindow:
     suggest. A delay is clipped to `cap` ticks, so the histogram is bounded.
     """
 
-    __slots__ = ("_cap", "_counts", "_ring")
+    __slots__ = ("_cap", "_counts", "_ring", "_size")
 
     def __init__(self, size: int, cap: int):
+        self._size = size
         self._ring: deque[int] = deque(maxlen=size)
         self._counts = [0] * (cap + 1)
         self._cap = cap
@@ -107,7 +108,7 @@ class AvailabilityWindow:
     def add(self, ticks: int) -> None:
         d = min(max(ticks, 0), self._cap)
         ring = self._ring
-        if len(ring) == ring.maxlen:
+        if len(ring) == self._size:
             self._counts[ring[0]] -= 1
         ring.append(d)
         self._counts[d] += 1
@@ -116,7 +117,7 @@ class AvailabilityWindow:
         """The least d with at least a share q of the window at or below it; None while it is
         less than a quarter full (too few samples to say)."""
         n = len(self._ring)
-        if n < max(1, self._ring.maxlen // 4):
+        if n < max(1, self._size // 4):
             return None
         target = math.ceil(q * n)
         seen = 0

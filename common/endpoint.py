@@ -181,7 +181,7 @@ class Inbox:
         reg = self.regulator
         before = reg.stats.duplicate_packets
         reg.store(d.seq, d.samples, self.width, tick)
-        if d.schedule is not None:
+        if d.schedule is not None and self.schedule is not None:  # _schedule_valid: both or neither
             self.schedule.take(d.schedule, tick)
         self._last_accepted_ns = now_ns
         self.last_delay_ns = now_ns - d.send_time_ns

@@ -147,11 +147,11 @@ class DatagramReader:
             if not waiting(0):
                 return
             try:
+                ancillary: list[tuple[int, int, bytes]] = []
                 if stamped:
                     data, ancillary, _, addr = sock.recvmsg(MAX_DATAGRAM, 64)
                 else:
                     data, addr = sock.recvfrom(MAX_DATAGRAM)
-                    ancillary = ()
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
@@ -191,7 +191,7 @@ class Telemetry:
         self.dropped = 0
 
     def send(self, message: dict[str, Any]) -> None:
-        if self._sock is None:
+        if self._sock is None or self.address is None:
             return
         try:
             self._sock.sendto(auth.seal(self.key, msgpack.packb(message, use_bin_type=True)),
@@ -373,9 +373,9 @@ def go(started: Started, args: argparse.Namespace, name: str, loop: str) -> int:
     notes = apply(started.run.realtime_priority)
     for note in notes:
         say(name, note)
-    if args.wait_for_go:
-        telemetry = started.telemetry
-        t0, refused = wait_for_go(telemetry.socket(), telemetry.address, telemetry.send,
+    telemetry, starter = started.telemetry, started.telemetry.address
+    if args.wait_for_go and starter is not None and started.run_id is not None:  # start() checked both
+        t0, refused = wait_for_go(telemetry.socket(), starter, telemetry.send,
                                   telemetry.key, started.run_id, started.clock,
                                   round(started.ready_timeout_s * 1e9), name,
                                   {"pid": os.getpid(), "loop": loop, **({"note": "; ".join(notes)} if notes else {})})

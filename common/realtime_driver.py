@@ -18,10 +18,10 @@ import gc
 import secrets
 import socket
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 from telemu.common import recording as rec
 from telemu.common.compiled_batch import BATCH_TICKS, C_ARRIVALS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, SIDE
@@ -111,6 +111,8 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
     A string instead of a loop says why the Python loop runs.
     """
     name = core.name
+    # The compiled loop's methods run only while loop.compiled (LoopReport), which only a FastLoop sets.
+    compiled = cast(FastLoop, fast)
     shutdown = Shutdown(wire.parent_pid)
     shutdown.install(asyncio.get_running_loop())
     clock, t0, sock, peer, telemetry = wire.clock, wire.t0, wire.sock, wire.peer, wire.telemetry
@@ -151,7 +153,8 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
         rows.maybe_flush(now_s)
         arrivals.maybe_flush(now_s)
         telemetry.send({"p": name, "k": k, "t": now_s, "late_p99_us": lateness.recent_p99_us(),
-                        "overruns": lateness.overruns, **(fast if loop.compiled and not checked else core).telemetry()})
+                        "overruns": lateness.overruns,
+                        **(compiled if loop.compiled and not checked else core).telemetry()})
 
     def python_tick(k: int, late: int) -> None:
         """Tick k in Python, once it has waited and its datagrams are in."""
@@ -166,15 +169,15 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
 
     def take_records(start: int, reached: int) -> None:
         """Write the compiled loop's batch of ticks start..reached-1, as the core would have."""
-        arrivals.write_many(fast.arrival_records())
-        rows.write_many(fast.row_records(start, reached))
+        arrivals.write_many(compiled.arrival_records())
+        rows.write_many(compiled.row_records(start, reached))
         after_batch(start, reached)
 
     def hand_over(start: int, reached: int) -> bool:
         """run.loop = "checked": give the core the compiled loop's batch of ticks start..reached-1
         (and the datagrams read before tick `reached`); False if the core logged an arrival, wrote
         a row, sent a datagram or has telemetry other than the loop's."""
-        batch = fast.batch
+        batch = compiled.batch
         held = int(batch.counts[C_ARRIVALS])
         read = batch.arrival_meta[:held, :A_LENGTH + 1].tolist()  # the tick each came before, when, length
         received = batch.arrivals[0][:held].tobytes()
@@ -197,9 +200,10 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
             datagram, row = tick(k, now)
             same = same and datagram == sent[j * sent_width:j * sent_width + size]
             done.append(row + (late / 1e3,))
-        same = same and identical(arrived, fast.arrival_records()) and identical(done, fast.row_records(start, reached))
+        same = (same and identical(arrived, compiled.arrival_records())
+                and identical(done, compiled.row_records(start, reached)))
         if same and reached > start and (reached - 1 - telemetry_phase()) % every == 0:
-            same = fast.telemetry() == core.telemetry()
+            same = compiled.telemetry() == core.telemetry()
         if not same:
             loop.mismatches += 1  # one a batch: the loop ends with it
         arrivals.write_many(arrived)
@@ -214,7 +218,7 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
         nonlocal started_wall, started_cpu
         if started_wall is None:
             started_wall, started_cpu = time.monotonic(), time.process_time()
-        batch = fast.batch
+        batch = compiled.batch
         lateness.add_many(batch.tick_meta[:reached - start, 0].tolist())
         if reached > start:
             last = reached - 1
@@ -235,7 +239,7 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
                 to_telemetry = (telemetry_phase() - k) % every
                 k_end = min(n_ticks, k + min(batch_ticks, to_telemetry + 1))
                 start = k
-                k, why, late = fast.run(k, k_end, phase, late)
+                k, why, late = compiled.run(k, k_end, phase, late)
                 phase = 0
                 if not checked:
                     take_records(start, k)
@@ -272,14 +276,14 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
         side_counts: dict[str, int] = {}
         for side in wire.side:
             side_counts.update(side.stats())
-        if checked and loop.compiled and fast.stats() != core.stats():
+        if checked and loop.compiled and compiled.stats() != core.stats():
             loop.mismatches += 1
         stats = {
-            **(core if checked or not loop.started else fast).stats(), "name": name, "ticks": k, "rows": rows.rows,
+            **(core if checked or not loop.started else compiled).stats(), "name": name, "ticks": k, "rows": rows.rows,
             "stopped_by": "failure" if failure else shutdown.reason or "duration", "failure": failure,
             "epoch_ns": t0, "clock": wire.clock_name, "lateness_us": lateness.summary_us(),
             "overruns": lateness.overruns, "cpu_s": cpu, "wall_s": wall, **counts, **side_counts,
-            "loop": {**loop.stats(("compiled_ticks", fast.ticks if loop.started else 0), "fallback_tick"),
+            "loop": {**loop.stats(("compiled_ticks", compiled.ticks if loop.started else 0), "fallback_tick"),
                      "checked": checked},
             "refused_before_go": wire.refused_before_go,
         }
@@ -297,7 +301,7 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
     return EXIT_FAILED if failure else EXIT_OK
 
 
-def identical(ours: list[tuple], theirs: list[tuple]) -> bool:
+def identical(ours: Sequence[tuple], theirs: Sequence[tuple]) -> bool:
     """Equal records that a run file writes alike: 0 and 0.0 are equal, but not in a CSV."""
     return ours == theirs and all([type(v) is float for v in a] == [type(v) is float for v in b]
                                   for a, b in zip(ours, theirs, strict=True))
@@ -318,6 +322,8 @@ class FastLoop(Protocol):
     def telemetry(self) -> dict[str, Any]: ...
 
     def stats(self) -> dict[str, Any]: ...
+
+    def set_epoch(self, t0: int) -> None: ...
 
 
 def endpoint_arguments(prog: str, description: str) -> argparse.ArgumentParser:

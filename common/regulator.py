@@ -29,6 +29,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 from telemu.common.adaptive import AvailabilityWindow, Playhead
 
@@ -67,7 +68,8 @@ class RegulatorStats:
 class Playout:
     """What one playout tick produced."""
 
-    value: float | tuple[float, ...]
+    value: Any
+    """A float (a control sample), or a tuple (a feedback sample's components)."""
     seq: int
     """Sequence played, or -1 if the value is held (underrun or not started)."""
     underrun: bool
@@ -112,9 +114,13 @@ class DelayRegulator:
         self._known = -1
         self._packet_seen = [EMPTY] * n
         self._held = self.initial
-        # The next sample to play. In threshold mode it is None until playout starts.
-        self._next: int | None = None if self.mode == "threshold" else 0
-        self._lowest_seen: int | None = None
+        self._next = 0
+        """The next sample to play, once playout has started."""
+        self._started = self.mode != "threshold"
+        """Threshold mode starts once the buffer spans L samples; the others at once."""
+        self._lowest_seen = 0
+        self._lowest_set = False
+        """Threshold mode, before it starts: whether a packet has set `_lowest_seen` yet."""
         self._newest = -1
         """The newest sequence stored (latest mode plays it)."""
         self.stats.occupancy = 0
@@ -136,12 +142,11 @@ class DelayRegulator:
         st.packets += 1
         count = len(flat) // width
         oldest = max(seq - count + 1, 0)
-        nxt = self._next
-        if nxt is None and (self._lowest_seen is None or oldest < self._lowest_seen):
+        if not self._started and (not self._lowest_set or oldest < self._lowest_seen):
             # Not started yet and an older packet came in: the window now begins lower.
-            self._lowest_seen = oldest
+            self._lowest_seen, self._lowest_set = oldest, True
             self._known = min(self._known, oldest - 1)
-        floor = nxt if nxt is not None else self._lowest_seen
+        floor = self._next if self._started else self._lowest_seen
         if seq >= floor:
             self._own_arrived[slot] = seq
         else:
@@ -162,7 +167,7 @@ class DelayRegulator:
             if cell_seq[c] != s:
                 cell_seq[c] = s
                 i = seq - s
-                cell_value[c] = flat[i] if width == 1 else flat[i * width:(i + 1) * width]
+                cell_value[c] = flat[i] if width == 1 else tuple(flat[i * width:(i + 1) * width])
                 st.stored += 1
                 st.occupancy += 1
                 if window is not None:
@@ -217,15 +222,16 @@ class DelayRegulator:
         if self.mode == "latest":
             return self._play_latest()
         if self.playhead is not None:
-            return self._play_scheduled(tick)
-        nxt = self._next
-        if nxt is None:
+            return self._play_scheduled(tick, self.playhead)
+        if not self._started:
             # Threshold mode: start once the buffer spans L samples.
             low = self._lowest_seen
-            if low is None or self._known - low + 1 < self.delay_ticks:
+            if not self._lowest_set or self._known - low + 1 < self.delay_ticks:
                 return Playout(self._held, -1, False)
             nxt = self._next = low
+            self._started = True
         else:
+            nxt = self._next
             due = tick - self.delay_ticks if self.mode == "fixed" else nxt
             if due < 0:
                 # Before the sender's first tick: its initial state, not an underrun.
@@ -233,11 +239,11 @@ class DelayRegulator:
             nxt = due
         return self._play_due(nxt)
 
-    def _play_scheduled(self, tick: int) -> Playout:
+    def _play_scheduled(self, tick: int, playhead: Playhead) -> Playout:
         """Adaptive mode: the playhead's sample; the ones a lowered L jumps over are dropped."""
         before = self.delay_ticks
-        due = self.playhead.due(tick)
-        self.delay_ticks = self.playhead.delay
+        due = playhead.due(tick)
+        self.delay_ticks = playhead.delay
         st = self.stats
         if due is None:
             self.held_for_switch += 1

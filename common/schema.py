@@ -59,7 +59,7 @@ class Tagged:
         if "registry" not in cls.__dict__ and "kind" in cls.__dict__:
             for base in cls.__mro__[1:]:
                 if "registry" in base.__dict__:
-                    base.registry[cls.kind] = cls
+                    base.__dict__["registry"][cls.kind] = cls
                     break
 
 
@@ -102,7 +102,7 @@ def build(cls: type, table: Any, key: str) -> Any:
 
 def to_table(obj: Any) -> Any:
     """The inverse of `build`: plain dicts and lists ready for TOML or JSON."""
-    if dataclasses.is_dataclass(obj):
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         out: dict[str, Any] = {}
         if isinstance(obj, Tagged):
             out["kind"] = obj.kind
@@ -174,7 +174,7 @@ def _convert(tp: Any, value: Any, key: str) -> Any:
         if not isinstance(value, str):
             raise ConfigError(key, f"expected a string, got {_show(value)}")
         return value
-    if dataclasses.is_dataclass(tp) or (isinstance(tp, type) and issubclass(tp, Tagged)):
+    if isinstance(tp, type) and (dataclasses.is_dataclass(tp) or issubclass(tp, Tagged)):
         return build(tp, value, key)
     raise TypeError(f"schema has an unsupported type {tp!r} at {key}")
 

@@ -77,8 +77,9 @@ class DeadlineWaiter:
             if remaining <= spin:
                 break
             readable, _, _ = select.select(sockets, (), (), (remaining - spin) / 1e9)
-            for sock in readable:
-                on_readable(sock)
+            if on_readable is not None:
+                for sock in readable:
+                    on_readable(sock)
         while clock() < deadline_ns:
             pass
         return clock() - deadline_ns

@@ -78,7 +78,10 @@ class ScheduleLeader:
         adaptive = timing.regulator.tuning
         self.policy = AdaptivePolicy(adaptive, timing.tick_ms, timing.control_ticks, timing.feedback_ticks)
         self.quantile = adaptive.quantile
+        if regulator.window is None or regulator.playhead is None:
+            raise ValueError("the schedule leader needs an adaptive regulator (its window and playhead)")
         self.regulator = regulator
+        self.window, self.playhead = regulator.window, regulator.playhead
         self.delayed = delayed
         self.current = (timing.control_ticks, timing.feedback_ticks)
         self.announced = (NONE, *self.current)
@@ -107,14 +110,14 @@ class ScheduleLeader:
         """Decide at tick k; a new switch only once the last one is acknowledged."""
         if k % self.policy.every or (self.announced[0] != NONE and self.acknowledged < self.announced[0]):
             return
-        own = self.regulator.window.quantile(self.quantile)
+        own = self.window.quantile(self.quantile)
         decision = self.policy.decide(k, (self.slave_need, own), self.current)
         if decision is None:
             return
         at, control, feedback = decision
         self.announced = decision
         self.current = (control, feedback)
-        self.regulator.playhead.schedule(at, feedback)
+        self.playhead.schedule(at, feedback)
         if self.delayed is not None:
             self.delayed.playhead.schedule(at, control)
         if len(self.decided) < 1000:

@@ -17,6 +17,7 @@ import contextlib
 import contextvars
 import functools
 import math
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -165,7 +166,7 @@ GRANULARITY = 50_000
 DISTSIZE = DOMAIN * GRANULARITY * 2
 
 
-def make_table(values: np.ndarray) -> np.ndarray:
+def make_table(values: Sequence[float] | np.ndarray) -> np.ndarray:
     """The 4096-entry table of measured `values` (any unit): normalised by their mean and
     standard deviation, binned, accumulated and inverted, then gaps filled linearly."""
     x = np.asarray(values, dtype=float)

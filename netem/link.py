@@ -15,8 +15,9 @@ import dataclasses
 import enum
 import heapq
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -82,7 +83,7 @@ class Fate(NamedTuple):
     """One packet's fate; the columns of netem.csv (docs/recording.md)."""
 
     direction: str
-    index: int
+    index: int  # type: ignore[assignment]  # netem.csv's column is "index"; tuple.index goes unused
     """netem's own count of packets in this direction, from 0."""
     seq: int
     """The packet's sequence id, read from its header (-1 if too short)."""
@@ -100,9 +101,9 @@ class LinkState(NamedTuple):
 
     config: LinkConfig
     """The config this state was reached under."""
-    rng: dict
+    rng: Mapping[str, Any]
     """The generator's state (`bit_generator.state`)."""
-    count: int
+    packets: int
     order: int
     last_scheduled: int
     newest_released: int
@@ -308,7 +309,7 @@ class Link:
         now = self.config
         self.config, self._tc = state.config, None
         self.rng.bit_generator.state = state.rng
-        self._count, self._order, self._last_scheduled = state.count, state.order, state.last_scheduled
+        self._count, self._order, self._last_scheduled = state.packets, state.order, state.last_scheduled
         self._newest_released, self._bottleneck_free_ns = state.newest_released, state.bottleneck_free_ns
         self._bottleneck = deque(state.bottleneck)
         self._queue = list(state.queue)

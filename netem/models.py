@@ -28,10 +28,8 @@ MAX_DELAY_S = MAX_DELAY_MS / 1000.0
 MAX_DELAY_NS = round(MAX_DELAY_MS * 1e6)
 
 
-class DelayProcess:
-    def sample(self, rng: np.random.Generator) -> float:
-        """One packet's delay, s."""
-        raise NotImplementedError
+class Memory:
+    """What a model's process remembers between packets (none, by default)."""
 
     def remembered(self) -> int:
         """What the process remembers between packets, as one int, as the compiled path keeps
@@ -42,6 +40,12 @@ class DelayProcess:
         """Carry on from `remembered` (netem's compiled loop handing a link over, netem/link.py)."""
         if remembered != 0:
             raise ValueError(f"{type(self).__name__} remembers nothing, not {remembered}")
+
+
+class DelayProcess(Memory):
+    def sample(self, rng: np.random.Generator) -> float:
+        """One packet's delay, s."""
+        raise NotImplementedError
 
 
 class DelayModel(Tagged):
@@ -179,12 +183,9 @@ class _TraceProcess(DelayProcess):
         self._next = remembered % len(self._values)
 
 
-class LossProcess:
+class LossProcess(Memory):
     def lost(self, rng: np.random.Generator) -> bool:
         raise NotImplementedError
-
-    remembered = DelayProcess.remembered
-    restore = DelayProcess.restore
 
 
 class LossModel(Tagged):

@@ -38,9 +38,10 @@ class NetemPair:
 
     def release_due(self, now_ns: int) -> list[tuple[str, bytes]]:
         """Every datagram due by now_ns, as (receiver, datagram), in release order per direction."""
-        out = []
+        out: list[tuple[str, bytes]] = []
         for d, link in self.links.items():
-            if link.next_release_ns() is not None and link.next_release_ns() <= now_ns:
+            due = link.next_release_ns()
+            if due is not None and due <= now_ns:
                 receiver = RECEIVER[d]
                 out.extend((receiver, data) for data in link.release_due(now_ns))
         return out

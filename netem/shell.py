@@ -124,6 +124,7 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
     # wake-up latency already keeps its p50 well under the floor's (docs/performance.md).
     waiter = DeadlineWaiter(clock, spin_ns=0)
     started_wall = started_cpu = None
+    next_telemetry = clock()
     failure = ""
     readers = {wires.master_side: ("master", DatagramReader(wires.master_side, wires.master, counts, stamped=True)),
                wires.slave_side: ("slave", DatagramReader(wires.slave_side, wires.slave, counts, stamped=True))}
@@ -219,7 +220,6 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
         fast.clear()
         return same
 
-    next_telemetry = clock()
     watch = Watch()
     plan()
     checked = loop_mode == "checked"
@@ -246,7 +246,8 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
                     configs = [link.config for link in pair.links.values()]
                     if not checked:
                         fast.share_stats(pair)  # what `telemu ctl stats` reads
-                    serve_control(wires.control)
+                    if wires.control is not None:  # SIDE: the control socket is readable
+                        serve_control(wires.control)
                     plan()
                     if [link.config for link in pair.links.values()] != configs:
                         if not checked:

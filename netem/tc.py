@@ -23,7 +23,7 @@ from telemu.common.schema import ConfigError
 TC_DEFAULT_LIMIT = 1000
 """tc-netem's default queue limit, in packets (also telemu's queue_limit default)."""
 MAX_LINE = 4096
-TIME_UNITS = {"s": 1000, "sec": 1000, "secs": 1000, "ms": 1, "msec": 1, "msecs": 1,
+TIME_UNITS: dict[str, int | Decimal] = {"s": 1000, "sec": 1000, "secs": 1000, "ms": 1, "msec": 1, "msecs": 1,
               "us": Decimal("0.001"), "usec": Decimal("0.001"), "usecs": Decimal("0.001"),
               "ns": Decimal("0.000001"), "nsec": Decimal("0.000001"), "nsecs": Decimal("0.000001")}
 """Milliseconds per unit; tc reads a bare number as µs."""

@@ -148,7 +148,8 @@ class Slots:
         has passed unused, and the next is drawn from the packet's time."""
         if self.next_ns is None or self.next_ns < due_ns:
             self.open_after(due_ns, rng)
-        return max(due_ns, self.next_ns)
+        opens = self.next_ns if self.next_ns is not None else due_ns  # open_after set it
+        return max(due_ns, opens)
 
     def sent(self, size: int, now_ns: int, rng) -> None:
         self.packets_left -= 1

@@ -106,7 +106,9 @@ def corruption_table() -> np.ndarray:
                 table[r, count, bit] = STATUSES.index(result.reason.value)
             flipped = bytearray(standin)
             flipped[len(standin) - 1] ^= 1
-            table[r, 0, 0] = STATUSES.index(codec.decode(bytes(flipped)).reason.value)
+            bad_crc = codec.decode(bytes(flipped))
+            assert isinstance(bad_crc, Rejection)
+            table[r, 0, 0] = STATUSES.index(bad_crc.reason.value)
     return table
 
 

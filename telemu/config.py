@@ -40,7 +40,7 @@ class Config:
         waves = self.master.configuration == "wave"
         require(waves == (self.slave.wave is not None), "slave.wave",
                 "must be set exactly when master.configuration = 'wave' (the slave must be a wave port)")
-        require(not waves or self.slave.wave.b == self.master.wave_gains.b, "slave.wave.b",
+        require(self.slave.wave is None or self.slave.wave.b == self.master.wave_gains.b, "slave.wave.b",
                 "must equal master.wave.b: both ends of the channel use one wave impedance")
 
     @cached_property

@@ -15,7 +15,7 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeGuard
 
 from rich.console import Group
 from rich.panel import Panel
@@ -37,7 +37,7 @@ ANGLES = (("r", "r", "master"), ("r_delayed", "r(k−L_c)", "master"), ("theta_h
 DASH = "—"
 
 
-def finite(value: Any) -> bool:
+def finite(value: Any) -> TypeGuard[float]:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
@@ -136,7 +136,7 @@ class Board:
             if finite(other):
                 e = act - other
                 self.errors[name] = e
-                if k >= self.control_ticks + self.settle_ticks:
+                if isinstance(k, int) and k >= self.control_ticks + self.settle_ticks:
                     acc = self._squares[name]
                     acc[0] += e * e
                     acc[1] += 1
@@ -254,7 +254,7 @@ def render(board: Board, width: int = 80, now: float | None = None) -> Group:
     procs = Table(box=None, pad_edge=False, expand=True, show_edge=False)
     for col, just in (("process", "left"), ("loop", "left"), ("tick Hz", "right"), ("late p99 µs", "right"),
                       ("overruns 1 s/all", "right"), ("state", "left")):
-        procs.add_column(col, justify=just)
+        procs.add_column(col, justify="left" if just == "left" else "right")
     for name in ("master", "slave"):
         p = board.processes.get(name, {})
         state = p.get("state", "starting")

@@ -61,7 +61,7 @@ class Scenario:
 
 def parse_vary(items: Sequence[str]) -> list[Axis]:
     """`--vary KEY=V1,V2,...` as axes; each value must parse as a --set value would."""
-    axes = []
+    axes: list[Axis] = []
     for item in items:
         key, _, values = item.partition("=")
         key = key.strip()
@@ -85,7 +85,7 @@ def plan(configurations: Sequence[str], axes: Sequence[Axis], seeds: int,
     total = len(configurations) * len(cells) * seeds
     if total > MAX_SCENARIOS:
         raise StartupError("--vary", f"{total} scenarios; at most {MAX_SCENARIOS}")
-    out = []
+    out: list[Scenario] = []
     for name in configurations:
         base = load_table(name, list(overrides))
         for cell in cells:
@@ -264,6 +264,7 @@ def trajectories(scenario: Scenario) -> dict[str, Any]:
     from telemu.virtual_driver import simulate
 
     config = scenario.config or build(Config, scenario.table, "")
+    run: Any
     if compiled_driver.supports(config) is None:
         run = compiled_driver.simulate(config)
         t, r, theta = run.columns("slave")["t"], run.columns("master")["r"], run.columns("slave")["theta_act"]

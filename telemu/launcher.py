@@ -157,7 +157,7 @@ class _TelemetryProtocol(asyncio.DatagramProtocol):
     def datagram_received(self, data: bytes, addr: Any) -> None:
         sender = self.sources.get(addr)
         message = decode_telemetry(data, self.key) if sender is not None else None
-        if message is None or message["p"] != sender:
+        if sender is None or message is None or message["p"] != sender:
             self.bad += 1
             return
         if "event" in message:
@@ -250,7 +250,8 @@ class Launch:
         self.outputs: dict[str, ChildOutput] = {}
         self.stop = asyncio.Event()
         self.stop_reason = "duration"
-        self.protocol: _TelemetryProtocol | None = None
+        self.protocol = _TelemetryProtocol(self.board, self.gate, {
+            ("127.0.0.1", self.sockets.port[f"telemetry_{n}"]): n for n in PROCESSES}, self.local_key)
         self._transport: Any = None
         self._processes: dict[str, Any] = {}
 
@@ -262,12 +263,9 @@ class Launch:
     async def listen(self) -> None:
         """The launcher's telemetry socket: it hears only the three sockets it hands down."""
         loop = asyncio.get_running_loop()
-        s = self.sockets
-        sources = {("127.0.0.1", s.port[f"telemetry_{n}"]): n for n in PROCESSES}
-        self._transport, self.protocol = await loop.create_datagram_endpoint(
-            lambda: _TelemetryProtocol(self.board, self.gate, sources, self.local_key),
-            local_addr=("127.0.0.1", 0))
-        self.board.control = s.at("netem_control")
+        self._transport, _ = await loop.create_datagram_endpoint(lambda: self.protocol,
+                                                                 local_addr=("127.0.0.1", 0))
+        self.board.control = self.sockets.at("netem_control")
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, self.request_stop, signal.Signals(sig).name)
 
@@ -282,8 +280,10 @@ class Launch:
             proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                     stdin=subprocess.DEVNULL, cwd=os.getcwd(), pass_fds=fds)
             self.procs[name] = proc
-            self.outputs[name] = ChildOutput(name, proc.stdout, self.run_dir / f"{name}.log")
-            loop.add_reader(proc.stdout.fileno(), self.outputs[name].read)
+            pipe = proc.stdout
+            assert pipe is not None  # stdout=PIPE
+            self.outputs[name] = ChildOutput(name, pipe, self.run_dir / f"{name}.log")
+            loop.add_reader(pipe.fileno(), self.outputs[name].read)
         self.sockets.close_children()
         self._processes = {
             "launcher": os.getpid(), **{n: p.pid for n, p in self.procs.items()},
@@ -355,7 +355,7 @@ class Launch:
         return [f"{name} exited with {p.returncode}; its last words:\n  " + "\n  ".join(self.outputs[name].tail)
                 for name, p in self.procs.items() if p.returncode != 0 and self.outputs[name].tail]
 
-    def summary(self, argv: list[str], epoch: int) -> dict[str, Any]:
+    def summary(self, argv: list[str]) -> dict[str, Any]:
         """summary.json, dashboard.txt and meta.json, written; the summary."""
         exit_codes = {n: p.returncode for n, p in self.procs.items()}
         summary = realtime_summary(self.config, self.run_dir, exit_codes)
@@ -372,7 +372,7 @@ class Launch:
             rec.write_json(self.run_dir / rec.META_JSON, meta(
                 self.config, "realtime", stats.get("netem", {}).get("seeds", {}),
                 {n: stats.get(n, {}).get("session") for n in ("master", "slave")},
-                {"kind": "monotonic", "t0_ns": epoch, "run_id": self.run_id,
+                {"kind": "monotonic", "t0_ns": self.gate.epoch_ns, "run_id": self.run_id,
                  "ready_after_s": self.gate.ready_after_s(), "start_margin_s": START_MARGIN_NS / 1e9}, argv))
         except OSError as e:
             summary.setdefault("warnings", []).append(
@@ -466,7 +466,7 @@ async def launch(config: Config, run_dir: Path, headless: bool, argv: list[str],
         await run.end(started=epoch is not None)
     for words in run.last_words():
         print(f"telemu: {words}", file=sys.stderr)
-    return run.summary(argv, epoch)
+    return run.summary(argv)
 
 
 async def _wait_all(procs, timeout_s: float) -> None:

@@ -14,6 +14,7 @@ import socket
 import sys
 from contextlib import ExitStack
 from types import SimpleNamespace
+from typing import Any
 
 from rich.console import Console
 
@@ -45,10 +46,11 @@ def prepare(config: Config, keyed: bool, spinner: bool = False) -> str | None:
     endpoints = unsupported(b"key" if keyed else None, config.regulator.mode)  # netem runs compiled keyed too
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.bind(("127.0.0.1", 0))
-        io = {"sock": sock, "peer": ("127.0.0.1", 9), "side": None, "clock": "monotonic", "t0": 0,
-                  "period_ns": config.timing.T_ns}
-        wires = SimpleNamespace(master_side=sock, slave_side=sock, master=io["peer"], slave=io["peer"], control=sock)
-        loops = [compiled_netem(NetemPair(config.netem_setup), wires, "monotonic", 0)]
+        peer = ("127.0.0.1", 9)
+        io = {"sock": sock, "peer": peer, "side": None, "clock": "monotonic", "t0": 0,
+              "period_ns": config.timing.T_ns}
+        wires = SimpleNamespace(master_side=sock, slave_side=sock, master=peer, slave=peer, control=sock)
+        loops: list[Any] = [compiled_netem(NetemPair(config.netem_setup), wires, "monotonic", 0)]
         if endpoints is None:
             loops += [compiled_master(MasterCore(config.master_setup, 0), config.master_setup, None, **io),
                       compiled_slave(SlaveCore(config.slave_setup, 0), config.slave_setup, None, **io)]

@@ -110,19 +110,22 @@ def _read_parquet_deliveries(path: Path, names: list[str]) -> tuple[Deliveries, 
 def load_deliveries(run_dir: Path) -> tuple[dict[str, Deliveries], dict[str, int]]:
     """Per receiver, the datagrams that reached its regulator, from the arrival logs; and each
     sender's session (from meta.json, else from what the other side accepted)."""
-    sessions = _recorded_sessions(run_dir)
+    recorded = _recorded_sessions(run_dir)
+    sessions: dict[str, int] = {}
     out = {}
     for receiver, sender in (("slave", "master"), ("master", "slave")):
         out[receiver], seen = read_deliveries(rec.run_file(run_dir, rec.ARRIVALS[receiver]))
-        if sessions[sender] is None:
-            sessions[sender] = min(seen) if seen else 0
-        foreign = seen - {sessions[sender]}
+        session = recorded[sender]
+        if session is None:
+            session = min(seen) if seen else 0
+        sessions[sender] = session
+        foreign = seen - {session}
         if foreign:
             raise NotReplayable(
                 f"the {sender} restarted during the run (its datagrams came from sessions "
-                f"{sorted({sessions[sender], *foreign})}); the new {sender}'s rows are not in "
+                f"{sorted({session, *foreign})}); the new {sender}'s rows are not in "
                 f"this run directory, so the run cannot be replayed exactly")
-    return out, sessions  # type: ignore[return-value]
+    return out, sessions
 
 
 def replay_run(run_dir: Path, config: Config, out: Path | None = None) -> Replayed:
@@ -134,12 +137,11 @@ def replay_run(run_dir: Path, config: Config, out: Path | None = None) -> Replay
     ticks = {"master": len(master["r"]), "slave": len(rec.read_columns(rec.run_file(run_dir, rec.SLAVE), ("k",))["k"])}
     reference = RecordedReference(master["r"], config.T)
     del master
-    kwargs = {"deliveries": deliveries, "ticks": ticks, "sessions": sessions, "reference": reference}
-    del deliveries
     if out is None:
-        result = replay(config, **kwargs)
+        result = replay(config, deliveries, ticks, sessions, reference)
     else:
-        result, _ = simulate_into(out, config, mode="replay", run=replay, **kwargs)
+        result, _ = simulate_into(out, config, mode="replay", run=replay, deliveries=deliveries, ticks=ticks,
+                                  sessions=sessions, reference=reference)
     mine = result.columns("slave")["theta_act"]
     recorded = rec.read_columns(rec.run_file(run_dir, rec.SLAVE), ("theta_act",))["theta_act"]
     n = min(len(mine), len(recorded))

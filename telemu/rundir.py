@@ -188,6 +188,7 @@ def simulate_into(run_dir: Path, config: Config, mode: str = "sim", run=None, en
                   **kwargs) -> tuple[Any, dict]:
     """Run `config` in virtual time straight into `run_dir`, on `engine` ("cores" or "compiled"),
     or `run(config, sink=...)` (a replay); returns the run and its summary."""
+    result: Any
     if run is None and engine == "compiled":
         from telemu import compiled_driver
 
@@ -238,10 +239,11 @@ def write_columns_into(run_dir: Path, result: Any, file_format: str = "csv") -> 
     def write(stem: str, record: type, parts: tuple[str, ...]) -> None:
         write_csv(run_dir / f"{stem}.csv", rec.columns_of(record), [t for part in parts for t in tables[part]])
 
-    in_child, here = COMPILED_FILES[:1], COMPILED_FILES[1:]
-    child = _fork(lambda: [write(*f) for f in in_child]) if (os.cpu_count() or 1) > 1 else None
-    if child is None:
-        here = COMPILED_FILES
+    def write_first() -> None:
+        write(*COMPILED_FILES[0])
+
+    child = _fork(write_first) if (os.cpu_count() or 1) > 1 else None
+    here = COMPILED_FILES if child is None else COMPILED_FILES[1:]
     for f in here:
         write(*f)
     if child is not None:

@@ -83,7 +83,7 @@ class Starter:
             data, addr = self.sock.recvfrom(4096)
             sender = self._sources.get(addr)
             message = decode_telemetry(data, self.key) if sender is not None else None
-            if message is None or message["p"] != sender:
+            if sender is None or message is None or message["p"] != sender:
                 self.refused += 1
             elif "event" in message:
                 self.gate.heard(sender, message, time.monotonic_ns())

@@ -81,6 +81,7 @@ def test_policy_raises_at_once_lowers_after_a_calm_spell_never_below_the_base():
     assert calm[9] == (1100 + 700 + 100, 400, 400)  # down to the base, not to the need
 
 
+@pytest.mark.slow
 def test_within_L_the_adaptive_run_is_the_fixed_run_row_for_row(p1_config):
     fixed = simulate(p1_config)
     adaptive = simulate(preset("paper-asp-noload", "run.duration_s=20.0", "regulator.mode='adaptive'"))
@@ -103,6 +104,7 @@ def _constant_delay_that_drifts():
     return preset("baseline-sp", "run.duration_s=14.0", *DRIFTING)
 
 
+@pytest.mark.slow
 def test_across_switches_the_predictor_sees_the_real_delay_and_removes_what_a_switch_does():
     config = preset("tuned-asp-noload", "run.duration_s=22.0", *DRIFTING)
     run = simulate(config)
@@ -169,6 +171,7 @@ def played_through(u: np.ndarray, switches: list[tuple[int, int]], L: int) -> np
     return np.array(expected)
 
 
+@pytest.mark.slow
 def test_the_slave_plays_u_through_the_switches_as_an_independent_reconstruction_says():
     run = simulate(_constant_delay_that_drifts())
     u = np.array([row.u for row in run.master_rows])
@@ -177,6 +180,7 @@ def test_the_slave_plays_u_through_the_switches_as_an_independent_reconstruction
     assert np.array_equal(u_slv, played_through(u, switches, 200))
 
 
+@pytest.mark.slow
 def test_on_the_drifting_delay_adaptive_beats_fixed_L_in_underruns_and_transparency():
     from telemu.metrics import control_delays
     from telemu.summary import adaptive_record
@@ -234,6 +238,7 @@ def test_adaptive_and_drift_settings_out_of_range_name_their_key(overrides, key)
     assert e.value.key == key
 
 
+@pytest.mark.slow
 def test_the_stability_verdict_measures_against_r_as_delayed_at_each_tick():
     from telemu.batch import run_one
     from telemu.verdict import verdict

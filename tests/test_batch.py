@@ -29,6 +29,7 @@ def same(result, config):
     assert np.array_equal(result.theta_act, theta)  # in fact to the bit
 
 
+@pytest.mark.slow
 @needs_numba
 def test_every_configuration_the_kernel_runs_comes_out_as_its_single_run():
     configs = [preset(name, "run.duration_s=3.0", *overrides) for name, overrides in CASES]
@@ -52,6 +53,7 @@ def test_what_cannot_be_batched_falls_back_and_is_said():
     assert forced.results[0].engine == "cores" and forced.note() == ""  # asked for: nothing to say
 
 
+@pytest.mark.slow
 @needs_numba
 @settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(name=st.sampled_from(["paper-asp-gravity", "paper-smo-noload", "baseline-sp", "tuned-asp-noload"]),

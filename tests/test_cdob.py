@@ -49,6 +49,7 @@ def test_a_slow_filter_is_a_pid_on_the_feedback_and_a_fast_one_is_the_model():
         assert fast.theta_hat == pytest.approx(y, abs=1e-15)  # theta_fb never reaches the PID
 
 
+@pytest.mark.slow
 def test_with_a_fast_filter_the_loop_is_the_delayed_ideal_under_p1():
     summary = simulate(preset("baseline-cdob", "run.duration_s=15", "master.cdob.g=1e9")).summary()
     assert summary["transparency_max_rad"] < 1e-12
@@ -56,6 +57,7 @@ def test_with_a_fast_filter_the_loop_is_the_delayed_ideal_under_p1():
     assert 1e-5 < lagging["transparency_max_rad"] < 1e-2  # g = 1000: close, not exact
 
 
+@pytest.mark.slow
 def test_the_designs_boundary_for_g_agrees_with_virtual_time():
     gs = (1e9, 1000.0, 100.0, 20.0)
     configs = [preset("baseline-cdob", f"master.cdob.g={g}", "run.duration_s=30") for g in gs]
@@ -66,6 +68,7 @@ def test_the_designs_boundary_for_g_agrees_with_virtual_time():
     assert all("current limit" in r.unstable for r in ran.results[2:])
 
 
+@pytest.mark.slow
 def test_cdob_stands_in_compare_beside_the_papers_schemes(tmp_path):
     out = tmp_path / "cmp"
     names = ["paper-asp-noload", "paper-smo-noload", "baseline-sp", "baseline-pid", "baseline-cdob"]

@@ -37,6 +37,7 @@ def test_the_version_is_one_line_and_every_run_records_it(sim_run: Path):
         assert f"commit {recorded['commit'][:12]}" in done.stdout
 
 
+@pytest.mark.slow
 def test_sim_writes_the_whole_run_directory(sim_run: Path):
     for name in ("config.toml", "meta.json", "master.csv", "slave.csv", "netem.csv",
                  "master_arrivals.csv", "slave_arrivals.csv", "summary.json"):
@@ -85,6 +86,7 @@ def test_a_long_line_is_thinned_to_its_bins_extremes():
     assert thin(short, short)[0] is not None and len(thin(short, short)[0]) == 10
 
 
+@pytest.mark.slow
 def test_plot_draws_the_figures(sim_run: Path):
     done = telemu("plot", str(sim_run))
     assert done.returncode == 0, done.stderr
@@ -110,6 +112,7 @@ def test_a_bad_config_names_its_key_and_runs_nothing(tmp_path: Path):
     assert done.returncode == 2 and "run.tick_ms" in done.stderr
 
 
+@pytest.mark.slow
 def test_sweep_tabulates_every_combination_and_refuses_a_bad_key(tmp_path):
     import csv
 
@@ -127,6 +130,7 @@ def test_sweep_tabulates_every_combination_and_refuses_a_bad_key(tmp_path):
     assert bad.returncode == 2 and "slave.mtc.kk" in bad.stderr
 
 
+@pytest.mark.slow
 def test_report_compares_several_runs(sim_run: Path, tmp_path: Path):
     other = tmp_path / "smo"
     assert telemu("sim", "paper-smo-noload", "--duration", "3", "--out", str(other)).returncode == 0
@@ -169,6 +173,7 @@ def test_a_replay_refuses_a_config_or_duration_it_would_ignore(sim_run):
                            "CONFIG, --duration cannot go with it\n")
 
 
+@pytest.mark.slow
 def test_a_run_too_short_to_measure_says_so_and_never_reports_a_perfect_zero(tmp_path):
     done = telemu("sim", "--duration", "1", "--out", str(tmp_path / "short"))
     assert done.returncode == 0
@@ -178,6 +183,7 @@ def test_a_run_too_short_to_measure_says_so_and_never_reports_a_perfect_zero(tmp
     assert telemu("plot", str(tmp_path / "short")).returncode == 0  # draws what there is
 
 
+@pytest.mark.slow
 def test_messages_have_one_prefix_and_name_the_flag_typed(tmp_path):
     done = telemu("sim", "--duration", "-5", "--out", str(tmp_path / "x"))
     assert done.returncode == 2 and done.stderr == "telemu: --duration: must be in (0, 86400] s\n"

@@ -135,6 +135,7 @@ def test_valid_datagrams_round_trip(data):
     assert codec.encode(d.kind, d.session, d.seq, d.send_time_ns, d.samples) == data
 
 
+@pytest.mark.slow
 @settings(max_examples=500)
 @given(_valid_datagrams(), st.data())
 def test_mutated_datagrams_are_always_rejected(data, draw):

@@ -43,6 +43,7 @@ CASES = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name, overrides", CASES)
 def test_the_compiled_run_directory_is_the_cores_byte_for_byte(tmp_path, name, overrides):
     config = preset(name, "run.duration_s=6.0", *overrides)
@@ -81,6 +82,7 @@ links = st.fixed_dictionaries({
 })
 
 
+@pytest.mark.slow
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(name=st.sampled_from(["paper-asp-gravity", "paper-smo-noload", "baseline-sp", "tuned-asp-noload"]),
        m2s=links, s2m=links, seed=st.integers(0, 2**31), k=st.sampled_from([200.0, 1000.0]),

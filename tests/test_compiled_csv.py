@@ -33,6 +33,7 @@ def test_every_power_of_two_and_many_decimals():
     assert float_repr(values) == [repr(float(x)) for x in values]
 
 
+@pytest.mark.slow
 def test_a_million_random_bit_patterns():
     """Every exponent and mantissa, subnormals included: the shortest round-trip digits, as repr."""
     rng = np.random.default_rng(20261215)

@@ -123,6 +123,7 @@ def arrivals(kind: Kind, seed: int, loss: float, strange: list, T_ns: int) -> li
 LIVE = 0x5EED
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", [Kind.CONTROL, Kind.FEEDBACK])
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), loss=st.sampled_from([0.0, 0.1, 0.6]),

@@ -21,6 +21,7 @@ def loop_of(name: str, which: str, *overrides: str) -> design.Margins:
     return next(m for m in design.loops(preset(name, *overrides)) if m.name == which)
 
 
+@pytest.mark.slow
 def test_a_gain_and_a_delay_meet_their_closed_forms():
     T, N = 0.001, 800
     for K in (0.5, 0.99, 1.01, 2.0):
@@ -31,6 +32,7 @@ def test_a_gain_and_a_delay_meet_their_closed_forms():
         assert m.stable == (K < 1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name, which", [("paper-asp-noload", "set-point"), ("paper-asp-noload", "disturbance"),
                                          ("tuned-asp-noload", "disturbance"), ("baseline-pid", "delayed"),
                                          ("paper-asp-gravity", "mtc")])
@@ -61,6 +63,7 @@ def test_margins_agree_with_python_control_and_the_direct_response(name, which):
     assert s.max() <= m.peak_sensitivity * (1 + 1e-9) and m.peak_sensitivity <= s.max() * 1.05
 
 
+@pytest.mark.slow
 def test_the_paper_asp_gains_are_flagged_and_eq11_meets_its_own_n_s(tmp_path):
     paper = loop_of("paper-asp-noload", "disturbance")
     assert not paper.stable and 1 / paper.gain_margin == pytest.approx(1.14, abs=0.01)  # docs/paper-notes.md
@@ -79,6 +82,7 @@ def test_the_paper_asp_gains_are_flagged_and_eq11_meets_its_own_n_s(tmp_path):
     assert ok.returncode == 0 and "UNSTABLE" not in ok.stdout
 
 
+@pytest.mark.slow
 def test_the_predicted_boundary_is_where_virtual_time_runs_turn_unstable():
     # PID on raw delayed feedback: stable below the critical gain factor GM, unstable above.
     critical = loop_of("baseline-pid", "delayed").gain_margin

@@ -34,6 +34,7 @@ def rows(out: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+@pytest.mark.slow
 def test_every_configuration_in_a_cell_meets_the_same_trace_byte_for_byte():
     fates = {}
     # Wave datagrams carry waves, and the adaptive regulator's control datagrams 16 bytes more:
@@ -49,6 +50,7 @@ def test_every_configuration_in_a_cell_meets_the_same_trace_byte_for_byte():
     assert any(f[-1] == "lost" for f in first["master_to_slave"])  # a trace with something in it
 
 
+@pytest.mark.slow
 def test_compare_records_one_digest_per_cell_and_seed_and_draws_the_overlay(tmp_path):
     out = tmp_path / "cmp"
     telemu("compare", "paper-asp-gravity", "paper-smo-gravity", "baseline-sp", "--vary", AXES[1],
@@ -63,6 +65,7 @@ def test_compare_records_one_digest_per_cell_and_seed_and_draws_the_overlay(tmp_
     assert "| netem.master_to_slave.loss.p | paper-asp-gravity | paper-smo-gravity | baseline-sp |" in md
 
 
+@pytest.mark.slow
 def test_compare_puts_every_scheme_side_by_side(tmp_path):
     schemes = ("paper-asp-noload", "paper-smo-noload", "baseline-sp", "baseline-pid", "baseline-cdob",
                "baseline-wave")
@@ -89,6 +92,7 @@ def run_local(out: Path, dask: str | None = None) -> bytes:
     return (out / ex.RESULTS_CSV).read_bytes()
 
 
+@pytest.mark.slow
 def test_a_real_dask_cluster_gives_the_same_results_csv(tmp_path):
     distributed = pytest.importorskip("distributed")
     local = run_local(tmp_path / "local")
@@ -99,6 +103,7 @@ def test_a_real_dask_cluster_gives_the_same_results_csv(tmp_path):
     assert len(local.splitlines()) == 1 + 8
 
 
+@pytest.mark.slow
 def test_an_interrupted_sweep_resumes_without_redoing_what_it_finished(tmp_path):
     out = tmp_path / "sweep"
     args = ["sweep", "paper-asp-gravity", "--vary", AXES[0], "--vary", AXES[1], "--seeds", "2",
@@ -116,6 +121,7 @@ def test_an_interrupted_sweep_resumes_without_redoing_what_it_finished(tmp_path)
     assert other.returncode == 2 and "holds a different sweep" in other.stderr
 
 
+@pytest.mark.slow
 def test_the_verdict_finds_the_literal_eq57_unstable_and_the_corrected_law_stable(tmp_path):
     out = tmp_path / "v"
     telemu("sweep", "paper-asp-gravity", "--vary", "slave.mtc.law=corrected,paper-eq57", "--duration", "6",
@@ -155,6 +161,7 @@ def test_a_bad_axis_stops_the_sweep_before_anything_runs(tmp_path):
     assert not (tmp_path / "x" / ex.RESULTS_CSV).exists()
 
 
+@pytest.mark.slow
 def test_a_results_file_that_is_not_a_sweeps_is_refused_in_one_line(tmp_path):
     out = tmp_path / "sweep"
     args = ["sweep", "--vary", "slave.mtc.k=200,1000", "--duration", "1", "--out", str(out)]
@@ -165,6 +172,7 @@ def test_a_results_file_that_is_not_a_sweeps_is_refused_in_one_line(tmp_path):
     assert "Traceback" not in done.stderr
 
 
+@pytest.mark.slow
 def test_the_results_script_writes_every_section_from_its_own_runs(tmp_path):
     out = tmp_path / "results.md"
     script = Path(__file__).parent.parent / "scripts" / "results.py"

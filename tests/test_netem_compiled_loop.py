@@ -113,6 +113,7 @@ def go_on(pair: NetemPair, start_ns: int) -> list:
     return pair.take_fates()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["every impairment, both ways", "trace and pareto"])
 def test_the_loop_writes_the_pairs_fates_and_hands_over_the_pairs_state(tmp_path, name):
     setup = netem_setup(RunConfig(), configs(tmp_path)[name])
@@ -223,6 +224,7 @@ print(time.perf_counter() - started, *(len(resumed.links[d].state().queue) for d
 """
 
 
+@pytest.mark.slow
 def test_handing_over_thousands_of_queued_datagrams_takes_milliseconds():
     """In a netem process that has not handed over yet, as a real one has not, the Python loop
     takes over 4800 queued datagrams without stalling the releases (reading the loop's heap

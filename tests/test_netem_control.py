@@ -142,6 +142,7 @@ def test_with_a_key_only_sealed_fresh_requests_are_served():
     assert not old["ok"] and "t_ns" in old["error"]
 
 
+@pytest.mark.slow
 @settings(max_examples=400, deadline=None)
 @given(st.binary(max_size=2000) | st.recursive(
     st.none() | st.booleans() | st.floats() | st.integers() | st.text(max_size=20),

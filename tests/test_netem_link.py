@@ -131,6 +131,7 @@ def test_delay_correlation_is_the_lag_one_autocorrelation():
     assert d.mean() == pytest.approx(250.0, abs=5.0)
 
 
+@pytest.mark.slow
 def test_gilbert_elliott_loss_has_its_mean_and_its_bursts():
     model = GilbertElliottLoss(p=0.02, r=0.25)
     link, _ = run_link(LinkConfig(loss=model), n=100_000)

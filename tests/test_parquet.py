@@ -39,6 +39,7 @@ def same_files(csv_run: Path, parquet_run: Path) -> None:
             assert a[column].dtype == b[column].dtype and np.array_equal(a[column], b[column]), (stem, column)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("engine", ["compiled", "cores"])
 @pytest.mark.parametrize("name", ["paper-asp-gravity", "example-harsh-network"])
 def test_a_virtual_run_in_parquet_holds_the_csvs_values_and_replays_exactly(tmp_path, name, engine):
@@ -61,6 +62,7 @@ def test_a_virtual_run_in_parquet_holds_the_csvs_values_and_replays_exactly(tmp_
     assert (tmp_path / "replay" / "slave.parquet").is_file()
 
 
+@pytest.mark.slow
 def test_plot_reads_parquet(tmp_path):
     telemu("sim", "paper-asp-noload", "--duration", "2", "--file-format", "parquet", "--out", str(tmp_path / "run"))
     written = telemu("plot", str(tmp_path / "run")).stdout.split()

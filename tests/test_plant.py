@@ -44,6 +44,7 @@ def simulate_arm(params, load, ticks, theta0=0.0, substeps=4):
     return np.array(out)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("load, mismatch", [
     (NoLoad(), (1.0, 1.0, 1.0)),
     (GravityLoad(10.0), (1.0, 1.3, 0.7)),

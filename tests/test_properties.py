@@ -20,6 +20,7 @@ def summarize(result):
     return result.summary()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("configuration", ["asp", "smo", "sp"])
 def test_p1_perfect_tracking_of_the_delayed_ideal_loop(configuration):
     config = preset("paper-asp-noload", "run.duration_s=20.0",
@@ -39,6 +40,7 @@ def test_p1_perfect_tracking_of_the_delayed_ideal_loop(configuration):
     assert directions["master_to_slave"]["reordered"] > 1000  # the network did scramble them
 
 
+@pytest.mark.slow
 def test_p2_mtc_keeps_the_mismatched_arm_on_its_model_under_gravity():
     for name in ("paper-asp-gravity", "paper-smo-gravity"):
         config = preset(name, "run.duration_s=20.0")
@@ -50,6 +52,7 @@ def test_p2_mtc_keeps_the_mismatched_arm_on_its_model_under_gravity():
         assert summary["mtc_rms_rad"] < 0.25
 
 
+@pytest.mark.slow
 def test_p2_mtc_error_shrinks_with_a_stiffer_k_and_stays_bounded():
     base = preset("paper-asp-gravity", "run.duration_s=20.0")
     stiff = preset("paper-asp-gravity", "run.duration_s=20.0", "slave.mtc.k=1000.0")
@@ -79,6 +82,7 @@ def _smo_offset(c):
     return s["theta_act"][L:] - ideal[:-L], observer_error
 
 
+@pytest.mark.slow
 def test_p3_smo_with_the_paper_c_does_not_correct_a_half_radian_offset():
     error, observer_error = _smo_offset(1e-4)
     # c = 1e-4 1/s is a time constant of 10^4 s: the offset is still there at 20 s.
@@ -86,6 +90,7 @@ def test_p3_smo_with_the_paper_c_does_not_correct_a_half_radian_offset():
     assert abs(error[-1]) > 0.45
 
 
+@pytest.mark.slow
 def test_p3_smo_with_a_tuned_c_converges():
     error, observer_error = _smo_offset(5.0)
     assert observer_error < 1e-4 * 0.5
@@ -94,6 +99,7 @@ def test_p3_smo_with_a_tuned_c_converges():
     assert abs(error[-1]) < 0.05 * 0.5
 
 
+@pytest.mark.slow
 def test_p4_pid_on_delayed_feedback_is_clearly_worse():
     asp = summarize(simulate(preset("paper-asp-noload", "run.duration_s=20.0")))
     pid = summarize(simulate(preset("baseline-pid", "run.duration_s=20.0")))
@@ -155,6 +161,7 @@ def _window_rms(config):
     return [float(np.sqrt(np.mean(w * w))) for w in windows], summarize(result)
 
 
+@pytest.mark.slow
 def test_paper_asp_m_gains_grow_once_underruns_excite_the_disturbance_loop():
     lossy = ["run.duration_s=60.0", "netem.master_to_slave.loss.p=0.9"]
     paper, summary = _window_rms(preset("paper-asp-noload", *lossy))
@@ -165,6 +172,7 @@ def test_paper_asp_m_gains_grow_once_underruns_excite_the_disturbance_loop():
     assert max(tuned) < 0.05 and max(tuned) < paper[-1] / 20
 
 
+@pytest.mark.slow
 def test_p1_survives_duplication_corruption_and_bursty_loss():
     impair = [f"netem.{d}.{k}" for d in ("master_to_slave", "slave_to_master")
               for k in ("duplicate=0.2", "corrupt=0.1",

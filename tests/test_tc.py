@@ -331,6 +331,7 @@ def test_the_4_state_chain_meets_its_closed_forms(line):
     check_rate_and_bursts(losses(model), p_loss, p_loss / ends)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("line", ["loss gemodel 1% 10% 70% 0.1%", "loss gemodel 5%", "loss gemodel 2% 30% 100% 1%"])
 def test_gilbert_elliott_meets_its_closed_forms_as_the_kernel_runs_it(line):
     model = link_of(line).loss

@@ -51,6 +51,7 @@ values = (st.none() | st.booleans() | st.integers(-2**63, 2**64 - 1) | st.floats
           | st.binary(max_size=10))
 
 
+@pytest.mark.slow
 @settings(max_examples=500, deadline=None)
 @given(st.binary(max_size=5000) | st.dictionaries(
     st.sampled_from(["p", *FIELDS]) | st.text(max_size=4),

@@ -66,6 +66,7 @@ def test_power_at_the_slave_port_is_carried_by_the_waves():
     assert np.allclose(force * xdot_sd, (u_s ** 2 - v_s ** 2) / 2, rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("delay_ms", [400.0, 900.0])
 def test_wave_variables_are_stable_at_any_regulated_delay_where_pid_is_not(delay_ms):
     fixed = [f"regulator.control_delay_ms={delay_ms}", f"regulator.feedback_delay_ms={delay_ms}",
@@ -91,6 +92,7 @@ BURSTS = [f"netem.{d}.loss={{kind='gilbert_elliott', p=0.002, r=0.02, h=0.0, k=1
 """Loss bursts of 50 packets on average: longer than the 31 samples a datagram repeats."""
 
 
+@pytest.mark.slow
 def test_without_loss_wave_variables_do_not_drift_and_with_bursts_they_do():
     # The reference repeats every 10 s (three rests a period): compare each rest with the same
     # rest a period later, from the second period on (the first starts from rest).
@@ -130,6 +132,7 @@ def test_an_implausible_wave_is_refused_by_both_ports():
     assert slave.receive(codec.encode(Kind.CONTROL, 7, 1, 0, [bound * 1.01]), 0).status == "implausible"
 
 
+@pytest.mark.slow
 def test_under_load_and_mismatch_the_mtc_holds_the_arm_on_the_wave_ports_model():
     gravity = ["slave.load={kind='gravity', amplitude_Nm=10.0}", "slave.mismatch={J=1.3, B=0.7}",
                "run.duration_s=30.0"]
