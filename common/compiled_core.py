@@ -1,17 +1,13 @@
 """The cores' per-tick numerics, compiled by numba: shared by both compiled engines (docs/performance.md).
 
-The delay regulator (common/regulator.py), the states and their watchdog
-(common/states.py), the PID (master/pid.py), the nominal model and the arm
+The delay regulator (common/regulator.py), the PID (master/pid.py), the nominal model and the arm
 (common/plant.py) and the loads (common/loads.py), with state in arrays
 instead of objects. Every float operation is written in the cores' order and
 numba calls the same libm, so a compiled step gives the cores' results bit
 for bit: the virtual-time kernel (telemu/compiled_kernel.py) is held to
 byte-identical run directories (tests/test_compiled.py), and the compiled
-real-time loops (common/compiled_loop.py) to the datagrams the cores would
-send, tick by tick, in every run (docs/realtime.md).
-
-numba is optional (`pip install 'telemu[fast]'`): only the compiled engines
-import this module.
+real-time loops (master/compiled_loop.py, slave/compiled_loop.py) to the
+datagrams the cores would send, tick by tick, in every run (docs/realtime.md).
 """
 
 from __future__ import annotations
@@ -24,9 +20,6 @@ import numpy as np
 from telemu.common.plant import zoh
 
 EMPTY = -1
-# States and their events (common/states.py).
-RUNNING, DEGRADED, SAFE_HOLD = 0, 1, 2
-FRESH, MISSING, EXPIRED, INVALID = 0, 1, 2, 3
 
 # Regulator counters and scalars, in one int64 array per receiver.
 R_KNOWN, R_NEXT, R_STARTED, R_LOWEST, R_LOWEST_SET = 0, 1, 2, 3, 4
@@ -172,29 +165,7 @@ def play(ri, cell_seq, cell_value, own_arrived, missed, held, tick, delay, fixed
 
 
 
-# --- states, controller, model and arm ------------------------------------------------------
-
-@numba.njit(cache=True)
-def watchdog(underrun, missing, limit):
-    """A playout's event for the state machine, and the run of missing samples it extends
-    (common/states.py's Watchdog): FRESH, MISSING, or EXPIRED after `limit` in a row."""
-    if not underrun:
-        return 0, FRESH
-    missing += 1
-    return missing, EXPIRED if missing >= limit else MISSING
-
-
-
-@numba.njit(cache=True)
-def fire(state, event, slave):
-    """The transition tables of common/states.py."""
-    if event == FRESH:
-        return RUNNING
-    if event == MISSING:
-        return state
-    return SAFE_HOLD if slave else DEGRADED
-
-
+# --- controller, model and arm --------------------------------------------------------------
 
 @numba.njit(cache=True)
 def pid_update(pid, e):

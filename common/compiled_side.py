@@ -20,10 +20,6 @@ from telemu.common.compiled_batch import CLOCKS, Batch, sockaddr
 
 def unsupported(key: bytes | None, mode: str, *socks: socket.socket) -> str | None:
     """Why no compiled loop can run here, or None: what every side needs."""
-    try:
-        import numba  # noqa: F401
-    except ImportError:
-        return "numba is not installed (pip install 'telemu[fast]')"
     if not sys.platform.startswith("linux") or sys.byteorder != "little":
         return "the compiled loop runs on little-endian Linux only"
     if key is not None:

@@ -3,13 +3,21 @@
 Slave:  RUNNING --watchdog expired, or state invalid--> SAFE_HOLD --fresh sample--> RUNNING
 Master: RUNNING --feedback lost--> DEGRADED --fresh feedback--> RUNNING
 
-An event with no entry in the table for the current state is a bug in the
-caller: it raises and leaves the state unchanged.
+The tables below are what runs, in every engine: `table_array` turns one into
+the array `fire` reads, and `fire` and `observe` are the compiled functions
+that the cores' `StateMachine` and `Watchdog` call and the compiled loops
+call directly. An event with no entry in the table for the current state is
+a bug in the caller: `fire` says so (ILLEGAL), and `StateMachine.fire`
+raises and leaves the state unchanged.
 """
 
 from __future__ import annotations
 
 import enum
+
+import numpy as np
+
+from telemu.common.jit import jit
 
 
 class State(enum.Enum):
@@ -28,6 +36,15 @@ class Event(enum.Enum):
     STATE_INVALID = "state_invalid"
     """The slave's model or arm left the finite, plausible range (docs/security.md)."""
 
+
+STATES = tuple(State)
+"""Each state's code is its index here (the compiled engines and the records keep codes)."""
+EVENTS = tuple(Event)
+RUNNING, DEGRADED, SAFE_HOLD = (STATES.index(s) for s in (State.RUNNING, State.DEGRADED, State.SAFE_HOLD))
+FRESH, MISSING, EXPIRED, INVALID = (EVENTS.index(e) for e in (Event.SAMPLE_FRESH, Event.SAMPLE_MISSING,
+                                                               Event.WATCHDOG_EXPIRED, Event.STATE_INVALID))
+ILLEGAL = -1
+"""What `fire` gives for an event the table has no entry for."""
 
 SLAVE_TRANSITIONS: dict[State, dict[Event, State]] = {
     State.RUNNING: {
@@ -58,31 +75,60 @@ MASTER_TRANSITIONS: dict[State, dict[Event, State]] = {
 }
 
 
+def table_array(table: dict[State, dict[Event, State]]) -> np.ndarray:
+    """`table` as the array `fire` reads: [state code, event code] -> the next state's code, or ILLEGAL."""
+    out = np.full((len(STATES), len(EVENTS)), ILLEGAL, np.int8)
+    for state, moves in table.items():
+        for event, target in moves.items():
+            out[STATES.index(state), EVENTS.index(event)] = STATES.index(target)
+    return out
+
+
+SLAVE_TABLE = table_array(SLAVE_TRANSITIONS)
+MASTER_TABLE = table_array(MASTER_TRANSITIONS)
+
+
+@jit
+def fire(table, state, event):
+    """The state after `event` in `state` (codes), by the table; ILLEGAL if it has no entry."""
+    return table[state, event]
+
+
+@jit
+def observe(fresh, missing, limit):
+    """A playout's event for the state machine, and the run of missing samples it makes:
+    (FRESH, 0) for a played sample, else MISSING, or EXPIRED once `limit` are missing in a row."""
+    if fresh:
+        return FRESH, 0
+    missing += 1
+    return (EXPIRED if missing >= limit else MISSING), missing
+
+
 class IllegalTransition(RuntimeError):
     pass
 
 
 class StateMachine:
-    __slots__ = ("_moves", "state", "table", "transitions")
+    __slots__ = ("_code", "_table", "transitions")
 
     def __init__(self, table: dict[State, dict[Event, State]], initial: State = State.RUNNING):
-        self.table = table
-        self.state = initial
+        self._table = table_array(table)
+        self._code = STATES.index(initial)
         self.transitions = 0
         """How many times the state has changed."""
-        self._moves = table.get(initial, {})
-        """The current state's row of the table (fire runs every tick)."""
+
+    @property
+    def state(self) -> State:
+        return STATES[self._code]
 
     def fire(self, event: Event) -> State:
-        try:
-            new = self._moves[event]
-        except KeyError:
-            raise IllegalTransition(f"{event.name} is not allowed in {self.state.name}") from None
-        if new is not self.state:
+        new = int(fire(self._table, self._code, EVENTS.index(event)))
+        if new == ILLEGAL:
+            raise IllegalTransition(f"{event.name} is not allowed in {self.state.name}")
+        if new != self._code:
             self.transitions += 1
-            self.state = new
-            self._moves = self.table[new]
-        return new
+            self._code = new
+        return STATES[new]
 
 
 class Watchdog:
@@ -95,8 +141,5 @@ class Watchdog:
         self.missing = 0
 
     def observe(self, fresh: bool) -> Event:
-        if fresh:
-            self.missing = 0
-            return Event.SAMPLE_FRESH
-        self.missing += 1
-        return Event.WATCHDOG_EXPIRED if self.missing >= self.limit_ticks else Event.SAMPLE_MISSING
+        event, self.missing = observe(fresh, self.missing, self.limit_ticks)
+        return EVENTS[event]

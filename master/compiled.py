@@ -19,7 +19,8 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from telemu.common.compiled_core import RUNNING, fire, model_step, pid_update, play, saturate, watchdog, zoh_array
+from telemu.common.compiled_core import model_step, pid_update, play, saturate, zoh_array
+from telemu.common.states import MASTER_TABLE, RUNNING, fire, observe
 
 PID, SP, ASP, SMO = 0, 1, 2, 3
 CONFIGURATIONS = {"pid": PID, "sp": SP, "asp": ASP, "smo": SMO}
@@ -67,8 +68,8 @@ def master_tick(k, T, ctl, state, rx, delay, fixed, wd, r_k, row):
     ints, floats, pid, model_m, observer, delayed_y, delayed_x, delayed_u = state
     ri, cell_seq, cell_value, own, _seen, missed, held = rx
     played, underrun = play(ri, cell_seq, cell_value, own, missed, held, k, delay, fixed)
-    ints[1], event = watchdog(underrun, ints[1], wd)
-    new = fire(ints[0], event, False)
+    event, ints[1] = observe(not underrun, ints[1], wd)
+    new = fire(MASTER_TABLE, ints[0], event)
     if new != ints[0]:
         ints[2] += 1
         ints[0] = new

@@ -16,21 +16,10 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from telemu.common.compiled_core import (
-    INVALID,
-    RUNNING,
-    SAFE_HOLD,
-    arm_step,
-    fire,
-    load_torque,
-    model_step,
-    play,
-    saturate,
-    watchdog,
-    zoh_array,
-)
+from telemu.common.compiled_core import arm_step, load_torque, model_step, play, saturate, zoh_array
 from telemu.common.loads import GravityLoad, NoLoad, SineLoad, StepLoad, TableLoad
 from telemu.common.plant import zoh
+from telemu.common.states import INVALID, RUNNING, SAFE_HOLD, SLAVE_TABLE, fire, observe
 
 CORRECTED, PAPER_EQ57, OFF = 0, 1, 2
 LAWS = {"corrected": CORRECTED, "paper-eq57": PAPER_EQ57, "off": OFF}
@@ -107,10 +96,10 @@ def slave_tick(k, T, sl, state, rx, delay, fixed, wd, row, sample):
             model_s[1] = 0.0
             mtc[0], mtc[1] = 0.0, 0.0
     played, underrun = play(ri, cell_seq, cell_value, own, missed, held, k, delay, fixed)
-    ints[1], event = watchdog(underrun, ints[1], wd)
+    event, ints[1] = observe(not underrun, ints[1], wd)
     if not valid:
         event = INVALID
-    new = fire(ints[0], event, True)
+    new = fire(SLAVE_TABLE, ints[0], event)
     if new != ints[0]:
         ints[2] += 1
         ints[0] = new

@@ -127,7 +127,7 @@ def run_batch(configs: Sequence[Config], workers: int | None = None, engine: str
         raise ValueError(f"engine must be one of {ENGINES}, not {engine!r}")
     workers = max(1, min(workers or os.cpu_count() or 1, len(configs) or 1))
     start = time.perf_counter()
-    if engine == "auto" and compiled_driver.available() is None:
+    if engine == "auto":
         compiled_driver.warm_up()  # before forking: no worker pays numba's start again
     results: list[ScenarioResult | None] = [None] * len(configs)
 

@@ -323,9 +323,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="re-run a recorded run from its arrival logs, under its own config, and print "
                         "the largest trajectory difference (rad)")
     p.add_argument("--engine", choices=("auto", "compiled", "cores"), default="auto",
-                   help="compiled: the numba kernel, byte-identical to the cores and much faster "
-                        "(pip install 'telemu[fast]'); cores: the Python cores that real time runs; "
-                        "auto: compiled where it can (default)")
+                   help="compiled: the numba kernel, byte-identical to the cores and much faster; "
+                        "cores: the Python cores that real time runs; auto: compiled where it can (default)")
     p.set_defaults(func=cmd_sim)
 
     from telemu.ctl import add_arguments

@@ -5,8 +5,7 @@ cores would (None), or why not; `simulate(config)` then returns a
 `CompiledRun` with the interface of telemu.virtual_driver.VirtualRun: the
 same records into the same sink, the same stats() and summary. Records and
 run directories are byte-identical to the cores' (tests/test_compiled.py).
-numba is an optional extra (`pip install 'telemu[fast]'`); without it, and
-for what the kernel does not cover, `telemu sim` runs the cores and says so.
+For what the kernel does not cover, `telemu sim` runs the cores and says so.
 """
 
 from __future__ import annotations
@@ -37,21 +36,9 @@ REGULATOR_FIELDS = ("packets", "duplicate_packets", "stored", "played", "rescued
                     "stale", "ahead", "occupancy", "max_occupancy")
 
 
-def available() -> str | None:
-    """None if numba is installed, else why the kernel cannot run."""
-    try:
-        import numba  # noqa: F401
-    except ImportError:
-        return "numba is not installed (pip install 'telemu[fast]')"
-    return None
-
-
 def supports(config: Config) -> str | None:
     """None if the kernel runs `config` exactly as the cores would; else the reason it cannot."""
-    missing = available()
-    if missing:
-        return missing
-    from telemu.master.compiled import CONFIGURATIONS  # numba: only once it is known to be there
+    from telemu.master.compiled import CONFIGURATIONS
     from telemu.netem.compiled import not_compiled
 
     if config.master.configuration not in CONFIGURATIONS:

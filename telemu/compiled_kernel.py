@@ -26,10 +26,6 @@ import numpy as np
 
 from telemu.common.compiled_core import (  # noqa: F401  (the regulator's indices are read through this module)
     EMPTY,
-    EXPIRED,
-    FRESH,
-    INVALID,
-    MISSING,
     R_ADOPTED,
     R_AHEAD,
     R_DUP,
@@ -49,10 +45,7 @@ from telemu.common.compiled_core import (  # noqa: F401  (the regulator's indice
     R_STARTED,
     R_STORED,
     R_UNDERRUNS,
-    RUNNING,
-    SAFE_HOLD,
     arm_step,
-    fire,
     interpolate,
     load_torque,
     model_step,
@@ -60,7 +53,6 @@ from telemu.common.compiled_core import (  # noqa: F401  (the regulator's indice
     play,
     saturate,
     store,
-    watchdog,
 )
 from telemu.master.compiled import master_tick
 from telemu.netem.compiled import (  # noqa: F401  (the link's indices are read through this module)

@@ -9,11 +9,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from telemu import batch, compiled_driver, virtual_driver
+from telemu import batch, virtual_driver
 from tests.conftest import preset
 from tests.test_compiled import CASES, links
-
-needs_numba = pytest.mark.skipif(compiled_driver.available() is not None, reason="numba is not installed")
 
 
 def single(config):
@@ -30,7 +28,6 @@ def same(result, config):
 
 
 @pytest.mark.slow
-@needs_numba
 def test_every_configuration_the_kernel_runs_comes_out_as_its_single_run():
     configs = [preset(name, "run.duration_s=3.0", *overrides) for name, overrides in CASES]
     done = batch.run_batch(configs, workers=2, trajectories=True)
@@ -54,7 +51,6 @@ def test_what_cannot_be_batched_falls_back_and_is_said():
 
 
 @pytest.mark.slow
-@needs_numba
 @settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(name=st.sampled_from(["paper-asp-gravity", "paper-smo-noload", "baseline-sp", "tuned-asp-noload"]),
        m2s=links, s2m=links, seeds=st.lists(st.integers(0, 2**31), min_size=2, max_size=4, unique=True),

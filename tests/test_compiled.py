@@ -17,8 +17,6 @@ from telemu import compiled_driver, virtual_driver
 from telemu.rundir import simulate_into
 from tests.conftest import preset
 
-pytestmark = pytest.mark.skipif(compiled_driver.available() is not None, reason="numba is not installed")
-
 FILES = ("master.csv", "slave.csv", "netem.csv", "master_arrivals.csv", "slave_arrivals.csv",
          "summary.json", "config.toml")
 CASES = [

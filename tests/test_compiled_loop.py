@@ -14,7 +14,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
 import subprocess
 import sys
 import time
@@ -27,20 +26,17 @@ from hypothesis import strategies as st
 
 from telemu.common import codec
 from telemu.common.codec import Kind
+from telemu.common.compiled_batch import views
+from telemu.common.compiled_codes import A_DELAY, A_SEQ, A_SESSION, A_SIZE, A_STATUS, STATUSES
+from telemu.common.compiled_core import play, receiver
+from telemu.common.compiled_records import REGULATOR_FIELDS as COUNTERS
+from telemu.common.compiled_wire import S_COUNTS, S_PEER, S_RESYNCS, accept, crc32, encode, session_state
 from telemu.common.recording import read_columns
 from telemu.common.regulator import RegulatorStats
 from telemu.master.core import MasterCore
 from telemu.slave.core import SlaveCore
 from tests.conftest import preset
 from tests.harness import P1_MARGIN, Session, check_netem_records, unattacked, write_config
-
-numba = pytest.importorskip("numba", reason="the compiled loops need numba (pip install 'telemu[fast]')")
-
-from telemu.common.compiled_batch import views  # noqa: E402
-from telemu.common.compiled_codes import A_DELAY, A_SEQ, A_SESSION, A_SIZE, A_STATUS, STATUSES  # noqa: E402
-from telemu.common.compiled_core import play, receiver  # noqa: E402
-from telemu.common.compiled_records import REGULATOR_FIELDS as COUNTERS  # noqa: E402
-from telemu.common.compiled_wire import S_COUNTS, S_PEER, S_RESYNCS, accept, crc32, encode, session_state  # noqa: E402
 
 assert set(COUNTERS) == set(RegulatorStats.__dataclass_fields__)
 
@@ -358,29 +354,3 @@ def test_a_forged_sequence_id_is_refused_by_the_loop_and_an_empty_datagram_hands
     s = session.slave_columns("theta_act", "state")
     assert np.array_equal(s["theta_act"], unattacked(config)) and set(s["state"]) == {"RUNNING"}
     assert math.isfinite(float(s["theta_act"][-1]))
-
-
-@pytest.mark.realtime
-def test_without_numba_sim_and_run_work_on_the_cores_and_say_why(tmp_path):
-    """As after a plain `pip install -e .`: numba cannot be imported in any process (a
-    sitecustomize blocks it), and `telemu sim` and `telemu run` still work, on the cores engine and
-    the Python loops, saying why."""
-    blocker = tmp_path / "no_numba"
-    blocker.mkdir()
-    (blocker / "sitecustomize.py").write_text("import sys\nsys.modules['numba'] = None  # import numba fails\n")
-    env = {**os.environ, "PYTHONPATH": f"{blocker}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
-
-    def without_numba(*args: str):
-        return subprocess.run([sys.executable, "-m", "telemu.cli", *args], capture_output=True, text=True,
-                              timeout=120, env=env)
-
-    sim = without_numba("sim", "--duration", "2", "--out", str(tmp_path / "sim"))
-    assert sim.returncode == 0, sim.stdout + sim.stderr
-    assert json.loads((tmp_path / "sim" / "summary.json").read_text())["ticks"] == 2000
-    run = without_numba("run", "--headless", "--duration", "2", "--set", "run.late_tick_limit=1.0",
-                        "--out", str(tmp_path / "run"))
-    assert run.returncode == 0, run.stdout + run.stderr
-    for name in ("master", "slave", "netem"):
-        loop = loop_stats(tmp_path / "run", name)["loop"]
-        assert loop["compiled"] is False and loop["python_because"].startswith("numba is not installed"), loop
-    assert "loops: master Python (numba is not installed" in run.stdout and "'telemu[fast]'" in run.stdout

@@ -28,13 +28,10 @@ from telemu.common.compiled_batch import PYTHON
 from telemu.common.config import RunConfig
 from telemu.common.directions import DIRECTIONS
 from telemu.common.process import SO_TIMESTAMPNS
+from telemu.netem.compiled_loop import compiled_netem
 from telemu.netem.config import LinkConfig, NetemConfig, netem_setup
 from telemu.netem.models import BernoulliLoss, GilbertElliottLoss, NormalDelay, ParetoDelay, TraceDelay, UniformDelay
 from telemu.netem.pair import NetemPair
-
-pytest.importorskip("numba", reason="the compiled loops need numba (pip install 'telemu[fast]')")
-
-from telemu.netem.compiled_loop import compiled_netem
 
 
 def harsh(**extra) -> LinkConfig:

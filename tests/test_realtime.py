@@ -420,8 +420,7 @@ def test_netem_impairments_change_live_through_the_control_endpoint(tmp_path):
     assert state_changes(states) == ["RUNNING", "SAFE_HOLD", "RUNNING"]
     # netem's compiled loop handed its links over to Python at the first change, nothing lost.
     loop = json.loads((run / "netem_stats.json").read_text())["loop"]
-    assert loop["python_because"] in ("a live control request changed a link",
-                                      "numba is not installed (pip install 'telemu[fast]')"), loop
+    assert loop["python_because"] == "a live control request changed a link", loop
     check_netem_records(run)
 
 

@@ -1,0 +1,86 @@
+"""numba, configured once for telemu: `jit` compiles a behaviour, and every engine calls the result.
+
+Every behaviour telemu's cores run per tick or per packet is written once, in
+the subset of Python that numba compiles, and decorated with `jit`: the
+compiled engines call it from compiled loops, and the cores' Python objects
+call the same function from Python (docs/design.md, "One implementation").
+
+Compiled code is cached on disk. numba checks only the source file of the
+function it loads from its cache, not the files of what that function
+calls, so a cache in numba's default place could outlive a change to a
+callee. telemu's cache therefore lives in a directory named by a digest of
+all of its own source files (`cache_dir`): any change to telemu's code starts
+a fresh cache. $NUMBA_CACHE_DIR, if set, is left as it is.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+from pathlib import Path
+from typing import Any, TypeVar
+
+CACHE_ROOT_ENV = "TELEMU_CACHE_DIR"
+"""Where the caches go (default: $XDG_CACHE_HOME/telemu, or ~/.cache/telemu)."""
+KEEP_OLD_CACHES_S = 30 * 86_400
+"""A cache of another version of telemu's code, untouched this long, is removed."""
+ROOMS = ("common", "master", "slave", "netem", "telemu")
+
+F = TypeVar("F")
+
+
+def source_digest() -> str:
+    """A digest of every Python file of telemu's package (its rooms' real files, once each)."""
+    package = Path(__file__).resolve().parent.parent
+    h = hashlib.sha256()
+    for room in ROOMS:
+        folder = (package / room).resolve() if room != "telemu" else package
+        for path in sorted(folder.glob("*.py")):
+            h.update(f"{room}/{path.name}\0".encode())
+            h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def cache_dir() -> Path:
+    root = os.environ.get(CACHE_ROOT_ENV) or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "telemu"
+    return Path(root) / "numba" / source_digest()
+
+
+def _configure() -> None:
+    if "NUMBA_CACHE_DIR" in os.environ:
+        return
+    here = cache_dir()
+    try:
+        here.mkdir(parents=True, exist_ok=True)
+        os.utime(here)
+    except OSError:  # an unwritable home: numba then caches where it can, or not at all
+        return
+    os.environ["NUMBA_CACHE_DIR"] = str(here)
+    for other in here.parent.iterdir():
+        try:
+            if other != here and time.time() - other.stat().st_mtime > KEEP_OLD_CACHES_S:
+                _remove_tree(other)
+        except OSError:  # in use, or not ours after all: left alone
+            pass
+
+
+def _remove_tree(path: Path) -> None:
+    """An old cache directory of ours: numba's index and data files, and the folders holding them."""
+    for child in sorted(path.rglob("*"), key=lambda p: len(p.parts), reverse=True):
+        if child.is_dir() and not child.is_symlink():
+            child.rmdir()
+        elif child.suffix in (".nbi", ".nbc"):
+            child.unlink()
+    path.rmdir()
+
+
+_configure()
+
+import numba  # noqa: E402  (after the cache directory is chosen: numba reads it once, at import)
+
+
+def jit(function: F) -> F:
+    """`function` compiled in numba's nopython mode, cached on disk (see above)."""
+    compiled: Any = numba.njit(cache=True)(function)
+    return compiled
