@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
+from telemu.common.jit import jit
 from telemu.common.plant import zoh
 
 EMPTY = -1
@@ -42,7 +42,7 @@ def receiver(cells: int, width: int, fixed: bool) -> tuple:
             np.full(cells, EMPTY, np.int64), np.zeros(cells + 2, np.int64), np.zeros(width))
 
 
-@numba.njit(cache=True)
+@jit
 def reset(rx, fixed):
     """DelayRegulator.reset: forget every sample (a new sender session); the counts go on. The
     state is then receiver()'s, but for the counts and R_ADOPTED."""
@@ -56,7 +56,7 @@ def reset(rx, fixed):
     ri[R_OCC], ri[R_MISSED_N] = 0, 0
 
 
-@numba.njit(cache=True)
+@jit
 def saturate(u, limit):
     return limit if u > limit else -limit if u < -limit else u
 
@@ -64,7 +64,7 @@ def saturate(u, limit):
 
 # --- the delay regulator (common/regulator.py) ---------------------------------------------
 
-@numba.njit(cache=True)
+@jit
 def count_past(ri, missed, lo, hi):
     """DelayRegulator._count_past. `missed` holds the sequences that underran, ascending (playout
     adds them one tick at a time): those in lo..hi are a contiguous block of it."""
@@ -82,7 +82,7 @@ def count_past(ri, missed, lo, hi):
 
 
 
-@numba.njit(cache=True)
+@jit
 def store(ri, cell_seq, cell_value, own_arrived, packet_seen, missed, values, seq, count):
     """DelayRegulator.store of the packet of `seq`; values[i] is the sample of seq - i (newest first)."""
     n = len(cell_seq)
@@ -126,7 +126,7 @@ def store(ri, cell_seq, cell_value, own_arrived, packet_seen, missed, values, se
 
 
 
-@numba.njit(cache=True)
+@jit
 def play(ri, cell_seq, cell_value, own_arrived, missed, held, tick, delay, fixed):
     """DelayRegulator.play at `tick`: the seq played (-1 if held) and whether it underran;
     the value is left in `held`."""
@@ -167,7 +167,7 @@ def play(ri, cell_seq, cell_value, own_arrived, missed, held, tick, delay, fixed
 
 # --- controller, model and arm --------------------------------------------------------------
 
-@numba.njit(cache=True)
+@jit
 def pid_update(pid, e):
     """PID.update; pid = [kp, ki, kd, T, limit, integral, last_e, has_last]."""
     kp, ki, kd, T, limit = pid[0], pid[1], pid[2], pid[3], pid[4]
@@ -185,7 +185,7 @@ def pid_update(pid, e):
 
 
 
-@numba.njit(cache=True)
+@jit
 def model_step(m, zoh, u):
     """LinearModel.step; m = [theta, omega], zoh = [p12, p22, g1, g2]."""
     theta, omega = m[0], m[1]
@@ -194,7 +194,7 @@ def model_step(m, zoh, u):
 
 
 
-@numba.njit(cache=True)
+@jit
 def interpolate(table, t):
     """common/tables.interpolate over table[:, 0] (times) and table[:, 1] (values)."""
     if t <= table[0, 0]:
@@ -207,7 +207,7 @@ def interpolate(table, t):
 
 
 
-@numba.njit(cache=True)
+@jit
 def load_torque(load, table, t, theta):
     """Load.torque; load = [kind, a, b, c, d] (common/loads.py)."""
     kind = load[0]
@@ -223,7 +223,7 @@ def load_torque(load, table, t, theta):
 
 
 
-@numba.njit(cache=True)
+@jit
 def arm_step(arm, actual, load, table, h, substeps, u, t):
     """Arm.step: RK4 with `substeps` per tick, u held; actual = [Kt, J, B]."""
     torque = actual[0] * u

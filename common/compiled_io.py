@@ -31,6 +31,7 @@ from telemu.common.compiled_batch import (
 from telemu.common.compiled_codes import A_AT, A_LENGTH, A_TICK
 from telemu.common.compiled_core import R_OCC, R_UNDERRUNS
 from telemu.common.compiled_wire import CONTROL, FEEDBACK, accept, encode
+from telemu.common.jit import jit
 
 # libc's symbols, resolved by name when numba links (so the loops can be cached); pointers are
 # passed as intp, as the C ABI passes them.
@@ -46,14 +47,14 @@ TIMER_ABSTIME, MSG_DONTWAIT, MSG_PEEK, POLLIN = 1, 0x40, 0x02, 0x0001
 EINTR, EAGAIN = errno.EINTR, errno.EAGAIN
 
 
-@numba.njit(cache=True)
+@jit
 def now_ns(clock, scratch):
     """clock_gettime(clock), ns (scratch[0:2] holds the timespec)."""
     _clock_gettime(clock, scratch.ctypes.data)
     return scratch[0] * 1_000_000_000 + scratch[1]
 
 
-@numba.njit(cache=True)
+@jit
 def wait_until(clock, deadline_ns, scratch):
     """Sleep to the absolute deadline (retrying after a signal); returns the lateness, ns."""
     scratch[2] = deadline_ns // 1_000_000_000
@@ -63,7 +64,7 @@ def wait_until(clock, deadline_ns, scratch):
     return now_ns(clock, scratch) - deadline_ns
 
 
-@numba.njit(cache=True)
+@jit
 def poll_fds(fds):
     """struct pollfd for each fd (POLLIN; a negative fd is ignored), one int64 each: fd | events << 32."""
     out = np.zeros(len(fds), np.int64)
@@ -72,7 +73,7 @@ def poll_fds(fds):
     return out
 
 
-@numba.njit(cache=True)
+@jit
 def wait_readable(clock, deadline_ns, pollfds, scratch):
     """Sleep until the deadline or until one of `pollfds` is readable, whichever comes first."""
     remaining = deadline_ns - now_ns(clock, scratch)
@@ -83,13 +84,13 @@ def wait_readable(clock, deadline_ns, pollfds, scratch):
     _ppoll(pollfds.ctypes.data, len(pollfds), scratch[2:].ctypes.data, 0)
 
 
-@numba.njit(cache=True)
+@jit
 def readable(fd, scratch):
     """Whether a datagram waits on fd (a peek that takes nothing)."""
     return _recvfrom(fd, scratch[7:].ctypes.data, 1, MSG_DONTWAIT | MSG_PEEK, 0, 0) >= 0
 
 
-@numba.njit(cache=True)
+@jit
 def drain(fd, peer, clock, t0, tick, batch, wire, rx):
     """Read what waits on fd from `peer` (at most DRAIN_LIMIT, and what the batch holds), each
     into the batch and through `accept`."""
@@ -115,7 +116,7 @@ def drain(fd, peer, clock, t0, tick, batch, wire, rx):
                meta[i])
 
 
-@numba.njit(cache=True)
+@jit
 def count_read_error(counts):
     """A read that failed: counted unless it only found nothing (EAGAIN) or met a signal."""
     error = _errno_location()[0]
@@ -123,7 +124,7 @@ def count_read_error(counts):
         counts[C_RECV_ERRORS] += 1
 
 
-@numba.njit(cache=True)
+@jit
 def same_peer(address, peer):
     """Whether two struct sockaddr_in name the same IPv4 address and port."""
     for b in range(2, 8):
@@ -132,7 +133,7 @@ def same_peer(address, peer):
     return True
 
 
-@numba.njit(cache=True)
+@jit
 def begin_tick(k, phase, late, io, batch, wire, rx):
     """Wait for tick k and read what waits, unless `phase` is 1 (done already, `late` ns late);
     (its lateness, SIDE if the loop must return first, else BATCH_END)."""
@@ -145,7 +146,7 @@ def begin_tick(k, phase, late, io, batch, wire, rx):
     return late, BATCH_END
 
 
-@numba.njit(cache=True)
+@jit
 def end_tick(k, j, late, now, io, batch, wire, history):
     """Send tick k's datagram (batch tick j, sent at `now`), encoded from `history`, and note it;
     True if the batch must end, for the next tick's datagrams might not fit."""
@@ -159,13 +160,13 @@ def end_tick(k, j, late, now, io, batch, wire, history):
     return counts[C_ARRIVALS] + DRAIN_LIMIT > len(batch[1])
 
 
-@numba.njit(cache=True)
+@jit
 def note_row(row_ints, state, played, ri):
     """A row's integers: the state, the seq played (-1 if held), the regulator's occupancy and underruns."""
     row_ints[0], row_ints[1], row_ints[2], row_ints[3] = state, played, ri[R_OCC], ri[R_UNDERRUNS]
 
 
-@numba.njit(cache=True)
+@jit
 def send(fd, peer, batch, j, n):
     """Send the batch's datagram of tick j (n bytes) to peer; a failure is counted, as the shell does."""
     sent, counts = batch[2], batch[4]

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
 from telemu.common.codec import Reason
@@ -28,6 +27,7 @@ from telemu.common.compiled_codes import A_DELAY, A_SEQ, A_SESSION, A_STATUS, ST
 from telemu.common.compiled_core import R_DUP, reset, store
 from telemu.common.endpoint import RETIRED_SESSIONS as RETIRED
 from telemu.common.endpoint import TAKEOVER_DATAGRAMS, Status
+from telemu.common.jit import jit
 
 VERSION, FLAG_TAG, FLAG_SCHEDULE, KNOWN_FLAGS = 2, 0x02, 0x04, 0x06
 HEADER_BYTES, MAX_SAMPLES, MAX_DATAGRAM_BYTES, TAG_BYTES, SCHEDULE_BYTES = 24, 32, 1400, 16, 16
@@ -73,7 +73,7 @@ CRC_TABLE = _crc_table()
 """CRC-32 (ISO-HDLC, reflected 0xEDB88320): zlib.crc32's, byte at a time."""
 
 
-@numba.njit(cache=True)
+@jit
 def crc32(u8, n):
     crc = np.int64(0xFFFFFFFF)
     for i in range(n):
@@ -81,7 +81,7 @@ def crc32(u8, n):
     return crc ^ 0xFFFFFFFF
 
 
-@numba.njit(cache=True)
+@jit
 def encode(buf, kind, session, seq, send_time_ns, history, k):
     """codec.encode of the sample of tick k and the 31 before it (history[j % 32] is tick j's),
     without key or schedule, into buf = (u8, u32, i64, f64); returns its length."""
@@ -100,7 +100,7 @@ def encode(buf, kind, session, seq, send_time_ns, history, k):
     return crc_at + 4
 
 
-@numba.njit(cache=True)
+@jit
 def decode_reason(u8, u32, f64, n):
     """codec.decode's verdict on the n-byte datagram in (u8, u32, f64) without a key: its Reason's
     STATUSES index, or -1 if it decodes."""
@@ -129,7 +129,7 @@ def decode_reason(u8, u32, f64, n):
     return -1
 
 
-@numba.njit(cache=True)
+@jit
 def accept(buf, n, now_ns, kind, limits, fresh_ns, takeover_ns, session, rx, fixed, record):
     """Inbox.receive of the n-byte datagram in buf, arriving at now_ns: its status (a STATUSES
     index), counted in `session`; "ok" and "dup" store the samples into the regulator rx. The
@@ -153,7 +153,7 @@ def accept(buf, n, now_ns, kind, limits, fresh_ns, takeover_ns, session, rx, fix
     return status
 
 
-@numba.njit(cache=True)
+@jit
 def _judge(u8, f64, sender, seq, sent_at, now_ns, kind, limits, fresh_ns, takeover_ns, session, rx, fixed):
     """The Inbox's checks of a datagram the codec decoded: kind, plausibility, session; then store."""
     got, count = np.int64(u8[1]), np.int64(u8[3])
@@ -178,7 +178,7 @@ def _judge(u8, f64, sender, seq, sent_at, now_ns, kind, limits, fresh_ns, takeov
     return DUP if ri[R_DUP] != before else OK
 
 
-@numba.njit(cache=True)
+@jit
 def _new_session(sender, seq, sent_at, now_ns, fresh_ns, takeover_ns, session, rx, fixed):
     """Inbox._new_session: adopt the sender's session (-1), or say why not (docs/security.md: sessions)."""
     for i in range(min(session[S_RETIRED_N], RETIRED)):

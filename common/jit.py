@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import time
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -57,9 +56,10 @@ def _configure() -> None:
     except OSError:  # an unwritable home: numba then caches where it can, or not at all
         return
     os.environ["NUMBA_CACHE_DIR"] = str(here)
+    now = here.stat().st_mtime  # just touched: the file system's now, without reading a clock here
     for other in here.parent.iterdir():
         try:
-            if other != here and time.time() - other.stat().st_mtime > KEEP_OLD_CACHES_S:
+            if other != here and now - other.stat().st_mtime > KEEP_OLD_CACHES_S:
                 _remove_tree(other)
         except OSError:  # in use, or not ours after all: left alone
             pass
@@ -77,7 +77,9 @@ def _remove_tree(path: Path) -> None:
 
 _configure()
 
-import numba  # noqa: E402  (after the cache directory is chosen: numba reads it once, at import)
+import numba  # noqa: E402  (after the cache directory is chosen: numba reads it at import)
+
+numba.config.reload_config()  # and again, in case something imported numba first
 
 
 def jit(function: F) -> F:

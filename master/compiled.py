@@ -16,10 +16,10 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-import numba
 import numpy as np
 
 from telemu.common.compiled_core import model_step, pid_update, play, saturate, zoh_array
+from telemu.common.jit import jit
 from telemu.common.states import MASTER_TABLE, RUNNING, fire, observe
 
 PID, SP, ASP, SMO = 0, 1, 2, 3
@@ -61,7 +61,7 @@ def new_state(ctl) -> tuple:
             np.zeros((ring, 2)), np.zeros(ring))
 
 
-@numba.njit(cache=True)
+@jit
 def master_tick(k, T, ctl, state, rx, delay, fixed, wd, r_k, row):
     """Tick k: play the feedback (rx, the receiver's arrays), run the controller on r_k; returns
     (played seq, u). row = [t, r, y_fb, theta_hat, u, omega_fb] (MasterRow's floats)."""

@@ -13,7 +13,6 @@ from __future__ import annotations
 import socket
 from typing import Any
 
-import numba
 import numpy as np
 
 from telemu.common.codec import Kind
@@ -25,12 +24,13 @@ from telemu.common.compiled_records import CompiledEndpoint
 from telemu.common.compiled_side import unsupported
 from telemu.common.compiled_wire import session_state
 from telemu.common.endpoint import watchdog_ticks
+from telemu.common.jit import jit
 from telemu.master.compiled import CONFIGURATIONS, controller_params, master_tick, new_state
 from telemu.master.config import MasterSetup
 from telemu.master.core import MasterCore, MasterRow
 
 
-@numba.njit(cache=True)
+@jit
 def run_ticks(k, k_end, phase, late, io, batch, wire, rx, ctl, state, timing, r_batch, history, ideal):
     """Ticks k..k_end-1 (phase 1: tick k has waited and read already, `late` ns late); returns
     (the next tick, why, the lateness of that tick if it has begun). The slave's loop is this one

@@ -18,9 +18,9 @@ import heapq
 import math
 from typing import NamedTuple
 
-import numba
 import numpy as np
 
+from telemu.common.jit import jit
 from telemu.netem.config import LinkConfig
 from telemu.netem.link import OUTCOMES  # noqa: F401  (their numbering, read through this module)
 from telemu.netem.models import (
@@ -108,7 +108,7 @@ def link_params(cfg: LinkConfig) -> LinkParams:
                       cfg.delay_correlation)
 
 
-@numba.njit(cache=True)
+@jit
 def py_round(x):
     """Python's round(x) for a float: half to even."""
     r = math.floor(x)
@@ -118,7 +118,7 @@ def py_round(x):
     return np.int64(r)
 
 
-@numba.njit(cache=True)
+@jit
 def lost(rng, lp, li):
     """LossModel.lost; li[L_BAD] is Gilbert-Elliott's state."""
     if lp.loss_kind == 0:
@@ -130,7 +130,7 @@ def lost(rng, lp, li):
     return rng.random() >= (lp.h if li[L_BAD] else lp.k)
 
 
-@numba.njit(cache=True)
+@jit
 def delay_s(rng, lp, li, lf):
     """DelayModel.sample, then the correlation of Link._next_delay_s."""
     kind = lp.delay_kind
@@ -159,7 +159,7 @@ def delay_s(rng, lp, li, lf):
     return d
 
 
-@numba.njit(cache=True)
+@jit
 def through_bottleneck(lp, li, bottleneck, size, now):
     """Link._through_bottleneck: when the packet leaves, or -1 if the queue is full."""
     while li[L_BN_LEN] > 0 and bottleneck[li[L_BN_HEAD]] <= now:
@@ -174,7 +174,7 @@ def through_bottleneck(lp, li, bottleneck, size, now):
     return li[L_FREE_NS]
 
 
-@numba.njit(cache=True)
+@jit
 def fate(fates, li, n, seq, arrival, scheduled, released, outcome):
     i = li[L_NFATES]
     fates[i, 0], fates[i, 1], fates[i, 2], fates[i, 3], fates[i, 4], fates[i, 5] = \
@@ -182,7 +182,7 @@ def fate(fates, li, n, seq, arrival, scheduled, released, outcome):
     li[L_NFATES] = i + 1
 
 
-@numba.njit(cache=True)
+@jit
 def submit(rng, lp, li, lf, heap, copies, bottleneck, fates, seq, size, now, max_in_flight):
     """Link.submit of the datagram of `seq` (`size` bytes) at `now`."""
     n = li[L_COUNT]
@@ -223,7 +223,7 @@ def submit(rng, lp, li, lf, heap, copies, bottleneck, fates, seq, size, now, max
         heapq.heappush(heap, (release, li[L_ORDER], i))
 
 
-@numba.njit(cache=True)
+@jit
 def release_due(li, lf, heap, copies, fates, now, out):
     """Link.release_due: the copies due by `now`, into `out`; returns how many."""
     m = 0

@@ -54,6 +54,7 @@ from telemu.common.compiled_io import (
     wait_until,
 )
 from telemu.common.directions import DIRECTIONS
+from telemu.common.jit import jit
 from telemu.netem.compiled import (
     F_LAST_DELAY_S,
     F_LAST_MS,
@@ -158,7 +159,7 @@ class Buffers:
         return self.arrivals[0][i, :self.sizes[i]].tobytes()
 
 
-@numba.njit(cache=True)
+@jit
 def _read(fd, peer, sender, clock, t0, to_clock, buffers, link):
     """Every datagram waiting on fd from `peer` (at most DRAIN_LIMIT), each logged and scheduled;
     False if the last one logged is left to Python (a sequence id beyond 2^63, an empty
@@ -201,7 +202,7 @@ def _read(fd, peer, sender, clock, t0, to_clock, buffers, link):
     return True
 
 
-@numba.njit(cache=True)
+@jit
 def _release(fd, peer, link, now, counts):
     """Send every copy of one direction due by `now`, a flipped bit flipped, as Link.release_due."""
     _rng, _lp, li, lf, heap, copies, _bottleneck, fates, pool, pool_sizes, due = link
@@ -218,7 +219,7 @@ def _release(fd, peer, link, now, counts):
         pool_sizes[slot] = -1
 
 
-@numba.njit(cache=True)
+@jit
 def run_until(soft_ns, hard_ns, ahead_ns, idle_ns, pace, io, buffers, m2s, s2m):
     """Serve both directions until a wake after `soft_ns` (or `pace`'s soft_events events) leaves
     time to hand the batch over before the next release, or until `hard_ns` (both on the clock) or
@@ -264,7 +265,7 @@ def run_until(soft_ns, hard_ns, ahead_ns, idle_ns, pace, io, buffers, m2s, s2m):
                 return BATCH_END
 
 
-@numba.njit(cache=True)
+@jit
 def _take_fates(link, d, fated, fated_counts):
     """Direction d's fates since it was last taken, onto `fated`."""
     fates, decided = link[7], link[2][L_NFATES]
@@ -276,7 +277,7 @@ def _take_fates(link, d, fated, fated_counts):
     fated_counts[d], fated_counts[2] = decided, at
 
 
-@numba.njit(cache=True)
+@jit
 def heap_rows(heap):
     """A queue's heap as an array, in its order. Read from the interpreter, a typed list first has
     numba compile its iterator, a quarter of a second that would stall the releases at the
@@ -287,7 +288,7 @@ def heap_rows(heap):
     return out
 
 
-@numba.njit(cache=True)
+@jit
 def _next_release(m2s, s2m, t0, otherwise):
     """The earliest release queued (on the clock), or `otherwise`."""
     out = otherwise

@@ -13,10 +13,10 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import numba
 import numpy as np
 
 from telemu.common.compiled_core import arm_step, load_torque, model_step, play, saturate, zoh_array
+from telemu.common.jit import jit
 from telemu.common.loads import GravityLoad, NoLoad, SineLoad, StepLoad, TableLoad
 from telemu.common.plant import zoh
 from telemu.common.states import INVALID, RUNNING, SAFE_HOLD, SLAVE_TABLE, fire, observe
@@ -79,7 +79,7 @@ def new_state(sl) -> tuple:
     return ints, np.zeros(2), np.zeros(2), np.array([sl.theta0, 0.0])
 
 
-@numba.njit(cache=True)
+@jit
 def slave_tick(k, T, sl, state, rx, delay, fixed, wd, row, sample):
     """Tick k: check the model and arm, play u (rx, the receiver's arrays), run the MTC and the
     arm; returns the played seq. row = SlaveRow's floats [t, u_slv, theta_model, omega_model,

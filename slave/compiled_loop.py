@@ -5,7 +5,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import numba
 import numpy as np
 
 from telemu.common.codec import Kind
@@ -17,12 +16,13 @@ from telemu.common.compiled_records import CompiledEndpoint
 from telemu.common.compiled_side import unsupported
 from telemu.common.compiled_wire import session_state
 from telemu.common.endpoint import watchdog_ticks
+from telemu.common.jit import jit
 from telemu.slave.compiled import new_state, slave_params, slave_tick
 from telemu.slave.config import SlaveSetup
 from telemu.slave.core import SlaveCore
 
 
-@numba.njit(cache=True)
+@jit
 def run_ticks(k, k_end, phase, late, io, batch, wire, rx, sl, state, timing, history):
     """Ticks k..k_end-1 (phase 1: tick k has waited and read already, `late` ns late); returns
     (the next tick, why, the lateness of that tick if it has begun)."""

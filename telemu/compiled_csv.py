@@ -16,8 +16,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import NamedTuple
 
-import numba
 import numpy as np
+
+from telemu.common.jit import jit
 
 POW5_INV_BITCOUNT = 125
 POW5_BITCOUNT = 125
@@ -44,7 +45,7 @@ def _pow5_tables() -> tuple[np.ndarray, np.ndarray]:
 POW5_INV_SPLIT, POW5_SPLIT = _pow5_tables()
 
 
-@numba.njit(cache=True)
+@jit
 def _umul128_high(a, b):
     """The high 64 bits of the 128-bit product of two uint64s, from 32-bit halves."""
     mask = np.uint64(0xFFFFFFFF)
@@ -58,7 +59,7 @@ def _umul128_high(a, b):
     return hi_hi + (hi_lo >> np.uint64(32)) + (cross >> np.uint64(32))
 
 
-@numba.njit(cache=True)
+@jit
 def _mul_shift(m, low, high, j):
     """(m * (high:low)) >> j, for m below 2^55 and 64 < j < 128 (Ryu's mulShift64)."""
     high1 = _umul128_high(m, high)
@@ -71,22 +72,22 @@ def _mul_shift(m, low, high, j):
     return (high1 << (np.uint64(64) - dist)) | (total >> dist)
 
 
-@numba.njit(cache=True)
+@jit
 def _pow5bits(e):
     return ((e * 1217359) >> 19) + 1
 
 
-@numba.njit(cache=True)
+@jit
 def _log10_pow2(e):
     return (e * 78913) >> 18
 
 
-@numba.njit(cache=True)
+@jit
 def _log10_pow5(e):
     return (e * 732923) >> 20
 
 
-@numba.njit(cache=True)
+@jit
 def _pow5_factor(value):
     count = 0
     while value % np.uint64(5) == np.uint64(0):
@@ -95,7 +96,7 @@ def _pow5_factor(value):
     return count
 
 
-@numba.njit(cache=True)
+@jit
 def shortest(bits, inverse, power):
     """Ryu's d2d for a finite, non-zero double's bits: (digits, exponent), digits * 10^exponent."""
     mantissa = bits & np.uint64((1 << 52) - 1)
@@ -188,7 +189,7 @@ def shortest(bits, inverse, power):
     return output, e10 + removed
 
 
-@numba.njit(cache=True)
+@jit
 def _put(buf, at, text):
     for c in text:
         buf[at] = c
@@ -196,7 +197,7 @@ def _put(buf, at, text):
     return at
 
 
-@numba.njit(cache=True)
+@jit
 def _digit_count(v):
     n = 1
     while v >= np.uint64(10):
@@ -205,7 +206,7 @@ def _digit_count(v):
     return n
 
 
-@numba.njit(cache=True)
+@jit
 def _put_digits(buf, at, v, n):
     """The n decimal digits of v into buf[at:at + n], written from the right (no scratch array)."""
     for i in range(at + n - 1, at - 1, -1):
@@ -214,7 +215,7 @@ def _put_digits(buf, at, v, n):
     return at + n
 
 
-@numba.njit(cache=True)
+@jit
 def put_float(buf, at, x, bits, inverse, power):
     """repr(x) into buf at `at`, given x's bits (its uint64 view); returns the end."""
     if x != x:
@@ -270,7 +271,7 @@ def put_float(buf, at, x, bits, inverse, power):
     return at + n + 1
 
 
-@numba.njit(cache=True)
+@jit
 def put_int(buf, at, v):
     """str(v) of an int64 into buf; returns the end."""
     if v < 0:
@@ -282,7 +283,7 @@ def put_int(buf, at, v):
     return put_uint(buf, at, np.uint64(v))
 
 
-@numba.njit(cache=True)
+@jit
 def put_uint(buf, at, v):
     return _put_digits(buf, at, v, _digit_count(v))
 
@@ -291,7 +292,7 @@ FLOAT, INT, UINT, TEXT = 0, 1, 2, 3
 """Column kinds for csv_rows: a double (repr), an int64 (str), a uint64 stored in an int64, a name."""
 
 
-@numba.njit(cache=True)
+@jit
 def csv_rows(layout, floats, bits, ints, names, name_lengths, inverse, power):
     """The CSV lines of a table's rows, as csv.writer writes them (numbers by repr, "\\r\\n").
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
 from telemu.common.compiled_core import (  # noqa: F401  (the regulator's indices are read through this module)
@@ -54,6 +53,7 @@ from telemu.common.compiled_core import (  # noqa: F401  (the regulator's indice
     saturate,
     store,
 )
+from telemu.common.jit import jit
 from telemu.master.compiled import master_tick
 from telemu.netem.compiled import (  # noqa: F401  (the link's indices are read through this module)
     CORRUPTED,
@@ -97,7 +97,7 @@ OK, DUP, IMPLAUSIBLE, NOT_FRESH, FIRST_REASON = 0, 1, 2, 3, 4
 
 # --- a receiver (common/endpoint.py) ---------------------------------------------------------
 
-@numba.njit(cache=True)
+@jit
 def receive(ri, cell_seq, cell_value, own_arrived, packet_seen, missed, history, limits, seq, now, T_ns,
             fresh_ns):
     """Inbox.receive of a genuine datagram of `seq` (virtual time: one sender session, no key)."""
@@ -123,7 +123,7 @@ def receive(ri, cell_seq, cell_value, own_arrived, packet_seen, missed, history,
 
 # --- the reference and the ideal loop (master/references.py, master/ideal.py) ----------------
 
-@numba.njit(cache=True)
+@jit
 def reference_values(kind, p, table, n, T):
     """r(k T) for k < n, as Reference.value gives it: kind 0 steps, 1 trapezoid, 2 sine, 3 chirp,
     4 waypoints or a CSV (both tables); p holds the kind's numbers."""
@@ -153,7 +153,7 @@ def reference_values(kind, p, table, n, T):
     return out
 
 
-@numba.njit(cache=True)
+@jit
 def ideal_values(reference, pid, zoh):
     """master.ideal.IdealLoop under C, the PID: theta_ideal(k) for each r(k)."""
     model = np.zeros(2)
@@ -167,7 +167,7 @@ def ideal_values(reference, pid, zoh):
 
 # --- the whole run ---------------------------------------------------------------------------
 
-@numba.njit(cache=True)
+@jit
 def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, ctl, sl, master, slave, corruption, out):
     """Both endpoints and both directions for n_ticks; every record into the arrays of `out`.
 
@@ -265,7 +265,7 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, ctl, sl, m
     return lfs[0], lfs[1]
 
 
-@numba.njit(cache=True)
+@jit
 def corruption_of(table, receiver, count, bit, seq):
     """The codec's reason for a datagram with one bit flipped, and the seq its header then shows.
     table[r, count, bit] covers the first four bytes (version, kind, flags, count); a flip past
