@@ -1,36 +1,81 @@
 """Load torques T_L(t, theta) on the actual arm (paper eq. 2, Table 1), in N m.
 
-Each load is a small frozen dataclass, registered by `kind`, that is both
-its config and its behaviour. Torques are bounded by MAX_TORQUE_NM.
+Each load is a small frozen dataclass, registered by `kind`: its config, and
+the numbers (`LoadNumbers`) that `load_torque`, the one compiled function that
+computes every kind's torque, takes. Torques are bounded by MAX_TORQUE_NM.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import ClassVar
+from functools import cached_property
+from typing import ClassVar, NamedTuple
 
+import numpy as np
+
+from telemu.common.jit import jit
 from telemu.common.schema import Tagged, require_in
-from telemu.common.tables import check_points, interpolate
+from telemu.common.tables import check_points, interpolate, table_of
 
 MAX_TORQUE_NM = 1e4
 MAX_TIME_S = 1e6
+NONE, GRAVITY, SINE, STEP, TABLE = 0, 1, 2, 3, 4
+"""The kinds, as `load_torque` tells them apart."""
+
+
+class LoadNumbers(NamedTuple):
+    """A load as `load_torque` takes it: its kind's code, four numbers and a table."""
+
+    kind: int
+    a: float
+    b: float
+    c: float
+    d: float
+    table: np.ndarray
+    """(n, 2): [t_s, torque_Nm] rows, for TABLE."""
+
+
+_NO_TABLE = np.zeros((1, 2))
+
+
+@jit
+def load_torque(load, t, theta):
+    """T_L (N m) at time t (s) and angle theta (rad), for every kind."""
+    kind = load.kind
+    if kind == GRAVITY:  # a sin(theta)
+        return load.a * math.sin(theta)
+    if kind == SINE:  # d + a sin(2 pi b t + c)
+        return load.d + load.a * math.sin(2.0 * math.pi * load.b * t + load.c)
+    if kind == STEP:  # b from time a on
+        return load.b if t >= load.a else 0.0
+    if kind == TABLE:
+        return interpolate(load.table, t)
+    return 0.0
 
 
 class Load(Tagged):
     registry: ClassVar[dict[str, type]] = {}
 
+    def numbers(self) -> LoadNumbers:
+        """What `load_torque` takes for this load."""
+        raise NotImplementedError
+
+    @cached_property
+    def _numbers(self) -> LoadNumbers:
+        return self.numbers()
+
     def torque(self, t: float, theta: float) -> float:
         """Load torque (N m) at time t (s) and angle theta (rad)."""
-        raise NotImplementedError
+        return float(load_torque(self._numbers, t, theta))
 
 
 @dataclass(frozen=True)
 class NoLoad(Load):
     kind: ClassVar[str] = "none"
 
-    def torque(self, t: float, theta: float) -> float:
-        return 0.0
+    def numbers(self) -> LoadNumbers:
+        return LoadNumbers(NONE, 0.0, 0.0, 0.0, 0.0, _NO_TABLE)
 
 
 @dataclass(frozen=True)
@@ -43,8 +88,8 @@ class GravityLoad(Load):
     def check(self) -> None:
         require_in(self, "amplitude_Nm", -MAX_TORQUE_NM, MAX_TORQUE_NM, "N m")
 
-    def torque(self, t: float, theta: float) -> float:
-        return self.amplitude_Nm * math.sin(theta)
+    def numbers(self) -> LoadNumbers:
+        return LoadNumbers(GRAVITY, self.amplitude_Nm, 0.0, 0.0, 0.0, _NO_TABLE)
 
 
 @dataclass(frozen=True)
@@ -63,9 +108,8 @@ class SineLoad(Load):
         require_in(self, "phase_rad", -1e3, 1e3, "rad")
         require_in(self, "frequency_hz", 0, 1e3, "Hz")
 
-    def torque(self, t: float, theta: float) -> float:
-        return self.offset_Nm + self.amplitude_Nm * math.sin(
-            2.0 * math.pi * self.frequency_hz * t + self.phase_rad)
+    def numbers(self) -> LoadNumbers:
+        return LoadNumbers(SINE, self.amplitude_Nm, self.frequency_hz, self.phase_rad, self.offset_Nm, _NO_TABLE)
 
 
 @dataclass(frozen=True)
@@ -80,8 +124,8 @@ class StepLoad(Load):
         require_in(self, "time_s", 0, MAX_TIME_S, "s")
         require_in(self, "torque_Nm", -MAX_TORQUE_NM, MAX_TORQUE_NM, "N m")
 
-    def torque(self, t: float, theta: float) -> float:
-        return self.torque_Nm if t >= self.time_s else 0.0
+    def numbers(self) -> LoadNumbers:
+        return LoadNumbers(STEP, self.time_s, self.torque_Nm, 0.0, 0.0, _NO_TABLE)
 
 
 @dataclass(frozen=True)
@@ -94,5 +138,5 @@ class TableLoad(Load):
     def check(self) -> None:
         check_points(self.points, "points", MAX_TIME_S, MAX_TORQUE_NM)
 
-    def torque(self, t: float, theta: float) -> float:
-        return interpolate(self.points, t)
+    def numbers(self) -> LoadNumbers:
+        return LoadNumbers(TABLE, 0.0, 0.0, 0.0, 0.0, table_of(self.points))

@@ -6,14 +6,26 @@
 The actual arm is integrated by RK4 with the current held over the tick
 (zero-order hold). The nominal models (slave model, master predictors,
 observer) are linear, so they use the exact ZOH discretisation.
+
+Each is written once, compiled (common/jit.py): `model_step` and
+`model_propagate` on a `MODEL` record and its `Zoh`, `arm_step` on the arm's
+record. `LinearModel` and `Arm` are the cores' objects over the same
+functions; the compiled engines call them directly.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
-from telemu.common.loads import Load
+import numpy as np
+
+from telemu.common.jit import jit
+from telemu.common.loads import Load, LoadNumbers, load_torque
+
+MODEL = np.dtype([("theta", np.float64), ("omega", np.float64)])
+"""A state of the arm or of a model of it: angle, rad; speed, rad/s."""
 
 
 @dataclass(frozen=True)
@@ -26,12 +38,28 @@ class ArmParams:
     """Viscous friction, N m s/rad."""
 
 
-def zoh(a: float, b: float, T: float) -> tuple[float, float, float, float]:
-    """Exact ZOH discretisation of theta' = omega, omega' = -a omega + b u.
+class ArmNumbers(NamedTuple):
+    """ArmParams as the compiled arm takes them."""
 
-    Returns (phi12, phi22, g1, g2) with
-    x(k+1) = [[1, phi12], [0, phi22]] x(k) + [g1, g2] u(k).
-    """
+    Kt: float
+    J: float
+    B: float
+
+
+class Zoh(NamedTuple):
+    """theta' = omega, omega' = -a omega + b u, stepped exactly over T:
+    x(k+1) = [[1, p12], [0, p22]] x(k) + [g1, g2] u(k)."""
+
+    p12: float
+    p22: float
+    g1: float
+    g2: float
+    a: float
+    T: float
+
+
+def zoh(a: float, b: float, T: float) -> tuple[float, float, float, float]:
+    """Exact ZOH discretisation of theta' = omega, omega' = -a omega + b u: (phi12, phi22, g1, g2)."""
     if a == 0.0:
         return T, 1.0, b * T * T / 2.0, b * T
     decay = math.exp(-a * T)
@@ -39,85 +67,138 @@ def zoh(a: float, b: float, T: float) -> tuple[float, float, float, float]:
     return phi12, decay, b * (T - phi12) / a, b * phi12
 
 
-class LinearModel:
+def model_zoh(params: ArmParams, T: float) -> Zoh:
+    """The nominal model's Zoh: a = B/J, b = Kt/J."""
+    a = params.B / params.J
+    return Zoh(*zoh(a, params.Kt / params.J, T), a, T)
+
+
+def model_record(theta: float = 0.0, omega: float = 0.0) -> np.ndarray:
+    """A one-element MODEL array at (theta, omega)."""
+    out = np.zeros(1, MODEL)
+    out[0]["theta"], out[0]["omega"] = theta, omega
+    return out
+
+
+@jit
+def saturate(u, limit):
+    return limit if u > limit else -limit if u < -limit else u
+
+
+@jit
+def model_step(z, m, u):
+    """Advance model state `m` one tick with u (A) held."""
+    theta, omega = m.theta, m.omega
+    m.theta = theta + z.p12 * omega + z.g1 * u
+    m.omega = z.p22 * omega + z.g2 * u
+
+
+@jit
+def model_propagate(z, d_theta, d_omega, ticks):
+    """Phi^ticks applied to a state difference (the free response over `ticks`)."""
+    decay = z.p22 ** float(ticks)
+    if z.a == 0.0:
+        return d_theta + ticks * z.T * d_omega, d_omega
+    return d_theta + (1.0 - decay) / z.a * d_omega, decay * d_omega
+
+
+@jit
+def arm_step(p, load, h, substeps, s, u, t):
+    """Advance the actual arm `s` from time t (s) to t + T = t + substeps h with u (A) held: RK4."""
+    torque = p.Kt * u
+    inv_j = 1.0 / p.J
+    B = p.B
+    half = 0.5 * h
+    th, om = s.theta, s.omega
+    if load.kind == 0:
+        # The same RK4 with T_L = 0, without 4 calls per substep.
+        for _ in range(substeps):
+            k1w = (torque - B * om) * inv_j
+            k2t = om + half * k1w
+            k2w = (torque - B * k2t) * inv_j
+            k3t = om + half * k2w
+            k3w = (torque - B * k3t) * inv_j
+            k4t = om + h * k3w
+            k4w = (torque - B * k4t) * inv_j
+            th += h / 6.0 * (om + 2.0 * k2t + 2.0 * k3t + k4t)
+            om += h / 6.0 * (k1w + 2.0 * k2w + 2.0 * k3w + k4w)
+    else:
+        for i in range(substeps):
+            t0 = t + i * h
+            k1t = om
+            k1w = (torque - B * om - load_torque(load, t0, th)) * inv_j
+            k2t = om + half * k1w
+            k2w = (torque - B * k2t - load_torque(load, t0 + half, th + half * k1t)) * inv_j
+            k3t = om + half * k2w
+            k3w = (torque - B * k3t - load_torque(load, t0 + half, th + half * k2t)) * inv_j
+            k4t = om + h * k3w
+            k4w = (torque - B * k4t - load_torque(load, t0 + h, th + h * k3t)) * inv_j
+            th += h / 6.0 * (k1t + 2.0 * k2t + 2.0 * k3t + k4t)
+            om += h / 6.0 * (k1w + 2.0 * k2w + 2.0 * k3w + k4w)
+    s.theta, s.omega = th, om
+
+
+class _State:
+    """A MODEL record held for Python: theta and omega read and write it."""
+
+    __slots__ = ("_m", "_state")
+
+    def __init__(self, theta: float, omega: float):
+        self._state = model_record(theta, omega)
+        self._m = self._state[0]
+
+    @property
+    def theta(self) -> float:
+        return float(self._m["theta"])
+
+    @theta.setter
+    def theta(self, value: float) -> None:
+        self._m["theta"] = value
+
+    @property
+    def omega(self) -> float:
+        return float(self._m["omega"])
+
+    @omega.setter
+    def omega(self, value: float) -> None:
+        self._m["omega"] = value
+
+
+class LinearModel(_State):
     """A nominal arm model, theta' = omega, omega' = (Kt u - B omega)/J, stepped exactly."""
 
-    __slots__ = ("T", "_g1", "_g2", "_p12", "_p22", "a", "omega", "theta")
+    __slots__ = ("T", "a", "zoh")
 
     def __init__(self, params: ArmParams, T: float, theta: float = 0.0, omega: float = 0.0):
-        self.a = params.B / params.J
-        self._p12, self._p22, self._g1, self._g2 = zoh(self.a, params.Kt / params.J, T)
-        self.T = T
-        self.theta = theta
-        self.omega = omega
+        super().__init__(theta, omega)
+        self.zoh = model_zoh(params, T)
+        self.a, self.T = self.zoh.a, T
 
     def step(self, u: float) -> None:
         """Advance one tick with u (A) held."""
-        theta, omega = self.theta, self.omega
-        self.theta = theta + self._p12 * omega + self._g1 * u
-        self.omega = self._p22 * omega + self._g2 * u
+        model_step(self.zoh, self._m, u)
 
     def propagate(self, d_theta: float, d_omega: float, ticks: int) -> tuple[float, float]:
         """Phi^ticks applied to a state difference (the free response over `ticks`)."""
-        decay = self._p22**ticks
-        if self.a == 0.0:
-            return d_theta + ticks * self.T * d_omega, d_omega
-        return d_theta + (1.0 - decay) / self.a * d_omega, decay * d_omega
+        return model_propagate(self.zoh, d_theta, d_omega, ticks)
 
 
-class Arm:
+class Arm(_State):
     """The actual arm: RK4 with `substeps` per tick, current held over the tick."""
 
-    __slots__ = ("T", "_h", "load", "omega", "params", "substeps", "theta")
+    __slots__ = ("T", "_h", "_load", "_params", "load", "params", "substeps")
 
     def __init__(self, params: ArmParams, load: Load, T: float, substeps: int = 4,
                  theta: float = 0.0, omega: float = 0.0):
+        super().__init__(theta, omega)
         self.params = params
         self.load = load
         self.T = T
         self.substeps = substeps
         self._h = T / substeps
-        self.theta = theta
-        self.omega = omega
+        self._params = ArmNumbers(params.Kt, params.J, params.B)
+        self._load: LoadNumbers = load.numbers()
 
     def step(self, u: float, t: float) -> None:
         """Advance from time t (s) to t + T with u (A) held."""
-        p = self.params
-        torque = p.Kt * u
-        inv_j = 1.0 / p.J
-        B = p.B
-        h = self._h
-        half = 0.5 * h
-        th, om = self.theta, self.omega
-        if self.load.kind == "none":
-            # The same RK4 with T_L = 0, without 4 calls per substep.
-            for _ in range(self.substeps):
-                k1w = (torque - B * om) * inv_j
-                k2t = om + half * k1w
-                k2w = (torque - B * k2t) * inv_j
-                k3t = om + half * k2w
-                k3w = (torque - B * k3t) * inv_j
-                k4t = om + h * k3w
-                k4w = (torque - B * k4t) * inv_j
-                th += h / 6.0 * (om + 2.0 * k2t + 2.0 * k3t + k4t)
-                om += h / 6.0 * (k1w + 2.0 * k2w + 2.0 * k3w + k4w)
-            self.theta, self.omega = th, om
-            return
-        load = self.load.torque
-        for i in range(self.substeps):
-            t0 = t + i * h
-            k1t = om
-            k1w = (torque - B * om - load(t0, th)) * inv_j
-            k2t = om + half * k1w
-            k2w = (torque - B * k2t - load(t0 + half, th + half * k1t)) * inv_j
-            k3t = om + half * k2w
-            k3w = (torque - B * k3t - load(t0 + half, th + half * k2t)) * inv_j
-            k4t = om + h * k3w
-            k4w = (torque - B * k4t - load(t0 + h, th + h * k3t)) * inv_j
-            th += h / 6.0 * (k1t + 2.0 * k2t + 2.0 * k3t + k4t)
-            om += h / 6.0 * (k1w + 2.0 * k2w + 2.0 * k3w + k4w)
-        self.theta, self.omega = th, om
-
-
-def saturate(u: float, limit: float) -> float:
-    return limit if u > limit else -limit if u < -limit else u
+        arm_step(self._params, self._load, self._h, self.substeps, self._m, u, t)

@@ -7,15 +7,16 @@ the line but never echoes what is on it.
 
 from __future__ import annotations
 
-import bisect
 import csv
 import io
 import os
 import stat
 from itertools import pairwise
-from operator import itemgetter
 from pathlib import Path
 
+import numpy as np
+
+from telemu.common.jit import jit
 from telemu.common.schema import FieldError, require
 
 MAX_POINTS = 1_000_000
@@ -32,14 +33,20 @@ def check_points(points: tuple[tuple[float, float], ...], field: str, max_t: flo
     require(all(abs(p[1]) <= max_value for p in points), field, f"values must be within +-{max_value:g}")
 
 
-def interpolate(points: tuple[tuple[float, float], ...], t: float) -> float:
-    """Piecewise-linear through (x, y) points, held constant outside them."""
-    if t <= points[0][0]:
-        return points[0][1]
-    if t >= points[-1][0]:
-        return points[-1][1]
-    i = bisect.bisect_right(points, t, key=itemgetter(0))
-    (t0, y0), (t1, y1) = points[i - 1], points[i]
+def table_of(points: tuple[tuple[float, float], ...]) -> np.ndarray:
+    """Points as the (n, 2) array `interpolate` takes."""
+    return np.array(points, dtype=float).reshape(-1, 2)
+
+
+@jit
+def interpolate(table, t):
+    """Piecewise-linear through the rows (x, y) of `table`, held constant outside them."""
+    if t <= table[0, 0]:
+        return table[0, 1]
+    if t >= table[-1, 0]:
+        return table[-1, 1]
+    i = np.searchsorted(table[:, 0], t, side="right")
+    t0, y0, t1, y1 = table[i - 1, 0], table[i - 1, 1], table[i, 0], table[i, 1]
     return y0 + (y1 - y0) * (t - t0) / (t1 - t0)
 
 

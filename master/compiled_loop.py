@@ -18,16 +18,18 @@ import numpy as np
 from telemu.common.codec import Kind
 from telemu.common.compiled_batch import BATCH_END, BATCH_TICKS
 from telemu.common.compiled_codes import STATES
-from telemu.common.compiled_core import model_step, pid_update, receiver
+from telemu.common.compiled_core import receiver
 from telemu.common.compiled_io import begin_tick, end_tick, note_row, now_ns
 from telemu.common.compiled_records import CompiledEndpoint
 from telemu.common.compiled_side import unsupported
 from telemu.common.compiled_wire import session_state
 from telemu.common.endpoint import watchdog_ticks
 from telemu.common.jit import jit
+from telemu.common.plant import model_record, model_step
 from telemu.master.compiled import CONFIGURATIONS, controller_params, master_tick, new_state
 from telemu.master.config import MasterSetup
 from telemu.master.core import MasterCore, MasterRow
+from telemu.master.pid import pid_update
 
 
 @jit
@@ -50,8 +52,9 @@ def run_ticks(k, k_end, phase, late, io, batch, wire, rx, ctl, state, timing, r_
         note_row(batch[8][j], state[0][0], played, rx[0])
         history[k % 32, 0] = u
         ideal_pid, ideal_model, theta_ideal = ideal
-        theta_ideal[j] = ideal_model[0]  # IdealLoop.step: theta before r acts on it
-        model_step(ideal_model, ctl.zoh, pid_update(ideal_pid, r_batch[j] - ideal_model[0]))
+        model = ideal_model[0]
+        theta_ideal[j] = model.theta  # IdealLoop.step: theta before r acts on it
+        model_step(ctl.zoh, model, pid_update(ideal_pid[0], r_batch[j] - model.theta))
         if end_tick(k, j, late, now, io, batch, wire, history):
             return k + 1, BATCH_END, 0
         k += 1
@@ -81,7 +84,7 @@ class CompiledMaster(CompiledEndpoint):
         super().__init__(run_ticks, sock, peer, side, clock, t0, period_ns,
                          (wire, receiver(inbound.cells, 2, inbound.mode == "fixed"), ctl, new_state(ctl),
                           loop_timing, self.r, np.zeros((32, 1)),
-                          (ctl.pid.copy(), np.zeros(2), self._theta_ideal)), delay_ticks=inbound.delay_ticks)
+                          (ctl.pid.copy(), model_record(), self._theta_ideal)), delay_ticks=inbound.delay_ticks)
 
     def run(self, k: int, k_end: int, phase: int, late: int) -> tuple[int, int, int]:
         core, r = self.core, self.r

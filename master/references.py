@@ -1,7 +1,11 @@
 """Operator references r(t) in rad (paper §4), each a small frozen dataclass by `kind`.
 
-Angles are bounded by MAX_ANGLE_RAD, times by MAX_TIME_S and frequencies by
-MAX_FREQUENCY_HZ; a table holds at most MAX_POINTS points.
+Each kind's config gives the numbers (`ReferenceNumbers`) that
+`reference_value`, the one compiled function for every kind, takes; the
+master core calls it tick by tick and the compiled engines for a whole run
+(`reference_values`). Angles are bounded by MAX_ANGLE_RAD, times by
+MAX_TIME_S and frequencies by MAX_FREQUENCY_HZ; a table holds at most
+MAX_POINTS points.
 """
 
 from __future__ import annotations
@@ -9,22 +13,89 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
+import numpy as np
+
+from telemu.common.jit import jit
 from telemu.common.schema import Tagged, require, require_in
-from telemu.common.tables import check_points, interpolate, read_numbers_for
+from telemu.common.tables import check_points, interpolate, read_numbers_for, table_of
 
 MAX_ANGLE_RAD = 1e3
 MAX_TIME_S = 1e6
 MAX_FREQUENCY_HZ = 1e3
 
 
+STEPS, TRAPEZOID, SINE, CHIRP, TABLE = range(5)
+"""The kinds, as `reference_value` tells them apart."""
+
+
+class ReferenceNumbers(NamedTuple):
+    """A reference as `reference_value` takes it: its kind's code, four numbers and a table."""
+
+    kind: int
+    a: float
+    b: float
+    c: float
+    d: float
+    table: np.ndarray
+    """(n, 2) rows [t_s, theta_rad]: the steps, the trapezoid's one cycle, or the points."""
+
+
+_NO_TABLE = np.zeros((1, 2))
+
+
+@jit
+def reference_value(ref, t):
+    """r (rad) at time t (s) since the epoch, for every kind."""
+    kind = ref.kind
+    if kind == STEPS:  # the value of the last step at or before t; 0 before the first
+        r = 0.0
+        for j in range(ref.table.shape[0]):
+            if t < ref.table[j, 0]:
+                break
+            r = ref.table[j, 1]
+        return r
+    if kind == TRAPEZOID:  # a = start_s; the table is one cycle
+        return 0.0 if t < ref.a else interpolate(ref.table, (t - ref.a) % ref.table[-1, 0])
+    if kind == SINE:  # offset a + amplitude b sin(2 pi f c t + phase d)
+        return ref.a + ref.b * math.sin(2 * math.pi * ref.c * t + ref.d)
+    if kind == CHIRP:  # amplitude a, f0 b, f1 c over sweep d, then steady at f1, phase-continuous
+        if t <= ref.d:
+            cycles = ref.b * t + (ref.c - ref.b) * t * t / (2 * ref.d)
+        else:
+            cycles = (ref.b + ref.c) * ref.d / 2 + ref.c * (t - ref.d)
+        return ref.a * math.sin(2 * math.pi * cycles)
+    return interpolate(ref.table, t)
+
+
+@jit
+def reference_values(ref, n, T):
+    """r(k T) for k < n."""
+    out = np.empty(n)
+    for k in range(n):
+        out[k] = reference_value(ref, k * T)
+    return out
+
+
 class Reference(Tagged):
     registry: ClassVar[dict[str, type]] = {}
 
+    def numbers(self) -> ReferenceNumbers:
+        """What `reference_value` takes for this reference."""
+        raise NotImplementedError
+
+    @cached_property
+    def _numbers(self) -> ReferenceNumbers:
+        return self.numbers()
+
     def value(self, t: float) -> float:
         """Reference angle (rad) at time t (s) since the epoch."""
-        raise NotImplementedError
+        return float(reference_value(self._numbers, t))
+
+    def values(self, n: int, T: float) -> np.ndarray:
+        """r(k T) for k < n."""
+        return reference_values(self._numbers, n, T)
 
 
 @dataclass(frozen=True)
@@ -37,13 +108,8 @@ class StepSequence(Reference):
     def check(self) -> None:
         check_points(self.steps, "steps", MAX_TIME_S, MAX_ANGLE_RAD)
 
-    def value(self, t: float) -> float:
-        r = 0.0
-        for t_step, theta in self.steps:
-            if t < t_step:
-                break
-            r = theta
-        return r
+    def numbers(self) -> ReferenceNumbers:
+        return ReferenceNumbers(STEPS, 0.0, 0.0, 0.0, 0.0, table_of(self.steps))
 
 
 @dataclass(frozen=True)
@@ -75,11 +141,8 @@ class Trapezoid(Reference):
                 pts.append((t, theta))
         return tuple(pts)
 
-    def value(self, t: float) -> float:
-        if t < self.start_s:
-            return 0.0
-        cycle = self._cycle
-        return interpolate(cycle, (t - self.start_s) % cycle[-1][0])
+    def numbers(self) -> ReferenceNumbers:
+        return ReferenceNumbers(TRAPEZOID, self.start_s, 0.0, 0.0, 0.0, table_of(self._cycle))
 
 
 @dataclass(frozen=True)
@@ -95,9 +158,9 @@ class Sine(Reference):
             require_in(self, name, -MAX_ANGLE_RAD, MAX_ANGLE_RAD, "rad")
         require_in(self, "frequency_hz", 0, MAX_FREQUENCY_HZ, "Hz")
 
-    def value(self, t: float) -> float:
-        return self.offset_rad + self.amplitude_rad * math.sin(
-            2 * math.pi * self.frequency_hz * t + self.phase_rad)
+    def numbers(self) -> ReferenceNumbers:
+        return ReferenceNumbers(SINE, self.offset_rad, self.amplitude_rad, self.frequency_hz, self.phase_rad,
+                                _NO_TABLE)
 
 
 @dataclass(frozen=True)
@@ -116,13 +179,8 @@ class Chirp(Reference):
             require_in(self, name, 0, MAX_FREQUENCY_HZ, "Hz")
         require(0 < self.sweep_s <= MAX_TIME_S, "sweep_s", f"must be in (0, {MAX_TIME_S:g}] s")
 
-    def value(self, t: float) -> float:
-        d = self.sweep_s
-        if t <= d:
-            cycles = self.f0_hz * t + (self.f1_hz - self.f0_hz) * t * t / (2 * d)
-        else:
-            cycles = (self.f0_hz + self.f1_hz) * d / 2 + self.f1_hz * (t - d)
-        return self.amplitude_rad * math.sin(2 * math.pi * cycles)
+    def numbers(self) -> ReferenceNumbers:
+        return ReferenceNumbers(CHIRP, self.amplitude_rad, self.f0_hz, self.f1_hz, self.sweep_s, _NO_TABLE)
 
 
 @dataclass(frozen=True)
@@ -135,8 +193,8 @@ class Waypoints(Reference):
     def check(self) -> None:
         check_points(self.points, "points", MAX_TIME_S, MAX_ANGLE_RAD)
 
-    def value(self, t: float) -> float:
-        return interpolate(self.points, t)
+    def numbers(self) -> ReferenceNumbers:
+        return ReferenceNumbers(TABLE, 0.0, 0.0, 0.0, 0.0, table_of(self.points))
 
 
 @dataclass(frozen=True)
@@ -153,8 +211,8 @@ class CsvReference(Reference):
     def _points(self) -> tuple[tuple[float, float], ...]:
         return tuple(read_numbers_for("path", self.path, 2))  # type: ignore[arg-type]
 
-    def value(self, t: float) -> float:
-        return interpolate(self._points, t)
+    def numbers(self) -> ReferenceNumbers:
+        return ReferenceNumbers(TABLE, 0.0, 0.0, 0.0, 0.0, table_of(self._points))
 
 
 class RecordedReference(Reference):
@@ -169,3 +227,6 @@ class RecordedReference(Reference):
     def value(self, t: float) -> float:
         k = min(round(t / self._T), len(self._values) - 1)
         return float(self._values[k])  # a plain float: the CSV writer repr()s it
+
+    def values(self, n: int, T: float) -> np.ndarray:
+        return np.fromiter((self.value(k * T) for k in range(n)), dtype=float, count=n)

@@ -26,7 +26,6 @@ from telemu.common.directions import DIRECTIONS
 from telemu.common.endpoint import Arrival, Status
 from telemu.config import Config
 from telemu.master.core import MasterRow
-from telemu.master.references import Chirp, CsvReference, Reference, Sine, StepSequence, Trapezoid, Waypoints
 from telemu.netem.link import MAX_IN_FLIGHT, OUTCOMES, Fate
 from telemu.slave.core import SlaveRow
 from telemu.summary import summarize
@@ -210,25 +209,6 @@ class CompiledRun(RecordsByName):
                          self.link_stats, self.ticks, ideal=self.arrays["ideal"])
 
 
-def _reference(reference: Reference, n: int, T: float, kernel) -> np.ndarray:
-    """r(k T) for the run: computed by the kernel for the built-in kinds, as Reference.value does."""
-    if isinstance(reference, StepSequence):
-        return kernel.reference_values(0, np.zeros(1), np.array(reference.steps, dtype=float), n, T)
-    if isinstance(reference, Trapezoid):
-        return kernel.reference_values(1, np.array([reference.start_s]), np.array(reference._cycle), n, T)
-    if isinstance(reference, Sine):
-        p = np.array([reference.offset_rad, reference.amplitude_rad, reference.frequency_hz, reference.phase_rad])
-        return kernel.reference_values(2, p, np.zeros((1, 2)), n, T)
-    if isinstance(reference, Chirp):
-        p = np.array([reference.amplitude_rad, reference.f0_hz, reference.f1_hz, reference.sweep_s])
-        return kernel.reference_values(3, p, np.zeros((1, 2)), n, T)
-    if isinstance(reference, Waypoints):
-        return kernel.reference_values(4, np.zeros(1), np.array(reference.points, dtype=float), n, T)
-    if isinstance(reference, CsvReference):
-        return kernel.reference_values(4, np.zeros(1), np.array(reference._points, dtype=float), n, T)
-    return np.fromiter((reference.value(k * T) for k in range(n)), dtype=float, count=n)
-
-
 def warm_up() -> None:
     """Load (or compile) the kernel and its CSV writer now, with a run of 10 ms."""
     from telemu.common.config_files import DEFAULT_PRESET
@@ -258,7 +238,7 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
     sessions = sessions or sessions_for(config.run.seed)
     timing = config.timing
     n, T, T_ns = timing.ticks, timing.T, timing.T_ns
-    reference = _reference(config.master.reference, n, T, kernel)
+    reference = config.master.reference.values(n, T)
     seeds = config.netem_setup.seeds
     links = config.netem_setup.links
     ctl = controller_params(config.master, config.plant, timing, sessions["master"])

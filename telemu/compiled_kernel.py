@@ -19,8 +19,6 @@ real codec made (CORRUPTION).
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from telemu.common.compiled_core import (  # noqa: F401  (the regulator's indices are read through this module)
@@ -44,17 +42,13 @@ from telemu.common.compiled_core import (  # noqa: F401  (the regulator's indice
     R_STARTED,
     R_STORED,
     R_UNDERRUNS,
-    arm_step,
-    interpolate,
-    load_torque,
-    model_step,
-    pid_update,
     play,
-    saturate,
     store,
 )
 from telemu.common.jit import jit
+from telemu.common.plant import MODEL, model_step
 from telemu.master.compiled import master_tick
+from telemu.master.pid import pid_update
 from telemu.netem.compiled import (  # noqa: F401  (the link's indices are read through this module)
     CORRUPTED,
     DELIVERED,
@@ -121,47 +115,18 @@ def receive(ri, cell_seq, cell_value, own_arrived, packet_seen, missed, history,
     return DUP if ri[R_DUP] != before else OK
 
 
-# --- the reference and the ideal loop (master/references.py, master/ideal.py) ----------------
+# --- the ideal loop (master/ideal.py) ---------------------------------------------------------
 
 @jit
-def reference_values(kind, p, table, n, T):
-    """r(k T) for k < n, as Reference.value gives it: kind 0 steps, 1 trapezoid, 2 sine, 3 chirp,
-    4 waypoints or a CSV (both tables); p holds the kind's numbers."""
-    out = np.empty(n)
-    for k in range(n):
-        t = k * T
-        if kind == 0:
-            r = 0.0
-            for j in range(table.shape[0]):
-                if t < table[j, 0]:
-                    break
-                r = table[j, 1]
-        elif kind == 1:  # p = [start_s]; table = one cycle
-            r = 0.0 if t < p[0] else interpolate(table, (t - p[0]) % table[-1, 0])
-        elif kind == 2:  # p = [offset, amplitude, frequency, phase]
-            r = p[0] + p[1] * math.sin(2 * math.pi * p[2] * t + p[3])
-        elif kind == 3:  # p = [amplitude, f0, f1, sweep]
-            d = p[3]
-            if t <= d:
-                cycles = p[1] * t + (p[2] - p[1]) * t * t / (2 * d)
-            else:
-                cycles = (p[1] + p[2]) * d / 2 + p[2] * (t - d)
-            r = p[0] * math.sin(2 * math.pi * cycles)
-        else:
-            r = interpolate(table, t)
-        out[k] = r
-    return out
-
-
-@jit
-def ideal_values(reference, pid, zoh):
+def ideal_values(reference, pid_state, zoh):
     """master.ideal.IdealLoop under C, the PID: theta_ideal(k) for each r(k)."""
-    model = np.zeros(2)
+    states = np.zeros(1, MODEL)
+    model, pid = states[0], pid_state[0]
     out = np.empty(len(reference))
     for k in range(len(reference)):
-        theta = model[0]
+        theta = model.theta
         out[k] = theta
-        model_step(model, zoh, pid_update(pid, reference[k] - theta))
+        model_step(zoh, model, pid_update(pid, reference[k] - theta))
     return out
 
 

@@ -49,6 +49,25 @@ def request_bytes(request: dict, key: bytes | None) -> bytes:
     return data
 
 
+def ask(address: tuple[str, int], request: dict, key: bytes | None, timeout_s: float) -> dict | str:
+    """Send one request to a netem's control endpoint: its reply, or why there is none (one line)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.settimeout(timeout_s)
+        try:
+            sock.sendto(request_bytes(request, key), address)
+            data = sock.recv(65536)
+        except TimeoutError:
+            return f"no reply from {address[0]}:{address[1]} in {timeout_s} s"
+        except OSError as e:
+            return f"{address[0]}:{address[1]}: {e.strerror}"
+    body = auth.unseal(key, data)
+    try:
+        reply = json.loads(body) if body is not None else None
+    except ValueError:
+        reply = None
+    return reply if isinstance(reply, dict) else "the reply was not netem's (wrong key?)"
+
+
 def ctl(args: argparse.Namespace) -> int:
     if args.op == "stats":
         request: dict = {"op": "stats"}
@@ -61,25 +80,9 @@ def ctl(args: argparse.Namespace) -> int:
         key = auth.derive(auth.read_key(args.key_file), "control")
     except ValueError as e:
         raise StartupError("--key-file", str(e)) from None
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.settimeout(args.timeout)
-        try:
-            sock.sendto(request_bytes(request, key), args.address)
-            data = sock.recv(65536)
-        except TimeoutError:
-            print(f"telemu ctl: no reply from {args.address[0]}:{args.address[1]} in {args.timeout} s",
-                  file=sys.stderr)
-            return 1
-        except OSError as e:
-            print(f"telemu ctl: {args.address[0]}:{args.address[1]}: {e.strerror}", file=sys.stderr)
-            return 1
-    body = auth.unseal(key, data)
-    try:
-        reply = json.loads(body) if body is not None else None
-    except ValueError:
-        reply = None
-    if not isinstance(reply, dict):
-        print("telemu ctl: the reply was not netem's (wrong key?)", file=sys.stderr)
+    reply = ask(args.address, request, key, args.timeout)
+    if isinstance(reply, str):
+        print(f"telemu ctl: {reply}", file=sys.stderr)
         return 1
     print(json.dumps(reply, indent=2, sort_keys=True))
     return 0 if reply.get("ok") else 1

@@ -224,6 +224,23 @@ def check_netem_records(netem_dir: Path) -> None:
         assert np.all(fates["released_ns"][mine][released] >= fates["scheduled_ns"][mine][released]), direction
 
 
+def control(address: tuple[str, int], *words: str) -> tuple[int, dict]:
+    """`telemu ctl ADDRESS stats | set DIRECTION KEY=VALUE...`, asked from this process: a new
+    `telemu ctl` process takes seconds to start on a busy machine, which a short run cannot wait for.
+    (exit status as the command's, the reply; {"error": why} if there was none)."""
+    from telemu.common.config_files import apply_overrides
+    from telemu.ctl import ask
+
+    if words[0] == "stats":
+        request: dict = {"op": "stats"}
+    else:
+        request = {"op": "set", "direction": words[1], "config": apply_overrides({}, list(words[2:]))}
+    reply = ask(address, request, None, 5.0)
+    if isinstance(reply, str):
+        return 1, {"error": reply}
+    return (0 if reply.get("ok") else 1), reply
+
+
 def pause(pid: int, seconds: float) -> None:
     """SIGSTOP a process for `seconds`, then let it go on."""
     os.kill(pid, signal.SIGSTOP)

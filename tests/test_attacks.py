@@ -27,7 +27,7 @@ from telemu.common import codec
 from telemu.common.codec import Kind
 from telemu.common.recording import read_columns
 from telemu.master.operator import encode as operator_command
-from tests.harness import P1_MARGIN, Session, pause, unattacked, write_config
+from tests.harness import P1_MARGIN, Session, control, pause, unattacked, write_config
 
 pytestmark = pytest.mark.realtime  # every test here starts real processes
 
@@ -242,19 +242,16 @@ def test_netem_control_refuses_what_it_cannot_run_and_a_flood_starves_nothing(tm
     secret.write_text("hunter2:$6$salt$hash:19000:0:99999:7:::\n")
     try:
         wait_for_rows(run / "slave.csv", 1000)
-        address = f"127.0.0.1:{json.loads((run / 'processes.json').read_text())['ports']['netem_control']}"
-        refused = []
-        for change in ("delay={kind='constant', delay_ms=1e308}", "delay={kind='pareto', shape=0.001}",
-                       "rate_kbps=1e-300", "queue_limit=1000000000000",
-                       f"delay={{kind='trace', path='{fifo}'}}", f"delay={{kind='trace', path='{secret}'}}"):
-            done = telemu("ctl", address, "set", "master_to_slave", change)
-            refused.append((done.returncode, done.stdout))
+        address = ("127.0.0.1", json.loads((run / "processes.json").read_text())["ports"]["netem_control"])
+        changes = ("delay={kind='constant', delay_ms=1e308}", "delay={kind='pareto', shape=0.001}",
+                   "rate_kbps=1e-300", "queue_limit=1000000000000",
+                   f"delay={{kind='trace', path='{fifo}'}}", f"delay={{kind='trace', path='{secret}'}}")
+        refused = [control(address, "set", "master_to_slave", change) for change in changes]
         # A flood of requests, and a small request that would reflect a large reply.
         flood = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        host, port = address.split(":")
         until = time.monotonic() + 2.0
         while time.monotonic() < until:
-            flood.sendto(b'{"op": "stats"}', (host, int(port)))
+            flood.sendto(b'{"op": "stats"}', address)
         flood.settimeout(0.3)
         replies = []
         try:
@@ -266,8 +263,8 @@ def test_netem_control_refuses_what_it_cannot_run_and_a_flood_starves_nothing(tm
     finally:
         if proc.poll() is None:
             proc.kill()
-    for code, out in refused:
-        assert code == 1 and '"ok": false' in out and "hunter2" not in out
+    for code, reply in refused:
+        assert code == 1 and reply["ok"] is False and "hunter2" not in json.dumps(reply), reply
     assert all(len(r) <= 3 * len(b'{"op": "stats"}') for r in replies)
     assert proc.returncode == 0, stderr
     netem = json.loads((run / "netem_stats.json").read_text())

@@ -97,22 +97,6 @@ def test_random_configs_run_identically_on_both_engines(name, m2s, s2m, seed, k,
     assert json.dumps(compiled.summary(), sort_keys=True) == json.dumps(cores.summary(), sort_keys=True)
 
 
-@pytest.mark.parametrize("reference", [
-    "{kind='steps', steps=[[0.5, 1.0], [1.25, -0.3], [2.0, 0.7]]}",
-    "{kind='trapezoid', amplitude_rad=0.7, ramp_s=0.3, hold_s=0.25, rest_s=0.1, start_s=0.2}",
-    "{kind='sine', amplitude_rad=0.8, frequency_hz=1.7, phase_rad=0.3, offset_rad=-0.1}",
-    "{kind='chirp', amplitude_rad=0.4, f0_hz=0.1, f1_hz=3.0, sweep_s=1.5}",
-    "{kind='waypoints', points=[[0.0, 0.0], [0.3, 1.0], [1.1, -0.5], [2.5, 0.25]]}",
-])
-def test_the_kernel_s_reference_is_the_config_s_to_the_bit(reference):
-    from telemu import compiled_kernel
-
-    config = preset("paper-asp-noload", "run.duration_s=3.0", f"master.reference={reference}")
-    ref, n, T = config.master.reference, config.ticks, config.T
-    expected = [ref.value(k * T) for k in range(n)]
-    assert compiled_driver._reference(ref, n, T, compiled_kernel).tolist() == expected
-
-
 def test_a_compile_is_announced_once_and_a_cache_load_not_at_all():
     import numba
 

@@ -33,6 +33,7 @@ from telemu.common.compiled_records import REGULATOR_FIELDS as COUNTERS
 from telemu.common.compiled_wire import S_COUNTS, S_PEER, S_RESYNCS, accept, crc32, encode, session_state
 from telemu.common.recording import read_columns
 from telemu.common.regulator import RegulatorStats
+from telemu.ctl import ask
 from telemu.master.core import MasterCore
 from telemu.slave.core import SlaveCore
 from tests.conftest import preset
@@ -270,10 +271,10 @@ def test_telemu_run_runs_all_three_compiled_and_replays_exactly(tmp_path, loop):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         wait_for_ticks(run, 2000)
-        address = f"127.0.0.1:{json.loads((run / 'processes.json').read_text())['ports']['netem_control']}"
-        for _ in range(2):
-            asked = telemu("ctl", address, "stats")
-            assert asked.returncode == 0 and json.loads(asked.stdout)["links"]["master_to_slave"]["stats"]["received"]
+        address = ("127.0.0.1", json.loads((run / "processes.json").read_text())["ports"]["netem_control"])
+        for _ in range(2):  # asked from here: a new `telemu ctl` process takes seconds to start on a busy machine
+            reply = ask(address, {"op": "stats"}, None, 5.0)
+            assert isinstance(reply, dict) and reply["links"]["master_to_slave"]["stats"]["received"], reply
         stdout, stderr = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:

@@ -23,7 +23,7 @@ from rich.cells import cell_len
 from telemu.common.recording import read_columns
 from telemu.config import load_config
 from telemu.master.ideal import ideal_trajectory
-from tests.harness import check_netem_records
+from tests.harness import check_netem_records, control
 
 pytestmark = pytest.mark.realtime  # every test here starts real processes
 
@@ -395,12 +395,10 @@ def test_netem_impairments_change_live_through_the_control_endpoint(tmp_path):
     run = tmp_path / "run"
     proc = launch(run, "paper-asp-noload", "--duration", "7")
     _wait_for_ticks(run, "slave", 1500)
-    address = f"127.0.0.1:{json.loads((run / 'processes.json').read_text())['ports']['netem_control']}"
+    address = ("127.0.0.1", json.loads((run / "processes.json").read_text())["ports"]["netem_control"])
 
     def ctl(*args):
-        done = subprocess.run([sys.executable, "-m", "telemu.cli", "ctl", address, *args],
-                              capture_output=True, text=True, timeout=30)
-        return done.returncode, json.loads(done.stdout)
+        return control(address, *args)
 
     code, stats = ctl("stats")
     assert code == 0 and stats["links"]["master_to_slave"]["stats"]["received"] > 1000
