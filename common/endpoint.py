@@ -131,6 +131,9 @@ class ScheduleHandler(Protocol):
     def take(self, block: tuple[int, int, int], tick: int) -> None:
         """Act on a block whose datagram was accepted."""
 
+    def quiet_block(self) -> tuple[int, int, int]:
+        """A valid block that announces nothing (a peer's first, before any switch)."""
+
 
 class Inbox:
     """The receiver's side: decode, check, and store into the regulator."""
@@ -278,6 +281,14 @@ class EndpointCore:
 
     def receive(self, data: bytes, now_ns: int) -> Arrival:
         return self.inbox.receive(data, self.next_tick, now_ns)
+
+    def peer_datagram(self, seq: int, now_ns: int) -> bytes:
+        """A plausible datagram as this core's peer would send it at tick `seq` (its samples at
+        rest): for warming up a core before a run (common/realtime_driver.py)."""
+        inbox = self.inbox
+        block = inbox.schedule.quiet_block() if inbox.schedule is not None else None
+        count = min(seq + 1, codec.MAX_SAMPLES)
+        return codec.encode(inbox.kind, 1, seq, now_ns, [0.0] * (count * inbox.width), inbox.key, block)
 
     def _play(self, k: int, valid: bool = True) -> tuple[Playout, State]:
         """Start tick k: play the regulator, and let the watchdog (or an invalid state) judge."""

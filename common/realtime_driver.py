@@ -359,8 +359,11 @@ def launch_endpoint(name: str, prog: str, args: argparse.Namespace, make_core: M
         rows, arrivals = open_logs(args.out, core, started.file_format)
     except (ConfigError, StartupError) as e:
         return refuse(prog, e, args)
-    fast = fast_loop(make_fast, core, started, {"sock": sock, "peer": peer, "side": side[0].sock if side else None,
-                                                      "clock": args.clock, "t0": 0, "period_ns": timing.T_ns})
+    io = {"sock": sock, "peer": peer, "side": side[0].sock if side else None, "clock": args.clock, "t0": 0,
+          "period_ns": timing.T_ns}
+    fast = fast_loop(make_fast, core, started, io)
+    started.doing(name, "loading what its Python loop calls")
+    warm_up(make_core, started.table, started.key("data"))
     prepare_event_loop()
     try:
         t0 = go(started, args, name, "Python: " + fast if isinstance(fast, str) else "compiled")
@@ -375,6 +378,22 @@ def launch_endpoint(name: str, prog: str, args: argparse.Namespace, make_core: M
                     args.parent_pid, rows, arrivals, side, started.refused_before_go)
     return run(drive(core, wiring, timing.ticks, timing.T_ns, lambda: telemetry_phase(core), fast,
                      checked=started.loop == "checked"))
+
+
+WARM_UP_TICKS = 3
+
+
+def warm_up(make_core: MakeCore, table: dict[str, Any], key: bytes | None) -> None:
+    """Run a few ticks of a core of its own, datagrams in and out, before the epoch: every compiled
+    function the Python loop calls is loaded from numba's cache (or compiled, the first time on a
+    machine) now, not in the run's first ticks."""
+    core, timing = make_core(table, 1, key)
+    for k in range(WARM_UP_TICKS):
+        now = k * timing.T_ns
+        core.receive(core.peer_datagram(k, now), now)
+        core.tick(k, now)
+    core.stats()
+    core.telemetry()
 
 
 def open_logs(out: Path, core: Endpoint, file_format: str) -> tuple[Any, Any]:

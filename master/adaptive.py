@@ -98,6 +98,9 @@ class ScheduleLeader:
         return (acked == NONE or 0 <= acked <= self.announced[0]) and need <= self._cells + 1 \
             and late_by <= 4 * self._cells
 
+    def quiet_block(self) -> tuple[int, int, int]:
+        return NONE, 0, 0
+
     def take(self, block: tuple[int, int, int], tick: int) -> None:
         acked, need, late_by = block
         self.slave_need = need - 1 if need else None

@@ -71,6 +71,9 @@ class ScheduleFollower:
             return False
         return at == NONE or 0 <= at <= tick + self.furthest
 
+    def quiet_block(self) -> tuple[int, int, int]:
+        return NONE, *self.base
+
     def take(self, block: tuple[int, int, int], tick: int) -> None:
         at, control, _ = block
         if at > self.taken:  # a newer switch; repeats and reordered older ones change nothing

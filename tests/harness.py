@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from telemu.common.config import RunConfig
+from telemu.common.realtime_os import apply
 from telemu.common.recording import read_columns
 from telemu.config import load_config
 from telemu.starter import Starter, StartFailed
@@ -73,6 +75,9 @@ class Relay(threading.Thread):
         self._stop = threading.Event()
 
     def run(self) -> None:
+        # The relay is the network between netem and the slave: as real-time as netem itself
+        # (run.realtime_priority's default; this thread only, where the system permits it).
+        apply(RunConfig().realtime_priority)
         while not self._stop.is_set():
             readable, _, _ = select.select([self.sock], [], [], 0.05)
             if not readable:

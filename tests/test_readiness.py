@@ -102,6 +102,7 @@ def _write_plugin(where: Path) -> dict[str, str]:
 def _run(out: Path, prepare_s: float, *extra: str, env=None) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, "-m", "telemu.cli", "run", "--headless", "--duration", "3", "--out", str(out),
+         "--set", "run.late_tick_limit=1.0",  # what is judged here is the start, not this machine's ticks
          "--set", "master.configuration='plugin'", "--set", "master.plugin='slow_plugin:slow'",
          "--set", f"master.plugin_args={{prepare_s = {prepare_s}}}", *extra],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
@@ -160,12 +161,13 @@ def test_a_process_not_ready_within_the_bound_stops_the_run_before_the_epoch(tmp
     env = _write_plugin(tmp_path / "plugin")
     out = tmp_path / "run"
     began = time.monotonic()
-    proc = _run(out, 600.0, "--set", "run.ready_timeout_s=3", env=env)
+    # The others are ready well within the bound, even on a busy machine; the master never is.
+    proc = _run(out, 600.0, "--set", "run.ready_timeout_s=15", env=env)
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 1, stderr
-    assert time.monotonic() - began < 60
+    assert time.monotonic() - began < 75
     said = [line for line in stderr.splitlines() if "did not start" in line]
-    assert len(said) == 1 and "master (building its core)" in said[0] and "run.ready_timeout_s" in said[0], stderr
+    assert len(said) == 1 and said[0].endswith("run.ready_timeout_s): master (building its core)"), stderr
     assert not out.exists()  # no run directory that looks like a run
     assert "Traceback" not in stderr + stdout
     deadline = time.monotonic() + 10
