@@ -101,6 +101,9 @@ class Endpoint(Protocol):
     def telemetry(self) -> dict[str, Any]:
         """The live readouts for the dashboard, JSON-ready."""
 
+    def peer_datagram(self, seq: int, now_ns: int) -> bytes:
+        """A plausible datagram of its peer's, for warming up (EndpointCore.peer_datagram)."""
+
 
 class Outbox:
     """The sender's side: samples of ticks k, k-1, ..., k-31, newest first."""
