@@ -60,7 +60,8 @@ def test_with_a_fast_filter_the_loop_is_the_delayed_ideal_under_p1():
 @pytest.mark.slow
 def test_the_designs_boundary_for_g_agrees_with_virtual_time():
     gs = (1e9, 1000.0, 100.0, 20.0)
-    configs = [preset("baseline-cdob", f"master.cdob.g={g}", "run.duration_s=30") for g in gs]
+    # 10 s is long enough: the unstable ones are held at the current limit within a few seconds.
+    configs = [preset("baseline-cdob", f"master.cdob.g={g}", "run.duration_s=10") for g in gs]
     predicted = [next(m for m in design.loops(c) if m.name == "cdob").stable for c in configs]
     assert predicted == [True, True, False, False]
     ran = batch.run_batch(configs, workers=2)

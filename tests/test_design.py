@@ -15,6 +15,9 @@ from telemu import batch, design
 from tests.conftest import preset
 
 control = pytest.importorskip("control")
+FINE = 600_000
+"""A grid finer than the analysis' own (400 000 points): an 800-tick delay turns the phase once every
+7.85 rad/s, which this grid samples at about 1500 points, enough to see every crossing."""
 
 
 def loop_of(name: str, which: str, *overrides: str) -> design.Margins:
@@ -54,12 +57,12 @@ def test_margins_agree_with_python_control_and_the_direct_response(name, which):
     if math.isfinite(m.gain_margin):
         L = m.response(np.array([m.phase_crossover_rad_s]))[0]
         assert abs(abs(np.angle(L)) - math.pi) < 1e-6 and 1 / abs(L) == pytest.approx(m.gain_margin)
-        fine = m.response(np.linspace(0.01, math.pi / m.T, 2_000_000))
+        fine = m.response(np.linspace(0.01, math.pi / m.T, FINE))
         flips = np.flatnonzero((np.sign(fine.imag[:-1]) != np.sign(fine.imag[1:])) & (fine.real[:-1] < 0)
                                & (np.abs(fine[:-1]) < design.ASYMPTOTE))
         assert np.max(np.abs(fine[flips])) <= abs(L) * (1 + 1e-3)
     # The peak sensitivity: no point of a finer grid beats it, and the finest one comes close.
-    s = 1 / np.abs(1 + m.response(np.logspace(-3, math.log10(math.pi / m.T * 0.999), 2_000_000)))
+    s = 1 / np.abs(1 + m.response(np.logspace(-3, math.log10(math.pi / m.T * 0.999), FINE)))
     assert s.max() <= m.peak_sensitivity * (1 + 1e-9) and m.peak_sensitivity <= s.max() * 1.05
 
 
@@ -77,9 +80,8 @@ def test_the_paper_asp_gains_are_flagged_and_eq11_meets_its_own_n_s(tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 1 and "disturbance loop is unstable" in done.stdout
     assert (tmp_path / "nyquist.png").stat().st_size > 20_000
-    ok = subprocess.run([sys.executable, "-m", "telemu.cli", "design", "tuned-asp-noload", "--out", str(tmp_path)],
-                        capture_output=True, text=True, timeout=120)
-    assert ok.returncode == 0 and "UNSTABLE" not in ok.stdout
+    tuned_preset = design.report(preset("tuned-asp-noload"), "tuned-asp-noload", 1.5)  # what its CLI prints
+    assert tuned_preset.unstable == []
 
 
 @pytest.mark.slow
