@@ -20,11 +20,22 @@ def p1_config():
 @pytest.fixture(scope="session", autouse=True)
 def compiled_loops_loaded():
     """Compile the real-time loops into numba's cache once, before any test starts a master or a
-    slave by hand: on a fresh clone each process would otherwise compile them itself, miss its
-    epoch and run the Python loop late (`telemu run` does this step itself)."""
-    from telemu import realtime_loops
+    slave by hand (`telemu run` does this step itself): each process then loads them rather than
+    compile them itself. The workers take turns (a lock in the cache's directory): on a fresh
+    clone one compiles and the others load what it wrote, instead of all compiling the same."""
+    import fcntl
 
-    realtime_loops.prepare(preset("paper-asp-noload"), keyed=False)
+    from telemu import realtime_loops
+    from telemu.common import jit
+
+    lock = jit.cache_dir() / "prepare.lock"
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            realtime_loops.prepare(preset("paper-asp-noload"), keyed=False)
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def pytest_collection_modifyitems(items):
