@@ -147,7 +147,7 @@ class Inbox:
         self.regulator = regulator
         self.key = key
         self.width = codec.SAMPLE_WIDTH[kind]
-        self._limits = tuple(limits)
+        self.limits = tuple(limits)
         """The largest plausible |value| of each of a sample's `width` components."""
         self._fresh_ns = inbound.fresh_ns
         self._takeover_ns = inbound.takeover_ns
@@ -207,9 +207,9 @@ class Inbox:
 
     def _plausible(self, samples: tuple[float, ...]) -> bool:
         if self.width == 1:
-            limit = self._limits[0]
+            limit = self.limits[0]
             return -limit <= min(samples) and max(samples) <= limit
-        for component, limit in enumerate(self._limits):
+        for component, limit in enumerate(self.limits):
             values = samples[component::self.width]
             if not (-limit <= min(values) and max(values) <= limit):
                 return False

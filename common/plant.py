@@ -138,14 +138,13 @@ def arm_step(p, load, h, substeps, s, u, t):
     s.theta, s.omega = th, om
 
 
-class _State:
-    """A MODEL record held for Python: theta and omega read and write it."""
+class StateView:
+    """A MODEL record seen from Python: theta and omega read and write it."""
 
-    __slots__ = ("_m", "_state")
+    __slots__ = ("_m",)
 
-    def __init__(self, theta: float, omega: float):
-        self._state = model_record(theta, omega)
-        self._m = self._state[0]
+    def __init__(self, record: np.void):
+        self._m = record
 
     @property
     def theta(self) -> float:
@@ -164,13 +163,14 @@ class _State:
         self._m["omega"] = value
 
 
-class LinearModel(_State):
+class LinearModel(StateView):
     """A nominal arm model, theta' = omega, omega' = (Kt u - B omega)/J, stepped exactly."""
 
-    __slots__ = ("T", "a", "zoh")
+    __slots__ = ("T", "_state", "a", "zoh")
 
     def __init__(self, params: ArmParams, T: float, theta: float = 0.0, omega: float = 0.0):
-        super().__init__(theta, omega)
+        self._state = model_record(theta, omega)
+        super().__init__(self._state[0])
         self.zoh = model_zoh(params, T)
         self.a, self.T = self.zoh.a, T
 
@@ -183,14 +183,15 @@ class LinearModel(_State):
         return model_propagate(self.zoh, d_theta, d_omega, ticks)
 
 
-class Arm(_State):
+class Arm(StateView):
     """The actual arm: RK4 with `substeps` per tick, current held over the tick."""
 
-    __slots__ = ("T", "_h", "_load", "_params", "load", "params", "substeps")
+    __slots__ = ("T", "_h", "_load", "_params", "_state", "load", "params", "substeps")
 
     def __init__(self, params: ArmParams, load: Load, T: float, substeps: int = 4,
                  theta: float = 0.0, omega: float = 0.0):
-        super().__init__(theta, omega)
+        self._state = model_record(theta, omega)
+        super().__init__(self._state[0])
         self.params = params
         self.load = load
         self.T = T

@@ -21,6 +21,7 @@ import math
 from dataclasses import dataclass
 
 from telemu.common.config import PlantConfig
+from telemu.common.jit import jit
 from telemu.common.schema import require
 
 MAX_IMPEDANCE = 1e4
@@ -49,5 +50,6 @@ def wave_bound(b: float, plant: PlantConfig) -> float:
     return 2.0 * (b * plant.max_speed_rad_s + plant.Kt * plant.i_max_A) / math.sqrt(2.0 * b)
 
 
-def clamp(x: float, limit: float) -> float:
+@jit
+def clamp(x, limit):
     return limit if x > limit else -limit if x < -limit else x

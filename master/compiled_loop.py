@@ -54,7 +54,7 @@ def run_ticks(k, k_end, phase, late, io, batch, wire, rx, ctl, state, timing, r_
         ideal_pid, ideal_model, theta_ideal = ideal
         model = ideal_model[0]
         theta_ideal[j] = model.theta  # IdealLoop.step: theta before r acts on it
-        model_step(ctl.zoh, model, pid_update(ideal_pid[0], r_batch[j] - model.theta))
+        model_step(ctl.gains.zoh, model, pid_update(ideal_pid[0], r_batch[j] - model.theta))
         if end_tick(k, j, late, now, io, batch, wire, history):
             return k + 1, BATCH_END, 0
         k += 1
@@ -68,7 +68,7 @@ class CompiledMaster(CompiledEndpoint):
 
     def __init__(self, core: MasterCore, setup: MasterSetup, sock: socket.socket, peer, side, clock: str,
                  t0: int, period_ns: int):
-        timing, plant = setup.timing, setup.plant
+        timing = setup.timing
         inbound = timing.inbound(timing.feedback_ticks)
         self.core = core
         self.r = np.zeros(BATCH_TICKS)
@@ -76,8 +76,8 @@ class CompiledMaster(CompiledEndpoint):
         """The delay-free loop's angle at the last tick, if the core tracks it (for the dashboard)."""
         self._theta_ideal = np.zeros(BATCH_TICKS)
         """The delay-free loop's angle at each tick of the batch, as the loop computes it."""
-        ctl = controller_params(setup.master, plant, timing, core.outbox.session)
-        wire = (Kind.FEEDBACK.value, np.array([plant.max_angle_rad, plant.max_speed_rad_s]), inbound.fresh_ns,
+        ctl = controller_params(setup, core.outbox.session)
+        wire = (Kind.FEEDBACK.value, np.array(core.inbox.limits), inbound.fresh_ns,
                 inbound.takeover_ns, session_state(), core.outbox.session, inbound.mode == "fixed")
         loop_timing = (inbound.delay_ticks, inbound.mode == "fixed",
                        watchdog_ticks(setup.master.degraded_ms, timing.tick_ms), timing.T)

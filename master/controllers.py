@@ -4,205 +4,251 @@ Each takes the reference r(k) and the feedback played at master tick k,
 which is the slave-model state of L_rt ticks earlier in master time
 (L_rt = L_c + L_f), and returns u(k) in A. `theta_hat` is the master's
 estimate of the slave model's angle now.
+
+Every built-in scheme is written once, in `control`, compiled (common/jit.py),
+on the `ControlGains` of a setup and a `CONTROL` record with the delay
+`Rings`: the master core's `Controller` calls it tick by tick and the compiled
+engines call it from their loops. `SCHEMES` says what each scheme is; a
+user's own controller is a plugin (`PluginController`, docs/controllers.md).
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
+from dataclasses import dataclass
+from typing import Any, NamedTuple
 
-from telemu.common.plant import ArmParams, LinearModel, saturate
+import numpy as np
+
+from telemu.common.jit import jit
+from telemu.common.plant import MODEL, StateView, Zoh, model_propagate, model_step, model_zoh, saturate
 from telemu.common.wave import clamp, wave_bound
 from telemu.master.config import MasterSetup
-from telemu.master.pid import PID
+from telemu.master.pid import PID_STATE, pid_record, pid_update
 from telemu.master.plugins import build_plugin
 
-
-class _Delayed:
-    """x(k - n) from a stream of x(k), with x(j < 0) = initial."""
-
-    __slots__ = ("_buf",)
-
-    def __init__(self, n: int, initial):
-        self._buf = deque([initial] * (n + 1), maxlen=n + 1)
-
-    def push(self, x):
-        """Append x(k); returns x(k - n)."""
-        self._buf.append(x)
-        return self._buf[0]
+PID_ON_FEEDBACK, SP, ASP, SMO, CDOB, WAVE = range(6)
 
 
-class PidOnFeedback:
-    """`pid`: C on the raw delayed feedback; a baseline, unstable at the paper's delays."""
+@dataclass(frozen=True)
+class Scheme:
+    """A built-in configuration: its code in `control`, and what the rest of telemu must know of it."""
 
-    def __init__(self, pid: PID):
-        self.pid = pid
-        self.theta_hat = 0.0
-
-    def update(self, r: float, theta_fb: float, omega_fb: float) -> float:
-        self.theta_hat = theta_fb
-        return self.pid.update(r - theta_fb)
-
-
-class SmithPredictor:
-    """`sp`: the classic Smith predictor (Smith 1959, the paper's [19]; its §4.1).
-
-    C acts on y_m(k) + theta_fb - y_m(k - L_rt): the delay-free model's output,
-    corrected by how far the delayed feedback is from the model delayed alike.
-    With the adaptive regulator, `delayed` follows the switches (master/adaptive.py).
-    """
-
-    def __init__(self, pid: PID, nominal: ArmParams, T: float, round_trip_ticks: int, delayed=None):
-        self.pid = pid
-        self.model = LinearModel(nominal, T)
-        self._delayed = delayed or _Delayed(round_trip_ticks, 0.0)
-        self.theta_hat = 0.0
-        self.epsilon = 0.0
-
-    def update(self, r: float, theta_fb: float, omega_fb: float) -> float:
-        y = self.model.theta
-        self.epsilon = theta_fb - self._delayed.push(y)
-        self.theta_hat = y + self.epsilon
-        u = self.pid.update(r - self.theta_hat)
-        self.model.step(u)
-        return u
+    name: str
+    code: int
+    predicts: bool
+    """It compares the feedback with its delay-free model delayed by the round trip (a Smith
+    predictor): with the adaptive regulator, that delay follows the switches (master/adaptive.py)."""
+    adaptive: bool
+    """It may run with regulator.mode = "adaptive" (a scheme built on a fixed delay may not)."""
 
 
-class AstromSmithPredictor:
-    """`asp`: Astrom, Hang and Lim (1994), the paper's [20], §4.1 and Fig. 3.
+SCHEMES = {s.name: s for s in (
+    Scheme("pid", PID_ON_FEEDBACK, predicts=False, adaptive=True),
+    Scheme("sp", SP, predicts=True, adaptive=True),
+    Scheme("asp", ASP, predicts=True, adaptive=True),
+    Scheme("smo", SMO, predicts=False, adaptive=False),
+    Scheme("cdob", CDOB, predicts=False, adaptive=True),
+    Scheme("wave", WAVE, predicts=False, adaptive=False),
+)}
+"""master.configuration's built-in values (and "plugin", a user's controller)."""
 
-    The set-point loop runs on the delay-free model only: u_r = C(r - y_m),
-    with y_m driven by u_r. The disturbance loop is M_asp, a PD (its gains by
-    eq. 11-13), on eps = theta_fb - y_m(k - L_rt): u = sat(u_r - M(eps)).
-    Eqs. 3-10 are missing from the paper's text; docs/paper-notes.md has this reading.
-    With the model exact, eps is zero and the two responses are decoupled.
-    """
 
-    def __init__(self, pid: PID, nominal: ArmParams, T: float, round_trip_ticks: int,
-                 kpm: float, kdm: float, limit: float, delayed=None):
-        self.pid = pid
-        self.model = LinearModel(nominal, T)
-        self._delayed = delayed or _Delayed(round_trip_ticks, 0.0)
-        self.kpm, self.kdm, self.T, self.limit = kpm, kdm, T, limit
-        self._last_eps: float | None = None
-        self.theta_hat = 0.0
-        self.epsilon = 0.0
-        self.u_r = 0.0
+class ControlGains(NamedTuple):
+    """What `control` takes of a setup, for every scheme (each reads its own)."""
 
-    def update(self, r: float, theta_fb: float, omega_fb: float) -> float:
-        y = self.model.theta
-        eps = self.epsilon = theta_fb - self._delayed.push(y)
-        self.theta_hat = y + eps
-        u_r = self.u_r = self.pid.update(r - y)
-        last = self._last_eps
+    kind: int
+    T: float
+    limit: float
+    """i_max, A."""
+    round_trip: int
+    """L_rt, ticks."""
+    zoh: Zoh
+    """The nominal model (common/plant.py)."""
+    kpm: float
+    """asp: M's gains (eq. 11-13)."""
+    kdm: float
+    c: float
+    """smo: the sliding manifold's c and the reaching law's d (eq. 18-30)."""
+    d: float
+    accel_per_amp: float
+    """smo: K_t / J of the nominal arm: u_o, an acceleration, divided out."""
+    cdob_a: float
+    """cdob: e^{-g T}, the low-pass filter's pole."""
+    wave_b: float
+    """wave: the impedance, its sqrt(2b), the master's speed limit and the largest wave."""
+    wave_root: float
+    max_speed: float
+    wave_bound: float
+
+
+CONTROL = np.dtype([
+    ("pid", PID_STATE), ("model", MODEL), ("observer", MODEL),
+    ("theta_hat", np.float64), ("epsilon", np.float64), ("u_r", np.float64),
+    ("last_eps", np.float64), ("has_last_eps", np.bool_),
+    ("u_o", np.float64), ("sigma", np.float64), ("sigma_prev", np.float64),
+    ("d_hat", np.float64), ("r_last", np.float64), ("has_r_last", np.bool_), ("force", np.float64),
+])
+"""A scheme's state: C, the delay-free nominal model, the SMO's observer, and each scheme's own."""
+
+
+class Rings(NamedTuple):
+    """The last L_rt + 1 ticks of what a predictor delays, by k % (L_rt + 1)."""
+
+    y: np.ndarray
+    """y_m, the model's angle (sp, asp)."""
+    x: np.ndarray
+    """(theta, omega) of the model (smo)."""
+    u: np.ndarray
+    """u (smo's observer input)."""
+
+
+def control_gains(setup: MasterSetup) -> ControlGains:
+    m, plant, T = setup.master, setup.plant, setup.T
+    nominal = plant.params
+    b = m.wave_gains.b if m.configuration == "wave" else 1.0
+    return ControlGains(SCHEMES[m.configuration].code, T, plant.i_max_A, setup.round_trip_ticks,
+                        model_zoh(nominal, T), m.asp.kpm, m.asp.kdm, m.smo.c, m.smo.d, nominal.Kt / nominal.J,
+                        math.exp(-m.cdob.g * T), b, math.sqrt(2.0 * b), plant.max_speed_rad_s,
+                        wave_bound(b, plant))
+
+
+def control_record(setup: MasterSetup) -> np.ndarray:
+    """A one-element CONTROL array at tick 0: C from the setup's gains, the SMO observer at its offset."""
+    g = setup.master.pid
+    out = np.zeros(1, CONTROL)
+    out[0]["pid"] = pid_record(g.kp, g.ki, g.kd, setup.T, setup.plant.i_max_A)[0]
+    out[0]["observer"]["theta"] = setup.master.smo.initial_offset_rad
+    return out
+
+
+def rings(round_trip: int) -> Rings:
+    n = round_trip + 1
+    return Rings(np.zeros(n), np.zeros((n, 2)), np.zeros(n))
+
+
+@jit
+def control(g, s, rings, k, r, theta_fb, second, y_then, scheduled):
+    """u(k) in A for reference r (rad) and the feedback played at tick k: theta_fb (rad) and its
+    second component (omega rad/s, or with wave variables the returning wave). `y_then` is the
+    predictor's delayed model output when the adaptive regulator schedules it (`scheduled`);
+    otherwise the rings keep it. Sets s.theta_hat, and each scheme's own readouts."""
+    kind = g.kind
+    n = rings.y.shape[0]
+    pid, model = s.pid, s.model
+    if kind == PID_ON_FEEDBACK:  # `pid`: C on the raw delayed feedback; a baseline, unstable at these delays
+        s.theta_hat = theta_fb
+        return pid_update(pid, r - theta_fb)
+    if kind == SP or kind == ASP:  # noqa: SIM109 (compiled: plain comparisons)
+        # sp: the classic Smith predictor (Smith 1959, the paper's [19]; its §4.1): C on
+        # y_m(k) + theta_fb - y_m(k - L_rt). asp: Astrom, Hang and Lim (1994), the paper's [20], §4.1
+        # and Fig. 3: C on the delay-free model only, u_r = C(r - y_m), and M_asp (a PD, eq. 11-13)
+        # on eps = theta_fb - y_m(k - L_rt): u = sat(u_r - M(eps)). Eqs. 3-10 are missing from the
+        # paper's text; docs/paper-notes.md has this reading.
+        y = model.theta
+        if not scheduled:  # y_m(k - L_rt), 0 before the start
+            rings.y[k % n] = y
+            y_then = rings.y[(k + 1) % n]
+        eps = theta_fb - y_then
+        s.epsilon = eps
+        s.theta_hat = y + eps
+        if kind == SP:
+            u = pid_update(pid, r - s.theta_hat)
+            model_step(g.zoh, model, u)
+            return u
+        u_r = pid_update(pid, r - y)
+        s.u_r = u_r
         # M_asp(s) = kPM + kDM s, its derivative a backward difference.
-        m = self.kpm * eps + (0.0 if last is None else self.kdm * (eps - last) / self.T)
-        self._last_eps = eps
-        self.model.step(u_r)
-        return saturate(u_r - m, self.limit)
-
-
-class CommunicationDisturbanceObserver:
-    """`cdob`: the communication disturbance observer of Natori and Ohnishi (the paper's [21, 22]).
-
-    The delayed feedback is read as the true angle less a "communication
-    disturbance", d = theta - theta_fb. The observer estimates it from the
-    delay-free nominal model y_m, driven by the current input, through a
-    first-order low-pass filter of bandwidth g:
-
-        d_hat = g / (s + g) (y_m - theta_fb),   theta_hat = theta_fb + d_hat,   u = C(r - theta_hat)
-
-    The filter is stepped exactly (ZOH): d_hat(k) = a d_hat(k-1) + (1 - a)(y_m(k) - theta_fb(k)),
-    a = e^{-g T}. With g large (a = 0), theta_hat is y_m: the delay-free loop on the model, exact under P1;
-    with g -> 0, theta_hat is theta_fb: a PID on raw delayed feedback. Unlike a Smith predictor,
-    it never subtracts a delayed model, so in between it lags (docs/controllers.md).
-    """
-
-    def __init__(self, pid: PID, nominal: ArmParams, T: float, g: float):
-        self.pid = pid
-        self.model = LinearModel(nominal, T)
-        self.a = math.exp(-g * T)
-        self.d_hat = 0.0
-        self.theta_hat = 0.0
-        self.epsilon = 0.0
-
-    def update(self, r: float, theta_fb: float, omega_fb: float) -> float:
-        y = self.model.theta
-        self.d_hat = self.a * self.d_hat + (1.0 - self.a) * (y - theta_fb)
-        self.theta_hat = theta_fb + self.d_hat
-        self.epsilon = self.theta_hat - y
-        u = self.pid.update(r - self.theta_hat)
-        self.model.step(u)
+        m = g.kpm * eps + (0.0 if not s.has_last_eps else g.kdm * (eps - s.last_eps) / g.T)
+        s.last_eps, s.has_last_eps = eps, True
+        model_step(g.zoh, model, u_r)
+        return saturate(u_r - m, g.limit)
+    if kind == SMO:
+        # smo: paper §4.2, with the time alignment of docs/paper-notes.md. The observer estimates
+        # the slave model's state at the measurement's own time, driven by u(k - L_rt) (eq. 15,
+        # 17) and by the sliding-mode input u_o of eq. 30 on sigma = c e + e' (eq. 18-19); C acts
+        # on x_hat = x_m(k) + Phi^L_rt (x_d - x_m(k - L_rt)).
+        obs = s.observer
+        e = theta_fb - obs.theta  # eq. 19
+        sigma = g.c * e + (second - obs.omega)  # eq. 18
+        s.sigma = sigma
+        s.u_o += ((1.0 + g.d * g.T) * sigma - s.sigma_prev) / g.T  # eq. 30
+        s.sigma_prev = sigma
+        rings.x[k % n, 0], rings.x[k % n, 1] = model.theta, model.omega
+        th_then, om_then = rings.x[(k + 1) % n, 0], rings.x[(k + 1) % n, 1]
+        d_theta, _ = model_propagate(g.zoh, obs.theta - th_then, obs.omega - om_then, g.round_trip)
+        s.theta_hat = model.theta + d_theta
+        u = pid_update(pid, r - s.theta_hat)
+        rings.u[k % n] = u
+        model_step(g.zoh, obs, rings.u[(k + 1) % n] + s.u_o / g.accel_per_amp)
+        model_step(g.zoh, model, u)
         return u
-
-
-class SlidingModeObserver:
-    """`smo`: paper §4.2, with the time alignment of docs/paper-notes.md.
-
-    The observer x_d estimates the slave-model state at the measurement's
-    own time, driven by u(k - L_rt) (eq. 15, 17) and by the sliding-mode
-    input u_o of eq. 30 on the manifold sigma = c e + e' (eq. 18-19).
-    C acts on x_hat = x_m(k) + Phi^L_rt (x_d - x_m(k - L_rt)): the estimate
-    carried forward to now by the delay-free model x_m.
-    """
-
-    def __init__(self, pid: PID, nominal: ArmParams, T: float, round_trip_ticks: int,
-                 c: float, d: float, initial_offset_rad: float = 0.0):
-        self.pid = pid
-        self.T, self.c, self.d = T, c, d
-        self.model = LinearModel(nominal, T)
-        self.observer = LinearModel(nominal, T, theta=initial_offset_rad)
-        # u_o is an acceleration (rad/s^2): the observer's input gain divided out.
-        self._accel_per_amp = nominal.Kt / nominal.J
-        self._n = round_trip_ticks
-        self._delayed_state = _Delayed(round_trip_ticks, (0.0, 0.0))
-        self._delayed_u = _Delayed(round_trip_ticks, 0.0)
-        self._sigma_prev = 0.0
-        self.u_o = 0.0
-        self.sigma = 0.0
-        self.theta_hat = 0.0
-
-    def update(self, r: float, theta_fb: float, omega_fb: float) -> float:
-        obs, model = self.observer, self.model
-        e = theta_fb - obs.theta                                 # eq. 19
-        sigma = self.sigma = self.c * e + (omega_fb - obs.omega)  # eq. 18
-        self.u_o += ((1.0 + self.d * self.T) * sigma - self._sigma_prev) / self.T  # eq. 30
-        self._sigma_prev = sigma
-        th_then, om_then = self._delayed_state.push((model.theta, model.omega))
-        d_theta, _ = model.propagate(obs.theta - th_then, obs.omega - om_then, self._n)
-        self.theta_hat = model.theta + d_theta
-        u = self.pid.update(r - self.theta_hat)
-        obs.step(self._delayed_u.push(u) + self.u_o / self._accel_per_amp)
-        model.step(u)
+    if kind == CDOB:
+        # cdob: the communication disturbance observer of Natori and Ohnishi (the paper's [21,
+        # 22]): d_hat = g/(s + g) (y_m - theta_fb), stepped exactly (ZOH), theta_hat = theta_fb +
+        # d_hat, u = C(r - theta_hat) (docs/controllers.md).
+        y = model.theta
+        a = g.cdob_a
+        s.d_hat = a * s.d_hat + (1.0 - a) * (y - theta_fb)
+        s.theta_hat = theta_fb + s.d_hat
+        s.epsilon = s.theta_hat - y
+        u = pid_update(pid, r - s.theta_hat)
+        model_step(g.zoh, model, u)
         return u
+    # wave: wave variables (Niemeyer and Slotine 1991; 2004), the passivity-based baseline: a
+    # velocity source following r, xdot_m = (r(k) - r(k-1)) / T within +-max_speed; with the
+    # returning wave v_m it sends u_m = sqrt(2b) xdot_m - v_m and would reflect
+    # F_m = b xdot_m - sqrt(2b) v_m to an operator's hand. theta_hat is the feedback itself.
+    xdot = 0.0 if not s.has_r_last else clamp((r - s.r_last) / g.T, g.max_speed)
+    s.r_last, s.has_r_last = r, True
+    s.theta_hat = theta_fb
+    s.force = g.wave_b * xdot - g.wave_root * second
+    return clamp(g.wave_root * xdot - second, g.wave_bound)
 
 
-class WaveVariables:
-    """`wave`: wave variables (Niemeyer and Slotine 1991; 2004), the passivity-based baseline.
+class Controller:
+    """A built-in scheme as the master core runs it: its record and rings, stepped by `control`.
+    With the adaptive regulator a predictor's model delay is `delayed` (master/adaptive.py)."""
 
-    The master is a velocity source following r: xdot_m = (r(k) - r(k-1)) / T,
-    within +-plant.max_speed. With the returning wave v_m (the feedback's
-    second component, common/wave.py) it sends u_m = sqrt(2b) xdot_m - v_m and
-    would reflect F_m = b xdot_m - sqrt(2b) v_m to an operator's hand. No model,
-    no prediction: theta_hat is the delayed feedback itself. The slave is a wave
-    port (slave/wave.py); no PID is involved.
-    """
+    def __init__(self, setup: MasterSetup, delayed: Any = None):
+        self.scheme = SCHEMES[setup.master.configuration]
+        self.gains = control_gains(setup)
+        self.record = control_record(setup)
+        self._s = self.record[0]
+        self.rings = rings(setup.round_trip_ticks)
+        self._delayed = delayed if self.scheme.predicts else None
+        self._k = 0
 
-    def __init__(self, b: float, T: float, max_speed: float, bound: float):
-        self.root = math.sqrt(2.0 * b)
-        self.b, self.T, self.max_speed, self.bound = b, T, max_speed, bound
-        self._r_last: float | None = None
-        self.theta_hat = 0.0
-        self.force = 0.0
-        """F_m, N m: what the operator would feel."""
+    @property
+    def theta_hat(self) -> float:
+        return float(self._s["theta_hat"])
 
-    def update(self, r: float, theta_fb: float, v_m: float) -> float:
-        last = self._r_last
-        xdot = 0.0 if last is None else clamp((r - last) / self.T, self.max_speed)
-        self._r_last = r
-        self.theta_hat = theta_fb
-        self.force = self.b * xdot - self.root * v_m
-        return clamp(self.root * xdot - v_m, self.bound)
+    @property
+    def model(self) -> StateView:
+        """The delay-free nominal model (sp, asp, smo, cdob)."""
+        return StateView(self._s["model"])
+
+    @property
+    def observer(self) -> StateView:
+        """smo: the observer."""
+        return StateView(self._s["observer"])
+
+    @property
+    def d_hat(self) -> float:
+        """cdob: the estimated communication disturbance, rad."""
+        return float(self._s["d_hat"])
+
+    @property
+    def force(self) -> float:
+        """wave: F_m, N m, what the operator would feel."""
+        return float(self._s["force"])
+
+    def update(self, r: float, theta_fb: float, second: float) -> float:
+        delayed = self._delayed
+        y_then = delayed.push(float(self._s["model"]["theta"])) if delayed is not None else 0.0
+        u = control(self.gains, self._s, self.rings, self._k, r, theta_fb, second, y_then, delayed is not None)
+        self._k += 1
+        return float(u)
 
 
 class PluginController:
@@ -224,8 +270,10 @@ class PluginController:
         return saturate(u, self.limit) if math.isfinite(u) else u
 
 
-def make_pid(setup: MasterSetup) -> PID:
+def make_pid(setup: MasterSetup):
     """C, the paper's PID, with the setup's gains and the current limit."""
+    from telemu.master.pid import PID
+
     g = setup.master.pid
     return PID(g.kp, g.ki, g.kd, setup.T, setup.plant.i_max_A)
 
@@ -233,20 +281,6 @@ def make_pid(setup: MasterSetup) -> PID:
 def make_controller(setup: MasterSetup, delayed=None):
     """The configuration named by master.configuration, with its gains; `delayed` is the adaptive
     regulator's model delay for the predictors (master/adaptive.py)."""
-    m, T, limit = setup.master, setup.T, setup.plant.i_max_A
-    nominal, n = setup.plant.params, setup.round_trip_ticks
-    if m.configuration == "plugin":
-        return PluginController(build_plugin(setup), limit)
-    pid = make_pid(setup)
-    if m.configuration == "pid":
-        return PidOnFeedback(pid)
-    if m.configuration == "sp":
-        return SmithPredictor(pid, nominal, T, n, delayed)
-    if m.configuration == "asp":
-        return AstromSmithPredictor(pid, nominal, T, n, m.asp.kpm, m.asp.kdm, limit, delayed)
-    if m.configuration == "cdob":
-        return CommunicationDisturbanceObserver(pid, nominal, T, m.cdob.g)
-    if m.configuration == "wave":
-        b = m.wave_gains.b
-        return WaveVariables(b, T, setup.plant.max_speed_rad_s, wave_bound(b, setup.plant))
-    return SlidingModeObserver(pid, nominal, T, n, m.smo.c, m.smo.d, m.smo.initial_offset_rad)
+    if setup.master.configuration == "plugin":
+        return PluginController(build_plugin(setup), setup.plant.i_max_A)
+    return Controller(setup, delayed)

@@ -37,17 +37,23 @@ class MasterRow(NamedTuple):
     underruns: int
 
 
+def feedback_limits(setup: MasterSetup) -> tuple[float, float]:
+    """The largest plausible |theta| and |second component| of a feedback sample: with wave
+    variables the second is the returning wave, not omega."""
+    plant = setup.plant
+    second = (wave_bound(setup.master.wave_gains.b, plant) if setup.master.configuration == "wave"
+              else plant.max_speed_rad_s)
+    return plant.max_angle_rad, second
+
+
 class MasterCore(EndpointCore):
     name = "master"
     Row = MasterRow
 
     def __init__(self, setup: MasterSetup, session: int, key: bytes | None = None):
-        timing, plant = setup.timing, setup.plant
-        # With wave variables the feedback's second component is the returning wave, not omega.
-        second = (wave_bound(setup.master.wave_gains.b, plant) if setup.master.configuration == "wave"
-                  else plant.max_speed_rad_s)
+        timing = setup.timing
         super().__init__(Kind.FEEDBACK, timing.inbound(timing.feedback_ticks), (0.0, 0.0),
-                         (plant.max_angle_rad, second), MASTER_TRANSITIONS,
+                         feedback_limits(setup), MASTER_TRANSITIONS,
                          watchdog_ticks(setup.master.degraded_ms, timing.tick_ms), session, key)
         self.T = setup.T
         self.reference = setup.master.reference

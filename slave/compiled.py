@@ -1,13 +1,13 @@
 """The slave core's tick, compiled by numba: what both compiled engines run (docs/performance.md).
 
-`slave_tick` is SlaveCore.tick (slave/core.py) without wave variables, on a
-fixed or threshold regulator: the same model, arm, load and MTC functions
-the core calls (common/plant.py, common/loads.py, slave/mtc.py), so the arm,
+`slave_tick` is SlaveCore.tick (slave/core.py) on a fixed or threshold
+regulator: the same model, arm, load, MTC and wave port functions the core
+calls (common/plant.py, common/loads.py, slave/mtc.py, slave/wave.py), so the arm,
 the model and the feedback come out bit for bit as the core's
 (tests/test_compiled.py, tests/test_compiled_loop.py).
 
 The state is `new_state(sl)`: ints [state, missing, state_changes,
-invalid_ticks], the MTC's record, the model's and the arm's.
+invalid_ticks], the MTC's record, the model's, the arm's and the wave port's.
 """
 
 from __future__ import annotations
@@ -21,12 +21,19 @@ from telemu.common.jit import jit
 from telemu.common.loads import LoadNumbers, load_torque
 from telemu.common.plant import ArmNumbers, Zoh, arm_step, model_record, model_step, model_zoh, saturate
 from telemu.common.states import INVALID, RUNNING, SAFE_HOLD, SLAVE_TABLE, fire, observe
+from telemu.common.wave import WaveConfig, wave_bound
 from telemu.slave.mtc import MTC_STATE, MtcGains, mtc_advance, mtc_gains, mtc_output
+from telemu.slave.wave import WAVE_PORT, WaveGains, wave_gains, wave_hold, wave_step
 
 
 class SlaveParams(NamedTuple):
     zoh: Zoh
     mtc: MtcGains
+    wave: WaveGains
+    has_wave: bool
+    """With wave variables the control samples are waves and the slave a wave port (slave/wave.py)."""
+    limits: np.ndarray
+    """The largest plausible control sample: i_max, or with wave variables the largest wave."""
     actual: ArmNumbers
     load: LoadNumbers
     substeps: int
@@ -42,8 +49,11 @@ def slave_params(setup, session: int) -> SlaveParams:
     """The slave's numbers from its setup (slave/config.py)."""
     s, plant, T = setup.slave, setup.plant, setup.T
     nominal, actual = plant.params, setup.actual_params
-    return SlaveParams(model_zoh(nominal, T), mtc_gains(nominal, s.mtc.k, T, s.mtc.law),
-                       ArmNumbers(actual.Kt, actual.J, actual.B), s.load.numbers(), s.rk4_substeps, s.theta0_rad,
+    bound = wave_bound(s.wave.b, plant) if s.wave is not None else plant.i_max_A
+    wave = wave_gains(s.wave or WaveConfig(), nominal, T, plant.i_max_A, bound)
+    return SlaveParams(model_zoh(nominal, T), mtc_gains(nominal, s.mtc.k, T, s.mtc.law), wave, s.wave is not None,
+                       np.array([bound]), ArmNumbers(actual.Kt, actual.J, actual.B), s.load.numbers(), s.rk4_substeps,
+                       s.theta0_rad,
                        plant.i_max_A, plant.max_angle_rad, plant.max_speed_rad_s, s.feedback == "actual", session)
 
 
@@ -51,7 +61,7 @@ def new_state(sl) -> tuple:
     """The slave's state at tick 0 for the slave params `sl` (telemu/compiled_driver.py)."""
     ints = np.zeros(4, np.int64)
     ints[0] = RUNNING
-    return ints, np.zeros(1, MTC_STATE), model_record(), model_record(sl.theta0)
+    return ints, np.zeros(1, MTC_STATE), model_record(), model_record(sl.theta0), np.zeros(1, WAVE_PORT)
 
 
 @jit
@@ -59,8 +69,8 @@ def slave_tick(k, T, sl, state, rx, delay, fixed, wd, row, sample):
     """Tick k: check the model and arm, play u (rx, the receiver's arrays), run the MTC and the
     arm; returns the played seq. row = SlaveRow's floats [t, u_slv, theta_model, omega_model,
     theta_act, omega_act, u_aux, load, u_arm]; sample = the feedback sample to send."""
-    ints, mtc_state, model_state, arm_state = state
-    mtc, model_s, arm = mtc_state[0], model_state[0], arm_state[0]
+    ints, mtc_state, model_state, arm_state, wave_state = state
+    mtc, model_s, arm, port = mtc_state[0], model_state[0], arm_state[0], wave_state[0]
     ri, cell_seq, cell_value, own, _seen, missed, held = rx
     lim, spd = sl.max_angle, sl.max_speed
     valid = (abs(model_s.theta) <= lim and abs(model_s.omega) <= spd and abs(arm.theta) <= lim
@@ -80,8 +90,15 @@ def slave_tick(k, T, sl, state, rx, delay, fixed, wd, row, sample):
         ints[2] += 1
         ints[0] = new
     t = k * T
-    u_slv = 0.0 if ints[0] == SAFE_HOLD else held[0]
+    holding = ints[0] == SAFE_HOLD
+    u_slv = 0.0 if holding else held[0]
     theta_m, omega_m = model_s.theta, model_s.omega
+    v_s = 0.0
+    if sl.has_wave:
+        if holding:
+            u_slv, v_s = 0.0, wave_hold(port, theta_m)
+        else:
+            u_slv, v_s = wave_step(sl.wave, port, u_slv, theta_m, omega_m)
     theta_a, omega_a = arm.theta, arm.omega
     e = theta_a - theta_m
     u_aux = mtc_output(sl.mtc, mtc, e)
@@ -92,6 +109,8 @@ def slave_tick(k, T, sl, state, rx, delay, fixed, wd, row, sample):
         sample[0], sample[1] = theta_a, omega_a
     else:
         sample[0], sample[1] = theta_m, omega_m
+    if sl.has_wave:
+        sample[1] = v_s
     model_step(sl.zoh, model_s, u_slv)
     arm_step(sl.actual, sl.load, T / sl.substeps, sl.substeps, arm, u_arm, t)
     row[0], row[1], row[2], row[3], row[4], row[5], row[6], row[7], row[8] = \

@@ -68,17 +68,12 @@ class CompiledSlave(CompiledEndpoint):
 def compiled_slave(core: SlaveCore, setup: SlaveSetup, key: bytes | None, **io) -> CompiledSlave | str:
     """The slave's compiled loop for this setup, or why the cores' Python loop runs instead."""
     why = unsupported(key, setup.timing.regulator.mode, io["sock"])
-    if why is None and setup.slave.wave is not None:
-        why = "wave variables run only on the cores"
     if why is not None:
         return why
-    try:
-        sl = slave_params(setup, core.outbox.session)
-    except ValueError as e:
-        return f"{e}: the slave runs on the cores"
-    timing, plant = setup.timing, setup.plant
+    sl = slave_params(setup, core.outbox.session)
+    timing = setup.timing
     inbound = timing.inbound(timing.control_ticks)
-    wire = (Kind.CONTROL.value, np.array([plant.i_max_A]), inbound.fresh_ns, inbound.takeover_ns,
+    wire = (Kind.CONTROL.value, sl.limits, inbound.fresh_ns, inbound.takeover_ns,
             session_state(), core.outbox.session, inbound.mode == "fixed")
     loop_timing = (inbound.delay_ticks, inbound.mode == "fixed",
                    watchdog_ticks(setup.slave.watchdog_ms, timing.tick_ms), timing.T)

@@ -19,27 +19,67 @@ position drift.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
+import numpy as np
+
+from telemu.common.jit import jit
 from telemu.common.plant import ArmParams, saturate
 from telemu.common.wave import WaveConfig, clamp
 
+WAVE_PORT = np.dtype([("x_sd", np.float64)])
+"""The commanded position, rad: the integral of the waves."""
+
+
+class WaveGains(NamedTuple):
+    b: float
+    kp: float
+    kd: float
+    root: float
+    """sqrt(2 b)."""
+    Kt: float
+    T: float
+    i_max: float
+    bound: float
+    """The largest wave sent or accepted (common/wave.py's wave_bound)."""
+
+
+def wave_gains(config: WaveConfig, nominal: ArmParams, T: float, i_max: float, bound: float) -> WaveGains:
+    return WaveGains(config.b, config.kp, config.kd, math.sqrt(2.0 * config.b), nominal.Kt, T, i_max, bound)
+
+
+@jit
+def wave_step(w, s, u_s, theta, omega):
+    """One tick: (the current for the model, A; the returning wave v_s)."""
+    b, root = w.b, w.root
+    force = (w.kd * (root * u_s / b - omega) + w.kp * (s.x_sd - theta)) / (1.0 + w.kd / b)
+    s.x_sd += w.T * (root * u_s - force) / b
+    return saturate(force / w.Kt, w.i_max), clamp(u_s - 2.0 * force / root, w.bound)
+
+
+@jit
+def wave_hold(s, theta):
+    """SAFE_HOLD: no wave in or out; the command stays where the model is. Returns v_s = 0."""
+    s.x_sd = theta
+    return 0.0
+
 
 class WavePort:
+    """The slave's wave port as the core holds it: a WAVE_PORT record, stepped by `wave_step`."""
+
     def __init__(self, config: WaveConfig, nominal: ArmParams, T: float, i_max: float, bound: float):
-        self.b, self.kp, self.kd = config.b, config.kp, config.kd
-        self.root = math.sqrt(2.0 * config.b)
-        self.Kt, self.T, self.i_max, self.bound = nominal.Kt, T, i_max, bound
-        self.x_sd = 0.0
-        """The commanded position, rad: the integral of the waves."""
+        self.gains = wave_gains(config, nominal, T, i_max, bound)
+        self.record = np.zeros(1, WAVE_PORT)
+        self._s = self.record[0]
+
+    @property
+    def x_sd(self) -> float:
+        return float(self._s["x_sd"])
 
     def step(self, u_s: float, theta: float, omega: float) -> tuple[float, float]:
         """One tick: (the current for the model, A; the returning wave v_s)."""
-        b, root = self.b, self.root
-        force = (self.kd * (root * u_s / b - omega) + self.kp * (self.x_sd - theta)) / (1.0 + self.kd / b)
-        self.x_sd += self.T * (root * u_s - force) / b
-        return saturate(force / self.Kt, self.i_max), clamp(u_s - 2.0 * force / root, self.bound)
+        current, wave = wave_step(self.gains, self._s, u_s, theta, omega)
+        return float(current), float(wave)
 
     def hold(self, theta: float) -> float:
-        """SAFE_HOLD: no wave in or out; the command stays where the model is. Returns v_s = 0."""
-        self.x_sd = theta
-        return 0.0
+        return float(wave_hold(self._s, theta))

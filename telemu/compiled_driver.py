@@ -241,7 +241,7 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
     reference = config.master.reference.values(n, T)
     seeds = config.netem_setup.seeds
     links = config.netem_setup.links
-    ctl = controller_params(config.master, config.plant, timing, sessions["master"])
+    ctl = controller_params(config.master_setup, sessions["master"])
     sl = slave_params(config.slave_setup, sessions["slave"])
     inbound = timing.inbound(0)
     from telemu.common.endpoint import watchdog_ticks
@@ -257,7 +257,7 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
     lf_m2s, lf_s2m = kernel.run(n, T, T_ns, reference, link_params(links[DIRECTIONS[0]]),
                                 link_params(links[DIRECTIONS[1]]), rngs[0], rngs[1], reg, ctl, sl,
                                 master_state(ctl), slave_state(sl), _CORRUPTION, out)
-    ideal = kernel.ideal_values(reference, ctl.pid.copy(), ctl.zoh)
+    ideal = kernel.ideal_values(reference, ctl.pid.copy(), ctl.gains.zoh)
     master_f, master_i, slave_f, slave_i, fates_m2s, fates_s2m, arr_slave, arr_master, statuses, tallies = out
     arrays = {"master_f": master_f, "master_i": master_i, "slave_f": slave_f, "slave_i": slave_i,
               f"fates:{DIRECTIONS[0]}": fates_m2s[:tallies[2, kernel.L_NFATES]],

@@ -171,8 +171,8 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, ctl, sl, m
     # histories: what each sender sent, by seq (the master's u; the slave's feedback sample)
     u_history = np.zeros((n_ticks, 1))
     fb_history = np.zeros((n_ticks, 2))
-    limits_c = np.array([sl.i_max])
-    limits_f = np.array([sl.max_angle, sl.max_speed])
+    limits_c = sl.limits
+    limits_f = ctl.limits
     rx_slave = (ris[0], cell_seqs[0], cell_values[0], owns[0], seens[0], misseds[0], helds[0])
     rx_master = (ris[1], cell_seqs[1], cell_values[1], owns[1], seens[1], misseds[1], helds[1])
     for k in range(n_ticks):

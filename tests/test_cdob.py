@@ -13,18 +13,16 @@ import numpy as np
 import pytest
 
 from telemu import batch, design
-from telemu.common.plant import ArmParams
-from telemu.master.controllers import CommunicationDisturbanceObserver, PidOnFeedback
-from telemu.master.pid import PID
+from telemu.master.controllers import Controller
 from telemu.virtual_driver import simulate
 from tests.conftest import preset
 
-ARM = ArmParams(Kt=2.0, J=0.012, B=0.207)
 T = 0.001
+PAPER_PID = ("master.pid.kp=0.92", "master.pid.ki=0.1", "master.pid.kd=2.0", "plant.i_max_A=7.5")
 
 
-def observer(g: float) -> CommunicationDisturbanceObserver:
-    return CommunicationDisturbanceObserver(PID(0.92, 0.1, 2.0, T, 7.5), ARM, T, g)
+def observer(g: float) -> Controller:
+    return Controller(preset("baseline-cdob", *PAPER_PID, f"master.cdob.g={g}").master_setup)
 
 
 def test_the_estimate_follows_the_filters_exact_step_response():
@@ -39,7 +37,7 @@ def test_the_estimate_follows_the_filters_exact_step_response():
 
 def test_a_slow_filter_is_a_pid_on_the_feedback_and_a_fast_one_is_the_model():
     rng = np.random.default_rng(3)
-    slow, pid = observer(1e-9), PidOnFeedback(PID(0.92, 0.1, 2.0, T, 7.5))
+    slow, pid = observer(1e-9), Controller(preset("baseline-pid", *PAPER_PID).master_setup)
     for r, fb in rng.uniform(-1, 1, (500, 2)):
         assert slow.update(r, fb, 0.0) == pytest.approx(pid.update(r, fb, 0.0), abs=1e-6)  # kD/T amplifies
     fast = observer(1e9)
@@ -80,4 +78,4 @@ def test_cdob_stands_in_compare_beside_the_papers_schemes(tmp_path):
     assert "| netem.master_to_slave.loss.p | " + " | ".join(names) + " |" in (out / "results.md").read_text()
     with open(out / "results.csv", newline="") as f:
         engines = {r["config"]: r["engine"] for r in csv.DictReader(f)}
-    assert engines["baseline-cdob"] == "cores" and engines["paper-asp-noload"] == "compiled"
+    assert set(engines.values()) == {"compiled"}  # every built-in scheme runs on the compiled kernel

@@ -22,7 +22,7 @@ from telemu.common.plant import ArmParams, LinearModel
 from telemu.common.schema import ConfigError
 from telemu.common.wave import WaveConfig, wave_bound
 from telemu.config import PlantConfig
-from telemu.master.controllers import WaveVariables
+from telemu.master.controllers import Controller
 from telemu.slave.wave import WavePort
 from telemu.virtual_driver import simulate
 from tests.conftest import preset
@@ -34,7 +34,7 @@ NOMINAL = ArmParams(2.0, 0.012, 0.207)
 def _channel(b: float, L_c: int, L_f: int, ticks: int):
     """Master and slave wave ports on a pure delay line: (r, u_m, v_s, x_sd after each tick, port forces)."""
     bound = wave_bound(b, PlantConfig())
-    master = WaveVariables(b, T, 1000.0, bound)
+    master = Controller(preset("baseline-wave", f"master.wave.b={b}", f"slave.wave.b={b}").master_setup)
     port = WavePort(WaveConfig(b=b), NOMINAL, T, 7.5, bound)
     model = LinearModel(NOMINAL, T)
     k = np.arange(ticks)
@@ -71,8 +71,8 @@ def test_power_at_the_slave_port_is_carried_by_the_waves():
 def test_wave_variables_are_stable_at_any_regulated_delay_where_pid_is_not(delay_ms):
     fixed = [f"regulator.control_delay_ms={delay_ms}", f"regulator.feedback_delay_ms={delay_ms}",
              "run.duration_s=40.0"]
-    assert run_one(preset("baseline-wave", *fixed), engine="cores").unstable == ""
-    assert run_one(preset("baseline-pid", *fixed), engine="cores").unstable != ""
+    assert run_one(preset("baseline-wave", *fixed)).unstable == ""
+    assert run_one(preset("baseline-pid", *fixed)).unstable != ""
 
 
 def _rest_errors(config) -> np.ndarray:
@@ -136,8 +136,8 @@ def test_an_implausible_wave_is_refused_by_both_ports():
 def test_under_load_and_mismatch_the_mtc_holds_the_arm_on_the_wave_ports_model():
     gravity = ["slave.load={kind='gravity', amplitude_Nm=10.0}", "slave.mismatch={J=1.3, B=0.7}",
                "run.duration_s=30.0"]
-    paper_k = run_one(preset("baseline-wave", *gravity), engine="cores")
-    stiff = run_one(preset("baseline-wave", *gravity, "slave.mtc.k=1000.0"), engine="cores")
+    paper_k = run_one(preset("baseline-wave", *gravity))
+    stiff = run_one(preset("baseline-wave", *gravity, "slave.mtc.k=1000.0"))
     assert paper_k.unstable == "" and stiff.unstable == ""
     # As with every scheme, the MTC alone bounds the arm's error from its model, and a stiffer
     # MTC shrinks it (the ASP under the same load: 0.33 rad at k = 200, 0.024 at k = 1000).
