@@ -26,6 +26,7 @@ from typing import Any
 from telemu.common.adaptive import NONE, AdaptivePolicy, Playhead
 from telemu.common.regulator import DelayRegulator
 from telemu.master.config import MasterSetup
+from telemu.master.schemes import SCHEMES
 
 KEPT_TICKS = 4096
 """Model outputs kept: more than the largest L_rt (cells <= 1024 each way) plus an outage's hold."""
@@ -133,6 +134,7 @@ class ScheduleLeader:
 
 def scheduled_delay_for(setup: MasterSetup) -> ScheduledDelay | None:
     """The predictor's model delay, when the regulator is adaptive and the configuration predicts."""
-    if setup.timing.regulator.mode != "adaptive" or setup.master.configuration not in ("sp", "asp"):
+    scheme = SCHEMES.get(setup.master.configuration)
+    if setup.timing.regulator.mode != "adaptive" or scheme is None or not scheme.predicts:
         return None
     return ScheduledDelay(setup.timing.control_ticks)

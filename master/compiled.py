@@ -17,8 +17,9 @@ from telemu.common.compiled_core import play
 from telemu.common.jit import jit
 from telemu.common.states import MASTER_TABLE, RUNNING, fire, observe
 from telemu.master.config import MasterSetup
-from telemu.master.controllers import SCHEMES, ControlGains, control, control_gains, control_record, rings
+from telemu.master.controllers import ControlGains, control, control_gains, control_record, rings
 from telemu.master.core import feedback_limits
+from telemu.master.schemes import SCHEMES
 
 CONFIGURATIONS = frozenset(SCHEMES)
 """master.configuration values the compiled engines run: every built-in scheme (not a plugin)."""

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal
+from typing import Any
 
 from telemu.common.config import LoopTiming, PlantConfig, RegulatorConfig, RunConfig, loop_timing
 from telemu.common.config_files import section
 from telemu.common.schema import ConfigError, build, require
 from telemu.common.wave import WaveConfig
 from telemu.master.references import Reference, Trapezoid
+from telemu.master.schemes import CONFIGURATIONS, SCHEMES
 
 MAX_GAIN = 1e6
 
@@ -80,8 +81,9 @@ class CdobGains:
 
 @dataclass(frozen=True)
 class MasterConfig:
-    configuration: Literal["asp", "smo", "sp", "pid", "cdob", "wave", "plugin"] = "asp"
-    """The paper's configurations and baselines, or "plugin": your own (docs/controllers.md)."""
+    configuration: str = "asp"
+    """A built-in scheme (master/schemes.py: the paper's configurations and the baselines), or
+    "plugin": your own (docs/controllers.md)."""
     pid: PidGains = PidGains()
     asp: AspGains = AspGains()
     smo: SmoGains = SmoGains()
@@ -105,6 +107,8 @@ class MasterConfig:
         return self.wave or WaveConfig()
 
     def check(self) -> None:
+        require(self.configuration in CONFIGURATIONS, "configuration",
+                f"must be one of {list(CONFIGURATIONS)}, got {self.configuration!r}")
         require(self.wave is None or self.configuration == "wave", "wave", "applies only with configuration = 'wave'")
         require(0 < self.degraded_ms <= 60_000, "degraded_ms", "must be in (0, 60000] ms")
         require(len(self.plugin_args) <= 64, "plugin_args", "at most 64 values")
@@ -133,7 +137,7 @@ class MasterSetup:
         return replace(self, timing=replace(self.timing, control_ticks=0, feedback_ticks=0))
 
 
-ADAPTIVE_CONFIGURATIONS = ("pid", "sp", "asp", "cdob")
+ADAPTIVE_CONFIGURATIONS = tuple(name for name, s in SCHEMES.items() if s.adaptive)
 """The configurations whose delayed model can follow a changing L (master/adaptive.py)."""
 SECTIONS = ("run", "plant", "regulator", "master")
 """The tables the master process reads from a run's config."""

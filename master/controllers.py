@@ -8,14 +8,14 @@ estimate of the slave model's angle now.
 Every built-in scheme is written once, in `control`, compiled (common/jit.py),
 on the `ControlGains` of a setup and a `CONTROL` record with the delay
 `Rings`: the master core's `Controller` calls it tick by tick and the compiled
-engines call it from their loops. `SCHEMES` says what each scheme is; a
-user's own controller is a plugin (`PluginController`, docs/controllers.md).
+engines call it from their loops. master/schemes.py says what each scheme
+is; a user's own controller is a plugin (`PluginController`,
+docs/controllers.md).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -26,32 +26,7 @@ from telemu.common.wave import clamp, wave_bound
 from telemu.master.config import MasterSetup
 from telemu.master.pid import PID_STATE, pid_record, pid_update
 from telemu.master.plugins import build_plugin
-
-PID_ON_FEEDBACK, SP, ASP, SMO, CDOB, WAVE = range(6)
-
-
-@dataclass(frozen=True)
-class Scheme:
-    """A built-in configuration: its code in `control`, and what the rest of telemu must know of it."""
-
-    name: str
-    code: int
-    predicts: bool
-    """It compares the feedback with its delay-free model delayed by the round trip (a Smith
-    predictor): with the adaptive regulator, that delay follows the switches (master/adaptive.py)."""
-    adaptive: bool
-    """It may run with regulator.mode = "adaptive" (a scheme built on a fixed delay may not)."""
-
-
-SCHEMES = {s.name: s for s in (
-    Scheme("pid", PID_ON_FEEDBACK, predicts=False, adaptive=True),
-    Scheme("sp", SP, predicts=True, adaptive=True),
-    Scheme("asp", ASP, predicts=True, adaptive=True),
-    Scheme("smo", SMO, predicts=False, adaptive=False),
-    Scheme("cdob", CDOB, predicts=False, adaptive=True),
-    Scheme("wave", WAVE, predicts=False, adaptive=False),
-)}
-"""master.configuration's built-in values (and "plugin", a user's controller)."""
+from telemu.master.schemes import ASP, CDOB, PID_ON_FEEDBACK, SCHEMES, SMO, SP
 
 
 class ControlGains(NamedTuple):

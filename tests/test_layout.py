@@ -42,7 +42,7 @@ CORES = [
     "common.schema", "common.states", "common.tables", "common.wave",
     "master.adaptive", "master.compiled", "master.config", "master.controllers",
     "master.core", "master.ideal", "master.operator",
-    "master.pid", "master.plugins", "master.references", "master.example_plugin",
+    "master.pid", "master.plugins", "master.references", "master.example_plugin", "master.schemes",
     "slave.compiled", "slave.config", "slave.core", "slave.mtc", "slave.wave",
     "netem.compiled", "netem.config", "netem.control", "netem.dist_tables", "netem.link", "netem.models", "netem.pair",
     "netem.tc", "netem.tc_link", "netem.tc_models", "netem.tc_random",
