@@ -7,7 +7,8 @@
 can run it, for its own duration or --duration, and writes the SHA-256 of each
 file of its run directory; meta.json is compared without the fields that name
 the machine or the command line (argv, versions, platform). `check` reruns
-what FILE recorded and lists every file that differs. A change that must not
+what FILE recorded and lists every file that differs (a run an engine refused
+then and runs now is held to the other engine's recorded run). A change that must not
 change results (a speed-up, a refactoring) is checked against the digests
 recorded before it (docs/performance.md).
 """
@@ -77,6 +78,10 @@ def main() -> int:
         got = run_digests(preset, engine, goldens["duration_s"])
         if got == want:
             print(f"{name:40s} identical", flush=True)
+            continue
+        others = [e for e in ENGINES if e != engine and isinstance(goldens["runs"].get(f"{preset}/{e}"), dict)]
+        if isinstance(want, str) and others and got == goldens["runs"][f"{preset}/{others[0]}"]:
+            print(f"{name:40s} runs now, identical to the recorded {others[0]} run", flush=True)
             continue
         differ += 1
         if isinstance(want, str) or isinstance(got, str):
