@@ -60,10 +60,19 @@ def test_margins_agree_with_python_control_and_the_direct_response(name, which):
         fine = m.response(np.linspace(0.01, math.pi / m.T, FINE))
         flips = np.flatnonzero((np.sign(fine.imag[:-1]) != np.sign(fine.imag[1:])) & (fine.real[:-1] < 0)
                                & (np.abs(fine[:-1]) < design.ASYMPTOTE))
-        assert np.max(np.abs(fine[flips])) <= abs(L) * (1 + 1e-3)
-    # The peak sensitivity: no point of a finer grid beats it, and the finest one comes close.
-    s = 1 / np.abs(1 + m.response(np.logspace(-3, math.log10(math.pi / m.T * 0.999), FINE)))
-    assert s.max() <= m.peak_sensitivity * (1 + 1e-9) and m.peak_sensitivity <= s.max() * 1.05
+        # A crossing lies between two grid points, so its |L| is at least the smaller of theirs.
+        below = np.minimum(np.abs(fine[flips]), np.abs(fine[flips + 1]))
+        assert np.max(below) <= abs(L) * (1 + 1e-9)
+    # The peak sensitivity is what its frequency gives, no point of a finer grid beats it, and
+    # looking finely around that grid's own highest point finds the same peak.
+    S = lambda w: 1 / np.abs(1 + m.response(np.atleast_1d(w)))  # noqa: E731
+    assert S(m.peak_sensitivity_rad_s)[0] == pytest.approx(m.peak_sensitivity, rel=1e-12)
+    grid = np.logspace(-3, math.log10(math.pi / m.T * 0.999), FINE)
+    s = S(grid)
+    assert s.max() <= m.peak_sensitivity * (1 + 1e-9)
+    top = int(np.argmax(s))
+    around = S(np.linspace(grid[max(top - 1, 0)], grid[min(top + 1, FINE - 1)], 20_001))
+    assert around.max() == pytest.approx(m.peak_sensitivity, rel=1e-4)
 
 
 @pytest.mark.slow
