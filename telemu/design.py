@@ -97,8 +97,33 @@ class Margins:
         return self.max_pole < 1.0
 
     def response(self, w: np.ndarray) -> np.ndarray:
-        z = np.exp(1j * w * self.T)
-        return np.polyval(self.num, z) / np.polyval(self.den, z)
+        wT = np.asarray(w) * self.T
+        return evaluate(self.num, wT) / evaluate(self.den, wT)
+
+
+def evaluate(p: Poly, wT: np.ndarray) -> np.ndarray:
+    """p(z) at z = exp(j wT). A delay of N ticks makes p a few runs of coefficients between long runs
+    of zeros: each run is evaluated by Horner's rule and shifted by z^m = exp(j m wT), so a run of
+    zeros costs one exponential rather than one step of Horner's rule per zero."""
+    wT = np.asarray(wT, dtype=float)
+    z = np.exp(1j * wT)
+    nonzero = np.flatnonzero(p)
+    if len(nonzero) == 0:
+        return np.zeros_like(z)
+    degree = len(p) - 1
+    # Runs of nonzero coefficients, split where more than GAP zeros lie between two of them.
+    splits = np.flatnonzero(np.diff(nonzero) > GAP) + 1
+    total = np.zeros_like(z)
+    for run in np.split(nonzero, splits):
+        first, last = int(run[0]), int(run[-1])
+        part = np.polyval(p[first : last + 1], z)
+        shift = degree - last
+        total += part * np.exp(1j * wT * shift) if shift else part
+    return total
+
+
+GAP = 16
+"""Runs of zeros longer than this are skipped by an exponential (see `evaluate`)."""
 
 
 def frequencies(T: float, points: int = 400_000) -> np.ndarray:

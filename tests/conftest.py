@@ -2,6 +2,15 @@
 
 from __future__ import annotations
 
+import os
+
+# One BLAS thread per process: the suite runs a worker per core (pytest-xdist), and each worker's
+# OpenBLAS would otherwise start a thread per core and spin them, so two workers' eigenvalue
+# problems (telemu design's closed-loop poles) ran 4x slower side by side than alone. Set before
+# numpy is imported here, and inherited by every process a test starts.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 import pytest
 
 from telemu.config import load_config
