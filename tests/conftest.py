@@ -26,9 +26,9 @@ def p1_config():
     return preset("paper-asp-noload", "run.duration_s=20.0")
 
 
-@pytest.fixture(scope="session", autouse=True)
+@pytest.fixture(scope="session")
 def compiled_loops_loaded():
-    """Compile the real-time loops into numba's cache once, before any test starts a master or a
+    """Compile the real-time loops into numba's cache once, before a test starts a master or a
     slave by hand (`telemu run` does this step itself): each process then loads them rather than
     compile them itself. The workers take turns (a lock in the cache's directory): on a fresh
     clone one compiles and the others load what it wrote, instead of all compiling the same."""
@@ -45,6 +45,14 @@ def compiled_loops_loaded():
             realtime_loops.prepare(preset("paper-asp-noload"), keyed=False)
         finally:
             fcntl.flock(f, fcntl.LOCK_UN)
+
+
+@pytest.fixture(autouse=True)
+def _realtime_loops_ready(request):
+    """Only the tests that start real processes wait for the real-time loops: on a fresh clone the
+    worker running them compiles them while the other computes."""
+    if request.node.get_closest_marker("realtime") is not None:
+        request.getfixturevalue("compiled_loops_loaded")
 
 
 def pytest_collection_modifyitems(items):

@@ -243,8 +243,9 @@ def test_the_stability_verdict_measures_against_r_as_delayed_at_each_tick():
     from telemu.batch import run_one
     from telemu.verdict import verdict
 
-    result = run_one(preset("drift-adaptive", "run.duration_s=40.0"), engine="cores", trajectories=True)
+    config = preset("drift-adaptive", "run.duration_s=40.0")
+    result = run_one(config, engine="cores", trajectories=True)
     assert result.unstable == ""
     # Against r delayed by the configured 400 ms instead, the growing L looks like a growing error.
-    r = np.array(simulate(preset("drift-adaptive", "run.duration_s=40.0")).columns("master")["r"])
+    r = config.master.reference.values(len(result.theta_act), config.timing.T)  # the master's r column
     assert verdict(result.theta_act, r, 400).startswith("tracking error growing")

@@ -5,11 +5,20 @@ import filecmp
 import numpy as np
 import pytest
 
+from telemu import compiled_driver, virtual_driver
 from telemu.master.ideal import ideal_trajectory
 from telemu.replay import replay_run
 from telemu.rundir import simulate_into
-from telemu.virtual_driver import simulate
 from tests.conftest import preset
+
+
+def simulate(config):
+    """As `telemu sim` runs it: on the compiled kernel where it can, whose runs are the cores' byte
+    for byte (tests/test_compiled.py), else on the cores. A test that looks inside the cores'
+    objects calls `virtual_driver.simulate`."""
+    if compiled_driver.supports(config) is None:
+        return compiled_driver.simulate(config)
+    return virtual_driver.simulate(config)
 
 
 def trajectories(result):
@@ -73,7 +82,7 @@ def _smo_offset(c):
     observer's own final error against the feedback it observes."""
     config = preset("paper-smo-noload", "run.duration_s=20.0", "master.smo.initial_offset_rad=0.5",
                     f"master.smo.c={c}")
-    result = simulate(config)
+    result = virtual_driver.simulate(config)
     m, s = trajectories(result)
     L = config.control_ticks
     ideal = ideal_trajectory(config.master_setup, m["r"])
@@ -131,7 +140,7 @@ def test_same_seed_same_run_to_the_last_bit(tmp_path):
 
 
 def test_other_seeds_other_fates_same_trajectory_under_p1():
-    runs = [simulate(preset("paper-asp-noload", "run.duration_s=5.0", f"run.seed={seed}"))
+    runs = [virtual_driver.simulate(preset("paper-asp-noload", "run.duration_s=5.0", f"run.seed={seed}"))
             for seed in (1, 2)]
     assert runs[0].fates != runs[1].fates
     theta = [np.array([r.theta_act for r in run.slave_rows]) for run in runs]
@@ -153,7 +162,7 @@ def test_replaying_a_recorded_run_reproduces_it(tmp_path):
 
 
 def _window_rms(config):
-    result = simulate(config)
+    result = simulate(config)  # the cores' run byte for byte (tests/test_compiled.py), faster
     m, s = trajectories(result)
     L = config.control_ticks
     e = s["theta_act"][L:] - ideal_trajectory(config.master_setup, m["r"])[:-L]

@@ -17,6 +17,7 @@ import math
 import numpy as np
 import pytest
 
+from telemu import compiled_driver
 from telemu.batch import run_one
 from telemu.common.plant import ArmParams, LinearModel
 from telemu.common.schema import ConfigError
@@ -24,7 +25,6 @@ from telemu.common.wave import WaveConfig, wave_bound
 from telemu.config import PlantConfig
 from telemu.master.controllers import Controller
 from telemu.slave.wave import WavePort
-from telemu.virtual_driver import simulate
 from tests.conftest import preset
 
 T = 1e-3
@@ -76,10 +76,11 @@ def test_wave_variables_are_stable_at_any_regulated_delay_where_pid_is_not(delay
 
 
 def _rest_errors(config) -> np.ndarray:
-    """theta_model - r(k - L_c) at the end of every stretch where r(k - L_c) stood still 1.5 s."""
-    run = simulate(config)
-    r = np.array([row.r for row in run.master_rows])
-    theta = np.array([row.theta_model for row in run.slave_rows])
+    """theta_model - r(k - L_c) at the end of every stretch where r(k - L_c) stood still 1.5 s.
+    On the compiled kernel, whose runs of every built-in scheme are the cores' byte for byte
+    (tests/test_compiled.py)."""
+    run = compiled_driver.simulate(config)
+    r, theta = run.columns("master")["r"], run.columns("slave")["theta_model"]
     L = config.control_ticks
     r_then = np.concatenate([np.full(L, r[0]), r[:-L]])
     changes = np.nonzero(np.diff(r_then) != 0)[0]
