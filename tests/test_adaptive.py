@@ -82,9 +82,11 @@ def test_policy_raises_at_once_lowers_after_a_calm_spell_never_below_the_base():
 
 
 @pytest.mark.slow
-def test_within_L_the_adaptive_run_is_the_fixed_run_row_for_row(p1_config):
-    fixed = simulate(p1_config)
-    adaptive = simulate(preset("paper-asp-noload", "run.duration_s=20.0", "regulator.mode='adaptive'"))
+def test_within_L_the_adaptive_run_is_the_fixed_run_row_for_row():
+    # 12 s: the whole 10 s reference, past the regulator's first window (5 s) and the time after
+    # which it may lower L (10 s), so each of its decisions has been taken at least once.
+    fixed = simulate(preset("paper-asp-noload", "run.duration_s=12.0"))
+    adaptive = simulate(preset("paper-asp-noload", "run.duration_s=12.0", "regulator.mode='adaptive'"))
     assert adaptive.master.regulator.playhead.switch_count == 0
     assert adaptive.master_rows == fixed.master_rows
     assert adaptive.slave_rows == fixed.slave_rows

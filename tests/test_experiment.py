@@ -176,7 +176,8 @@ def test_a_results_file_that_is_not_a_sweeps_is_refused_in_one_line(tmp_path):
 def test_the_results_script_writes_every_section_from_its_own_runs(tmp_path):
     out = tmp_path / "results.md"
     script = Path(__file__).parent.parent / "scripts" / "results.py"
-    done = subprocess.run([sys.executable, str(script), "--seeds", "2", "--duration", "3", "--no-figures",
+    # One seed: the intervals of several are the sweep's own code, tested by the compare tests above.
+    done = subprocess.run([sys.executable, str(script), "--seeds", "1", "--duration", "3", "--no-figures",
                            "--out", str(out)], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     text = out.read_text()
@@ -184,5 +185,5 @@ def test_the_results_script_writes_every_section_from_its_own_runs(tmp_path):
                     "## Ablations", "## Beyond 400 ms: the adaptive regulator",
                     "## Which of the paper's claims the numbers support"):
         assert heading in text
-    assert "--seeds 2 --duration 3" in text and "| wave (`baseline-wave`) |" in text
+    assert "--seeds 1 --duration 3" in text and "| wave (`baseline-wave`) |" in text
     assert text.count(": supported") + text.count(": not supported") >= 5

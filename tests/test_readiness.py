@@ -162,7 +162,7 @@ def test_a_process_not_ready_within_the_bound_stops_the_run_before_the_epoch(tmp
     out = tmp_path / "run"
     began = time.monotonic()
     # The others are ready well within the bound, even on a busy machine; the master never is.
-    proc = _run(out, 600.0, "--set", "run.ready_timeout_s=15", env=env)
+    proc = _run(out, 600.0, "--set", "run.ready_timeout_s=10", env=env)
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 1, stderr
     assert time.monotonic() - began < 75
