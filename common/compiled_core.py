@@ -1,4 +1,4 @@
-"""The delay regulator's compiled twin, shared by both compiled engines (docs/performance.md).
+"""The delay regulator's compiled twin, shared by both compiled engines (docs/performance-log.md).
 
 The delay regulator (common/regulator.py), with state in arrays instead of
 objects. Every operation is written in the core's order, so a compiled step gives the cores' results bit

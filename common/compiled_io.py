@@ -1,7 +1,7 @@
 """libc's clock and socket calls from compiled code: the I/O of the compiled real-time loops.
 
 numba calls them directly, by name, with no interpreter between them
-(docs/performance.md): waiting for a deadline is one
+(docs/performance-log.md): waiting for a deadline is one
 clock_nanosleep(TIMER_ABSTIME), reading a datagram one recvfrom, sending
 one sendto. The loops themselves (master/compiled_loop.py,
 slave/compiled_loop.py) share `begin_tick` and `end_tick` from here, netem

@@ -24,7 +24,7 @@ SECTIONS = ("description", "run", "plant", "master", "slave", "regulator", "nete
 MAX_DURATION_S = 86_400.0
 """One day: longer runs are several runs."""
 MIN_TICK_MS, MAX_TICK_MS = 0.25, 100.0
-"""A tick shorter than 0.25 ms is more than a Python process can hold (docs/performance.md)."""
+"""A tick shorter than 0.25 ms is more than a Python process can hold (docs/performance-log.md)."""
 MAX_CELLS = 65_536
 MAX_WINDOW_MS = 60_000.0
 

@@ -113,7 +113,7 @@ class DatagramReader:
     process hears only its configured peer. Whether one is waiting is asked
     of poll(2) with no timeout, so an empty socket costs a syscall but no
     exception: at 1 kHz that is a third of what reading to EAGAIN costs
-    (docs/performance.md).
+    (docs/performance-log.md).
 
     With `stamped`, the kernel stamps each datagram as it arrives (Linux's
     SO_TIMESTAMPNS), so a reader that comes late still knows when it came;

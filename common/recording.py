@@ -72,7 +72,7 @@ class CsvLog:
 
     `write` keeps rows in a batch of up to `batch` and formats a whole batch
     at once: at 1 kHz that costs a third of formatting each row as it comes
-    (docs/performance.md), and each batch is small enough not to delay the
+    (docs/performance-log.md), and each batch is small enough not to delay the
     next tick. A full disk shows as an OSError from `write`, `maybe_flush`
     or `close`; the caller decides what that ends.
     """

@@ -1,4 +1,4 @@
-"""Soft real-time waiting for the process shells (docs/realtime.md, docs/performance.md).
+"""Soft real-time waiting for the process shells (docs/realtime.md, docs/performance-log.md).
 
 asyncio's `call_at` wakes ~0.5 ms late and uvloop's 1 ms timers fire early,
 so a shell waits for a deadline in three stages:

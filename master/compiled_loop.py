@@ -25,11 +25,11 @@ from telemu.common.compiled_side import unsupported
 from telemu.common.compiled_wire import session_state
 from telemu.common.endpoint import watchdog_ticks
 from telemu.common.jit import jit
-from telemu.common.plant import model_record, model_step
+from telemu.common.plant import model_record
 from telemu.master.compiled import CONFIGURATIONS, controller_params, master_tick, new_state
 from telemu.master.config import MasterSetup
 from telemu.master.core import MasterCore, MasterRow
-from telemu.master.pid import pid_update
+from telemu.master.ideal import ideal_step
 
 
 @jit
@@ -52,9 +52,7 @@ def run_ticks(k, k_end, phase, late, io, batch, wire, rx, ctl, state, timing, r_
         note_row(batch[8][j], state[0][0], played, rx[0])
         history[k % 32, 0] = u
         ideal_pid, ideal_model, theta_ideal = ideal
-        model = ideal_model[0]
-        theta_ideal[j] = model.theta  # IdealLoop.step: theta before r acts on it
-        model_step(ctl.gains.zoh, model, pid_update(ideal_pid[0], r_batch[j] - model.theta))
+        theta_ideal[j] = ideal_step(ideal_pid[0], ctl.gains.zoh, ideal_model[0], r_batch[j])
         if end_tick(k, j, late, now, io, batch, wire, history):
             return k + 1, BATCH_END, 0
         k += 1

@@ -14,16 +14,44 @@ from collections.abc import Callable, Iterable
 
 import numpy as np
 
-from telemu.common.plant import LinearModel
+from telemu.common.jit import jit
+from telemu.common.plant import MODEL, LinearModel, model_step, model_zoh
 from telemu.master.config import MasterSetup
 from telemu.master.controllers import PluginController, make_pid
+from telemu.master.pid import pid_update
 from telemu.master.plugins import build_plugin
 
 
 def ideal_trajectory(setup: MasterSetup, reference: Iterable[float]) -> np.ndarray:
     """theta_ideal(k) for each r(k), rad."""
-    loop = IdealLoop(setup)
-    return np.fromiter((loop.step(float(r)) for r in reference), dtype=float)
+    if setup.master.configuration == "plugin":
+        loop = IdealLoop(setup)
+        return np.fromiter((loop.step(float(r)) for r in reference), dtype=float)
+    # The PID's loop, compiled whole: the same pid_update and model_step as IdealLoop's, without
+    # calling them from Python once a tick.
+    r = np.ascontiguousarray(np.fromiter(reference, dtype=float))
+    return ideal_values(r, make_pid(setup).record, model_zoh(setup.plant.params, setup.T))
+
+
+@jit
+def ideal_values(reference, pid_state, zoh):
+    """IdealLoop under C, the PID, compiled whole: theta_ideal(k) for each r(k). What the compiled
+    kernel runs too (telemu/compiled_driver.py)."""
+    states = np.zeros(1, MODEL)
+    model, pid = states[0], pid_state[0]
+    out = np.empty(len(reference))
+    for k in range(len(reference)):
+        out[k] = ideal_step(pid, zoh, model, reference[k])
+    return out
+
+
+@jit
+def ideal_step(pid, zoh, model, r):
+    """theta_ideal at this tick (before r acts on it), then the model one tick on under the PID:
+    IdealLoop.step for C. The compiled master's loop calls it once a tick (master/compiled_loop.py)."""
+    theta = model.theta
+    model_step(zoh, model, pid_update(pid, r - theta))
+    return theta
 
 
 class IdealLoop:

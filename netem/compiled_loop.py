@@ -115,7 +115,7 @@ class Pace(NamedTuple):
 
 
 PACE = Pace(25_000_000, 96, 128, 300_000, 4_000)
-"""Writing a batch's fates: about 3 µs an event measured, and 150 µs a batch (docs/performance.md)."""
+"""Writing a batch's fates: about 3 µs an event measured, and 150 µs a batch (docs/performance-log.md)."""
 CHECKED_PACE = Pace(10_000_000, 32, 64, 300_000, 10_000)
 """run.loop = "checked": the pair decides every fate again, about 7 µs an event."""
 SOL_SOCKET, SO_TIMESTAMPNS = 1, 35

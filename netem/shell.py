@@ -121,7 +121,7 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
     release_lateness = Lateness(T_ns)
     counts = {"foreign": 0, "send_errors": 0, "recv_errors": 0, "early": 0, "control_requests": 0}
     # No spin: netem waits once per release, not once per tick, and the VM's ~50 µs
-    # wake-up latency already keeps its p50 well under the floor's (docs/performance.md).
+    # wake-up latency already keeps its p50 well under the floor's (docs/performance-log.md).
     waiter = DeadlineWaiter(clock, spin_ns=0)
     started_wall = started_cpu = None
     next_telemetry = clock()
@@ -147,7 +147,7 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
         No packet leaves sooner than the delay model's floor after it came, and the kernel
         stamps each arrival; so when the floor is long enough netem need not wake for
         arrivals at all: it reads them, at their stamps, whenever it wakes, and wakes at
-        least every half floor. That halves its wake-ups (docs/performance.md)."""
+        least every half floor. That halves its wake-ups (docs/performance-log.md)."""
         floor = pair.min_delay_ns()
         stamped = all(reader.stamped for _, reader in readers.values())
         watch.ahead_ns = min(floor // 2, IDLE_WAIT_NS) if stamped and floor >= COALESCE_MIN_NS else 0

@@ -156,9 +156,8 @@ from telemu import cli
 t1 = time.perf_counter()
 import numba
 t2 = time.perf_counter()
-from telemu import compiled_kernel
-import numpy as np
-compiled_kernel.reference_values(0, np.zeros(1), np.zeros((1, 2)), 1, 1e-3)
+from telemu.common import states
+states.observe(True, 0, 1)  # one compiled function, loaded from numba's cache
 t3 = time.perf_counter()
 sys.argv = ["telemu", "sim", *sys.argv[1:]]
 import contextlib, io

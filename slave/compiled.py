@@ -1,4 +1,4 @@
-"""The slave core's tick, compiled by numba: what both compiled engines run (docs/performance.md).
+"""The slave core's tick, compiled by numba: what both compiled engines run (docs/performance-log.md).
 
 `slave_tick` is SlaveCore.tick (slave/core.py) on a fixed or threshold
 regulator: the same model, arm, load, MTC and wave port functions the core

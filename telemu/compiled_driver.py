@@ -26,6 +26,7 @@ from telemu.common.directions import DIRECTIONS
 from telemu.common.endpoint import Arrival, Status
 from telemu.config import Config
 from telemu.master.core import MasterRow
+from telemu.master.ideal import ideal_values
 from telemu.netem.link import MAX_IN_FLIGHT, OUTCOMES, Fate
 from telemu.slave.core import SlaveRow
 from telemu.summary import summarize
@@ -257,7 +258,7 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
     lf_m2s, lf_s2m = kernel.run(n, T, T_ns, reference, link_params(links[DIRECTIONS[0]]),
                                 link_params(links[DIRECTIONS[1]]), rngs[0], rngs[1], reg, ctl, sl,
                                 master_state(ctl), slave_state(sl), _CORRUPTION, out)
-    ideal = kernel.ideal_values(reference, ctl.pid.copy(), ctl.gains.zoh)
+    ideal = ideal_values(reference, ctl.pid.copy(), ctl.gains.zoh)
     master_f, master_i, slave_f, slave_i, fates_m2s, fates_s2m, arr_slave, arr_master, statuses, tallies = out
     arrays = {"master_f": master_f, "master_i": master_i, "slave_f": slave_f, "slave_i": slave_i,
               f"fates:{DIRECTIONS[0]}": fates_m2s[:tallies[2, kernel.L_NFATES]],

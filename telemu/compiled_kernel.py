@@ -46,9 +46,7 @@ from telemu.common.compiled_core import (  # noqa: F401  (the regulator's indice
     store,
 )
 from telemu.common.jit import jit
-from telemu.common.plant import MODEL, model_step
 from telemu.master.compiled import master_tick
-from telemu.master.pid import pid_update
 from telemu.netem.compiled import (  # noqa: F401  (the link's indices are read through this module)
     CORRUPTED,
     DELIVERED,
@@ -113,21 +111,6 @@ def receive(ri, cell_seq, cell_value, own_arrived, packet_seen, missed, history,
     before = ri[R_DUP]
     store(ri, cell_seq, cell_value, own_arrived, packet_seen, missed, history[seq::-1], seq, count)
     return DUP if ri[R_DUP] != before else OK
-
-
-# --- the ideal loop (master/ideal.py) ---------------------------------------------------------
-
-@jit
-def ideal_values(reference, pid_state, zoh):
-    """master.ideal.IdealLoop under C, the PID: theta_ideal(k) for each r(k)."""
-    states = np.zeros(1, MODEL)
-    model, pid = states[0], pid_state[0]
-    out = np.empty(len(reference))
-    for k in range(len(reference)):
-        theta = model.theta
-        out[k] = theta
-        model_step(zoh, model, pid_update(pid, reference[k] - theta))
-    return out
 
 
 # --- the whole run ---------------------------------------------------------------------------
