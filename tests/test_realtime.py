@@ -245,14 +245,17 @@ class Terminal:
     def keys(self, *keys: str) -> None:
         subprocess.run(["tmux", "send-keys", "-t", self.session, *keys], check=True)
 
-    def wait_for(self, text: str, timeout_s: float = 20.0) -> str:
+    def wait_for(self, *texts: str, timeout_s: float = 20.0) -> str:
+        """The first screen showing every one of `texts`: a capture can catch the dashboard halfway
+        through redrawing a frame, so one missing line is waited for, not judged."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             shown = self.screen()
-            if text in shown:
+            if all(text in shown for text in texts):
                 return shown
             time.sleep(0.1)
-        raise AssertionError(f"{text!r} never appeared:\n{self.screen()}")
+        missing = [text for text in texts if text not in self.screen()]
+        raise AssertionError(f"{missing!r} never appeared:\n{self.screen()}")
 
 
 needs_tmux = pytest.mark.skipif(shutil.which("tmux") is None, reason="tmux is not installed")
@@ -264,20 +267,19 @@ def test_the_dashboard_in_an_80x24_terminal_and_its_warning_when_the_control_pat
     run = tmp_path / "run"
     with Terminal(run, "paper-asp-noload", "--duration", "12") as terminal:
         _wait_for_ticks(run, "slave", 3000)
-        screen = terminal.wait_for("healthy")
+        ports = json.loads((run / "processes.json").read_text())["ports"]
+        screen = terminal.wait_for("healthy", "processes", "angles (rad), one scale", "errors (rad), drive",
+                                   "RUNNING", "m→s", "L_c 400 ms", "transp.", "loss %",
+                                   f"ctl 127.0.0.1:{ports['netem_control']}")
         lines = screen.rstrip("\n").splitlines()
         assert len(lines) <= 24 and max(cell_len(line) for line in lines) <= 80
-        ports = json.loads((run / "processes.json").read_text())["ports"]
-        for needed in ("processes", "angles (rad), one scale", "errors (rad), drive", "RUNNING",
-                       "m→s", "L_c 400 ms", "transp.", "loss %", f"ctl 127.0.0.1:{ports['netem_control']}"):
-            assert needed in screen, screen
         done = subprocess.run([sys.executable, "-m", "telemu.cli", "ctl", f"127.0.0.1:{ports['netem_control']}",
                                "set", "master_to_slave", "loss.p=1.0"], capture_output=True, timeout=30)
         assert done.returncode == 0
         terminal.wait_for("⚠ slave SAFE_HOLD")
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline:  # once a whole second has passed since the cut
-            words = next(line for line in terminal.screen().splitlines() if "│ m→s" in line).split()
+            words = next(line for line in terminal.wait_for("│ m→s").splitlines() if "│ m→s" in line).split()
             loss = words[words.index("m→s") + 2]
             if loss.startswith("100/"):
                 break
