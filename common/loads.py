@@ -10,13 +10,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
-from typing import ClassVar, NamedTuple
-
-import numpy as np
+from typing import ClassVar
 
 from telemu.common.jit import jit
 from telemu.common.schema import Tagged, require_in
-from telemu.common.tables import check_points, interpolate, table_of
+from telemu.common.tables import NO_TABLE, KindNumbers, check_points, interpolate, table_of
 
 MAX_TORQUE_NM = 1e4
 MAX_TIME_S = 1e6
@@ -24,19 +22,8 @@ NONE, GRAVITY, SINE, STEP, TABLE = 0, 1, 2, 3, 4
 """The kinds, as `load_torque` tells them apart."""
 
 
-class LoadNumbers(NamedTuple):
-    """A load as `load_torque` takes it: its kind's code, four numbers and a table."""
-
-    kind: int
-    a: float
-    b: float
-    c: float
-    d: float
-    table: np.ndarray
-    """(n, 2): [t_s, torque_Nm] rows, for TABLE."""
-
-
-_NO_TABLE = np.zeros((1, 2))
+LoadNumbers = KindNumbers
+"""A load as `load_torque` takes it; its table's rows are [t_s, torque_Nm], for TABLE."""
 
 
 @jit
@@ -75,7 +62,7 @@ class NoLoad(Load):
     kind: ClassVar[str] = "none"
 
     def numbers(self) -> LoadNumbers:
-        return LoadNumbers(NONE, 0.0, 0.0, 0.0, 0.0, _NO_TABLE)
+        return LoadNumbers(NONE, 0.0, 0.0, 0.0, 0.0, NO_TABLE)
 
 
 @dataclass(frozen=True)
@@ -89,7 +76,7 @@ class GravityLoad(Load):
         require_in(self, "amplitude_Nm", -MAX_TORQUE_NM, MAX_TORQUE_NM, "N m")
 
     def numbers(self) -> LoadNumbers:
-        return LoadNumbers(GRAVITY, self.amplitude_Nm, 0.0, 0.0, 0.0, _NO_TABLE)
+        return LoadNumbers(GRAVITY, self.amplitude_Nm, 0.0, 0.0, 0.0, NO_TABLE)
 
 
 @dataclass(frozen=True)
@@ -109,7 +96,7 @@ class SineLoad(Load):
         require_in(self, "frequency_hz", 0, 1e3, "Hz")
 
     def numbers(self) -> LoadNumbers:
-        return LoadNumbers(SINE, self.amplitude_Nm, self.frequency_hz, self.phase_rad, self.offset_Nm, _NO_TABLE)
+        return LoadNumbers(SINE, self.amplitude_Nm, self.frequency_hz, self.phase_rad, self.offset_Nm, NO_TABLE)
 
 
 @dataclass(frozen=True)
@@ -125,7 +112,7 @@ class StepLoad(Load):
         require_in(self, "torque_Nm", -MAX_TORQUE_NM, MAX_TORQUE_NM, "N m")
 
     def numbers(self) -> LoadNumbers:
-        return LoadNumbers(STEP, self.time_s, self.torque_Nm, 0.0, 0.0, _NO_TABLE)
+        return LoadNumbers(STEP, self.time_s, self.torque_Nm, 0.0, 0.0, NO_TABLE)
 
 
 @dataclass(frozen=True)

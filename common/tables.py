@@ -13,6 +13,7 @@ import os
 import stat
 from itertools import pairwise
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -21,6 +22,23 @@ from telemu.common.schema import FieldError, require
 
 MAX_POINTS = 1_000_000
 MAX_FILE_BYTES = 64 << 20
+
+
+class KindNumbers(NamedTuple):
+    """A function of time of several kinds, as a compiled function takes it: the kind's code, four
+    numbers whose meaning the kind gives, and a table of (n, 2) [t_s, value] rows for the kinds
+    that have one (a load's torque, common/loads.py; a reference's angle, master/references.py)."""
+
+    kind: int
+    a: float
+    b: float
+    c: float
+    d: float
+    table: np.ndarray
+
+
+NO_TABLE = np.zeros((1, 2))
+"""The table of a kind that has none."""
 
 
 def check_points(points: tuple[tuple[float, float], ...], field: str, max_t: float,

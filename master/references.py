@@ -13,13 +13,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
-from typing import ClassVar, NamedTuple
+from typing import ClassVar
 
 import numpy as np
 
 from telemu.common.jit import jit
 from telemu.common.schema import Tagged, require, require_in
-from telemu.common.tables import check_points, interpolate, read_numbers_for, table_of
+from telemu.common.tables import NO_TABLE, KindNumbers, check_points, interpolate, read_numbers_for, table_of
 
 MAX_ANGLE_RAD = 1e3
 MAX_TIME_S = 1e6
@@ -30,19 +30,9 @@ STEPS, TRAPEZOID, SINE, CHIRP, TABLE = range(5)
 """The kinds, as `reference_value` tells them apart."""
 
 
-class ReferenceNumbers(NamedTuple):
-    """A reference as `reference_value` takes it: its kind's code, four numbers and a table."""
-
-    kind: int
-    a: float
-    b: float
-    c: float
-    d: float
-    table: np.ndarray
-    """(n, 2) rows [t_s, theta_rad]: the steps, the trapezoid's one cycle, or the points."""
-
-
-_NO_TABLE = np.zeros((1, 2))
+ReferenceNumbers = KindNumbers
+"""A reference as `reference_value` takes it; its table's rows are [t_s, theta_rad]: the steps, the
+trapezoid's one cycle, or the points."""
 
 
 @jit
@@ -160,7 +150,7 @@ class Sine(Reference):
 
     def numbers(self) -> ReferenceNumbers:
         return ReferenceNumbers(SINE, self.offset_rad, self.amplitude_rad, self.frequency_hz, self.phase_rad,
-                                _NO_TABLE)
+                                NO_TABLE)
 
 
 @dataclass(frozen=True)
@@ -180,7 +170,7 @@ class Chirp(Reference):
         require(0 < self.sweep_s <= MAX_TIME_S, "sweep_s", f"must be in (0, {MAX_TIME_S:g}] s")
 
     def numbers(self) -> ReferenceNumbers:
-        return ReferenceNumbers(CHIRP, self.amplitude_rad, self.f0_hz, self.f1_hz, self.sweep_s, _NO_TABLE)
+        return ReferenceNumbers(CHIRP, self.amplitude_rad, self.f0_hz, self.f1_hz, self.sweep_s, NO_TABLE)
 
 
 @dataclass(frozen=True)

@@ -101,6 +101,10 @@ class Margins:
         return evaluate(self.num, wT) / evaluate(self.den, wT)
 
 
+GAP = 16
+"""Runs of zeros longer than this are skipped by an exponential (see `evaluate`)."""
+
+
 def evaluate(p: Poly, wT: np.ndarray) -> np.ndarray:
     """p(z) at z = exp(j wT). A delay of N ticks makes p a few runs of coefficients between long runs
     of zeros: each run is evaluated by Horner's rule and shifted by z^m = exp(j m wT), so a run of
@@ -120,10 +124,6 @@ def evaluate(p: Poly, wT: np.ndarray) -> np.ndarray:
         shift = degree - last
         total += part * np.exp(1j * wT * shift) if shift else part
     return total
-
-
-GAP = 16
-"""Runs of zeros longer than this are skipped by an exponential (see `evaluate`)."""
 
 
 def frequencies(T: float, points: int = 400_000) -> np.ndarray:
