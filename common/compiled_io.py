@@ -29,7 +29,6 @@ from telemu.common.compiled_batch import (
     SIDE,
 )
 from telemu.common.compiled_codes import A_AT, A_LENGTH, A_TICK
-from telemu.common.compiled_core import R_OCC, R_UNDERRUNS
 from telemu.common.compiled_wire import CONTROL, FEEDBACK, accept, encode
 from telemu.common.jit import jit
 
@@ -94,7 +93,7 @@ def readable(fd, scratch):
 def drain(fd, peer, clock, t0, tick, batch, wire, rx):
     """Read what waits on fd from `peer` (at most DRAIN_LIMIT, and what the batch holds), each
     into the batch and through `accept`."""
-    kind, limits, fresh_ns, takeover_ns, session, _, fixed = wire
+    kind, limits, fresh_ns, takeover_ns, session, _ = wire
     arrivals, meta, counts, scratch, addr = batch[0], batch[1], batch[4], batch[5], batch[6]
     u8, u32, i64, f64 = arrivals
     for _ in range(DRAIN_LIMIT):
@@ -112,7 +111,7 @@ def drain(fd, peer, clock, t0, tick, batch, wire, rx):
         at = now_ns(clock, scratch) - t0
         meta[i, A_TICK], meta[i, A_AT], meta[i, A_LENGTH] = tick, at, n
         counts[C_ARRIVALS] = i + 1
-        accept((u8[i], u32[i], i64[i], f64[i]), n, at, kind, limits, fresh_ns, takeover_ns, session, rx, fixed,
+        accept((u8[i], u32[i], i64[i], f64[i]), n, at, tick, kind, limits, fresh_ns, takeover_ns, session, rx,
                meta[i])
 
 
@@ -161,9 +160,10 @@ def end_tick(k, j, late, now, io, batch, wire, history):
 
 
 @jit
-def note_row(row_ints, state, played, ri):
+def note_row(row_ints, state, played, rx):
     """A row's integers: the state, the seq played (-1 if held), the regulator's occupancy and underruns."""
-    row_ints[0], row_ints[1], row_ints[2], row_ints[3] = state, played, ri[R_OCC], ri[R_UNDERRUNS]
+    r = rx.scalars[0]
+    row_ints[0], row_ints[1], row_ints[2], row_ints[3] = state, played, r.occupancy, r.underruns
 
 
 @jit

@@ -1,7 +1,7 @@
 """What an endpoint's compiled loop says of itself, from its arrays: records, telemetry, stats.
 
 A compiled loop (master/compiled_loop.py, slave/compiled_loop.py) keeps
-the core's state in arrays (common/compiled_core.py, common/compiled_wire.py)
+the core's state in records and arrays (common/regulator.py, common/compiled_wire.py)
 and fills a batch (common/compiled_batch.py). `CompiledEndpoint` turns those
 into what the core would give the driver (common/realtime_driver.py): the
 Arrival records, the rows, the telemetry and the stats, value for value, so
@@ -15,27 +15,11 @@ from typing import Any
 
 from telemu.common.compiled_batch import C_ARRIVALS
 from telemu.common.compiled_codes import A_SIZE, STATES, STATUSES
-from telemu.common.compiled_core import (
-    R_AHEAD,
-    R_DUP,
-    R_LATE,
-    R_MAXOCC,
-    R_OCC,
-    R_PACKETS,
-    R_PLAYED,
-    R_RESCUED,
-    R_STALE,
-    R_STORED,
-    R_UNDERRUNS,
-)
 from telemu.common.compiled_side import CompiledSide
 from telemu.common.compiled_wire import DUP, HEADER_BYTES, OK, S_ADOPTED, S_COUNTS, S_LAST_DELAY, S_PEER, S_RESYNCS
 from telemu.common.endpoint import DELIVERED
+from telemu.common.regulator import STATS_FIELDS
 
-REGULATOR_FIELDS = {"packets": R_PACKETS, "duplicate_packets": R_DUP, "stored": R_STORED, "played": R_PLAYED,
-                    "rescued": R_RESCUED, "underruns": R_UNDERRUNS, "late": R_LATE, "stale": R_STALE,
-                    "ahead": R_AHEAD, "occupancy": R_OCC, "max_occupancy": R_MAXOCC}
-"""RegulatorStats' fields (common/regulator.py), where the compiled receiver counts them."""
 U64 = 1 << 64
 assert A_SIZE == 7  # arrival_records unpacks the columns A_TICK .. A_DELAY in order
 
@@ -43,7 +27,7 @@ assert A_SIZE == 7  # arrival_records unpacks the columns A_TICK .. A_DELAY in o
 class CompiledEndpoint(CompiledSide):
     """A master's or slave's compiled loop, with what its core would say. Its arguments start
     (wire, rx, params, state, ...): wire[4] is the receiver's session state, wire[5] its own session,
-    rx[0] its regulator's counters, state[0] its ints [state, missing, state_changes, the side's count]."""
+    rx its RegulatorState, state[0] its ints [state, missing, state_changes, the side's count]."""
 
     side_count = ""
     """The side's own count in its stats and telemetry, state[0][3]."""
@@ -52,7 +36,7 @@ class CompiledEndpoint(CompiledSide):
         super().__init__(*args, **kwargs)
         self.delay_ticks = delay_ticks
         wire, rx, _, state = self._arguments[:4]
-        self._session, self._own_session, self._ri, self._ints = wire[4], wire[5], rx[0], state[0]
+        self._session, self._own_session, self._reg, self._ints = wire[4], wire[5], rx.scalars[0], state[0]
         self.last_row: tuple | None = None
 
     def arrival_records(self) -> list[tuple]:
@@ -83,12 +67,12 @@ class CompiledEndpoint(CompiledSide):
 
     def telemetry(self) -> dict[str, Any]:
         """EndpointCore.telemetry, after the last row."""
-        ri = self._ri
+        reg = self._reg
         by_status, delivered, duplicates = self._counts()
         return {
             "state": STATES[int(self._ints[0])], "L_ticks": self.delay_ticks,
-            "occupancy": int(ri[R_OCC]), "underruns": int(ri[R_UNDERRUNS]), "late": int(ri[R_LATE]),
-            "rescued": int(ri[R_RESCUED]), "received": delivered, "duplicates": duplicates,
+            "occupancy": int(reg["occupancy"]), "underruns": int(reg["underruns"]), "late": int(reg["late"]),
+            "rescued": int(reg["rescued"]), "received": delivered, "duplicates": duplicates,
             "rejected": sum(by_status.values()) - delivered, "delay_ms": int(self._session[S_LAST_DELAY]) / 1e6,
             "sent": self.ticks, **self.side_telemetry(),
         }
@@ -99,12 +83,12 @@ class CompiledEndpoint(CompiledSide):
 
     def stats(self) -> dict[str, Any]:
         """EndpointCore.stats and the side's count, at the end of the run."""
-        session, ri = self._session, self._ri
+        session, reg = self._session, self._reg
         by_status, delivered, duplicates = self._counts()
         return {
             "session": self._own_session, "peer_session": int(session[S_PEER]) if session[S_ADOPTED] else None,
             "sent": self.ticks, "received": delivered, "duplicates": duplicates,
             "rejected": {s: n for s, n in sorted(by_status.items()) if s not in DELIVERED},
             "resyncs": int(session[S_RESYNCS]), "state_changes": int(self._ints[2]),
-            "regulator": {f: int(ri[i]) for f, i in REGULATOR_FIELDS.items()}, self.side_count: int(self._ints[3]),
+            "regulator": {f: int(reg[f]) for f in STATS_FIELDS}, self.side_count: int(self._ints[3]),
         }

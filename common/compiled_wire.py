@@ -24,10 +24,10 @@ import numpy as np
 
 from telemu.common.codec import Reason
 from telemu.common.compiled_codes import A_DELAY, A_SEQ, A_SESSION, A_STATUS, STATUSES
-from telemu.common.compiled_core import R_DUP, reset, store
 from telemu.common.endpoint import RETIRED_SESSIONS as RETIRED
 from telemu.common.endpoint import TAKEOVER_DATAGRAMS, Status
 from telemu.common.jit import jit
+from telemu.common.regulator import reset, store
 
 VERSION, FLAG_TAG, FLAG_SCHEDULE, KNOWN_FLAGS = 2, 0x02, 0x04, 0x06
 HEADER_BYTES, MAX_SAMPLES, MAX_DATAGRAM_BYTES, TAG_BYTES, SCHEDULE_BYTES = 24, 32, 1400, 16, 16
@@ -130,9 +130,10 @@ def decode_reason(u8, u32, f64, n):
 
 
 @jit
-def accept(buf, n, now_ns, kind, limits, fresh_ns, takeover_ns, session, rx, fixed, record):
+def accept(buf, n, now_ns, tick, kind, limits, fresh_ns, takeover_ns, session, rx, record):
     """Inbox.receive of the n-byte datagram in buf, arriving at now_ns: its status (a STATUSES
-    index), counted in `session`; "ok" and "dup" store the samples into the regulator rx. The
+    index), counted in `session`; "ok" and "dup" store the samples into the regulator rx (before
+    receiver tick `tick`). The
     Arrival's status, seq, session and delay go into `record` (a row of Batch.arrival_meta)."""
     u8, u32, i64, f64 = buf
     status = decode_reason(u8, u32, f64, n)
@@ -142,8 +143,8 @@ def accept(buf, n, now_ns, kind, limits, fresh_ns, takeover_ns, session, rx, fix
     else:
         sender, seq = np.int64(u32[1]), i64[1]
         record[A_SEQ], record[A_SESSION] = seq, sender
-        status = _judge(u8, f64, sender, seq, i64[2], now_ns, kind, limits, fresh_ns, takeover_ns, session, rx,
-                        fixed)
+        status = _judge(u8, f64, sender, seq, i64[2], now_ns, tick, kind, limits, fresh_ns, takeover_ns, session,
+                        rx)
     record[A_STATUS] = status
     record[A_DELAY] = now_ns - i64[2] if status == OK or status == DUP else 0
     if status == OK or status == DUP:
@@ -154,7 +155,7 @@ def accept(buf, n, now_ns, kind, limits, fresh_ns, takeover_ns, session, rx, fix
 
 
 @jit
-def _judge(u8, f64, sender, seq, sent_at, now_ns, kind, limits, fresh_ns, takeover_ns, session, rx, fixed):
+def _judge(u8, f64, sender, seq, sent_at, now_ns, tick, kind, limits, fresh_ns, takeover_ns, session, rx):
     """The Inbox's checks of a datagram the codec decoded: kind, plausibility, session; then store."""
     got, count = np.int64(u8[1]), np.int64(u8[3])
     if got != kind:
@@ -169,17 +170,15 @@ def _judge(u8, f64, sender, seq, sent_at, now_ns, kind, limits, fresh_ns, takeov
             if not (-limit <= v <= limit):
                 return IMPLAUSIBLE
     if session[S_ADOPTED] == 0 or sender != session[S_PEER]:
-        verdict = _new_session(sender, seq, sent_at, now_ns, fresh_ns, takeover_ns, session, rx, fixed)
+        verdict = _new_session(sender, seq, sent_at, now_ns, fresh_ns, takeover_ns, session, rx)
         if verdict >= 0:
             return verdict
-    ri, cell_seq, cell_value, own, seen, missed, _held = rx
-    before = ri[R_DUP]
-    store(ri, cell_seq, cell_value, own, seen, missed, f64[3:3 + count * width].reshape((count, width)), seq, count)
-    return DUP if ri[R_DUP] != before else OK
+    duplicate = store(rx, f64[3:3 + count * width].reshape((count, width)), seq, tick)
+    return DUP if duplicate else OK
 
 
 @jit
-def _new_session(sender, seq, sent_at, now_ns, fresh_ns, takeover_ns, session, rx, fixed):
+def _new_session(sender, seq, sent_at, now_ns, fresh_ns, takeover_ns, session, rx):
     """Inbox._new_session: adopt the sender's session (-1), or say why not (docs/security.md: sessions)."""
     for i in range(min(session[S_RETIRED_N], RETIRED)):
         if session[S_RETIRED + i] == sender:
@@ -200,7 +199,7 @@ def _new_session(sender, seq, sent_at, now_ns, fresh_ns, takeover_ns, session, r
         # A new sender process: its samples are a new stream.
         session[S_RETIRED + session[S_RETIRED_N] % RETIRED] = session[S_PEER]
         session[S_RETIRED_N] += 1
-        reset(rx, fixed)
+        reset(rx)
         session[S_RESYNCS] += 1
     session[S_ADOPTED], session[S_PEER], session[S_CANDIDATE] = 1, sender, -1
     return -1

@@ -22,7 +22,6 @@ from collections.abc import Sequence
 from typing import Any, NamedTuple, Protocol
 
 from telemu.common import codec
-from telemu.common.adaptive import AvailabilityWindow
 from telemu.common.auth import ReplayWindow
 from telemu.common.codec import Kind, Rejection
 from telemu.common.config import Inbound
@@ -184,14 +183,12 @@ class Inbox:
             if seen != ReplayWindow.NEW:
                 status = Status.DUPLICATE if seen == ReplayWindow.DUPLICATE else Status.TOO_OLD
                 return self._refuse(Arrival(tick, d.seq, d.session, status, 0))
-        reg = self.regulator
-        before = reg.stats.duplicate_packets
-        reg.store(d.seq, d.samples, self.width, tick)
+        duplicate = self.regulator.store(d.seq, d.samples, tick)
         if d.schedule is not None and self.schedule is not None:  # _schedule_valid: both or neither
             self.schedule.take(d.schedule, tick)
         self._last_accepted_ns = now_ns
         self.last_delay_ns = now_ns - d.send_time_ns
-        status = Status.DUPLICATE if reg.stats.duplicate_packets != before else Status.OK
+        status = Status.DUPLICATE if duplicate else Status.OK
         self.counts[status] += 1
         return Arrival(tick, d.seq, d.session, status, self.last_delay_ns)
 
@@ -265,10 +262,10 @@ class EndpointCore:
 
     name = "endpoint"
 
-    def __init__(self, inbound_kind: Kind, inbound: Inbound, initial: Any, limits: Sequence[float],
+    def __init__(self, inbound_kind: Kind, inbound: Inbound, limits: Sequence[float],
                  transitions: dict, watchdog: int, session: int, key: bytes | None):
-        window = AvailabilityWindow(inbound.window_ticks, inbound.cells) if inbound.window_ticks else None
-        self.regulator = DelayRegulator(inbound.delay_ticks, initial, inbound.cells, inbound.mode, window=window)
+        width = codec.SAMPLE_WIDTH[inbound_kind]
+        self.regulator = DelayRegulator(inbound.delay_ticks, width, inbound.cells, inbound.mode, inbound.window_ticks)
         self.inbox = Inbox(inbound_kind, self.regulator, inbound, limits, key)
         outbound = Kind.FEEDBACK if inbound_kind == Kind.CONTROL else Kind.CONTROL
         self.outbox = Outbox(outbound, session, key)

@@ -19,22 +19,38 @@ still waiting; a tick with nothing newer holds the last value (an
 underrun). The delay is then the network's, random.
 
 "adaptive" mode is fixed mode with a delay that changes at announced
-ticks (common/adaptive.py, docs/adaptive.md): a `Playhead` says which sample
+ticks (common/adaptive.py, docs/adaptive.md): a playhead says which sample
 is due, and every sample's availability delay is measured.
 
-The regulator is sans-I/O: ticks and samples come in as arguments.
+The regulator is sans-I/O: ticks and samples come in as arguments. It is
+written once, compiled (common/jit.py): `store`, `play` and `reset` act on a
+`RegulatorState`, the compiled engines call them from their loops, and
+`DelayRegulator` is the cores' object over the same state.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, NamedTuple
 
-from telemu.common.adaptive import AvailabilityWindow, Playhead
+import numpy as np
+
+from telemu.common.adaptive import (
+    AvailabilityWindow,
+    Playhead,
+    PlayheadState,
+    WindowState,
+    playhead_due,
+    playhead_state,
+    window_add,
+    window_state,
+)
+from telemu.common.jit import jit
 
 EMPTY = -1
 MODES = ("fixed", "threshold", "latest", "adaptive")
+FIXED, THRESHOLD, LATEST, ADAPTIVE = range(len(MODES))
 
 
 @dataclass
@@ -64,6 +80,249 @@ class RegulatorStats:
     max_occupancy: int = 0
 
 
+STATS_FIELDS = tuple(RegulatorStats.__dataclass_fields__)
+
+REGULATOR = np.dtype([
+    ("mode", np.int64), ("delay", np.int64), ("next", np.int64), ("known", np.int64), ("started", np.bool_),
+    ("lowest", np.int64), ("lowest_set", np.bool_), ("newest", np.int64), ("missed_n", np.int64),
+    *((name, np.int64) for name in STATS_FIELDS),
+    ("held_for_switch", np.int64), ("skipped_for_switch", np.int64),
+])
+"""A receiver's scalars: its mode's code and L (ticks; adaptive: the playhead's now); the next sample
+to play, once started; every sample up to `known` is stored or past; threshold mode's start
+(`started`, and the oldest sample seen, once a packet has set it); the newest sample stored (latest
+mode plays it); how many sequences `missed` holds; the RegulatorStats counts; and adaptive mode's
+ticks held while L was raised (not underruns) and samples never played because L was lowered past them."""
+
+
+class RegulatorState(NamedTuple):
+    """One receiver's regulator, every part named: what `store`, `play` and `reset` act on."""
+
+    scalars: np.ndarray
+    """One REGULATOR record."""
+    cell_seq: np.ndarray
+    """The sequence each cell holds, or EMPTY."""
+    cell_value: np.ndarray
+    """Its sample: (cells, width) floats."""
+    own_arrived: np.ndarray
+    """The sequence whose own packet (not a later one's redundant copy) reached the cell."""
+    packet_seen: np.ndarray
+    """The sequence of the last packet stored per cell: a second one is a duplicate."""
+    missed: np.ndarray
+    """The sequences that underran, ascending, until they arrive late or leave the window."""
+    held: np.ndarray
+    """The value played last (width floats): the sender's initial state, 0, until a sample plays."""
+    playhead: PlayheadState
+    window: WindowState
+    """Adaptive mode: the samples' availability delays (size 0 in the other modes)."""
+
+
+def regulator_state(delay_ticks: int, width: int, cells: int = 1024, mode: str = "fixed",
+                    window_ticks: int = 0) -> RegulatorState:
+    """A receiver's regulator at its start: L = delay_ticks, `width` floats a sample."""
+    if not 0 <= delay_ticks < cells:
+        raise ValueError(f"delay of {delay_ticks} ticks needs 0 <= L < cells={cells}")
+    if mode not in MODES:
+        raise ValueError(f"unknown regulator mode {mode!r}")
+    scalars = np.zeros(1, REGULATOR)
+    scalars[0]["mode"], scalars[0]["delay"] = MODES.index(mode), delay_ticks
+    reg = RegulatorState(scalars, np.empty(cells, np.int64), np.zeros((cells, width)), np.empty(cells, np.int64),
+                         np.empty(cells, np.int64), np.zeros(cells + 2, np.int64), np.zeros(width),
+                         playhead_state(delay_ticks), window_state(window_ticks if mode == "adaptive" else 0, cells))
+    reset(reg)
+    return reg
+
+
+@jit
+def reset(reg):
+    """Forget every sample; used when the sender's session changes.
+
+    The counts go on: they are the run's, not the session's. Only the occupancy, which
+    describes the samples, goes back to 0."""
+    r = reg.scalars[0]
+    reg.cell_seq[:] = EMPTY
+    reg.cell_value[:] = 0.0
+    reg.own_arrived[:] = EMPTY
+    reg.packet_seen[:] = EMPTY
+    reg.held[:] = 0.0
+    r.known, r.next, r.lowest, r.lowest_set, r.newest, r.missed_n = -1, 0, 0, False, -1, 0
+    r.started = r.mode != THRESHOLD  # threshold mode starts once the buffer spans L samples
+    r.occupancy = 0
+
+
+@jit
+def _count_past(reg, lo, hi, tick):
+    """Samples lo..hi arrived after their playout: late if they underran, else stale. Those that
+    underran are a contiguous block of the ascending `missed`; how late each came is what an
+    adaptive L must grow to."""
+    r = reg.scalars[0]
+    missed, n = reg.missed, r.missed_n
+    late = 0
+    if n > 0:
+        i = np.searchsorted(missed[:n], lo, side="left")
+        j = np.searchsorted(missed[:n], hi, side="right")
+        late = j - i
+        for m in range(i, j):
+            window_add(reg.window, tick - missed[m])
+        if late > 0:
+            missed[i:n - late] = missed[j:n]
+            r.missed_n = n - late
+    r.late += late
+    r.stale += hi - lo + 1 - late
+
+
+@jit
+def store(reg, values, seq, tick):
+    """Store the packet of `seq`, whose values[i] is the sample of seq - i (newest first, one row of
+    `width` floats each); `tick` is the receiver's next tick, from which adaptive mode measures
+    availability. Returns whether the packet was a duplicate."""
+    r = reg.scalars[0]
+    cell_seq = reg.cell_seq
+    n = len(cell_seq)
+    slot = seq % n
+    if reg.packet_seen[slot] == seq:
+        r.duplicate_packets += 1
+        return True
+    reg.packet_seen[slot] = seq
+    r.packets += 1
+    oldest = max(seq - len(values) + 1, 0)
+    if not r.started and (not r.lowest_set or oldest < r.lowest):
+        # Not started yet and an older packet came in: the window now begins lower.
+        r.lowest, r.lowest_set = oldest, True
+        r.known = min(r.known, oldest - 1)
+    floor = r.next if r.started else r.lowest
+    if seq >= floor:
+        reg.own_arrived[slot] = seq
+    else:
+        _count_past(reg, oldest, seq, tick)
+        return False
+    if oldest < floor:
+        _count_past(reg, oldest, floor - 1, tick)
+    top = seq
+    if seq >= floor + n:
+        r.ahead += min(seq - (floor + n) + 1, seq - oldest + 1)
+        top = floor + n - 1
+    # Every sample up to `known` is stored or past already: only newer ones can be new.
+    known = max(r.known, floor - 1)
+    for s in range(top, max(known, oldest - 1), -1):
+        c = s % n
+        if cell_seq[c] != s:
+            cell_seq[c] = s
+            reg.cell_value[c, :] = values[seq - s, :]
+            r.stored += 1
+            r.occupancy += 1
+            window_add(reg.window, tick - s)
+    if top > r.newest:
+        r.newest = top
+    while known < top and cell_seq[(known + 1) % n] == known + 1:
+        known += 1
+    r.known = known
+    if r.occupancy > r.max_occupancy:
+        r.max_occupancy = r.occupancy
+    return False
+
+
+@jit
+def play(reg, tick):
+    """Play the sample due at receiver tick `tick`: (the seq played, or -1 if the value is held;
+    whether it underran). The value played is left in `reg.held`."""
+    r = reg.scalars[0]
+    if r.mode == LATEST:
+        return _play_latest(reg)
+    if r.mode == ADAPTIVE:
+        return _play_scheduled(reg, tick)
+    if not r.started:
+        # Threshold mode: start once the buffer spans L samples.
+        if not r.lowest_set or r.known - r.lowest + 1 < r.delay:
+            return -1, False
+        r.started = True
+        return _play_due(reg, r.lowest)
+    due = tick - r.delay if r.mode == FIXED else r.next
+    if due < 0:
+        return -1, False  # before the sender's first tick: its initial state, not an underrun
+    return _play_due(reg, due)
+
+
+@jit
+def _play_latest(reg):
+    """Latest mode: the newest sample, skipping (as stale) older ones never played."""
+    r = reg.scalars[0]
+    cell_seq = reg.cell_seq
+    n = len(cell_seq)
+    nxt, newest = r.next, r.newest
+    if newest < 0:  # nothing from the sender yet: its initial state, not an underrun
+        return -1, False
+    if newest < nxt:  # nothing newer than what was played
+        r.underruns += 1
+        return -1, True
+    for s in range(nxt, newest):  # bounded: stored samples lie within `cells` of nxt
+        c = s % n
+        if cell_seq[c] == s:
+            cell_seq[c] = EMPTY
+            r.occupancy -= 1
+            r.stale += 1
+    c = newest % n
+    cell_seq[c] = EMPTY
+    r.occupancy -= 1
+    r.played += 1
+    r.next = newest + 1
+    reg.held[:] = reg.cell_value[c, :]
+    return newest, False
+
+
+@jit
+def _play_scheduled(reg, tick):
+    """Adaptive mode: the playhead's sample; the ones a lowered L jumps over are dropped."""
+    r = reg.scalars[0]
+    before = r.delay
+    holding, due = playhead_due(reg.playhead, tick)
+    r.delay = reg.playhead.head[0].delay
+    if holding:
+        r.held_for_switch += 1
+        return -1, False
+    if due < 0:
+        return -1, False
+    nxt = r.next
+    if due > nxt and r.delay < before:
+        cell_seq = reg.cell_seq
+        n = len(cell_seq)
+        for s in range(max(nxt, due - n), due):
+            c = s % n
+            if cell_seq[c] == s:
+                cell_seq[c] = EMPTY
+                r.occupancy -= 1
+        r.skipped_for_switch += due - nxt
+    return _play_due(reg, due)
+
+
+@jit
+def _play_due(reg, nxt):
+    """Play sample `nxt`, or hold the last value if it is missing (an underrun)."""
+    r = reg.scalars[0]
+    r.next = nxt + 1
+    cell_seq = reg.cell_seq
+    n = len(cell_seq)
+    c = nxt % n
+    if cell_seq[c] == nxt:
+        cell_seq[c] = EMPTY
+        reg.held[:] = reg.cell_value[c, :]
+        r.played += 1
+        r.occupancy -= 1
+        if reg.own_arrived[c] != nxt:
+            r.rescued += 1
+        return nxt, False
+    missed, m = reg.missed, r.missed_n
+    missed[m] = nxt  # playout goes forward: `missed` stays ascending
+    m += 1
+    if m > n:  # keep only the window's: the sequences after nxt - cells
+        gone = np.searchsorted(missed[:m], nxt - n, side="right")
+        missed[:m - gone] = missed[gone:m]
+        m -= gone
+    r.missed_n = m
+    r.underruns += 1
+    return -1, True
+
+
 @dataclass
 class Playout:
     """What one playout tick produced."""
@@ -75,209 +334,60 @@ class Playout:
     underrun: bool
 
 
-@dataclass
 class DelayRegulator:
-    delay_ticks: int
-    """L: regulated delay in ticks (fixed mode) or start threshold (threshold mode)."""
-    initial: float | tuple[float, ...]
-    """The value 'played' before any sample exists (the sender's initial state)."""
-    cells: int = 1024
-    mode: str = "fixed"
-    stats: RegulatorStats = field(default_factory=RegulatorStats)
-    window: AvailabilityWindow | None = None
-    """Adaptive mode: where each sample's availability delay goes."""
+    """The regulator as the cores hold it: a RegulatorState, stepped by `store` and `play`.
 
-    def __post_init__(self) -> None:
-        if not 0 <= self.delay_ticks < self.cells:
-            raise ValueError(f"delay of {self.delay_ticks} ticks needs 0 <= L < cells={self.cells}")
-        if self.mode not in MODES:
-            raise ValueError(f"unknown regulator mode {self.mode!r}")
-        self.playhead = Playhead(self.delay_ticks) if self.mode == "adaptive" else None
-        self.held_for_switch = 0
-        """Adaptive mode: ticks that held the last value while L was raised (not underruns)."""
-        self.skipped_for_switch = 0
-        """Adaptive mode: samples never played because L was lowered past them."""
-        self.reset()
+    `delay_ticks` is L (fixed mode) or the start threshold (threshold mode); a sample is
+    `width` floats, played as a float when width is 1 and as a tuple otherwise.
+    """
+
+    def __init__(self, delay_ticks: int, width: int = 1, cells: int = 1024, mode: str = "fixed",
+                 window_ticks: int = 0):
+        self.state = regulator_state(delay_ticks, width, cells, mode, window_ticks)
+        self.cells, self.mode, self.width = cells, mode, width
+        self._scalars = self.state.scalars[0]
+        adaptive = mode == "adaptive"
+        self.playhead = Playhead.over(self.state.playhead) if adaptive else None
+        self.window = AvailabilityWindow.over(self.state.window) if adaptive and window_ticks else None
+
+    @property
+    def delay_ticks(self) -> int:
+        return int(self._scalars["delay"])
+
+    @property
+    def stats(self) -> RegulatorStats:
+        """The counts now."""
+        r = self._scalars
+        return RegulatorStats(*(int(r[name]) for name in STATS_FIELDS))
+
+    @property
+    def occupancy(self) -> int:
+        return int(self._scalars["occupancy"])
+
+    @property
+    def underruns(self) -> int:
+        return int(self._scalars["underruns"])
+
+    @property
+    def held_for_switch(self) -> int:
+        return int(self._scalars["held_for_switch"])
+
+    @property
+    def skipped_for_switch(self) -> int:
+        return int(self._scalars["skipped_for_switch"])
 
     def reset(self) -> None:
-        """Forget every sample; used when the sender's session changes.
+        reset(self.state)
 
-        The counts go on: they are the run's, not the session's. Only the
-        occupancy, which describes the samples, goes back to 0.
-        """
-        n = self.cells
-        self._cell_seq = [EMPTY] * n
-        self._cell_value: list[float | tuple[float, ...]] = [self.initial] * n
-        self._own_arrived = [EMPTY] * n
-        self._missed: set[int] = set()
-        """Sequences that underran, until they arrive late or leave the window."""
-        self._known = -1
-        self._packet_seen = [EMPTY] * n
-        self._held = self.initial
-        self._next = 0
-        """The next sample to play, once playout has started."""
-        self._started = self.mode != "threshold"
-        """Threshold mode starts once the buffer spans L samples; the others at once."""
-        self._lowest_seen = 0
-        self._lowest_set = False
-        """Threshold mode, before it starts: whether a packet has set `_lowest_seen` yet."""
-        self._newest = -1
-        """The newest sequence stored (latest mode plays it)."""
-        self.stats.occupancy = 0
-
-    def store(self, seq: int, flat: Sequence[float], width: int = 1, tick: int = 0) -> None:
-        """Store a packet carrying the samples of seq, seq-1, ... newest first.
-
-        `flat` holds `width` floats per sample; a sample is played as a float
-        when width is 1 and as a tuple otherwise. `tick` is the receiver's next
-        tick, from which adaptive mode measures availability.
-        """
-        st = self.stats
-        n = self.cells
-        slot = seq % n
-        if self._packet_seen[slot] == seq:
-            st.duplicate_packets += 1
-            return
-        self._packet_seen[slot] = seq
-        st.packets += 1
-        count = len(flat) // width
-        oldest = max(seq - count + 1, 0)
-        if not self._started and (not self._lowest_set or oldest < self._lowest_seen):
-            # Not started yet and an older packet came in: the window now begins lower.
-            self._lowest_seen, self._lowest_set = oldest, True
-            self._known = min(self._known, oldest - 1)
-        floor = self._next if self._started else self._lowest_seen
-        if seq >= floor:
-            self._own_arrived[slot] = seq
-        else:
-            self._count_past(oldest, seq, tick)
-            return
-        if oldest < floor:
-            self._count_past(oldest, floor - 1, tick)
-        top = seq
-        if seq >= floor + n:
-            st.ahead += min(seq - (floor + n) + 1, seq - oldest + 1)
-            top = floor + n - 1
-        # Every sample up to `known` is stored or past already: only newer ones can be new.
-        known = max(self._known, floor - 1)
-        cell_seq, cell_value = self._cell_seq, self._cell_value
-        window = self.window
-        for s in range(top, max(known, oldest - 1), -1):
-            c = s % n
-            if cell_seq[c] != s:
-                cell_seq[c] = s
-                i = seq - s
-                cell_value[c] = flat[i] if width == 1 else tuple(flat[i * width:(i + 1) * width])
-                st.stored += 1
-                st.occupancy += 1
-                if window is not None:
-                    window.add(tick - s)
-        if top > self._newest:
-            self._newest = top
-        while known < top and cell_seq[(known + 1) % n] == known + 1:
-            known += 1
-        self._known = known
-        if st.occupancy > st.max_occupancy:
-            st.max_occupancy = st.occupancy
-
-    def _play_latest(self) -> Playout:
-        """Latest mode: the newest sample, skipping (as stale) older ones never played."""
-        st = self.stats
-        nxt, newest = self._next, self._newest
-        if newest < 0:  # nothing from the sender yet: its initial state, not an underrun
-            return Playout(self._held, -1, False)
-        if newest < nxt:  # nothing newer than what was played
-            st.underruns += 1
-            return Playout(self._held, -1, True)
-        cell_seq = self._cell_seq
-        for s in range(nxt, newest):  # bounded: stored samples lie within `cells` of nxt
-            c = s % self.cells
-            if cell_seq[c] == s:
-                cell_seq[c] = EMPTY
-                st.occupancy -= 1
-                st.stale += 1
-        c = newest % self.cells
-        cell_seq[c] = EMPTY
-        st.occupancy -= 1
-        st.played += 1
-        self._next = newest + 1
-        value = self._held = self._cell_value[c]
-        return Playout(value, newest, False)
-
-    def _count_past(self, lo: int, hi: int, tick: int) -> None:
-        """Samples lo..hi arrived after their playout: late if they underran, else stale."""
-        late = 0
-        missed = self._missed
-        if missed:
-            for s in [s for s in missed if lo <= s <= hi]:
-                missed.discard(s)
-                late += 1
-                if self.window is not None:
-                    self.window.add(tick - s)  # how late it came is what L must grow to
-        self.stats.late += late
-        self.stats.stale += hi - lo + 1 - late
+    def store(self, seq: int, flat: Sequence[float], tick: int = 0) -> bool:
+        """Store a packet carrying the samples of seq, seq-1, ... newest first (`width` floats
+        each, flat); `tick` is the receiver's next tick. Returns whether it was a duplicate."""
+        values = np.asarray(flat, dtype=np.float64).reshape(-1, self.width)
+        return bool(store(self.state, values, seq, tick))
 
     def play(self, tick: int) -> Playout:
         """Play the sample due at receiver tick `tick`."""
-        if self.mode == "latest":
-            return self._play_latest()
-        if self.playhead is not None:
-            return self._play_scheduled(tick, self.playhead)
-        if not self._started:
-            # Threshold mode: start once the buffer spans L samples.
-            low = self._lowest_seen
-            if not self._lowest_set or self._known - low + 1 < self.delay_ticks:
-                return Playout(self._held, -1, False)
-            nxt = self._next = low
-            self._started = True
-        else:
-            nxt = self._next
-            due = tick - self.delay_ticks if self.mode == "fixed" else nxt
-            if due < 0:
-                # Before the sender's first tick: its initial state, not an underrun.
-                return Playout(self._held, -1, False)
-            nxt = due
-        return self._play_due(nxt)
-
-    def _play_scheduled(self, tick: int, playhead: Playhead) -> Playout:
-        """Adaptive mode: the playhead's sample; the ones a lowered L jumps over are dropped."""
-        before = self.delay_ticks
-        due = playhead.due(tick)
-        self.delay_ticks = playhead.delay
-        st = self.stats
-        if due is None:
-            self.held_for_switch += 1
-            return Playout(self._held, -1, False)
-        if due < 0:
-            return Playout(self._held, -1, False)
-        nxt = self._next
-        if due > nxt and self.delay_ticks < before:
-            cell_seq = self._cell_seq
-            for s in range(max(nxt, due - self.cells), due):
-                c = s % self.cells
-                if cell_seq[c] == s:
-                    cell_seq[c] = EMPTY
-                    st.occupancy -= 1
-            self.skipped_for_switch += due - nxt
-        return self._play_due(due)
-
-    def _play_due(self, nxt: int) -> Playout:
-        """Play sample `nxt`, or hold the last value if it is missing (an underrun)."""
-        self._next = nxt + 1
-        st = self.stats
-        c = nxt % self.cells
-        if self._cell_seq[c] == nxt:
-            self._cell_seq[c] = EMPTY
-            value = self._held = self._cell_value[c]
-            st.played += 1
-            st.occupancy -= 1
-            if self._own_arrived[c] != nxt:
-                st.rescued += 1
-            return Playout(value, nxt, False)
-        missed = self._missed
-        missed.add(nxt)
-        if len(missed) > self.cells:
-            oldest_kept = nxt - self.cells
-            self._missed = {s for s in missed if s > oldest_kept}
-        st.underruns += 1
-        return Playout(self._held, -1, True)
+        seq, underrun = play(self.state, tick)
+        held = self.state.held
+        value = float(held[0]) if self.width == 1 else tuple(held.tolist())
+        return Playout(value, int(seq), bool(underrun))

@@ -13,8 +13,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from telemu.common.compiled_core import play
 from telemu.common.jit import jit
+from telemu.common.regulator import play
 from telemu.common.states import MASTER_TABLE, RUNNING, fire, observe
 from telemu.master.config import MasterSetup
 from telemu.master.controllers import ControlGains, control, control_gains, control_record, rings
@@ -50,19 +50,18 @@ def new_state(ctl: MasterParams) -> tuple:
 
 
 @jit
-def master_tick(k, T, ctl, state, rx, delay, fixed, wd, r_k, row):
-    """Tick k: play the feedback (rx, the receiver's arrays), run the scheme on r_k; returns
+def master_tick(k, T, ctl, state, rx, wd, r_k, row):
+    """Tick k: play the feedback (rx, the receiver's RegulatorState), run the scheme on r_k; returns
     (played seq, u). row = [t, r, y_fb, theta_hat, u, omega_fb] (MasterRow's floats)."""
     ints, control_state, delay_rings = state
     s = control_state[0]
-    ri, cell_seq, cell_value, own, _seen, missed, held = rx
-    played, underrun = play(ri, cell_seq, cell_value, own, missed, held, k, delay, fixed)
+    played, underrun = play(rx, k)
     event, ints[1] = observe(not underrun, ints[1], wd)
     new = fire(MASTER_TABLE, ints[0], event)
     if new != ints[0]:
         ints[2] += 1
         ints[0] = new
-    theta_fb, second = held[0], held[1]
+    theta_fb, second = rx.held[0], rx.held[1]
     u = control(ctl.gains, s, delay_rings, k, r_k, theta_fb, second, 0.0, False)
     if not math.isfinite(u):
         ints[3] += 1

@@ -18,13 +18,13 @@ import numpy as np
 from telemu.common.codec import Kind
 from telemu.common.compiled_batch import BATCH_END, BATCH_TICKS
 from telemu.common.compiled_codes import STATES
-from telemu.common.compiled_core import receiver
 from telemu.common.compiled_io import begin_tick, end_tick, note_row, now_ns
 from telemu.common.compiled_records import CompiledEndpoint
 from telemu.common.compiled_side import unsupported
 from telemu.common.compiled_wire import session_state
 from telemu.common.endpoint import watchdog_ticks
 from telemu.common.jit import jit
+from telemu.common.regulator import regulator_state
 from telemu.common.plant import model_record
 from telemu.master.compiled import CONFIGURATIONS, controller_params, master_tick, new_state
 from telemu.master.config import MasterSetup
@@ -39,7 +39,7 @@ def run_ticks(k, k_end, phase, late, io, batch, wire, rx, ctl, state, timing, r_
     with its own tick: numba caches no function that takes another as an argument. `ideal` is
     the delay-free loop beside it (master/ideal.py), for the dashboard: its PID, its model, and
     theta_ideal for each tick of the batch."""
-    delay, fixed, wd, T = timing
+    wd, T = timing
     start = k
     while k < k_end:
         late, why = begin_tick(k, phase, late, io, batch, wire, rx)
@@ -48,8 +48,8 @@ def run_ticks(k, k_end, phase, late, io, batch, wire, rx, ctl, state, timing, r_
         phase = 0
         j = k - start
         now = now_ns(io[3], batch[5]) - io[4]
-        played, u = master_tick(k, T, ctl, state, rx, delay, fixed, wd, r_batch[j], batch[7][j])
-        note_row(batch[8][j], state[0][0], played, rx[0])
+        played, u = master_tick(k, T, ctl, state, rx, wd, r_batch[j], batch[7][j])
+        note_row(batch[8][j], state[0][0], played, rx)
         history[k % 32, 0] = u
         ideal_pid, ideal_model, theta_ideal = ideal
         theta_ideal[j] = ideal_step(ideal_pid[0], ctl.gains.zoh, ideal_model[0], r_batch[j])
@@ -76,11 +76,10 @@ class CompiledMaster(CompiledEndpoint):
         """The delay-free loop's angle at each tick of the batch, as the loop computes it."""
         ctl = controller_params(setup, core.outbox.session)
         wire = (Kind.FEEDBACK.value, np.array(core.inbox.limits), inbound.fresh_ns,
-                inbound.takeover_ns, session_state(), core.outbox.session, inbound.mode == "fixed")
-        loop_timing = (inbound.delay_ticks, inbound.mode == "fixed",
-                       watchdog_ticks(setup.master.degraded_ms, timing.tick_ms), timing.T)
+                inbound.takeover_ns, session_state(), core.outbox.session)
+        loop_timing = (watchdog_ticks(setup.master.degraded_ms, timing.tick_ms), timing.T)
         super().__init__(run_ticks, sock, peer, side, clock, t0, period_ns,
-                         (wire, receiver(inbound.cells, 2, inbound.mode == "fixed"), ctl, new_state(ctl),
+                         (wire, regulator_state(inbound.delay_ticks, 2, inbound.cells, inbound.mode), ctl, new_state(ctl),
                           loop_timing, self.r, np.zeros((32, 1)),
                           (ctl.pid.copy(), model_record(), self._theta_ideal)), delay_ticks=inbound.delay_ticks)
 

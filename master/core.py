@@ -52,8 +52,8 @@ class MasterCore(EndpointCore):
 
     def __init__(self, setup: MasterSetup, session: int, key: bytes | None = None):
         timing = setup.timing
-        super().__init__(Kind.FEEDBACK, timing.inbound(timing.feedback_ticks), (0.0, 0.0),
-                         feedback_limits(setup), MASTER_TRANSITIONS,
+        super().__init__(Kind.FEEDBACK, timing.inbound(timing.feedback_ticks), feedback_limits(setup),
+                         MASTER_TRANSITIONS,
                          watchdog_ticks(setup.master.degraded_ms, timing.tick_ms), session, key)
         self.T = setup.T
         self.reference = setup.master.reference
@@ -112,9 +112,9 @@ class MasterCore(EndpointCore):
             self.nonfinite += 1
             u = 0.0
         datagram = self.outbox.datagram(k, now_ns, (u,), leader.announced if leader is not None else None)
-        st = self.regulator.stats
+        reg = self.regulator
         row = self.last = MasterRow(k, k * self.T, r, theta_fb, c.theta_hat, u, state.value,
-                                    omega_fb, played.seq, st.occupancy, st.underruns)
+                                    omega_fb, played.seq, reg.occupancy, reg.underruns)
         return datagram, row
 
     def stats(self) -> dict[str, Any]:

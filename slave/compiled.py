@@ -16,9 +16,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from telemu.common.compiled_core import play
 from telemu.common.jit import jit
 from telemu.common.loads import LoadNumbers, load_torque
+from telemu.common.regulator import play
 from telemu.common.plant import ArmNumbers, Zoh, arm_step, model_record, model_step, model_zoh, saturate
 from telemu.common.states import INVALID, RUNNING, SAFE_HOLD, SLAVE_TABLE, fire, observe
 from telemu.common.wave import WaveConfig, wave_bound
@@ -65,13 +65,12 @@ def new_state(sl) -> tuple:
 
 
 @jit
-def slave_tick(k, T, sl, state, rx, delay, fixed, wd, row, sample):
+def slave_tick(k, T, sl, state, rx, wd, row, sample):
     """Tick k: check the model and arm, play u (rx, the receiver's arrays), run the MTC and the
-    arm; returns the played seq. row = SlaveRow's floats [t, u_slv, theta_model, omega_model,
+    arm; returns the played seq. rx is the receiver's RegulatorState; row = SlaveRow's floats [t, u_slv, theta_model, omega_model,
     theta_act, omega_act, u_aux, load, u_arm]; sample = the feedback sample to send."""
     ints, mtc_state, model_state, arm_state, wave_state = state
     mtc, model_s, arm, port = mtc_state[0], model_state[0], arm_state[0], wave_state[0]
-    ri, cell_seq, cell_value, own, _seen, missed, held = rx
     lim, spd = sl.max_angle, sl.max_speed
     valid = (abs(model_s.theta) <= lim and abs(model_s.omega) <= spd and abs(arm.theta) <= lim
              and abs(arm.omega) <= spd)
@@ -81,7 +80,7 @@ def slave_tick(k, T, sl, state, rx, delay, fixed, wd, row, sample):
             model_s.theta = arm.theta if abs(arm.theta) <= lim else 0.0
             model_s.omega = 0.0
             mtc.z, mtc.z_dot = 0.0, 0.0
-    played, underrun = play(ri, cell_seq, cell_value, own, missed, held, k, delay, fixed)
+    played, underrun = play(rx, k)
     event, ints[1] = observe(not underrun, ints[1], wd)
     if not valid:
         event = INVALID
@@ -91,7 +90,7 @@ def slave_tick(k, T, sl, state, rx, delay, fixed, wd, row, sample):
         ints[0] = new
     t = k * T
     holding = ints[0] == SAFE_HOLD
-    u_slv = 0.0 if holding else held[0]
+    u_slv = 0.0 if holding else rx.held[0]
     theta_m, omega_m = model_s.theta, model_s.omega
     v_s = 0.0
     if sl.has_wave:

@@ -10,13 +10,13 @@ import numpy as np
 from telemu.common.codec import Kind
 from telemu.common.compiled_batch import BATCH_END
 from telemu.common.compiled_codes import STATES
-from telemu.common.compiled_core import receiver
 from telemu.common.compiled_io import begin_tick, end_tick, note_row, now_ns
 from telemu.common.compiled_records import CompiledEndpoint
 from telemu.common.compiled_side import unsupported
 from telemu.common.compiled_wire import session_state
 from telemu.common.endpoint import watchdog_ticks
 from telemu.common.jit import jit
+from telemu.common.regulator import regulator_state
 from telemu.slave.compiled import new_state, slave_params, slave_tick
 from telemu.slave.config import SlaveSetup
 from telemu.slave.core import SlaveCore
@@ -26,7 +26,7 @@ from telemu.slave.core import SlaveCore
 def run_ticks(k, k_end, phase, late, io, batch, wire, rx, sl, state, timing, history):
     """Ticks k..k_end-1 (phase 1: tick k has waited and read already, `late` ns late); returns
     (the next tick, why, the lateness of that tick if it has begun)."""
-    delay, fixed, wd, T = timing
+    wd, T = timing
     start = k
     sample = np.zeros(2)
     while k < k_end:
@@ -36,8 +36,8 @@ def run_ticks(k, k_end, phase, late, io, batch, wire, rx, sl, state, timing, his
         phase = 0
         j = k - start
         now = now_ns(io[3], batch[5]) - io[4]
-        played = slave_tick(k, T, sl, state, rx, delay, fixed, wd, batch[7][j], sample)
-        note_row(batch[8][j], state[0][0], played, rx[0])
+        played = slave_tick(k, T, sl, state, rx, wd, batch[7][j], sample)
+        note_row(batch[8][j], state[0][0], played, rx)
         history[k % 32, 0], history[k % 32, 1] = sample[0], sample[1]
         if end_tick(k, j, late, now, io, batch, wire, history):
             return k + 1, BATCH_END, 0
@@ -74,9 +74,8 @@ def compiled_slave(core: SlaveCore, setup: SlaveSetup, key: bytes | None, **io) 
     timing = setup.timing
     inbound = timing.inbound(timing.control_ticks)
     wire = (Kind.CONTROL.value, sl.limits, inbound.fresh_ns, inbound.takeover_ns,
-            session_state(), core.outbox.session, inbound.mode == "fixed")
-    loop_timing = (inbound.delay_ticks, inbound.mode == "fixed",
-                   watchdog_ticks(setup.slave.watchdog_ms, timing.tick_ms), timing.T)
+            session_state(), core.outbox.session)
+    loop_timing = (watchdog_ticks(setup.slave.watchdog_ms, timing.tick_ms), timing.T)
     return CompiledSlave(run_ticks, **io,
-                         arguments=(wire, receiver(inbound.cells, 1, inbound.mode == "fixed"), sl, new_state(sl),
+                         arguments=(wire, regulator_state(inbound.delay_ticks, 1, inbound.cells, inbound.mode), sl, new_state(sl),
                                     loop_timing, np.zeros((32, 2))), delay_ticks=inbound.delay_ticks)

@@ -88,10 +88,9 @@ class ScheduleFollower:
         if k % self.every == 0:
             need = self.regulator.window.quantile(self.quantile)
             self._need = 0 if need is None else need + 1
-        switches = self.regulator.playhead.switches
-        if not switches:
+        last = self.regulator.playhead.last_switch
+        if last is None:
             return NONE, self._need, 0
-        last = switches[-1]
         return last.at, self._need, last.applied - last.at
 
 
@@ -107,7 +106,7 @@ class SlaveCore(EndpointCore):
         if slave.wave is not None:
             limit = wave_bound(slave.wave.b, plant)
             self.wave = WavePort(slave.wave, plant.params, setup.T, plant.i_max_A, limit)
-        super().__init__(Kind.CONTROL, timing.inbound(timing.control_ticks), 0.0, (limit,),
+        super().__init__(Kind.CONTROL, timing.inbound(timing.control_ticks), (limit,),
                          SLAVE_TRANSITIONS, watchdog_ticks(slave.watchdog_ms, timing.tick_ms),
                          session, key)
         self.T = setup.T
@@ -169,9 +168,9 @@ class SlaveCore(EndpointCore):
                                         self.follower.report(k) if self.follower is not None else None)
         model.step(u_slv)
         arm.step(u_arm, t)
-        st = self.regulator.stats
+        reg = self.regulator
         row = self.last = SlaveRow(k, t, u_slv, theta_m, omega_m, theta_a, omega_a, u_aux, load,
-                                   state.value, u_arm, played.seq, st.occupancy, st.underruns)
+                                   state.value, u_arm, played.seq, reg.occupancy, reg.underruns)
         return datagram, row
 
     def stats(self) -> dict[str, Any]:

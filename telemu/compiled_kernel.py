@@ -21,31 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from telemu.common.compiled_core import (  # noqa: F401  (the regulator's indices are read through this module)
-    EMPTY,
-    R_ADOPTED,
-    R_AHEAD,
-    R_DUP,
-    R_KNOWN,
-    R_LATE,
-    R_LOWEST,
-    R_LOWEST_SET,
-    R_MAXOCC,
-    R_MISSED_N,
-    R_NEXT,
-    R_OCC,
-    R_PACKETS,
-    R_PLAYED,
-    R_RESCUED,
-    R_SIZE,
-    R_STALE,
-    R_STARTED,
-    R_STORED,
-    R_UNDERRUNS,
-    play,
-    store,
-)
 from telemu.common.jit import jit
+from telemu.common.regulator import store
 from telemu.master.compiled import master_tick
 from telemu.netem.compiled import (  # noqa: F401  (the link's indices are read through this module)
     CORRUPTED,
@@ -90,9 +67,9 @@ OK, DUP, IMPLAUSIBLE, NOT_FRESH, FIRST_REASON = 0, 1, 2, 3, 4
 # --- a receiver (common/endpoint.py) ---------------------------------------------------------
 
 @jit
-def receive(ri, cell_seq, cell_value, own_arrived, packet_seen, missed, history, limits, seq, now, T_ns,
-            fresh_ns):
-    """Inbox.receive of a genuine datagram of `seq` (virtual time: one sender session, no key)."""
+def receive(rx, adopted, history, limits, seq, now, T_ns, fresh_ns, tick):
+    """Inbox.receive of a genuine datagram of `seq` into the RegulatorState rx before receiver tick
+    `tick` (virtual time: one sender session, no key; adopted[0] once it has been adopted)."""
     count = min(seq + 1, 32)
     for component in range(history.shape[1]):
         limit = limits[component]
@@ -104,27 +81,28 @@ def receive(ri, cell_seq, cell_value, own_arrived, packet_seen, missed, history,
             hi = max(hi, v)
         if not (-limit <= lo and hi <= limit):
             return IMPLAUSIBLE
-    if ri[R_ADOPTED] == 0:
+    if not adopted[0]:
         if abs(now - seq * T_ns) > fresh_ns:
             return NOT_FRESH
-        ri[R_ADOPTED] = 1
-    before = ri[R_DUP]
-    store(ri, cell_seq, cell_value, own_arrived, packet_seen, missed, history[seq::-1], seq, count)
-    return DUP if ri[R_DUP] != before else OK
+        adopted[0] = True
+    duplicate = store(rx, history[seq::-1][:count], seq, tick)
+    return DUP if duplicate else OK
 
 
 # --- the whole run ---------------------------------------------------------------------------
 
 @jit
-def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, ctl, sl, master, slave, corruption, out):
+def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, rx_slave, rx_master, ctl, sl, master, slave,
+        corruption, out):
     """Both endpoints and both directions for n_ticks; every record into the arrays of `out`.
 
-    `reg` = (cells, L_c, L_f, fixed, fresh_ns, watchdog_c, watchdog_f, max_in_flight);
+    `reg` = (fresh_ns, watchdog_c, watchdog_f, max_in_flight); `rx_slave` and `rx_master` the
+    receivers' RegulatorStates (common/regulator.py), left as the run ends them;
     `ctl` = the master's controller (kind, PID, gains, ZOH, L_rt, smo offset, limit);
     `sl` = the slave (nominal ZOH, MTC, actual arm, load, limits); `master` and `slave` their
     states at tick 0 (master/compiled.py, slave/compiled.py).
     """
-    cells, L_c, L_f, fixed, fresh_ns, wd_c, wd_f, max_in_flight = reg
+    fresh_ns, wd_c, wd_f, max_in_flight = reg
     (master_f, master_i, slave_f, slave_i, fates_m2s, fates_s2m, arrivals_slave, arrivals_master,
      statuses, tallies) = out
     # netem
@@ -140,24 +118,13 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, ctl, sl, m
     bottlenecks = (np.zeros(max(1, m2s.queue_limit), np.int64), np.zeros(max(1, s2m.queue_limit), np.int64))
     due = np.zeros(2 * n_ticks + 2, np.int64)
     # receivers: slave (control, width 1), master (feedback, width 2)
-    ris = (np.zeros(R_SIZE, np.int64), np.zeros(R_SIZE, np.int64))
-    cell_seqs = (np.full(cells, EMPTY, np.int64), np.full(cells, EMPTY, np.int64))
-    cell_values = (np.zeros((cells, 1)), np.zeros((cells, 2)))
-    owns = (np.full(cells, EMPTY, np.int64), np.full(cells, EMPTY, np.int64))
-    seens = (np.full(cells, EMPTY, np.int64), np.full(cells, EMPTY, np.int64))
-    misseds = (np.zeros(cells + 2, np.int64), np.zeros(cells + 2, np.int64))
-    helds = (np.zeros(1), np.zeros(2))
-    for ri in ris:
-        ri[R_KNOWN] = -1
-        ri[R_STARTED] = 1 if fixed else 0
+    adopted = (np.zeros(1, np.bool_), np.zeros(1, np.bool_))
     n_arrivals = np.zeros(2, np.int64)
     # histories: what each sender sent, by seq (the master's u; the slave's feedback sample)
     u_history = np.zeros((n_ticks, 1))
     fb_history = np.zeros((n_ticks, 2))
     limits_c = sl.limits
     limits_f = ctl.limits
-    rx_slave = (ris[0], cell_seqs[0], cell_values[0], owns[0], seens[0], misseds[0], helds[0])
-    rx_master = (ris[1], cell_seqs[1], cell_values[1], owns[1], seens[1], misseds[1], helds[1])
     for k in range(n_ticks):
         now = k * T_ns
         # netem releases what is due into the receivers: master_to_slave first, as NetemPair does.
@@ -168,7 +135,7 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, ctl, sl, m
             fates = fates_m2s if direction == 0 else fates_s2m
             m = release_due(li, lf, heap, cp, fates, now, due)
             r = direction  # 0: the slave receives, 1: the master
-            ri, arrivals = ris[r], (arrivals_slave if r == 0 else arrivals_master)
+            rx, arrivals = (rx_slave, arrivals_slave) if r == 0 else (rx_master, arrivals_master)
             history, limits = (u_history, limits_c) if r == 0 else (fb_history, limits_f)
             sender_session = ctl.session if r == 0 else sl.session
             for j in range(m):
@@ -182,34 +149,30 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, ctl, sl, m
                     arrivals[a, 1], arrivals[a, 2], arrivals[a, 3], arrivals[a, 4] = logged_seq, -1, reason, 0
                     statuses[r, reason] += 1
                     continue
-                status = receive(ri, cell_seqs[r], cell_values[r], owns[r], seens[r], misseds[r], history,
-                                 limits, seq, now, T_ns, fresh_ns)
+                status = receive(rx, adopted[r], history, limits, seq, now, T_ns, fresh_ns, k)
                 statuses[r, status] += 1
                 delay = now - seq * T_ns if status <= DUP else 0
                 arrivals[a, 1], arrivals[a, 2], arrivals[a, 3], arrivals[a, 4] = seq, sender_session, status, delay
 
         # the slave's tick (slave/core.py), then the master's (master/core.py)
-        played = slave_tick(k, T, sl, slave, rx_slave, L_c, fixed, wd_c, slave_f[k], fb_history[k])
-        ri = ris[0]
-        slave_i[k, 0], slave_i[k, 1], slave_i[k, 2], slave_i[k, 3] = \
-            slave[0][0], played, ri[R_OCC], ri[R_UNDERRUNS]
+        played = slave_tick(k, T, sl, slave, rx_slave, wd_c, slave_f[k], fb_history[k])
+        r = rx_slave.scalars[0]
+        slave_i[k, 0], slave_i[k, 1], slave_i[k, 2], slave_i[k, 3] = slave[0][0], played, r.occupancy, r.underruns
         submit(rng_s2m, s2m, lis[1], lfs[1], heaps[1], copies[1], bottlenecks[1], fates_s2m, k,
                28 + 16 * min(k + 1, 32), now, max_in_flight)
-        played, u = master_tick(k, T, ctl, master, rx_master, L_f, fixed, wd_f, reference[k], master_f[k])
+        played, u = master_tick(k, T, ctl, master, rx_master, wd_f, reference[k], master_f[k])
         u_history[k, 0] = u
-        ri = ris[1]
-        master_i[k, 0], master_i[k, 1], master_i[k, 2], master_i[k, 3] = \
-            master[0][0], played, ri[R_OCC], ri[R_UNDERRUNS]
+        r = rx_master.scalars[0]
+        master_i[k, 0], master_i[k, 1], master_i[k, 2], master_i[k, 3] = master[0][0], played, r.occupancy, r.underruns
         submit(rng_m2s, m2s, lis[0], lfs[0], heaps[0], copies[0], bottlenecks[0], fates_m2s, k,
                28 + 8 * min(k + 1, 32), now, max_in_flight)
 
-    # What the cores' stats() would say: the regulators', the links', and the endpoints' own.
-    for r in range(2):
-        tallies[r, :R_SIZE] = ris[r]
+    # What the cores' stats() would say: the links', and the endpoints' own (the regulators' are in rx).
     for d in range(2):
         tallies[2 + d, :L_SIZE] = lis[d]
     tallies[4, 0], tallies[4, 1], tallies[4, 2], tallies[4, 3] = slave[0][2], slave[0][3], master[0][2], master[0][3]
     tallies[4, 4], tallies[4, 5] = n_arrivals[0], n_arrivals[1]
+    tallies[4, 6], tallies[4, 7] = adopted[0][0], adopted[1][0]
     return lfs[0], lfs[1]
 
 

@@ -28,18 +28,15 @@ from telemu.common import codec
 from telemu.common.codec import Kind
 from telemu.common.compiled_batch import views
 from telemu.common.compiled_codes import A_DELAY, A_SEQ, A_SESSION, A_SIZE, A_STATUS, STATUSES
-from telemu.common.compiled_core import play, receiver
-from telemu.common.compiled_records import REGULATOR_FIELDS as COUNTERS
 from telemu.common.compiled_wire import S_COUNTS, S_PEER, S_RESYNCS, accept, crc32, encode, session_state
 from telemu.common.recording import read_columns
-from telemu.common.regulator import RegulatorStats
+from telemu.common.regulator import STATS_FIELDS, play, regulator_state
 from telemu.ctl import ask
 from telemu.master.core import MasterCore
 from telemu.slave.core import SlaveCore
 from tests.conftest import preset
 from tests.harness import P1_MARGIN, Session, check_netem_records, unattacked, write_config
 
-assert set(COUNTERS) == set(RegulatorStats.__dataclass_fields__)
 
 
 def buffer(data: bytes = b"") -> tuple:
@@ -133,7 +130,7 @@ def test_the_loops_receive_path_decides_as_the_core_and_plays_the_same(kind, see
     core = SlaveCore(config.slave_setup, 7) if kind == Kind.CONTROL else MasterCore(config.master_setup, 7)
     inbound = config.timing.inbound(config.control_ticks if kind == Kind.CONTROL else config.feedback_ticks)
     receive = receiver_pair(core, inbound, kind, config.plant)
-    T_ns, L = config.timing.T_ns, inbound.delay_ticks
+    T_ns = config.timing.T_ns
     width = codec.SAMPLE_WIDTH[kind]
     for tick, what, data in arrivals(kind, seed, loss, strange, T_ns):
         while core.next_tick < tick:  # both play the ticks in between
@@ -141,9 +138,9 @@ def test_the_loops_receive_path_decides_as_the_core_and_plays_the_same(kind, see
             core.next_tick += 1
             played = core.regulator.play(k)
             rx = receive.rx
-            seq_played, _ = play(rx[0], rx[1], rx[2], rx[3], rx[5], rx[6], k, L, True)
+            seq_played, _ = play(rx, k)
             assert seq_played == played.seq
-            assert tuple(rx[6]) == ((played.value,) if width == 1 else tuple(played.value))
+            assert tuple(rx.held) == ((played.value,) if width == 1 else tuple(played.value))
         theirs, ours = receive(data, tick * T_ns + 50_000)
         assert ours == theirs, what
         if what == "huge_seq":
@@ -157,7 +154,7 @@ class receiver_pair:
 
     def __init__(self, core, inbound, kind: Kind, plant):
         self.core, self.inbound, self.kind = core, inbound, kind
-        self.rx = receiver(inbound.cells, codec.SAMPLE_WIDTH[kind], inbound.mode == "fixed")
+        self.rx = regulator_state(inbound.delay_ticks, codec.SAMPLE_WIDTH[kind], inbound.cells, inbound.mode)
         self.limits = np.array([plant.i_max_A] if kind == Kind.CONTROL else [plant.max_angle_rad,
                                                                               plant.max_speed_rad_s])
         self.session = session_state()
@@ -166,13 +163,13 @@ class receiver_pair:
     def __call__(self, data: bytes, now: int) -> tuple[tuple, tuple]:
         core, inbound, record = self.core, self.inbound, self.record
         arrival = core.inbox.receive(data, core.next_tick, now)
-        status = accept(buffer(data), len(data), now, int(self.kind), self.limits, inbound.fresh_ns,
-                        inbound.takeover_ns, self.session, self.rx, inbound.mode == "fixed", record)
+        status = accept(buffer(data), len(data), now, core.next_tick, int(self.kind), self.limits, inbound.fresh_ns,
+                        inbound.takeover_ns, self.session, self.rx, record)
         seq = int(np.uint64(np.int64(record[A_SEQ]))) if len(data) >= 24 else -1
         ours = (seq, int(record[A_SESSION]), STATUSES[status], int(record[A_DELAY]))
         assert STATUSES[int(record[A_STATUS])] == ours[2]
         stats, inbox = core.regulator.stats, core.inbox
-        assert {f: int(self.rx[0][i]) for f, i in COUNTERS.items()} == {f: getattr(stats, f) for f in COUNTERS}
+        assert {f: int(self.rx.scalars[0][f]) for f in STATS_FIELDS} == {f: getattr(stats, f) for f in STATS_FIELDS}
         assert {s: int(n) for s, n in zip(STATUSES, self.session[S_COUNTS:], strict=True) if n} == dict(inbox.counts)
         assert (int(self.session[S_PEER]), int(self.session[S_RESYNCS])) == (inbox.peer_session or 0, inbox.resyncs)
         return (arrival.seq, arrival.session, str(arrival.status), arrival.delay_ns), ours

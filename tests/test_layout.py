@@ -34,7 +34,7 @@ SHELLS = {"common.process", "common.realtime_driver", "common.ticker", "common.r
 IO_MODULES = {"asyncio", "socket", "select", "time", "signal", "subprocess", "threading", "uvloop",
               "selectors"}
 CORES = [
-    "common.adaptive", "common.auth", "common.codec", "common.compiled_codes", "common.compiled_core", "common.jit",
+    "common.adaptive", "common.auth", "common.codec", "common.compiled_codes", "common.jit",
     "common.compiled_wire",
     "common.config", "common.config_files", "common.directions",
     "common.endpoint", "common.histogram", "common.loads", "common.parquet_log", "common.plant",

@@ -20,7 +20,7 @@ def packet(seq):
 
 def run(arrivals, ticks, delay=L, cells=1024, mode="fixed"):
     """Feed arrivals (tick -> packet seqs) into a regulator; returns it and what it played."""
-    reg = DelayRegulator(delay, 0.0, cells, mode)
+    reg = DelayRegulator(delay, 1, cells, mode)
     played = []
     for k in range(ticks):
         for seq in arrivals.get(k, ()):
@@ -128,7 +128,7 @@ def test_samples_arriving_after_their_playout_are_counted_late_once():
 
 
 def test_samples_too_far_ahead_are_dropped_and_counted():
-    reg = DelayRegulator(10, 0.0, cells=64)
+    reg = DelayRegulator(10, 1, cells=64)
     reg.store(80, packet(80))  # the window is 0..63 before any playout; 49..80 arrive
     assert reg.stats.ahead == 17 and reg.stats.stored == 15
     reg.store(200, packet(200))
@@ -136,7 +136,7 @@ def test_samples_too_far_ahead_are_dropped_and_counted():
 
 
 def test_occupancy_counts_samples_waiting():
-    reg = DelayRegulator(L, 0.0)
+    reg = DelayRegulator(L, 1)
     for seq in range(10):
         reg.store(seq, packet(seq))
     assert reg.stats.occupancy == 10
@@ -175,16 +175,16 @@ def test_threshold_mode_takes_the_oldest_samples_even_when_they_arrive_last():
 
 def test_bad_parameters_are_refused():
     with pytest.raises(ValueError):
-        DelayRegulator(1024, 0.0, cells=1024)
+        DelayRegulator(1024, 1, cells=1024)
     with pytest.raises(ValueError):
-        DelayRegulator(10, 0.0, mode="eager")
+        DelayRegulator(10, 1, mode="eager")
 
 
 def test_threshold_mode_is_not_started_early_by_one_far_future_sequence_id():
     """A forged packet far ahead of the stream before start-up (docs/security.md)."""
     delay = 200
-    honest = DelayRegulator(delay, 0.0, 1024, "threshold")
-    attacked = DelayRegulator(delay, 0.0, 1024, "threshold")
+    honest = DelayRegulator(delay, 1, 1024, "threshold")
+    attacked = DelayRegulator(delay, 1, 1024, "threshold")
     attacked.store(900, [9.9] * 32)  # far future, within the buffer's reach
     started = {}
     for reg, name in ((honest, "honest"), (attacked, "attacked")):
