@@ -24,7 +24,7 @@ def unsupported(key: bytes | None, mode: str, *socks: socket.socket) -> str | No
         return "the compiled loop runs on little-endian Linux only"
     if key is not None:
         return "keyed datagrams are checked by the cores' codec only"
-    if mode not in ("fixed", "threshold"):
+    if mode == "adaptive":
         return f"regulator.mode = {mode!r} runs only on the cores"
     if any(sock.family != socket.AF_INET for sock in socks):
         return "the compiled loop reads IPv4 sockets only"

@@ -40,7 +40,7 @@ def supports(config: Config) -> str | None:
 
     if config.master.configuration not in CONFIGURATIONS:
         return f"master.configuration = {config.master.configuration!r} runs only on the cores"
-    if config.regulator.mode in ("latest", "adaptive"):
+    if config.regulator.mode == "adaptive":
         return f"regulator.mode = {config.regulator.mode!r} runs only on the cores"
     for direction in DIRECTIONS:
         what = not_compiled(direction, getattr(config.netem, direction))
