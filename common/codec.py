@@ -41,11 +41,12 @@ FLAG_TAG = 0x02
 """Bit 0 carried the slave's actual state in version 1; it is now refused."""
 FLAG_SCHEDULE = 0x04
 """A schedule block follows the samples; only regulator.mode = "adaptive" sends one."""
-_KNOWN_FLAGS = FLAG_TAG | FLAG_SCHEDULE
+KNOWN_FLAGS = FLAG_TAG | FLAG_SCHEDULE
 
 HEADER = struct.Struct("<BBBBIQq")
 CRC = struct.Struct("<I")
 SCHEDULE = struct.Struct("<qII")
+HEADER_BYTES, SCHEDULE_BYTES, CRC_BYTES = HEADER.size, SCHEDULE.size, CRC.size
 
 
 class Kind(enum.IntEnum):
@@ -179,7 +180,7 @@ def _header_fault(version: int, kind: int, flags: int, count: int) -> Reason:
         return Reason.BAD_VERSION
     if kind not in _KINDS:
         return Reason.BAD_KIND
-    if flags & ~_KNOWN_FLAGS:
+    if flags & ~KNOWN_FLAGS:
         return Reason.BAD_FLAGS
     return Reason.BAD_COUNT
 

@@ -7,15 +7,9 @@ back into the cores' records.
 
 from __future__ import annotations
 
-from telemu.common.codec import Reason
-from telemu.common.endpoint import Status
+from telemu.common.endpoint import STATUSES  # noqa: F401  (the drivers read it from here)
 from telemu.common.states import STATES as STATE_ENUMS
 
-STATUSES = (Status.OK.value, Status.DUPLICATE.value, Status.IMPLAUSIBLE.value, Status.NOT_FRESH.value,
-            *(r.value for r in Reason), Status.WRONG_KIND.value, Status.OLD_SESSION.value,
-            Status.LIVE_SESSION.value, Status.PENDING.value, Status.TOO_OLD.value)
-"""Every status an arrival can have, by number (the virtual-time kernel uses the first ones:
-telemu/compiled_kernel.py)."""
 STATES = tuple(s.value for s in STATE_ENUMS)
 """common/states.py's State values, by their codes (the index: RUNNING, DEGRADED, SAFE_HOLD)."""
 A_TICK, A_AT, A_LENGTH, A_STATUS, A_SEQ, A_SESSION, A_DELAY, A_SIZE = range(8)

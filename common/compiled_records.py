@@ -13,11 +13,11 @@ from __future__ import annotations
 
 from typing import Any
 
+from telemu.common.codec import HEADER_BYTES
 from telemu.common.compiled_batch import C_ARRIVALS
 from telemu.common.compiled_codes import A_SIZE, STATES, STATUSES
 from telemu.common.compiled_side import CompiledSide
-from telemu.common.compiled_wire import DUP, HEADER_BYTES, OK, S_ADOPTED, S_COUNTS, S_LAST_DELAY, S_PEER, S_RESYNCS
-from telemu.common.endpoint import DELIVERED
+from telemu.common.endpoint import DELIVERED, DUP, OK
 from telemu.common.regulator import STATS_FIELDS
 
 U64 = 1 << 64
@@ -26,7 +26,7 @@ assert A_SIZE == 7  # arrival_records unpacks the columns A_TICK .. A_DELAY in o
 
 class CompiledEndpoint(CompiledSide):
     """A master's or slave's compiled loop, with what its core would say. Its arguments start
-    (wire, rx, params, state, ...): wire[4] is the receiver's session state, wire[5] its own session,
+    (wire, rx, params, state, ...): wire[4] is the receiver's SessionState, wire[5] its own session,
     rx its RegulatorState, state[0] its ints [state, missing, state_changes, the side's count]."""
 
     side_count = ""
@@ -36,7 +36,8 @@ class CompiledEndpoint(CompiledSide):
         super().__init__(*args, **kwargs)
         self.delay_ticks = delay_ticks
         wire, rx, _, state = self._arguments[:4]
-        self._session, self._own_session, self._reg, self._ints = wire[4], wire[5], rx.scalars[0], state[0]
+        self._counts_by_code, self._session = wire[4].counts, wire[4].scalars[0]
+        self._own_session, self._reg, self._ints = wire[5], rx.scalars[0], state[0]
         self.last_row: tuple | None = None
 
     def arrival_records(self) -> list[tuple]:
@@ -61,7 +62,7 @@ class CompiledEndpoint(CompiledSide):
 
     def _counts(self) -> tuple[dict[str, int], int, int]:
         """Datagrams by status (those seen), and how many were delivered and duplicates."""
-        counts = self._session[S_COUNTS:].tolist()
+        counts = self._counts_by_code.tolist()
         by_status = {STATUSES[i]: n for i, n in enumerate(counts) if n}
         return by_status, counts[OK] + counts[DUP], counts[DUP]
 
@@ -73,7 +74,7 @@ class CompiledEndpoint(CompiledSide):
             "state": STATES[int(self._ints[0])], "L_ticks": self.delay_ticks,
             "occupancy": int(reg["occupancy"]), "underruns": int(reg["underruns"]), "late": int(reg["late"]),
             "rescued": int(reg["rescued"]), "received": delivered, "duplicates": duplicates,
-            "rejected": sum(by_status.values()) - delivered, "delay_ms": int(self._session[S_LAST_DELAY]) / 1e6,
+            "rejected": sum(by_status.values()) - delivered, "delay_ms": int(self._session["last_delay_ns"]) / 1e6,
             "sent": self.ticks, **self.side_telemetry(),
         }
 
@@ -86,9 +87,9 @@ class CompiledEndpoint(CompiledSide):
         session, reg = self._session, self._reg
         by_status, delivered, duplicates = self._counts()
         return {
-            "session": self._own_session, "peer_session": int(session[S_PEER]) if session[S_ADOPTED] else None,
+            "session": self._own_session, "peer_session": int(session["peer"]) if session["adopted"] else None,
             "sent": self.ticks, "received": delivered, "duplicates": duplicates,
             "rejected": {s: n for s, n in sorted(by_status.items()) if s not in DELIVERED},
-            "resyncs": int(session[S_RESYNCS]), "state_changes": int(self._ints[2]),
+            "resyncs": int(session["resyncs"]), "state_changes": int(self._ints[2]),
             "regulator": {f: int(reg[f]) for f in STATS_FIELDS}, self.side_count: int(self._ints[3]),
         }

@@ -22,43 +22,35 @@ import math
 
 import numpy as np
 
-from telemu.common.codec import Reason
+from telemu.common.codec import (
+    FLAG_SCHEDULE,
+    FLAG_TAG,
+    HEADER_BYTES,
+    KNOWN_FLAGS,
+    MAX_DATAGRAM_BYTES,
+    MAX_SAMPLES,
+    SAMPLE_WIDTH,
+    SCHEDULE_BYTES,
+    TAG_BYTES,
+    VERSION,
+    Kind,
+    Reason,
+)
 from telemu.common.compiled_codes import A_DELAY, A_SEQ, A_SESSION, A_STATUS, STATUSES
-from telemu.common.endpoint import RETIRED_SESSIONS as RETIRED
-from telemu.common.endpoint import TAKEOVER_DATAGRAMS, Status
+from telemu.common.endpoint import ADOPTED, Status, accepted, judge_session, plausible
 from telemu.common.jit import jit
-from telemu.common.regulator import reset, store
+from telemu.common.regulator import store
 
-VERSION, FLAG_TAG, FLAG_SCHEDULE, KNOWN_FLAGS = 2, 0x02, 0x04, 0x06
-HEADER_BYTES, MAX_SAMPLES, MAX_DATAGRAM_BYTES, TAG_BYTES, SCHEDULE_BYTES = 24, 32, 1400, 16, 16
-CONTROL, FEEDBACK = 1, 2
-"""common/codec.py's Kind."""
-WIDTH = (0, 1, 2)
-"""Floats per sample, by kind."""
-OK, DUP, IMPLAUSIBLE, NOT_FRESH, WRONG_KIND, OLD_SESSION, LIVE_SESSION, PENDING = (
-    STATUSES.index(s.value) for s in (Status.OK, Status.DUPLICATE, Status.IMPLAUSIBLE, Status.NOT_FRESH,
-                                      Status.WRONG_KIND, Status.OLD_SESSION, Status.LIVE_SESSION, Status.PENDING))
+CONTROL, FEEDBACK = int(Kind.CONTROL), int(Kind.FEEDBACK)
+WIDTH = (0, SAMPLE_WIDTH[Kind.CONTROL], SAMPLE_WIDTH[Kind.FEEDBACK])
+"""Floats per sample, by kind's number."""
+assert HEADER_BYTES == 24 and SCHEDULE_BYTES == 16  # the buffer's views below index the header by these
+OK, DUP, IMPLAUSIBLE, WRONG_KIND = (STATUSES.index(s.value) for s in (Status.OK, Status.DUPLICATE,
+                                                                      Status.IMPLAUSIBLE, Status.WRONG_KIND))
 OVERSIZE, TRUNCATED, BAD_VERSION, BAD_KIND, BAD_FLAGS, BAD_COUNT, BAD_LENGTH, BAD_CRC, NON_FINITE = (
     STATUSES.index(r.value) for r in (Reason.OVERSIZE, Reason.TRUNCATED, Reason.BAD_VERSION, Reason.BAD_KIND,
                                       Reason.BAD_FLAGS, Reason.BAD_COUNT, Reason.BAD_LENGTH, Reason.BAD_CRC,
                                       Reason.NON_FINITE))
-# A receiver's session state, one int64 array (the Inbox's fields): the peer, when it was last
-# accepted, the candidate replacing it after a silence, resyncs, the last delay, the retired
-# sessions (a ring), and the datagrams by status.
-(S_ADOPTED, S_PEER, S_LAST_ACCEPTED, S_CANDIDATE, S_CANDIDATE_SEQ, S_CANDIDATE_COUNT, S_RESYNCS, S_LAST_DELAY,
- S_RETIRED_N) = range(9)
-S_RETIRED = 9
-S_COUNTS = S_RETIRED + RETIRED
-S_SIZE = S_COUNTS + len(STATUSES)
-
-
-def session_state() -> np.ndarray:
-    """A receiver's session state before any datagram."""
-    session = np.zeros(S_SIZE, np.int64)
-    session[S_CANDIDATE] = -1
-    return session
-
-
 def _crc_table() -> np.ndarray:
     table = np.zeros(256, np.int64)
     for i in range(256):
@@ -132,7 +124,7 @@ def decode_reason(u8, u32, f64, n):
 @jit
 def accept(buf, n, now_ns, tick, kind, limits, fresh_ns, takeover_ns, session, rx, record):
     """Inbox.receive of the n-byte datagram in buf, arriving at now_ns: its status (a STATUSES
-    index), counted in `session`; "ok" and "dup" store the samples into the regulator rx (before
+    index), counted in the SessionState `session`; "ok" and "dup" store the samples into the regulator rx (before
     receiver tick `tick`). The
     Arrival's status, seq, session and delay go into `record` (a row of Batch.arrival_meta)."""
     u8, u32, i64, f64 = buf
@@ -148,9 +140,8 @@ def accept(buf, n, now_ns, tick, kind, limits, fresh_ns, takeover_ns, session, r
     record[A_STATUS] = status
     record[A_DELAY] = now_ns - i64[2] if status == OK or status == DUP else 0
     if status == OK or status == DUP:
-        session[S_LAST_ACCEPTED] = now_ns
-        session[S_LAST_DELAY] = record[A_DELAY]
-    session[S_COUNTS + status] += 1
+        accepted(session, now_ns, record[A_DELAY])
+    session.counts[status] += 1
     return status
 
 
@@ -163,43 +154,11 @@ def _judge(u8, f64, sender, seq, sent_at, now_ns, tick, kind, limits, fresh_ns, 
     if seq < 0 or np.int64(u8[2]) & FLAG_SCHEDULE:  # beyond MAX_SEQ; a schedule block where none belongs
         return IMPLAUSIBLE
     width = WIDTH[kind]
-    for component in range(width):
-        limit = limits[component]
-        for i in range(count):
-            v = f64[3 + i * width + component]
-            if not (-limit <= v <= limit):
-                return IMPLAUSIBLE
-    if session[S_ADOPTED] == 0 or sender != session[S_PEER]:
-        verdict = _new_session(sender, seq, sent_at, now_ns, fresh_ns, takeover_ns, session, rx)
-        if verdict >= 0:
-            return verdict
-    duplicate = store(rx, f64[3:3 + count * width].reshape((count, width)), seq, tick)
+    values = f64[3:3 + count * width].reshape((count, width))
+    if not plausible(values, limits):
+        return IMPLAUSIBLE
+    verdict = judge_session(session, sender, seq, sent_at, now_ns, fresh_ns, takeover_ns, False, rx)
+    if verdict != ADOPTED:
+        return verdict
+    duplicate = store(rx, values, seq, tick)
     return DUP if duplicate else OK
-
-
-@jit
-def _new_session(sender, seq, sent_at, now_ns, fresh_ns, takeover_ns, session, rx):
-    """Inbox._new_session: adopt the sender's session (-1), or say why not (docs/security.md: sessions)."""
-    for i in range(min(session[S_RETIRED_N], RETIRED)):
-        if session[S_RETIRED + i] == sender:
-            return OLD_SESSION  # a straggler from a sender that has since restarted
-    if sent_at < now_ns - fresh_ns or sent_at > now_ns + fresh_ns:
-        return NOT_FRESH  # written so that no int64 can overflow
-    if session[S_ADOPTED] == 1:
-        if now_ns - session[S_LAST_ACCEPTED] < takeover_ns:
-            return LIVE_SESSION
-        # The current sender has gone silent: a new one must show itself in order.
-        if sender != session[S_CANDIDATE]:
-            session[S_CANDIDATE], session[S_CANDIDATE_SEQ], session[S_CANDIDATE_COUNT] = sender, seq, 1
-        elif seq > session[S_CANDIDATE_SEQ]:
-            session[S_CANDIDATE_SEQ] = seq
-            session[S_CANDIDATE_COUNT] += 1
-        if session[S_CANDIDATE_COUNT] < TAKEOVER_DATAGRAMS:
-            return PENDING
-        # A new sender process: its samples are a new stream.
-        session[S_RETIRED + session[S_RETIRED_N] % RETIRED] = session[S_PEER]
-        session[S_RETIRED_N] += 1
-        reset(rx)
-        session[S_RESYNCS] += 1
-    session[S_ADOPTED], session[S_PEER], session[S_CANDIDATE] = 1, sender, -1
-    return -1

@@ -12,6 +12,10 @@
   without a key, a live session is never retired. Each datagram's fate is
   logged as an `Arrival`, against the receiver's next tick: the replay
   record.
+
+The plausibility and session rules are written once, compiled (common/jit.py),
+over a `SessionState`: the Inbox calls them, and so do the compiled engines
+(common/compiled_wire.py, telemu/compiled_kernel.py).
 """
 
 from __future__ import annotations
@@ -21,11 +25,14 @@ from collections import Counter, deque
 from collections.abc import Sequence
 from typing import Any, NamedTuple, Protocol
 
+import numpy as np
+
 from telemu.common import codec
 from telemu.common.auth import ReplayWindow
-from telemu.common.codec import Kind, Rejection
+from telemu.common.codec import Kind, Reason, Rejection
 from telemu.common.config import Inbound
-from telemu.common.regulator import DelayRegulator, Playout
+from telemu.common.jit import jit
+from telemu.common.regulator import DelayRegulator, Playout, reset
 from telemu.common.states import Event, State, StateMachine, Watchdog
 
 
@@ -52,6 +59,16 @@ class Status(enum.StrEnum):
     """With a key: below the anti-replay window."""
 
 
+STATUSES = (Status.OK.value, Status.DUPLICATE.value, Status.IMPLAUSIBLE.value, Status.NOT_FRESH.value,
+            *(r.value for r in Reason), Status.WRONG_KIND.value, Status.OLD_SESSION.value,
+            Status.LIVE_SESSION.value, Status.PENDING.value, Status.TOO_OLD.value)
+"""Every status an arrival can have, by number: the compiled engines' codes (the virtual-time kernel
+uses the first ones: telemu/compiled_kernel.py)."""
+OK, DUP, IMPLAUSIBLE, NOT_FRESH, OLD_SESSION, LIVE_SESSION, PENDING = (
+    STATUSES.index(s.value) for s in (Status.OK, Status.DUPLICATE, Status.IMPLAUSIBLE, Status.NOT_FRESH,
+                                      Status.OLD_SESSION, Status.LIVE_SESSION, Status.PENDING))
+ADOPTED = -1
+"""What `judge_session` gives when the datagram's session is (now) the receiver's."""
 DELIVERED = frozenset({Status.OK.value, Status.DUPLICATE.value})
 """The statuses of datagrams that reached the regulator, which replay delivers again."""
 TAKEOVER_DATAGRAMS = 8
@@ -104,6 +121,85 @@ class Endpoint(Protocol):
         """A plausible datagram of its peer's, for warming up (EndpointCore.peer_datagram)."""
 
 
+SESSION = np.dtype([
+    ("adopted", np.bool_), ("peer", np.int64), ("last_accepted_ns", np.int64), ("candidate", np.int64),
+    ("candidate_seq", np.int64), ("candidate_count", np.int64), ("resyncs", np.int64),
+    ("last_delay_ns", np.int64), ("retired_n", np.int64),
+])
+"""A receiver's view of its sender: whether a session is adopted and which; when a datagram was
+last accepted, and its delay; the candidate replacing a silent sender (its session, its newest seq,
+how many in order); how many times a new session replaced the old; how many sessions are retired."""
+
+
+class SessionState(NamedTuple):
+    scalars: np.ndarray
+    """One SESSION record."""
+    retired: np.ndarray
+    """The sessions replaced, a ring of RETIRED_SESSIONS by retired_n: their stragglers are refused."""
+    counts: np.ndarray
+    """Datagrams by status (a STATUSES number), for the compiled loops (the Inbox counts by name)."""
+
+
+def session_state() -> SessionState:
+    """A receiver's session state before any datagram."""
+    scalars = np.zeros(1, SESSION)
+    scalars[0]["candidate"] = -1
+    return SessionState(scalars, np.zeros(RETIRED_SESSIONS, np.int64), np.zeros(len(STATUSES), np.int64))
+
+
+@jit
+def plausible(values, limits):
+    """Whether every sample's components lie within +-limits (values: one row per sample)."""
+    for component in range(values.shape[1]):
+        limit = limits[component]
+        for i in range(values.shape[0]):
+            v = values[i, component]
+            if not (-limit <= v <= limit):
+                return False
+    return True
+
+
+@jit
+def judge_session(sess, sender, seq, sent_at, now_ns, fresh_ns, takeover_ns, keyed, rx):
+    """Whether a datagram of session `sender` may speak for the sender (docs/security.md: sessions):
+    ADOPTED if its session is, or now becomes, the receiver's (a new session resets the regulator
+    rx); else why not, a STATUSES number."""
+    s = sess.scalars[0]
+    if s.adopted and sender == s.peer:
+        return ADOPTED
+    for i in range(min(s.retired_n, RETIRED_SESSIONS)):
+        if sess.retired[i] == sender:
+            return OLD_SESSION  # a straggler from a sender that has since restarted
+    if sent_at < now_ns - fresh_ns or sent_at > now_ns + fresh_ns:
+        return NOT_FRESH  # written so that no int64 can overflow
+    if s.adopted and not keyed:
+        if now_ns - s.last_accepted_ns < takeover_ns:
+            return LIVE_SESSION
+        # The current sender has gone silent: a new one must show itself in order.
+        if sender != s.candidate:
+            s.candidate, s.candidate_seq, s.candidate_count = sender, seq, 1
+        elif seq > s.candidate_seq:
+            s.candidate_seq = seq
+            s.candidate_count += 1
+        if s.candidate_count < TAKEOVER_DATAGRAMS:
+            return PENDING
+    if s.adopted:
+        # A new sender process: its samples are a new stream.
+        sess.retired[s.retired_n % RETIRED_SESSIONS] = s.peer
+        s.retired_n += 1
+        reset(rx)
+        s.resyncs += 1
+    s.adopted, s.peer, s.candidate = True, sender, -1
+    return ADOPTED
+
+
+@jit
+def accepted(sess, now_ns, delay_ns):
+    """A datagram was stored: the sender is alive at now_ns."""
+    s = sess.scalars[0]
+    s.last_accepted_ns, s.last_delay_ns = now_ns, delay_ns
+
+
 class Outbox:
     """The sender's side: samples of ticks k, k-1, ..., k-31, newest first."""
 
@@ -148,20 +244,15 @@ class Inbox:
         self.width = codec.SAMPLE_WIDTH[kind]
         self.limits = tuple(limits)
         """The largest plausible |value| of each of a sample's `width` components."""
+        self._limits = np.array(self.limits, np.float64)
         self._fresh_ns = inbound.fresh_ns
         self._takeover_ns = inbound.takeover_ns
         self._window_size = inbound.cells
-        self.peer_session: int | None = None
+        self.session = session_state()
+        self._session = self.session.scalars[0]
         self._window: ReplayWindow | None = None
-        self._last_accepted_ns = 0
-        self._candidate: int | None = None
-        self._candidate_seq = -1
-        self._candidate_count = 0
-        self._retired: deque[int] = deque(maxlen=RETIRED_SESSIONS)
         self.counts: Counter[str] = Counter()
         """Datagrams by status (and by codec rejection reason)."""
-        self.resyncs = 0
-        self.last_delay_ns = 0
         self.schedule: ScheduleHandler | None = None
         """Adaptive mode: every datagram must carry a schedule block, and this takes it."""
 
@@ -172,25 +263,42 @@ class Inbox:
             return self._refuse(Arrival(tick, codec.peek_seq(data), -1, d.reason.value, 0))
         if d.kind != self.kind:
             return self._refuse(Arrival(tick, d.seq, d.session, Status.WRONG_KIND, 0))
-        if d.seq > MAX_SEQ or not self._plausible(d.samples) or not self._schedule_valid(d.schedule, tick):
+        values = np.asarray(d.samples, np.float64).reshape(-1, self.width)
+        if d.seq > MAX_SEQ or not plausible(values, self._limits) or not self._schedule_valid(d.schedule, tick):
             return self._refuse(Arrival(tick, d.seq, d.session, Status.IMPLAUSIBLE, 0))
         if d.session != self.peer_session:
-            verdict = self._new_session(d, now_ns)
-            if verdict is not None:
-                return self._refuse(Arrival(tick, d.seq, d.session, verdict, 0))
+            verdict = judge_session(self.session, d.session, d.seq, d.send_time_ns, now_ns, self._fresh_ns,
+                                    self._takeover_ns, self.key is not None, self.regulator.state)
+            if verdict != ADOPTED:
+                return self._refuse(Arrival(tick, d.seq, d.session, STATUSES[verdict], 0))
+            self._window = ReplayWindow(self._window_size) if self.key is not None else None
         if self._window is not None:
             seen = self._window.check(d.seq)
             if seen != ReplayWindow.NEW:
                 status = Status.DUPLICATE if seen == ReplayWindow.DUPLICATE else Status.TOO_OLD
                 return self._refuse(Arrival(tick, d.seq, d.session, status, 0))
-        duplicate = self.regulator.store(d.seq, d.samples, tick)
+        duplicate = self.regulator.store(d.seq, values, tick)
         if d.schedule is not None and self.schedule is not None:  # _schedule_valid: both or neither
             self.schedule.take(d.schedule, tick)
-        self._last_accepted_ns = now_ns
-        self.last_delay_ns = now_ns - d.send_time_ns
+        delay_ns = now_ns - d.send_time_ns
+        accepted(self.session, now_ns, delay_ns)
         status = Status.DUPLICATE if duplicate else Status.OK
         self.counts[status] += 1
-        return Arrival(tick, d.seq, d.session, status, self.last_delay_ns)
+        return Arrival(tick, d.seq, d.session, status, delay_ns)
+
+    @property
+    def peer_session(self) -> int | None:
+        """The sender's session, once one is adopted."""
+        return int(self._session["peer"]) if self._session["adopted"] else None
+
+    @property
+    def resyncs(self) -> int:
+        """How many times a new sender session replaced the old one."""
+        return int(self._session["resyncs"])
+
+    @property
+    def last_delay_ns(self) -> int:
+        return int(self._session["last_delay_ns"])
 
     def _refuse(self, arrival: Arrival) -> Arrival:
         self.counts[arrival.status] += 1
@@ -201,43 +309,6 @@ class Inbox:
         if self.schedule is None:
             return block is None
         return block is not None and self.schedule.valid(block, tick)
-
-    def _plausible(self, samples: tuple[float, ...]) -> bool:
-        if self.width == 1:
-            limit = self.limits[0]
-            return -limit <= min(samples) and max(samples) <= limit
-        for component, limit in enumerate(self.limits):
-            values = samples[component::self.width]
-            if not (-limit <= min(values) and max(values) <= limit):
-                return False
-        return True
-
-    def _new_session(self, d: codec.Datagram, now_ns: int) -> Status | None:
-        """Adopt d's session, or say why not (docs/security.md: sessions)."""
-        if d.session in self._retired:
-            return Status.OLD_SESSION  # a straggler from a sender that has since restarted
-        if abs(now_ns - d.send_time_ns) > self._fresh_ns:
-            return Status.NOT_FRESH
-        if self.peer_session is not None and self.key is None:
-            if now_ns - self._last_accepted_ns < self._takeover_ns:
-                return Status.LIVE_SESSION
-            # The current sender has gone silent: a new one must show itself in order.
-            if d.session != self._candidate:
-                self._candidate, self._candidate_seq, self._candidate_count = d.session, d.seq, 1
-            elif d.seq > self._candidate_seq:
-                self._candidate_seq = d.seq
-                self._candidate_count += 1
-            if self._candidate_count < TAKEOVER_DATAGRAMS:
-                return Status.PENDING
-        if self.peer_session is not None:
-            # A new sender process: its samples are a new stream.
-            self._retired.append(self.peer_session)
-            self.regulator.reset()
-            self.resyncs += 1
-        self.peer_session = d.session
-        self._candidate = None
-        self._window = ReplayWindow(self._window_size) if self.key is not None else None
-        return None
 
     @property
     def delivered(self) -> int:

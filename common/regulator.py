@@ -379,9 +379,10 @@ class DelayRegulator:
     def reset(self) -> None:
         reset(self.state)
 
-    def store(self, seq: int, flat: Sequence[float], tick: int = 0) -> bool:
+    def store(self, seq: int, flat: Sequence[float] | np.ndarray, tick: int = 0) -> bool:
         """Store a packet carrying the samples of seq, seq-1, ... newest first (`width` floats
-        each, flat); `tick` is the receiver's next tick. Returns whether it was a duplicate."""
+        each, flat, or one row each); `tick` is the receiver's next tick. Returns whether it was a
+        duplicate."""
         values = np.asarray(flat, dtype=np.float64).reshape(-1, self.width)
         return bool(store(self.state, values, seq, tick))
 

@@ -21,11 +21,10 @@ from telemu.common.compiled_codes import STATES
 from telemu.common.compiled_io import begin_tick, end_tick, note_row, now_ns
 from telemu.common.compiled_records import CompiledEndpoint
 from telemu.common.compiled_side import unsupported
-from telemu.common.compiled_wire import session_state
-from telemu.common.endpoint import watchdog_ticks
+from telemu.common.endpoint import session_state, watchdog_ticks
 from telemu.common.jit import jit
-from telemu.common.regulator import regulator_state
 from telemu.common.plant import model_record
+from telemu.common.regulator import regulator_state
 from telemu.master.compiled import CONFIGURATIONS, controller_params, master_tick, new_state
 from telemu.master.config import MasterSetup
 from telemu.master.core import MasterCore, MasterRow
@@ -78,9 +77,9 @@ class CompiledMaster(CompiledEndpoint):
         wire = (Kind.FEEDBACK.value, np.array(core.inbox.limits), inbound.fresh_ns,
                 inbound.takeover_ns, session_state(), core.outbox.session)
         loop_timing = (watchdog_ticks(setup.master.degraded_ms, timing.tick_ms), timing.T)
+        rx = regulator_state(inbound.delay_ticks, 2, inbound.cells, inbound.mode)
         super().__init__(run_ticks, sock, peer, side, clock, t0, period_ns,
-                         (wire, regulator_state(inbound.delay_ticks, 2, inbound.cells, inbound.mode), ctl, new_state(ctl),
-                          loop_timing, self.r, np.zeros((32, 1)),
+                         (wire, rx, ctl, new_state(ctl), loop_timing, self.r, np.zeros((32, 1)),
                           (ctl.pid.copy(), model_record(), self._theta_ideal)), delay_ticks=inbound.delay_ticks)
 
     def run(self, k: int, k_end: int, phase: int, late: int) -> tuple[int, int, int]:

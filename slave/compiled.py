@@ -18,8 +18,8 @@ import numpy as np
 
 from telemu.common.jit import jit
 from telemu.common.loads import LoadNumbers, load_torque
-from telemu.common.regulator import play
 from telemu.common.plant import ArmNumbers, Zoh, arm_step, model_record, model_step, model_zoh, saturate
+from telemu.common.regulator import play
 from telemu.common.states import INVALID, RUNNING, SAFE_HOLD, SLAVE_TABLE, fire, observe
 from telemu.common.wave import WaveConfig, wave_bound
 from telemu.slave.mtc import MTC_STATE, MtcGains, mtc_advance, mtc_gains, mtc_output
@@ -66,8 +66,8 @@ def new_state(sl) -> tuple:
 
 @jit
 def slave_tick(k, T, sl, state, rx, wd, row, sample):
-    """Tick k: check the model and arm, play u (rx, the receiver's arrays), run the MTC and the
-    arm; returns the played seq. rx is the receiver's RegulatorState; row = SlaveRow's floats [t, u_slv, theta_model, omega_model,
+    """Tick k: check the model and arm, play u (rx, the receiver's RegulatorState), run the MTC and
+    the arm; returns the played seq. row = SlaveRow's floats [t, u_slv, theta_model, omega_model,
     theta_act, omega_act, u_aux, load, u_arm]; sample = the feedback sample to send."""
     ints, mtc_state, model_state, arm_state, wave_state = state
     mtc, model_s, arm, port = mtc_state[0], model_state[0], arm_state[0], wave_state[0]

@@ -13,8 +13,7 @@ from telemu.common.compiled_codes import STATES
 from telemu.common.compiled_io import begin_tick, end_tick, note_row, now_ns
 from telemu.common.compiled_records import CompiledEndpoint
 from telemu.common.compiled_side import unsupported
-from telemu.common.compiled_wire import session_state
-from telemu.common.endpoint import watchdog_ticks
+from telemu.common.endpoint import session_state, watchdog_ticks
 from telemu.common.jit import jit
 from telemu.common.regulator import regulator_state
 from telemu.slave.compiled import new_state, slave_params, slave_tick
@@ -76,6 +75,7 @@ def compiled_slave(core: SlaveCore, setup: SlaveSetup, key: bytes | None, **io) 
     wire = (Kind.CONTROL.value, sl.limits, inbound.fresh_ns, inbound.takeover_ns,
             session_state(), core.outbox.session)
     loop_timing = (watchdog_ticks(setup.slave.watchdog_ms, timing.tick_ms), timing.T)
+    rx = regulator_state(inbound.delay_ticks, 1, inbound.cells, inbound.mode)
     return CompiledSlave(run_ticks, **io,
-                         arguments=(wire, regulator_state(inbound.delay_ticks, 1, inbound.cells, inbound.mode), sl, new_state(sl),
-                                    loop_timing, np.zeros((32, 2))), delay_ticks=inbound.delay_ticks)
+                         arguments=(wire, rx, sl, new_state(sl), loop_timing, np.zeros((32, 2))),
+                         delay_ticks=inbound.delay_ticks)

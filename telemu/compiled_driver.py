@@ -23,7 +23,7 @@ from telemu.common import codec
 from telemu.common.codec import Kind, Rejection
 from telemu.common.compiled_codes import STATES, STATUSES
 from telemu.common.directions import DIRECTIONS
-from telemu.common.endpoint import Arrival, Status
+from telemu.common.endpoint import Arrival, Status, session_state
 from telemu.common.regulator import STATS_FIELDS, regulator_state
 from telemu.config import Config
 from telemu.master.core import MasterRow
@@ -32,6 +32,7 @@ from telemu.netem.link import MAX_IN_FLIGHT, OUTCOMES, Fate
 from telemu.slave.core import SlaveRow
 from telemu.summary import summarize
 from telemu.virtual_driver import MemorySink, RecordsByName, sessions_for
+
 
 def supports(config: Config) -> str | None:
     """None if the kernel runs `config` exactly as the cores would; else the reason it cannot."""
@@ -249,13 +250,15 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
     out = (np.zeros((n, 6)), np.zeros((n, 4), np.int64), np.zeros((n, 9)), np.zeros((n, 4), np.int64),
            np.zeros((2 * n + 2, 6), np.int64), np.zeros((2 * n + 2, 6), np.int64),
            np.zeros((2 * n + 2, 5), np.int64), np.zeros((2 * n + 2, 5), np.int64),
-           np.zeros((2, len(STATUSES)), np.int64), np.zeros((5, max(8, kernel.L_SIZE)), np.int64))
+           np.zeros((2, len(STATUSES)), np.int64), np.zeros((5, max(6, kernel.L_SIZE)), np.int64))
     cells, mode = timing.regulator.cells, timing.regulator.mode
     receivers = (regulator_state(timing.control_ticks, 1, cells, mode),  # the slave's, then the master's
                  regulator_state(timing.feedback_ticks, 2, cells, mode))
+    session_states = (session_state(), session_state())
     rngs = [np.random.default_rng(seeds[d]) for d in DIRECTIONS]
     lf_m2s, lf_s2m = kernel.run(n, T, T_ns, reference, link_params(links[DIRECTIONS[0]]),
-                                link_params(links[DIRECTIONS[1]]), rngs[0], rngs[1], reg, *receivers, ctl, sl,
+                                link_params(links[DIRECTIONS[1]]), rngs[0], rngs[1], reg, *receivers,
+                                *session_states, ctl, sl,
                                 master_state(ctl), slave_state(sl), _CORRUPTION, out)
     ideal = ideal_values(reference, ctl.pid.copy(), ctl.gains.zoh)
     master_f, master_i, slave_f, slave_i, fates_m2s, fates_s2m, arr_slave, arr_master, statuses, tallies = out
@@ -264,21 +267,22 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
               f"fates:{DIRECTIONS[1]}": fates_s2m[:tallies[3, kernel.L_NFATES]],
               "arrivals:slave": arr_slave[:tallies[4, 4]], "arrivals:master": arr_master[:tallies[4, 5]],
               "ideal": ideal}
-    endpoint_stats = _endpoint_stats(tallies, statuses, receivers, sessions, n)
+    endpoint_stats = _endpoint_stats(tallies, statuses, receivers, session_states, sessions, n)
     link_stats = {d: _link_stats(tallies[2 + i], lf, seeds[d], kernel)
                   for i, (d, lf) in enumerate(zip(DIRECTIONS, (lf_m2s, lf_s2m), strict=True))}
     return CompiledRun(config, sessions, dict(seeds), n, endpoint_stats, link_stats, arrays)
 
 
-def _endpoint_stats(tallies, statuses, receivers, sessions, n) -> dict[str, dict[str, Any]]:
+def _endpoint_stats(tallies, statuses, receivers, session_states, sessions, n) -> dict[str, dict[str, Any]]:
     out = {}
     for r, (name, peer) in enumerate((("slave", "master"), ("master", "slave"))):
         reg = receivers[r].scalars[0]
         counts = {STATUSES[i]: int(c) for i, c in enumerate(statuses[r]) if c}
         delivered = {Status.OK.value, Status.DUPLICATE.value}
         regulator = {f: int(reg[f]) for f in STATS_FIELDS}
+        adopted = session_states[r].scalars[0]["adopted"]
         stats = {
-            "session": sessions[name], "peer_session": sessions[peer] if tallies[4, 6 + r] else None,
+            "session": sessions[name], "peer_session": sessions[peer] if adopted else None,
             "sent": n, "received": sum(counts.get(s, 0) for s in delivered),
             "duplicates": counts.get(Status.DUPLICATE.value, 0),
             "rejected": {s: c for s, c in sorted(counts.items()) if s not in delivered},

@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from telemu.common.codec import CRC_BYTES, HEADER_BYTES, MAX_SAMPLES
+from telemu.common.endpoint import ADOPTED, DUP, IMPLAUSIBLE, OK, judge_session, plausible
 from telemu.common.jit import jit
 from telemu.common.regulator import store
 from telemu.master.compiled import master_tick
@@ -61,48 +63,44 @@ from telemu.netem.compiled import (  # noqa: F401  (the link's indices are read 
 )
 from telemu.slave.compiled import slave_tick
 
-# Arrival statuses; the codec's reasons follow from FIRST_REASON (telemu/compiled_driver.py).
-OK, DUP, IMPLAUSIBLE, NOT_FRESH, FIRST_REASON = 0, 1, 2, 3, 4
+SENDER = 0
+"""The sender's session as the receivers' rules see it: in virtual time there is one per side."""
+UNTAGGED_BYTES = HEADER_BYTES + CRC_BYTES
+"""A datagram's size without its samples (no key, no schedule block: docs/protocol.md)."""
 
 # --- a receiver (common/endpoint.py) ---------------------------------------------------------
 
 @jit
-def receive(rx, adopted, history, limits, seq, now, T_ns, fresh_ns, tick):
+def receive(rx, session, history, limits, seq, now, T_ns, fresh_ns, tick):
     """Inbox.receive of a genuine datagram of `seq` into the RegulatorState rx before receiver tick
-    `tick` (virtual time: one sender session, no key; adopted[0] once it has been adopted)."""
-    count = min(seq + 1, 32)
-    for component in range(history.shape[1]):
-        limit = limits[component]
-        lo = history[seq, component]
-        hi = lo
-        for s in range(seq - count + 1, seq + 1):
-            v = history[s, component]
-            lo = min(lo, v)
-            hi = max(hi, v)
-        if not (-limit <= lo and hi <= limit):
-            return IMPLAUSIBLE
-    if not adopted[0]:
-        if abs(now - seq * T_ns) > fresh_ns:
-            return NOT_FRESH
-        adopted[0] = True
-    duplicate = store(rx, history[seq::-1][:count], seq, tick)
+    `tick`, by the Inbox's own rules (common/endpoint.py); virtual time: one sender session, no key,
+    the samples read from the sender's history."""
+    values = history[seq::-1][:min(seq + 1, MAX_SAMPLES)]
+    if not plausible(values, limits):
+        return IMPLAUSIBLE
+    verdict = judge_session(session, SENDER, seq, seq * T_ns, now, fresh_ns, 0, False, rx)
+    if verdict != ADOPTED:
+        return verdict
+    duplicate = store(rx, values, seq, tick)
     return DUP if duplicate else OK
 
 
 # --- the whole run ---------------------------------------------------------------------------
 
 @jit
-def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, rx_slave, rx_master, ctl, sl, master, slave,
-        corruption, out):
+def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, rx_slave, rx_master, session_slave,
+        session_master, ctl, sl, master, slave, corruption, out):
     """Both endpoints and both directions for n_ticks; every record into the arrays of `out`.
 
     `reg` = (fresh_ns, watchdog_c, watchdog_f, max_in_flight); `rx_slave` and `rx_master` the
-    receivers' RegulatorStates (common/regulator.py), left as the run ends them;
+    receivers' RegulatorStates (common/regulator.py) and `session_slave`, `session_master` their
+    SessionStates (common/endpoint.py), left as the run ends them;
     `ctl` = the master's controller (kind, PID, gains, ZOH, L_rt, smo offset, limit);
     `sl` = the slave (nominal ZOH, MTC, actual arm, load, limits); `master` and `slave` their
     states at tick 0 (master/compiled.py, slave/compiled.py).
     """
     fresh_ns, wd_c, wd_f, max_in_flight = reg
+    sessions = (session_slave, session_master)
     (master_f, master_i, slave_f, slave_i, fates_m2s, fates_s2m, arrivals_slave, arrivals_master,
      statuses, tallies) = out
     # netem
@@ -117,8 +115,6 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, rx_slave, 
     copies = (np.zeros((2 * n_ticks + 1, 5), np.int64), np.zeros((2 * n_ticks + 1, 5), np.int64))
     bottlenecks = (np.zeros(max(1, m2s.queue_limit), np.int64), np.zeros(max(1, s2m.queue_limit), np.int64))
     due = np.zeros(2 * n_ticks + 2, np.int64)
-    # receivers: slave (control, width 1), master (feedback, width 2)
-    adopted = (np.zeros(1, np.bool_), np.zeros(1, np.bool_))
     n_arrivals = np.zeros(2, np.int64)
     # histories: what each sender sent, by seq (the master's u; the slave's feedback sample)
     u_history = np.zeros((n_ticks, 1))
@@ -149,7 +145,7 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, rx_slave, 
                     arrivals[a, 1], arrivals[a, 2], arrivals[a, 3], arrivals[a, 4] = logged_seq, -1, reason, 0
                     statuses[r, reason] += 1
                     continue
-                status = receive(rx, adopted[r], history, limits, seq, now, T_ns, fresh_ns, k)
+                status = receive(rx, sessions[r], history, limits, seq, now, T_ns, fresh_ns, k)
                 statuses[r, status] += 1
                 delay = now - seq * T_ns if status <= DUP else 0
                 arrivals[a, 1], arrivals[a, 2], arrivals[a, 3], arrivals[a, 4] = seq, sender_session, status, delay
@@ -159,20 +155,19 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, rx_slave, 
         r = rx_slave.scalars[0]
         slave_i[k, 0], slave_i[k, 1], slave_i[k, 2], slave_i[k, 3] = slave[0][0], played, r.occupancy, r.underruns
         submit(rng_s2m, s2m, lis[1], lfs[1], heaps[1], copies[1], bottlenecks[1], fates_s2m, k,
-               28 + 16 * min(k + 1, 32), now, max_in_flight)
+               UNTAGGED_BYTES + 16 * min(k + 1, MAX_SAMPLES), now, max_in_flight)
         played, u = master_tick(k, T, ctl, master, rx_master, wd_f, reference[k], master_f[k])
         u_history[k, 0] = u
         r = rx_master.scalars[0]
         master_i[k, 0], master_i[k, 1], master_i[k, 2], master_i[k, 3] = master[0][0], played, r.occupancy, r.underruns
         submit(rng_m2s, m2s, lis[0], lfs[0], heaps[0], copies[0], bottlenecks[0], fates_m2s, k,
-               28 + 8 * min(k + 1, 32), now, max_in_flight)
+               UNTAGGED_BYTES + 8 * min(k + 1, MAX_SAMPLES), now, max_in_flight)
 
     # What the cores' stats() would say: the links', and the endpoints' own (the regulators' are in rx).
     for d in range(2):
         tallies[2 + d, :L_SIZE] = lis[d]
     tallies[4, 0], tallies[4, 1], tallies[4, 2], tallies[4, 3] = slave[0][2], slave[0][3], master[0][2], master[0][3]
     tallies[4, 4], tallies[4, 5] = n_arrivals[0], n_arrivals[1]
-    tallies[4, 6], tallies[4, 7] = adopted[0][0], adopted[1][0]
     return lfs[0], lfs[1]
 
 

@@ -28,7 +28,8 @@ from telemu.common import codec
 from telemu.common.codec import Kind
 from telemu.common.compiled_batch import views
 from telemu.common.compiled_codes import A_DELAY, A_SEQ, A_SESSION, A_SIZE, A_STATUS, STATUSES
-from telemu.common.compiled_wire import S_COUNTS, S_PEER, S_RESYNCS, accept, crc32, encode, session_state
+from telemu.common.compiled_wire import accept, crc32, encode
+from telemu.common.endpoint import session_state
 from telemu.common.recording import read_columns
 from telemu.common.regulator import STATS_FIELDS, play, regulator_state
 from telemu.ctl import ask
@@ -36,7 +37,6 @@ from telemu.master.core import MasterCore
 from telemu.slave.core import SlaveCore
 from tests.conftest import preset
 from tests.harness import P1_MARGIN, Session, check_netem_records, unattacked, write_config
-
 
 
 def buffer(data: bytes = b"") -> tuple:
@@ -170,8 +170,9 @@ class receiver_pair:
         assert STATUSES[int(record[A_STATUS])] == ours[2]
         stats, inbox = core.regulator.stats, core.inbox
         assert {f: int(self.rx.scalars[0][f]) for f in STATS_FIELDS} == {f: getattr(stats, f) for f in STATS_FIELDS}
-        assert {s: int(n) for s, n in zip(STATUSES, self.session[S_COUNTS:], strict=True) if n} == dict(inbox.counts)
-        assert (int(self.session[S_PEER]), int(self.session[S_RESYNCS])) == (inbox.peer_session or 0, inbox.resyncs)
+        assert {s: int(n) for s, n in zip(STATUSES, self.session.counts, strict=True) if n} == dict(inbox.counts)
+        session = self.session.scalars[0]
+        assert (int(session["peer"]), int(session["resyncs"])) == (inbox.peer_session or 0, inbox.resyncs)
         return (arrival.seq, arrival.session, str(arrival.status), arrival.delay_ns), ours
 
 
