@@ -8,24 +8,29 @@ datagram waiting, at its kernel stamp; schedules each with
 netem/compiled.py (the link's own Generator, in the link's order) and sends
 what is due, with libc's calls (common/compiled_io.py).
 
+Each direction's state is its Link's own record (netem/link_path.py),
+lent to the loop before the first packet and run with the link's generator,
+by the same `submit` and `release_due` the Link calls: the pair's counts are
+the loop's as it goes, and when the Python loop takes over (`hand_to`) the
+links carry on from where the loop left their records, given the datagrams
+queued in the loop's pool.
+
 Every wake is logged as events (each arrival, then one release time), and
 at each release the fates decided are gathered in the order the NetemPair
 would take them; the shell writes those (`fates_in_order`). With run.loop =
-"checked" it hands the events to the pair as well, which decides each fate
-again, and each must be the loop's, field for field, or the run goes on in
-Python. When the Python loop takes over, the pair carries on from the
-loop's state (`hand_to`: each direction's queue, counters, models and
-generator, as netem/link.py's `LinkState`).
+"checked" the loop runs on records of its own and hands the events to the
+pair as well, whose Python driver decides each fate again, and each must be
+the loop's, field for field, or the run goes on in Python.
 """
 
 from __future__ import annotations
 
 from typing import NamedTuple
 
-import numba
 import numpy as np
 from numba import types
 
+from telemu.common.codec import HEADER_BYTES
 from telemu.common.compiled_batch import (
     ARRIVAL,
     BATCH_END,
@@ -55,42 +60,13 @@ from telemu.common.compiled_io import (
 )
 from telemu.common.directions import DIRECTIONS
 from telemu.common.jit import jit
-from telemu.netem.compiled import (
-    F_LAST_DELAY_S,
-    F_LAST_MS,
-    F_MAX_MS,
-    F_MIN_MS,
-    F_SIZE,
-    F_SUM_MS,
-    L_BAD,
-    L_BN_HEAD,
-    L_BN_LEN,
-    L_CORRUPTED,
-    L_COUNT,
-    L_DELIVERED,
-    L_DROPPED,
-    L_DUPLICATED,
-    L_FREE_NS,
-    L_HAS_LAST,
-    L_LAST_SCHED,
-    L_LOST,
-    L_NCOPIES,
-    L_NEWEST_REL,
-    L_NFATES,
-    L_ORDER,
-    L_RECEIVED,
-    L_REORDERED,
-    L_SIZE,
-    L_TRACE_AT,
-    link_params,
-    not_compiled,
-    release_due,
-    submit,
-)
-from telemu.netem.link import MAX_IN_FLIGHT, OUTCOMES, Fate, LinkState, LinkStats, Outcome
+from telemu.netem.config import LinkConfig
+from telemu.netem.link import Fate, Link, fate_of
+from telemu.netem.link_path import COPY_BIT, FATE_COLUMNS, MAX_IN_FLIGHT, release_due, submit
+from telemu.netem.models import IN_PYTHON
 
 POOL = 4096
-"""Datagrams held per direction. A wake that could need more hands the run to Python, whose
+"""Copies held per direction. A wake that could need more hands the run to Python, whose
 links hold up to MAX_IN_FLIGHT."""
 EVENTS = 4096
 """Events logged per batch; a batch ends early when a wake might not fit."""
@@ -121,8 +97,6 @@ CHECKED_PACE = Pace(10_000_000, 32, 64, 300_000, 10_000)
 SOL_SOCKET, SO_TIMESTAMPNS = 1, 35
 SENDERS = ("master", "slave")
 """An arrival event's sender, by number."""
-_OUTCOME = tuple(Outcome(o) for o in OUTCOMES)
-"""The compiled path's outcome numbers, as the Link's Outcomes."""
 
 _P, _I32 = types.intp, types.int32
 _recvmsg = types.ExternalFunction("recvmsg", _P(_I32, _P, _I32))
@@ -145,7 +119,7 @@ class Buffers:
         self.control = np.zeros(8, np.int64)
         self.address = np.zeros(16, np.uint8)
         self.scratch = np.zeros(8, np.int64)
-        self.fated = np.zeros((2 * FATES, 7), np.int64)
+        self.fated = np.zeros((2 * FATES, 1 + len(FATE_COLUMNS)), np.int64)
         """The fates decided, in the order the pair takes them: at each release, master_to_slave's
         since the last, then slave_to_master's (netem/pair.py); [direction, *the fate's]."""
         self.fated_counts = np.zeros(3, np.int64)
@@ -162,10 +136,10 @@ class Buffers:
 @jit
 def _read(fd, peer, sender, clock, t0, to_clock, buffers, link):
     """Every datagram waiting on fd from `peer` (at most DRAIN_LIMIT), each logged and scheduled;
-    False if the last one logged is left to Python (a sequence id beyond 2^63, an empty
-    datagram, or no free slot for its copies)."""
+    False if the last one logged is left to Python (no free slot for its copies). `link` is
+    (the generator, the LinkRecord, the pool of datagrams by slot, their sizes)."""
     events, arrivals, sizes, counts, msghdr, iovec, control, address, scratch, _, _ = buffers
-    rng, lp, li, lf, heap, copies, bottleneck, fates, pool, pool_sizes, _due = link
+    rng, record, pool, pool_sizes = link
     u8, i64 = arrivals[0], arrivals[2]
     for _ in range(DRAIN_LIMIT):
         e = counts[C_EVENTS]
@@ -190,28 +164,27 @@ def _read(fd, peer, sender, clock, t0, to_clock, buffers, link):
         events[e, 0], events[e, 1], events[e, 2] = ARRIVAL, sender, at
         sizes[e] = n
         counts[C_EVENTS] = e + 1
-        seq = -1 if n < 24 else i64[e, 1]
-        first = li[L_NCOPIES]  # the copies it makes take the next slots of the ring
-        if seq < -1 or n == 0 or pool_sizes[first % len(copies)] >= 0 or pool_sizes[(first + 1) % len(copies)] >= 0:
-            return False  # a u64 sequence id beyond int64, an empty datagram, or no room
-        submit(rng, lp, li, lf, heap, copies, bottleneck, fates, seq, n, at, MAX_IN_FLIGHT)
-        for c in range(first, li[L_NCOPIES]):
-            slot = c % len(copies)
-            pool[slot, :n] = u8[e, :n]
-            pool_sizes[slot] = n
+        if record.scalars[0].free < 2:
+            return False  # no room for its copies
+        short = 1 if n < HEADER_BYTES else 0
+        seq = -1 if short else i64[e, 1]
+        for slot in submit(rng, record, seq, short, n, at, MAX_IN_FLIGHT):
+            if slot >= 0:
+                pool[slot, :n] = u8[e, :n]
+                pool_sizes[slot] = n
     return True
 
 
 @jit
 def _release(fd, peer, link, now, counts):
     """Send every copy of one direction due by `now`, a flipped bit flipped, as Link.release_due."""
-    _rng, _lp, li, lf, heap, copies, _bottleneck, fates, pool, pool_sizes, due = link
-    if len(heap) == 0 or heap[0][0] > now:
+    _rng, record, pool, pool_sizes = link
+    if record.scalars[0].queued == 0 or record.heap[0, 0] > now:
         return
-    m = release_due(li, lf, heap, copies, fates, now, due)
+    m = release_due(record, now)
     for j in range(m):
-        slot = due[j]
-        bit = copies[slot, 4]
+        slot = record.due[j]
+        bit = record.copies[slot, COPY_BIT]
         if bit >= 0:
             pool[slot, bit // 8] ^= np.uint8(1 << (bit % 8))
         if _sendto(fd, pool[slot].ctypes.data, pool_sizes[slot], 0, peer.ctypes.data, 16) < 0:
@@ -254,7 +227,8 @@ def run_until(soft_ns, hard_ns, ahead_ns, idle_ns, pace, io, buffers, m2s, s2m):
         _take_fates(s2m, 1, buffers[9], buffers[10])
         if control_fd >= 0 and readable(control_fd, scratch):
             return SIDE
-        if counts[C_EVENTS] + 2 * DRAIN_LIMIT + 2 >= len(events) or max(m2s[2][L_NFATES], s2m[2][L_NFATES]) >= POOL:
+        if counts[C_EVENTS] + 2 * DRAIN_LIMIT + 2 >= len(events) or max(m2s[1].scalars[0].fates,
+                                                                          s2m[1].scalars[0].fates) >= POOL:
             return BATCH_END
         soft_events, hard_events, hand_over_ns, per_event_ns = pace
         if counts[C_EVENTS] >= hard_events:
@@ -268,7 +242,7 @@ def run_until(soft_ns, hard_ns, ahead_ns, idle_ns, pace, io, buffers, m2s, s2m):
 @jit
 def _take_fates(link, d, fated, fated_counts):
     """Direction d's fates since it was last taken, onto `fated`."""
-    fates, decided = link[7], link[2][L_NFATES]
+    fates, decided = link[1].fates, link[1].scalars[0].fates
     at = fated_counts[2]
     for i in range(fated_counts[d], decided):
         fated[at, 0] = d
@@ -278,56 +252,35 @@ def _take_fates(link, d, fated, fated_counts):
 
 
 @jit
-def heap_rows(heap):
-    """A queue's heap as an array, in its order. Read from the interpreter, a typed list first has
-    numba compile its iterator, a quarter of a second that would stall the releases at the
-    hand-over; this is cached, and loaded by `prepare`."""
-    out = np.empty((len(heap), 3), np.int64)
-    for j in range(len(heap)):
-        out[j, 0], out[j, 1], out[j, 2] = heap[j]
-    return out
-
-
-@jit
 def _next_release(m2s, s2m, t0, otherwise):
     """The earliest release queued (on the clock), or `otherwise`."""
     out = otherwise
     for link in (m2s, s2m):
-        heap = link[4]
-        if len(heap) > 0 and t0 + heap[0][0] < out:
-            out = t0 + heap[0][0]
+        record = link[1]
+        if record.scalars[0].queued > 0 and t0 + record.heap[0, 0] < out:
+            out = t0 + record.heap[0, 0]
     return out
 
 
 class CompiledNetem:
-    """Both directions' arrays and netem's I/O; `run` serves until a time."""
+    """Both directions' records and pools, and netem's I/O; `run` serves until a time."""
 
     def __init__(self, pair, wires, clock: str, t0: int, checked: bool = False):
         self.pace = CHECKED_PACE if checked else PACE
         self.buffers = Buffers()
-        self.configs = tuple(pair.links[d].config for d in DIRECTIONS)
-        self.links = tuple(self._link(pair.links[d].config, pair.links[d].seed) for d in DIRECTIONS)
+        # Checked, the loop runs links of its own beside the pair's; else it runs the pair's.
+        links = [Link(d, pair.links[d].config, pair.links[d].seed) if checked else pair.links[d] for d in DIRECTIONS]
+        self.links = tuple((link.rng, link.lend(POOL, FATES), np.zeros((POOL, MAX_DATAGRAM), np.uint8),
+                            np.full(POOL, -1, np.int64)) for link in links)
+        # (the generator, the record, the datagram each slot holds, its size (-1: free))
         self._io = (wires.master_side.fileno(), sockaddr(wires.master), wires.slave_side.fileno(),
                     sockaddr(wires.slave), wires.control.fileno() if wires.control is not None else -1,
                     CLOCKS[clock], t0)
-
-    @staticmethod
-    def _link(cfg, seed: int) -> tuple:
-        """One direction at its start, as a new Link is."""
-        li = np.zeros(L_SIZE, np.int64)
-        li[L_LAST_SCHED], li[L_NEWEST_REL] = -(1 << 62), -1
-        heap = numba.typed.List.empty_list(types.UniTuple(types.int64, 3))
-        return (np.random.default_rng(seed), link_params(cfg), li, np.zeros(F_SIZE), heap,
-                np.zeros((POOL, 5), np.int64), np.zeros(max(1, cfg.queue_limit), np.int64),
-                np.zeros((FATES, 6), np.int64), np.zeros((POOL, MAX_DATAGRAM), np.uint8),
-                np.full(POOL, -1, np.int64), np.zeros(POOL, np.int64))
-        # (rng, params, ints, floats, heap, copies, bottleneck, fates, pool, pool sizes (-1: free), due)
 
     def prepare(self) -> None:
         """Load the loop from numba's cache (or compile it) with a call that serves nothing."""
         self._arguments = (tuple(self.pace[1:]), self._io, self.buffers.as_tuple(), *self.links)
         self._run = compiled_entry(run_until, (0, 0, 0, 0, *self._arguments))
-        heap_rows(self.links[0][4])  # loaded now, not when a hand-over needs it
 
     def set_epoch(self, t0: int) -> None:
         """The run's epoch, once the go has fixed it (common/readiness.py)."""
@@ -337,11 +290,6 @@ class CompiledNetem:
     def run(self, soft_ns: int, hard_ns: int, ahead_ns: int, idle_ns: int) -> int:
         return self._run(soft_ns, hard_ns, ahead_ns, idle_ns, *self._arguments)
 
-    def fates(self, d: int) -> np.ndarray:
-        """The fates direction d decided since the last `clear`: [n, seq, arrival, scheduled, released, outcome]."""
-        li, fates = self.links[d][2], self.links[d][7]
-        return fates[:li[L_NFATES]]
-
     def _events(self) -> np.ndarray:
         return self.buffers.events[:self.buffers.counts[C_EVENTS]]
 
@@ -349,8 +297,7 @@ class CompiledNetem:
         """The batch's fates up to its last release, in the order the pair takes them: at each
         release, master_to_slave's since the last, then slave_to_master's (netem/pair.py)."""
         rows = self.buffers.fated[:self.buffers.fated_counts[2]].tolist()
-        return [Fate(DIRECTIONS[d], n, seq, arrival, scheduled, released, _OUTCOME[o])
-                for d, n, seq, arrival, scheduled, released, o in rows]
+        return [fate_of(DIRECTIONS[d], *row) for d, *row in rows]
 
     def replay(self, pair, why: int) -> list[Fate]:
         """run.loop = "checked": the batch's events handed to the pair in order (each arrival
@@ -366,46 +313,14 @@ class CompiledNetem:
                 decided.extend(pair.take_fates())
         return decided
 
-    def link_state(self, d: int) -> LinkState:
-        """Direction d as its Link would hold it now; its fates not yet taken are those since
-        the batch's last release."""
-        rng, _, li, lf, heap, copies, bottleneck, _, pool, pool_sizes, _ = self.links[d]
-        queue = []
-        for release, order, i in heap_rows(heap).tolist():
-            n, seq, arrival, outcome, bit = copies[i].tolist()
-            data = bytearray(pool[i, :pool_sizes[i]].tobytes())
-            if bit >= 0:  # the loop flips it on the way out, the Link on the way in
-                data[bit // 8] ^= 1 << (bit % 8)
-            queue.append((release, order, n, seq, arrival, bytes(data), _OUTCOME[outcome]))
-        head, size = int(li[L_BN_HEAD]), len(bottleneck)
-        taken, direction = int(self.buffers.fated_counts[d]), DIRECTIONS[d]
-        return LinkState(
-            self.configs[d], rng.bit_generator.state, int(li[L_COUNT]), int(li[L_ORDER]), int(li[L_LAST_SCHED]),
-            int(li[L_NEWEST_REL]), int(li[L_FREE_NS]),
-            tuple(int(bottleneck[(head + j) % size]) for j in range(li[L_BN_LEN])), tuple(queue),
-            float(lf[F_LAST_DELAY_S]) if li[L_HAS_LAST] else None, int(li[L_BAD]), int(li[L_TRACE_AT]),
-            self.link_stats(d),
-            tuple(Fate(direction, n, seq, a, s, r, _OUTCOME[o]) for n, seq, a, s, r, o in
-                  self.fates(d)[taken:].tolist()))
-
-    def link_stats(self, d: int) -> LinkStats:
-        """Direction d's counts, as its Link's `stats`."""
-        li, lf = self.links[d][2], self.links[d][3]
-        queued = int(li[L_NCOPIES] - li[L_DELIVERED])  # every copy queued, less those released (len(heap))
-        return LinkStats(int(li[L_RECEIVED]), int(li[L_DELIVERED]), int(li[L_LOST]), int(li[L_DUPLICATED]),
-                         int(li[L_CORRUPTED]), int(li[L_DROPPED]), int(li[L_REORDERED]), queued,
-                         float(lf[F_LAST_MS]), float(lf[F_MIN_MS]), float(lf[F_MAX_MS]), float(lf[F_SUM_MS]))
-
-    def share_stats(self, pair) -> None:
-        """The pair's counts made the loop's, for what reads them (telemetry, `telemu ctl stats`)."""
-        for d, direction in enumerate(DIRECTIONS):
-            pair.links[direction].stats = self.link_stats(d)
-
     def hand_to(self, pair, last_arrival: bool = False) -> None:
-        """The pair carries on from here (the Python loop takes over): each direction's state,
-        its fates not yet taken and, with `last_arrival`, the arrival the loop left to it."""
+        """The pair carries on from here (the Python loop takes over): each link from where the
+        loop left its record, with the datagrams queued in the pool and its fates not yet taken;
+        with `last_arrival`, the arrival the loop left to it."""
         for d, direction in enumerate(DIRECTIONS):
-            pair.links[direction].resume(self.link_state(d))
+            _, _, pool, sizes = self.links[d]
+            pair.links[direction].take_over(lambda slot, pool=pool, sizes=sizes: pool[slot, :sizes[slot]].tobytes(),
+                                            int(self.buffers.fated_counts[d]))
         if last_arrival:
             i = len(self._events()) - 1
             _, sender, at = self._events()[i].tolist()
@@ -413,9 +328,20 @@ class CompiledNetem:
 
     def clear(self) -> None:
         for link in self.links:
-            link[2][L_NFATES] = 0
+            link[1].scalars[0]["fates"] = 0
         self.buffers.counts[C_EVENTS] = 0
         self.buffers.fated_counts[:] = 0
+
+
+def not_compiled(direction: str, cfg: LinkConfig) -> str | None:
+    """What of a direction's config has no compiled path ("netem.<direction> has tc semantics", ...),
+    or None: the compiled engines run it as netem/link.py does."""
+    if cfg.semantics != "telemu":
+        return f"netem.{direction} has tc semantics"
+    for what, model in (("delay", cfg.delay), ("loss", cfg.loss)):
+        if model.code == IN_PYTHON:
+            return f"netem.{direction}.{what} is tc-netem's {model.kind!r}, which draws in Python"
+    return None
 
 
 def compiled_netem(pair, wires, clock: str, t0: int, checked: bool = False) -> CompiledNetem | str:

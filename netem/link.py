@@ -1,33 +1,49 @@
-"""One impaired direction of netem, sans-I/O (docs/netem.md).
+"""One impaired direction of netem, sans-I/O (docs/netem.md): the `Link` the Python engines drive.
 
-As in Linux netem, each packet is timestamped on the way in
-(release = arrival + delay) and kept in a queue ordered by release time.
-`allow` lets packets overtake one another; `fifo` holds a packet until
-every earlier one has been released. The caller passes the clock in and
-sends whatever `release_due` returns; nothing here reads a clock. The
-pair of directions and their routing is `netem.pair.NetemPair`.
+The packet's path is written once, compiled, in netem/link_path.py; a
+`Link` owns one direction's `LinkRecord`, calls that path from Python, and
+keeps what only Python holds: each queued copy's datagram, and the fates as
+records. With `semantics = "tc"` the path is tc-netem's (netem/tc_link.py),
+which queues and releases through the same record. The caller passes the
+clock in and sends whatever `release_due` returns; nothing here reads a
+clock. The pair of directions and their routing is `netem.pair.NetemPair`.
 """
 
 from __future__ import annotations
 
-import bisect
 import dataclasses
-import enum
-import heapq
-from collections import deque
-from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
 from telemu.common.codec import peek_seq
 from telemu.netem.config import LinkConfig
-from telemu.netem.models import MAX_DELAY_NS
+from telemu.netem.link_path import (
+    COPY_BIT,
+    MAX_IN_FLIGHT,
+    OUTCOMES,
+    RELEASED,
+    LinkRecord,
+    Outcome,
+    draw_delay_s,
+    draw_lost,
+    enqueue,
+    grown,
+    link_params,
+    link_record,
+    py_round,
+    release_due,
+    release_one,
+    submit,
+)
+from telemu.netem.models import IN_PYTHON
 from telemu.netem.tc_link import TcPath
 
-MAX_IN_FLIGHT = 100_000
-"""Packets held per direction at most (bottleneck and delay queue together); more are dropped."""
+__all__ = ["MAX_IN_FLIGHT", "OUTCOMES", "RELEASED", "Fate", "Link", "LinkStats", "Outcome", "link_stats"]
+
+U64 = 1 << 64
+_OUTCOME = tuple(Outcome)
 
 
 @dataclass
@@ -58,25 +74,13 @@ class LinkStats:
         return {**dataclasses.asdict(self), "mean_delay_ms": self.mean_delay_ms}
 
 
-class Outcome(enum.StrEnum):
-    """What became of one packet in netem (the outcome column of netem.csv)."""
-
-    DELIVERED = "delivered"
-    EXTRA_COPY = "duplicate"
-    """The extra copy of a duplicated packet, delivered."""
-    CORRUPTED = "corrupted"
-    """Delivered with one bit flipped."""
-    LOST = "lost"
-    DROPPED = "dropped"
-    """Dropped at the full bottleneck queue, or beyond MAX_IN_FLIGHT."""
-    UNDELIVERED = "undelivered"
-    """Still queued when netem stopped."""
+STATS_FIELDS = tuple(f.name for f in dataclasses.fields(LinkStats))
 
 
-RELEASED = (Outcome.DELIVERED.value, Outcome.EXTRA_COPY.value, Outcome.CORRUPTED.value)
-"""The outcomes of packets that netem sent on."""
-OUTCOMES = (*RELEASED, Outcome.LOST.value, Outcome.DROPPED.value)
-"""The outcomes a packet's path decides, as the compiled engines number them (netem/compiled.py)."""
+def link_stats(record: LinkRecord) -> LinkStats:
+    """A direction's counts now, from its record."""
+    s = record.scalars[0]
+    return LinkStats(*(s[name].item() for name in STATS_FIELDS))
 
 
 class Fate(NamedTuple):
@@ -95,153 +99,109 @@ class Fate(NamedTuple):
     outcome: str
 
 
-class LinkState(NamedTuple):
-    """Everything a link of telemu semantics remembers (`Link.state`, `Link.resume`): what netem's
-    compiled loop hands over (netem/compiled_loop.py), field for field what the link would hold."""
-
-    config: LinkConfig
-    """The config this state was reached under."""
-    rng: Mapping[str, Any]
-    """The generator's state (`bit_generator.state`)."""
-    packets: int
-    order: int
-    last_scheduled: int
-    newest_released: int
-    bottleneck_free_ns: int
-    bottleneck: tuple[int, ...]
-    queue: tuple[tuple[int, int, int, int, int, bytes, str], ...]
-    """(release, order, index, seq, arrival, datagram, outcome), a heap as `heapq` keeps it."""
-    last_delay_s: float | None
-    loss_state: int
-    delay_state: int
-    """What the models remember (netem/models.py, `remembered`)."""
-    stats: LinkStats
-    fates: tuple[Fate, ...]
-    """Fates decided and not yet taken."""
+def fate_of(direction: str, n: int, seq: int, arrival: int, scheduled: int, released: int, outcome: int,
+            short: int) -> Fate:
+    """The Fate of a record's fate row (netem/link_path.py's FATE_COLUMNS): its sequence id as
+    the header's u64, its outcome named."""
+    return Fate(direction, n, -1 if short else seq % U64, arrival, scheduled, released, _OUTCOME[outcome])
 
 
-def flip_bit(data: bytes, rng: np.random.Generator) -> bytes:
-    """`data` with one uniformly chosen bit flipped (an empty datagram has none, and draws nothing)."""
-    if not data:
-        return data
-    bit = int(rng.integers(len(data) * 8))
-    out = bytearray(data)
-    out[bit // 8] ^= 1 << (bit % 8)
-    return bytes(out)
+def fates_of(direction: str, rows: np.ndarray) -> list[Fate]:
+    return [fate_of(direction, *row) for row in rows.tolist()]
+
+
+def as_int64(seq: int) -> tuple[int, int]:
+    """A header's sequence id (peek_seq: a u64, or -1 for a datagram too short) as the path keeps
+    it: (its int64 bits, short)."""
+    if seq < 0:
+        return -1, 1
+    return (seq - U64 if seq >= 1 << 63 else seq), 0
+
+
+def _python_process(model):
+    """The process of a model that draws in Python (tc-netem's), or None."""
+    return model.start() if model.code == IN_PYTHON else None
 
 
 class Link:
+    """One direction: its config, seed and generator, its record, and the queued datagrams."""
+
     def __init__(self, direction: str, config: LinkConfig, seed: int):
         self.direction = direction
         self.config = config
         self.seed = seed
         self.rng = np.random.default_rng(seed)
-        self._loss = config.loss.start()
-        self._delay = config.delay.start()
-        self._last_delay_s: float | None = None
-        self._queue: list[tuple[int, int, int, int, int, bytes, str]] = []
-        self._count = 0
-        self._order = 0
-        self._last_scheduled = -(1 << 62)
-        self._newest_released = -1
-        self._bottleneck_free_ns = 0
-        self._bottleneck: deque[int] = deque()
-        """When each packet at the bottleneck finishes transmission, ns."""
-        self.stats = LinkStats()
+        self.record = link_record(config)
+        self._scalars = self.record.scalars[0]
+        self._data: list[bytes | None] = [None] * MAX_IN_FLIGHT
+        """The datagram each slot's copy carries."""
         self.fates: list[Fate] = []
         """Every packet's fate, in decision order; the owner drains it."""
-        self._drift_times: tuple = (None, [])
-        """delay_drift's points and their times, for the config they came from."""
+        self._loss = _python_process(config.loss)
+        self._delay = _python_process(config.delay)
+        """tc-netem's models, which draw in Python (netem/tc_models.py); None for telemu's own."""
         self._tc = TcPath(self) if config.semantics == "tc" else None
         """The tc-netem packet path (netem/tc_link.py), when the config asks for its semantics."""
 
+    @property
+    def stats(self) -> LinkStats:
+        return link_stats(self.record)
+
+    @property
+    def queued(self) -> int:
+        return int(self._scalars["queued"])
+
+    @property
+    def last_scheduled(self) -> int:
+        return int(self._scalars["last_scheduled"])
+
+    def count(self, name: str) -> None:
+        """One more of the count `name` (a LinkStats field): for tc's path."""
+        self._scalars[name] += 1
+
     def submit(self, datagram: bytes, now_ns: int) -> None:
         """A packet arrives at netem at now_ns."""
-        n = self._count
-        self._count += 1
-        st = self.stats
-        st.received += 1
-        seq = peek_seq(datagram)
+        seq, short = as_int64(peek_seq(datagram))
         if self._tc is not None:
-            self._tc.submit(self, datagram, now_ns, n, seq)
-            st.queued = len(self._queue)
-            return
-        rng = self.rng
-        cfg = self.config
-        d = self.direction
-        if self._loss.lost(rng):
-            st.lost += 1
-            self.fates.append(Fate(d, n, seq, now_ns, -1, -1, Outcome.LOST))
-            return
-        copies = ((Outcome.DELIVERED, Outcome.EXTRA_COPY) if cfg.duplicate and rng.random() < cfg.duplicate
-                  else (Outcome.DELIVERED,))
-        for outcome in copies:
-            if outcome is Outcome.EXTRA_COPY:
-                st.duplicated += 1
-            data = datagram
-            if cfg.corrupt and rng.random() < cfg.corrupt:
-                data = flip_bit(datagram, rng)
-                outcome = Outcome.CORRUPTED
-                st.corrupted += 1
-            if len(self._queue) >= MAX_IN_FLIGHT:
-                departs = None
-            else:
-                departs = self._through_bottleneck(len(data), now_ns) if cfg.rate_kbps else now_ns
-            if departs is None:
-                st.dropped += 1
-                self.fates.append(Fate(d, n, seq, now_ns, -1, -1, Outcome.DROPPED))
-                continue
-            delay_s = self._next_delay_s(rng)
-            if cfg.delay_drift is None:
-                release = departs + round(delay_s * 1e9)
-            else:
-                if self._drift_times[0] is not cfg.delay_drift:  # a config changed live
-                    self._drift_times = (cfg.delay_drift, [p[0] for p in cfg.delay_drift])
-                offset_ns, spread = drift_at(cfg.delay_drift, self._drift_times[1], now_ns)
-                if spread != 1.0:
-                    floor_s = cfg.delay.floor_ms() / 1000.0
-                    delay_s = floor_s + (delay_s - floor_s) * spread
-                # Clamped as every drawn delay is (netem/models.py): a netem can run it.
-                release = departs + min(round(delay_s * 1e9) + offset_ns, MAX_DELAY_NS)
-            if cfg.reorder == "fifo" and release < self._last_scheduled:
-                release = self._last_scheduled
-            self._last_scheduled = max(self._last_scheduled, release)
-            self._order += 1
-            heapq.heappush(self._queue, (release, self._order, n, seq, now_ns, data, outcome))
-        st.queued = len(self._queue)
+            n = int(self._scalars["count"])
+            self._scalars["count"] += 1
+            self._scalars["received"] += 1
+            self._tc.submit(self, datagram, now_ns, n, seq, short)
+        else:
+            for slot in submit(self.rng, self.record, seq, short, len(datagram), now_ns, MAX_IN_FLIGHT):
+                if slot >= 0:
+                    self._data[slot] = datagram
+        self._take_fates()
 
-    def _next_delay_s(self, rng: np.random.Generator) -> float:
-        d = self._delay.sample(rng)
-        rho = self.config.delay_correlation
-        if rho and self._last_delay_s is not None:
-            d = rho * self._last_delay_s + (1.0 - rho) * d
-        self._last_delay_s = d
-        return d
+    def enqueue(self, release: int, n: int, seq: int, short: int, now_ns: int, data: bytes, outcome: int,
+                bit: int) -> None:
+        """tc's path: queue `data` for release at `release` (with `bit` flipped then, unless -1)."""
+        self._data[enqueue(self.record, release, n, seq, short, now_ns, outcome, bit)] = data
 
-    def _delay_ns(self, rng: np.random.Generator) -> int:
-        """One delay drawn from the model alone, ns (tc's models draw in whole ns)."""
-        draw_ns = getattr(self._delay, "sample_ns", None)
-        return draw_ns(rng) if draw_ns is not None else round(self._delay.sample(rng) * 1e9)
+    def fate(self, n: int, seq: int, short: int, now_ns: int, outcome: Outcome) -> None:
+        """tc's path: a packet not queued."""
+        self.fates.append(Fate(self.direction, n, -1 if short else seq % U64, now_ns, -1, -1, outcome))
 
-    def _through_bottleneck(self, size: int, now_ns: int) -> int | None:
-        """When a packet of `size` bytes leaves the bottleneck, or None if its queue is full."""
-        waiting = self._bottleneck
-        while waiting and waiting[0] <= now_ns:
-            waiting.popleft()
-        if len(waiting) >= self.config.queue_limit:
-            return None
-        start = max(now_ns, self._bottleneck_free_ns)
-        self._bottleneck_free_ns = start + round(size * 8 / (self.config.rate_kbps * 1e3) * 1e9)
-        waiting.append(self._bottleneck_free_ns)
-        return self._bottleneck_free_ns
+    def lost(self) -> bool:
+        """tc's path: the loss model's decision for one copy."""
+        if self._loss is not None:
+            return self._loss.lost(self.rng)
+        return bool(draw_lost(self.rng, self.record.params.loss, self.record.scalars[0]))
+
+    def delay_ns(self) -> int:
+        """tc's path: one delay drawn from the model alone, ns (tc's models draw in whole ns)."""
+        if self._delay is not None:
+            return self._delay.sample_ns(self.rng)
+        return py_round(draw_delay_s(self.rng, self.record.params.delay, self.record.scalars[0]) * 1e9)
 
     def next_release_ns(self) -> int | None:
-        if not self._queue:
+        if not self._scalars["queued"]:
             return None
+        head = int(self.record.heap[0, 0])
         slots = self._tc.slots if self._tc is not None else None
         if slots is not None and slots.next_ns is not None:
-            return max(self._queue[0][0], slots.next_ns)
-        return self._queue[0][0]
+            return max(head, slots.next_ns)
+        return head
 
     def min_delay_ns(self) -> int:
         """No packet submitted now is released sooner after its arrival than this: the delay
@@ -252,77 +212,75 @@ class Link:
 
     def release_due(self, now_ns: int) -> list[bytes]:
         """Every packet due by now_ns, in release order."""
-        queue = self._queue
-        out = []
-        st = self.stats
-        slots = self._tc.slots if self._tc is not None else None
-        while queue and queue[0][0] <= now_ns:
-            release = queue[0][0]
-            if slots is not None:  # tc's slots: a due packet waits for an open one
-                release = slots.gate(release, self.rng)
-                if release > now_ns:
-                    break
-            _, _, n, seq, arrival, datagram, outcome = heapq.heappop(queue)
-            if slots is not None:
-                slots.sent(len(datagram), now_ns, self.rng)
-            out.append(datagram)
-            if n < self._newest_released:
-                st.reordered += 1
-            else:
-                self._newest_released = n
-            delay_ms = (now_ns - arrival) / 1e6
-            st.delivered += 1
-            st.last_delay_ms = delay_ms
-            st.sum_delay_ms += delay_ms
-            if st.delivered == 1 or delay_ms < st.min_delay_ms:
-                st.min_delay_ms = delay_ms
-            if delay_ms > st.max_delay_ms:
-                st.max_delay_ms = delay_ms
-            self.fates.append(Fate(self.direction, n, seq, arrival, release, now_ns, outcome))
-        st.queued = len(queue)
+        if self._tc is not None and self._tc.slots is not None:
+            return self._release_slotted(now_ns, self._tc.slots)
+        out = [self._send(int(slot)) for slot in self.record.due[:release_due(self.record, now_ns)]]
+        self._take_fates()
         return out
+
+    def _release_slotted(self, now_ns: int, slots) -> list[bytes]:
+        """tc's slots: a due packet waits for an open one."""
+        out = []
+        heap = self.record.heap
+        while self._scalars["queued"] and heap[0, 0] <= now_ns:
+            release = slots.gate(int(heap[0, 0]), self.rng)
+            if release > now_ns:
+                break
+            data = self._send(int(release_one(self.record, now_ns, release)))
+            slots.sent(len(data), now_ns, self.rng)
+            out.append(data)
+        self._take_fates()
+        return out
+
+    def _send(self, slot: int) -> bytes:
+        data = self._data[slot]
+        self._data[slot] = None
+        assert data is not None
+        bit = int(self.record.copies[slot, COPY_BIT])
+        if bit >= 0:
+            flipped = bytearray(data)
+            flipped[bit // 8] ^= 1 << (bit % 8)
+            data = bytes(flipped)
+        return data
+
+    def _take_fates(self, since: int = 0) -> None:
+        s = self._scalars
+        if s["fates"] > since:
+            self.fates.extend(fates_of(self.direction, self.record.fates[since:s["fates"]]))
+        s["fates"] = 0
 
     def abandon_queued(self) -> None:
         """Record every packet still queued as undelivered, and forget it (netem is stopping)."""
-        for release, _, n, seq, arrival, _, _ in sorted(self._queue):
-            self.fates.append(Fate(self.direction, n, seq, arrival, release, -1, Outcome.UNDELIVERED))
-        self._queue.clear()
-        self.stats.queued = 0
+        record, s = self.record, self._scalars
+        queued = record.heap[:s["queued"]]
+        for release, _, slot in sorted(map(tuple, queued.tolist())):
+            n, seq, arrival, _, _, short = record.copies[slot].tolist()
+            self.fates.append(Fate(self.direction, n, -1 if short else seq % U64, arrival, release, -1,
+                                   Outcome.UNDELIVERED))
+            record.free[s["free"]] = slot
+            s["free"] += 1
+            self._data[slot] = None
+        s["queued"] = 0
 
-    def state(self) -> LinkState:
-        """A copy of what this link remembers (telemu semantics: tc's path keeps more)."""
-        if self._tc is not None:
-            raise ValueError("a link of tc semantics keeps state LinkState does not hold")
-        return LinkState(self.config, self.rng.bit_generator.state, self._count, self._order, self._last_scheduled,
-                         self._newest_released, self._bottleneck_free_ns, tuple(self._bottleneck),
-                         tuple(self._queue), self._last_delay_s, self._loss.remembered(), self._delay.remembered(),
-                         dataclasses.replace(self.stats), tuple(self.fates))
+    def lend(self, capacity: int, fate_capacity: int) -> LinkRecord:
+        """This link's record, remade to hold `capacity` copies and `fate_capacity` fates, for
+        netem's compiled loop, before the first packet (netem/compiled_loop.py): the loop runs
+        it with this link's generator, and the link's counts are the loop's as it goes."""
+        self.record = link_record(self.config, capacity, fate_capacity)
+        self._scalars = self.record.scalars[0]
+        return self.record
 
-    def resume(self, state: LinkState) -> None:
-        """Carry on from `state`, reached by another engine of this link (netem's compiled loop).
-
-        If this link's config has changed since (a live control request), the change applies
-        as `reconfigure` applies it: a model whose config changed starts afresh.
-        """
-        if state.config.semantics == "tc":
-            raise ValueError("a link of tc semantics keeps state LinkState does not hold")
-        now = self.config
-        self.config, self._tc = state.config, None
-        self.rng.bit_generator.state = state.rng
-        self._count, self._order, self._last_scheduled = state.packets, state.order, state.last_scheduled
-        self._newest_released, self._bottleneck_free_ns = state.newest_released, state.bottleneck_free_ns
-        self._bottleneck = deque(state.bottleneck)
-        self._queue = list(state.queue)
-        heapq.heapify(self._queue)  # already a heap: this only makes sure
-        self._last_delay_s = state.last_delay_s
-        self._loss = state.config.loss.start()
-        self._loss.restore(state.loss_state)
-        self._delay = state.config.delay.start()
-        self._delay.restore(state.delay_state)
-        self.stats = dataclasses.replace(state.stats)
-        self.fates = list(state.fates)
-        if now != state.config:
-            self.reconfigure(now)
+    def take_over(self, datagram_of, taken: int) -> None:
+        """Carry on from where netem's compiled loop left the lent record: each queued slot's
+        datagram is `datagram_of(slot)`; the record's fates from `taken` on are this link's not
+        yet taken. The record grows back to MAX_IN_FLIGHT copies."""
+        queued = self.record.heap[:self._scalars["queued"], 2].tolist()
+        for slot in queued:
+            self._data[slot] = datagram_of(slot)
+        if len(self.record.copies) < MAX_IN_FLIGHT:
+            self.record = grown(self.record, MAX_IN_FLIGHT)
+            self._scalars = self.record.scalars[0]
+        self._take_fates(taken)
 
     def reconfigure(self, config: LinkConfig) -> None:
         """Apply a new, already validated config to packets arriving from now on.
@@ -331,28 +289,18 @@ class Link:
         its seed carry on. A model whose config did not change keeps its
         state (a trace's position, Gilbert-Elliott's state).
         """
+        s = self._scalars
         if config.loss != self.config.loss:
-            self._loss = config.loss.start()
+            s["bad"] = False
+            self._loss = _python_process(config.loss)
         if config.delay != self.config.delay:
-            self._delay = config.delay.start()
-            self._last_delay_s = None
+            s["trace_at"], s["has_last"] = 0, False
+            self._delay = _python_process(config.delay)
         changed = config != self.config
         self.config = config
+        self.record = self.record._replace(params=link_params(config))
         if config.semantics != "tc":
             self._tc = None
         elif changed or self._tc is None:  # its probabilities, sources, rate and slots, anew
             self._tc = TcPath(self)
 
-
-def drift_at(points: tuple[tuple[float, ...], ...], times: list[float], now_ns: int) -> tuple[int, float]:
-    """delay_drift at now_ns (ns since the epoch): (the offset, ns; the spread), each linear
-    between the points (at `times`) and held outside them."""
-    t = now_ns / 1e9
-    i = bisect.bisect_right(times, t)
-    if i == 0 or i == len(points):
-        p = points[0] if i == 0 else points[-1]
-        return round(p[1] * 1e6), p[2] if len(p) == 3 else 1.0
-    a, b = points[i - 1], points[i]
-    w = (t - a[0]) / (b[0] - a[0])
-    spread_a, spread_b = (a[2] if len(a) == 3 else 1.0), (b[2] if len(b) == 3 else 1.0)
-    return round((a[1] + (b[1] - a[1]) * w) * 1e6), spread_a + (spread_b - spread_a) * w

@@ -194,8 +194,6 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
             started_wall, started_cpu = time.monotonic(), time.process_time()
         if now >= next_telemetry:
             next_telemetry = now + TELEMETRY_PERIOD_NS
-            if loop.compiled and not checked:
-                fast.share_stats(pair)
             fates.maybe_flush((now - t0) / 1e9)
             shutdown.check_parent()
             telemetry.send({"p": "netem", "t": (now - t0) / 1e9,
@@ -244,8 +242,6 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
                                           "or a full ring)")
                 elif why == SIDE:
                     configs = [link.config for link in pair.links.values()]
-                    if not checked:
-                        fast.share_stats(pair)  # what `telemu ctl stats` reads
                     if wires.control is not None:  # SIDE: the control socket is readable
                         serve_control(wires.control)
                     plan()

@@ -21,15 +21,15 @@ a slot opens a drawn time after the last one closed, lets out up to its
 packets and bytes, and closes; a slot that opened before the head packet
 was due is drawn again from that packet's time.
 
-`Link.submit` hands each packet here; what this records (fates, stats, the
-release queue) is the Link's own.
+`Link.submit` hands each packet here; what this records (fates, counts, the
+release queue) is the Link's own record (netem/link_path.py).
 """
 
 from __future__ import annotations
 
-import heapq
 from typing import TYPE_CHECKING
 
+from telemu.netem.link_path import CORRUPTED, DELIVERED, EXTRA_COPY, Outcome, corrupt_bit
 from telemu.netem.models import MAX_DELAY_NS
 from telemu.netem.tc_models import TcDelay
 from telemu.netem.tc_random import CRandom, draw_u32, happens, percent_u32, tabledist
@@ -58,44 +58,40 @@ class TcPath:
         self.rate_bytes_per_s = max(1, int(cfg.rate_kbps * 1000) // 8) if cfg.rate_kbps else 0
         self.slots = Slots(cfg.slot) if cfg.slot is not None else None
 
-    def submit(self, link: Link, datagram: bytes, now_ns: int, n: int, seq: int) -> None:
-        from telemu.netem.link import Fate, Outcome
-
+    def submit(self, link: Link, datagram: bytes, now_ns: int, n: int, seq: int, short: int) -> None:
         rng = link.rng
         if self.slots is not None and self.slots.next_ns is None:
             self.slots.open_after(now_ns, rng)  # the first slot, from the first packet (the kernel: from its setup)
         count = 2 if self.duplicate and happens(self.duplicate, self.dup_source, rng) else 1
-        if link._loss.lost(rng):
+        if link.lost():
             count -= 1
         if count == 0:
-            link.stats.lost += 1
-            link.fates.append(Fate(link.direction, n, seq, now_ns, -1, -1, Outcome.LOST))
+            link.count("lost")
+            link.fate(n, seq, short, now_ns, Outcome.LOST)
             return
         # The clone passes netem on its own, duplication off (sch_netem.c).
-        if count == 2 and not link._loss.lost(rng):
-            link.stats.duplicated += 1
-            self._enqueue(link, datagram, now_ns, n, seq, Outcome.EXTRA_COPY)
-        self._enqueue(link, datagram, now_ns, n, seq, Outcome.DELIVERED)
+        if count == 2 and not link.lost():
+            link.count("duplicated")
+            self._enqueue(link, datagram, now_ns, n, seq, short, EXTRA_COPY)
+        self._enqueue(link, datagram, now_ns, n, seq, short, DELIVERED)
 
-    def _enqueue(self, link: Link, data: bytes, now_ns: int, n: int, seq: int, outcome) -> None:
-        from telemu.netem.link import Fate, Outcome, flip_bit
-
-        rng, cfg, st = link.rng, link.config, link.stats
+    def _enqueue(self, link: Link, data: bytes, now_ns: int, n: int, seq: int, short: int, outcome: int) -> None:
+        rng, cfg = link.rng, link.config
+        bit = -1
         if self.corrupt and happens(self.corrupt, self.corrupt_source, rng):
-            data = flip_bit(data, rng)
-            outcome = Outcome.CORRUPTED
-            st.corrupted += 1
-        queue = link._queue
-        if len(queue) >= cfg.queue_limit:
-            st.dropped += 1
-            link.fates.append(Fate(link.direction, n, seq, now_ns, -1, -1, Outcome.DROPPED))
+            bit = int(corrupt_bit(rng, len(data)))
+            outcome = CORRUPTED
+            link.count("corrupted")
+        if link.queued >= cfg.queue_limit:
+            link.count("dropped")
+            link.fate(n, seq, short, now_ns, Outcome.DROPPED)
             return
         if self.gap == 0 or self.counter < self.gap - 1 or self.reorder < self.reorder_source.next(rng):
-            delay = link._delay_ns(rng)
+            delay = link.delay_ns()
             start = now_ns
             if self.rate_bytes_per_s:
-                if queue:  # the last packet queued is the reference: wait behind it
-                    last = link._last_scheduled
+                if link.queued:  # the last packet queued is the reference: wait behind it
+                    last = link.last_scheduled
                     delay = max(0, delay - (last - start))
                     start = last
                 delay += self._transmission_ns(len(data))
@@ -104,9 +100,7 @@ class TcPath:
         else:  # sent at once, ahead of everything queued
             release = now_ns
             self.counter = 0
-        link._last_scheduled = max(link._last_scheduled, release)
-        link._order += 1
-        heapq.heappush(queue, (release, link._order, n, seq, now_ns, data, outcome))
+        link.enqueue(release, n, seq, short, now_ns, data, outcome, bit)
 
     def _transmission_ns(self, size: int) -> int:
         """sch_netem.c's packet_time_ns, for a datagram of `size` bytes."""

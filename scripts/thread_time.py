@@ -32,8 +32,7 @@ WRAPPED = {
     "telemu.common.ticker": [("Lateness", "add", "lateness"), ("Lateness", "add_many", "lateness")],
     "telemu.common.process": [("Telemetry", "send", "telemetry send")],
     "telemu.netem.compiled_loop": [("CompiledNetem", "run", "compiled loop"),
-                                   ("CompiledNetem", "fates_in_order", "fates"),
-                                   ("CompiledNetem", "share_stats", "stats")],
+                                   ("CompiledNetem", "fates_in_order", "fates")],
     "telemu.netem.pair": [("NetemPair", "submit", "pair submit"), ("NetemPair", "release_due", "pair release_due")],
 }
 

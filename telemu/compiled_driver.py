@@ -29,6 +29,8 @@ from telemu.config import Config
 from telemu.master.core import MasterRow
 from telemu.master.ideal import ideal_values
 from telemu.netem.link import MAX_IN_FLIGHT, OUTCOMES, Fate
+from telemu.netem.link import link_stats as stats_of
+from telemu.netem.link_path import link_record
 from telemu.slave.core import SlaveRow
 from telemu.summary import summarize
 from telemu.virtual_driver import MemorySink, RecordsByName, sessions_for
@@ -37,7 +39,7 @@ from telemu.virtual_driver import MemorySink, RecordsByName, sessions_for
 def supports(config: Config) -> str | None:
     """None if the kernel runs `config` exactly as the cores would; else the reason it cannot."""
     from telemu.master.compiled import CONFIGURATIONS
-    from telemu.netem.compiled import not_compiled
+    from telemu.netem.compiled_loop import not_compiled
 
     if config.master.configuration not in CONFIGURATIONS:
         return f"master.configuration = {config.master.configuration!r} runs only on the cores"
@@ -224,7 +226,6 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
     from telemu import compiled_kernel as kernel
     from telemu.master.compiled import controller_params
     from telemu.master.compiled import new_state as master_state
-    from telemu.netem.compiled import link_params
     from telemu.slave.compiled import new_state as slave_state
     from telemu.slave.compiled import slave_params
 
@@ -248,28 +249,26 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
     reg = (inbound.fresh_ns, watchdog_ticks(config.slave.watchdog_ms, timing.tick_ms),
            watchdog_ticks(config.master.degraded_ms, timing.tick_ms), MAX_IN_FLIGHT)
     out = (np.zeros((n, 6)), np.zeros((n, 4), np.int64), np.zeros((n, 9)), np.zeros((n, 4), np.int64),
-           np.zeros((2 * n + 2, 6), np.int64), np.zeros((2 * n + 2, 6), np.int64),
            np.zeros((2 * n + 2, 5), np.int64), np.zeros((2 * n + 2, 5), np.int64),
-           np.zeros((2, len(STATUSES)), np.int64), np.zeros((5, max(6, kernel.L_SIZE)), np.int64))
+           np.zeros((2, len(STATUSES)), np.int64), np.zeros(6, np.int64))
+    # Each direction queues at most the copies of every packet, and keeps every fate of the run.
+    paths = [link_record(links[d], min(2 * n + 2, MAX_IN_FLIGHT), 2 * n + 2) for d in DIRECTIONS]
     cells, mode = timing.regulator.cells, timing.regulator.mode
     receivers = (regulator_state(timing.control_ticks, 1, cells, mode),  # the slave's, then the master's
                  regulator_state(timing.feedback_ticks, 2, cells, mode))
     session_states = (session_state(), session_state())
     rngs = [np.random.default_rng(seeds[d]) for d in DIRECTIONS]
-    lf_m2s, lf_s2m = kernel.run(n, T, T_ns, reference, link_params(links[DIRECTIONS[0]]),
-                                link_params(links[DIRECTIONS[1]]), rngs[0], rngs[1], reg, *receivers,
-                                *session_states, ctl, sl,
-                                master_state(ctl), slave_state(sl), _CORRUPTION, out)
+    kernel.run(n, T, T_ns, reference, paths[0], paths[1], rngs[0], rngs[1], reg, *receivers, *session_states, ctl,
+               sl, master_state(ctl), slave_state(sl), _CORRUPTION, out)
     ideal = ideal_values(reference, ctl.pid.copy(), ctl.gains.zoh)
-    master_f, master_i, slave_f, slave_i, fates_m2s, fates_s2m, arr_slave, arr_master, statuses, tallies = out
-    arrays = {"master_f": master_f, "master_i": master_i, "slave_f": slave_f, "slave_i": slave_i,
-              f"fates:{DIRECTIONS[0]}": fates_m2s[:tallies[2, kernel.L_NFATES]],
-              f"fates:{DIRECTIONS[1]}": fates_s2m[:tallies[3, kernel.L_NFATES]],
-              "arrivals:slave": arr_slave[:tallies[4, 4]], "arrivals:master": arr_master[:tallies[4, 5]],
+    master_f, master_i, slave_f, slave_i, arr_slave, arr_master, statuses, tallies = out
+    fates = {f"fates:{d}": path.fates[:path.scalars[0]["fates"], :6]  # short is 0: every datagram has a seq
+             for d, path in zip(DIRECTIONS, paths, strict=True)}
+    arrays = {"master_f": master_f, "master_i": master_i, "slave_f": slave_f, "slave_i": slave_i, **fates,
+              "arrivals:slave": arr_slave[:tallies[4]], "arrivals:master": arr_master[:tallies[5]],
               "ideal": ideal}
     endpoint_stats = _endpoint_stats(tallies, statuses, receivers, session_states, sessions, n)
-    link_stats = {d: _link_stats(tallies[2 + i], lf, seeds[d], kernel)
-                  for i, (d, lf) in enumerate(zip(DIRECTIONS, (lf_m2s, lf_s2m), strict=True))}
+    link_stats = {d: {"seed": seeds[d], **stats_of(path).as_dict()} for d, path in zip(DIRECTIONS, paths, strict=True)}
     return CompiledRun(config, sessions, dict(seeds), n, endpoint_stats, link_stats, arrays)
 
 
@@ -286,22 +285,11 @@ def _endpoint_stats(tallies, statuses, receivers, session_states, sessions, n) -
             "sent": n, "received": sum(counts.get(s, 0) for s in delivered),
             "duplicates": counts.get(Status.DUPLICATE.value, 0),
             "rejected": {s: c for s, c in sorted(counts.items()) if s not in delivered},
-            "resyncs": 0, "state_changes": int(tallies[4, 0 if name == "slave" else 2]), "regulator": regulator,
+            "resyncs": 0, "state_changes": int(tallies[0 if name == "slave" else 2]), "regulator": regulator,
         }
         if name == "master":
-            stats["nonfinite_u"] = int(tallies[4, 3])
+            stats["nonfinite_u"] = int(tallies[3])
         else:
-            stats["invalid_ticks"] = int(tallies[4, 1])
+            stats["invalid_ticks"] = int(tallies[1])
         out[name] = stats
     return out
-
-
-def _link_stats(li, lf, seed, kernel) -> dict[str, Any]:
-    delivered = int(li[kernel.L_DELIVERED])
-    return {"seed": seed, "received": int(li[kernel.L_RECEIVED]), "delivered": delivered,
-            "lost": int(li[kernel.L_LOST]), "duplicated": int(li[kernel.L_DUPLICATED]),
-            "corrupted": int(li[kernel.L_CORRUPTED]), "dropped": int(li[kernel.L_DROPPED]),
-            "reordered": int(li[kernel.L_REORDERED]), "queued": int(li[kernel.L_NCOPIES]) - delivered,
-            "last_delay_ms": float(lf[kernel.F_LAST_MS]), "min_delay_ms": float(lf[kernel.F_MIN_MS]),
-            "max_delay_ms": float(lf[kernel.F_MAX_MS]), "sum_delay_ms": float(lf[kernel.F_SUM_MS]),
-            "mean_delay_ms": float(lf[kernel.F_SUM_MS]) / delivered if delivered else 0.0}

@@ -26,41 +26,7 @@ from telemu.common.endpoint import ADOPTED, DUP, IMPLAUSIBLE, OK, judge_session,
 from telemu.common.jit import jit
 from telemu.common.regulator import store
 from telemu.master.compiled import master_tick
-from telemu.netem.compiled import (  # noqa: F401  (the link's indices are read through this module)
-    CORRUPTED,
-    DELIVERED,
-    DROPPED,
-    EXTRA_COPY,
-    F_LAST_DELAY_S,
-    F_LAST_MS,
-    F_MAX_MS,
-    F_MIN_MS,
-    F_SIZE,
-    F_SUM_MS,
-    L_BAD,
-    L_BN_HEAD,
-    L_BN_LEN,
-    L_CORRUPTED,
-    L_COUNT,
-    L_DELIVERED,
-    L_DROPPED,
-    L_DUPLICATED,
-    L_FREE_NS,
-    L_HAS_LAST,
-    L_LAST_SCHED,
-    L_LOST,
-    L_NCOPIES,
-    L_NEWEST_REL,
-    L_NFATES,
-    L_ORDER,
-    L_RECEIVED,
-    L_REORDERED,
-    L_SIZE,
-    L_TRACE_AT,
-    LOST,
-    release_due,
-    submit,
-)
+from telemu.netem.link_path import COPY_BIT, COPY_SEQ, release_due, submit
 from telemu.slave.compiled import slave_tick
 
 SENDER = 0
@@ -92,7 +58,8 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, rx_slave, 
         session_master, ctl, sl, master, slave, corruption, out):
     """Both endpoints and both directions for n_ticks; every record into the arrays of `out`.
 
-    `reg` = (fresh_ns, watchdog_c, watchdog_f, max_in_flight); `rx_slave` and `rx_master` the
+    `m2s` and `s2m` are the directions' LinkRecords (netem/link_path.py), whose fates hold the
+    run's; `reg` = (fresh_ns, watchdog_c, watchdog_f, max_in_flight); `rx_slave` and `rx_master` the
     receivers' RegulatorStates (common/regulator.py) and `session_slave`, `session_master` their
     SessionStates (common/endpoint.py), left as the run ends them;
     `ctl` = the master's controller (kind, PID, gains, ZOH, L_rt, smo offset, limit);
@@ -101,20 +68,8 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, rx_slave, 
     """
     fresh_ns, wd_c, wd_f, max_in_flight = reg
     sessions = (session_slave, session_master)
-    (master_f, master_i, slave_f, slave_i, fates_m2s, fates_s2m, arrivals_slave, arrivals_master,
-     statuses, tallies) = out
-    # netem
-    heaps = ([(np.int64(0), np.int64(0), np.int64(0))], [(np.int64(0), np.int64(0), np.int64(0))])
-    heaps[0].pop()
-    heaps[1].pop()
-    lis = (np.zeros(L_SIZE, np.int64), np.zeros(L_SIZE, np.int64))
-    lfs = (np.zeros(F_SIZE), np.zeros(F_SIZE))
-    for li in lis:
-        li[L_LAST_SCHED] = -(1 << 62)
-        li[L_NEWEST_REL] = -1
-    copies = (np.zeros((2 * n_ticks + 1, 5), np.int64), np.zeros((2 * n_ticks + 1, 5), np.int64))
-    bottlenecks = (np.zeros(max(1, m2s.queue_limit), np.int64), np.zeros(max(1, s2m.queue_limit), np.int64))
-    due = np.zeros(2 * n_ticks + 2, np.int64)
+    master_f, master_i, slave_f, slave_i, arrivals_slave, arrivals_master, statuses, tallies = out
+    links = (m2s, s2m)
     n_arrivals = np.zeros(2, np.int64)
     # histories: what each sender sent, by seq (the master's u; the slave's feedback sample)
     u_history = np.zeros((n_ticks, 1))
@@ -125,18 +80,17 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, rx_slave, 
         now = k * T_ns
         # netem releases what is due into the receivers: master_to_slave first, as NetemPair does.
         for direction in range(2):
-            li, lf, heap, cp = lis[direction], lfs[direction], heaps[direction], copies[direction]
-            if len(heap) == 0 or heap[0][0] > now:
+            link = links[direction]
+            if link.scalars[0].queued == 0 or link.heap[0, 0] > now:
                 continue
-            fates = fates_m2s if direction == 0 else fates_s2m
-            m = release_due(li, lf, heap, cp, fates, now, due)
+            m = release_due(link, now)
             r = direction  # 0: the slave receives, 1: the master
             rx, arrivals = (rx_slave, arrivals_slave) if r == 0 else (rx_master, arrivals_master)
             history, limits = (u_history, limits_c) if r == 0 else (fb_history, limits_f)
             sender_session = ctl.session if r == 0 else sl.session
             for j in range(m):
-                i = due[j]
-                seq, bit = cp[i, 1], cp[i, 4]
+                slot = link.due[j]
+                seq, bit = link.copies[slot, COPY_SEQ], link.copies[slot, COPY_BIT]
                 a = n_arrivals[r]
                 n_arrivals[r] = a + 1
                 arrivals[a, 0] = k
@@ -154,21 +108,16 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, rx_slave, 
         played = slave_tick(k, T, sl, slave, rx_slave, wd_c, slave_f[k], fb_history[k])
         r = rx_slave.scalars[0]
         slave_i[k, 0], slave_i[k, 1], slave_i[k, 2], slave_i[k, 3] = slave[0][0], played, r.occupancy, r.underruns
-        submit(rng_s2m, s2m, lis[1], lfs[1], heaps[1], copies[1], bottlenecks[1], fates_s2m, k,
-               UNTAGGED_BYTES + 16 * min(k + 1, MAX_SAMPLES), now, max_in_flight)
+        submit(rng_s2m, s2m, k, 0, UNTAGGED_BYTES + 16 * min(k + 1, MAX_SAMPLES), now, max_in_flight)
         played, u = master_tick(k, T, ctl, master, rx_master, wd_f, reference[k], master_f[k])
         u_history[k, 0] = u
         r = rx_master.scalars[0]
         master_i[k, 0], master_i[k, 1], master_i[k, 2], master_i[k, 3] = master[0][0], played, r.occupancy, r.underruns
-        submit(rng_m2s, m2s, lis[0], lfs[0], heaps[0], copies[0], bottlenecks[0], fates_m2s, k,
-               UNTAGGED_BYTES + 8 * min(k + 1, MAX_SAMPLES), now, max_in_flight)
+        submit(rng_m2s, m2s, k, 0, UNTAGGED_BYTES + 8 * min(k + 1, MAX_SAMPLES), now, max_in_flight)
 
-    # What the cores' stats() would say: the links', and the endpoints' own (the regulators' are in rx).
-    for d in range(2):
-        tallies[2 + d, :L_SIZE] = lis[d]
-    tallies[4, 0], tallies[4, 1], tallies[4, 2], tallies[4, 3] = slave[0][2], slave[0][3], master[0][2], master[0][3]
-    tallies[4, 4], tallies[4, 5] = n_arrivals[0], n_arrivals[1]
-    return lfs[0], lfs[1]
+    # What the cores' stats() would say of the endpoints (the regulators' are in rx, the links' in theirs).
+    tallies[0], tallies[1], tallies[2], tallies[3] = slave[0][2], slave[0][3], master[0][2], master[0][3]
+    tallies[4], tallies[5] = n_arrivals[0], n_arrivals[1]
 
 
 @jit
