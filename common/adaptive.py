@@ -113,11 +113,15 @@ class Playhead:
     """The sample due at each tick, for a delay that changes at announced ticks: the cores'
     object over a PlayheadState, stepped by `playhead_due`."""
 
-    __slots__ = ("_head", "state")
+    __slots__ = ("state",)
 
     def __init__(self, delay: int, state: PlayheadState | None = None):
         self.state = state if state is not None else playhead_state(delay)
-        self._head = self.state.head[0]
+
+    @property
+    def _head(self) -> np.void:
+        """The record itself, each time: a view kept aside would come apart from it under copy.deepcopy."""
+        return self.state.head[0]
 
     @classmethod
     def over(cls, state: PlayheadState) -> Playhead:

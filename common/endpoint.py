@@ -249,12 +249,16 @@ class Inbox:
         self._takeover_ns = inbound.takeover_ns
         self._window_size = inbound.cells
         self.session = session_state()
-        self._session = self.session.scalars[0]
         self._window: ReplayWindow | None = None
         self.counts: Counter[str] = Counter()
         """Datagrams by status (and by codec rejection reason)."""
         self.schedule: ScheduleHandler | None = None
         """Adaptive mode: every datagram must carry a schedule block, and this takes it."""
+
+    @property
+    def _session(self) -> np.void:
+        """The record itself, each time: a view kept aside would come apart from it under copy.deepcopy."""
+        return self.session.scalars[0]
 
     def receive(self, data: bytes, tick: int, now_ns: int) -> Arrival:
         """Handle one datagram arriving before receiver tick `tick`; never raises."""

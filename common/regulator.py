@@ -345,10 +345,14 @@ class DelayRegulator:
                  window_ticks: int = 0):
         self.state = regulator_state(delay_ticks, width, cells, mode, window_ticks)
         self.cells, self.mode, self.width = cells, mode, width
-        self._scalars = self.state.scalars[0]
         adaptive = mode == "adaptive"
         self.playhead = Playhead.over(self.state.playhead) if adaptive else None
         self.window = AvailabilityWindow.over(self.state.window) if adaptive and window_ticks else None
+
+    @property
+    def _scalars(self) -> np.void:
+        """The record itself, each time: a view kept aside would come apart from it under copy.deepcopy."""
+        return self.state.scalars[0]
 
     @property
     def delay_ticks(self) -> int:

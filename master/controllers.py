@@ -189,10 +189,14 @@ class Controller:
         self.scheme = SCHEMES[setup.master.configuration]
         self.gains = control_gains(setup)
         self.record = control_record(setup)
-        self._s = self.record[0]
         self.rings = rings(setup.round_trip_ticks)
         self._delayed = delayed if self.scheme.predicts else None
         self._k = 0
+
+    @property
+    def _s(self) -> np.void:
+        """The record itself, each time: a view kept aside would come apart from it under copy.deepcopy."""
+        return self.record[0]
 
     @property
     def theta_hat(self) -> float:

@@ -58,11 +58,15 @@ def pid_update(pid, e):
 class PID:
     """The PID as the cores hold it: a PID_STATE record, stepped by `pid_update`."""
 
-    __slots__ = ("_pid", "record")
+    __slots__ = ("record",)
 
     def __init__(self, kp: float, ki: float, kd: float, T: float, limit: float):
         self.record = pid_record(kp, ki, kd, T, limit)
-        self._pid = self.record[0]
+
+    @property
+    def _pid(self) -> np.void:
+        """The record itself, each time: a view kept aside would come apart from it under copy.deepcopy."""
+        return self.record[0]
 
     def reset(self) -> None:
         for name in ("integral", "last_e", "has_last", "p", "i", "d"):

@@ -132,7 +132,6 @@ class Link:
         self.seed = seed
         self.rng = np.random.default_rng(seed)
         self.record = link_record(config)
-        self._scalars = self.record.scalars[0]
         self._data: list[bytes | None] = [None] * MAX_IN_FLIGHT
         """The datagram each slot's copy carries."""
         self.fates: list[Fate] = []
@@ -142,6 +141,11 @@ class Link:
         """tc-netem's models, which draw in Python (netem/tc_models.py); None for telemu's own."""
         self._tc = TcPath(self) if config.semantics == "tc" else None
         """The tc-netem packet path (netem/tc_link.py), when the config asks for its semantics."""
+
+    @property
+    def _scalars(self) -> np.void:
+        """The record itself, each time: a view kept aside would come apart from it under copy.deepcopy."""
+        return self.record.scalars[0]
 
     @property
     def stats(self) -> LinkStats:
@@ -267,7 +271,6 @@ class Link:
         netem's compiled loop, before the first packet (netem/compiled_loop.py): the loop runs
         it with this link's generator, and the link's counts are the loop's as it goes."""
         self.record = link_record(self.config, capacity, fate_capacity)
-        self._scalars = self.record.scalars[0]
         return self.record
 
     def take_over(self, datagram_of, taken: int) -> None:
@@ -279,8 +282,7 @@ class Link:
             self._data[slot] = datagram_of(slot)
         if len(self.record.copies) < MAX_IN_FLIGHT:
             self.record = grown(self.record, MAX_IN_FLIGHT)
-            self._scalars = self.record.scalars[0]
-        self._take_fates(taken)
+            self._take_fates(taken)
 
     def reconfigure(self, config: LinkConfig) -> None:
         """Apply a new, already validated config to packets arriving from now on.

@@ -85,7 +85,11 @@ class ModelTrackingControl:
         self.k = k_mtc
         self.gain = self.gains.gain
         self.record = np.zeros(1, MTC_STATE)
-        self._s = self.record[0]
+
+    @property
+    def _s(self) -> np.void:
+        """The record itself, each time: a view kept aside would come apart from it under copy.deepcopy."""
+        return self.record[0]
 
     def reset(self) -> None:
         self._s["z"] = self._s["z_dot"] = 0.0

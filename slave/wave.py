@@ -70,7 +70,11 @@ class WavePort:
     def __init__(self, config: WaveConfig, nominal: ArmParams, T: float, i_max: float, bound: float):
         self.gains = wave_gains(config, nominal, T, i_max, bound)
         self.record = np.zeros(1, WAVE_PORT)
-        self._s = self.record[0]
+
+    @property
+    def _s(self) -> np.void:
+        """The record itself, each time: a view kept aside would come apart from it under copy.deepcopy."""
+        return self.record[0]
 
     @property
     def x_sd(self) -> float:

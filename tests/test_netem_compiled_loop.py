@@ -1,13 +1,12 @@
 """netem's compiled real-time loop (netem/compiled_loop.py) against its pair, on real sockets.
 
-The loop writes the fates itself, and hands its state to the NetemPair when
-the Python loop takes over. Here a live stream goes through the loop for
-real, and after every batch the pair is handed the same events: the fates
-the loop would write must be the pair's, in the pair's order, and each
-direction's state as the loop would hand it over must be the Link's, field
-for field (queue, counters, models, generator, counts). A pair handed the
-loop's state then goes on exactly as the pair that saw everything, also
-after a live control request changes a link.
+The loop runs the pair's own records with the same compiled path the Link
+calls (netem/link_path.py), writes the fates itself, and leaves the pair
+where the Python loop takes over. Here a live stream goes through the loop
+for real, and after every batch a second pair is handed the same events by
+the Python driver: the fates the loop wrote must be that pair's, in its
+order, and the records the same. The first pair then goes on exactly as the
+second, also after a live control request changes a link.
 """
 
 from __future__ import annotations
@@ -69,12 +68,13 @@ class Stream:
         self.k = 0
 
     def send(self) -> None:
-        """A few datagrams each way, of different sizes, and now and then one too short for a header."""
+        """A few datagrams each way, of different sizes, and now and then one too short for a
+        header, or empty."""
         for _ in range(3):
             self.k += 1
             values = [0.5] * 2 * (1 + self.k % 4)
-            self.master.sendto(codec.encode(codec.Kind.CONTROL, 7, self.k, self.k, values),
-                               self.wires.master_side.getsockname())
+            control = codec.encode(codec.Kind.CONTROL, 7, self.k, self.k, values) if self.k % 23 else b""
+            self.master.sendto(control, self.wires.master_side.getsockname())
             data = codec.encode(codec.Kind.FEEDBACK, 9, self.k, self.k, values) if self.k % 17 else b"short"
             self.slave.sendto(data, self.wires.slave_side.getsockname())
 
@@ -91,12 +91,20 @@ class Stream:
             s.close()
 
 
-def states(pair: NetemPair) -> list:
-    return [pair.links[d].state() for d in DIRECTIONS]
-
-
-def loop_states(fast) -> list:
-    return [fast.link_state(d) for d in range(len(DIRECTIONS))]
+def snapshot(pair: NetemPair) -> list:
+    """What each direction remembers, comparable across engines: its scalars, its queue in release
+    order (the copies, not their slots), its bottleneck, its generator, its fates not yet taken."""
+    out = []
+    for d in DIRECTIONS:
+        link = pair.links[d]
+        record, s = link.record, link.record.scalars[0]
+        heap = sorted(map(tuple, record.heap[:s["queued"]].tolist()))
+        queue = [(release, order, *record.copies[slot].tolist()) for release, order, slot in heap]
+        ring = [int(record.bottleneck[(s["bottleneck_head"] + j) % len(record.bottleneck)])
+                for j in range(s["bottleneck_len"])]
+        fields = {name: s[name].item() for name in s.dtype.names if name not in ("free", "fates", "bottleneck_head")}
+        out.append((fields, queue, ring, link.rng.bit_generator.state))
+    return out
 
 
 def go_on(pair: NetemPair, start_ns: int) -> list:
@@ -112,15 +120,20 @@ def go_on(pair: NetemPair, start_ns: int) -> list:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["every impairment, both ways", "trace and pareto"])
-def test_the_loop_writes_the_pairs_fates_and_hands_over_the_pairs_state(tmp_path, name):
+def test_the_loop_writes_the_pairs_fates_and_the_pair_goes_on_from_where_it_left(tmp_path, name):
+    """The loop runs the pair's own records; a second pair, handed every event by the Python
+    driver, must decide the same fates in the same order and reach the same state after every
+    batch. Handed back to Python, the first pair goes on as the second, also after a live
+    control request changes a link."""
     setup = netem_setup(RunConfig(), configs(tmp_path)[name])
     stream = Stream()
     t0 = time.monotonic_ns()
-    fast = compiled_netem(NetemPair(setup), stream.wires, "monotonic", t0)
+    served = NetemPair(setup)
+    fast = compiled_netem(served, stream.wires, "monotonic", t0)
     assert not isinstance(fast, str), fast
     fast.prepare()
     reference = NetemPair(setup)  # handed every event, as run.loop = "checked" does
-    queued, outcomes, remembered = 0, [], set()
+    queued, outcomes, short = 0, [], 0
     try:
         for _ in range(250):
             stream.send()
@@ -129,54 +142,46 @@ def test_the_loop_writes_the_pairs_fates_and_hands_over_the_pairs_state(tmp_path
             assert why != PYTHON
             decided = fast.replay(reference, why)
             assert fast.fates_in_order() == decided
-            assert loop_states(fast) == states(reference)
-            resumed = NetemPair(setup)  # as if the Python loop took over here
-            fast.hand_to(resumed)
-            assert states(resumed) == states(reference)
-            remembered |= {(d, s.loss_state, s.delay_state > 0) for d, s in enumerate(states(resumed))}
+            assert snapshot(served)[:3] == snapshot(reference)[:3]
             outcomes += [f.outcome for f in decided]
-            queued = max(queued, *(len(s.queue) for s in states(reference)))
+            short += sum(f.seq == -1 for f in decided)
+            queued = max(queued, *(link.queued for link in reference.links.values()))
             fast.clear()
             stream.drain()
-        assert len(outcomes) > 1000 and queued > 3  # packets were queued at hand-overs, not only between
+        assert len(outcomes) > 1000 and queued > 3  # packets were queued at batch ends, not only between
         every = {"delivered", "duplicate", "corrupted", "lost", "dropped"}
         assert set(outcomes) == (every if name == "every impairment, both ways" else every - {"dropped"})
-
-        # Handed over in every state the models can be in: Gilbert-Elliott's bad one, a trace midway.
-        if name == "every impairment, both ways":
-            assert {(0, 1, False), (1, 1, False)} <= remembered
-        else:
-            assert (0, 0, True) in remembered
-        # A pair handed the loop's state goes on as the reference does.
+        assert short > 0  # datagrams too short for a header, the empty one included, went through compiled
+        fast.hand_to(served)  # the Python loop takes over
+        assert snapshot(served) == snapshot(reference)
         later = time.monotonic_ns() - t0 + 5_000_000
-        assert go_on(resumed, later) == go_on(copy.deepcopy(reference), later)
+        twin = copy.deepcopy(reference)
+        assert go_on(served, later) == go_on(twin, later)
 
-        # A live control request changed a link first: it applies as it would have in Python.
+        # A live control request changes a link: it applies as it would have all along in Python.
         changed = replace(setup.links["master_to_slave"], delay=UniformDelay(1.0, 3.0), duplicate=0.0)
-        reconfigured = NetemPair(setup)
-        reconfigured.reconfigure("master_to_slave", changed)
-        fast.hand_to(reconfigured)
-        reference.reconfigure("master_to_slave", changed)
-        assert states(reconfigured) == states(reference)
-        assert go_on(reconfigured, later) == go_on(reference, later)
+        served.reconfigure("master_to_slave", changed)
+        twin.reconfigure("master_to_slave", changed)
+        assert go_on(served, later + 10**9) == go_on(twin, later + 10**9)
     finally:
         stream.close()
 
 
-def test_an_arrival_left_to_the_pair_is_the_pairs_first(tmp_path):
-    """An empty datagram: the loop stops before scheduling it, and the pair handed the loop's
-    state takes it, and whatever the wake decided before it, as the pair that saw everything."""
-    setup = netem_setup(RunConfig(), configs(tmp_path)["every impairment, both ways"])
+def test_an_arrival_with_no_room_left_is_the_pairs_first(tmp_path):
+    """With every slot of the loop's pool taken (copies queued for a minute), the loop stops
+    before scheduling the next arrival, and the pair takes it, and whatever the wake decided
+    before it, as the pair that saw everything."""
+    long = LinkConfig(delay=UniformDelay(60_000.0, 60_001.0), duplicate=1.0, seed=5)
+    setup = netem_setup(RunConfig(), NetemConfig(long, replace(long, seed=6)))
     stream = Stream()
     t0 = time.monotonic_ns()
-    fast = compiled_netem(NetemPair(setup), stream.wires, "monotonic", t0)
+    served = NetemPair(setup)
+    fast = compiled_netem(served, stream.wires, "monotonic", t0)
     fast.prepare()
     reference = NetemPair(setup)
     try:
-        for i in range(40):
+        for _ in range(1000):
             stream.send()
-            if i == 39:
-                stream.master.sendto(b"", stream.wires.master_side.getsockname())
             now = time.monotonic_ns()
             why = fast.run(now + 2_000_000, now + 4_000_000, 0, 1_000_000)
             decided = fast.replay(reference, why)
@@ -185,12 +190,10 @@ def test_an_arrival_left_to_the_pair_is_the_pairs_first(tmp_path):
                 break
             fast.clear()
         assert why == PYTHON
-        resumed = NetemPair(setup)
-        fast.hand_to(resumed, last_arrival=True)
-        assert states(resumed) == states(reference)
-        assert resumed.links["master_to_slave"].stats.received == reference.links["master_to_slave"].stats.received
+        fast.hand_to(served, last_arrival=True)
+        assert snapshot(served) == snapshot(reference)
         later = time.monotonic_ns() - t0 + 5_000_000
-        assert go_on(resumed, later) == go_on(reference, later)
+        assert go_on(served, later) == go_on(reference, later)
     finally:
         stream.close()
 
@@ -207,25 +210,25 @@ from tests.test_netem_compiled_loop import Stream
 setup = netem_setup(RunConfig(), NetemConfig(LinkConfig(delay=ConstantDelay(60_000.0), seed=1),
                                              LinkConfig(delay=ConstantDelay(60_000.0), seed=2)))
 stream = Stream()
-fast = compiled_netem(NetemPair(setup), stream.wires, "monotonic", time.monotonic_ns())
+fast_pair = NetemPair(setup)
+fast = compiled_netem(fast_pair, stream.wires, "monotonic", time.monotonic_ns())
 fast.prepare()
 for _ in range(800):
     stream.send()
     now = time.monotonic_ns()
     fast.run(now + 1_000_000, now + 2_000_000, 0, 500_000)
     fast.clear()
-resumed = NetemPair(setup)
+pair = fast_pair
 started = time.perf_counter()
-fast.hand_to(resumed)
-print(time.perf_counter() - started, *(len(resumed.links[d].state().queue) for d in resumed.links))
+fast.hand_to(pair)
+print(time.perf_counter() - started, *(pair.links[d].queued for d in pair.links))
 """
 
 
 @pytest.mark.slow
 def test_handing_over_thousands_of_queued_datagrams_takes_milliseconds():
     """In a netem process that has not handed over yet, as a real one has not, the Python loop
-    takes over 4800 queued datagrams without stalling the releases (reading the loop's heap
-    through the interpreter had numba compile its iterator then: a quarter of a second)."""
+    takes over 4800 queued datagrams without stalling the releases."""
     done = subprocess.run([sys.executable, "-c", HAND_OVER_SCRIPT], capture_output=True, text=True, timeout=120,
                           cwd=Path(__file__).resolve().parent.parent)
     assert done.returncode == 0, done.stderr
