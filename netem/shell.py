@@ -238,8 +238,7 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
                     loop.mismatches += 1
                     loop.fall_back(now_s, "the pair decided a fate differently from the compiled loop")
                 elif why == PYTHON:
-                    loop.fall_back(now_s, "a datagram needs Python (a sequence id beyond 2^63, an empty one, "
-                                          "or a full ring)")
+                    loop.fall_back(now_s, "the compiled loop's pool of queued copies is full")
                 elif why == SIDE:
                     configs = [link.config for link in pair.links.values()]
                     if wires.control is not None:  # SIDE: the control socket is readable

@@ -320,10 +320,10 @@ def test_run_loop_python_runs_the_cores_loop_and_says_so(tmp_path):
 
 
 @pytest.mark.realtime
-def test_a_forged_sequence_id_is_refused_by_the_loop_and_an_empty_datagram_hands_netem_over(tmp_path):
+def test_a_forged_sequence_id_is_refused_by_the_loop_and_an_empty_datagram_goes_through_netem_compiled(tmp_path):
     """From the live session, a sequence id beyond 2^63 to the slave, and an empty datagram to
     netem: the slave's loop refuses the first as implausible, as the cores do, and runs on
-    compiled; netem's loop leaves the second to its pair, which goes on from there; the
+    compiled; netem's loop forwards the second, as its pair would, and runs on compiled too; the
     trajectory is the unattacked one."""
     config = write_config(tmp_path / "run", "paper-asp-noload", P1_MARGIN + ["run.duration_s=4.0"])
     session = Session(tmp_path / "run", str(config), 4.0)
@@ -346,8 +346,10 @@ def test_a_forged_sequence_id_is_refused_by_the_loop_and_an_empty_datagram_hands
     assert refused == [str(2**63 + 5)]  # logged as the core logs it: the u64 from the header
     assert loop_stats(tmp_path / "run" / "master", "master")["loop"]["compiled_ticks"] == 4000
     netem = loop_stats(tmp_path / "run" / "netem", "netem")["loop"]
-    assert netem["compiled"] and 1.0 < netem["fallback_s"] < 4.0 and "empty" in netem["python_because"], netem
+    assert netem["compiled"] and netem["fallback_s"] is None, netem
     check_netem_records(tmp_path / "run" / "netem")
+    with open(tmp_path / "run" / "netem" / "netem.csv") as f:
+        assert sum(row["seq"] == "-1" for row in csv.DictReader(f)) == 1  # the empty one, logged as the pair logs it
     truncated = read_columns(tmp_path / "run" / "master" / "master_arrivals.csv", ("status",))["status"]
     assert list(truncated).count("truncated") == 1  # netem forwarded it; the master refused it
     s = session.slave_columns("theta_act", "state")
