@@ -18,9 +18,9 @@ Three sans-I/O parts:
 - `AdaptivePolicy`: the master's rule from those needs to the next switch.
 
 The playhead and the window are written once, compiled (common/jit.py), over
-named records (`PlayheadState`, `WindowState`): the regulator's own compiled
-functions call them (common/regulator.py), and `Playhead` and
-`AvailabilityWindow` are the cores' objects over the same records.
+the named fields of a record (PLAYHEAD_FIELDS, WINDOW_FIELDS) and an array:
+the regulator's own record has both (common/regulator.py), and `Playhead`
+and `AvailabilityWindow` are the cores' objects over the same state.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from typing import NamedTuple
 import numpy as np
 
 from telemu.common.config import AdaptiveConfig
-from telemu.common.jit import jit
+from telemu.common.jit import inline, jit
 
 NONE = -1
 """The schedule block's `tick` when there is no switch to announce or acknowledge."""
@@ -52,48 +52,41 @@ class Switch(NamedTuple):
 
 # --- the playhead ------------------------------------------------------------------------------
 
-PLAYHEAD = np.dtype([
+PLAYHEAD_FIELDS = [
     ("delay", np.int64), ("pending", np.bool_), ("pending_at", np.int64), ("pending_delay", np.int64),
     ("hold_until", np.int64), ("switch_count", np.int64),
-])
-"""L now (ticks); the switch announced and not yet taken (at K, to L); the tick a raise holds until;
-the switches taken so far."""
+]
+"""A playhead's scalars: L now (ticks); the switch announced and not yet taken (at K, to L); the tick
+a raise holds until; the switches taken so far. A record with these fields, and an array of the
+last MAX_SWITCHES_KEPT switches taken ((at, applied, delay) rows, a ring by switch_count), is a
+playhead: the regulator's own record has them (common/regulator.py), and PLAYHEAD is one alone
+(the master's predictor, master/adaptive.py)."""
+PLAYHEAD = np.dtype(PLAYHEAD_FIELDS)
 
 
-class PlayheadState(NamedTuple):
-    head: np.ndarray
-    """One PLAYHEAD record."""
-    switches: np.ndarray
-    """The last MAX_SWITCHES_KEPT switches taken, (at, applied, delay) rows, a ring by switch_count."""
-
-
-def playhead_state(delay: int) -> PlayheadState:
-    head = np.zeros(1, PLAYHEAD)
-    head[0]["delay"] = delay
-    return PlayheadState(head, np.zeros((MAX_SWITCHES_KEPT, 3), np.int64))
+def switch_rows() -> np.ndarray:
+    return np.zeros((MAX_SWITCHES_KEPT, 3), np.int64)
 
 
 @jit
-def playhead_schedule(ph, at_tick, delay):
+def playhead_schedule(h, at_tick, delay):
     """From tick `at_tick` on, play with delay `delay` (replaces any switch not yet taken)."""
-    h = ph.head[0]
     h.pending, h.pending_at, h.pending_delay = True, at_tick, delay
 
 
-@jit
-def playhead_due(ph, tick):
+@inline
+def playhead_due(h, switches, tick):
     """(holding, seq): the sequence to play at `tick`, unless holding for a raise. Ticks come in order.
 
     Raising L by d at tick A holds the last value for d ticks and then plays on from where it
     stopped: no sample is skipped or repeated. Lowering L by d skips d samples at once. Either
     way, after the switch sample k - L plays at tick k, as in fixed mode."""
-    h = ph.head[0]
     if h.pending and tick >= h.pending_at:
         h.pending = False
         if h.pending_delay > h.delay:
             h.hold_until = tick + h.pending_delay - h.delay
         h.delay = h.pending_delay
-        row = ph.switches[h.switch_count % MAX_SWITCHES_KEPT]
+        row = switches[h.switch_count % MAX_SWITCHES_KEPT]
         row[0], row[1], row[2] = h.pending_at, tick, h.delay
         h.switch_count += 1
     if tick < h.hold_until:
@@ -101,32 +94,23 @@ def playhead_due(ph, tick):
     return False, tick - h.delay
 
 
-def switches_of(ph: PlayheadState) -> list[Switch]:
-    """The switches kept, oldest first."""
-    count = int(ph.head[0]["switch_count"])
-    kept = min(count, MAX_SWITCHES_KEPT)
-    rows = [ph.switches[i % MAX_SWITCHES_KEPT] for i in range(count - kept, count)]
-    return [Switch(int(at), int(applied), int(delay)) for at, applied, delay in rows]
-
-
 class Playhead:
     """The sample due at each tick, for a delay that changes at announced ticks: the cores'
-    object over a PlayheadState, stepped by `playhead_due`."""
+    object over a playhead's record (`head`, one element of an array with PLAYHEAD_FIELDS) and
+    its switches, stepped by `playhead_due`."""
 
-    __slots__ = ("state",)
+    __slots__ = ("head", "switch_rows")
 
-    def __init__(self, delay: int, state: PlayheadState | None = None):
-        self.state = state if state is not None else playhead_state(delay)
+    def __init__(self, delay: int, head: np.ndarray | None = None, switches: np.ndarray | None = None):
+        if head is None:
+            head = np.zeros(1, PLAYHEAD)
+            head[0]["delay"] = delay
+        self.head = head
+        self.switch_rows = switches if switches is not None else switch_rows()
 
     @property
     def _head(self) -> np.void:
-        """The record itself, each time: a view kept aside would come apart from it under copy.deepcopy."""
-        return self.state.head[0]
-
-    @classmethod
-    def over(cls, state: PlayheadState) -> Playhead:
-        """The object over an existing state (a regulator's own playhead)."""
-        return cls(0, state)
+        return self.head[0]
 
     @property
     def delay(self) -> int:
@@ -144,79 +128,74 @@ class Playhead:
 
     @property
     def switches(self) -> list[Switch]:
-        return switches_of(self.state)
+        """The switches kept, oldest first."""
+        count = self.switch_count
+        kept = min(count, MAX_SWITCHES_KEPT)
+        rows = self.switch_rows[[i % MAX_SWITCHES_KEPT for i in range(count - kept, count)]].tolist()
+        return [Switch(at, applied, delay) for at, applied, delay in rows]
 
     @property
     def last_switch(self) -> Switch | None:
         count = self.switch_count
         if not count:
             return None
-        at, applied, delay = self.state.switches[(count - 1) % MAX_SWITCHES_KEPT]
-        return Switch(int(at), int(applied), int(delay))
+        at, applied, delay = self.switch_rows[(count - 1) % MAX_SWITCHES_KEPT].tolist()
+        return Switch(at, applied, delay)
 
     def schedule(self, at_tick: int, delay: int) -> None:
-        playhead_schedule(self.state, at_tick, delay)
+        playhead_schedule(self._head, at_tick, delay)
 
     def due(self, tick: int) -> int | None:
         """The sequence to play at `tick`, or None while holding for a raise. Ticks come in order."""
-        holding, seq = playhead_due(self.state, tick)
+        holding, seq = playhead_due(self._head, self.switch_rows, tick)
         return None if holding else int(seq)
 
 
 # --- the availability window --------------------------------------------------------------------
 
-WINDOW = np.dtype([("size", np.int64), ("cap", np.int64), ("head", np.int64), ("length", np.int64)])
-"""How many delays the window keeps, the largest it tells apart, where the oldest is, how many it holds."""
+WINDOW_FIELDS = [("window_size", np.int64), ("window_cap", np.int64), ("window_head", np.int64),
+                 ("window_length", np.int64)]
+"""A window's scalars: how many delays it keeps, the largest it tells apart, where the oldest is, how
+many it holds. With an int64 array of window_size + window_cap + 1 (the delays, in arrival order
+from window_head on, then how many of them are d ticks for each d), a record with these fields is a
+window (the regulator's own, common/regulator.py)."""
 
 
-class WindowState(NamedTuple):
-    scalars: np.ndarray
-    """One WINDOW record."""
-    ring: np.ndarray
-    """The delays, in arrival order from `head` on."""
-    counts: np.ndarray
-    """counts[d]: how many of them are d ticks (cap + 1 bins)."""
+def window_array(size: int, cap: int) -> np.ndarray:
+    return np.zeros(size + cap + 1, np.int64)
 
 
-def window_state(size: int, cap: int) -> WindowState:
-    """A window of the last `size` availability delays, clipped to `cap` ticks; size 0 keeps none."""
-    scalars = np.zeros(1, WINDOW)
-    scalars[0]["size"], scalars[0]["cap"] = size, cap
-    return WindowState(scalars, np.zeros(max(size, 1), np.int64), np.zeros(cap + 1, np.int64))
-
-
-@jit
-def window_add(w, ticks):
-    """One sample's availability delay, in ticks (clipped to 0..cap)."""
-    s = w.scalars[0]
-    if s.size == 0:
+@inline
+def window_add(w, window, ticks):
+    """One sample's availability delay, in ticks (clipped to 0..cap); nothing for a size-0 window."""
+    size = w.window_size
+    if size == 0:
         return
-    d = min(max(ticks, 0), s.cap)
-    if s.length == s.size:
-        w.counts[w.ring[s.head]] -= 1
-        w.ring[s.head] = d
-        s.head = (s.head + 1) % s.size
+    d = min(max(ticks, 0), w.window_cap)
+    if w.window_length == size:
+        window[size + window[w.window_head]] -= 1
+        window[w.window_head] = d
+        w.window_head = (w.window_head + 1) % size
     else:
-        w.ring[(s.head + s.length) % s.size] = d
-        s.length += 1
-    w.counts[d] += 1
+        window[(w.window_head + w.window_length) % size] = d
+        w.window_length += 1
+    window[size + d] += 1
 
 
 @jit
-def window_quantile(w, q):
+def window_quantile(w, window, q):
     """The least d with at least a share q of the window at or below it; -1 while it is less
     than a quarter full (too few samples to say)."""
-    s = w.scalars[0]
-    n = s.length
-    if n < max(1, s.size // 4):
+    size, n = w.window_size, w.window_length
+    if n < max(1, size // 4):
         return -1
     target = math.ceil(q * n)
     seen = 0
-    for d in range(s.cap + 1):
-        seen += w.counts[d]
+    for d in range(w.window_cap + 1):
+        seen += window[size + d]
         if seen >= target:
             return d
-    return s.cap
+    return w.window_cap
 
 
 class AvailabilityWindow:
@@ -225,29 +204,28 @@ class AvailabilityWindow:
     A sample travels in 32 datagrams, so it is available when the first of
     them arrives: with redundancy, far earlier than the datagrams' own delays
     suggest. A delay is clipped to `cap` ticks, so the histogram is bounded.
-    The cores' object over a WindowState.
+    The cores' object over a window's record and array.
     """
 
-    __slots__ = ("state",)
+    __slots__ = ("record", "window")
 
-    def __init__(self, size: int, cap: int, state: WindowState | None = None):
-        self.state = state if state is not None else window_state(size, cap)
-
-    @classmethod
-    def over(cls, state: WindowState) -> AvailabilityWindow:
-        """The object over an existing state (a regulator's own window)."""
-        return cls(0, 0, state)
+    def __init__(self, size: int, cap: int, record: np.ndarray | None = None, window: np.ndarray | None = None):
+        if record is None:
+            record = np.zeros(1, np.dtype(WINDOW_FIELDS))
+            record[0]["window_size"], record[0]["window_cap"] = size, cap
+        self.record = record
+        self.window = window if window is not None else window_array(size, cap)
 
     def __len__(self) -> int:
-        return int(self.state.scalars[0]["length"])
+        return int(self.record[0]["window_length"])
 
     def add(self, ticks: int) -> None:
-        window_add(self.state, ticks)
+        window_add(self.record[0], self.window, ticks)
 
     def quantile(self, q: float) -> int | None:
         """The least d with at least a share q of the window at or below it; None while it is
         less than a quarter full."""
-        d = int(window_quantile(self.state, q))
+        d = int(window_quantile(self.record[0], self.window, q))
         return None if d < 0 else d
 
 

@@ -31,7 +31,7 @@ from telemu.common import codec
 from telemu.common.auth import ReplayWindow
 from telemu.common.codec import Kind, Reason, Rejection
 from telemu.common.config import Inbound
-from telemu.common.jit import jit
+from telemu.common.jit import inline
 from telemu.common.regulator import DelayRegulator, Playout, reset
 from telemu.common.states import Event, State, StateMachine, Watchdog
 
@@ -147,7 +147,7 @@ def session_state() -> SessionState:
     return SessionState(scalars, np.zeros(RETIRED_SESSIONS, np.int64), np.zeros(len(STATUSES), np.int64))
 
 
-@jit
+@inline
 def plausible(values, limits):
     """Whether every sample's components lie within +-limits (values: one row per sample)."""
     for component in range(values.shape[1]):
@@ -159,7 +159,7 @@ def plausible(values, limits):
     return True
 
 
-@jit
+@inline
 def judge_session(sess, sender, seq, sent_at, now_ns, fresh_ns, takeover_ns, keyed, rx):
     """Whether a datagram of session `sender` may speak for the sender (docs/security.md: sessions):
     ADOPTED if its session is, or now becomes, the receiver's (a new session resets the regulator
@@ -193,7 +193,7 @@ def judge_session(sess, sender, seq, sent_at, now_ns, fresh_ns, takeover_ns, key
     return ADOPTED
 
 
-@jit
+@inline
 def accepted(sess, now_ns, delay_ns):
     """A datagram was stored: the sender is alive at now_ns."""
     s = sess.scalars[0]

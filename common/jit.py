@@ -86,3 +86,11 @@ def jit(function: F) -> F:
     """`function` compiled in numba's nopython mode, cached on disk (see above)."""
     compiled: Any = numba.njit(cache=True)(function)
     return compiled
+
+
+def inline(function: F) -> F:
+    """`jit`, and inlined into every compiled caller. A per-tick or per-packet function whose
+    arguments are records of many arrays: a call passes each array's every field, which costs
+    more than the work (docs/performance-log.md). Python calls it as it calls any other."""
+    compiled: Any = numba.njit(cache=True, inline="always")(function)
+    return compiled

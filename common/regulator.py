@@ -37,16 +37,16 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from telemu.common.adaptive import (
+    PLAYHEAD_FIELDS,
+    WINDOW_FIELDS,
     AvailabilityWindow,
     Playhead,
-    PlayheadState,
-    WindowState,
     playhead_due,
-    playhead_state,
+    switch_rows,
     window_add,
-    window_state,
+    window_array,
 )
-from telemu.common.jit import jit
+from telemu.common.jit import inline, jit
 
 EMPTY = -1
 MODES = ("fixed", "threshold", "latest", "adaptive")
@@ -83,38 +83,42 @@ class RegulatorStats:
 STATS_FIELDS = tuple(RegulatorStats.__dataclass_fields__)
 
 REGULATOR = np.dtype([
-    ("mode", np.int64), ("delay", np.int64), ("next", np.int64), ("known", np.int64), ("started", np.bool_),
+    ("mode", np.int64), *PLAYHEAD_FIELDS, ("next", np.int64), ("known", np.int64), ("started", np.bool_),
     ("lowest", np.int64), ("lowest_set", np.bool_), ("newest", np.int64), ("missed_n", np.int64),
     *((name, np.int64) for name in STATS_FIELDS),
-    ("held_for_switch", np.int64), ("skipped_for_switch", np.int64),
+    ("held_for_switch", np.int64), ("skipped_for_switch", np.int64), *WINDOW_FIELDS,
 ])
-"""A receiver's scalars: its mode's code and L (ticks; adaptive: the playhead's now); the next sample
-to play, once started; every sample up to `known` is stored or past; threshold mode's start
-(`started`, and the oldest sample seen, once a packet has set it); the newest sample stored (latest
-mode plays it); how many sequences `missed` holds; the RegulatorStats counts; and adaptive mode's
-ticks held while L was raised (not underruns) and samples never played because L was lowered past them."""
+"""A receiver's scalars: its mode's code; its playhead (common/adaptive.py: `delay` is L, in every
+mode; the rest serve adaptive mode); the next sample to play, once started; every sample up to
+`known` is stored or past; threshold mode's start (`started`, and the oldest sample seen, once a
+packet has set it); the newest sample stored (latest mode plays it); how many sequences `missed`
+holds; the RegulatorStats counts; adaptive mode's ticks held while L was raised (not underruns),
+its samples never played because L was lowered past them, and its availability window's scalars."""
+
+SEQ, OWN, SEEN = range(3)
+"""The columns of RegulatorState.cells: the sequence a cell holds (or EMPTY); the sequence whose
+own packet, not a later one's redundant copy, reached it; the last packet stored into it (a second
+one of the same sequence is a duplicate)."""
 
 
 class RegulatorState(NamedTuple):
-    """One receiver's regulator, every part named: what `store`, `play` and `reset` act on."""
+    """One receiver's regulator, every part named: what `store`, `play` and `reset` act on. Few
+    arrays, on purpose: a compiled call passes every field of each (common/jit.py, `inline`)."""
 
     scalars: np.ndarray
     """One REGULATOR record."""
-    cell_seq: np.ndarray
-    """The sequence each cell holds, or EMPTY."""
+    cells: np.ndarray
+    """(cells, 3) int64: SEQ, OWN, SEEN of each cell."""
     cell_value: np.ndarray
-    """Its sample: (cells, width) floats."""
-    own_arrived: np.ndarray
-    """The sequence whose own packet (not a later one's redundant copy) reached the cell."""
-    packet_seen: np.ndarray
-    """The sequence of the last packet stored per cell: a second one is a duplicate."""
+    """Each cell's sample: (cells, width) floats."""
     missed: np.ndarray
     """The sequences that underran, ascending, until they arrive late or leave the window."""
     held: np.ndarray
     """The value played last (width floats): the sender's initial state, 0, until a sample plays."""
-    playhead: PlayheadState
-    window: WindowState
-    """Adaptive mode: the samples' availability delays (size 0 in the other modes)."""
+    switches: np.ndarray
+    """Adaptive mode: the playhead's switches taken (common/adaptive.py)."""
+    window: np.ndarray
+    """Adaptive mode: the availability window's delays and histogram (window_size 0 otherwise)."""
 
 
 def regulator_state(delay_ticks: int, width: int, cells: int = 1024, mode: str = "fixed",
@@ -125,10 +129,12 @@ def regulator_state(delay_ticks: int, width: int, cells: int = 1024, mode: str =
     if mode not in MODES:
         raise ValueError(f"unknown regulator mode {mode!r}")
     scalars = np.zeros(1, REGULATOR)
-    scalars[0]["mode"], scalars[0]["delay"] = MODES.index(mode), delay_ticks
-    reg = RegulatorState(scalars, np.empty(cells, np.int64), np.zeros((cells, width)), np.empty(cells, np.int64),
-                         np.empty(cells, np.int64), np.zeros(cells + 2, np.int64), np.zeros(width),
-                         playhead_state(delay_ticks), window_state(window_ticks if mode == "adaptive" else 0, cells))
+    s = scalars[0]
+    s["mode"], s["delay"] = MODES.index(mode), delay_ticks
+    size = window_ticks if mode == "adaptive" else 0
+    s["window_size"], s["window_cap"] = size, cells
+    reg = RegulatorState(scalars, np.empty((cells, 3), np.int64), np.zeros((cells, width)),
+                         np.zeros(cells + 2, np.int64), np.zeros(width), switch_rows(), window_array(size, cells))
     reset(reg)
     return reg
 
@@ -140,17 +146,15 @@ def reset(reg):
     The counts go on: they are the run's, not the session's. Only the occupancy, which
     describes the samples, goes back to 0."""
     r = reg.scalars[0]
-    reg.cell_seq[:] = EMPTY
+    reg.cells[:] = EMPTY
     reg.cell_value[:] = 0.0
-    reg.own_arrived[:] = EMPTY
-    reg.packet_seen[:] = EMPTY
     reg.held[:] = 0.0
     r.known, r.next, r.lowest, r.lowest_set, r.newest, r.missed_n = -1, 0, 0, False, -1, 0
     r.started = r.mode != THRESHOLD  # threshold mode starts once the buffer spans L samples
     r.occupancy = 0
 
 
-@jit
+@inline
 def _count_past(reg, lo, hi, tick):
     """Samples lo..hi arrived after their playout: late if they underran, else stale. Those that
     underran are a contiguous block of the ascending `missed`; how late each came is what an
@@ -163,7 +167,7 @@ def _count_past(reg, lo, hi, tick):
         j = np.searchsorted(missed[:n], hi, side="right")
         late = j - i
         for m in range(i, j):
-            window_add(reg.window, tick - missed[m])
+            window_add(r, reg.window, tick - missed[m])
         if late > 0:
             missed[i:n - late] = missed[j:n]
             r.missed_n = n - late
@@ -171,19 +175,19 @@ def _count_past(reg, lo, hi, tick):
     r.stale += hi - lo + 1 - late
 
 
-@jit
+@inline
 def store(reg, values, seq, tick):
     """Store the packet of `seq`, whose values[i] is the sample of seq - i (newest first, one row of
     `width` floats each); `tick` is the receiver's next tick, from which adaptive mode measures
     availability. Returns whether the packet was a duplicate."""
     r = reg.scalars[0]
-    cell_seq = reg.cell_seq
-    n = len(cell_seq)
+    cells = reg.cells
+    n = len(cells)
     slot = seq % n
-    if reg.packet_seen[slot] == seq:
+    if cells[slot, SEEN] == seq:
         r.duplicate_packets += 1
         return True
-    reg.packet_seen[slot] = seq
+    cells[slot, SEEN] = seq
     r.packets += 1
     oldest = max(seq - len(values) + 1, 0)
     if not r.started and (not r.lowest_set or oldest < r.lowest):
@@ -192,7 +196,7 @@ def store(reg, values, seq, tick):
         r.known = min(r.known, oldest - 1)
     floor = r.next if r.started else r.lowest
     if seq >= floor:
-        reg.own_arrived[slot] = seq
+        cells[slot, OWN] = seq
     else:
         _count_past(reg, oldest, seq, tick)
         return False
@@ -204,17 +208,19 @@ def store(reg, values, seq, tick):
         top = floor + n - 1
     # Every sample up to `known` is stored or past already: only newer ones can be new.
     known = max(r.known, floor - 1)
+    cell_value = reg.cell_value
     for s in range(top, max(known, oldest - 1), -1):
         c = s % n
-        if cell_seq[c] != s:
-            cell_seq[c] = s
-            reg.cell_value[c, :] = values[seq - s, :]
+        if cells[c, SEQ] != s:
+            cells[c, SEQ] = s
+            for w in range(cell_value.shape[1]):
+                cell_value[c, w] = values[seq - s, w]
             r.stored += 1
             r.occupancy += 1
-            window_add(reg.window, tick - s)
+            window_add(r, reg.window, tick - s)
     if top > r.newest:
         r.newest = top
-    while known < top and cell_seq[(known + 1) % n] == known + 1:
+    while known < top and cells[(known + 1) % n, SEQ] == known + 1:
         known += 1
     r.known = known
     if r.occupancy > r.max_occupancy:
@@ -222,7 +228,7 @@ def store(reg, values, seq, tick):
     return False
 
 
-@jit
+@inline
 def play(reg, tick):
     """Play the sample due at receiver tick `tick`: (the seq played, or -1 if the value is held;
     whether it underran). The value played is left in `reg.held`."""
@@ -243,12 +249,12 @@ def play(reg, tick):
     return _play_due(reg, due)
 
 
-@jit
+@inline
 def _play_latest(reg):
     """Latest mode: the newest sample, skipping (as stale) older ones never played."""
     r = reg.scalars[0]
-    cell_seq = reg.cell_seq
-    n = len(cell_seq)
+    cells = reg.cells
+    n = len(cells)
     nxt, newest = r.next, r.newest
     if newest < 0:  # nothing from the sender yet: its initial state, not an underrun
         return -1, False
@@ -257,12 +263,12 @@ def _play_latest(reg):
         return -1, True
     for s in range(nxt, newest):  # bounded: stored samples lie within `cells` of nxt
         c = s % n
-        if cell_seq[c] == s:
-            cell_seq[c] = EMPTY
+        if cells[c, SEQ] == s:
+            cells[c, SEQ] = EMPTY
             r.occupancy -= 1
             r.stale += 1
     c = newest % n
-    cell_seq[c] = EMPTY
+    cells[c, SEQ] = EMPTY
     r.occupancy -= 1
     r.played += 1
     r.next = newest + 1
@@ -270,13 +276,12 @@ def _play_latest(reg):
     return newest, False
 
 
-@jit
+@inline
 def _play_scheduled(reg, tick):
     """Adaptive mode: the playhead's sample; the ones a lowered L jumps over are dropped."""
     r = reg.scalars[0]
     before = r.delay
-    holding, due = playhead_due(reg.playhead, tick)
-    r.delay = reg.playhead.head[0].delay
+    holding, due = playhead_due(r, reg.switches, tick)
     if holding:
         r.held_for_switch += 1
         return -1, False
@@ -284,31 +289,31 @@ def _play_scheduled(reg, tick):
         return -1, False
     nxt = r.next
     if due > nxt and r.delay < before:
-        cell_seq = reg.cell_seq
-        n = len(cell_seq)
+        cells = reg.cells
+        n = len(cells)
         for s in range(max(nxt, due - n), due):
             c = s % n
-            if cell_seq[c] == s:
-                cell_seq[c] = EMPTY
+            if cells[c, SEQ] == s:
+                cells[c, SEQ] = EMPTY
                 r.occupancy -= 1
         r.skipped_for_switch += due - nxt
     return _play_due(reg, due)
 
 
-@jit
+@inline
 def _play_due(reg, nxt):
     """Play sample `nxt`, or hold the last value if it is missing (an underrun)."""
     r = reg.scalars[0]
     r.next = nxt + 1
-    cell_seq = reg.cell_seq
-    n = len(cell_seq)
+    cells = reg.cells
+    n = len(cells)
     c = nxt % n
-    if cell_seq[c] == nxt:
-        cell_seq[c] = EMPTY
+    if cells[c, SEQ] == nxt:
+        cells[c, SEQ] = EMPTY
         reg.held[:] = reg.cell_value[c, :]
         r.played += 1
         r.occupancy -= 1
-        if reg.own_arrived[c] != nxt:
+        if cells[c, OWN] != nxt:
             r.rescued += 1
         return nxt, False
     missed, m = reg.missed, r.missed_n
@@ -346,8 +351,9 @@ class DelayRegulator:
         self.state = regulator_state(delay_ticks, width, cells, mode, window_ticks)
         self.cells, self.mode, self.width = cells, mode, width
         adaptive = mode == "adaptive"
-        self.playhead = Playhead.over(self.state.playhead) if adaptive else None
-        self.window = AvailabilityWindow.over(self.state.window) if adaptive and window_ticks else None
+        scalars = self.state.scalars
+        self.playhead = Playhead(0, scalars, self.state.switches) if adaptive else None
+        self.window = AvailabilityWindow(0, 0, scalars, self.state.window) if adaptive and window_ticks else None
 
     @property
     def _scalars(self) -> np.void:

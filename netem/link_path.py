@@ -26,7 +26,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from telemu.common.jit import jit
+from telemu.common.jit import inline, jit
 from telemu.netem.config import LinkConfig
 from telemu.netem.models import MAX_DELAY_NS, DelayNumbers, LossNumbers, draw_delay_s, draw_lost
 
@@ -159,18 +159,18 @@ def grown(link: LinkRecord, capacity: int, fate_capacity: int = 0) -> LinkRecord
 
 # --- the release queue: a binary heap of (release, order, slot), least (release, order) first ----
 
-@jit
+@inline
 def _before(heap, i, j):
     return heap[i, 0] < heap[j, 0] or (heap[i, 0] == heap[j, 0] and heap[i, 1] < heap[j, 1])
 
 
-@jit
+@inline
 def _swap(heap, i, j):
     for c in range(3):
         heap[i, c], heap[j, c] = heap[j, c], heap[i, c]
 
 
-@jit
+@inline
 def heap_push(link, release, order, slot):
     s = link.scalars[0]
     heap = link.heap
@@ -185,7 +185,7 @@ def heap_push(link, release, order, slot):
         i = parent
 
 
-@jit
+@inline
 def heap_pop(link):
     """The least (release, order) row's release and slot, taken off the heap."""
     s = link.scalars[0]
@@ -211,7 +211,7 @@ def heap_pop(link):
 
 # --- the path ---------------------------------------------------------------------------------
 
-@jit
+@inline
 def py_round(x):
     """Python's round(x) for a float: half to even."""
     r = math.floor(x)
@@ -221,7 +221,7 @@ def py_round(x):
     return np.int64(r)
 
 
-@jit
+@inline
 def fate(link, n, seq, short, arrival, scheduled, released, outcome):
     s = link.scalars[0]
     row = link.fates[s.fates]
@@ -229,7 +229,7 @@ def fate(link, n, seq, short, arrival, scheduled, released, outcome):
     s.fates += 1
 
 
-@jit
+@inline
 def next_delay_s(rng, link):
     """One delay from the model, then correlated with the last one drawn (delay_correlation)."""
     s, p = link.scalars[0], link.params
@@ -240,7 +240,7 @@ def next_delay_s(rng, link):
     return d
 
 
-@jit
+@inline
 def through_bottleneck(link, size, now):
     """When a packet of `size` bytes leaves the bottleneck, or -1 if its queue is full."""
     s, ring = link.scalars[0], link.bottleneck
@@ -256,7 +256,7 @@ def through_bottleneck(link, size, now):
     return s.bottleneck_free_ns
 
 
-@jit
+@inline
 def drift_at(points, now_ns):
     """delay_drift at now_ns (ns since the epoch): (the offset, ns; the spread), each linear
     between the points and held outside them."""
@@ -270,14 +270,14 @@ def drift_at(points, now_ns):
     return py_round((a[1] + (b[1] - a[1]) * w) * 1e6), a[2] + (b[2] - a[2]) * w
 
 
-@jit
+@inline
 def corrupt_bit(rng, size):
     """The bit a corruption flips, drawn uniformly from a datagram of `size` bytes; -1 for an
     empty one, which has none and draws nothing."""
     return rng.integers(0, size * 8) if size > 0 else -1
 
 
-@jit
+@inline
 def take_slot(link, n, seq, short, arrival, outcome, bit):
     """A free slot, now holding this copy."""
     s = link.scalars[0]
@@ -288,7 +288,7 @@ def take_slot(link, n, seq, short, arrival, outcome, bit):
     return slot
 
 
-@jit
+@inline
 def enqueue(link, release, n, seq, short, arrival, outcome, bit):
     """Queue a copy for release at `release`; its slot."""
     s = link.scalars[0]
@@ -299,7 +299,7 @@ def enqueue(link, release, n, seq, short, arrival, outcome, bit):
     return slot
 
 
-@jit
+@inline
 def submit(rng, link, seq, short, size, now, max_in_flight):
     """A packet of `size` bytes arrives at `now`: loss, duplication, corruption, the bottleneck,
     the delay (drifted), the order. Returns the slots of its copies queued (-1: none); its fates
@@ -309,11 +309,11 @@ def submit(rng, link, seq, short, size, now, max_in_flight):
     n = s.count
     s.count += 1
     s.received += 1
-    slots = [-1, -1]
+    first, second = -1, -1
     if draw_lost(rng, p.loss, s):
         s.lost += 1
         fate(link, n, seq, short, now, -1, -1, LOST)
-        return slots[0], slots[1]
+        return first, second
     extra = p.duplicate != 0.0 and rng.random() < p.duplicate
     for c in range(2 if extra else 1):
         outcome = EXTRA_COPY if c == 1 else DELIVERED
@@ -345,11 +345,15 @@ def submit(rng, link, seq, short, size, now, max_in_flight):
             release = departs + min(py_round(delay_s * 1e9) + offset_ns, MAX_DELAY_NS)
         if p.fifo and release < s.last_scheduled:
             release = s.last_scheduled
-        slots[c] = enqueue(link, release, n, seq, short, now, outcome, bit)
-    return slots[0], slots[1]
+        slot = enqueue(link, release, n, seq, short, now, outcome, bit)
+        if c == 0:
+            first = slot
+        else:
+            second = slot
+    return first, second
 
 
-@jit
+@inline
 def release_one(link, now, scheduled):
     """Release the head of the queue at `now` (logged as scheduled for `scheduled`): its slot,
     free again once the caller has sent what it holds."""
@@ -375,7 +379,7 @@ def release_one(link, now, scheduled):
     return slot
 
 
-@jit
+@inline
 def release_due(link, now):
     """Every copy due by `now`, in release order: how many, their slots in link.due."""
     m = 0

@@ -22,7 +22,7 @@ from typing import ClassVar, NamedTuple
 
 import numpy as np
 
-from telemu.common.jit import jit
+from telemu.common.jit import inline
 from telemu.common.schema import Tagged, require, require_in
 from telemu.common.tables import read_numbers_for
 
@@ -256,7 +256,7 @@ class GilbertElliottLoss(LossModel):
         return LossNumbers(GILBERT_ELLIOTT, self.p, self.r, self.h, self.k)
 
 
-@jit
+@inline
 def draw_delay_s(rng, delay, state):
     """One packet's delay, s, from the model `delay` (DelayNumbers); a trace's position is
     state.trace_at (the link's record, netem/link.py)."""
@@ -279,7 +279,7 @@ def draw_delay_s(rng, delay, state):
     return d
 
 
-@jit
+@inline
 def draw_lost(rng, loss, state):
     """Whether one packet is lost, by the model `loss` (LossNumbers); Gilbert-Elliott's state is
     state.bad (the link's record)."""

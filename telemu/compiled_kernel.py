@@ -23,7 +23,7 @@ import numpy as np
 
 from telemu.common.codec import CRC_BYTES, HEADER_BYTES, MAX_SAMPLES
 from telemu.common.endpoint import ADOPTED, DUP, IMPLAUSIBLE, OK, judge_session, plausible
-from telemu.common.jit import jit
+from telemu.common.jit import inline, jit
 from telemu.common.regulator import store
 from telemu.master.compiled import master_tick
 from telemu.netem.link_path import COPY_BIT, COPY_SEQ, release_due, submit
@@ -36,7 +36,7 @@ UNTAGGED_BYTES = HEADER_BYTES + CRC_BYTES
 
 # --- a receiver (common/endpoint.py) ---------------------------------------------------------
 
-@jit
+@inline
 def receive(rx, session, history, limits, seq, now, T_ns, fresh_ns, tick):
     """Inbox.receive of a genuine datagram of `seq` into the RegulatorState rx before receiver tick
     `tick`, by the Inbox's own rules (common/endpoint.py); virtual time: one sender session, no key,
@@ -120,7 +120,7 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, rx_slave, 
     tallies[4], tallies[5] = n_arrivals[0], n_arrivals[1]
 
 
-@jit
+@inline
 def corruption_of(table, receiver, count, bit, seq):
     """The codec's reason for a datagram with one bit flipped, and the seq its header then shows.
     table[r, count, bit] covers the first four bytes (version, kind, flags, count); a flip past
