@@ -37,9 +37,8 @@ from telemu.common.codec import (
     Reason,
 )
 from telemu.common.compiled_codes import A_DELAY, A_SEQ, A_SESSION, A_STATUS, STATUSES
-from telemu.common.endpoint import ADOPTED, Status, accepted, judge_session, plausible
-from telemu.common.jit import jit
-from telemu.common.regulator import store
+from telemu.common.endpoint import Status, admit
+from telemu.common.jit import inline, jit
 
 CONTROL, FEEDBACK = int(Kind.CONTROL), int(Kind.FEEDBACK)
 WIDTH = (0, SAMPLE_WIDTH[Kind.CONTROL], SAMPLE_WIDTH[Kind.FEEDBACK])
@@ -139,26 +138,19 @@ def accept(buf, n, now_ns, tick, kind, limits, fresh_ns, takeover_ns, session, r
                         rx)
     record[A_STATUS] = status
     record[A_DELAY] = now_ns - i64[2] if status == OK or status == DUP else 0
-    if status == OK or status == DUP:
-        accepted(session, now_ns, record[A_DELAY])
     session.counts[status] += 1
     return status
 
 
-@jit
+@inline
 def _judge(u8, f64, sender, seq, sent_at, now_ns, tick, kind, limits, fresh_ns, takeover_ns, session, rx):
-    """The Inbox's checks of a datagram the codec decoded: kind, plausibility, session; then store."""
+    """The Inbox's checks of a datagram the codec decoded: the kind and the sequence id, then
+    `admit`'s (plausibility, the session, the samples stored)."""
     got, count = np.int64(u8[1]), np.int64(u8[3])
     if got != kind:
         return WRONG_KIND
     if seq < 0 or np.int64(u8[2]) & FLAG_SCHEDULE:  # beyond MAX_SEQ; a schedule block where none belongs
         return IMPLAUSIBLE
     width = WIDTH[kind]
-    values = f64[3:3 + count * width].reshape((count, width))
-    if not plausible(values, limits):
-        return IMPLAUSIBLE
-    verdict = judge_session(session, sender, seq, sent_at, now_ns, fresh_ns, takeover_ns, False, rx)
-    if verdict != ADOPTED:
-        return verdict
-    duplicate = store(rx, values, seq, tick)
-    return DUP if duplicate else OK
+    return admit(session, rx, f64[3:3 + count * width].reshape((count, width)), limits, sender, seq, sent_at,
+                 now_ns, fresh_ns, takeover_ns, tick)

@@ -32,7 +32,7 @@ from telemu.common.auth import ReplayWindow
 from telemu.common.codec import Kind, Reason, Rejection
 from telemu.common.config import Inbound
 from telemu.common.jit import inline
-from telemu.common.regulator import DelayRegulator, Playout, reset
+from telemu.common.regulator import DelayRegulator, Playout, reset, store
 from telemu.common.states import Event, State, StateMachine, Watchdog
 
 
@@ -200,6 +200,21 @@ def accepted(sess, now_ns, delay_ns):
     s.last_accepted_ns, s.last_delay_ns = now_ns, delay_ns
 
 
+@inline
+def admit(sess, rx, values, limits, sender, seq, sent_at, now_ns, fresh_ns, takeover_ns, tick):
+    """The Inbox's checks of an unkeyed datagram's samples, once the codec, the kind and the
+    sequence id have passed (docs/security.md): plausibility, then the session; then the samples
+    into the regulator rx, before receiver tick `tick`. Its status: OK, DUP, or why not."""
+    if not plausible(values, limits):
+        return IMPLAUSIBLE
+    verdict = judge_session(sess, sender, seq, sent_at, now_ns, fresh_ns, takeover_ns, False, rx)
+    if verdict != ADOPTED:
+        return verdict
+    duplicate = store(rx, values, seq, tick)
+    accepted(sess, now_ns, now_ns - sent_at)
+    return DUP if duplicate else OK
+
+
 class Outbox:
     """The sender's side: samples of ticks k, k-1, ..., k-31, newest first."""
 
@@ -268,7 +283,16 @@ class Inbox:
         if d.kind != self.kind:
             return self._refuse(Arrival(tick, d.seq, d.session, Status.WRONG_KIND, 0))
         values = np.asarray(d.samples, np.float64).reshape(-1, self.width)
-        if d.seq > MAX_SEQ or not plausible(values, self._limits) or not self._schedule_valid(d.schedule, tick):
+        if d.seq > MAX_SEQ or not self._schedule_valid(d.schedule, tick):
+            return self._refuse(Arrival(tick, d.seq, d.session, Status.IMPLAUSIBLE, 0))
+        if self.key is None and self.schedule is None:  # the common path, in one compiled call
+            code = admit(self.session, self.regulator.state, values, self._limits, d.session, d.seq, d.send_time_ns,
+                         now_ns, self._fresh_ns, self._takeover_ns, tick)
+            status = STATUSES[code]
+            self.counts[status] += 1
+            delivered = code in (OK, DUP)
+            return Arrival(tick, d.seq, d.session, status, now_ns - d.send_time_ns if delivered else 0)
+        if not plausible(values, self._limits):
             return self._refuse(Arrival(tick, d.seq, d.session, Status.IMPLAUSIBLE, 0))
         if d.session != self.peer_session:
             verdict = judge_session(self.session, d.session, d.seq, d.send_time_ns, now_ns, self._fresh_ns,

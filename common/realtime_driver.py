@@ -388,8 +388,13 @@ def warm_up(make_core: MakeCore, table: dict[str, Any], key: bytes | None) -> No
     function the Python loop calls is loaded from numba's cache (or compiled, the first time on a
     machine) now, not in the run's first ticks."""
     core, timing = make_core(table, 1, key)
+    warm_up_core(core, timing.T_ns)
+
+
+def warm_up_core(core: Any, T_ns: int) -> None:
+    """A few ticks of `core` (a master or slave core), a datagram from its peer before each."""
     for k in range(WARM_UP_TICKS):
-        now = k * timing.T_ns
+        now = k * T_ns
         core.receive(core.peer_datagram(k, now), now)
         core.tick(k, now)
     core.stats()

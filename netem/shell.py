@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from telemu.common import codec
 from telemu.common import recording as rec
 from telemu.common.compiled_batch import C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, PYTHON, SIDE
 from telemu.common.compiled_side import LoopReport, load_compiled, unsupported
@@ -50,9 +51,10 @@ from telemu.common.process import (
 from telemu.common.readiness import NotReady
 from telemu.common.schema import ConfigError
 from telemu.common.ticker import DeadlineWaiter, Lateness
-from telemu.netem.config import setup_from_table
+from telemu.netem.config import LinkConfig, Slot, setup_from_table
 from telemu.netem.control import MAX_REQUEST_BYTES, ControlEndpoint
-from telemu.netem.link import Fate
+from telemu.netem.link import Fate, Link
+from telemu.netem.models import UniformDelay
 from telemu.netem.pair import NetemPair
 
 TELEMETRY_PERIOD_NS = 1_000_000_000 // TELEMETRY_HZ
@@ -318,6 +320,8 @@ def main(argv: list[str] | None = None, prog: str = "python -m telemu.netem") ->
         return refuse(prog, e, args)
     control = ControlEndpoint(pair, started.key("control", per_run=False))
     checked = started.loop == "checked"
+    started.doing("netem", "warming up its Python loop")
+    warm_up()
     if started.loop == "python":
         fast: Any = 'run.loop = "python"'
     else:
@@ -334,6 +338,29 @@ def main(argv: list[str] | None = None, prog: str = "python -m telemu.netem") ->
         fast.set_epoch(t0)
     return run(serve(prog, args, pair, wires, control, started.telemetry, t0, setup.T_ns, fates, fast,
                      started.loop, started.refused_before_go))
+
+
+WARM_UP_LINKS = (
+    LinkConfig(rate_kbps=1000.0, duplicate=0.5, corrupt=0.5, seed=1),
+    LinkConfig(semantics="tc", delay=UniformDelay(1.0, 2.0), duplicate=0.5, corrupt=0.5,
+               slot=Slot(min_ms=1.0, max_ms=2.0), seed=1),
+)
+"""Both packet paths, every branch the Python loop may take (a direction can turn to tc's
+semantics live, netem/control.py)."""
+
+
+def warm_up() -> None:
+    """Every compiled function netem's Python loop calls, loaded from numba's cache (or compiled,
+    the first time on a machine) before the epoch, not when the Python loop takes over in the
+    middle of a run: links of its own take a few datagrams, release them, and give them up."""
+    for config in WARM_UP_LINKS:
+        link = Link("master_to_slave", config, 1)
+        for k in range(8):
+            link.submit(codec.encode(codec.Kind.CONTROL, 1, k, 0, [0.0]), k * 1_000_000)
+            link.release_due(k * 1_000_000 + 500_000)
+        link.release_due(10**9)
+        link.abandon_queued()
+        _ = link.stats
 
 
 def open_fates(out: Path, file_format: str) -> Any:

@@ -22,9 +22,8 @@ from __future__ import annotations
 import numpy as np
 
 from telemu.common.codec import CRC_BYTES, HEADER_BYTES, MAX_SAMPLES
-from telemu.common.endpoint import ADOPTED, DUP, IMPLAUSIBLE, OK, judge_session, plausible
+from telemu.common.endpoint import DUP, admit
 from telemu.common.jit import inline, jit
-from telemu.common.regulator import store
 from telemu.master.compiled import master_tick
 from telemu.netem.link_path import COPY_BIT, COPY_SEQ, release_due, submit
 from telemu.slave.compiled import slave_tick
@@ -41,14 +40,8 @@ def receive(rx, session, history, limits, seq, now, T_ns, fresh_ns, tick):
     """Inbox.receive of a genuine datagram of `seq` into the RegulatorState rx before receiver tick
     `tick`, by the Inbox's own rules (common/endpoint.py); virtual time: one sender session, no key,
     the samples read from the sender's history."""
-    values = history[seq::-1][:min(seq + 1, MAX_SAMPLES)]
-    if not plausible(values, limits):
-        return IMPLAUSIBLE
-    verdict = judge_session(session, SENDER, seq, seq * T_ns, now, fresh_ns, 0, False, rx)
-    if verdict != ADOPTED:
-        return verdict
-    duplicate = store(rx, values, seq, tick)
-    return DUP if duplicate else OK
+    return admit(session, rx, history[seq::-1][:min(seq + 1, MAX_SAMPLES)], limits, SENDER, seq, seq * T_ns, now,
+                 fresh_ns, 0, tick)
 
 
 # --- the whole run ---------------------------------------------------------------------------

@@ -2,10 +2,11 @@
 
 Master, slave and netem each load their compiled loop from numba's cache
 before the epoch (master/compiled_loop.py, slave/compiled_loop.py,
-netem/compiled_loop.py).
-The first time on a machine numba compiles them; the launcher does that
-first, once, and says so, so that its three processes then load them from
-the cache instead of compiling them three times over on the same cores.
+netem/compiled_loop.py), and warm up their Python loop, whose cores call
+compiled functions too. The first time on a machine numba compiles them;
+the launcher does that first, once, and says so, so that its three
+processes then load them from the cache instead of compiling them three
+times over on the same cores.
 """
 
 from __future__ import annotations
@@ -35,11 +36,13 @@ def prepare(config: Config, keyed: bool, spinner: bool = False) -> str | None:
     why = unsupported(None, "fixed")  # numba, and little-endian Linux
     if why is not None:
         return why
+    from telemu.common.realtime_driver import warm_up_core
     from telemu.compiled_driver import compile_notice
     from telemu.master.compiled_loop import compiled_master
     from telemu.master.core import MasterCore
     from telemu.netem.compiled_loop import compiled_netem
     from telemu.netem.pair import NetemPair
+    from telemu.netem.shell import warm_up as warm_up_netem
     from telemu.slave.compiled_loop import compiled_slave
     from telemu.slave.core import SlaveCore
 
@@ -64,4 +67,7 @@ def prepare(config: Config, keyed: bool, spinner: bool = False) -> str | None:
             for loop in loops:
                 if not isinstance(loop, str):
                     loop.prepare()
+            warm_up_netem()
+            for core in (MasterCore(config.master_setup, 0), SlaveCore(config.slave_setup, 0)):
+                warm_up_core(core, config.timing.T_ns)
     return endpoints or "; ".join(loop for loop in loops[1:] if isinstance(loop, str)) or None
