@@ -63,7 +63,6 @@ from telemu.common.jit import jit
 from telemu.netem.config import LinkConfig
 from telemu.netem.link import Fate, Link, fate_of
 from telemu.netem.link_path import COPY_BIT, FATE_COLUMNS, MAX_IN_FLIGHT, release_due, submit
-from telemu.netem.models import IN_PYTHON
 
 POOL = 4096
 """Copies held per direction. A wake that could need more hands the run to Python, whose
@@ -338,10 +337,7 @@ def not_compiled(direction: str, cfg: LinkConfig) -> str | None:
     or None: the compiled engines run it as netem/link.py does."""
     if cfg.semantics != "telemu":
         return f"netem.{direction} has tc semantics"
-    for what, model in (("delay", cfg.delay), ("loss", cfg.loss)):
-        if model.code == IN_PYTHON:
-            return f"netem.{direction}.{what} is tc-netem's {model.kind!r}, which draws in Python"
-    return None
+    return None  # telemu's own models only: tc-netem's need tc's semantics (netem/config.py)
 
 
 def compiled_netem(pair, wires, clock: str, t0: int, checked: bool = False) -> CompiledNetem | str:

@@ -13,7 +13,7 @@ from telemu.common.config_files import section
 from telemu.common.directions import DIRECTIONS, MASTER_TO_SLAVE, SLAVE_TO_MASTER
 from telemu.common.schema import ConfigError, build, require
 from telemu.netem import tc_models  # noqa: F401  # registers the tc kinds of delay and loss
-from telemu.netem.models import MAX_DELAY_MS, BernoulliLoss, DelayModel, LossModel, UniformDelay
+from telemu.netem.models import IN_PYTHON, MAX_DELAY_MS, BernoulliLoss, DelayModel, LossModel, UniformDelay
 
 MAX_RATE_KBPS = 1e7
 """10 Gbit/s; the smallest rate is 1 kbit/s, at which one 1400-byte datagram takes 11 s."""
@@ -160,6 +160,10 @@ class LinkConfig:
         else:
             for name in TC_FIELDS[1:]:
                 require(not getattr(self, name), name, "applies only with semantics = 'tc'")
+            for name in ("delay", "loss"):  # tc's models draw as the kernel does, on tc's path only
+                model = getattr(self, name)
+                require(model.code != IN_PYTHON, f"{name}.kind",
+                        f"{model.kind!r} is tc-netem's model; it needs semantics = 'tc'")
 
 
 @dataclass(frozen=True)
