@@ -40,6 +40,10 @@ from telemu.netem.link_path import (
 from telemu.netem.models import IN_PYTHON
 from telemu.netem.tc_link import TcPath
 
+DRAIN_AT = 1024
+"""The fates a Link's record holds before it turns them into records, at the latest: the
+record holds as many more as a release can decide."""
+
 __all__ = ["MAX_IN_FLIGHT", "OUTCOMES", "RELEASED", "Fate", "Link", "LinkStats", "Outcome", "link_stats"]
 
 U64 = 1 << 64
@@ -131,11 +135,10 @@ class Link:
         self.config = config
         self.seed = seed
         self.rng = np.random.default_rng(seed)
-        self.record = link_record(config)
+        self.record = link_record(config, MAX_IN_FLIGHT, MAX_IN_FLIGHT + 2 + DRAIN_AT)
         self._data: list[bytes | None] = [None] * MAX_IN_FLIGHT
         """The datagram each slot's copy carries."""
-        self.fates: list[Fate] = []
-        """Every packet's fate, in decision order; the owner drains it."""
+        self._fates: list[Fate] = []
         self._loss = _python_process(config.loss)
         self._delay = _python_process(config.delay)
         """tc-netem's models, which draw in Python (netem/tc_models.py); None for telemu's own."""
@@ -152,6 +155,12 @@ class Link:
         return link_stats(self.record)
 
     @property
+    def fates(self) -> list[Fate]:
+        """Every packet's fate, in decision order; the owner drains it (the list is the link's)."""
+        self._drain()
+        return self._fates
+
+    @property
     def queued(self) -> int:
         return int(self._scalars["queued"])
 
@@ -166,16 +175,20 @@ class Link:
     def submit(self, datagram: bytes, now_ns: int) -> None:
         """A packet arrives at netem at now_ns."""
         seq, short = as_int64(peek_seq(datagram))
+        s = self.record.scalars[0]
         if self._tc is not None:
-            n = int(self._scalars["count"])
-            self._scalars["count"] += 1
-            self._scalars["received"] += 1
+            n = int(s["count"])
+            s["count"] += 1
+            s["received"] += 1
             self._tc.submit(self, datagram, now_ns, n, seq, short)
-        else:
-            for slot in submit(self.rng, self.record, seq, short, len(datagram), now_ns, MAX_IN_FLIGHT):
-                if slot >= 0:
-                    self._data[slot] = datagram
-        self._take_fates()
+            return
+        first, second = submit(self.rng, self.record, seq, short, len(datagram), now_ns, MAX_IN_FLIGHT)
+        if first >= 0:
+            self._data[first] = datagram
+        if second >= 0:
+            self._data[second] = datagram
+        if s["fates"] >= DRAIN_AT:
+            self._drain()
 
     def enqueue(self, release: int, n: int, seq: int, short: int, now_ns: int, data: bytes, outcome: int,
                 bit: int) -> None:
@@ -183,7 +196,7 @@ class Link:
         self._data[enqueue(self.record, release, n, seq, short, now_ns, outcome, bit)] = data
 
     def fate(self, n: int, seq: int, short: int, now_ns: int, outcome: Outcome) -> None:
-        """tc's path: a packet not queued."""
+        """tc's path: a packet not queued (after the fates the record holds: in decision order)."""
         self.fates.append(Fate(self.direction, n, -1 if short else seq % U64, now_ns, -1, -1, outcome))
 
     def lost(self) -> bool:
@@ -218,8 +231,9 @@ class Link:
         """Every packet due by now_ns, in release order."""
         if self._tc is not None and self._tc.slots is not None:
             return self._release_slotted(now_ns, self._tc.slots)
-        out = [self._send(int(slot)) for slot in self.record.due[:release_due(self.record, now_ns)]]
-        self._take_fates()
+        out = [self._send(slot) for slot in self.record.due[:release_due(self.record, now_ns)].tolist()]
+        if self.record.scalars[0]["fates"] >= DRAIN_AT:
+            self._drain()
         return out
 
     def _release_slotted(self, now_ns: int, slots) -> list[bytes]:
@@ -233,7 +247,7 @@ class Link:
             data = self._send(int(release_one(self.record, now_ns, release)))
             slots.sent(len(data), now_ns, self.rng)
             out.append(data)
-        self._take_fates()
+        self._drain()
         return out
 
     def _send(self, slot: int) -> bytes:
@@ -247,10 +261,11 @@ class Link:
             data = bytes(flipped)
         return data
 
-    def _take_fates(self, since: int = 0) -> None:
+    def _drain(self, since: int = 0) -> None:
+        """The record's fates from `since` on, onto the link's list."""
         s = self._scalars
         if s["fates"] > since:
-            self.fates.extend(fates_of(self.direction, self.record.fates[since:s["fates"]]))
+            self._fates.extend(fates_of(self.direction, self.record.fates[since:s["fates"]]))
         s["fates"] = 0
 
     def abandon_queued(self) -> None:
@@ -281,8 +296,8 @@ class Link:
         for slot in queued:
             self._data[slot] = datagram_of(slot)
         if len(self.record.copies) < MAX_IN_FLIGHT:
-            self.record = grown(self.record, MAX_IN_FLIGHT)
-            self._take_fates(taken)
+            self.record = grown(self.record, MAX_IN_FLIGHT, MAX_IN_FLIGHT + 2 + DRAIN_AT)
+            self._drain(taken)
 
     def reconfigure(self, config: LinkConfig) -> None:
         """Apply a new, already validated config to packets arriving from now on.
