@@ -52,7 +52,7 @@ def supports(config: Config) -> str | None:
     return None
 
 
-COMPILING = ("compiling the engine for this machine, once (about 20 s; later runs load it from "
+COMPILING = ("compiling the engine for this machine, once (up to a minute on 2 cores; later runs load it from "
              "numba's cache)")
 
 

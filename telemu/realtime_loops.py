@@ -21,7 +21,7 @@ from rich.console import Console
 
 from telemu.config import Config
 
-COMPILING = ("compiling the real-time loops for this machine, once (about 15 s; later runs load them "
+COMPILING = ("compiling the real-time loops for this machine, once (up to a minute on 2 cores; later runs load them "
              "from numba's cache)")
 
 

@@ -184,14 +184,15 @@ def test_the_slave_plays_u_through_the_switches_as_an_independent_reconstruction
 
 @pytest.mark.slow
 def test_on_the_drifting_delay_adaptive_beats_fixed_L_in_underruns_and_transparency():
+    from telemu import compiled_driver
     from telemu.metrics import control_delays
     from telemu.summary import adaptive_record
 
-    fixed = simulate(preset("drift-fixed"))
+    fixed = compiled_driver.simulate(preset("drift-fixed"))  # byte-identical to the cores' (scripts/goldens.py)
     adaptive = simulate(preset("drift-adaptive"))
     for side in ("master", "slave"):
         got = getattr(adaptive, side).regulator.stats.underruns
-        assert got < getattr(fixed, side).regulator.stats.underruns / 10
+        assert got < fixed.endpoint_stats[side]["regulator"]["underruns"] / 10
     assert adaptive.slave.regulator.playhead.delay == 400  # back down once the delays are
     assert max(s.delay for s in adaptive.slave.regulator.playhead.switches) >= 650
     assert adaptive.summary()["transparency_rms_rad"] < fixed.summary()["transparency_rms_rad"] / 10
