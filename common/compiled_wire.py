@@ -1,19 +1,20 @@
 """The wire's common path, compiled by numba: encode a datagram, and decide what an arriving one does.
 
-This is common/codec.py and the Inbox of common/endpoint.py for what a
-compiled real-time loop runs (docs/realtime.md): no key, a fixed or
-threshold regulator. A datagram lives in one 8-byte aligned buffer seen
+This is common/codec.py's decoding for what a compiled real-time loop runs
+(docs/realtime.md: no key, any regulator but the adaptive one), in front of
+the Inbox's own checks (`admit`, common/endpoint.py). A datagram lives in one 8-byte aligned buffer seen
 four ways (u8, u32, i64, f64), so each header field is one indexed load:
 version, kind, flags and count are bytes 0-3, the session u32[1], seq
 i64[1], send_time_ns i64[2], the samples f64[3:], and the CRC the u32
 after them (docs/protocol.md).
 
 `accept` decides as Inbox.receive does, check for check and in the same
-order: the codec's reason, or the Inbox's status (the sessions' rules
-included: a new sender after a silence, the retired sessions), storing the
-samples when it is "ok" or "dup"; and it writes the Arrival the core would
-log. tests/test_compiled_loop.py holds it to the Inbox on every kind of
-datagram an attacker or a network could produce.
+order: the codec's reason, the kind and the sequence id, then `admit`
+(plausibility, the sessions' rules, the samples stored when it is "ok" or
+"dup"); and it writes the Arrival the core would log. The decoding is the
+part still written twice (docs/design.md, "One implementation"):
+tests/test_compiled_loop.py holds it to the codec on every kind of datagram
+an attacker or a network could produce.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The master core's tick for the compiled engines: the same functions MasterCore.tick calls
 (master/core.py): the regulator's playout, the states, and every built-in scheme's `control`
-(master/controllers.py), on a fixed or threshold regulator (docs/performance-log.md).
+(master/controllers.py), on any regulator but the adaptive one (docs/performance-log.md).
 
 The state is `new_state(ctl)`: ints [state, missing, state_changes, nonfinite_u], the scheme's
 CONTROL record, and its delay rings.
