@@ -26,7 +26,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from telemu.common.jit import inline, jit
+from telemu.common.jit import inline
 from telemu.netem.config import LinkConfig
 from telemu.netem.models import MAX_DELAY_NS, DelayNumbers, LossNumbers, draw_delay_s, draw_lost
 
@@ -387,9 +387,3 @@ def release_due(link, now):
         link.due[m] = release_one(link, now, link.heap[0, 0])
         m += 1
     return m
-
-
-@jit
-def next_release(link, otherwise):
-    """The earliest release queued, or `otherwise`."""
-    return link.heap[0, 0] if link.scalars[0].queued > 0 else otherwise

@@ -142,7 +142,7 @@ def test_the_loop_writes_the_pairs_fates_and_the_pair_goes_on_from_where_it_left
             assert why != PYTHON
             decided = fast.replay(reference, why)
             assert fast.fates_in_order() == decided
-            assert snapshot(served)[:3] == snapshot(reference)[:3]
+            assert snapshot(served) == snapshot(reference)
             outcomes += [f.outcome for f in decided]
             short += sum(f.seq == -1 for f in decided)
             queued = max(queued, *(link.queued for link in reference.links.values()))
