@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from telemu.common.recording import create_new
+
 COMPRESSION = "zstd"
 ROW_GROUP = 16_384
 """Rows per row group: 16 s of a 1 kHz run; each group is a few hundred kB before compression."""
@@ -68,7 +70,8 @@ class ParquetLog:
         self._types = [t for _, t in columns]
         self._schema = pa.schema([(name, {float: pa.float64(), int: pa.int64()}.get(t, pa.string()))
                                   for name, t in columns])
-        self._writer = pq.ParquetWriter(path, self._schema, compression=COMPRESSION)
+        self._file = create_new(path, binary=True)
+        self._writer = pq.ParquetWriter(self._file, self._schema, compression=COMPRESSION)
         self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="parquet")
         self._written: Future | None = None
         self._row_group = row_group
@@ -169,7 +172,10 @@ class ParquetLog:
         finally:
             writer, self._writer = self._writer, None
             self._thread.shutdown(wait=True)
-            writer.close()
+            try:
+                writer.close()
+            finally:
+                self._file.close()
 
 
 def row_groups(path: Path, names: Sequence[str] | None, bad: type[Exception]) -> Iterator[dict[str, np.ndarray]]:

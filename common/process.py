@@ -28,6 +28,7 @@ import msgpack
 from telemu.common import auth
 from telemu.common.config_files import DEFAULT_PRESET
 from telemu.common.readiness import PREPARING, READY_MARGIN_NS, check_ahead, wait_for_go
+from telemu.common.recording import create_new
 
 if TYPE_CHECKING:  # asyncio and the ticker load only in a process that runs a loop
     import asyncio
@@ -288,7 +289,8 @@ def check_writable(out: Path, flag: str = "--out") -> None:
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe = out / f".telemu-probe-{os.getpid()}"
-        probe.write_bytes(b"")
+        probe.unlink(missing_ok=True)  # a probe of a killed process of the same pid
+        create_new(probe).close()
         probe.unlink()
     except OSError as e:
         raise StartupError(flag, f"cannot write to {out}: {e.strerror or e}") from None

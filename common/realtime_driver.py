@@ -406,6 +406,9 @@ def open_logs(out: Path, core: Endpoint, file_format: str) -> tuple[Any, Any]:
     try:
         return (rec.open_log(out, core.name, core.Row, file_format, ((rec.LATENESS_COLUMN, float),)),
                 rec.open_log(out, rec.ARRIVALS[core.name], Arrival, file_format))
+    except FileExistsError as e:
+        raise StartupError("--out", f"{out} already holds {Path(e.filename).name}: telemu writes a run's "
+                                    "files new, never over others; choose another directory") from None
     except OSError as e:
         raise StartupError("--out", f"cannot write to {out}: {e.strerror or e}") from None
 

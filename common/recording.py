@@ -13,13 +13,14 @@ long run can be summarised, plotted and replayed in bounded memory.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import os
 from array import array
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
@@ -79,7 +80,7 @@ class CsvLog:
 
     def __init__(self, path: Path, columns: Sequence[str], flush_s: float = 0.5, batch: int = 32):
         self.path = path
-        self._file = open(path, "w", newline="")  # noqa: SIM115 (open for the run, closed by close())
+        self._file = create_new(path)
         csv.writer(self._file).writerow(columns)
         self._file.flush()
         self.rows = 0
@@ -148,24 +149,53 @@ def row_format(row: Sequence[Any]) -> str:
     return ",".join("%s" if isinstance(v, str) else "%r" for v in row) + "\r\n"
 
 
-def write_json(path: Path, data: dict[str, Any]) -> None:
-    """`data` as JSON at `path`, written to a new temporary file beside it and renamed into place,
-    so that a reader sees the old file or the new one, never half of one."""
-    text = (json.dumps(data, indent=2, sort_keys=True, default=_jsonable) + "\n").encode()
+def create_new(path: Path, binary: bool = False) -> IO[Any]:
+    """`path` opened for writing as a new file (docs/security.md): never over a file already there,
+    and never through a symbolic link planted at its name: O_CREAT | O_EXCL refuses both, so a
+    FileExistsError says which."""
+    return open(path, "xb") if binary else open(path, "x", newline="")
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """`data` at `path`, written to a new temporary file beside it and renamed into place, so that
+    a reader sees the old file or the new one, never half of one; a link planted at `path` is
+    replaced, not followed."""
     temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW
     try:
-        fd = os.open(temporary, flags, 0o644)
+        f = create_new(temporary, binary=True)
     except FileExistsError:  # left by a process of the same pid that died: ours to remove
         temporary.unlink()
-        fd = os.open(temporary, flags, 0o644)
+        f = create_new(temporary, binary=True)
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(text)
+        with f:
+            f.write(data)
         os.replace(temporary, path)
     except BaseException:
         temporary.unlink(missing_ok=True)
         raise
+
+
+def figure_png(fig: Any, dpi: int = 110) -> bytes:
+    """A matplotlib figure as PNG bytes; the figure is closed."""
+    import io
+
+    import matplotlib.pyplot as plt
+
+    image = io.BytesIO()
+    fig.savefig(image, format="png", dpi=dpi)
+    plt.close(fig)
+    return image.getvalue()
+
+
+def write_figure(fig: Any, path: Path, dpi: int = 110) -> Path:
+    """A matplotlib figure as a PNG at `path`, atomically (`write_atomic`); the figure is closed."""
+    write_atomic(path, figure_png(fig, dpi))
+    return path
+
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    """`data` as JSON at `path`, atomically (`write_atomic`)."""
+    write_atomic(path, (json.dumps(data, indent=2, sort_keys=True, default=_jsonable) + "\n").encode())
 
 
 def _jsonable(value: Any) -> Any:
@@ -184,6 +214,31 @@ class NotARunDirectory(BadRunFile):
     """A path given as a run directory is not one."""
 
 
+MAX_JSON_BYTES = 16 << 20
+"""The largest JSON run file read back: a summary is a few kB, an adaptive run's switches a few MB."""
+
+
+def read_json(path: Path) -> dict[str, Any]:
+    """A JSON run file, as the object it must be; whatever way it fails (missing, too large, not
+    text, not JSON, nested too deep, not an object) is one BadRunFile naming it."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read(MAX_JSON_BYTES + 1)
+    except OSError as e:
+        raise BadRunFile(f"cannot read {path}: {e.strerror or e}") from None
+    if len(data) > MAX_JSON_BYTES:
+        raise BadRunFile(f"{path} is larger than the {MAX_JSON_BYTES >> 20} MB a run's JSON can be")
+    try:
+        table = json.loads(data)
+    except RecursionError:
+        raise BadRunFile(f"{path} is nested too deeply to be telemu's") from None
+    except ValueError as e:  # not UTF-8, or not JSON
+        raise BadRunFile(f"{path} is not JSON: {e}") from None
+    if not isinstance(table, dict):
+        raise BadRunFile(f"{path} is not a JSON object")
+    return table
+
+
 def column_names(path: Path) -> list[str]:
     """A run file's columns (its header), without reading its rows."""
     try:
@@ -197,6 +252,24 @@ def column_names(path: Path) -> list[str]:
         raise BadRunFile(f"{path} is a Parquet file; reading it needs pyarrow") from None
     except Exception as e:  # OSError, csv.Error, a torn Parquet footer
         raise BadRunFile(f"cannot read the columns of {path}: {e}") from None
+
+
+@contextlib.contextmanager
+def csv_rows(path: Path) -> Iterator[tuple[list[str], Iterator[tuple[int, list[str]]]]]:
+    """A run CSV's header, and its rows with their line numbers, streamed; whatever way the file
+    fails to read (missing, empty, not text, not CSV, a field beyond csv's limit) is one
+    BadRunFile naming it."""
+    try:
+        with open(path, newline="") as f:
+            reader = csv.reader(f)
+            header = next(reader, None)
+            if header is None:
+                raise BadRunFile(f"{path} is empty")
+            yield header, enumerate(reader, start=2)
+    except OSError as e:
+        raise BadRunFile(f"cannot read {path}: {e.strerror or e}") from None
+    except (csv.Error, UnicodeDecodeError) as e:
+        raise BadRunFile(f"{path} is not a CSV file telemu wrote: {e}") from None
 
 
 def read_some(path: Path, wanted: Sequence[str], optional: Sequence[str] = ()) -> dict[str, np.ndarray]:
@@ -215,43 +288,34 @@ def read_columns(path: Path, names: Sequence[str] | None = None) -> dict[str, np
         from telemu.common.parquet_log import read_columns as read_parquet
 
         return read_parquet(path, names, BadRunFile)
-    try:
-        with open(path, newline="") as f:
-            reader = csv.reader(f)
-            header = next(reader, None)
-            if header is None:
-                raise BadRunFile(f"{path} is empty")
-            wanted = list(header) if names is None else list(names)
-            missing = [n for n in wanted if n not in header]
-            if missing:
-                raise BadRunFile(f"{path} has no column {', '.join(missing)}")
-            where = [header.index(n) for n in wanted]
-            numeric: list[bool | None] = [None] * len(wanted)
-            values: list[Any] = [None] * len(wanted)
-            texts: list[dict[str, str]] = [{} for _ in wanted]
-            torn = None
-            for line, row in enumerate(reader, start=2):
-                if torn is not None:
-                    raise BadRunFile(f"{path}, line {torn}: {len(row)} fields, expected {len(header)}")
-                if len(row) != len(header):
-                    torn = line  # fine only as the last line: a run stopped mid-row (a full disk)
-                    continue
-                for i, at in enumerate(where):
-                    cell = row[at]
-                    if numeric[i] is None:
-                        numeric[i] = _is_number(cell)
-                        values[i] = array("d") if numeric[i] else []
-                    if numeric[i]:
-                        try:
-                            values[i].append(float(cell))
-                        except ValueError:
-                            raise BadRunFile(f"{path}, line {line}: {wanted[i]} is not a number") from None
-                    else:
-                        values[i].append(texts[i].setdefault(cell, cell))
-    except OSError as e:
-        raise BadRunFile(f"cannot read {path}: {e.strerror or e}") from None
-    except (csv.Error, UnicodeDecodeError) as e:
-        raise BadRunFile(f"{path} is not a CSV file telemu wrote: {e}") from None
+    with csv_rows(path) as (header, rows):
+        wanted = list(header) if names is None else list(names)
+        missing = [n for n in wanted if n not in header]
+        if missing:
+            raise BadRunFile(f"{path} has no column {', '.join(missing)}")
+        where = [header.index(n) for n in wanted]
+        numeric: list[bool | None] = [None] * len(wanted)
+        values: list[Any] = [None] * len(wanted)
+        texts: list[dict[str, str]] = [{} for _ in wanted]
+        torn = None
+        for line, row in rows:
+            if torn is not None:
+                raise BadRunFile(f"{path}, line {torn}: {len(row)} fields, expected {len(header)}")
+            if len(row) != len(header):
+                torn = line  # fine only as the last line: a run stopped mid-row (a full disk)
+                continue
+            for i, at in enumerate(where):
+                cell = row[at]
+                if numeric[i] is None:
+                    numeric[i] = _is_number(cell)
+                    values[i] = array("d") if numeric[i] else []
+                if numeric[i]:
+                    try:
+                        values[i].append(float(cell))
+                    except ValueError:
+                        raise BadRunFile(f"{path}, line {line}: {wanted[i]} is not a number") from None
+                else:
+                    values[i].append(texts[i].setdefault(cell, cell))
     out: dict[str, np.ndarray] = {}
     for i, name in enumerate(wanted):
         if values[i] is None:

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import csv
 import io
+import math
 import os
 import stat
+from collections.abc import Iterator
 from itertools import pairwise
 from pathlib import Path
 from typing import NamedTuple
@@ -92,22 +94,33 @@ def read_numbers(path: str | Path, columns: int) -> list[tuple[float, ...]]:
 
     Blank lines and lines starting with # are skipped, and so is one header
     line before the first row of numbers; any other row that is not numeric
-    is a ValueError naming its line (and not its content).
+    is a ValueError naming its line (and not its content), as is a number that is not finite.
     """
     try:
         text = read_regular_file(path).decode()
     except UnicodeDecodeError:
         raise ValueError("not a text file") from None
+    try:
+        return _numbers(csv.reader(io.StringIO(text, newline="")), columns)
+    except csv.Error as e:  # a field beyond csv's limit, a stray NUL
+        raise ValueError(f"not a CSV file: {e}") from None
+
+
+def _numbers(reader: Iterator[list[str]], columns: int) -> list[tuple[float, ...]]:
     rows: list[tuple[float, ...]] = []
     header_allowed = True
-    for i, row in enumerate(csv.reader(io.StringIO(text, newline=""))):
+    for i, row in enumerate(reader):
         if not row or not row[0].strip() or row[0].strip().startswith("#"):
             continue
         try:
-            rows.append(tuple(float(row[c]) for c in range(columns)))
+            numbers = tuple(float(row[c]) for c in range(columns))
         except (ValueError, IndexError):
             if not header_allowed:
                 raise ValueError(f"line {i + 1} is not {columns} number(s)") from None
+        else:
+            if not all(map(math.isfinite, numbers)):
+                raise ValueError(f"line {i + 1} holds a number that is not finite")
+            rows.append(numbers)
         header_allowed = False
         if len(rows) > MAX_POINTS:
             raise ValueError(f"more than {MAX_POINTS} rows")
@@ -120,5 +133,5 @@ def read_numbers_for(field: str, path: str | Path, columns: int) -> list[tuple[f
         return read_numbers(path, columns)
     except OSError as e:
         raise FieldError(field, f"cannot read {str(path)!r}: {e.strerror or e}") from None
-    except (ValueError, csv.Error) as e:
+    except ValueError as e:
         raise FieldError(field, f"cannot read {str(path)!r}: {e}") from None

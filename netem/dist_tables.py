@@ -164,6 +164,8 @@ TABLESIZE = 16384 // 4
 DOMAIN = SHRT_MAX // NETEM_DIST_SCALE + 1
 GRANULARITY = 50_000
 DISTSIZE = DOMAIN * GRANULARITY * 2
+MAX_VALUE = 1e150
+"""make_table squares the values: larger ones would overflow (a delay trace is far below)."""
 
 
 def make_table(values: Sequence[float] | np.ndarray) -> np.ndarray:
@@ -173,8 +175,10 @@ def make_table(values: Sequence[float] | np.ndarray) -> np.ndarray:
     if len(x) < 2:
         raise ValueError("needs at least two values")
     n = len(x)
+    if not (np.all(np.isfinite(x)) and np.max(np.abs(x)) < MAX_VALUE):
+        raise ValueError(f"needs finite values under {MAX_VALUE:g} in size")
     mu = float(np.sum(x)) / n
-    sigma = math.sqrt((float(np.sum(x * x)) - n * mu * mu) / (n - 1))
+    sigma = math.sqrt(max(float(np.sum(x * x)) - n * mu * mu, 0.0) / (n - 1))
     if not sigma > 0:
         raise ValueError("the values do not vary")
     index = np.rint(((x - mu) / sigma + DOMAIN) * GRANULARITY).astype(np.int64)

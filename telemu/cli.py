@@ -32,7 +32,8 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, metavar="DIR",
                    help="the run directory (default: runs/<config>-<mode>-<time>)")
     p.add_argument("--force", action="store_true",
-                   help="replace the run already in --out (its files are removed first)")
+                   help="replace the run already in --out: the files its manifest names are removed "
+                        "first, and nothing else (a directory holding other files is refused)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="override a config value, e.g. --set master.smo.c=5 (TOML values); repeatable")
     p.add_argument("--file-format", choices=("csv", "parquet"), default=None,
@@ -71,9 +72,11 @@ def cmd_sim(args: argparse.Namespace) -> int:
         if not (run_dir / CONFIG_TOML).is_file():
             raise NotARunDirectory(f"{run_dir} is not a run directory (it has no {CONFIG_TOML})")
         config = load_config(run_dir / CONFIG_TOML)
+        for line in _unverified(run_dir):
+            print(f"telemu: note: {line}", file=sys.stderr)
         out = args.out or run_dir.parent / f"{run_dir.name}-replay"
-        rundir.prepare(out, args.force)
-        replayed, elapsed = _timed(replay_run, run_dir, config, out)
+        with rundir.new_run(out, args.force):
+            replayed, elapsed = _timed(replay_run, run_dir, config, out)
         print(f"replayed {run_dir} in {elapsed:.2f} s: "
               f"max |theta_act - recorded| = {replayed.gap_rad:.3e} rad")
         if replayed.mismatch_count:
@@ -84,8 +87,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     config = load_config(args.config, overrides_from(args))
     engine, note = rundir.engine_for(config, args.engine)
     out = args.out or rundir.default_out(str(args.config or DEFAULT_PRESET), "sim")
-    rundir.prepare(out, args.force)
-    (_, summary), elapsed = _timed(rundir.simulate_into, out, config, engine=engine)
+    with rundir.new_run(out, args.force):
+        (_, summary), elapsed = _timed(rundir.simulate_into, out, config, engine=engine)
     print_summary(summary, title=f"telemu sim: {config.master.configuration}, "
                                  f"{config.run.duration_s:g} s in {elapsed:.2f} s "
                                  f"({config.run.duration_s / elapsed:.0f}x real time, {engine} engine)")
@@ -136,6 +139,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from telemu.report import load_summary, print_comparison, print_summary
 
+    if args.verify:
+        return _verify(args.run_dirs)
     summaries = [load_summary(d) for d in args.run_dirs]
     if args.json:
         print(json.dumps(summaries[0] if len(summaries) == 1 else
@@ -147,10 +152,44 @@ def cmd_report(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _verify(run_dirs: list[Path]) -> int:
+    """`telemu report --verify`: each run's files against its manifest's sizes and SHA-256."""
+    from telemu import manifest
+
+    differ = False
+    for run_dir in run_dirs:
+        held = manifest.read(run_dir)
+        if held is None:
+            raise NotARunDirectory(f"{run_dir} has no manifest telemu wrote ({manifest.MANIFEST_JSON}): "
+                                   "it is not a run directory, or one written before telemu kept manifests")
+        if not held.closed:
+            print(f"{run_dir}: the run did not close (it is being written, or its writer was killed)")
+            differ = True
+            continue
+        lines = manifest.changes(run_dir, held)
+        differ |= bool(lines)
+        print(f"{run_dir}: " + ("; ".join(lines) if lines else
+                                f"the {len(held.files)} files are the ones telemu wrote (sizes and SHA-256)"))
+    return EXIT_FAILED if differ else EXIT_OK
+
+
+def _unverified(run_dir: Path) -> list[str]:
+    """Why `run_dir`'s files may not be the ones telemu wrote (nothing if they are)."""
+    from telemu import manifest
+
+    held = manifest.read(run_dir)
+    if held is None or not held.closed:
+        return [f"{run_dir} has no closed manifest: whether its files are the ones telemu wrote is not known"]
+    return [f"{run_dir}/{line}" for line in manifest.changes(run_dir, held)]
+
+
 def cmd_plot(args: argparse.Namespace) -> int:
+    from telemu import manifest
     from telemu.plot import plot_run
 
-    for path in plot_run(args.run_dir, zoom=args.zoom):
+    written = plot_run(args.run_dir, zoom=args.zoom)
+    manifest.add(args.run_dir, written)
+    for path in written:
         print(path)
     return EXIT_OK
 
@@ -383,6 +422,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR",
                    help="one or more run directories (their metrics are recomputed from the CSVs)")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument("--verify", action="store_true",
+                   help="check instead that each run's files are the ones telemu wrote (its manifest's "
+                        "sizes and SHA-256); exit 1 if any differ")
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("plot", help="PNG figures of a run, in the manner of the paper's figs. 9-12")
@@ -424,9 +466,9 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except ConfigError as e:
         return _fail(blame_flag(e, args), EXIT_USAGE)
-    except (StartupError, NotARunDirectory) as e:
+    except (StartupError, BadRunFile) as e:  # a bad command line, config, --out or file read
         return _fail(e, EXIT_USAGE)
-    except (BadRunFile, NotReplayable) as e:
+    except NotReplayable as e:  # the run reads, and cannot be replayed exactly
         return _fail(e, EXIT_FAILED)
     except BrokenPipeError:  # `telemu ... | head`: the reader is gone, quietly, as any Unix tool
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

@@ -14,11 +14,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import NamedTuple
+from typing import IO, NamedTuple
 
 import numpy as np
 
 from telemu.common.jit import jit
+from telemu.common.recording import create_new
 
 POW5_INV_BITCOUNT = 125
 POW5_BITCOUNT = 125
@@ -336,20 +337,25 @@ class Table(NamedTuple):
     names: tuple[str, ...] = ("",)
 
 
-def write_csv(path: Path, columns: Sequence[str], tables: Sequence[Table], chunk: int = 1 << 15) -> None:
-    """A CSV file with a header and `tables`' rows, the bytes csv.writer would write."""
-    with open(path, "wb") as f:
-        f.write((",".join(columns) + "\r\n").encode())
-        for table in tables:
-            layout = np.array(table.layout, np.int64).reshape(-1, 2)
-            names, lengths = names_table(table.names)
-            floats = np.ascontiguousarray(table.floats if table.floats.shape[1]
-                                          else np.zeros((len(table.ints), 1)))
-            bits = floats.view(np.uint64)
-            for start in range(0, len(table.ints), chunk):
-                stop = start + chunk
-                f.write(csv_rows(layout, floats[start:stop], bits[start:stop], table.ints[start:stop],
-                                 names, lengths, POW5_INV_SPLIT, POW5_SPLIT).data)
+def write_csv(path: Path, columns: Sequence[str], tables: Sequence[Table]) -> None:
+    """A new CSV file with a header and `tables`' rows, the bytes csv.writer would write."""
+    with create_new(path, binary=True) as f:
+        write_rows(f, columns, tables)
+
+
+def write_rows(f: IO[bytes], columns: Sequence[str], tables: Sequence[Table], chunk: int = 1 << 15) -> None:
+    """`write_csv` into the open binary file `f`."""
+    f.write((",".join(columns) + "\r\n").encode())
+    for table in tables:
+        layout = np.array(table.layout, np.int64).reshape(-1, 2)
+        names, lengths = names_table(table.names)
+        floats = np.ascontiguousarray(table.floats if table.floats.shape[1]
+                                      else np.zeros((len(table.ints), 1)))
+        bits = floats.view(np.uint64)
+        for start in range(0, len(table.ints), chunk):
+            stop = start + chunk
+            f.write(csv_rows(layout, floats[start:stop], bits[start:stop], table.ints[start:stop],
+                             names, lengths, POW5_INV_SPLIT, POW5_SPLIT).data)
 
 
 def names_table(names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:

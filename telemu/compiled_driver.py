@@ -14,7 +14,6 @@ import os
 from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -216,9 +215,10 @@ def warm_up() -> None:
     from telemu.config import load_config
 
     run = simulate(load_config(DEFAULT_PRESET, ["run.duration_s=0.01"]))
-    from telemu.compiled_csv import write_csv
+    from telemu.compiled_csv import write_rows
 
-    write_csv(Path(os.devnull), ("k",), run.csv_tables()["master"][:1])
+    with open(os.devnull, "wb") as nowhere:
+        write_rows(nowhere, ("k",), run.csv_tables()["master"][:1])
 
 
 def simulate(config: Config, sessions: dict[str, int] | None = None) -> CompiledRun:

@@ -22,6 +22,7 @@ import numpy as np
 
 from telemu.common.plant import ArmParams, zoh
 from telemu.common.process import StartupError
+from telemu.common.recording import write_figure
 from telemu.config import Config
 
 Poly = np.ndarray
@@ -304,5 +305,4 @@ def nyquist(config: Config, path, ns: float = 1.5) -> None:
                  f"({config.round_trip_ticks} ticks), with the exact " + r"$e^{-j\omega L}$", fontsize=9)
     ax.legend(fontsize=7, loc="lower left")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    write_figure(fig, path)

@@ -28,6 +28,7 @@ from typing import Any
 
 from telemu.common.config_files import apply_overrides, check_sections, load_table, parse_override
 from telemu.common.process import StartupError
+from telemu.common.recording import BadRunFile, read_json
 from telemu.common.schema import build
 from telemu.config import Config
 
@@ -182,8 +183,8 @@ def check_manifest(out: Path, manifest: dict[str, Any], force: bool) -> None:
     path = out / MANIFEST_JSON
     if path.is_file() and not force:
         try:
-            old = json.loads(path.read_text())
-        except ValueError:
+            old = read_json(path)
+        except BadRunFile:
             old = None
         if old != manifest:
             raise StartupError("--out", f"{out} holds a different sweep; choose another directory "

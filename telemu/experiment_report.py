@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from telemu.common.recording import write_figure
 from telemu.experiment import Axis
 
 METRICS = ("transparency_rms_rad", "tracking_rms_rad", "mtc_rms_rad", "underruns")
@@ -125,9 +126,7 @@ def figures(rows: Sequence[dict[str, Any]], axes: Sequence[Axis], configurations
                      fontsize=9)
         fig.tight_layout()
         path = out / f"vs-{axis.key.replace('.', '_')}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        written.append(path)
+        written.append(write_figure(fig, path))
     return written
 
 
@@ -152,6 +151,4 @@ def overlay(runs: dict[str, Any], title: str, path: Path) -> Path:
     bottom.legend(fontsize=8, loc="upper right")
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return write_figure(fig, path)

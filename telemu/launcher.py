@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import asyncio
 import io
-import json
 import os
 import secrets
 import signal
@@ -39,6 +38,7 @@ from rich.live import Live
 from rich.spinner import Spinner
 from rich.text import Text
 
+from telemu import manifest
 from telemu.common import auth
 from telemu.common import recording as rec
 from telemu.common.directions import DIRECTIONS
@@ -177,7 +177,7 @@ class ChildOutput:
         self.tail: deque[str] = deque(maxlen=TAIL_LINES)
         self._partial = b""
         try:
-            self._log: Any = open(log_path, "ab")  # noqa: SIM115 (open while the child runs, closed by close())
+            self._log: Any = rec.create_new(log_path, binary=True)
         except OSError:
             self._log = None
         os.set_blocking(pipe.fileno(), False)
@@ -366,7 +366,7 @@ class Launch:
                             "loops": {n: p.loop for n, p in self.gate.progress.items()},
                             "notes": {n: p.note for n, p in self.gate.progress.items() if p.note}}
         try:
-            (self.run_dir / "dashboard.txt").write_text(dashboard_text(self.board))
+            rec.write_atomic(self.run_dir / "dashboard.txt", dashboard_text(self.board).encode())
             rec.write_json(self.run_dir / rec.SUMMARY_JSON, summary)
             stats = _stats(self.run_dir)
             rec.write_json(self.run_dir / rec.META_JSON, meta(
@@ -374,6 +374,7 @@ class Launch:
                 {n: stats.get(n, {}).get("session") for n in ("master", "slave")},
                 {"kind": "monotonic", "t0_ns": self.gate.epoch_ns, "run_id": self.run_id,
                  "ready_after_s": self.gate.ready_after_s(), "start_margin_s": START_MARGIN_NS / 1e9}, argv))
+            manifest.close_run(self.run_dir)
         except OSError as e:
             summary.setdefault("warnings", []).append(
                 f"cannot write the summary into {self.run_dir}: {e.strerror or e}")
@@ -485,8 +486,8 @@ def _stats(run_dir: Path) -> dict[str, dict[str, Any]]:
     for name in PROCESSES:
         path = run_dir / f"{name}_stats.json"
         try:
-            out[name] = json.loads(path.read_text())
-        except (OSError, ValueError):
+            out[name] = rec.read_json(path)
+        except rec.BadRunFile:
             pass
     return out
 

@@ -13,7 +13,6 @@ A run too short to have a measured window is drawn as far as it goes, and says s
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import matplotlib
@@ -77,8 +76,8 @@ def _same_as(other: str, gap: float) -> str:
 def _adaptive_record(run_dir: Path) -> dict | None:
     """summary.json's record of the adaptive regulator's switches, if the run has one."""
     try:
-        record = json.loads((run_dir / rec.SUMMARY_JSON).read_text()).get("adaptive")
-    except (OSError, ValueError, AttributeError):
+        record = rec.read_json(run_dir / rec.SUMMARY_JSON).get("adaptive")
+    except rec.BadRunFile:
         return None
     return record if isinstance(record, dict) and isinstance(record.get("slave"), dict) else None
 
@@ -90,6 +89,8 @@ def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Pat
                            (rec.LATENESS_COLUMN,))
     slave = rec.read_some(rec.run_file(run_dir, rec.SLAVE),
                           ("t", "theta_model", "theta_act", "occupancy", "underruns", "state"), (rec.LATENESS_COLUMN,))
+    fates = rec.read_columns(rec.run_file(run_dir, rec.NETEM),
+                             ("direction", "outcome", "arrival_ns", "scheduled_ns", "released_ns"))
     n = min(len(master["r"]), len(slave["theta_act"]))
     if n == 0:
         raise rec.BadRunFile(f"{run_dir} has no ticks to plot")
@@ -175,8 +176,6 @@ def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Pat
     out.append(_save(fig, run_dir / "errors.png"))
 
     fig, axes = plt.subplots(2, 1, figsize=(11, 7), sharex=True)
-    fates = rec.read_columns(rec.run_file(run_dir, rec.NETEM),
-                             ("direction", "outcome", "arrival_ns", "scheduled_ns", "released_ns"))
     if len(fates.get("direction", ())):
         for direction, color in (("master_to_slave", "tab:blue"), ("slave_to_master", "tab:red")):
             sel = fates["direction"] == direction
@@ -217,10 +216,14 @@ def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Pat
     out.append(_save(fig, run_dir / "network.png"))
     if "lateness_us" in slave:
         out.append(_lateness_figure(run_dir, master, slave, fates, title))
-    return out
+    # Every figure drawn before any is written: a run file that fails to read, or to draw,
+    # leaves the run directory as it was.
+    for path, png in out:
+        rec.write_atomic(path, png)
+    return [path for path, _ in out]
 
 
-def _lateness_figure(run_dir: Path, master, slave, fates, title: str) -> Path:
+def _lateness_figure(run_dir: Path, master, slave, fates, title: str) -> tuple[Path, bytes]:
     fig, axes = plt.subplots(2, 1, figsize=(11, 7))
     series = [("master tick", master["t"], master["lateness_us"]),
               ("slave tick", slave["t"], slave["lateness_us"])]
@@ -256,9 +259,8 @@ def _lateness_figure(run_dir: Path, master, slave, fates, title: str) -> Path:
     return _save(fig, run_dir / "lateness.png")
 
 
-def _save(fig, path: Path, layout: bool = True) -> Path:
+def _save(fig, path: Path, layout: bool = True) -> tuple[Path, bytes]:
+    """The figure as `path`'s PNG, to be written once every figure is drawn."""
     if layout:
         fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return path, rec.figure_png(fig)

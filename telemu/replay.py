@@ -12,8 +12,6 @@ directory), or a replayed datagram whose fate differs from the recorded one.
 
 from __future__ import annotations
 
-import csv
-import json
 from array import array
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,10 +48,10 @@ class Replayed:
 def _recorded_sessions(run_dir: Path) -> dict[str, int | None]:
     """The master's and slave's sessions as meta.json has them (None where a process left no stats)."""
     try:
-        sessions = json.loads((run_dir / rec.META_JSON).read_text())["sessions"]
+        sessions = rec.read_json(run_dir / rec.META_JSON)["sessions"]
         return {n: int(sessions[n]) if isinstance(sessions.get(n), int) else None
                 for n in ("master", "slave")}
-    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+    except (rec.BadRunFile, KeyError, TypeError, AttributeError):
         return {"master": None, "slave": None}
 
 
@@ -66,29 +64,26 @@ def read_deliveries(path: Path) -> tuple[Deliveries, set[int]]:
     sessions: set[int] = set()
     if path.suffix == rec.FILE_FORMATS["parquet"]:
         return _read_parquet_deliveries(path, names)
-    try:
-        with open(path, newline="") as f:
-            reader = csv.reader(f)
-            header = next(reader, [])
+    with rec.csv_rows(path) as (header, rows):
+        try:
+            at = [header.index(c) for c in ARRIVAL_COLUMNS]
+        except ValueError:
+            raise rec.BadRunFile(f"{path} has not the columns {', '.join(ARRIVAL_COLUMNS)}") from None
+        for line, row in rows:
+            if len(row) != len(header):
+                continue  # a torn last row (checked whole by read_columns elsewhere)
+            code = code_of.get(row[at[3]])
+            if code is None:
+                continue
             try:
-                at = [header.index(c) for c in ARRIVAL_COLUMNS]
+                ticks.append(int(row[at[0]]))
+                seqs.append(int(row[at[1]]))
+                sessions.add(int(row[at[2]]))
             except ValueError:
-                raise rec.BadRunFile(f"{path} has not the columns {', '.join(ARRIVAL_COLUMNS)}") from None
-            for line, row in enumerate(reader, start=2):
-                if len(row) != len(header):
-                    continue  # a torn last row (checked whole by read_columns elsewhere)
-                code = code_of.get(row[at[3]])
-                if code is None:
-                    continue
-                try:
-                    ticks.append(int(row[at[0]]))
-                    seqs.append(int(row[at[1]]))
-                    sessions.add(int(row[at[2]]))
-                except ValueError:
-                    raise rec.BadRunFile(f"{path}, line {line}: not a number where one belongs") from None
-                codes.append(code)
-    except OSError as e:
-        raise rec.BadRunFile(f"cannot read {path}: {e.strerror or e}") from None
+                raise rec.BadRunFile(f"{path}, line {line}: not a number where one belongs") from None
+            except OverflowError:  # beyond the 32 bits of a day's ticks
+                raise rec.BadRunFile(f"{path}, line {line}: a tick or seq out of range") from None
+            codes.append(code)
     return Deliveries(ticks, seqs, codes, tuple(names)), sessions
 
 

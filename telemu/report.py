@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -32,11 +31,9 @@ def load_summary(run_dir: Path) -> dict[str, Any]:
     config = run_config(run_dir)
     summary_path = run_dir / rec.SUMMARY_JSON
     try:
-        summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
-    except (OSError, ValueError):
-        summary = {}
-    if not isinstance(summary, dict):
-        summary = {}
+        summary = rec.read_json(summary_path) if summary_path.is_file() else {}
+    except rec.BadRunFile:
+        summary = {}  # recomputed below from the CSVs, as for a run cut short
     master = rec.read_columns(rec.run_file(run_dir, rec.MASTER), MASTER_COLUMNS)
     slave = rec.read_columns(rec.run_file(run_dir, rec.SLAVE), SLAVE_COLUMNS)
     n = min(len(master["r"]), len(slave["theta_act"]))

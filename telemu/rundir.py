@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import os
 import platform
 import shutil
 import sys
 from array import array
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 
-from telemu import __version__, version
+from telemu import __version__, manifest, version
 from telemu.common import recording as rec
 from telemu.common.config_files import to_toml
 from telemu.common.directions import DIRECTIONS
@@ -27,8 +29,10 @@ from telemu.netem.link import Fate
 from telemu.slave.core import SlaveRow
 from telemu.virtual_driver import simulate
 
-WRITTEN = ("*.csv", "*.parquet", "*.json", "*.log", "*.png", "config.toml", "dashboard.txt")
-"""What telemu writes into a run directory: what --force clears first."""
+SYSTEM_DIRECTORIES = ("/bin", "/boot", "/dev", "/etc", "/lib", "/lib32", "/lib64", "/libx32", "/proc",
+                      "/run", "/sbin", "/sys", "/usr", "/var")
+"""Where root's runs never go (docs/security.md): an --out resolving into one is refused. /var/tmp
+is the exception."""
 
 
 def default_out(config_name: str, mode: str) -> Path:
@@ -37,33 +41,90 @@ def default_out(config_name: str, mode: str) -> Path:
 
 
 def prepare(out: Path, force: bool = False) -> None:
-    """Make `out` ready for a run: writable, and not holding another run unless `force`.
-
-    With `force`, the files of the run it holds are removed first, so old and
-    new never mix. Raises StartupError (one line, naming --out).
-    """
+    """Make `out` a run directory to write into (docs/recording.md): a new or empty directory, or,
+    with `force`, one holding a run whose files are removed first. Nothing that telemu did not
+    write is ever removed: a directory holding other files is refused, naming them. Leaves `out`
+    with an open manifest. Raises StartupError (one line, naming --out)."""
     if out.exists() and not out.is_dir():
         raise StartupError("--out", f"{out} exists and is not a directory")
+    _refuse_system_directory(out)
     if out.is_dir():
-        old = [p for pattern in WRITTEN for p in out.glob(pattern)]
-        if old and not force:
-            raise StartupError("--out", f"{out} already holds a run; choose another directory "
-                                        "or add --force to replace it")
-        for p in old:
-            try:
-                p.unlink()
-            except OSError as e:
-                raise StartupError("--out", f"cannot clear {p}: {e.strerror}") from None
+        _clear(out, force)
     check_writable(out)
+    try:
+        manifest.open_run(out)
+    except OSError as e:
+        raise StartupError("--out", f"cannot write to {out}: {e.strerror or e}") from None
+
+
+def _clear(out: Path, force: bool) -> None:
+    """Empty `out` of the run it holds, if `force`; refuse anything else it holds."""
+    try:
+        names = sorted(os.listdir(out))
+    except OSError as e:
+        raise StartupError("--out", f"cannot read {out}: {e.strerror or e}") from None
+    if not names:
+        return
+    held = manifest.read(out)
+    if held is None:
+        raise StartupError("--out", f"{out} is not empty and is not a telemu run (it holds {_some(names)}); "
+                                    "choose a new or empty directory")
+    foreign = [n for n in names if not manifest.ours(out, held, n) or _is_directory(out / n)]
+    if foreign:
+        raise StartupError("--out", f"{out} holds a telemu run and files telemu did not write "
+                                    f"({_some(foreign)}); move them, or choose another directory")
+    if not force:
+        raise StartupError("--out", f"{out} already holds a telemu run; choose another directory "
+                                    "or add --force to replace it")
+    for name in names:
+        try:
+            (out / name).unlink(missing_ok=True)  # a link planted at a name of ours: the link goes
+        except OSError as e:
+            raise StartupError("--out", f"cannot remove {out / name}: {e.strerror}") from None
+
+
+def _is_directory(path: Path) -> bool:
+    return path.is_dir() and not path.is_symlink()
+
+
+def _some(names: list[str], shown: int = 4) -> str:
+    more = len(names) - shown
+    return ", ".join(names[:shown]) + (f" and {more} more" if more > 0 else "")
+
+
+def _refuse_system_directory(out: Path) -> None:
+    if not hasattr(os, "geteuid") or os.geteuid() != 0:
+        return
+    where = out.resolve()
+    for system in SYSTEM_DIRECTORIES:
+        if where.is_relative_to(system) and not where.is_relative_to("/var/tmp"):
+            raise StartupError("--out", f"{out} is {where}, in the system directory {system}; "
+                                        "as root, telemu writes runs only outside it")
+
+
+@contextlib.contextmanager
+def new_run(out: Path, force: bool = False) -> Iterator[Path]:
+    """`out` prepared for a run written in this process (`telemu sim`, a replay); if the run
+    fails or is interrupted, what it wrote is removed again: nothing is left half written."""
+    made = not out.exists()
+    prepare(out, force)
+    before = set(os.listdir(out))
+    try:
+        yield out
+    except BaseException:
+        remove_new(out, before, made)
+        raise
 
 
 def remove_new(out: Path, before: set[str], made: bool) -> None:
-    """Undo a run that never started: remove the files that appeared in `out` since `before`
-    (its listing once prepared), and `out` itself if it was `made` for the run and is now empty."""
-    for name in set(os.listdir(out)) - before:
+    """Undo a run that never started: remove the files of ours that appeared in `out` since
+    `before` (its listing once prepared), its manifest, and `out` itself if it was `made` for the
+    run and is now empty."""
+    held = manifest.read(out)
+    for name in set(os.listdir(out)) - before | {manifest.MANIFEST_JSON}:
         path = out / name
         try:
-            if path.is_file() or path.is_symlink():
+            if held is not None and manifest.ours(out, held, name) and not _is_directory(path):
                 path.unlink()
         except OSError:
             pass
@@ -75,7 +136,7 @@ def remove_new(out: Path, before: set[str], made: bool) -> None:
 
 
 def write_config(run_dir: Path, config: Config) -> None:
-    (run_dir / rec.CONFIG_TOML).write_text(to_toml(config.table()))
+    rec.write_atomic(run_dir / rec.CONFIG_TOML, to_toml(config.table()).encode())
 
 
 def meta(config: Config, mode: str, seeds: dict[str, int], sessions: dict[str, Any],
@@ -156,7 +217,8 @@ class RunDirSink:
             log.close()
         if self._file_format == "csv":
             whole.close()
-            with open(whole.path, "ab") as into, open(rest.path, "rb") as part:
+            with os.fdopen(os.open(whole.path, os.O_WRONLY | os.O_APPEND | os.O_NOFOLLOW), "ab") as into, \
+                    open(rest.path, "rb") as part:
                 part.readline()  # its header line
                 shutil.copyfileobj(part, into)
         else:
@@ -206,6 +268,7 @@ def simulate_into(run_dir: Path, config: Config, mode: str = "sim", run=None, en
                    meta(config, mode, result.seeds, result.sessions, {"kind": "virtual", "t0_ns": 0}))
     summary = result.summary()
     rec.write_json(run_dir / rec.SUMMARY_JSON, summary)
+    manifest.close_run(run_dir)
     return result, summary
 
 

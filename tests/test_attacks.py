@@ -358,8 +358,5 @@ def test_an_unwritable_or_occupied_out_is_refused_before_anything_starts(tmp_pat
     occupied = tmp_path / "occupied"
     assert telemu("sim", "--duration", "1", "--out", str(occupied)).returncode == 0
     done = telemu("sim", "--duration", "1", "--out", str(occupied))
-    assert done.returncode == 2 and "already holds a run" in done.stderr
-    stray = occupied / "tracking.png"
-    stray.write_bytes(b"an old figure")
+    assert done.returncode == 2 and "already holds a telemu run" in done.stderr
     assert telemu("sim", "--duration", "1", "--out", str(occupied), "--force").returncode == 0
-    assert not stray.exists()

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 from rich.cells import cell_len
 
+from telemu import manifest
 from telemu.common.recording import read_columns
 from telemu.config import load_config
 from telemu.master.ideal import ideal_trajectory
@@ -101,6 +102,15 @@ def test_replay_reproduces_the_real_time_run(p1_run, tmp_path):
     replayed = read_columns(tmp_path / "replay" / "slave.csv")
     recorded = read_columns(run / "slave.csv")
     assert len(replayed["k"]) == len(recorded["k"])
+
+
+def test_the_manifest_names_every_file_the_run_wrote(p1_run):
+    """What --force may remove is exactly what the three processes and the launcher wrote."""
+    run, _ = p1_run
+    held = manifest.read(run)
+    assert held is not None and held.closed
+    assert manifest.changes(run, held) == []
+    assert {"master.log", "netem_stats.json", "dashboard.txt", "slave.csv"} <= set(held.files)
 
 
 def test_headless_prints_plain_lines_and_a_summary(p1_run):
