@@ -77,6 +77,8 @@ ABLATIONS = [
     ("ablation-delay-beyond-l", "every delay beyond L: U[420, 700] ms against L = 400 ms"),
     ("ablation-long-bursts", "loss bursts of 50 packets on average, beyond the 31 of history"),
 ]
+DRIFT_S = 80.0
+"""The drift presets' length: the drift up, its hold and its return (configs/drift-fixed.toml)."""
 FIGURES = ["paper-asp-noload", "paper-smo-gravity", "tuned-smo-gravity", "drift-adaptive"]
 
 
@@ -173,7 +175,7 @@ def write(args: argparse.Namespace) -> str:
     for i, (_, overrides) in enumerate(CONDITIONS):
         sweep.add(f"cond{i}", [p for p, _ in SCHEMES], args.seeds, [f"run.duration_s={args.duration}", *overrides])
     sweep.add("ablations", [p for p, _ in ABLATIONS], args.seeds, [f"run.duration_s={args.duration}"])
-    sweep.add("drift", ["drift-fixed", "drift-adaptive"], args.seeds, [])
+    sweep.add("drift", ["drift-fixed", "drift-adaptive"], args.seeds, [f"run.duration_s={args.drift_duration}"])
     results, done = sweep.run()
     made = figures(ROOT / "docs" / "figures") if args.figures else []
     elapsed = time.perf_counter() - start
@@ -181,7 +183,9 @@ def write(args: argparse.Namespace) -> str:
     case = {label: results[f"case{i}"][0] for i, (label, _, _) in enumerate(CASES)}
     lines = ["# Results in virtual time", "",
              f"Every table, figure and number below is written by `python scripts/results.py --seeds "
-             f"{args.seeds} --duration {args.duration:g}` ({datetime.date.today().isoformat()}, "
+             f"{args.seeds} --duration {args.duration:g}"
+             + (f" --drift-duration {args.drift_duration:g}" if args.drift_duration != DRIFT_S else "")
+             + f"` ({datetime.date.today().isoformat()}, "
              f"{len(done.results)} runs in {elapsed:.0f} s on {done.workers} worker(s) of this machine). "
              "Unless a table says otherwise: U[100, 400] ms both ways regulated to 400 ms, the "
              "bidirectional trapezoid of `configs/bases/paper-base.toml`, errors measured after L_c + 1 s, "
@@ -291,8 +295,8 @@ def write(args: argparse.Namespace) -> str:
     fixed, adaptive = by_config(drift, "drift-fixed"), by_config(drift, "drift-adaptive")
     lines += ["", "## Beyond 400 ms: the adaptive regulator", "",
               "The paper's open problem (docs/adaptive.md): delays drifting from U[100, 400] ms to "
-              f"U[600, 800] ms and back over 80 s, the tuned ASP, {args.seeds} seeds, fixed L = 400 ms "
-              "against the adaptive regulator on the same traces:", "",
+              f"U[600, 800] ms (20-30 s) and back (50-60 s), runs of {args.drift_duration:g} s, the tuned ASP, "
+              f"{args.seeds} seeds, fixed L = 400 ms against the adaptive regulator on the same traces:", "",
               "| | `drift-fixed` | `drift-adaptive` |", "|---|---|---|"]
     for metric, label in (("transparency_rms_rad", "transparency RMS (rad)"),
                           ("transparency_max_rad", "transparency max (rad)"),
@@ -370,6 +374,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--duration", type=float, default=30.0)
+    p.add_argument("--drift-duration", type=float, default=DRIFT_S,
+                   help="the drift runs' length (default: the presets' 80 s, the drift and its return)")
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "results.md")
     p.add_argument("--no-figures", dest="figures", action="store_false")
     args = p.parse_args()

@@ -14,11 +14,13 @@ from __future__ import annotations
 import socket
 import sys
 from contextlib import ExitStack
+from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
 from rich.console import Console
 
+from telemu.common.recording import write_atomic
 from telemu.config import Config
 
 COMPILING = ("compiling the real-time loops for this machine, once (up to a minute on 2 cores; later runs load them "
@@ -47,6 +49,9 @@ def prepare(config: Config, keyed: bool, spinner: bool = False) -> str | None:
     from telemu.slave.core import SlaveCore
 
     endpoints = unsupported(b"key" if keyed else None, config.regulator.mode)  # netem runs compiled keyed too
+    marker = _marker(config, keyed)
+    if marker.is_file():  # loaded and warmed once since this code was installed: in the cache
+        return marker.read_text() or None
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.bind(("127.0.0.1", 0))
         peer = ("127.0.0.1", 9)
@@ -70,4 +75,22 @@ def prepare(config: Config, keyed: bool, spinner: bool = False) -> str | None:
             warm_up_netem()
             for core in (MasterCore(config.master_setup, 0), SlaveCore(config.slave_setup, 0)):
                 warm_up_core(core, config.timing.T_ns)
-    return endpoints or "; ".join(loop for loop in loops[1:] if isinstance(loop, str)) or None
+    why_python = endpoints or "; ".join(loop for loop in loops[1:] if isinstance(loop, str)) or None
+    try:
+        write_atomic(marker, (why_python or "").encode())
+    except OSError:  # an unwritable cache: the next run loads them again here, as this one did
+        pass
+    return why_python
+
+
+def _marker(config: Config, keyed: bool) -> Path:
+    """The file that says the loops of this kind of run are in numba's cache, with their warm-ups:
+    once there, `prepare` has nothing to do (the processes load them in their own time before the
+    epoch), and `telemu run` starts about 2 s sooner. The cache directory is named by a digest of
+    telemu's code (common/jit.py), so any change to the code starts without markers."""
+    import numba
+
+    from telemu.common import jit
+
+    kind = f"{'keyed' if keyed else 'open'}-{config.regulator.mode}-{config.master.configuration}"
+    return jit.cache_dir() / f"prepared-{kind}-numba{numba.__version__}"

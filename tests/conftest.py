@@ -55,9 +55,18 @@ def _realtime_loops_ready(request):
         request.getfixturevalue("compiled_loops_loaded")
 
 
+REALTIME_APART = frozenset({"test_attacks.py", "test_readiness.py", "test_tc.py", "test_parquet.py"})
+"""The real-time tests of these modules are one xdist group, the rest another: about half the
+real-time tests' time each."""
+
+
 def pytest_collection_modifyitems(items):
-    """The tests that start real processes share one xdist group: one runs at a time, beside
-    whatever computes on the other workers (pyproject.toml's addopts)."""
+    """The tests that start real processes fall in two xdist groups, each run one test at a time on
+    its worker (pyproject.toml's addopts): at most two real-time runs at once, beside whatever
+    computes. With one group the real-time tests, run one after another, were the suite's length;
+    a real-time run uses a fraction of a core once started, and its tests judge behaviour, not
+    lateness, so two side by side on 2 cores hold as one does beside a busy process."""
     for item in items:
         if item.get_closest_marker("realtime") is not None:
-            item.add_marker(pytest.mark.xdist_group("realtime"))
+            apart = item.path.name in REALTIME_APART
+            item.add_marker(pytest.mark.xdist_group("realtime-a" if apart else "realtime-b"))

@@ -188,8 +188,13 @@ def test_on_the_drifting_delay_adaptive_beats_fixed_L_in_underruns_and_transpare
     from telemu.metrics import control_delays
     from telemu.summary import adaptive_record
 
-    fixed = compiled_driver.simulate(preset("drift-fixed"))  # byte-identical to the cores' (scripts/goldens.py)
-    adaptive = simulate(preset("drift-adaptive"))
+    # The presets' drift with its waits shortened: the same 10 s rise to U[600, 800] ms and 10 s
+    # return, 5 s apart instead of 20, in 40 s instead of 80.
+    faster = ["run.duration_s=40.0"] + [
+        f"netem.{d}.delay_drift=[[5.0, 0.0, 1.0], [15.0, 500.0, 0.666667], [20.0, 500.0, 0.666667], [30.0, 0.0, 1.0]]"
+        for d in ("master_to_slave", "slave_to_master")]
+    fixed = compiled_driver.simulate(preset("drift-fixed", *faster))  # the cores' bytes (scripts/goldens.py)
+    adaptive = simulate(preset("drift-adaptive", *faster))
     for side in ("master", "slave"):
         got = getattr(adaptive, side).regulator.stats.underruns
         assert got < fixed.endpoint_stats[side]["regulator"]["underruns"] / 10

@@ -9,13 +9,17 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from telemu import batch, virtual_driver
+from telemu import batch, compiled_driver, virtual_driver
 from tests.conftest import preset
 from tests.test_compiled import CASES, links
 
 
 def single(config):
-    """The single-run engine's answer: the cores, as `telemu sim --engine cores`."""
+    """The single run's answer, as `telemu sim` gives it: the compiled engine where it runs the
+    config, else the cores (that the two agree to the byte is tests/test_compiled.py's)."""
+    if compiled_driver.supports(config) is None:
+        run = compiled_driver.simulate(config)
+        return run.summary(), run.columns("slave")["theta_act"]
     run = virtual_driver.simulate(config)
     return run.summary(), np.array([row.theta_act for row in run.slave_rows])
 

@@ -177,8 +177,9 @@ def test_the_results_script_writes_every_section_from_its_own_runs(tmp_path):
     out = tmp_path / "results.md"
     script = Path(__file__).parent.parent / "scripts" / "results.py"
     # One seed: the intervals of several are the sweep's own code, tested by the compare tests above.
-    done = subprocess.run([sys.executable, str(script), "--seeds", "1", "--duration", "3", "--no-figures",
-                           "--out", str(out)], capture_output=True, text=True, timeout=600)
+    # The drift runs cut to 25 s (on the cores engine they are most of the script's time).
+    done = subprocess.run([sys.executable, str(script), "--seeds", "1", "--duration", "3", "--drift-duration", "25",
+                           "--no-figures", "--out", str(out)], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     text = out.read_text()
     for heading in ("## The paper's properties", "## The MTC gain", "## Every scheme under the same networks",
