@@ -251,6 +251,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
     from telemu import experiment as ex
     from telemu import experiment_report as report
+    from telemu.common.recording import write_atomic
     from telemu.report import StdoutConsole
 
     configurations = args.configs if args.command == "compare" else [args.config or DEFAULT_PRESET]
@@ -278,7 +279,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                                workers=args.workers, engine=args.engine,
                                on_done=lambda n: progress.advance(task, n))
     rows = results.rewrite(scenarios)
-    (out / "results.md").write_text(report.markdown(rows, axes, configurations))
+    write_atomic(out / "results.md", report.markdown(rows, axes, configurations).encode())
     written = report.figures(rows, axes, configurations, out)
     if args.command == "compare":
         written.append(_overlay(scenarios, axes, configurations, args.overlay, out))

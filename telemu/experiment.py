@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import csv
 import itertools
-import json
 import os
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -28,7 +27,7 @@ from typing import Any
 
 from telemu.common.config_files import apply_overrides, check_sections, load_table, parse_override
 from telemu.common.process import StartupError
-from telemu.common.recording import BadRunFile, read_json
+from telemu.common.recording import BadRunFile, read_json, write_json
 from telemu.common.schema import build
 from telemu.config import Config
 
@@ -179,8 +178,14 @@ class Results:
 
 
 def check_manifest(out: Path, manifest: dict[str, Any], force: bool) -> None:
-    """A sweep directory holds one sweep: the same arguments resume it; others are refused."""
+    """A sweep directory holds one sweep: the same arguments resume it; others are refused, and so
+    is a directory holding anything but a sweep (nothing of a user's is written over or removed)."""
     path = out / MANIFEST_JSON
+    if out.is_dir() and not path.is_file() and any(out.iterdir()):
+        held = sorted(p.name for p in out.iterdir())
+        raise StartupError("--out", f"{out} is not empty and is not a telemu sweep (it holds "
+                                    f"{', '.join(held[:4])}{' and more' if len(held) > 4 else ''}); "
+                                    "choose a new or empty directory")
     if path.is_file() and not force:
         try:
             old = read_json(path)
@@ -193,7 +198,7 @@ def check_manifest(out: Path, manifest: dict[str, Any], force: bool) -> None:
         for name in (RESULTS_CSV, MANIFEST_JSON):
             (out / name).unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(manifest, indent=2))
+    write_json(path, manifest)
 
 
 def run_scenarios(scenarios: Sequence[Scenario], axes: Sequence[Axis], results: Results,

@@ -11,6 +11,7 @@ times over on the same cores.
 
 from __future__ import annotations
 
+import hashlib
 import socket
 import sys
 from contextlib import ExitStack
@@ -86,11 +87,14 @@ def prepare(config: Config, keyed: bool, spinner: bool = False) -> str | None:
 def _marker(config: Config, keyed: bool) -> Path:
     """The file that says the loops of this kind of run are in numba's cache, with their warm-ups:
     once there, `prepare` has nothing to do (the processes load them in their own time before the
-    epoch), and `telemu run` starts about 2 s sooner. The cache directory is named by a digest of
+    epoch), and `telemu run` starts sooner. The cache directory is named by a digest of
     telemu's code (common/jit.py), so any change to the code starts without markers."""
     import numba
 
     from telemu.common import jit
 
     kind = f"{'keyed' if keyed else 'open'}-{config.regulator.mode}-{config.master.configuration}"
-    return jit.cache_dir() / f"prepared-{kind}-numba{numba.__version__}"
+    # numba keys its cache by each source file's path too: the same code installed elsewhere (a
+    # second checkout, another venv) shares the directory and not the loops.
+    where = hashlib.sha256(str(Path(__file__).resolve().parent).encode()).hexdigest()[:12]
+    return jit.cache_dir() / f"prepared-{kind}-{where}-numba{numba.__version__}"

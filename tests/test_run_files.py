@@ -134,3 +134,15 @@ def test_a_run_that_never_started_leaves_nothing_behind(tmp_path):
     (out / "master.csv").write_text("half")
     rundir.remove_new(out, before, made=True)
     assert not out.exists()
+
+
+def test_a_sweep_never_writes_among_a_users_files(tmp_path):
+    from telemu import experiment
+
+    files = user_files(tmp_path / "project")
+    for force in (False, True):
+        with pytest.raises(StartupError, match="is not empty and is not a telemu sweep"):
+            experiment.check_manifest(tmp_path / "project", {"command": "sweep"}, force)
+    assert intact(files) and len(os.listdir(tmp_path / "project")) == len(files)
+    experiment.check_manifest(tmp_path / "sweep", {"command": "sweep"}, False)  # new: made
+    experiment.check_manifest(tmp_path / "sweep", {"command": "sweep"}, False)  # the same: resumed
