@@ -103,18 +103,26 @@ class LinkConfig:
 
     @classmethod
     def expand_table(cls, table: dict[str, Any], key: str) -> dict[str, Any]:
-        """A `tc` line in place of the keys it stands for (netem/tc.py); only `seed` may go with it."""
+        """A `tc` line in place of the keys it stands for (netem/tc.py), read by the rules of iproute2
+        `tc_version` (default the current one's); only `seed` may go with them."""
         if "tc" not in table:
             return table
-        from telemu.netem.tc import parse_line
+        from telemu.netem.tc import DEFAULT_TC_VERSION, parse_line, tc_rule
 
         line = table["tc"]
         if not isinstance(line, str):
             raise ConfigError(f"{key}.tc", "must be a tc netem line (a string)")
-        others = sorted(set(table) - {"tc", "seed"})
+        version = table.get("tc_version", DEFAULT_TC_VERSION)
+        if not isinstance(version, str):
+            raise ConfigError(f"{key}.tc_version", "must be an iproute2 version as a string (e.g. \"6.8\")")
+        others = sorted(set(table) - {"tc", "seed", "tc_version"})
         if others:
             raise ConfigError(f"{key}.tc", f"stands for the whole direction; it cannot go with {', '.join(others)}")
-        parsed = parse_line(line, f"{key}.tc")
+        try:
+            tc_rule(version)
+        except ValueError as e:
+            raise ConfigError(f"{key}.tc_version", str(e)) from None
+        parsed = parse_line(line, f"{key}.tc", version)
         if "seed" in table:
             if "seed" in parsed:
                 raise ConfigError(f"{key}.seed", "the tc line already sets its seed")
@@ -128,15 +136,16 @@ class LinkConfig:
         require(self.rate_kbps == 0 or 1 <= self.rate_kbps <= MAX_RATE_KBPS, "rate_kbps",
                 f"must be 0 (no limit) or in [1, {MAX_RATE_KBPS:g}] kbit/s")
         require(1 <= self.queue_limit <= MAX_QUEUE, "queue_limit", f"must be in [1, {MAX_QUEUE}]")
-        require(self.seed is None or 0 <= self.seed < 2**63, "seed", "must be in [0, 2^63)")
+        require(self.seed is None or 0 <= self.seed < 2**64, "seed", "must be in [0, 2^64)")
         for name in ("duplicate_correlation_pct", "corrupt_correlation_pct", "reorder_pct",
                      "reorder_correlation_pct"):
             require(0.0 <= getattr(self, name) <= 100.0, name, "must be in [0, 100] %")
         require(0 <= self.reorder_gap <= 2**32 - 1, "reorder_gap", "must be in [0, 2^32)")
         require(-MAX_OVERHEAD <= self.rate_overhead_bytes <= MAX_OVERHEAD, "rate_overhead_bytes",
                 f"must be in [-{MAX_OVERHEAD}, {MAX_OVERHEAD}] bytes")
-        for name in ("rate_cell_bytes", "rate_cell_overhead_bytes"):
-            require(0 <= getattr(self, name) <= MAX_OVERHEAD, name, f"must be in [0, {MAX_OVERHEAD}] bytes")
+        require(0 <= self.rate_cell_bytes <= MAX_OVERHEAD, "rate_cell_bytes", f"must be in [0, {MAX_OVERHEAD}] bytes")
+        require(-MAX_OVERHEAD <= self.rate_cell_overhead_bytes <= MAX_OVERHEAD, "rate_cell_overhead_bytes",
+                f"must be in [-{MAX_OVERHEAD}, {MAX_OVERHEAD}] bytes (tc reads it signed)")
         if self.delay_drift is not None:
             points = self.delay_drift
             require(1 <= len(points) <= MAX_DRIFT_POINTS, "delay_drift", f"must have 1 to {MAX_DRIFT_POINTS} points")

@@ -157,13 +157,13 @@ class ControlEndpoint:
 
     @staticmethod
     def _from_tc_line(change: dict[str, Any], key: str) -> dict[str, Any]:
-        from telemu.netem.tc import parse_line
+        from telemu.netem.tc import DEFAULT_TC_VERSION, parse_line
 
-        if set(change) != {"tc"}:
-            raise ValueError("tc stands for the whole direction; send it alone")
-        if not isinstance(change["tc"], str):
-            raise ValueError("tc must be a tc netem line (a string)")
-        parsed = parse_line(change["tc"], f"{key}.tc")
+        if not set(change) <= {"tc", "tc_version"}:
+            raise ValueError("tc stands for the whole direction; send it alone (or with tc_version)")
+        if not isinstance(change["tc"], str) or not isinstance(change.get("tc_version", ""), str):
+            raise ValueError("tc must be a tc netem line, and tc_version an iproute2 version (strings)")
+        parsed = parse_line(change["tc"], f"{key}.tc", change.get("tc_version", DEFAULT_TC_VERSION))
         if "seed" in parsed:
             raise ValueError("the seed cannot change while running")
         return parsed  # its tables are generated, never read: `_set` builds it without_files()

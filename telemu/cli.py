@@ -75,6 +75,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
         for line in _unverified(run_dir):
             print(f"telemu: note: {line}", file=sys.stderr)
         out = args.out or run_dir.parent / f"{run_dir.name}-replay"
+        if out.resolve() == run_dir.resolve():
+            raise StartupError("--out", f"{out} is the run being replayed; a replay goes into a directory of its own")
         with rundir.new_run(out, args.force):
             replayed, elapsed = _timed(replay_run, run_dir, config, out)
         print(f"replayed {run_dir} in {elapsed:.2f} s: "

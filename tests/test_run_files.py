@@ -123,6 +123,8 @@ def test_verify_tells_a_run_as_written_from_one_changed(tmp_path):
     (out / "meta.json").write_text("{}")
     replay = telemu("sim", "--replay", str(out), "--out", str(tmp_path / "replay"))
     assert f"telemu: note: {out}/slave.csv: changed since written" in replay.stderr
+    done = telemu("sim", "--replay", str(out), "--out", str(out), "--force")
+    assert done.returncode == 2 and "is the run being replayed" in done.stderr and (out / "slave.csv").exists()
     done = telemu("report", str(tmp_path), "--verify")
     assert done.returncode == 2 and "has no manifest telemu wrote" in done.stderr
 

@@ -4,6 +4,7 @@ the tables, the kernel's draws and chains, and a real run described only by tc l
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -19,7 +20,7 @@ from telemu.netem import dist_tables
 from telemu.netem.config import LinkConfig
 from telemu.netem.control import ControlEndpoint
 from telemu.netem.link import Link, Outcome
-from telemu.netem.tc import format_line
+from telemu.netem.tc import format_line, show_line
 from telemu.netem.tc_models import TcDelay, TcGemodelLoss, TcStateLoss
 from telemu.netem.tc_random import NETEM_DIST_SCALE, CRandom, tabledist
 from tests.conftest import preset
@@ -29,8 +30,9 @@ SYSTEM = Path("/usr/lib/x86_64-linux-gnu/tc")
 KEY = "netem.master_to_slave"
 
 
-def link_of(line: str, seed: int = 1) -> LinkConfig:
-    return build(LinkConfig, {"tc": line, "seed": seed}, KEY)
+def link_of(line: str, seed: int = 1, version: str | None = None) -> LinkConfig:
+    table = {"tc": line} | ({} if "seed" in line else {"seed": seed}) | ({"tc_version": version} if version else {})
+    return build(LinkConfig, table, KEY)
 
 
 def table_of(line: str) -> dict:
@@ -51,7 +53,7 @@ MAN_PAGE = {  # the tc-netem(8) examples, and what each must become
     "tc qdisc change dev eth0 root netem corrupt 0.1%": {"corrupt": 0.001},
     "tc qdisc change dev eth0 root netem delay 10ms reorder 25% 50%":
         {"reorder_pct": 25.0, "reorder_correlation_pct": 50.0},
-    "tc qdisc change dev eth0 root netem gap 5 delay 10ms": {"reorder_gap": 5, "reorder_pct": 100.0},
+    "tc qdisc change dev eth0 root netem reorder 25% gap 5 delay 10ms": {"reorder_gap": 5, "reorder_pct": 25.0},
     "tc qdisc add dev eth0 root netem rate 5kbit 20 100 5":
         {"rate_kbps": 5.0, "rate_overhead_bytes": 20, "rate_cell_bytes": 100, "rate_cell_overhead_bytes": 5},
     "tc qdisc add dev eth0 root handle 1:0 netem delay 100ms limit 5000": {"queue_limit": 5000},
@@ -67,7 +69,7 @@ MAN_PAGE = {  # the tc-netem(8) examples, and what each must become
     "netem loss gemodel 5%": {"loss": {"r_pct": 95.0, "one_minus_h_pct": 100.0, "one_minus_k_pct": 0.0}},
     "netem latency 1s 300ms drop 2% seed 42": {"delay": {"delay_ms": 1000.0}, "loss": {"p_pct": 2.0},
                                                "seed": 42},
-    "netem del 100 dup 1%": {"delay": {"delay_ms": 0.1}, "duplicate": 0.01},  # abbreviated; 100 is µs
+    "netem del 100 dup 1%": {"delay": {"delay_ms": 0.0001}, "duplicate": 0.01},  # abbreviated; 100 is ns (6.9)
     "tc qdisc add dev eth0 root netem slot 800us 5ms packets 10":
         {"slot": {"min_ms": 0.8, "max_ms": 5.0, "packets": 10}},
     "netem delay 1ms slot distribution pareto 1ms 0.5ms packets 64 bytes 4096":
@@ -98,13 +100,122 @@ def test_a_malformed_line_gets_one_error_naming_its_token(line, token):
     assert e.value.key.startswith(KEY) and repr(token) in str(e.value)
 
 
-def test_what_tc_itself_refuses_is_refused():
-    with pytest.raises(ConfigError, match="distribution needs a delay and a jitter"):
+def test_what_tc_itself_refuses_is_refused_with_its_reason():
+    with pytest.raises(ConfigError, match="distribution specified but no latency and jitter values"):
         link_of("delay 100ms distribution normal")
-    with pytest.raises(ConfigError, match="reordering needs some delay"):
+    with pytest.raises(ConfigError, match="reordering not possible without specifying some delay"):
         link_of("reorder 25%")
+    # tc-netem(8)'s own example, which tc refuses:
+    with pytest.raises(ConfigError, match="gap specified without reorder probability"):
+        link_of("gap 5 delay 10ms")
+    with pytest.raises(ConfigError, match="gap specified without reorder probability"):
+        link_of("delay 10ms reorder 0% gap 5")
+    with pytest.raises(ConfigError, match=r"'\.5%': is not a tc-netem keyword"):  # a number must start with a digit
+        link_of("delay 10ms 5ms .5%")
+    with pytest.raises(ConfigError, match=r"'\.5%': is not random, state, gemodel or a percentage"):
+        link_of("loss .5%")
+    with pytest.raises(ConfigError, match="shorter than the slot's minimum"):
+        link_of("slot 5ms 2ms")
+    with pytest.raises(ConfigError, match="not a positive jitter"):
+        link_of("slot distribution normal 2ms 0ms")
+    for line in ("delay 10ns", "delay 1e999ms", "delay 0x10ms", "delay 1_000us", "limit 4294967296", "gap 08",
+                 "gap -1", "seed 18446744073709551616", "delay -5ms"):
+        with pytest.raises(ConfigError):
+            link_of(line, version="6.8") if line == "delay 10ns" else link_of(line)
     with pytest.raises(ConfigError, match="cannot go with loss"):
         build(LinkConfig, {"tc": "delay 10ms", "loss": {"kind": "bernoulli", "p": 0.1}}, KEY)
+
+
+# The Linux kernel's own tc tests for netem (tools/testing/selftests/tc-testing/tc-tests/qdiscs/
+# netem.json in torvalds/linux, at 779f966f16db): each case's options, and the pattern `tc qdisc
+# show` must match (after "qdisc netem 1: root refcnt N "). Every case expects success. Two are
+# not about the options (4502 deletes the qdisc; 0785 shows classes, which netem has none of).
+KERNEL_CASES = [
+    ("cb28", "", r"limit"),
+    ("a089", "limit 200", r"limit 200"),
+    ("3449", "delay 100ms", r".*delay 100ms"),
+    ("3782", "delay 100ms 10ms distribution normal corrupt 1%", r".*delay 100ms  10ms corrupt 1%"),
+    ("2b82", "delay 100ms 10ms distribution normal duplicate 1%", r".*delay 100ms  10ms duplicate 1%"),
+    ("a932", "delay 100ms 10ms distribution pareto loss 1%", r".*delay 100ms  10ms loss 1%"),
+    ("e01a", "delay 100ms 10ms distribution paretonormal loss state 1",
+     r".*delay 100ms  10ms loss state p13 1% p31 99% p32 0% p23 100% p14 0%"),
+    ("ba29", "loss gemodel 1%", r".*loss gemodel p 1%"),
+    ("0492", "delay 100ms 10ms reorder 2% gap 100", r".*reorder 2%"),
+    ("7862", "rate 20000", r".*rate 20Kbit"),
+    ("7235", "slot 10 200 packets 2000 bytes 9000", r".*slot 10ns 200ns packets 2000 bytes 9000"),
+    ("5439", "slot distribution pareto 1ms 0.1ms", r".*slot distribution 1ms 100us"),
+    ("5029", "delay 100ms 10ms distribution normal loss 2%", r".*loss 2%"),  # `change`: the whole line
+    ("3785", "delay 200ms 10ms", r".*delay 200ms  10ms"),  # `replace`: the whole line
+]
+
+
+@pytest.mark.parametrize("case, options, shown", KERNEL_CASES, ids=[c[0] for c in KERNEL_CASES])
+def test_the_kernels_own_netem_tests_pass(case, options, shown):
+    """Accepted as the kernel's test expects, and shown as `tc qdisc show` must show it."""
+    table = table_of(f"tc qdisc add dev $DUMMY handle 1: root netem {options}")
+    line = f"qdisc netem 1: root refcnt 2 {show_line(table)}"
+    assert re.match(rf"qdisc netem 1: root refcnt [0-9]+ {shown}", line), line
+
+
+def test_a_bare_delay_is_read_by_the_rule_of_the_iproute2_asked_for():
+    assert table_of("delay 100")["delay"]["delay_ms"] == 0.0001  # 6.9 and later: get_time64, ns
+    old = to_table(link_of("delay 100 10", version="6.8"))["delay"]  # before: get_time, µs
+    assert (old["delay_ms"], old["jitter_ms"]) == (0.1, 0.01)
+    assert table_of("slot 10 200")["slot"] == to_table(link_of("slot 10 200", version="6.8"))["slot"]  # ns in both
+    assert show_line(to_table(link_of("delay 100 10", version="6.8")), "6.8") == "limit 1000 delay 100us  10us seed 1"
+    with pytest.raises(ConfigError, match=r"tc_version: 'six' is not an iproute2 version"):
+        link_of("delay 1ms", version="six")
+
+
+def test_what_the_shell_would_do_to_a_pasted_line_is_done():
+    pasted = "tc qdisc add dev eth0 root netem delay '100ms' \"10ms\" loss 1%  # lossy link"
+    assert table_of(pasted) == table_of("delay 100ms 10ms loss 1%")
+    with pytest.raises(ConfigError, match="cannot be read as a shell would read it"):
+        link_of("delay '100ms")
+
+
+def test_what_tc_accepts_telemu_accepts():
+    assert table_of("delay 10ms reorder 0%")["reorder_pct"] == 0.0
+    assert table_of("reorder 0%")["reorder_pct"] == 0.0  # tc needs a delay only for a non-zero probability
+    overheads = table_of("rate 1mbit 20 100 -5")
+    assert (overheads["rate_overhead_bytes"], overheads["rate_cell_bytes"], overheads["rate_cell_overhead_bytes"]) \
+        == (20, 100, -5)
+    assert table_of("rate 1mbit -4")["rate_overhead_bytes"] == -4
+    assert to_table(build(LinkConfig, {"tc": "seed 18446744073709551615"}, KEY))["seed"] == 2**64 - 1
+    assert table_of("limit 10k")["queue_limit"] == 10240  # get_size's suffixes, on limit too
+    assert table_of("delay 1ms slot 800us 5ms bytes 64k")["slot"]["bytes"] == 65536
+    assert table_of("delay 1ms reorder 5% gap 0x10")["reorder_gap"] == 16  # get_u32 in base 0
+    assert table_of("delay 1ms reorder 5% gap 010")["reorder_gap"] == 8
+
+
+def spelled(unit: str, draw) -> str:
+    """`unit` in a random mixture of cases, as strcasecmp lets tc read it."""
+    return "".join(c.upper() if draw(st.booleans()) else c.lower() for c in unit)
+
+
+@settings(max_examples=200, deadline=None)
+@given(data=st.data())
+def test_any_spelling_of_a_unit_reads_as_its_canonical_one(data):
+    time_unit = data.draw(st.sampled_from(["s", "sec", "secs", "ms", "msec", "msecs", "us", "usec", "usecs",
+                                           "ns", "nsec", "nsecs"]))
+    rate_unit = data.draw(st.sampled_from(["bit", "kbit", "mbit", "gbit", "kibit", "mibit", "bps", "kbps", "mbps",
+                                           "kibps", "mibps"]))
+    size_unit = data.draw(st.sampled_from(["b", "k", "kb", "m", "mb", "kbit", "mbit"]))
+    delay = data.draw(st.sampled_from(["1", "0.5", "250", "3.25", "12"]))
+    rate = data.draw(st.sampled_from(["1", "2.5", "20", "100"]))
+    size = data.draw(st.sampled_from(["1", "2", "16"]))
+    def line(t: str, r: str, z: str) -> str:
+        return f"delay {delay}{t} rate {rate}{r} slot 1ms 2ms bytes {size}{z}"
+
+    def outcome(text: str):
+        try:
+            return table_of(text)
+        except ConfigError as e:  # out of telemu's bounds (1 bit/s): refused the same way
+            return str(e).replace(text, "")
+
+    draw = data.draw
+    assert outcome(line(spelled(time_unit, draw), spelled(rate_unit, draw), spelled(size_unit, draw))) \
+        == outcome(line(time_unit, rate_unit, size_unit))
 
 
 times = st.sampled_from(["100ms", "1.5s", "250", "20us", "0.25ms", "3ms", "7000ns"])
