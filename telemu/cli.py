@@ -213,6 +213,9 @@ def cmd_design(args: argparse.Namespace) -> int:
         raise StartupError("--ns", "must be in (1, 10]")
     config = load_config(args.config, overrides_from(args))
     report = design.report(config, args.config or DEFAULT_PRESET, args.ns)
+    if args.json:  # every figure, nulls where one is not defined; no figure file
+        print(json.dumps(report.table(), indent=2, allow_nan=False, default=_finite))
+        return 1 if report.unstable else 0
     console = StdoutConsole()
     design_view.show(console, report)
     out = args.out or Path("runs") / f"design-{Path(args.config or DEFAULT_PRESET).stem}"
@@ -221,6 +224,15 @@ def cmd_design(args: argparse.Namespace) -> int:
     console.print(f"Nyquist figure: {out / 'nyquist.png'}")
     design_view.warn_unstable(console, report)
     return 1 if report.unstable else 0
+
+
+def _finite(value: object) -> object:
+    """numpy numbers as Python's, for json.dumps."""
+    import numpy as np
+
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"cannot write {type(value).__name__} as JSON")
 
 
 def cmd_config(args: argparse.Namespace) -> int:
@@ -402,6 +414,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a config value; repeatable")
     p.add_argument("--ns", type=float, default=1.5, metavar="N_S",
                    help="the sensitivity N_s for eq. 11's gains (eq. 12-13; 1.3-2 is reasonable; default 1.5)")
+    p.add_argument("--json", action="store_true",
+                   help="print every figure of every loop as JSON (null where a margin is not defined) "
+                        "and write no figure")
     p.add_argument("--out", type=Path, metavar="DIR", help="where nyquist.png goes (default: runs/design-<config>)")
     p.set_defaults(func=cmd_design)
 

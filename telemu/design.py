@@ -28,7 +28,10 @@ from telemu.config import Config
 Poly = np.ndarray
 """Polynomial coefficients in z, highest power first."""
 ASYMPTOTE = 1e6
-"""|L| beyond this is the low-frequency asymptote of an integrating loop, not a crossing."""
+"""|L| beyond this is the low-frequency asymptote of an integrating loop, not a crossing (a real
+crossing there would mean a gain margin under 1e-6)."""
+MARGINAL = 1e-9
+"""A closed-loop pole within this of the unit circle is marginal: neither decaying nor growing."""
 
 
 def plant(params: ArmParams, T: float) -> tuple[Poly, Poly]:
@@ -92,10 +95,40 @@ class Margins:
     peak_sensitivity_rad_s: float = math.nan
     max_pole: float = math.nan
     """The largest closed-loop pole magnitude: below 1 is stable."""
+    modes: list[dict[str, float]] = field(default_factory=list)
+    """The closed-loop poles on or outside the unit circle: |z|, frequency (rad/s) and growth (/s)."""
+    restoring_gain: float | None = None
+    """For an unstable loop: the loop gain scaled by less than this is stable (checked), if found."""
 
     @property
     def stable(self) -> bool:
-        return self.max_pole < 1.0
+        return self.max_pole < 1.0 - MARGINAL
+
+    @property
+    def verdict(self) -> str:
+        return "stable" if self.stable else "marginal" if self.max_pole <= 1.0 + MARGINAL else "unstable"
+
+    @property
+    def margins_defined(self) -> bool:
+        """Margins and sensitivity measure how far a stable loop is from instability; of an unstable
+        or marginal one they are not margins, and are not given."""
+        return self.stable
+
+    def table(self) -> dict[str, object]:
+        """Every figure, JSON-ready: None where it is not defined (`telemu design --json`)."""
+        defined = self.margins_defined
+
+        def number(x: float) -> float | None:
+            return float(x) if defined and math.isfinite(x) else None
+
+        return {"name": self.name, "what": self.what, "verdict": self.verdict, "max_pole": self.max_pole,
+                "gain_margin": number(self.gain_margin), "phase_crossover_rad_s": number(self.phase_crossover_rad_s),
+                "phase_margin_deg": number(self.phase_margin_deg),
+                "gain_crossover_rad_s": number(self.gain_crossover_rad_s),
+                "delay_margin_s": number(self.delay_margin_s), "peak_sensitivity": number(self.peak_sensitivity),
+                "peak_sensitivity_rad_s": number(self.peak_sensitivity_rad_s),
+                "why_no_margins": None if defined else f"{self.verdict}: margins are not defined",
+                "modes": self.modes, "restoring_gain": self.restoring_gain}
 
     def response(self, w: np.ndarray) -> np.ndarray:
         wT = np.asarray(w) * self.T
@@ -165,8 +198,22 @@ def analyse(m: Margins, w: np.ndarray | None = None) -> Margins:
     s_local = 1.0 / np.abs(1.0 + m.response(local))
     best = int(np.argmax(s_local))
     m.peak_sensitivity, m.peak_sensitivity_rad_s = float(s_local[best]), float(local[best])
-    m.max_pole = float(np.max(np.abs(np.roots(np.polyadd(m.den, m.num)))))
+    poles = np.roots(np.polyadd(m.den, m.num))
+    m.max_pole = float(np.max(np.abs(poles)))
+    m.modes = modes_of(poles, m.T)
+    if m.verdict == "unstable" and m.gain_margin < 1.0:
+        # Below the worst crossing's 1/|L| the Nyquist curve no longer encircles -1 there; checked.
+        scaled = np.roots(np.polyadd(m.den, 0.99 * m.gain_margin * m.num))
+        m.restoring_gain = m.gain_margin if np.max(np.abs(scaled)) < 1.0 - MARGINAL else None
     return m
+
+
+def modes_of(poles: np.ndarray, T: float) -> list[dict[str, float]]:
+    """The poles on or outside the unit circle, one of each conjugate pair: |z|, the frequency
+    |arg z| / T and the growth ln|z| / T per second."""
+    out = [{"abs_z": float(abs(z)), "rad_s": float(abs(np.angle(z)) / T), "growth_per_s": float(math.log(abs(z)) / T)}
+           for z in poles if abs(z) >= 1.0 - MARGINAL and z.imag >= 0]
+    return sorted(out, key=lambda mode: -mode["abs_z"])
 
 
 def _refine(m: Margins, lo: float, hi: float, f) -> float:
@@ -232,6 +279,76 @@ def loops(config: Config) -> list[Margins]:
     return [analyse(loop) for loop in out]
 
 
+@dataclass
+class Dynamics:
+    """A part of a scheme that is no loop around the delay but can still fail to settle: its poles,
+    the slowest one's time constant, and what it means."""
+
+    name: str
+    what: str
+    poles: np.ndarray = field(repr=False)
+    T: float
+    duration_s: float
+    """The run's length: a mode slower than this never settles within it."""
+
+    @property
+    def max_pole(self) -> float:
+        return float(np.max(np.abs(self.poles)))
+
+    @property
+    def verdict(self) -> str:
+        if self.max_pole > 1.0 + MARGINAL:
+            return "unstable"
+        if self.max_pole >= 1.0 - MARGINAL:
+            return "marginal"
+        return "slow" if self.slowest_s > self.duration_s else "settles"
+
+    @property
+    def slowest_s(self) -> float:
+        """The slowest decaying mode's time constant, -T / ln|z| (inf on the unit circle)."""
+        return math.inf if self.max_pole >= 1.0 - MARGINAL else -self.T / math.log(self.max_pole)
+
+    def table(self) -> dict[str, object]:
+        return {"name": self.name, "what": self.what, "verdict": self.verdict, "max_pole": self.max_pole,
+                "slowest_time_constant_s": self.slowest_s if math.isfinite(self.slowest_s) else None,
+                "modes": modes_of(self.poles, self.T)}
+
+
+def smo_observer_error(config: Config) -> np.ndarray:
+    """The SMO observer error's dynamics (master/controllers.py, eqs. 18-30): with e = x_d - x_o,
+    sigma = c e_theta + e_omega, u_o(k) = u_o(k-1) + ((1 + d T) sigma(k) - sigma(k-1)) / T and
+    e(k+1) = Phi e(k) - Gamma u_o(k) / (K_t/J), the state [e_theta, e_omega, u_o(k-1),
+    sigma(k-1)] steps by the matrix returned (its eigenvalues are the error's poles)."""
+    T, nominal, smo = config.T, config.plant.params, config.master.smo
+    p12, p22, g1, g2 = zoh(nominal.B / nominal.J, nominal.Kt / nominal.J, T)
+    phi, gamma = np.array([[1.0, p12], [0.0, p22]]), np.array([g1, g2]) / (nominal.Kt / nominal.J)
+    u_o = np.array([(1 + smo.d * T) * smo.c / T, (1 + smo.d * T) / T, 1.0, -1.0 / T])  # u_o(k) from the state
+    A = np.zeros((4, 4))
+    A[0:2, 0:2] = phi
+    A[0:2, :] -= np.outer(gamma, u_o)
+    A[2, :] = u_o
+    A[3, 0:2] = [smo.c, 1.0]
+    return A
+
+
+def dynamics(config: Config) -> list[Dynamics]:
+    """Each scheme's dynamics outside its loops: the SP's internal model, the SMO's observer error."""
+    T, kind, duration = config.T, config.master.configuration, config.run.duration_s
+    nominal = config.plant.params
+    out = []
+    if kind == "sp":
+        out.append(Dynamics("model", "the Smith predictor's internal model P_n: its poles (the arm's integrator "
+                                     "at z = 1) cancel out of the set-point loop but stay in the response to a "
+                                     "disturbance at the model's or the arm's input, which they integrate: a "
+                                     "constant one makes the model's angle ramp", np.roots(plant(nominal, T)[1]),
+                            T, duration))
+    if kind == "smo":
+        out.append(Dynamics("observer", f"the SMO's observer error (c {config.master.smo.c:g}, d "
+                                        f"{config.master.smo.d:g}): how fast x_hat forgets an initial error",
+                            np.linalg.eigvals(smo_observer_error(config)), T, duration))
+    return out
+
+
 NOT_ANALYSED = {
     "wave": "wave variables are passive at any constant delay; their loop is not a linear one this "
             "analysis covers (docs/controllers.md)",
@@ -249,21 +366,31 @@ class Report:
     round_trip_ticks: int
     ns: float
     loops: list[Margins]
+    dynamics: list[Dynamics]
     not_analysed: str
     eq11: tuple[float, float]
     """(kPM, kDM) of eq. 11 for N_s = ns at this round trip."""
+    duration_s: float = 0.0
+    """The config's run length, against which a slow mode is judged."""
 
     @property
     def unstable(self) -> list[Margins]:
         return [m for m in self.loops if not m.stable]
 
+    def table(self) -> dict[str, object]:
+        """The whole report, JSON-ready (`telemu design --json`)."""
+        kpm, kdm = self.eq11
+        return {"config": self.name, "T_s": self.T, "round_trip_ticks": self.round_trip_ticks,
+                "loops": [m.table() for m in self.loops], "dynamics": [d.table() for d in self.dynamics],
+                "not_analysed": self.not_analysed or None, "eq11": {"ns": self.ns, "kpm": kpm, "kdm": kdm}}
+
 
 def report(config: Config, name: str, ns: float) -> Report:
     """Analyse every loop of `config` (named `name`), and eq. 11's gains for N_s = ns."""
     round_trip = config.round_trip_ticks
-    return Report(name, config.T, round_trip, ns, loops(config),
+    return Report(name, config.T, round_trip, ns, loops(config), dynamics(config),
                   NOT_ANALYSED.get(config.master.configuration, ""),
-                  eq11_gains(config.plant.params, round_trip * config.T, ns))
+                  eq11_gains(config.plant.params, round_trip * config.T, ns), config.run.duration_s)
 
 
 def nyquist(config: Config, path, ns: float = 1.5) -> None:

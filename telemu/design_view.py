@@ -19,13 +19,28 @@ def show(console: Any, report: Report) -> None:
     console.print(f"{'loop':12s}{'GM':>7s}{'at rad/s':>9s}{'PM deg':>7s}{'at rad/s':>9s}{'DM s':>7s}"
                   f"{'peak|S|':>8s}{'max|pole|':>10s}  verdict", highlight=False)
     for m in report.loops:
-        verdict = "stable" if m.stable else "[bold red]UNSTABLE[/]"
-        console.print(f"{m.name:12s}{m.gain_margin:7.3g}{m.phase_crossover_rad_s:9.3g}{m.phase_margin_deg:7.3g}"
-                      f"{m.gain_crossover_rad_s:9.3g}{m.delay_margin_s:7.2g}{m.peak_sensitivity:8.3g}"
-                      f"{m.max_pole:10.6f}  {verdict}", highlight=False)
+        verdict = "stable" if m.stable else f"[bold red]{m.verdict.upper()}[/]"
+        if m.margins_defined:
+            figures = (f"{m.gain_margin:7.3g}{m.phase_crossover_rad_s:9.3g}{m.phase_margin_deg:7.3g}"
+                       f"{m.gain_crossover_rad_s:9.3g}{m.delay_margin_s:7.2g}{m.peak_sensitivity:8.3g}")
+        else:  # of an unstable or marginal loop these are not margins
+            figures = f"{'—':>7s}{'—':>9s}{'—':>7s}{'—':>9s}{'—':>7s}{'—':>8s}"
+        console.print(f"{m.name:12s}{figures}{m.max_pole:10.6f}  {verdict}", highlight=False)
     console.print(NOTE)
     for m in report.loops:
         console.print(f"  {m.name}: {m.what}")
+        if not m.margins_defined:
+            console.print(f"    {m.verdict}: margins are not defined; its modes on or outside the unit circle: "
+                          + "; ".join(f"|z| = {mode['abs_z']:.8f} at {mode['rad_s']:.3g} rad/s "
+                                      f"(grows {mode['growth_per_s']:.3g} /s)" for mode in m.modes)
+                          + (f"; the loop gain scaled by less than {m.restoring_gain:.3g} is stable"
+                             if m.restoring_gain is not None else ""), highlight=False)
+    for d in report.dynamics:
+        slowest = "never settles" if not math.isfinite(d.slowest_s) else f"slowest time constant {d.slowest_s:.3g} s"
+        flag = {"slow": f" (longer than the run's {report.duration_s:g} s)", "marginal": " (on the unit circle)",
+                "unstable": " (outside the unit circle)"}.get(d.verdict, "")
+        console.print(f"  {d.name}: {d.what}; max |pole| {d.max_pole:.9f}, {slowest}: "
+                      f"{d.verdict.upper() if d.verdict != 'settles' else 'settles'}{flag}", highlight=False)
     if report.not_analysed:
         console.print(f"  not analysed: {report.not_analysed}")
     kpm, kdm = report.eq11

@@ -114,3 +114,74 @@ def test_a_round_trip_too_long_to_analyse_is_refused_naming_the_section(tmp_path
                            "--set", "regulator.control_delay_ms=3000", "--set", "regulator.feedback_delay_ms=3000",
                            "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "regulator" in done.stderr and "2000 ticks" in done.stderr
+
+
+def growth_in_time(m: design.Margins, seconds: float) -> float:
+    """The closed loop's free response, stepped as a difference equation (no roots): the impulse
+    response of 1 / (den + num), and its growth per second over its last half."""
+    from scipy.signal import lfilter
+
+    q = np.polyadd(m.den, m.num)
+    n = round(seconds / m.T)
+    impulse = np.zeros(n)
+    impulse[0] = 1.0
+    y = lfilter([1.0], q, impulse)
+    envelope = [np.max(np.abs(y[i : i + 2000])) for i in range(n // 2, n - 2000, 2000)]
+    slope = np.polyfit(np.arange(len(envelope)) * 2000 * m.T, np.log(envelope), 1)[0]
+    return float(slope)
+
+
+@pytest.mark.slow
+def test_an_unstable_loop_shows_its_modes_and_the_gain_that_restores_it_never_margins():
+    paper = loop_of("paper-asp-noload", "disturbance")
+    assert paper.verdict == "unstable" and not paper.margins_defined
+    table = paper.table()
+    assert table["why_no_margins"] == "unstable: margins are not defined"
+    assert all(table[k] is None for k in ("gain_margin", "phase_margin_deg", "delay_margin_s", "peak_sensitivity"))
+    (mode,) = paper.modes  # one growing pair
+    assert mode["abs_z"] == pytest.approx(1.00015455, abs=2e-8)
+    assert mode["rad_s"] == pytest.approx(3.58, abs=0.02)  # where the phase crosses -180 deg
+    # The growth the roots predict is the growth of the loop's own difference equation.
+    assert growth_in_time(paper, 120.0) == pytest.approx(mode["growth_per_s"], rel=0.02)
+    assert paper.restoring_gain == pytest.approx(0.879, abs=0.002)
+    scaled = design.analyse(design.Margins("scaled", "", 0.95 * paper.restoring_gain * paper.num, paper.den, paper.T))
+    assert scaled.stable and scaled.margins_defined
+
+
+def test_the_smo_observer_errors_poles_are_its_code_stepped():
+    """design's matrix for the observer error, against master/controllers.py stepping an observer
+    that starts 0.5 rad off (u held at 0 so that the measured state stays at rest)."""
+    from telemu.master.controllers import Controller
+
+    for c, d in ((1e-4, 1e-3), (5.0, 20.0)):  # the paper's, and a quicker one
+        config = preset("paper-smo-noload", "master.pid.kp=0.0", "master.pid.ki=0.0", "master.pid.kd=0.0",
+                        "master.smo.initial_offset_rad=0.5", f"master.smo.c={c}", f"master.smo.d={d}")
+        A = design.smo_observer_error(config)
+        controller = Controller(config.master_setup)
+        state = np.array([-0.5, 0.0, 0.0, 0.0])
+        for _ in range(3000):
+            controller.update(0.0, 0.0, 0.0)
+            state = A @ state
+            assert -controller.observer.theta == pytest.approx(state[0], rel=1e-9, abs=1e-12)
+    observer = design.report(preset("paper-smo-noload"), "paper-smo-noload", 1.5).dynamics[0]
+    assert observer.verdict == "slow" and observer.slowest_s == pytest.approx(1.0e4, rel=0.01)
+    assert sorted(abs(observer.poles))[-2:] == pytest.approx([0.99999902, 0.9999999], abs=2e-9)
+
+
+def test_the_smith_predictors_model_is_marginal_and_said_so():
+    (model,) = design.report(preset("baseline-sp"), "baseline-sp", 1.5).dynamics
+    assert model.verdict == "marginal" and model.max_pole == pytest.approx(1.0, abs=1e-12)
+    assert model.table()["slowest_time_constant_s"] is None
+
+
+def test_design_json_has_every_figure_and_nulls_where_undefined(capsys):
+    import json
+
+    from telemu import cli
+
+    assert cli.main(["design", "paper-asp-noload", "--json"]) == 1
+    report = json.loads(capsys.readouterr().out)
+    loops = {loop["name"]: loop for loop in report["loops"]}
+    assert loops["disturbance"]["gain_margin"] is None and loops["disturbance"]["verdict"] == "unstable"
+    assert loops["set-point"]["gain_margin"] == pytest.approx(6.07, abs=0.01)
+    assert report["eq11"]["kpm"] == pytest.approx(0.0577, rel=2e-3)
