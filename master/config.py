@@ -79,6 +79,9 @@ class CdobGains:
         require(0 < self.g <= MAX_CDOB_G, "g", f"must be in (0, {MAX_CDOB_G:g}] rad/s")
 
 
+MAX_MODEL_DELAY_MS = 10_000.0
+
+
 @dataclass(frozen=True)
 class MasterConfig:
     configuration: str = "asp"
@@ -97,6 +100,11 @@ class MasterConfig:
     """For configuration "plugin": "module.path:factory", called with the master's setup."""
     plugin_args: dict[str, float] = field(default_factory=dict)
     """Free numeric parameters handed to the plugin, as setup.master.plugin_args."""
+    model_delay_ms: float | None = None
+    """A predictor's model of the round trip (sp, asp, smo), ms; by default the regulated one,
+    L_c + L_f. Set otherwise, the model is wrong by the difference: a delay mismatch, as when the
+    network drifts past what the regulator was set for (`telemu design` gives the range the loop
+    survives; docs/design-analysis.md)."""
 
     def __post_init__(self) -> None:
         if self.configuration == "wave" and self.wave is None:  # written out with the run
@@ -112,6 +120,8 @@ class MasterConfig:
         require(self.wave is None or self.configuration == "wave", "wave", "applies only with configuration = 'wave'")
         require(0 < self.degraded_ms <= 60_000, "degraded_ms", "must be in (0, 60000] ms")
         require(len(self.plugin_args) <= 64, "plugin_args", "at most 64 values")
+        require(self.model_delay_ms is None or 0 <= self.model_delay_ms <= MAX_MODEL_DELAY_MS, "model_delay_ms",
+                f"must be in [0, {MAX_MODEL_DELAY_MS:g}] ms")
 
 
 @dataclass(frozen=True)
@@ -131,6 +141,13 @@ class MasterSetup:
     def round_trip_ticks(self) -> int:
         """L_rt = L_c + L_f: how old the feedback is when the master plays it, plus L_c."""
         return self.timing.round_trip_ticks
+
+    @property
+    def model_delay_ticks(self) -> int:
+        """The round trip a predictor's model assumes: L_rt, unless master.model_delay_ms says otherwise."""
+        if self.master.model_delay_ms is None:
+            return self.round_trip_ticks
+        return round(self.master.model_delay_ms / self.timing.tick_ms)
 
     def undelayed(self) -> MasterSetup:
         """The same master with no regulated delay: the ideal loop's controller."""

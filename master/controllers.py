@@ -82,7 +82,7 @@ def control_gains(setup: MasterSetup) -> ControlGains:
     m, plant, T = setup.master, setup.plant, setup.T
     nominal = plant.params
     b = m.wave_gains.b if m.configuration == "wave" else 1.0
-    return ControlGains(SCHEMES[m.configuration].code, T, plant.i_max_A, setup.round_trip_ticks,
+    return ControlGains(SCHEMES[m.configuration].code, T, plant.i_max_A, setup.model_delay_ticks,
                         model_zoh(nominal, T), m.asp.kpm, m.asp.kdm, m.smo.c, m.smo.d, nominal.Kt / nominal.J,
                         math.exp(-m.cdob.g * T), b, math.sqrt(2.0 * b), plant.max_speed_rad_s,
                         wave_bound(b, plant))
@@ -189,7 +189,7 @@ class Controller:
         self.scheme = SCHEMES[setup.master.configuration]
         self.gains = control_gains(setup)
         self.record = control_record(setup)
-        self.rings = rings(setup.round_trip_ticks)
+        self.rings = rings(setup.model_delay_ticks)
         self._delayed = delayed if self.scheme.predicts else None
         self._k = 0
 

@@ -42,6 +42,8 @@ class Config:
                 "must be set exactly when master.configuration = 'wave' (the slave must be a wave port)")
         require(self.slave.wave is None or self.slave.wave.b == self.master.wave_gains.b, "slave.wave.b",
                 "must equal master.wave.b: both ends of the channel use one wave impedance")
+        require(self.master.model_delay_ms is None or self.regulator.mode != "adaptive", "master.model_delay_ms",
+                "cannot go with regulator.mode = 'adaptive', whose switches set the model's delay")
 
     @cached_property
     def timing(self) -> LoopTiming:

@@ -191,13 +191,7 @@ def analyse(m: Margins, w: np.ndarray | None = None) -> Margins:
         if pm < m.phase_margin_deg:
             m.phase_margin_deg, m.gain_crossover_rad_s = pm, wg
         m.delay_margin_s = min(m.delay_margin_s, math.radians(pm) / wg if pm > 0 else 0.0)
-    sensitivity = 1.0 / np.abs(1.0 + L)
-    peak = int(np.argmax(sensitivity))
-    # The peak of a loop passing close to -1 is sharp: look again, finely, around the grid's.
-    local = np.linspace(w[max(peak - 1, 0)], w[min(peak + 1, len(w) - 1)], 4001)
-    s_local = 1.0 / np.abs(1.0 + m.response(local))
-    best = int(np.argmax(s_local))
-    m.peak_sensitivity, m.peak_sensitivity_rad_s = float(s_local[best]), float(local[best])
+    m.peak_sensitivity, m.peak_sensitivity_rad_s = peak_sensitivity(m, w, L)
     poles = np.roots(np.polyadd(m.den, m.num))
     m.max_pole = float(np.max(np.abs(poles)))
     m.modes = modes_of(poles, m.T)
@@ -214,6 +208,18 @@ def modes_of(poles: np.ndarray, T: float) -> list[dict[str, float]]:
     out = [{"abs_z": float(abs(z)), "rad_s": float(abs(np.angle(z)) / T), "growth_per_s": float(math.log(abs(z)) / T)}
            for z in poles if abs(z) >= 1.0 - MARGINAL and z.imag >= 0]
     return sorted(out, key=lambda mode: -mode["abs_z"])
+
+
+def peak_sensitivity(m: Margins, w: np.ndarray | None = None, L: np.ndarray | None = None) -> tuple[float, float]:
+    """max |1 / (1 + L)| on the grid, refined around the grid's peak, and where (rad/s)."""
+    w = frequencies(m.T) if w is None else w
+    L = m.response(w) if L is None else L
+    peak = int(np.argmax(1.0 / np.abs(1.0 + L)))
+    # The peak of a loop passing close to -1 is sharp: look again, finely, around the grid's.
+    local = np.linspace(w[max(peak - 1, 0)], w[min(peak + 1, len(w) - 1)], 4001)
+    s_local = 1.0 / np.abs(1.0 + m.response(local))
+    best = int(np.argmax(s_local))
+    return float(s_local[best]), float(local[best])
 
 
 def _refine(m: Margins, lo: float, hi: float, f) -> float:
@@ -253,9 +259,16 @@ def loops(config: Config) -> list[Margins]:
     C = pid(m.pid.kp, m.pid.ki, m.pid.kd, T)
     out = []
     kind = m.configuration
-    if kind in ("asp", "sp", "smo"):
+    model = config.master_setup.model_delay_ticks
+    if kind == "sp" and model != N:
+        out.append(Margins("set-point", f"C P_n (1 + z^-{N} - z^-{model}): the PID on the predictor's "
+                                        f"estimate, its model {model} ticks against a real {N}",
+                           *series(C, P, mismatch_bracket(model, N - model)), T))
+    elif kind in ("asp", "sp", "smo"):
         out.append(Margins("set-point", "C P_n: the PID on the delay-free model (the predictor "
-                                        "takes the delay out of this loop)", *series(C, P), T))
+                                        "takes the delay out of this loop; its DM is delay inside "
+                                        "the master, not the network's: see the mismatch range)",
+                           *series(C, P), T))
     if kind == "asp":
         M = pd(m.asp.kpm, m.asp.kdm, T)
         out.append(Margins("disturbance", f"M P_n z^-{N}: the ASP's M (kPM {m.asp.kpm:g}, kDM "
@@ -277,6 +290,99 @@ def loops(config: Config) -> list[Margins]:
         out.append(Margins("mtc", f"the slave's MTC ({s.mtc.law}, k {s.mtc.k:g}) on the actual arm "
                                   f"(J {actual.J:g}, B {actual.B:g})", *series(Cm, plant(actual, T)), T))
     return [analyse(loop) for loop in out]
+
+
+def mismatch_bracket(model: int, delta: int) -> tuple[Poly, Poly]:
+    """1 + z^-(model + delta) - z^-model: what the Smith predictor's feedback is, in units of
+    P_n u, when the real round trip is `delta` ticks longer than its model's."""
+    real = model + delta
+    top = max(model, real)
+    num = np.zeros(top + 1)
+    num[0] += 1.0
+    num[top - real] += 1.0
+    num[top - model] -= 1.0
+    return num, delay(top)[1]
+
+
+@dataclass
+class Mismatch:
+    """The delay mismatch a predictor survives: delta = real round trip - the model's, in ticks,
+    over [low, high] (each an edge found, or the bound searched to when `*_bounded`)."""
+
+    name: str
+    low: int
+    high: int
+    low_bounded: bool
+    high_bounded: bool
+    how: str
+    peak_sensitivity: dict[int, float]
+    """peak |S| at delta = low, 0 and high."""
+
+    def table(self) -> dict[str, object]:
+        return {"name": self.name, "low_ticks": self.low, "high_ticks": self.high,
+                "low_is_search_bound": self.low_bounded, "high_is_search_bound": self.high_bounded,
+                "how": self.how, "peak_sensitivity": {str(k): v for k, v in self.peak_sensitivity.items()}}
+
+
+def _edge(stable_at, limit: int) -> tuple[int, bool]:
+    """The largest d in [0, limit] with stable_at(d) for every d up to it, given stable_at(0):
+    probes 1, 2, 4, ... then bisects (the stable range taken as one interval); and whether the
+    search stopped at `limit` rather than at an edge."""
+    good, probe = 0, 1
+    while probe <= limit and stable_at(probe):
+        good, probe = probe, probe * 2
+    if probe > limit:
+        if limit > good and stable_at(limit):
+            return limit, True
+        probe = limit
+    bad = probe
+    while bad - good > 1:
+        mid = (good + bad) // 2
+        good, bad = (mid, bad) if stable_at(mid) else (good, mid)
+    return good, False
+
+
+def mismatch(config: Config) -> Mismatch | None:
+    """sp and asp, stable as configured: the range of delta over which the loop stays stable when
+    the real round trip is the configured model's plus delta ticks (docs/design-analysis.md)."""
+    kind, T, N = config.master.configuration, config.T, config.master_setup.model_delay_ticks
+    P = plant(config.plant.params, T)
+    if kind == "sp":
+        C = pid(config.master.pid.kp, config.master.pid.ki, config.master.pid.kd, T)
+
+        def loop(delta: int) -> tuple[Poly, Poly]:
+            return series(C, P, mismatch_bracket(N, delta))
+
+        how = "C P_n (1 + z^-(N+delta) - z^-N): the set-point loop, the closed loop's poles at each delta"
+    elif kind == "asp":
+        M = pd(config.master.asp.kpm, config.master.asp.kdm, T)
+
+        def loop(delta: int) -> tuple[Poly, Poly]:
+            return series(M, P, delay(N + delta))
+
+        how = ("M P_n z^-(N+delta): the disturbance loop (the set-point loop runs on the model alone); "
+               "above 0 the delay margin of the loop at delta = 0, below it the poles at each delta")
+    else:
+        return None
+
+    def stable_at(delta: int) -> bool:
+        num, den = loop(delta)
+        return float(np.max(np.abs(np.roots(np.polyadd(den, num))))) < 1.0 - MARGINAL
+
+    if not stable_at(0):
+        return None
+    up_limit = MAX_ROUND_TRIP_TICKS - N
+    if kind == "asp":  # extra pure delay: stable exactly while below the delay margin (Nyquist)
+        dm = analyse(Margins("", "", *loop(0), T)).delay_margin_s
+        high, high_bounded = (up_limit, True) if not math.isfinite(dm) else (math.ceil(dm / T - 1e-9) - 1, False)
+    else:
+        high, high_bounded = _edge(stable_at, up_limit)
+    low, low_bounded = _edge(lambda d: stable_at(-d), N)
+    peaks = {}
+    for delta in sorted({-low, 0, min(high, up_limit)}):
+        peaks[delta] = peak_sensitivity(Margins("", "", *loop(delta), T))[0]
+    return Mismatch("sp set-point" if kind == "sp" else "asp disturbance", -low, high, low_bounded, high_bounded,
+                    how, peaks)
 
 
 @dataclass
@@ -367,6 +473,7 @@ class Report:
     ns: float
     loops: list[Margins]
     dynamics: list[Dynamics]
+    mismatch: Mismatch | None
     not_analysed: str
     eq11: tuple[float, float]
     """(kPM, kDM) of eq. 11 for N_s = ns at this round trip."""
@@ -382,13 +489,14 @@ class Report:
         kpm, kdm = self.eq11
         return {"config": self.name, "T_s": self.T, "round_trip_ticks": self.round_trip_ticks,
                 "loops": [m.table() for m in self.loops], "dynamics": [d.table() for d in self.dynamics],
+                "mismatch": self.mismatch.table() if self.mismatch is not None else None,
                 "not_analysed": self.not_analysed or None, "eq11": {"ns": self.ns, "kpm": kpm, "kdm": kdm}}
 
 
 def report(config: Config, name: str, ns: float) -> Report:
     """Analyse every loop of `config` (named `name`), and eq. 11's gains for N_s = ns."""
     round_trip = config.round_trip_ticks
-    return Report(name, config.T, round_trip, ns, loops(config), dynamics(config),
+    return Report(name, config.T, round_trip, ns, loops(config), dynamics(config), mismatch(config),
                   NOT_ANALYSED.get(config.master.configuration, ""),
                   eq11_gains(config.plant.params, round_trip * config.T, ns), config.run.duration_s)
 

@@ -41,6 +41,13 @@ def show(console: Any, report: Report) -> None:
                 "unstable": " (outside the unit circle)"}.get(d.verdict, "")
         console.print(f"  {d.name}: {d.what}; max |pole| {d.max_pole:.9f}, {slowest}: "
                       f"{d.verdict.upper() if d.verdict != 'settles' else 'settles'}{flag}", highlight=False)
+    if report.mismatch is not None:
+        mm = report.mismatch
+        low = f"{mm.low:+d}" + (" (as far as searched)" if mm.low_bounded else "")
+        high = f"{mm.high:+d}" + (" (as far as searched)" if mm.high_bounded else "")
+        peaks = ", ".join(f"{s:.3g} at {d:+d}" for d, s in mm.peak_sensitivity.items())
+        console.print(f"  delay mismatch: the {mm.name} loop stays stable while the real round trip is the "
+                      f"model's plus delta ticks, delta in [{low}, {high}]; peak |S| {peaks}", highlight=False)
     if report.not_analysed:
         console.print(f"  not analysed: {report.not_analysed}")
     kpm, kdm = report.eq11

@@ -89,8 +89,7 @@ def test_the_paper_asp_gains_are_flagged_and_eq11_meets_its_own_n_s(tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 1 and "disturbance loop is unstable" in done.stdout
     assert (tmp_path / "nyquist.png").stat().st_size > 20_000
-    tuned_preset = design.report(preset("tuned-asp-noload"), "tuned-asp-noload", 1.5)  # what its CLI prints
-    assert tuned_preset.unstable == []
+    assert all(m.stable for m in design.loops(preset("tuned-asp-noload")))  # what its CLI prints
 
 
 @pytest.mark.slow
@@ -163,13 +162,13 @@ def test_the_smo_observer_errors_poles_are_its_code_stepped():
             controller.update(0.0, 0.0, 0.0)
             state = A @ state
             assert -controller.observer.theta == pytest.approx(state[0], rel=1e-9, abs=1e-12)
-    observer = design.report(preset("paper-smo-noload"), "paper-smo-noload", 1.5).dynamics[0]
+    (observer,) = design.dynamics(preset("paper-smo-noload"))
     assert observer.verdict == "slow" and observer.slowest_s == pytest.approx(1.0e4, rel=0.01)
     assert sorted(abs(observer.poles))[-2:] == pytest.approx([0.99999902, 0.9999999], abs=2e-9)
 
 
 def test_the_smith_predictors_model_is_marginal_and_said_so():
-    (model,) = design.report(preset("baseline-sp"), "baseline-sp", 1.5).dynamics
+    (model,) = design.dynamics(preset("baseline-sp"))
     assert model.verdict == "marginal" and model.max_pole == pytest.approx(1.0, abs=1e-12)
     assert model.table()["slowest_time_constant_s"] is None
 
@@ -185,3 +184,31 @@ def test_design_json_has_every_figure_and_nulls_where_undefined(capsys):
     assert loops["disturbance"]["gain_margin"] is None and loops["disturbance"]["verdict"] == "unstable"
     assert loops["set-point"]["gain_margin"] == pytest.approx(6.07, abs=0.01)
     assert report["eq11"]["kpm"] == pytest.approx(0.0577, rel=2e-3)
+
+
+@pytest.mark.slow
+def test_a_run_just_inside_the_mismatch_range_stays_bounded_and_one_just_outside_diverges():
+    """baseline-sp: the range design gives for delta = real round trip - the model's, against runs
+    in virtual time whose predictor is told a wrong round trip (master.model_delay_ms). Outside
+    the range the mode grows until the current limit holds it: a limit cycle in u (the arm's angle
+    filters it out, so the sweep's verdict, which reads the angle, would not see it)."""
+    from telemu import compiled_driver
+
+    config = preset("baseline-sp")
+    mm = design.mismatch(config)
+    assert mm is not None and not mm.low_bounded and mm.low < 0
+    real, limit = config.round_trip_ticks, config.plant.i_max_A
+    runs = {}
+    for delta in (mm.low, mm.low - 1):
+        c = preset("baseline-sp", f"master.model_delay_ms={float(real - delta)}", "run.duration_s=20")
+        (loop,) = [m for m in design.loops(c) if m.name == "set-point"]
+        runs[delta] = loop, compiled_driver.simulate(c).columns("master")["u"][-5000:]
+    inside, u_in = runs[mm.low]
+    outside, u_out = runs[mm.low - 1]
+    assert inside.stable and np.max(np.abs(u_in)) < limit and np.std(u_in) < 0.5
+    assert outside.verdict == "unstable" and np.max(np.abs(u_out)) == pytest.approx(limit)
+    assert np.std(u_out) > 5 * np.std(u_in)  # a limit cycle, held by the current limit
+    # The model's delay is what the predictor used: set to the regulated round trip, the same run.
+    same = [compiled_driver.simulate(preset("baseline-sp", *extra, "run.duration_s=2")).summary()
+            for extra in ((f"master.model_delay_ms={float(real)}",), ())]
+    assert same[0] == same[1]
