@@ -26,6 +26,9 @@ from pathlib import Path
 ENGINES = ("cores", "compiled")
 VOLATILE_META = ("argv", "numpy", "platform", "python", "telemu", "telemu_version")
 """meta.json's fields that say where and how a run was made, not what it computed."""
+VOLATILE_FILES = ("manifest.json",)
+"""A run's files that say how it was written, not what it computed: the manifest hashes meta.json,
+whose argv holds the run's own path."""
 
 
 def digest(path: Path) -> str:
@@ -49,7 +52,7 @@ def run_digests(preset: str, engine: str, duration: float | None) -> dict[str, s
         done = subprocess.run(args, capture_output=True, text=True)
         if done.returncode != 0:
             return f"exit {done.returncode}: {done.stderr.strip().splitlines()[-1:]}"
-        return {p.name: digest(p) for p in sorted(out.iterdir()) if p.is_file()}
+        return {p.name: digest(p) for p in sorted(out.iterdir()) if p.is_file() and p.name not in VOLATILE_FILES}
 
 
 def main() -> int:

@@ -292,6 +292,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         ran = ex.run_scenarios(scenarios, axes, results, dask=dask,
                                workers=args.workers, engine=args.engine,
                                on_done=lambda n: progress.advance(task, n))
+    if args.design:
+        ex.design_columns(scenarios, results)
     rows = results.rewrite(scenarios)
     write_atomic(out / "results.md", report.markdown(rows, axes, configurations).encode())
     written = report.figures(rows, axes, configurations, out)
@@ -336,6 +338,9 @@ def _add_experiment_args(p: argparse.ArgumentParser) -> None:
                    help="where results.csv, results.md and the figures go; rerun with the same "
                         "arguments to resume (default: runs/<command>-<config>-<time>)")
     p.add_argument("--force", action="store_true", help="start again in --out, discarding what it holds")
+    p.add_argument("--design", action="store_true",
+                   help="add each cell's telemu design figures to results.csv (design.* columns; a few "
+                        "seconds a cell)")
     p.add_argument("--engine", choices=("auto", "cores"), default="auto",
                    help="auto: the compiled kernel where it can (default); cores: the Python cores")
     p.add_argument("--workers", type=int, metavar="N", help="local worker processes (default: one per core)")

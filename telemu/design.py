@@ -317,9 +317,16 @@ class Mismatch:
     how: str
     peak_sensitivity: dict[int, float]
     """peak |S| at delta = low, 0 and high."""
+    configured: int = 0
+    """The config's own delta: the regulated round trip minus master.model_delay_ms's."""
+
+    @property
+    def configured_inside(self) -> bool:
+        return self.low <= self.configured <= self.high
 
     def table(self) -> dict[str, object]:
         return {"name": self.name, "low_ticks": self.low, "high_ticks": self.high,
+                "configured_ticks": self.configured, "configured_inside": self.configured_inside,
                 "low_is_search_bound": self.low_bounded, "high_is_search_bound": self.high_bounded,
                 "how": self.how, "peak_sensitivity": {str(k): v for k, v in self.peak_sensitivity.items()}}
 
@@ -343,8 +350,9 @@ def _edge(stable_at, limit: int) -> tuple[int, bool]:
 
 
 def mismatch(config: Config) -> Mismatch | None:
-    """sp and asp, stable as configured: the range of delta over which the loop stays stable when
-    the real round trip is the configured model's plus delta ticks (docs/design-analysis.md)."""
+    """sp and asp, stable with no mismatch: the range of delta over which the loop stays stable
+    when the real round trip is the model's plus delta ticks (docs/design-analysis.md), and where
+    the config's own round trip lies in it."""
     kind, T, N = config.master.configuration, config.T, config.master_setup.model_delay_ticks
     P = plant(config.plant.params, T)
     if kind == "sp":
@@ -382,7 +390,7 @@ def mismatch(config: Config) -> Mismatch | None:
     for delta in sorted({-low, 0, min(high, up_limit)}):
         peaks[delta] = peak_sensitivity(Margins("", "", *loop(delta), T))[0]
     return Mismatch("sp set-point" if kind == "sp" else "asp disturbance", -low, high, low_bounded, high_bounded,
-                    how, peaks)
+                    how, peaks, config.round_trip_ticks - N)
 
 
 @dataclass

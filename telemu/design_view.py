@@ -46,8 +46,10 @@ def show(console: Any, report: Report) -> None:
         low = f"{mm.low:+d}" + (" (as far as searched)" if mm.low_bounded else "")
         high = f"{mm.high:+d}" + (" (as far as searched)" if mm.high_bounded else "")
         peaks = ", ".join(f"{s:.3g} at {d:+d}" for d, s in mm.peak_sensitivity.items())
+        here = "" if mm.configured == 0 else (f"; this config's is {mm.configured:+d} ("
+                                               f"{'inside' if mm.configured_inside else 'OUTSIDE'})")
         console.print(f"  delay mismatch: the {mm.name} loop stays stable while the real round trip is the "
-                      f"model's plus delta ticks, delta in [{low}, {high}]; peak |S| {peaks}", highlight=False)
+                      f"model's plus delta ticks, delta in [{low}, {high}]; peak |S| {peaks}{here}", highlight=False)
     if report.not_analysed:
         console.print(f"  not analysed: {report.not_analysed}")
     kpm, kdm = report.eq11

@@ -120,6 +120,33 @@ def result_row(scenario: Scenario, axes: Sequence[Axis], result: Any) -> dict[st
     return row
 
 
+def design_columns(scenarios: Sequence[Scenario], results: Results) -> None:
+    """`telemu sweep --design`: each cell's `telemu design` figures, once per configuration and
+    cell, added to its rows as design.* columns (per loop: verdict, max |pole|, the margins where
+    defined; the mismatch range): docs/experiments.md."""
+    from telemu import design
+
+    figures: dict[tuple[str, ...], dict[str, Any]] = {}
+    for s in scenarios:
+        if s.key not in results.rows:
+            continue
+        cell = (s.configuration, *s.cell)
+        if cell not in figures:
+            config = s.config or build(Config, s.table, "")
+            report = design.report(config, s.configuration, 1.5)
+            row: dict[str, Any] = {}
+            for loop in (m.table() for m in report.loops):
+                for key in ("verdict", "max_pole", "gain_margin", "phase_margin_deg", "delay_margin_s",
+                            "peak_sensitivity"):
+                    row[f"design.{loop['name']}.{key}"] = "" if loop[key] is None else loop[key]
+            if report.mismatch is not None:
+                row["design.mismatch.low_ticks"] = report.mismatch.low
+                row["design.mismatch.high_ticks"] = report.mismatch.high
+                row["design.mismatch.configured_ticks"] = report.mismatch.configured
+            figures[cell] = row
+        results.rows[s.key].update(figures[cell])
+
+
 def flatten(summary: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     """A summary's scalars under dotted names (directions.master_to_slave.underruns, ...)."""
     out: dict[str, Any] = {}

@@ -212,3 +212,22 @@ def test_a_run_just_inside_the_mismatch_range_stays_bounded_and_one_just_outside
     same = [compiled_driver.simulate(preset("baseline-sp", *extra, "run.duration_s=2")).summary()
             for extra in ((f"master.model_delay_ms={float(real)}",), ())]
     assert same[0] == same[1]
+
+
+@pytest.mark.slow
+def test_a_sweep_carries_each_cells_design_figures(tmp_path, capsys):
+    """`telemu sweep --design`: the mismatch that design calls unstable, side by side with the run."""
+    import csv
+
+    from telemu import cli
+
+    out = tmp_path / "sweep"
+    assert cli.main(["sweep", "baseline-sp", "--duration", "1", "--vary", "master.model_delay_ms=803.0,804.0",
+                     "--design", "--workers", "1", "--out", str(out)]) == 0
+    with open(out / "results.csv", newline="") as f:
+        rows = {r["master.model_delay_ms"]: r for r in csv.DictReader(f)}
+    assert rows["803.0"]["design.set-point.verdict"] == "stable" and rows["803.0"]["design.mismatch.low_ticks"] == "-3"
+    assert rows["804.0"]["design.set-point.verdict"] == "unstable"
+    assert rows["804.0"]["design.set-point.gain_margin"] == ""  # not defined for an unstable loop
+    unstable = rows["804.0"]
+    assert (unstable["design.mismatch.low_ticks"], unstable["design.mismatch.configured_ticks"]) == ("-3", "-4")
