@@ -394,6 +394,37 @@ def mismatch(config: Config) -> Mismatch | None:
 
 
 @dataclass
+class AdaptiveChoices:
+    """regulator.mode = "adaptive": the round trips its switches can choose, and which the loops survive."""
+
+    shortest: int
+    longest: int
+    stable: str
+    stable_up_to: int | None = None
+
+    def table(self) -> dict[str, object]:
+        return {"round_trip_ticks": [self.shortest, self.longest], "stable": self.stable,
+                "stable_up_to_ticks": self.stable_up_to}
+
+
+def adaptive_choices(config: Config, mm: Mismatch | None) -> AdaptiveChoices | None:
+    """L_c and L_f each from the configured one up to max_ms, in steps. A switch moves the model's
+    delay with the real one, so the SP's set-point loop is the same at every choice; the ASP's
+    disturbance loop sees the new round trip, and is stable over its mismatch range."""
+    if config.regulator.mode != "adaptive" or config.master.configuration not in ("sp", "asp"):
+        return None
+    N = config.round_trip_ticks
+    longest = 2 * int(config.regulator.tuning.max_ms / config.run.tick_ms)
+    if config.master.configuration == "sp":
+        return AdaptiveChoices(N, longest, "every choice: the set-point loop does not depend on the round trip")
+    if mm is None:
+        return AdaptiveChoices(N, longest, "none: the disturbance loop is unstable at the configured round trip")
+    top = N + mm.high
+    return AdaptiveChoices(N, longest, "every choice" if longest <= top else
+                           f"choices up to {top} ticks; longer ones are unstable", top)
+
+
+@dataclass
 class Dynamics:
     """A part of a scheme that is no loop around the delay but can still fail to settle: its poles,
     the slowest one's time constant, and what it means."""
@@ -482,6 +513,7 @@ class Report:
     loops: list[Margins]
     dynamics: list[Dynamics]
     mismatch: Mismatch | None
+    adaptive: AdaptiveChoices | None
     not_analysed: str
     eq11: tuple[float, float]
     """(kPM, kDM) of eq. 11 for N_s = ns at this round trip."""
@@ -498,13 +530,15 @@ class Report:
         return {"config": self.name, "T_s": self.T, "round_trip_ticks": self.round_trip_ticks,
                 "loops": [m.table() for m in self.loops], "dynamics": [d.table() for d in self.dynamics],
                 "mismatch": self.mismatch.table() if self.mismatch is not None else None,
+                "adaptive": self.adaptive.table() if self.adaptive is not None else None,
                 "not_analysed": self.not_analysed or None, "eq11": {"ns": self.ns, "kpm": kpm, "kdm": kdm}}
 
 
 def report(config: Config, name: str, ns: float) -> Report:
     """Analyse every loop of `config` (named `name`), and eq. 11's gains for N_s = ns."""
     round_trip = config.round_trip_ticks
-    return Report(name, config.T, round_trip, ns, loops(config), dynamics(config), mismatch(config),
+    mm = mismatch(config)
+    return Report(name, config.T, round_trip, ns, loops(config), dynamics(config), mm, adaptive_choices(config, mm),
                   NOT_ANALYSED.get(config.master.configuration, ""),
                   eq11_gains(config.plant.params, round_trip * config.T, ns), config.run.duration_s)
 

@@ -50,6 +50,10 @@ def show(console: Any, report: Report) -> None:
                                                f"{'inside' if mm.configured_inside else 'OUTSIDE'})")
         console.print(f"  delay mismatch: the {mm.name} loop stays stable while the real round trip is the "
                       f"model's plus delta ticks, delta in [{low}, {high}]; peak |S| {peaks}{here}", highlight=False)
+    if report.adaptive is not None:
+        choices = report.adaptive
+        console.print(f"  adaptive regulator: round trips from {choices.shortest} to {choices.longest} ticks; the "
+                      f"loops are stable for {choices.stable}", highlight=False)
     if report.not_analysed:
         console.print(f"  not analysed: {report.not_analysed}")
     kpm, kdm = report.eq11

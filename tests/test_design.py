@@ -231,3 +231,12 @@ def test_a_sweep_carries_each_cells_design_figures(tmp_path, capsys):
     assert rows["804.0"]["design.set-point.gain_margin"] == ""  # not defined for an unstable loop
     unstable = rows["804.0"]
     assert (unstable["design.mismatch.low_ticks"], unstable["design.mismatch.configured_ticks"]) == ("-3", "-4")
+
+
+def test_the_adaptive_regulators_choices_are_judged_by_the_loops_they_make():
+    drift = design.report(preset("drift-adaptive"), "drift-adaptive", 1.5)
+    assert drift.adaptive is not None and drift.adaptive.longest == 2000
+    assert drift.adaptive.stable == "every choice"  # its ASP's delay margin, 2.0 s, covers them
+    assert drift.adaptive.stable_up_to == drift.round_trip_ticks + drift.mismatch.high
+    paper = design.adaptive_choices(preset("paper-asp-noload", "regulator.mode='adaptive'"), None)
+    assert paper is not None and paper.stable.startswith("none")
