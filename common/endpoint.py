@@ -31,7 +31,7 @@ from telemu.common import codec
 from telemu.common.auth import ReplayWindow
 from telemu.common.codec import Kind, Reason, Rejection
 from telemu.common.config import Inbound
-from telemu.common.jit import inline
+from telemu.common.jit import RecordView, inline
 from telemu.common.regulator import DelayRegulator, Playout, reset, store
 from telemu.common.states import Event, State, StateMachine, Watchdog
 
@@ -270,10 +270,7 @@ class Inbox:
         self.schedule: ScheduleHandler | None = None
         """Adaptive mode: every datagram must carry a schedule block, and this takes it."""
 
-    @property
-    def _session(self) -> np.void:
-        """The record itself, each time: a view kept aside would come apart from it under copy.deepcopy."""
-        return self.session.scalars[0]
+    _session = RecordView("session.scalars")
 
     def receive(self, data: bytes, tick: int, now_ns: int) -> Arrival:
         """Handle one datagram arriving before receiver tick `tick`; never raises."""

@@ -94,3 +94,22 @@ def inline(function: F) -> F:
     more than the work (docs/performance-log.md). Python calls it as it calls any other."""
     compiled: Any = numba.njit(cache=True, inline="always")(function)
     return compiled
+
+
+class RecordView:
+    """A Python object's view of the one-element record array it keeps at `path` ("record",
+    "state.scalars"): the element itself, looked up at each use, so that the object's
+    attributes read and write the same memory the compiled functions step. A view taken once and
+    kept aside would come apart from the array under copy.deepcopy."""
+
+    def __init__(self, path: str):
+        self._path = tuple(path.split("."))
+
+    def __get__(self, obj: Any, owner: Any = None) -> Any:
+        if obj is None:
+            return self
+        array = obj
+        for name in self._path:
+            array = getattr(array, name)
+        return array[0]
+

@@ -46,7 +46,7 @@ from telemu.common.adaptive import (
     window_add,
     window_array,
 )
-from telemu.common.jit import inline, jit
+from telemu.common.jit import RecordView, inline, jit
 
 EMPTY = -1
 MODES = ("fixed", "threshold", "latest", "adaptive")
@@ -355,10 +355,7 @@ class DelayRegulator:
         self.playhead = Playhead(0, scalars, self.state.switches) if adaptive else None
         self.window = AvailabilityWindow(0, 0, scalars, self.state.window) if adaptive and window_ticks else None
 
-    @property
-    def _scalars(self) -> np.void:
-        """The record itself, each time: a view kept aside would come apart from it under copy.deepcopy."""
-        return self.state.scalars[0]
+    _scalars = RecordView("state.scalars")
 
     @property
     def delay_ticks(self) -> int:

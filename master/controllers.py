@@ -20,7 +20,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from telemu.common.jit import jit
+from telemu.common.jit import RecordView, jit
 from telemu.common.plant import MODEL, StateView, Zoh, model_propagate, model_step, model_zoh, saturate
 from telemu.common.wave import clamp, wave_bound
 from telemu.master.config import MasterSetup
@@ -193,10 +193,7 @@ class Controller:
         self._delayed = delayed if self.scheme.predicts else None
         self._k = 0
 
-    @property
-    def _s(self) -> np.void:
-        """The record itself, each time: a view kept aside would come apart from it under copy.deepcopy."""
-        return self.record[0]
+    _s = RecordView("record")
 
     @property
     def theta_hat(self) -> float:

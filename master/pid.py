@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from telemu.common.jit import jit
+from telemu.common.jit import RecordView, jit
 from telemu.common.plant import saturate
 
 PID_STATE = np.dtype([
@@ -63,10 +63,7 @@ class PID:
     def __init__(self, kp: float, ki: float, kd: float, T: float, limit: float):
         self.record = pid_record(kp, ki, kd, T, limit)
 
-    @property
-    def _pid(self) -> np.void:
-        """The record itself, each time: a view kept aside would come apart from it under copy.deepcopy."""
-        return self.record[0]
+    _pid = RecordView("record")
 
     def reset(self) -> None:
         for name in ("integral", "last_e", "has_last", "p", "i", "d"):

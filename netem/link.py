@@ -18,6 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 from telemu.common.codec import peek_seq
+from telemu.common.jit import RecordView
 from telemu.netem.config import LinkConfig
 from telemu.netem.link_path import (
     COPY_BIT,
@@ -145,10 +146,7 @@ class Link:
         self._tc = TcPath(self) if config.semantics == "tc" else None
         """The tc-netem packet path (netem/tc_link.py), when the config asks for its semantics."""
 
-    @property
-    def _scalars(self) -> np.void:
-        """The record itself, each time: a view kept aside would come apart from it under copy.deepcopy."""
-        return self.record.scalars[0]
+    _scalars = RecordView("record.scalars")
 
     @property
     def stats(self) -> LinkStats:

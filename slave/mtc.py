@@ -24,7 +24,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from telemu.common.jit import jit
+from telemu.common.jit import RecordView, jit
 from telemu.common.plant import ArmParams, zoh
 
 LAWS = ("corrected", "paper-eq57", "off")
@@ -86,10 +86,7 @@ class ModelTrackingControl:
         self.gain = self.gains.gain
         self.record = np.zeros(1, MTC_STATE)
 
-    @property
-    def _s(self) -> np.void:
-        """The record itself, each time: a view kept aside would come apart from it under copy.deepcopy."""
-        return self.record[0]
+    _s = RecordView("record")
 
     def reset(self) -> None:
         self._s["z"] = self._s["z_dot"] = 0.0

@@ -23,7 +23,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from telemu.common.jit import jit
+from telemu.common.jit import RecordView, jit
 from telemu.common.plant import ArmParams, saturate
 from telemu.common.wave import WaveConfig, clamp
 
@@ -71,10 +71,7 @@ class WavePort:
         self.gains = wave_gains(config, nominal, T, i_max, bound)
         self.record = np.zeros(1, WAVE_PORT)
 
-    @property
-    def _s(self) -> np.void:
-        """The record itself, each time: a view kept aside would come apart from it under copy.deepcopy."""
-        return self.record[0]
+    _s = RecordView("record")
 
     @property
     def x_sd(self) -> float:
