@@ -55,7 +55,7 @@ def build_plugin(setup: Any) -> Any:
     spec = setup.master.plugin
     try:
         inner = load_plugin(spec)(setup)
-    except Exception as e:  # a user's module: any failure to build it is a bad config value
+    except (Exception, SystemExit) as e:  # a user's module: any failure to build it is a bad config value
         raise ConfigError("master.plugin", f"cannot build {spec!r}: {type(e).__name__}: {e}") from None
     if not callable(getattr(inner, "update", None)):
         raise ConfigError("master.plugin", f"{type(inner).__name__} has no "

@@ -74,6 +74,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
         config = load_config(run_dir / CONFIG_TOML)
         for line in _unverified(run_dir):
             print(f"telemu: note: {line}", file=sys.stderr)
+        if config.master.configuration == "plugin":  # a config file can name code: say whose runs
+            print(f"telemu: note: {run_dir}'s config names the plugin {config.master.plugin!r}: the replay "
+                  "imports and runs it", file=sys.stderr)
         out = args.out or run_dir.parent / f"{run_dir.name}-replay"
         if out.resolve() == run_dir.resolve():
             raise StartupError("--out", f"{out} is the run being replayed; a replay goes into a directory of its own")

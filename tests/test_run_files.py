@@ -148,3 +148,14 @@ def test_a_sweep_never_writes_among_a_users_files(tmp_path):
     assert intact(files) and len(os.listdir(tmp_path / "project")) == len(files)
     experiment.check_manifest(tmp_path / "sweep", {"command": "sweep"}, False)  # new: made
     experiment.check_manifest(tmp_path / "sweep", {"command": "sweep"}, False)  # the same: resumed
+
+
+def test_a_replay_says_when_the_run_it_replays_names_a_plugin(tmp_path, capsys):
+    from telemu import cli
+
+    plugin = ["--set", "master.configuration='plugin'", "--set", "master.plugin='telemu.master.example_plugin:SmithPD'"]
+    assert cli.main(["sim", *plugin, "--duration", "0.5", "--out", str(tmp_path / "run")]) == 0
+    capsys.readouterr()
+    assert cli.main(["sim", "--replay", str(tmp_path / "run"), "--out", str(tmp_path / "replay")]) == 0
+    assert "names the plugin 'telemu.master.example_plugin:SmithPD': the replay imports and runs it" \
+        in capsys.readouterr().err
