@@ -246,14 +246,20 @@ MAX_ROUND_TRIP_TICKS = 2000
 time with the cube of it: 2000 ticks (2 s at 1 ms; the paper's is 800) take about 15 s here."""
 
 
+def _analysable_round_trip(config: Config) -> None:
+    """StartupError unless `telemu design` can analyse the config's round trip (and its model's)."""
+    N = max(config.round_trip_ticks, config.master_setup.model_delay_ticks)
+    if N > MAX_ROUND_TRIP_TICKS:
+        raise StartupError("regulator", f"telemu design analyses round trips of up to {MAX_ROUND_TRIP_TICKS} "
+                                        f"ticks; this config's is {N}")
+
+
 def loops(config: Config) -> list[Margins]:
     """Every loop of `config` that has a linear model, analysed."""
     T = config.T
     nominal = config.plant.params
+    _analysable_round_trip(config)
     N = config.round_trip_ticks
-    if N > MAX_ROUND_TRIP_TICKS:
-        raise StartupError("regulator", f"telemu design analyses round trips of up to {MAX_ROUND_TRIP_TICKS} "
-                                        f"ticks; this config's is {N}")
     m = config.master
     P = plant(nominal, T)
     C = pid(m.pid.kp, m.pid.ki, m.pid.kd, T)
@@ -536,6 +542,7 @@ class Report:
 
 def report(config: Config, name: str, ns: float) -> Report:
     """Analyse every loop of `config` (named `name`), and eq. 11's gains for N_s = ns."""
+    _analysable_round_trip(config)  # before anything is computed
     round_trip = config.round_trip_ticks
     mm = mismatch(config)
     return Report(name, config.T, round_trip, ns, loops(config), dynamics(config), mm, adaptive_choices(config, mm),

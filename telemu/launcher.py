@@ -366,7 +366,10 @@ class Launch:
                             "loops": {n: p.loop for n, p in self.gate.progress.items()},
                             "notes": {n: p.note for n, p in self.gate.progress.items() if p.note}}
         try:
-            rec.write_atomic(self.run_dir / "dashboard.txt", dashboard_text(self.board).encode())
+            # The frame as of the last telemetry heard, not of now: the children have stopped
+            # sending by the time this is written, which is the end of the run, not a silence.
+            last_heard = max(self.board.heard.values(), default=None)
+            rec.write_atomic(self.run_dir / "dashboard.txt", dashboard_text(self.board, now=last_heard).encode())
             rec.write_json(self.run_dir / rec.SUMMARY_JSON, summary)
             stats = _stats(self.run_dir)
             rec.write_json(self.run_dir / rec.META_JSON, meta(
