@@ -4,7 +4,8 @@
 it "closed", with the size and SHA-256 of each file the run did write; `add` names files written
 later (`telemu plot`'s figures). `--force` removes the files a manifest names and nothing else, and
 only files of the names telemu writes (`RUN_FILES`), so a manifest edited or forged cannot make
-telemu delete anything else. `verify` compares a closed run's files with their manifest.
+telemu delete anything else. `changes` compares a closed run's files with their manifest
+(`telemu report --verify`).
 """
 
 from __future__ import annotations
@@ -123,9 +124,9 @@ def sha256(path: Path) -> str:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 
-def ours(run_dir: Path, manifest: Manifest, name: str) -> bool:
-    """Whether `name` in `run_dir` is a file telemu wrote there: one its manifest names, the
-    manifest itself, or a temporary file of ours a killed run left."""
+def ours(manifest: Manifest, name: str) -> bool:
+    """Whether the file `name` of a run directory is one telemu wrote there: one its manifest
+    names, the manifest itself, or a temporary file of ours a killed run left."""
     if name == MANIFEST_JSON or name in manifest.files:
         return True
     leftover = _LEFTOVER.fullmatch(name)
@@ -148,5 +149,5 @@ def changes(run_dir: Path, manifest: Manifest) -> list[str]:
         elif sha256(path) != entry["sha256"]:
             lines.append(f"{name}: changed since written (its SHA-256 differs)")
     lines.extend(f"{path.name}: not written by telemu" for path in sorted(run_dir.iterdir())
-                 if not ours(run_dir, manifest, path.name))
+                 if not ours(manifest, path.name))
     return lines

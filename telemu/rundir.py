@@ -69,7 +69,7 @@ def _clear(out: Path, force: bool) -> None:
     if held is None:
         raise StartupError("--out", f"{out} is not empty and is not a telemu run (it holds {_some(names)}); "
                                     "choose a new or empty directory")
-    foreign = [n for n in names if not manifest.ours(out, held, n) or _is_directory(out / n)]
+    foreign = [n for n in names if not manifest.ours(held, n) or _is_directory(out / n)]
     if foreign:
         raise StartupError("--out", f"{out} holds a telemu run and files telemu did not write "
                                     f"({_some(foreign)}); move them, or choose another directory")
@@ -124,7 +124,7 @@ def remove_new(out: Path, before: set[str], made: bool) -> None:
     for name in set(os.listdir(out)) - before | {manifest.MANIFEST_JSON}:
         path = out / name
         try:
-            if held is not None and manifest.ours(out, held, name) and not _is_directory(path):
+            if held is not None and manifest.ours(held, name) and not _is_directory(path):
                 path.unlink()
         except OSError:
             pass
