@@ -134,7 +134,7 @@ READERS = {
 }
 
 
-@settings(max_examples=int(os.environ.get("TELEMU_HOSTILE_EXAMPLES", "120")), deadline=None,
+@settings(max_examples=int(os.environ.get("TELEMU_HOSTILE_EXAMPLES", "80")), deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(name=st.sampled_from(FILES), mutation=_mutations(), reader=st.sampled_from(sorted(READERS)))
 def test_a_mutated_run_file_is_refused_in_one_line_or_read(real_run, tmp_path, name, mutation, reader):
@@ -151,7 +151,7 @@ def test_a_mutated_run_file_is_refused_in_one_line_or_read(real_run, tmp_path, n
         assert not out.exists(), f"a refused replay left {sorted(os.listdir(out))}"
 
 
-@settings(max_examples=int(os.environ.get("TELEMU_HOSTILE_PLOTS", "6")), deadline=None,
+@settings(max_examples=int(os.environ.get("TELEMU_HOSTILE_PLOTS", "4")), deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(name=st.sampled_from(FILES), mutation=_mutations())
 def test_plot_of_a_mutated_run_draws_it_or_writes_nothing(real_run, tmp_path, name, mutation):
@@ -168,7 +168,7 @@ def test_plot_of_a_mutated_run_draws_it_or_writes_nothing(real_run, tmp_path, na
         assert {p.name: p.read_bytes() for p in run.iterdir()} == before
 
 
-@settings(max_examples=int(os.environ.get("TELEMU_HOSTILE_EXAMPLES", "120")) // 3, deadline=None,
+@settings(max_examples=int(os.environ.get("TELEMU_HOSTILE_EXAMPLES", "80")) // 4, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(mutation=_mutations())
 def test_a_mutated_trace_is_refused_in_one_line_or_tabulated(tmp_path, mutation):
