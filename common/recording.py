@@ -195,10 +195,11 @@ def write_figure(fig: Any, path: Path, dpi: int = 110) -> Path:
 
 def write_json(path: Path, data: dict[str, Any]) -> None:
     """`data` as JSON at `path`, atomically (`write_atomic`)."""
-    write_atomic(path, (json.dumps(data, indent=2, sort_keys=True, default=_jsonable) + "\n").encode())
+    write_atomic(path, (json.dumps(data, indent=2, sort_keys=True, default=jsonable) + "\n").encode())
 
 
-def _jsonable(value: Any) -> Any:
+def jsonable(value: Any) -> Any:
+    """numpy's numbers as Python's, for json.dumps."""
     if isinstance(value, (np.integer,)):
         return int(value)
     if isinstance(value, (np.floating,)):
@@ -218,16 +219,17 @@ MAX_JSON_BYTES = 16 << 20
 """The largest JSON run file read back: a summary is a few kB, an adaptive run's switches a few MB."""
 
 
-def read_json(path: Path) -> dict[str, Any]:
-    """A JSON run file, as the object it must be; whatever way it fails (missing, too large, not
-    text, not JSON, nested too deep, not an object) is one BadRunFile naming it."""
+def read_json(path: Path, limit: int = MAX_JSON_BYTES) -> dict[str, Any]:
+    """A JSON run file of at most `limit` bytes, as the object it must be; whatever way it fails
+    (missing, too large, not text, not JSON, nested too deep, not an object) is one BadRunFile
+    naming it."""
     try:
         with open(path, "rb") as f:
-            data = f.read(MAX_JSON_BYTES + 1)
+            data = f.read(limit + 1)
     except OSError as e:
         raise BadRunFile(f"cannot read {path}: {e.strerror or e}") from None
-    if len(data) > MAX_JSON_BYTES:
-        raise BadRunFile(f"{path} is larger than the {MAX_JSON_BYTES >> 20} MB a run's JSON can be")
+    if len(data) > limit:
+        raise BadRunFile(f"{path} is larger than the {limit} bytes it can be")
     try:
         table = json.loads(data)
     except RecursionError:

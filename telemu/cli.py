@@ -11,7 +11,7 @@ from pathlib import Path
 
 from telemu.common.config_files import DEFAULT_PRESET, blame_flag, overrides_from
 from telemu.common.process import StartupError
-from telemu.common.recording import BadRunFile, NotARunDirectory
+from telemu.common.recording import BadRunFile, NotARunDirectory, jsonable
 from telemu.common.schema import ConfigError
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
@@ -217,7 +217,7 @@ def cmd_design(args: argparse.Namespace) -> int:
     config = load_config(args.config, overrides_from(args))
     report = design.report(config, args.config or DEFAULT_PRESET, args.ns)
     if args.json:  # every figure, nulls where one is not defined; no figure file
-        print(json.dumps(report.table(), indent=2, allow_nan=False, default=_finite))
+        print(json.dumps(report.table(), indent=2, allow_nan=False, default=jsonable))
         return 1 if report.unstable else 0
     console = StdoutConsole()
     design_view.show(console, report)
@@ -227,15 +227,6 @@ def cmd_design(args: argparse.Namespace) -> int:
     console.print(f"Nyquist figure: {out / 'nyquist.png'}")
     design_view.warn_unstable(console, report)
     return 1 if report.unstable else 0
-
-
-def _finite(value: object) -> object:
-    """numpy numbers as Python's, for json.dumps."""
-    import numpy as np
-
-    if isinstance(value, np.generic):
-        return value.item()
-    raise TypeError(f"cannot write {type(value).__name__} as JSON")
 
 
 def cmd_config(args: argparse.Namespace) -> int:

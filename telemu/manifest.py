@@ -11,7 +11,6 @@ telemu delete anything else. `changes` compares a closed run's files with their 
 from __future__ import annotations
 
 import hashlib
-import json
 import re
 from pathlib import Path
 from typing import Any
@@ -56,16 +55,11 @@ def read(run_dir: Path) -> Manifest | None:
     """`run_dir`'s manifest, or None if it has none that telemu could have written: the file is
     untrusted (bounded, parsed whole, every field checked), and a name outside `RUN_FILES` makes
     the whole manifest not telemu's."""
-    path = run_dir / MANIFEST_JSON
     try:
-        with open(path, "rb") as f:
-            data = f.read(MAX_BYTES + 1)
-        if len(data) > MAX_BYTES or not path.is_file():
-            return None
-        table = json.loads(data)
-    except (OSError, ValueError, RecursionError):
+        table = rec.read_json(run_dir / MANIFEST_JSON, MAX_BYTES)
+    except rec.BadRunFile:
         return None
-    if not (isinstance(table, dict) and table.get("telemu_manifest") == FORMAT
+    if not (table.get("telemu_manifest") == FORMAT
             and table.get("state") in ("open", "closed") and isinstance(table.get("files"), dict)):
         return None
     closed = table["state"] == "closed"
