@@ -34,7 +34,7 @@ pytestmark = pytest.mark.realtime  # every test here starts real processes
 DURATION_S = 4.0
 
 
-def telemu(*args, timeout=90):
+def telemu(*args, timeout=300):  # a first call compiles the engine: minutes on a loaded 2-core VM
     return subprocess.run([sys.executable, "-m", "telemu.cli", *args], capture_output=True, text=True,
                           timeout=timeout)
 
