@@ -16,6 +16,7 @@ The ASP's M gains of eq. 11 are given for a chosen N_s (eq. 12-13).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,6 +28,7 @@ from telemu.config import Config
 
 Poly = np.ndarray
 """Polynomial coefficients in z, highest power first."""
+ONE = np.ones(1)
 ASYMPTOTE = 1e6
 """|L| beyond this is the low-frequency asymptote of an integrating loop, not a crossing (a real
 crossing there would mean a gain margin under 1e-6)."""
@@ -99,6 +101,12 @@ class Margins:
     """The closed-loop poles on or outside the unit circle: |z|, frequency (rad/s) and growth (/s)."""
     restoring_gain: float | None = None
     """For an unstable loop: the loop gain scaled by less than this is stable (checked), if found."""
+    closed_loop: np.ndarray | None = field(default=None, repr=False)
+    """The closed loop as a state-space matrix, where the roots of den + num are not to be trusted
+    (the smo with a mismatch: see `smo_closed_loop`); its eigenvalues are then the poles."""
+    loop_at: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False)
+    """L(z) evaluated factor by factor, where num / den expanded would lose it to rounding; num and
+    den are then unused (both 1)."""
 
     @property
     def stable(self) -> bool:
@@ -132,6 +140,8 @@ class Margins:
 
     def response(self, w: np.ndarray) -> np.ndarray:
         wT = np.asarray(w) * self.T
+        if self.loop_at is not None:
+            return self.loop_at(np.exp(1j * wT))
         return evaluate(self.num, wT) / evaluate(self.den, wT)
 
 
@@ -192,14 +202,19 @@ def analyse(m: Margins, w: np.ndarray | None = None) -> Margins:
             m.phase_margin_deg, m.gain_crossover_rad_s = pm, wg
         m.delay_margin_s = min(m.delay_margin_s, math.radians(pm) / wg if pm > 0 else 0.0)
     m.peak_sensitivity, m.peak_sensitivity_rad_s = peak_sensitivity(m, w, L)
-    poles = np.roots(np.polyadd(m.den, m.num))
+    poles = closed_loop_poles(m)
     m.max_pole = float(np.max(np.abs(poles)))
     m.modes = modes_of(poles, m.T)
-    if m.verdict == "unstable" and m.gain_margin < 1.0:
+    if m.verdict == "unstable" and m.gain_margin < 1.0 and m.closed_loop is None:
         # Below the worst crossing's 1/|L| the Nyquist curve no longer encircles -1 there; checked.
         scaled = np.roots(np.polyadd(m.den, 0.99 * m.gain_margin * m.num))
         m.restoring_gain = m.gain_margin if np.max(np.abs(scaled)) < 1.0 - MARGINAL else None
     return m
+
+
+def closed_loop_poles(m: Margins) -> np.ndarray:
+    """The roots of den + num, or the eigenvalues of m.closed_loop where it is given."""
+    return np.roots(np.polyadd(m.den, m.num)) if m.closed_loop is None else np.linalg.eigvals(m.closed_loop)
 
 
 def modes_of(poles: np.ndarray, T: float) -> list[dict[str, float]]:
@@ -270,6 +285,11 @@ def loops(config: Config) -> list[Margins]:
         out.append(Margins("set-point", f"C P_n (1 + z^-{N} - z^-{model}): the PID on the predictor's "
                                         f"estimate, its model {model} ticks against a real {N}",
                            *series(C, P, mismatch_bracket(model, N - model)), T))
+    elif kind == "smo" and model != N:
+        out.append(Margins("set-point", f"C (P_n + W (z^-{N} - z^-{model})): the PID on the SMO's estimate, "
+                                        f"its model {model} ticks against a real {N}",
+                           ONE, ONE, T, closed_loop=smo_closed_loop(config, N - model),
+                           loop_at=smo_loop_at(config, N - model)))
     elif kind in ("asp", "sp", "smo"):
         out.append(Margins("set-point", "C P_n: the PID on the delay-free model (the predictor "
                                         "takes the delay out of this loop; its DM is delay inside "
@@ -325,6 +345,8 @@ class Mismatch:
     """peak |S| at delta = low, 0 and high."""
     configured: int = 0
     """The config's own delta: the regulated round trip minus master.model_delay_ms's."""
+    beyond: dict[int, float] = field(default_factory=dict)
+    """The growth (/s) of the largest mode one tick past each edge found (not a search bound)."""
 
     @property
     def configured_inside(self) -> bool:
@@ -334,7 +356,8 @@ class Mismatch:
         return {"name": self.name, "low_ticks": self.low, "high_ticks": self.high,
                 "configured_ticks": self.configured, "configured_inside": self.configured_inside,
                 "low_is_search_bound": self.low_bounded, "high_is_search_bound": self.high_bounded,
-                "how": self.how, "peak_sensitivity": {str(k): v for k, v in self.peak_sensitivity.items()}}
+                "how": self.how, "peak_sensitivity": {str(k): v for k, v in self.peak_sensitivity.items()},
+                "growth_per_s_beyond": {str(k): v for k, v in self.beyond.items()}}
 
 
 def _edge(stable_at, limit: int) -> tuple[int, bool]:
@@ -356,47 +379,57 @@ def _edge(stable_at, limit: int) -> tuple[int, bool]:
 
 
 def mismatch(config: Config) -> Mismatch | None:
-    """sp and asp, stable with no mismatch: the range of delta over which the loop stays stable
+    """sp, asp and smo, stable with no mismatch: the range of delta over which the loop stays stable
     when the real round trip is the model's plus delta ticks (docs/design-analysis.md), and where
     the config's own round trip lies in it."""
     kind, T, N = config.master.configuration, config.T, config.master_setup.model_delay_ticks
     P = plant(config.plant.params, T)
+    C = pid(config.master.pid.kp, config.master.pid.ki, config.master.pid.kd, T)
+    M = pd(config.master.asp.kpm, config.master.asp.kdm, T)
     if kind == "sp":
-        C = pid(config.master.pid.kp, config.master.pid.ki, config.master.pid.kd, T)
 
-        def loop(delta: int) -> tuple[Poly, Poly]:
-            return series(C, P, mismatch_bracket(N, delta))
+        def loop(delta: int) -> Margins:
+            return Margins("", "", *series(C, P, mismatch_bracket(N, delta)), T)
 
         how = "C P_n (1 + z^-(N+delta) - z^-N): the set-point loop, the closed loop's poles at each delta"
     elif kind == "asp":
-        M = pd(config.master.asp.kpm, config.master.asp.kdm, T)
 
-        def loop(delta: int) -> tuple[Poly, Poly]:
-            return series(M, P, delay(N + delta))
+        def loop(delta: int) -> Margins:
+            return Margins("", "", *series(M, P, delay(N + delta)), T)
 
         how = ("M P_n z^-(N+delta): the disturbance loop (the set-point loop runs on the model alone); "
                "above 0 the delay margin of the loop at delta = 0, below it the poles at each delta")
+    elif kind == "smo":
+
+        def loop(delta: int) -> Margins:
+            return Margins("", "", ONE, ONE, T, closed_loop=smo_closed_loop(config, delta),
+                           loop_at=smo_loop_at(config, delta))
+
+        how = ("C (P_n + W (z^-(N+delta) - z^-N)): the set-point loop through the observer, which no longer "
+               "matches the feedback; the poles at each delta are the eigenvalues of its state-space closed loop")
     else:
         return None
 
+    def largest_pole(delta: int) -> float:
+        return float(np.max(np.abs(closed_loop_poles(loop(delta)))))
+
     def stable_at(delta: int) -> bool:
-        num, den = loop(delta)
-        return float(np.max(np.abs(np.roots(np.polyadd(den, num))))) < 1.0 - MARGINAL
+        return largest_pole(delta) < 1.0 - MARGINAL
 
     if not stable_at(0):
         return None
     up_limit = MAX_ROUND_TRIP_TICKS - N
     if kind == "asp":  # extra pure delay: stable exactly while below the delay margin (Nyquist)
-        dm = analyse(Margins("", "", *loop(0), T)).delay_margin_s
+        dm = analyse(loop(0)).delay_margin_s
         high, high_bounded = (up_limit, True) if not math.isfinite(dm) else (math.ceil(dm / T - 1e-9) - 1, False)
     else:
         high, high_bounded = _edge(stable_at, up_limit)
     low, low_bounded = _edge(lambda d: stable_at(-d), N)
-    peaks = {}
-    for delta in sorted({-low, 0, min(high, up_limit)}):
-        peaks[delta] = peak_sensitivity(Margins("", "", *loop(delta), T))[0]
-    return Mismatch("sp set-point" if kind == "sp" else "asp disturbance", -low, high, low_bounded, high_bounded,
-                    how, peaks, config.round_trip_ticks - N)
+    peaks = {delta: peak_sensitivity(loop(delta))[0] for delta in sorted({-low, 0, min(high, up_limit)})}
+    edges = [-low - 1] * (not low_bounded and low < N) + [high + 1] * (not high_bounded)
+    beyond = {delta: math.log(largest_pole(delta)) / T for delta in edges}
+    name = {"sp": "sp set-point", "asp": "asp disturbance", "smo": "smo set-point"}[kind]
+    return Mismatch(name, -low, high, low_bounded, high_bounded, how, peaks, config.round_trip_ticks - N, beyond)
 
 
 @dataclass
@@ -480,6 +513,104 @@ def smo_observer_error(config: Config) -> np.ndarray:
     A[2, :] = u_o
     A[3, 0:2] = [smo.c, 1.0]
     return A
+
+
+def _smo_parts(config: Config) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Phi and Gamma (per A) of the nominal model, K_t/J, and the first row of Phi^N's (0, 1) entry."""
+    T, nominal = config.T, config.plant.params
+    a = nominal.B / nominal.J
+    p12, p22, g1, g2 = zoh(a, nominal.Kt / nominal.J, T)
+    N = config.master_setup.model_delay_ticks
+    s12 = N * T if a == 0.0 else (1.0 - p22 ** N) / a  # model_propagate: (Phi^N)_12
+    return np.array([[1.0, p12], [0.0, p22]]), np.array([g1, g2]), nominal.Kt / nominal.J, s12
+
+
+def smo_closed_loop(config: Config, delta: int) -> np.ndarray:
+    """The smo's closed loop as a state-space matrix, with the arm (taken as the nominal model) R = N
+    + delta ticks behind the master and the predictor's model N (master/controllers.py `control`).
+
+    The observer x_o is driven by u(k - N) and u_o, so xi = x_o - x_m(k - N) is driven by u_o alone;
+    the feedback x_d = x_m(k - R), so the observer's error is e = eta - xi with eta = x_m(k - R) -
+    x_m(k - N) = P_x (z^-R - z^-N) u. That difference vanishes at z = 1; written as P_x (1 - z^-1)
+    (a model with no integrator, over two states f, f(k - 1)) times sign v, v the sum of u over the
+    ticks between the two delays, the state is [x_m, u(k-1) ... u(k-M), xi, u_o(k-1), sigma(k-1),
+    I(k-1), eps(k-1), f, f(k-1)] and every mode of the matrix is one of the loop (the delays' are 0).
+    Its eigenvalues are the loop's poles: the roots of the same loop's polynomial (`smo_loop_at`'s
+    factors multiplied out) are not to be trusted here, where the observer's modes lie within 1e-6 of
+    z = 1 (np.roots finds |z| = 4.87 where the poles are at 1.0046, as a run confirms)."""
+    T, smo, p = config.T, config.master.smo, config.master.pid
+    phi, gamma, a, s12 = _smo_parts(config)
+    N = config.master_setup.model_delay_ticks
+    R = N + delta
+    M = max(N, R, 1)
+    U, XI = 2, 2 + M  # u(k - j) at U + j - 1 for j = 1..M
+    UO, SG, IN, EP, F = XI + 2, XI + 3, XI + 4, XI + 5, XI + 6
+    n = F + (2 if delta else 0)
+    p22, b0 = phi[1, 1], -gamma[0] * phi[1, 1] + phi[0, 1] * gamma[1]  # theta/u's numerator: g1 z + b0
+
+    def row() -> np.ndarray:
+        return np.zeros(n)
+
+    theta_hat = row()  # theta_m(k) + (Phi^N xi)_theta
+    theta_hat[0], theta_hat[XI], theta_hat[XI + 1] = 1.0, 1.0, s12
+    eps = -theta_hat  # r = 0
+    integral = T * eps
+    integral[IN] += 1.0
+    u = p.kp * eps + p.ki * integral + p.kd / T * eps
+    u[EP] -= p.kd / T
+    e_theta, e_omega = row(), row()  # e = eta - xi
+    e_theta[XI], e_omega[XI + 1] = -1.0, -1.0
+    if delta:  # eta = sign ((g1 z + b0) / z f, g2 (z - 1) / z f), f = v / (z - p22)
+        sign = -1.0 if delta > 0 else 1.0
+        e_theta[F], e_theta[F + 1] = sign * gamma[0], sign * b0
+        e_omega[F], e_omega[F + 1] = sign * gamma[1], -sign * gamma[1]
+    sigma = smo.c * e_theta + e_omega  # eq. 18
+    u_o = (1.0 + smo.d * T) / T * sigma
+    u_o[UO] += 1.0
+    u_o[SG] -= 1.0 / T
+    A = np.zeros((n, n))
+    A[0:2, 0:2] = phi
+    A[0:2] += np.outer(gamma, u)
+    A[U] = u
+    for j in range(1, M):
+        A[U + j, U + j - 1] = 1.0
+    A[XI : XI + 2, XI : XI + 2] = phi
+    A[XI : XI + 2] += np.outer(gamma / a, u_o)
+    A[UO], A[SG], A[IN], A[EP] = u_o, sigma, integral, eps
+    if delta:
+        v = row()  # the sum of u(k - j) for j from min(N, R) to max(N, R) - 1; u(k) itself is j = 0
+        for j in range(min(N, R), max(N, R)):
+            if j == 0:
+                v += u
+            else:
+                v[U + j - 1] += 1.0
+        A[F] = v
+        A[F, F] += p22
+        A[F + 1, F] = 1.0
+    return A
+
+
+def smo_loop_at(config: Config, delta: int) -> Callable[[np.ndarray], np.ndarray]:
+    """L(z) of the smo's loop broken at u, with its model N and the arm N + delta ticks behind:
+    theta_hat = [P + W (z^-(N+delta) - z^-N)] u, W = (Phi^N P_x)_theta H q / (K_t/J + q H), q = c P +
+    P_omega and H = ((1 + d T) z - 1) / (T (z - 1)) the reaching law of eq. 30; L = C (P + W (...)).
+    At delta = 0 it is C P. Evaluated factor by factor: expanded into one polynomial, the observer's
+    factor (roots within 1e-6 of z = 1) is lost to rounding near z = 1."""
+    T, smo, m = config.T, config.master.smo, config.master
+    phi, gamma, a, s12 = _smo_parts(config)
+    N = config.master_setup.model_delay_ticks
+    p_num, p_den = plant(config.plant.params, T)
+    c_num, c_den = pid(m.pid.kp, m.pid.ki, m.pid.kd, T)
+
+    def loop(z: np.ndarray) -> np.ndarray:
+        P = np.polyval(p_num, z) / np.polyval(p_den, z)
+        P_omega = gamma[1] / (z - phi[1, 1])
+        q = smo.c * P + P_omega
+        H = ((1.0 + smo.d * T) * z - 1.0) / (T * (z - 1.0))
+        W = (P + s12 * P_omega) * H * q / (a + q * H)
+        return np.polyval(c_num, z) / np.polyval(c_den, z) * (P + W * (z ** -(N + delta) - z ** -N))
+
+    return loop
 
 
 def dynamics(config: Config) -> list[Dynamics]:

@@ -48,8 +48,11 @@ def show(console: Any, report: Report) -> None:
         peaks = ", ".join(f"{s:.3g} at {d:+d}" for d, s in mm.peak_sensitivity.items())
         here = "" if mm.configured == 0 else (f"; this config's is {mm.configured:+d} ("
                                                f"{'inside' if mm.configured_inside else 'OUTSIDE'})")
+        past = "; ".join(f"at {d:+d} it grows {g:.3g} /s" for d, g in mm.beyond.items())
+        none = " - no mismatch at all" if mm.low == mm.high == 0 else ""
         console.print(f"  delay mismatch: the {mm.name} loop stays stable while the real round trip is the "
-                      f"model's plus delta ticks, delta in [{low}, {high}]; peak |S| {peaks}{here}", highlight=False)
+                      f"model's plus delta ticks, delta in [{low}, {high}]{none}; peak |S| {peaks}{here}"
+                      + (f"; {past}" if past else ""), highlight=False)
     if report.adaptive is not None:
         choices = report.adaptive
         console.print(f"  adaptive regulator: round trips from {choices.shortest} to {choices.longest} ticks; the "

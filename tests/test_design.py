@@ -214,6 +214,54 @@ def test_a_run_just_inside_the_mismatch_range_stays_bounded_and_one_just_outside
     assert same[0] == same[1]
 
 
+def test_the_smos_state_space_poles_are_the_zeros_of_its_factored_loop():
+    """Two derivations of the smo's loop with a mismatch: the state-space matrix stepping the
+    controller's equations, and the transfer function built factor by factor. Each eigenvalue off
+    the origin is a zero of 1 + L(z); at delta = 0 the loop is C P and the observer's modes are
+    the observer error's own (they are no part of the loop)."""
+    config = preset("paper-smo-noload")
+    for delta in (-1, 1, 5):
+        poles = np.linalg.eigvals(design.smo_closed_loop(config, delta))
+        largest = poles[np.argsort(-np.abs(poles))][:8]
+        assert np.max(np.abs(1 + design.smo_loop_at(config, delta)(largest))) < 1e-9
+    at_zero = np.sort(np.abs(np.linalg.eigvals(design.smo_closed_loop(config, 0))))[::-1][:2]
+    observer = np.sort(np.abs(np.linalg.eigvals(design.smo_observer_error(config))))[::-1][:2]
+    assert at_zero == pytest.approx(observer, abs=1e-12)
+    (set_point,) = [m for m in design.loops(config) if m.name == "set-point"]
+    z = np.exp(1j * np.linspace(0.01, 3.0, 50))
+    assert design.smo_loop_at(config, 0)(z) == pytest.approx(set_point.response(z.imag * 0 + np.angle(z) / config.T))
+
+
+@pytest.mark.slow
+def test_the_smo_tolerates_no_mismatch_and_a_run_grows_as_predicted():
+    """paper-smo-noload: design says the smo is stable only with its model's delay exact, and gives the
+    growth one tick off either way. Runs in virtual time (the MTC off and the current limit far,
+    so the loop is the linear one analysed; a step of 1e-16 rad so that nothing saturates in 10 s)
+    grow by that rate, round trip after round trip; with the model exact the same run decays."""
+    from telemu import compiled_driver
+
+    config = preset("paper-smo-noload")
+    mm = design.mismatch(config)
+    assert mm is not None and (mm.low, mm.high) == (0, 0) and set(mm.beyond) == {-1, 1}
+    real, per = config.round_trip_ticks, config.round_trip_ticks
+    for delta in (-1, 0, 1):
+        c = preset("paper-smo-noload", f"master.model_delay_ms={float(real - delta)}", "run.duration_s=10",
+                   "plant.i_max_A=1000", "slave.mtc.law=off", "master.reference.kind=steps",
+                   "master.reference.steps=[[0.5, 1e-16]]")
+        u = compiled_driver.simulate(c).columns("master")["u"]
+        peaks = np.array([np.max(np.abs(u[i : i + per])) for i in range(500 + per, len(u) - per, per)])
+        growth = np.log(peaks[1:] / peaks[:-1]) / (per * config.T)
+        if delta == 0:
+            assert np.all(growth < 0)
+        else:
+            (loop,) = [m for m in design.loops(c) if m.name == "set-point"]
+            assert loop.verdict == "unstable" and not loop.margins_defined
+            predicted = loop.modes[0]["growth_per_s"]  # its model 800 - delta ticks, not 800
+            assert predicted == pytest.approx(mm.beyond[delta], rel=0.01)
+            # the envelope of modes a few 1e-6 apart in |z| beats; its last four round trips average out
+            assert np.mean(growth[-4:]) == pytest.approx(predicted, rel=0.05)
+
+
 @pytest.mark.slow
 def test_a_sweep_carries_each_cells_design_figures(tmp_path, capsys):
     """`telemu sweep --design`: the mismatch that design calls unstable, side by side with the run."""
