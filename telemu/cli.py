@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
 import sys
@@ -214,8 +215,10 @@ def cmd_design(args: argparse.Namespace) -> int:
 
     if not 1.0 < args.ns <= 10.0:
         raise StartupError("--ns", "must be in (1, 10]")
+    if args.settle is not None and not (math.isfinite(args.settle) and args.settle > 0):
+        raise StartupError("--settle", "must be a number of seconds > 0")
     config = load_config(args.config, overrides_from(args))
-    report = design.report(config, args.config or DEFAULT_PRESET, args.ns)
+    report = design.report(config, args.config or DEFAULT_PRESET, args.ns, args.settle)
     if args.json:  # every figure, nulls where one is not defined; no figure file
         print(json.dumps(report.table(), indent=2, allow_nan=False, default=jsonable))
         return 1 if report.unstable else 0
@@ -416,6 +419,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true",
                    help="print every figure of every loop as JSON (null where a margin is not defined) "
                         "and write no figure")
+    p.add_argument("--settle", type=float, default=None, metavar="S",
+                   help="flag a mode outside the loops (the SMO's observer error, ...) slower than S seconds "
+                        "(default: the run's duration)")
     p.add_argument("--out", type=Path, metavar="DIR", help="where nyquist.png goes (default: runs/design-<config>)")
     p.set_defaults(func=cmd_design)
 

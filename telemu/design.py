@@ -472,8 +472,9 @@ class Dynamics:
     what: str
     poles: np.ndarray = field(repr=False)
     T: float
-    duration_s: float
-    """The run's length: a mode slower than this never settles within it."""
+    settle_s: float
+    """A mode slower than this is flagged: the run's length (it never settles within the run), or
+    the bound a user set (`telemu design --settle`)."""
 
     @property
     def max_pole(self) -> float:
@@ -485,7 +486,7 @@ class Dynamics:
             return "unstable"
         if self.max_pole >= 1.0 - MARGINAL:
             return "marginal"
-        return "slow" if self.slowest_s > self.duration_s else "settles"
+        return "slow" if self.slowest_s > self.settle_s else "settles"
 
     @property
     def slowest_s(self) -> float:
@@ -613,9 +614,11 @@ def smo_loop_at(config: Config, delta: int) -> Callable[[np.ndarray], np.ndarray
     return loop
 
 
-def dynamics(config: Config) -> list[Dynamics]:
-    """Each scheme's dynamics outside its loops: the SP's internal model, the SMO's observer error."""
-    T, kind, duration = config.T, config.master.configuration, config.run.duration_s
+def dynamics(config: Config, settle_s: float | None = None) -> list[Dynamics]:
+    """Each scheme's dynamics outside its loops: the SP's internal model, the SMO's observer error;
+    a mode slower than settle_s (default: the run's length) is flagged."""
+    T, kind = config.T, config.master.configuration
+    duration = config.run.duration_s if settle_s is None else settle_s
     nominal = config.plant.params
     out = []
     if kind == "sp":
@@ -654,8 +657,8 @@ class Report:
     not_analysed: str
     eq11: tuple[float, float]
     """(kPM, kDM) of eq. 11 for N_s = ns at this round trip."""
-    duration_s: float = 0.0
-    """The config's run length, against which a slow mode is judged."""
+    settle: str = ""
+    """What a slow mode is judged against: "the run's 30 s", or "--settle 5 s"."""
 
     @property
     def unstable(self) -> list[Margins]:
@@ -671,14 +674,16 @@ class Report:
                 "not_analysed": self.not_analysed or None, "eq11": {"ns": self.ns, "kpm": kpm, "kdm": kdm}}
 
 
-def report(config: Config, name: str, ns: float) -> Report:
-    """Analyse every loop of `config` (named `name`), and eq. 11's gains for N_s = ns."""
+def report(config: Config, name: str, ns: float, settle_s: float | None = None) -> Report:
+    """Analyse every loop of `config` (named `name`), and eq. 11's gains for N_s = ns; a mode outside
+    the loops slower than settle_s (default: the run's length) is flagged."""
     _analysable_round_trip(config)  # before anything is computed
     round_trip = config.round_trip_ticks
     mm = mismatch(config)
-    return Report(name, config.T, round_trip, ns, loops(config), dynamics(config), mm, adaptive_choices(config, mm),
-                  NOT_ANALYSED.get(config.master.configuration, ""),
-                  eq11_gains(config.plant.params, round_trip * config.T, ns), config.run.duration_s)
+    settle = f"the run's {config.run.duration_s:g} s" if settle_s is None else f"--settle {settle_s:g} s"
+    return Report(name, config.T, round_trip, ns, loops(config), dynamics(config, settle_s), mm,
+                  adaptive_choices(config, mm), NOT_ANALYSED.get(config.master.configuration, ""),
+                  eq11_gains(config.plant.params, round_trip * config.T, ns), settle)
 
 
 def nyquist(config: Config, path, ns: float = 1.5) -> None:

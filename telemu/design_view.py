@@ -37,7 +37,7 @@ def show(console: Any, report: Report) -> None:
                              if m.restoring_gain is not None else ""), highlight=False)
     for d in report.dynamics:
         slowest = "never settles" if not math.isfinite(d.slowest_s) else f"slowest time constant {d.slowest_s:.3g} s"
-        flag = {"slow": f" (longer than the run's {report.duration_s:g} s)", "marginal": " (on the unit circle)",
+        flag = {"slow": f" (longer than {report.settle})", "marginal": " (on the unit circle)",
                 "unstable": " (outside the unit circle)"}.get(d.verdict, "")
         console.print(f"  {d.name}: {d.what}; max |pole| {d.max_pole:.9f}, {slowest}: "
                       f"{d.verdict.upper() if d.verdict != 'settles' else 'settles'}{flag}", highlight=False)

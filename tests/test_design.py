@@ -165,6 +165,9 @@ def test_the_smo_observer_errors_poles_are_its_code_stepped():
     (observer,) = design.dynamics(preset("paper-smo-noload"))
     assert observer.verdict == "slow" and observer.slowest_s == pytest.approx(1.0e4, rel=0.01)
     assert sorted(abs(observer.poles))[-2:] == pytest.approx([0.99999902, 0.9999999], abs=2e-9)
+    # slow against the run's 30 s by default; a user's own bound judges it instead
+    (observer,) = design.dynamics(preset("paper-smo-noload"), settle_s=2e4)
+    assert observer.verdict == "settles"
 
 
 def test_the_smith_predictors_model_is_marginal_and_said_so():
