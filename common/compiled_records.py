@@ -17,7 +17,7 @@ from telemu.common.codec import HEADER_BYTES
 from telemu.common.compiled_batch import C_ARRIVALS
 from telemu.common.compiled_codes import A_SIZE, STATES, STATUSES
 from telemu.common.compiled_side import CompiledSide
-from telemu.common.endpoint import DELIVERED, DUP, OK
+from telemu.common.endpoint import DELIVERED, DUP, OK, floor_telemetry
 from telemu.common.regulator import STATS_FIELDS
 
 U64 = 1 << 64
@@ -74,7 +74,7 @@ class CompiledEndpoint(CompiledSide):
             "state": STATES[int(self._ints[0])], "L_ticks": self.delay_ticks,
             "occupancy": int(reg["occupancy"]), "underruns": int(reg["underruns"]), "late": int(reg["late"]),
             "rescued": int(reg["rescued"]), "received": delivered, "duplicates": duplicates,
-            "rejected": sum(by_status.values()) - delivered, "delay_ms": int(self._session["last_delay_ns"]) / 1e6,
+            "rejected": sum(by_status.values()) - delivered, **floor_telemetry(self._session),
             "sent": self.ticks, **self.side_telemetry(),
         }
 

@@ -125,10 +125,14 @@ SESSION = np.dtype([
     ("adopted", np.bool_), ("peer", np.int64), ("last_accepted_ns", np.int64), ("candidate", np.int64),
     ("candidate_seq", np.int64), ("candidate_count", np.int64), ("resyncs", np.int64),
     ("last_delay_ns", np.int64), ("retired_n", np.int64),
+    ("second", np.int64), ("second_floor_ns", np.int64), ("last_second", np.int64), ("last_floor_ns", np.int64),
 ])
 """A receiver's view of its sender: whether a session is adopted and which; when a datagram was
 last accepted, and its delay; the candidate replacing a silent sender (its session, its newest seq,
-how many in order); how many times a new session replaced the old; how many sessions are retired."""
+how many in order); how many times a new session replaced the old; how many sessions are retired;
+and the delay floor, the smallest delay accepted in the current second of the receiver's clock
+and in the last complete one (-1: none yet), from which the clock offset is estimated
+(common/clock_offset.py)."""
 
 
 class SessionState(NamedTuple):
@@ -144,6 +148,7 @@ def session_state() -> SessionState:
     """A receiver's session state before any datagram."""
     scalars = np.zeros(1, SESSION)
     scalars[0]["candidate"] = -1
+    scalars[0]["second"] = scalars[0]["last_second"] = -1
     return SessionState(scalars, np.zeros(RETIRED_SESSIONS, np.int64), np.zeros(len(STATUSES), np.int64))
 
 
@@ -195,9 +200,25 @@ def judge_session(sess, sender, seq, sent_at, now_ns, fresh_ns, takeover_ns, key
 
 @inline
 def accepted(sess, now_ns, delay_ns):
-    """A datagram was stored: the sender is alive at now_ns."""
+    """A datagram was stored: the sender is alive at now_ns, and its delay counts towards this
+    second's floor."""
     s = sess.scalars[0]
     s.last_accepted_ns, s.last_delay_ns = now_ns, delay_ns
+    second = now_ns // 1_000_000_000
+    if second != s.second:
+        if s.second >= 0:
+            s.last_second, s.last_floor_ns = s.second, s.second_floor_ns
+        s.second, s.second_floor_ns = second, delay_ns
+    elif delay_ns < s.second_floor_ns:
+        s.second_floor_ns = delay_ns
+
+
+def floor_telemetry(session: Any) -> dict[str, Any]:
+    """The last delay and the last complete second's floor, from a SESSION record (telemetry)."""
+    out: dict[str, Any] = {"delay_ms": int(session["last_delay_ns"]) / 1e6}
+    if session["last_second"] >= 0:
+        out["floor_second"], out["floor_ms"] = int(session["last_second"]), int(session["last_floor_ns"]) / 1e6
+    return out
 
 
 @inline
@@ -425,6 +446,6 @@ class EndpointCore:
             "occupancy": reg.occupancy, "underruns": reg.underruns, "late": reg.late,
             "rescued": reg.rescued, "received": inbox.delivered,
             "duplicates": inbox.counts[Status.DUPLICATE],
-            "rejected": sum(inbox.rejected().values()), "delay_ms": inbox.last_delay_ns / 1e6,
+            "rejected": sum(inbox.rejected().values()), **floor_telemetry(inbox.session.scalars[0]),
             "sent": self.outbox.sent,
         }

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import errno
 import ipaddress
+import math
 import os
 import select
 import signal
@@ -27,7 +28,7 @@ import msgpack
 
 from telemu.common import auth
 from telemu.common.config_files import DEFAULT_PRESET
-from telemu.common.readiness import PREPARING, READY_MARGIN_NS, check_ahead, wait_for_go
+from telemu.common.readiness import PREPARING, READY_MARGIN_NS, NotReady, check_ahead, wait_for_go
 from telemu.common.recording import create_new
 
 if TYPE_CHECKING:  # asyncio and the ticker load only in a process that runs a loop
@@ -211,6 +212,9 @@ class Telemetry:
             self._sock.close()
 
 
+MAX_CLOCK_OFFSET_MS = 10_000.0
+
+
 def clock_for(name: str) -> Callable[[], int]:
     """The shared clock: monotonic on one host, the (user-synchronised) wall clock across hosts."""
     return time.monotonic_ns if name == "monotonic" else time.time_ns
@@ -234,6 +238,10 @@ def add_common_arguments(p: argparse.ArgumentParser, runs_until: str) -> None:
     p.add_argument("--clock", choices=("monotonic", "wall"), default="wall",
                    help="monotonic on one host (telemu run's choice); wall across hosts, "
                         "synchronised by NTP or PTP (default: wall)")
+    p.add_argument("--clock-offset-ms", type=float, default=0.0, metavar="MS",
+                   help="run this process's clock MS ahead of the others (negative: behind), for tests "
+                        "and drills of the clock offset estimate (docs/realtime.md); at most "
+                        f"{MAX_CLOCK_OFFSET_MS:g} ms either way (default: 0)")
     p.add_argument("--epoch-ns", type=int, default=None, metavar="NS",
                    help="t0 on --clock, in ns, shared by all processes; a process not ready "
                         f"{READY_MARGIN_NS // 1_000_000} ms before it exits 1 "
@@ -351,6 +359,9 @@ def start(args: argparse.Namespace) -> Started:
     if secret is not None and args.epoch_ns is None and args.run_id is None:
         raise StartupError("--key-file", "a keyed process needs --epoch-ns or --run-id, the same on "
                                          "every process of the run: its keys are bound to it")
+    if not (math.isfinite(args.clock_offset_ms) and abs(args.clock_offset_ms) <= MAX_CLOCK_OFFSET_MS):
+        raise StartupError("--clock-offset-ms", f"must be a number of ms in [-{MAX_CLOCK_OFFSET_MS:g}, "
+                                                f"{MAX_CLOCK_OFFSET_MS:g}]")
     if args.run_id is not None and not (0 < len(args.run_id) <= 64 and args.run_id.isprintable()):
         raise StartupError("--run-id", "must be 1 to 64 printable characters")
     table = load_table(args.config, overrides_from(args))
@@ -367,9 +378,14 @@ def start(args: argparse.Namespace) -> Started:
 
 
 def go(started: Started, args: argparse.Namespace, name: str, loop: str) -> int:
-    """Once everything is prepared: the epoch. With --wait-for-go, tell the starter this process
-    is ready (and which loop it will run) and take the epoch from its go; with --epoch-ns, check
-    that it still lies ahead; else choose one. Raises NotReady (common/readiness.py)."""
+    """Once everything is prepared: the epoch its loop runs from. With --wait-for-go, tell the
+    starter this process is ready (and which loop it will run) and take the epoch from its go;
+    with --epoch-ns, check that it still lies ahead; else choose one. Raises NotReady
+    (common/readiness.py).
+
+    With --clock-offset-ms X the loop runs from the epoch minus X: a process whose clock reads X
+    ahead of the true time ticks X early and stamps its datagrams X late, which is what this does
+    (its keys stay bound to the epoch the run agreed on, `started.t0`)."""
     from telemu.common.realtime_os import apply
 
     notes = apply(started.run.realtime_priority)
@@ -391,7 +407,11 @@ def go(started: Started, args: argparse.Namespace, name: str, loop: str) -> int:
     started.t0 = t0
     if started.run_id is None:
         started.telemetry.key = started.key("local")
-    return t0
+    offset_ns = round(args.clock_offset_ms * 1e6)
+    if offset_ns and not args.rejoin and t0 - offset_ns - started.clock() < READY_MARGIN_NS:
+        raise NotReady(f"--clock-offset-ms {args.clock_offset_ms:g} puts this process's first tick less than "
+                       f"{READY_MARGIN_NS / 1e6:.0f} ms ahead: give a smaller offset, or an epoch further ahead")
+    return t0 - offset_ns
 
 
 def refuse(prog: str, error: Exception, args: argparse.Namespace) -> int:

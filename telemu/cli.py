@@ -115,6 +115,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         secret = auth.read_key(args.key_file)
     except ValueError as e:
         raise StartupError("--key-file", str(e)) from None
+    offsets = clock_offsets(args.clock_offset_ms)
     out = args.out or rundir.default_out(str(args.config or DEFAULT_PRESET), "run")
     made = not out.exists()
     rundir.prepare(out, args.force)
@@ -122,7 +123,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     interactive = not args.headless and sys.stdout.isatty()
     realtime_loops.prepare(config, keyed=secret is not None, spinner=interactive)
     try:
-        summary = launcher.run(config, out, args.headless, sys.argv, args.key_file)
+        summary = launcher.run(config, out, args.headless, sys.argv, args.key_file, offsets)
     except launcher.StartFailed as e:
         rundir.remove_new(out, before, made)  # no run was made: nothing may look like one
         print(f"telemu: the run did not start: {e}", file=sys.stderr)
@@ -140,6 +141,55 @@ def cmd_run(args: argparse.Namespace) -> int:
     if summary.get("warnings"):
         return EXIT_FAILED
     return EXIT_STOPPED.get(summary["stopped_by"], EXIT_OK)
+
+
+def clock_offsets(given: list[str]) -> dict[str, float]:
+    """--clock-offset-ms PROCESS=MS, each checked: {process: ms}."""
+    from telemu.common.process import MAX_CLOCK_OFFSET_MS
+
+    out = {}
+    for item in given:
+        name, _, value = item.partition("=")
+        try:
+            ms = float(value)
+        except ValueError:
+            ms = math.nan
+        if name not in ("master", "slave", "netem") or not (math.isfinite(ms) and abs(ms) <= MAX_CLOCK_OFFSET_MS):
+            raise StartupError("--clock-offset-ms", f"{item!r}: give PROCESS=MS, PROCESS one of master, slave, "
+                                                    f"netem and MS a number in [-{MAX_CLOCK_OFFSET_MS:g}, "
+                                                    f"{MAX_CLOCK_OFFSET_MS:g}]")
+        out[name] = ms
+    return out
+
+
+def cmd_offset(args: argparse.Namespace) -> int:
+    """`telemu offset`: a recorded run's clock offset (telemu/offset.py)."""
+    from telemu import offset
+    from telemu.common import recording as rec
+    from telemu.common.clock_offset import MIN_SECONDS
+    from telemu.config import load_config
+
+    if len(args.run_dirs) > 2:
+        raise StartupError("DIR", "give one directory, or two: the master's and the slave's")
+    master_dir, slave_dir = args.run_dirs[0], args.run_dirs[-1]
+    written = master_dir / rec.CONFIG_TOML
+    config = load_config(args.config or (written if written.is_file() else None), overrides_from(args))
+    rows, record = offset.analyse(master_dir, slave_dir, config.T, config.control_ticks * config.run.tick_ms,
+                                  config.feedback_ticks * config.run.tick_ms)
+    if record is None:
+        raise NotARunDirectory(f"too few seconds in {', '.join(map(str, args.run_dirs))}'s arrival logs "
+                               f"to estimate a clock offset (both directions for {MIN_SECONDS} s)")
+    if args.json:
+        print(json.dumps({**record, "per_second": [dict(zip(offset.COLUMNS, e.row(), strict=True)) for e in rows]},
+                         indent=2, allow_nan=False))
+    else:
+        print(f"clock offset, slave minus master: {record['offset_ms']:+.3f} +- {record['uncertainty_ms']:.3f} ms "
+              f"over {record['seconds']} s (within +-{record['bound_ms']:.0f} ms if the two paths' floors differ)")
+        for direction, m in record["margins_ms"].items():
+            print(f"  {direction}: playout margin {m['margin']:.2f} ms, the offset takes {m['taken']:.2f} ms")
+        if record["warning"]:
+            print(f"telemu: WARNING: {record['warning']}", file=sys.stderr)
+    return EXIT_FAILED if record["warning"] else EXIT_OK
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -365,6 +415,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--key-file", type=Path, metavar="PATH",
                    help="authenticate every port with this shared secret (or set $TELEMU_KEY); "
                         "docs/security.md")
+    p.add_argument("--clock-offset-ms", action="append", default=[], metavar="PROCESS=MS",
+                   help="run one process's clock MS ahead of the others (e.g. slave=5), a drill for the "
+                        "clock offset estimate; repeatable")
     p.set_defaults(func=cmd_run)
 
     for name in PROCESS_COMMANDS:
@@ -449,6 +502,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help="check instead that each run's files are the ones telemu wrote (its manifest's "
                         "sizes and SHA-256); exit 1 if any differ")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("offset", help="the clock offset between master and slave of a real-time run, from "
+                                      "their arrival logs (processes on several hosts: docs/realtime.md)",
+                       description="Estimate how far the slave's clock ran ahead of the master's, from the "
+                                   "one-way delays in master_arrivals and slave_arrivals (the minimum-delay "
+                                   "filter of both directions), with its uncertainty, and what it takes of each "
+                                   "direction's playout margin. Exit status 1 when it takes too much.")
+    p.add_argument("run_dirs", type=Path, nargs="+", metavar="DIR",
+                   help="the directory holding both arrival logs, or the master's and then the slave's")
+    p.add_argument("--config", default=None, metavar="CONFIG",
+                   help=f"the run's config, for its tick and regulated delays (default: DIR's config.toml, "
+                        f"else {DEFAULT_PRESET})")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="override a config value; repeatable")
+    p.add_argument("--json", action="store_true", help="print the estimate as JSON")
+    p.set_defaults(func=cmd_offset)
 
     p = sub.add_parser("plot", help="PNG figures of a run, in the manner of the paper's figs. 9-12")
     p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run directory; the PNGs go into it")

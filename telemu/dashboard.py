@@ -22,6 +22,7 @@ from rich.panel import Panel
 from rich.table import Table
 from rich.text import Text
 
+from telemu.common import clock_offset
 from telemu.common.directions import DIRECTIONS, LABEL, RECEIVER, SENDER
 from telemu.common.process import TELEMETRY_HZ
 
@@ -83,6 +84,8 @@ class Board:
     """The loop each process said it runs, as it said it when ready: "compiled", or "Python: why"."""
     live_L: dict[str, int] = field(default_factory=lambda: {"master": 0, "slave": 0})
     """The regulated delay each side reports now (the adaptive regulator moves it); 0 until heard."""
+    floors: dict[str, dict[int, float]] = field(default_factory=lambda: {d: {} for d in DIRECTIONS})
+    """Each direction's delay floor per second, as its receiver reports it (common/clock_offset.py)."""
 
     def __post_init__(self) -> None:
         keep = int(HISTORY_S * TELEMETRY_HZ) + 1
@@ -101,10 +104,37 @@ class Board:
         L = message.get("L_ticks")
         if name in self.live_L and isinstance(L, int) and 0 < L < 1 << 20:
             self.live_L[name] = L
+        if name in ("master", "slave"):
+            self._floor(name, message)
         if name == "master":
             self._master(message, t)
         elif name == "slave":
             self._slave(message, t)
+
+    def _floor(self, name: str, message: dict[str, Any]) -> None:
+        second, floor = message.get("floor_second"), message.get("floor_ms")
+        if isinstance(second, int) and finite(floor):
+            kept = self.floors["master_to_slave" if name == "slave" else "slave_to_master"]
+            kept[second] = floor
+            for old in [s for s in kept if s < second - 2 * clock_offset.WINDOW_S]:
+                del kept[old]
+
+    @property
+    def offset_estimate(self) -> clock_offset.Estimate | None:
+        """The clock offset over the last seconds both directions' floors are in."""
+        both = set(self.floors["master_to_slave"]) & set(self.floors["slave_to_master"])
+        return clock_offset.estimate(self.floors["master_to_slave"], self.floors["slave_to_master"],
+                                     max(both)) if both else None
+
+    def clock_warning(self) -> str | None:
+        """The offset's warning (common/clock_offset.py), against netem's largest delays so far."""
+        e, links = self.offset_estimate, self.processes.get("netem", {}).get("links", {})
+        largest = [links.get(d, {}).get("max_delay_ms") for d in DIRECTIONS]
+        if e is None or not all(finite(x) for x in largest):
+            return None
+        L = (self.live_L["slave"] or self.control_ticks, self.live_L["master"] or self.feedback_ticks)
+        return clock_offset.warning(e, clock_offset.margins(e, largest[0], largest[1], L[0] * self.tick_ms,
+                                                            L[1] * self.tick_ms))
 
     def _master(self, m: dict[str, Any], t: Any) -> None:
         k = m.get("k")
@@ -202,6 +232,9 @@ def warnings(board: Board, now: float | None = None) -> list[tuple[str, str]]:
     early = board.processes.get("netem", {}).get("early")
     if isinstance(early, int) and early > 0:
         out.append(("bold red", f"netem released {early} packets early"))
+    clocks = board.clock_warning()
+    if clocks:
+        out.append(("yellow", clocks))
     return out
 
 
@@ -318,7 +351,9 @@ def render(board: Board, width: int = 80, now: float | None = None) -> Group:
                     _num(rx.get("duplicates"), "d"), delay, _num(rx.get("occupancy"), "d"),
                     _num(rx.get("underruns"), "d"), _num(rx.get("late"), "d"))
     seeds = "/".join(_num(links.get(d, {}).get("seed"), ".0f") for d in DIRECTIONS)
-    net_title = f"network: loss and reord % last 1 s/all; netem seeds {seeds}"
+    offset = board.offset_estimate
+    clocks = (f"; clocks {offset.offset_ms:+.2f}+-{offset.uncertainty_ms:.2f} ms" if offset is not None else "")
+    net_title = f"network: loss and reord % last 1 s/all; netem seeds {seeds}{clocks}"
 
     mode = "r: preset" if board.operator is None else f"r: KEYBOARD {board.operator:+.2f} rad"
     foot = Text(f" ctl {board.control or DASH}   {mode}   {board.keys}", no_wrap=True,
@@ -357,4 +392,5 @@ def plain_line(board: Board, now: float | None = None) -> str:
             f"u={_num(m.get('u'))} u_aux={_num(s.get('u_aux'))} lost={lost} "
             f"underruns={_num(s.get('underruns'), 'd')}/{_num(m.get('underruns'), 'd')} "
             f"p99_us={_num(m.get('late_p99_us'), '.0f')}/{_num(s.get('late_p99_us'), '.0f')}"
+            + (f" clock_offset_ms={offset.offset_ms:+.3f}" if (offset := board.offset_estimate) is not None else "")
             + (f" WARNING: {attention[0][1]}" if attention else ""))

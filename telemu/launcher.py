@@ -38,7 +38,7 @@ from rich.live import Live
 from rich.spinner import Spinner
 from rich.text import Text
 
-from telemu import manifest
+from telemu import manifest, offset
 from telemu.common import auth
 from telemu.common import recording as rec
 from telemu.common.directions import DIRECTIONS
@@ -95,12 +95,14 @@ class Sockets:
             s.close()
 
 
-def commands(run_dir: Path, s: Sockets, run_id: str, telemetry_port: int,
-             key_file: Path | None = None) -> dict[str, tuple[list[str], tuple[int, ...]]]:
+def commands(run_dir: Path, s: Sockets, run_id: str, telemetry_port: int, key_file: Path | None = None,
+             clock_offsets: dict[str, float] | None = None) -> dict[str, tuple[list[str], tuple[int, ...]]]:
     """Each child's command line, and the fds it inherits. Each says when it is ready and waits
     for the launcher's go, which gives the epoch (common/readiness.py)."""
     def common(name: str) -> list[str]:
+        offset = (clock_offsets or {}).get(name, 0.0)
         return ["--config", str(run_dir / rec.CONFIG_TOML), "--clock", "monotonic",
+                *(["--clock-offset-ms", repr(offset)] if offset else []),
                 "--wait-for-go", "--run-id", run_id, "--out", str(run_dir),
                 "--telemetry", f"127.0.0.1:{telemetry_port}", "--telemetry-from", s.fd(f"telemetry_{name}"),
                 "--parent-pid", str(os.getpid())]
@@ -234,10 +236,13 @@ class StartFailed(Exception):
 class Launch:
     """One `telemu run`: its sockets, keys and children, their start, and their end."""
 
-    def __init__(self, config: Config, run_dir: Path, key_file: Path | None):
+    def __init__(self, config: Config, run_dir: Path, key_file: Path | None,
+                 clock_offsets: dict[str, float] | None = None):
         self.config = config
         self.run_dir = run_dir
         self.key_file = key_file
+        self.clock_offsets = clock_offsets or {}
+        """--clock-offset-ms: how far each process's clock is told to run ahead (a drill)."""
         self.run_id = secrets.token_hex(16)
         """What the run's keys are bound to (common/auth.py), drawn afresh for every run."""
         self.local_key = auth.derive(auth.read_key(key_file), "local", run_id=self.run_id)
@@ -273,7 +278,7 @@ class Launch:
         """Start the three children, each told to say when it is ready and wait for the go."""
         loop = asyncio.get_running_loop()
         telemetry_port = self._transport.get_extra_info("sockname")[1]
-        cmds = commands(self.run_dir, self.sockets, self.run_id, telemetry_port, self.key_file)
+        cmds = commands(self.run_dir, self.sockets, self.run_id, telemetry_port, self.key_file, self.clock_offsets)
         self.gate.launched_ns = time.monotonic_ns()
         for name in PROCESSES:
             command, fds = cmds[name]
@@ -362,6 +367,7 @@ class Launch:
         ended_early = any(exit_codes[n] != 0 for n in ("master", "slave"))
         summary["stopped_by"] = self.stop_reason if self.stop.is_set() or not ended_early else "process failure"
         summary["telemetry_rejected"] = self.protocol.bad
+        summary["clock_offset"] = self._clock_offset()
         summary["start"] = {"ready_after_s": self.gate.ready_after_s(),
                             "loops": {n: p.loop for n, p in self.gate.progress.items()},
                             "notes": {n: p.note for n, p in self.gate.progress.items() if p.note}}
@@ -382,6 +388,20 @@ class Launch:
             summary.setdefault("warnings", []).append(
                 f"cannot write the summary into {self.run_dir}: {e.strerror or e}")
         return summary
+
+
+    def _clock_offset(self) -> dict[str, Any] | None:
+        """summary.json's clock offset, from the arrival logs, and clock_offset.csv (telemu/offset.py)."""
+        c = self.config
+        try:
+            rows, record = offset.analyse(self.run_dir, self.run_dir, c.T, c.control_ticks * c.run.tick_ms,
+                                          c.feedback_ticks * c.run.tick_ms)
+            offset.write_csv(self.run_dir, rows)
+        except (rec.BadRunFile, OSError) as e:
+            return {"error": f"not estimated: {e}"}
+        if record is not None and self.clock_offsets:
+            record["applied_ms"] = self.clock_offsets.get("slave", 0.0) - self.clock_offsets.get("master", 0.0)
+        return record
 
 
 class View:
@@ -432,11 +452,11 @@ class View:
 
 
 async def launch(config: Config, run_dir: Path, headless: bool, argv: list[str],
-                 key_file: Path | None = None) -> dict[str, Any]:
+                 key_file: Path | None = None, clock_offsets: dict[str, float] | None = None) -> dict[str, Any]:
     """Run the three processes: start them, wait until all are ready, fix the epoch, show the
     run, stop them and write the summary. Raises StartFailed if the run could not start."""
     write_config(run_dir, config)
-    run = Launch(config, run_dir, key_file)
+    run = Launch(config, run_dir, key_file, clock_offsets)
     await run.listen()
     run.spawn()
     view = View(run, interactive=not headless and sys.stdout.isatty())
@@ -557,7 +577,7 @@ def _killed(code: int | None) -> str:
 
 
 def run(config: Config, run_dir: Path, headless: bool, argv: list[str],
-        key_file: Path | None = None) -> dict[str, Any]:
+        key_file: Path | None = None, clock_offsets: dict[str, float] | None = None) -> dict[str, Any]:
     import uvloop
 
-    return uvloop.run(launch(config, run_dir, headless, argv, key_file))
+    return uvloop.run(launch(config, run_dir, headless, argv, key_file, clock_offsets))

@@ -28,7 +28,7 @@ MAX_BYTES = 1 << 16
 _STEMS = (rec.MASTER, rec.SLAVE, rec.NETEM, *rec.ARRIVALS.values(), f"{rec.NETEM}.part")
 RUN_FILES = frozenset(
     {f"{stem}{suffix}" for stem in _STEMS for suffix in rec.FILE_FORMATS.values()}
-    | {rec.CONFIG_TOML, rec.META_JSON, rec.SUMMARY_JSON, "processes.json", "dashboard.txt"}
+    | {rec.CONFIG_TOML, rec.META_JSON, rec.SUMMARY_JSON, "processes.json", "dashboard.txt", "clock_offset.csv"}
     | {f"{name}{end}" for name in (rec.MASTER, rec.SLAVE, rec.NETEM) for end in (".log", "_stats.json")}
     | {"tracking.png", "errors.png", "network.png", "lateness.png"})
 """Every name telemu writes into a run directory (netem.part.* only until the run closes)."""

@@ -105,6 +105,13 @@ def print_summary(summary: dict[str, Any], title: str = "", console: Console | N
     loops = summary.get("loops")
     if loops:
         states += "\nloops: " + escape(", ".join(f"{p} {loop_of(v)}" for p, v in loops.items()))
+    clocks = summary.get("clock_offset")
+    if clocks and "offset_ms" in clocks:
+        applied = f" (told {clocks['applied_ms']:+g} ms)" if "applied_ms" in clocks else ""
+        states += (f"\nclock offset, slave minus master: {clocks['offset_ms']:+.3f} +- "
+                   f"{clocks['uncertainty_ms']:.3f} ms{applied}; within +-{clocks['bound_ms']:.0f} ms if the paths' floors differ")
+        if clocks.get("warning"):
+            states += f"\nWARNING: {escape(clocks['warning'])}"
     console.print(states)
 
 

@@ -1,0 +1,56 @@
+"""The clock offset of a recorded run, from its arrival logs (common/clock_offset.py): clock_offset.csv,
+summary.json's `clock_offset`, and `telemu offset` for runs whose processes wrote apart (several hosts).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from telemu.common import clock_offset
+from telemu.common import recording as rec
+from telemu.common.endpoint import DELIVERED
+
+CLOCK_OFFSET_CSV = "clock_offset.csv"
+COLUMNS = clock_offset.COLUMNS
+ARRIVAL_COLUMNS = ("tick", "status", "delay_ns")
+
+
+def floors_of(run_dir: Path, side: str, tick_s: float) -> tuple[dict[int, float], float]:
+    """The per-second floors (ms) of what `side` ("master" or "slave") received, and its largest
+    delay (ms; nan if none), from its arrival log in run_dir. Raises BadRunFile."""
+    log = rec.read_columns(rec.run_file(run_dir, rec.ARRIVALS[side]), ARRIVAL_COLUMNS)
+    delivered = np.isin(log["status"].astype(str), list(DELIVERED))
+    delays = log["delay_ns"][delivered]
+    largest = float(delays.max()) / 1e6 if len(delays) else float("nan")
+    return clock_offset.floors(log["tick"], log["delay_ns"], delivered, tick_s), largest
+
+
+def analyse(master_dir: Path, slave_dir: Path, tick_s: float, control_budget_ms: float,
+            feedback_budget_ms: float) -> tuple[list[clock_offset.Estimate], dict[str, Any] | None]:
+    """Each second's estimate (over the WINDOW_S before it), and the record for summary.json: the
+    whole run's estimate, each direction's margin and what the offset takes of it, and the warning
+    if there is one; None where the logs hold too little. Raises BadRunFile."""
+    control, control_max = floors_of(slave_dir, "slave", tick_s)
+    feedback, feedback_max = floors_of(master_dir, "master", tick_s)
+    rows = clock_offset.per_second(control, feedback)
+    both = sorted(set(control) & set(feedback))
+    whole = clock_offset.estimate(control, feedback, both[-1], len(both) and both[-1] - both[0] + 1) if both else None
+    if whole is None:
+        return rows, None
+    found = clock_offset.margins(whole, control_max, feedback_max, control_budget_ms, feedback_budget_ms)
+    return rows, {
+        "offset_ms": whole.offset_ms, "uncertainty_ms": whole.uncertainty_ms, "bound_ms": whole.bound_ms,
+        "control_floor_ms": whole.control_floor_ms, "feedback_floor_ms": whole.feedback_floor_ms,
+        "seconds": len(both), "window_s": clock_offset.WINDOW_S,
+        "margins_ms": {m.direction: {"margin": m.margin_ms, "taken": m.taken_ms} for m in found},
+        "warning": clock_offset.warning(whole, found),
+    }
+
+
+def write_csv(run_dir: Path, rows: list[clock_offset.Estimate]) -> None:
+    """clock_offset.csv: one estimate per second."""
+    lines = [",".join(clock_offset.COLUMNS) + "\r\n"] + [rec.row_format(e.row()) % e.row() for e in rows]
+    rec.write_atomic(run_dir / CLOCK_OFFSET_CSV, "".join(lines).encode())
