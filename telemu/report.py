@@ -109,7 +109,8 @@ def print_summary(summary: dict[str, Any], title: str = "", console: Console | N
     if clocks and "offset_ms" in clocks:
         applied = f" (told {clocks['applied_ms']:+g} ms)" if "applied_ms" in clocks else ""
         states += (f"\nclock offset, slave minus master: {clocks['offset_ms']:+.3f} +- "
-                   f"{clocks['uncertainty_ms']:.3f} ms{applied}; within +-{clocks['bound_ms']:.0f} ms if the paths' floors differ")
+                   f"{clocks['uncertainty_ms']:.3f} ms{applied}; within +-{clocks['bound_ms']:.0f} ms "
+                   "if the paths' floors differ")
         if clocks.get("warning"):
             states += f"\nWARNING: {escape(clocks['warning'])}"
     console.print(states)
