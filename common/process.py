@@ -19,7 +19,7 @@ import socket
 import struct
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -30,6 +30,7 @@ from telemu.common import auth
 from telemu.common.config_files import DEFAULT_PRESET
 from telemu.common.readiness import PREPARING, READY_MARGIN_NS, NotReady, check_ahead, wait_for_go
 from telemu.common.recording import create_new
+from telemu.common.rendezvous import NoRendezvous, meet
 
 if TYPE_CHECKING:  # asyncio and the ticker load only in a process that runs a loop
     import asyncio
@@ -246,6 +247,10 @@ def add_common_arguments(p: argparse.ArgumentParser, runs_until: str) -> None:
                    help="t0 on --clock, in ns, shared by all processes; a process not ready "
                         f"{READY_MARGIN_NS // 1_000_000} ms before it exits 1 "
                         "(default: the next whole second at least 2 s after it is ready)")
+    p.add_argument("--rendezvous", action="store_true",
+                   help="once ready, find the other processes through --peer (netem: both sides) and agree "
+                        "on the epoch with them: start them in any order, on several hosts "
+                        "(docs/realtime.md); a keyed run needs --run-id, the same on all")
     p.add_argument("--wait-for-go", action="store_true",
                    help="once ready, say so to --telemetry and take the epoch from its go "
                         "(how telemu run starts its processes; docs/realtime.md)")
@@ -356,6 +361,9 @@ def start(args: argparse.Namespace) -> Started:
         raise StartupError("--rejoin", "needs --epoch-ns, the epoch of the run it rejoins")
     if args.wait_for_go and args.epoch_ns is not None:
         raise StartupError("--epoch-ns", "cannot go with --wait-for-go, whose go gives the epoch")
+    if args.rendezvous and (args.epoch_ns is not None or args.wait_for_go or args.rejoin):
+        raise StartupError("--rendezvous", "agrees on the epoch itself: it cannot go with --epoch-ns, "
+                                           "--wait-for-go or --rejoin")
     if secret is not None and args.epoch_ns is None and args.run_id is None:
         raise StartupError("--key-file", "a keyed process needs --epoch-ns or --run-id, the same on "
                                          "every process of the run: its keys are bound to it")
@@ -377,7 +385,8 @@ def start(args: argparse.Namespace) -> Started:
     return started
 
 
-def go(started: Started, args: argparse.Namespace, name: str, loop: str) -> int:
+def go(started: Started, args: argparse.Namespace, name: str, loop: str,
+       links: Sequence[tuple[str, socket.socket, Address]] = ()) -> int:
     """Once everything is prepared: the epoch its loop runs from. With --wait-for-go, tell the
     starter this process is ready (and which loop it will run) and take the epoch from its go;
     with --epoch-ns, check that it still lies ahead; else choose one. Raises NotReady
@@ -385,7 +394,10 @@ def go(started: Started, args: argparse.Namespace, name: str, loop: str) -> int:
 
     With --clock-offset-ms X the loop runs from the epoch minus X: a process whose clock reads X
     ahead of the true time ticks X early and stamps its datagrams X late, which is what this does
-    (its keys stay bound to the epoch the run agreed on, `started.t0`)."""
+    (its keys stay bound to the epoch the run agreed on, `started.t0`).
+
+    With --rendezvous, the processes agree on the epoch through `links` (kind, socket, peer), the
+    sockets of the run's datagrams (common/rendezvous.py); NoRendezvous is a NotReady."""
     from telemu.common.realtime_os import apply
 
     notes = apply(started.run.realtime_priority)
@@ -397,6 +409,14 @@ def go(started: Started, args: argparse.Namespace, name: str, loop: str) -> int:
                                   telemetry.key, started.run_id, started.clock,
                                   round(started.ready_timeout_s * 1e9), name,
                                   {"pid": os.getpid(), "loop": loop, **({"note": "; ".join(notes)} if notes else {})})
+        started.refused_before_go = refused
+    elif args.rendezvous:
+        try:
+            t0, refused = meet(name, list(links), auth.derive(started.secret, "rendezvous", run_id=started.run_id),
+                               started.run_id or "", started.clock, round(started.ready_timeout_s * 1e9),
+                               lambda line: say(name, line))
+        except NoRendezvous as e:
+            raise NotReady(str(e)) from None
         started.refused_before_go = refused
     elif started.t0 is not None:
         if not args.rejoin:

@@ -366,7 +366,7 @@ def launch_endpoint(name: str, prog: str, args: argparse.Namespace, make_core: M
     warm_up(make_core, started.table, started.key("data"))
     prepare_event_loop()
     try:
-        t0 = go(started, args, name, "Python: " + fast if isinstance(fast, str) else "compiled")
+        t0 = go(started, args, name, "Python: " + fast if isinstance(fast, str) else "compiled", [(name, sock, peer)])
     except NotReady as e:
         say(prog, str(e))
         for log in (rows, arrivals):

@@ -329,7 +329,8 @@ def main(argv: list[str] | None = None, prog: str = "python -m telemu.netem") ->
         fast = load_compiled(lambda: compiled_netem(pair, wires, args.clock, 0, checked))
     prepare_event_loop()
     try:
-        t0 = go(started, args, "netem", "Python: " + fast if isinstance(fast, str) else "compiled")
+        t0 = go(started, args, "netem", "Python: " + fast if isinstance(fast, str) else "compiled",
+                [("netem-master", wires.master_side, wires.master), ("netem-slave", wires.slave_side, wires.slave)])
     except NotReady as e:
         say(prog, str(e))
         fates.close()
