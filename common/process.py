@@ -428,9 +428,9 @@ def go(started: Started, args: argparse.Namespace, name: str, loop: str,
     if started.run_id is None:
         started.telemetry.key = started.key("local")
     offset_ns = round(args.clock_offset_ms * 1e6)
-    if offset_ns and not args.rejoin and t0 - offset_ns - started.clock() < READY_MARGIN_NS:
-        raise NotReady(f"--clock-offset-ms {args.clock_offset_ms:g} puts this process's first tick less than "
-                       f"{READY_MARGIN_NS / 1e6:.0f} ms ahead: give a smaller offset, or an epoch further ahead")
+    if offset_ns and not args.rejoin and t0 - offset_ns <= started.clock():
+        raise NotReady(f"--clock-offset-ms {args.clock_offset_ms:g} puts this process's first tick in the past: "
+                       "give a smaller offset, or an epoch further ahead")
     return t0 - offset_ns
 
 
