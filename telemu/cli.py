@@ -192,6 +192,13 @@ def cmd_offset(args: argparse.Namespace) -> int:
     return EXIT_FAILED if record["warning"] else EXIT_OK
 
 
+def cmd_probe(args: argparse.Namespace) -> int:
+    """`telemu probe` (telemu/probe.py)."""
+    from telemu import probe
+
+    return probe.main(args)
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from telemu.report import load_summary, print_comparison, print_summary
 
@@ -518,6 +525,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a config value; repeatable")
     p.add_argument("--json", action="store_true", help="print the estimate as JSON")
     p.set_defaults(func=cmd_offset)
+
+    from telemu.probe import add_arguments as probe_arguments
+    p = sub.add_parser("probe", help="measure a real link both ways at the run's rate, then emulate it",
+                       description="On one host, telemu probe --listen HOST:PORT --peer HOST:PORT; on the other, "
+                                   "telemu probe HOST:PORT --duration S --out DIR: probes of a control datagram's size "
+                                   "at the run's tick, answered with replies of a feedback datagram's size. DIR gets "
+                                   "each direction's one-way delays (offset-corrected) as a trace netem replays, a "
+                                   ".dist table, probe.json (percentiles, loss with its interval, bursts, reordering, "
+                                   "duplicates), histogram.png and emulate.toml. --from-ping and --from-irtt make "
+                                   "the same from records you have (docs/netem.md).")
+    probe_arguments(p)
+    p.set_defaults(func=cmd_probe)
 
     p = sub.add_parser("plot", help="PNG figures of a run, in the manner of the paper's figs. 9-12")
     p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run directory; the PNGs go into it")

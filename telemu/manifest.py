@@ -18,6 +18,10 @@ from typing import Any
 from telemu import __version__
 from telemu.common import recording as rec
 
+PROBE_FILES = ("forward.csv", "reverse.csv", "forward.dist", "reverse.dist", "probe.json", "histogram.png",
+               "emulate.toml")
+"""What `telemu probe --out DIR` writes (telemu/probe.py)."""
+
 MANIFEST_JSON = "manifest.json"
 FORMAT = 1
 """manifest.json's format; a manifest of another format is not read as one."""
@@ -30,7 +34,8 @@ RUN_FILES = frozenset(
     {f"{stem}{suffix}" for stem in _STEMS for suffix in rec.FILE_FORMATS.values()}
     | {rec.CONFIG_TOML, rec.META_JSON, rec.SUMMARY_JSON, "processes.json", "dashboard.txt", "clock_offset.csv"}
     | {f"{name}{end}" for name in (rec.MASTER, rec.SLAVE, rec.NETEM) for end in (".log", "_stats.json")}
-    | {"tracking.png", "errors.png", "network.png", "lateness.png"})
+    | {"tracking.png", "errors.png", "network.png", "lateness.png"}
+    | set(PROBE_FILES))
 """Every name telemu writes into a run directory (netem.part.* only until the run closes)."""
 _LEFTOVER = re.compile(r"\.(?P<name>[\w.]+)\.\d+\.tmp|\.telemu-probe-\d+")
 """A temporary file of ours that a killed process can leave: `.NAME.PID.tmp` (common/recording.py's
