@@ -75,6 +75,12 @@ def estimate(control: Mapping[int, float], feedback: Mapping[int, float], second
     return Estimate(second, (floor_c - floor_f) / 2, spread / 2, abs(floor_c + floor_f) / 2, floor_c, floor_f)
 
 
+def over_all(control: Mapping[int, float], feedback: Mapping[int, float]) -> Estimate | None:
+    """One estimate over every second both directions have a floor in."""
+    both = sorted(set(control) & set(feedback))
+    return estimate(control, feedback, both[-1], both[-1] - both[0] + 1) if both else None
+
+
 def per_second(control: Mapping[int, float], feedback: Mapping[int, float],
                window_s: int = WINDOW_S) -> list[Estimate]:
     """An estimate for every second both directions have a floor, each over the window ending there."""

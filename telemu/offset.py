@@ -36,15 +36,14 @@ def analyse(master_dir: Path, slave_dir: Path, tick_s: float, control_budget_ms:
     control, control_max = floors_of(slave_dir, "slave", tick_s)
     feedback, feedback_max = floors_of(master_dir, "master", tick_s)
     rows = clock_offset.per_second(control, feedback)
-    both = sorted(set(control) & set(feedback))
-    whole = clock_offset.estimate(control, feedback, both[-1], len(both) and both[-1] - both[0] + 1) if both else None
+    whole = clock_offset.over_all(control, feedback)
     if whole is None:
         return rows, None
     found = clock_offset.margins(whole, control_max, feedback_max, control_budget_ms, feedback_budget_ms)
     return rows, {
         "offset_ms": whole.offset_ms, "uncertainty_ms": whole.uncertainty_ms, "bound_ms": whole.bound_ms,
         "control_floor_ms": whole.control_floor_ms, "feedback_floor_ms": whole.feedback_floor_ms,
-        "seconds": len(both), "window_s": clock_offset.WINDOW_S,
+        "seconds": len(set(control) & set(feedback)), "window_s": clock_offset.WINDOW_S,
         "margins_ms": {m.direction: {"margin": m.margin_ms, "taken": m.taken_ms} for m in found},
         "warning": clock_offset.warning(whole, found),
     }

@@ -12,6 +12,7 @@ two directions' floors measure (common/clock_offset.py) and which is taken out.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -105,21 +106,28 @@ class Measurement:
                 "forward": self.forward.table(), "reverse": self.reverse.table()}
 
 
+def _first_of(replies: list[Reply], number: Callable[[Reply], int]) -> tuple[dict[int, Reply], int, int]:
+    """Each number's first reply, and, in the order given, how many came after a higher number
+    (reordered) and how many repeated one (duplicates)."""
+    first: dict[int, Reply] = {}
+    reordered = duplicates = 0
+    highest = -1
+    for r in replies:
+        n = number(r)
+        if n in first:
+            duplicates += 1
+            continue
+        first[n] = r
+        reordered += n < highest
+        highest = max(highest, n)
+    return first, reordered, duplicates
+
+
 def analyse(t1: np.ndarray, replies: list[Reply], tick_s: float) -> Measurement:
     """The measurement from the probes' send times t1 (ns, by number) and the replies as they came."""
     sent = len(t1)
     # The reverse direction: every reply once, by number; arrival order for reordering.
-    first: dict[int, Reply] = {}
-    reverse_reordered = reverse_duplicates = 0
-    highest = -1
-    for r in replies:
-        if r.reply_seq in first:
-            reverse_duplicates += 1
-            continue
-        first[r.reply_seq] = r
-        if r.reply_seq < highest:
-            reverse_reordered += 1
-        highest = max(highest, r.reply_seq)
+    first, reverse_reordered, reverse_duplicates = _first_of(replies, lambda r: r.reply_seq)
     by_number = [first[n] for n in sorted(first)]
     replies_sent = (by_number[-1].reply_seq + 1) if by_number else 0
     reverse_lost = np.ones(replies_sent, bool)
@@ -127,32 +135,20 @@ def analyse(t1: np.ndarray, replies: list[Reply], tick_s: float) -> Measurement:
     # The forward direction: which probes arrived (the replies' windows), the listener's order.
     received = np.zeros(sent, bool)
     known = np.zeros(sent, bool)
-    answered: dict[int, Reply] = {}
-    forward_reordered = forward_duplicates = 0
-    highest = -1
-    for r in by_number:
-        if not 0 <= r.echo < sent:
-            continue
+    in_range = [r for r in by_number if 0 <= r.echo < sent]
+    for r in in_range:
         for i in range(min(WINDOW_BITS, r.echo + 1)):
             known[r.echo - i] = True
             if r.window >> i & 1:
                 received[r.echo - i] = True
-        if r.echo in answered:
-            forward_duplicates += 1
-            continue
-        answered[r.echo] = r
-        if r.echo < highest:
-            forward_reordered += 1
-        highest = max(highest, r.echo)
+    answered, forward_reordered, forward_duplicates = _first_of(in_range, lambda r: r.echo)
     echoes = np.array(sorted(answered), dtype=np.int64)
     forward_raw = np.array([answered[k].t2 - t1[k] for k in echoes], dtype=np.int64)
     reverse_raw = np.array([r.t4 - r.t3 for r in by_number], dtype=np.int64)
     # Each second's floor, by the probe's time (a reply's time is its probe's, to within its delay).
     seconds_of = np.array([r.echo for r in by_number], dtype=np.int64)
-    floors_f = clock_offset.floors(echoes, forward_raw, np.ones(len(echoes), bool), tick_s)
-    floors_r = clock_offset.floors(seconds_of, reverse_raw, np.ones(len(by_number), bool), tick_s)
-    both = sorted(set(floors_f) & set(floors_r))
-    offset = clock_offset.estimate(floors_f, floors_r, both[-1], both[-1] - both[0] + 1) if both else None
+    offset = clock_offset.over_all(clock_offset.floors(echoes, forward_raw, np.ones(len(echoes), bool), tick_s),
+                                   clock_offset.floors(seconds_of, reverse_raw, np.ones(len(by_number), bool), tick_s))
     theta = offset.offset_ms if offset is not None else 0.0
     forward_lost = known & ~received
     forward = Direction(forward_raw / 1e6 - theta, sent, int(forward_lost.sum()), int((~known).sum()),
@@ -230,10 +226,8 @@ def from_irtt(data: Any) -> Measurement:
     tick_s = interval_ns / 1e9 if isinstance(interval_ns, int) and interval_ns > 0 else 1.0
     index = np.asarray(seconds, dtype=np.int64)
     everyone = np.ones(len(index), bool)
-    floors_f = clock_offset.floors(index, np.asarray(send), everyone, tick_s)
-    floors_r = clock_offset.floors(index, np.asarray(receive), everyone, tick_s)
-    both = sorted(set(floors_f) & set(floors_r))
-    offset = clock_offset.estimate(floors_f, floors_r, both[-1], both[-1] - both[0] + 1) if both else None
+    offset = clock_offset.over_all(clock_offset.floors(index, np.asarray(send), everyone, tick_s),
+                                   clock_offset.floors(index, np.asarray(receive), everyone, tick_s))
     theta = offset.offset_ms if offset is not None else 0.0
     half = lost_either / 2
     forward = Direction(np.asarray(send) / 1e6 - theta, n, lost_up + round(half))
