@@ -214,6 +214,7 @@ class Telemetry:
 
 
 MAX_CLOCK_OFFSET_MS = 10_000.0
+"""--clock-offset-ms is a drill: an offset of seconds says nothing a smaller one does not."""
 
 
 def clock_for(name: str) -> Callable[[], int]:
