@@ -187,6 +187,9 @@ def cmd_offset(args: argparse.Namespace) -> int:
               f"over {record['seconds']} s (within +-{record['bound_ms']:.0f} ms if the two paths' floors differ)")
         for direction, m in record["margins_ms"].items():
             print(f"  {direction}: playout margin {m['margin']:.2f} ms, the offset takes {m['taken']:.2f} ms")
+        if record["netem"] is not None:
+            n = record["netem"]
+            print(f"netem's clock minus the master's: {n['offset_ms']:+.3f} +- {n['uncertainty_ms']:.3f} ms")
         if record["warning"]:
             print(f"telemu: WARNING: {record['warning']}", file=sys.stderr)
     return EXIT_FAILED if record["warning"] else EXIT_OK

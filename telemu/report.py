@@ -111,6 +111,9 @@ def print_summary(summary: dict[str, Any], title: str = "", console: Console | N
         states += (f"\nclock offset, slave minus master: {clocks['offset_ms']:+.3f} +- "
                    f"{clocks['uncertainty_ms']:.3f} ms{applied}; within +-{clocks['bound_ms']:.0f} ms "
                    "if the paths' floors differ")
+        if clocks.get("netem"):
+            states += (f"\nnetem's clock minus the master's: {clocks['netem']['offset_ms']:+.3f} +- "
+                       f"{clocks['netem']['uncertainty_ms']:.3f} ms")
         if clocks.get("warning"):
             states += f"\nWARNING: {escape(clocks['warning'])}"
     console.print(states)

@@ -91,17 +91,18 @@ def test_a_receiver_keeps_each_seconds_floor_as_it_accepts(p1_config):
 
 @pytest.mark.realtime
 def test_telemu_run_finds_the_offset_its_slave_was_told(tmp_path):
-    """`telemu run --clock-offset-ms slave=5` through netem's U[100, 400] ms: summary.json's estimate
-    within 1 ms of it, its warning (the paper's delays leave no playout margin), clock_offset.csv
-    per second, and `telemu offset` on the same files agreeing."""
+    """`telemu run --clock-offset-ms slave=5 --clock-offset-ms netem=2` through netem's U[100, 400] ms:
+    summary.json's estimates within 1 ms of them, its warning (the paper's delays leave no playout
+    margin), clock_offset.csv per second, and `telemu offset` on the same files agreeing."""
     out = tmp_path / "run"
     run = subprocess.run([sys.executable, "-m", "telemu", "run", "--headless", "--duration", "8",
-                          "--clock-offset-ms", "slave=5", "--out", str(out)], capture_output=True, text=True,
-                         timeout=300)
+                          "--clock-offset-ms", "slave=5", "--clock-offset-ms", "netem=2", "--out", str(out)],
+                         capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
     found = json.loads((out / "summary.json").read_text())["clock_offset"]
     assert abs(found["offset_ms"] - 5.0) < 1.0 and found["applied_ms"] == 5.0
     assert "master_to_slave's playout margin" in found["warning"]
+    assert abs(found["netem"]["offset_ms"] - 2.0) < 1.0
     assert "clock offset, slave minus master: " in run.stdout  # the summary's line
     shown = [float(w.split("=")[1]) for w in run.stdout.split() if w.startswith("clock_offset_ms=")]
     assert shown and abs(shown[-1] - 5.0) < 1.0  # the dashboard's, live
