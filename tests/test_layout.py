@@ -27,6 +27,7 @@ OLD_TOP_LEVEL = ROOMS + ("configs",)
 """Importable only as telemu.<name>."""
 PROCESSES = ("master", "slave", "netem")
 SHELLS = {"common.process", "common.realtime_driver", "common.ticker", "common.readiness", "common.realtime_os",
+          "common.rendezvous",
           "master.shell", "slave.shell",
           "netem.shell", "common.compiled_io", "common.compiled_batch", "common.compiled_side",
           "common.compiled_records", "master.compiled_loop", "slave.compiled_loop", "netem.compiled_loop"}
@@ -34,7 +35,7 @@ SHELLS = {"common.process", "common.realtime_driver", "common.ticker", "common.r
 IO_MODULES = {"asyncio", "socket", "select", "time", "signal", "subprocess", "threading", "uvloop",
               "selectors"}
 CORES = [
-    "common.adaptive", "common.auth", "common.codec", "common.compiled_codes", "common.jit",
+    "common.adaptive", "common.auth", "common.clock_offset", "common.codec", "common.compiled_codes", "common.jit",
     "common.compiled_wire",
     "common.config", "common.config_files", "common.directions",
     "common.endpoint", "common.histogram", "common.loads", "common.parquet_log", "common.plant",
