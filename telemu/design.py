@@ -426,8 +426,9 @@ def mismatch(config: Config) -> Mismatch | None:
         high, high_bounded = _edge(stable_at, up_limit)
     low, low_bounded = _edge(lambda d: stable_at(-d), N)
     peaks = {delta: peak_sensitivity(loop(delta))[0] for delta in sorted({-low, 0, min(high, up_limit)})}
+    # One tick past each edge found, where that loop is still one this analysis takes on.
     edges = [-low - 1] * (not low_bounded and low < N) + [high + 1] * (not high_bounded)
-    beyond = {delta: math.log(largest_pole(delta)) / T for delta in edges}
+    beyond = {delta: math.log(largest_pole(delta)) / T for delta in edges if N + delta <= MAX_ROUND_TRIP_TICKS}
     name = {"sp": "sp set-point", "asp": "asp disturbance", "smo": "smo set-point"}[kind]
     return Mismatch(name, -low, high, low_bounded, high_bounded, how, peaks, config.round_trip_ticks - N, beyond)
 
