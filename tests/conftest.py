@@ -40,7 +40,16 @@ def compiled_loops_loaded():
     lock = jit.cache_dir() / "prepare.lock"
     lock.parent.mkdir(parents=True, exist_ok=True)
     with open(lock, "a") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            # Another worker compiles the loops: compile what this one needs next meanwhile (the
+            # virtual-time kernel, which the first `telemu sim` of a fresh clone would compile
+            # after the loops), rather than wait idle.
+            from telemu import compiled_driver
+
+            compiled_driver.simulate(preset("paper-asp-noload", "run.duration_s=0.1"))
+            fcntl.flock(f, fcntl.LOCK_EX)
         try:
             realtime_loops.prepare(preset("paper-asp-noload"), keyed=False)
         finally:

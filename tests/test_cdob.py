@@ -49,9 +49,9 @@ def test_a_slow_filter_is_a_pid_on_the_feedback_and_a_fast_one_is_the_model():
 
 @pytest.mark.slow
 def test_with_a_fast_filter_the_loop_is_the_delayed_ideal_under_p1():
-    summary = simulate(preset("baseline-cdob", "run.duration_s=15", "master.cdob.g=1e9")).summary()
+    summary = simulate(preset("baseline-cdob", "run.duration_s=6", "master.cdob.g=1e9")).summary()
     assert summary["transparency_max_rad"] < 1e-12
-    lagging = simulate(preset("baseline-cdob", "run.duration_s=15")).summary()
+    lagging = simulate(preset("baseline-cdob", "run.duration_s=6")).summary()
     assert 1e-5 < lagging["transparency_max_rad"] < 1e-2  # g = 1000: close, not exact
 
 

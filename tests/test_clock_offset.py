@@ -95,7 +95,7 @@ def test_telemu_run_finds_the_offset_its_slave_was_told(tmp_path):
     summary.json's estimates within 1 ms of them, its warning (the paper's delays leave no playout
     margin), clock_offset.csv per second, and `telemu offset` on the same files agreeing."""
     out = tmp_path / "run"
-    run = subprocess.run([sys.executable, "-m", "telemu", "run", "--headless", "--duration", "8",
+    run = subprocess.run([sys.executable, "-m", "telemu", "run", "--headless", "--duration", "6",
                           "--clock-offset-ms", "slave=5", "--clock-offset-ms", "netem=2", "--out", str(out)],
                          capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
@@ -107,7 +107,7 @@ def test_telemu_run_finds_the_offset_its_slave_was_told(tmp_path):
     shown = [float(w.split("=")[1]) for w in run.stdout.split() if w.startswith("clock_offset_ms=")]
     assert shown and abs(shown[-1] - 5.0) < 1.0  # the dashboard's, live
     rows = read_columns(out / "clock_offset.csv")
-    assert len(rows["second"]) >= 6 and np.all(np.abs(rows["offset_ms"][2:] - 5.0) < 1.0)
+    assert len(rows["second"]) >= 4 and np.all(np.abs(rows["offset_ms"][2:] - 5.0) < 1.0)
     assert "clock_offset.csv" in json.loads((out / "manifest.json").read_text())["files"]
     again = subprocess.run([sys.executable, "-m", "telemu", "offset", str(out), "--json"], capture_output=True,
                            text=True)

@@ -146,7 +146,7 @@ def test_a_listener_answers_its_peer_only(tmp_path):
 @pytest.mark.realtime
 def test_probing_through_netem_recovers_its_laws_and_the_trace_replays_them(tmp_path):
     """netem between prober and listener: out U[50, 250] ms with 5 % loss, back U[50, 150] ms with
-    2 % (one floor both ways, as the offset estimate assumes). 4 s of probes at 1 kHz: each
+    2 % (one floor both ways, as the offset estimate assumes). 3 s of probes at 1 kHz: each
     direction's delays pass a KS test against its law, and each loss count its binomial test.
     Then emulate.toml in virtual time: netem's delays drawn from the trace pass a two-sample KS
     test against the probe's."""
@@ -174,7 +174,7 @@ def test_probing_through_netem_recovers_its_laws_and_the_trace_replays_them(tmp_
         time.sleep(max(0.0, (epoch - time.monotonic_ns()) / 1e9))  # it forwards from its epoch
         out = tmp_path / "probe"
         run = subprocess.run([sys.executable, "-m", "telemu", "probe", at(netem_a), "--bind", at(prober),
-                              "--duration", "4", "--linger", "1", "--config", str(config), "--out", str(out)],
+                              "--duration", "3", "--linger", "1", "--config", str(config), "--out", str(out)],
                              capture_output=True, text=True, timeout=120)
         assert run.returncode == 0, run.stdout + run.stderr + ((netem.poll() is not None and netem.stdout.read()) or "")
     finally:

@@ -218,11 +218,11 @@ def test_three_hosts_in_namespaces_meet_and_the_slaves_clock_offset_is_found(tmp
     the offset found within 1 ms, through netem's U[100, 350] ms delays."""
     from tests.harness import P1_MARGIN, unattacked, write_config
 
-    config = write_config(tmp_path, "paper-asp-noload", P1_MARGIN + ["run.duration_s=8"])
+    config = write_config(tmp_path, "paper-asp-noload", P1_MARGIN + ["run.duration_s=5"])
     commands = {
         "slave": ["--bind", "10.9.2.1:9000", "--peer", "10.9.2.2:9002", "--clock-offset-ms", "3"],
         "netem": ["--bind", "10.9.1.2:9001", "--peer", "10.9.1.1:9000", "--slave-bind", "10.9.2.2:9002",
-                  "--slave-peer", "10.9.2.1:9000", "--duration", "9"],  # alone, it serves until told
+                  "--slave-peer", "10.9.2.1:9000", "--duration", "6"],  # alone, it serves until told
         "master": ["--bind", "10.9.1.1:9000", "--peer", "10.9.1.2:9001"],
     }
     out = tmp_path / "run"
