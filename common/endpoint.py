@@ -198,12 +198,18 @@ def judge_session(sess, sender, seq, sent_at, now_ns, fresh_ns, takeover_ns, key
     return ADOPTED
 
 
+FLOOR_LIMIT_NS = 60_000_000_000
+"""Delays beyond +-60 s (a clock offset or a delay of minutes) do not count towards a floor."""
+
+
 @inline
 def accepted(sess, now_ns, delay_ns):
     """A datagram was stored: the sender is alive at now_ns, and its delay counts towards this
     second's floor."""
     s = sess.scalars[0]
     s.last_accepted_ns, s.last_delay_ns = now_ns, delay_ns
+    if not -FLOOR_LIMIT_NS <= delay_ns <= FLOOR_LIMIT_NS:
+        return  # a sender's timestamp telemu's clocks could not give: no floor, no offset moved by it
     second = now_ns // 1_000_000_000
     if second != s.second:
         if s.second >= 0:

@@ -9,7 +9,9 @@ emulates the link. `--from-ping FILE` and `--from-irtt FILE` make the same from 
 already has.
 
 A probe or reply is parsed field by field and anything else is counted and dropped; the listener
-answers its one --peer only, so it cannot be turned on a third party.
+answers its one --peer only, so it cannot be turned on a third party. With --key-file (the same on
+both hosts) every probe and reply ends in an HMAC tag under the probe key and one without a valid
+tag is refused; its size stays the run's.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from telemu.common import codec
+from telemu.common import auth, codec
 from telemu.common import recording as rec
 from telemu.common.process import DatagramReader, StartupError, parse_address, resolve, udp_socket
 from telemu.manifest import PROBE_FILES
@@ -43,28 +45,48 @@ FORWARD_BYTES = codec.HEADER_BYTES + 8 * codec.SAMPLE_WIDTH[codec.Kind.CONTROL] 
 REVERSE_BYTES = codec.HEADER_BYTES + 8 * codec.SAMPLE_WIDTH[codec.Kind.FEEDBACK] * codec.MAX_SAMPLES + codec.CRC_BYTES
 """A full control datagram's size, and a full feedback datagram's (docs/protocol.md)."""
 MAX_PROBES = 10_000_000
+MAX_HOLD_NS = 10_000_000_000
+"""A reply that says it was sent before its probe arrived, or held longer than this, is refused."""
 IDLE_S = 5.0
 """The listener ends this long after the last probe it heard."""
 FILES = PROBE_FILES
 
 
-def read_probe(data: bytes) -> tuple[int, int] | None:
+def seal(buf: bytearray, key: bytes | None) -> bytes:
+    """A probe or reply of its full size: with a key its last TAG_BYTES are the tag of the rest."""
+    if key is None:
+        return bytes(buf)
+    return auth.seal(key, bytes(buf[:-auth.TAG_BYTES]))
+
+
+def _opened(data: bytes, size: int, key: bytes | None) -> bytes | None:
+    if len(data) != size or not data.startswith(MAGIC):
+        return None
+    return auth.unseal(key, data) if key is not None else data
+
+
+def read_probe(data: bytes, key: bytes | None = None) -> tuple[int, int] | None:
     """(number, send time) of a probe; None for anything else."""
-    if len(data) != FORWARD_BYTES or not data.startswith(MAGIC):
+    body = _opened(data, FORWARD_BYTES, key)
+    if body is None:
         return None
-    _, kind, seq, sent = PROBE_HEAD.unpack_from(data)
-    return (seq, sent) if kind == PROBE and seq < MAX_PROBES else None
+    _, kind, seq, sent = PROBE_HEAD.unpack_from(body)
+    return (seq, sent) if kind == PROBE and 0 <= seq < MAX_PROBES else None
 
 
-def read_reply(data: bytes) -> tuple[int, int, int, int, int] | None:
+def read_reply(data: bytes, key: bytes | None = None) -> tuple[int, int, int, int, int] | None:
     """(reply number, its send time, the probe it answers, that probe's arrival, window) or None."""
-    if len(data) != REVERSE_BYTES or not data.startswith(MAGIC):
+    body = _opened(data, REVERSE_BYTES, key)
+    if body is None:
         return None
-    _, kind, seq, sent, echo, arrived, window = REPLY_HEAD.unpack_from(data)
-    return (seq, sent, echo, arrived, window) if kind == REPLY and seq < 2 * MAX_PROBES and echo < MAX_PROBES else None
+    _, kind, seq, sent, echo, arrived, window = REPLY_HEAD.unpack_from(body)
+    if kind != REPLY or not (seq < 2 * MAX_PROBES and echo < MAX_PROBES and 0 <= sent - arrived <= MAX_HOLD_NS):
+        return None
+    return seq, sent, echo, arrived, window
 
 
-def listen(sock: socket.socket, peer: tuple[str, int], bound_s: float, say: Any) -> dict[str, int]:
+def listen(sock: socket.socket, peer: tuple[str, int], bound_s: float, say: Any,
+           key: bytes | None = None) -> dict[str, int]:
     """Answer every probe from `peer` until IDLE_S after the last one, or bound_s with none; counts."""
     counts = {"foreign": 0, "recv_errors": 0, "send_errors": 0, "refused": 0, "answered": 0}
     reader = DatagramReader(sock, peer, counts, stamped=True)
@@ -79,7 +101,7 @@ def listen(sock: socket.socket, peer: tuple[str, int], bound_s: float, say: Any)
         if not poller.poll(100):
             continue
         for data, arrived in reader.read_stamped(time.time_ns):
-            probe = read_probe(data)
+            probe = read_probe(data, key)
             if probe is None:
                 counts["refused"] += 1
                 continue
@@ -91,7 +113,7 @@ def listen(sock: socket.socket, peer: tuple[str, int], bound_s: float, say: Any)
             window = sum(1 << i for i in range(min(WINDOW_BITS, seq + 1)) if seq - i in seen)
             REPLY_HEAD.pack_into(buf, 0, MAGIC, REPLY, replies, time.time_ns(), seq, arrived, window)
             try:
-                sock.sendto(buf, peer)
+                sock.sendto(seal(buf, key), peer)
             except OSError:
                 counts["send_errors"] += 1
             replies += 1
@@ -101,7 +123,7 @@ def listen(sock: socket.socket, peer: tuple[str, int], bound_s: float, say: Any)
 
 
 def probe(sock: socket.socket, listener: tuple[str, int], duration_s: float, tick_s: float,
-          linger_s: float) -> tuple[np.ndarray, list[Reply], dict[str, int]]:
+          linger_s: float, key: bytes | None = None) -> tuple[np.ndarray, list[Reply], dict[str, int]]:
     """Send a probe every tick_s for duration_s, and read the replies until linger_s after the last."""
     counts = {"foreign": 0, "recv_errors": 0, "send_errors": 0, "refused": 0}
     reader = DatagramReader(sock, listener, counts, stamped=True)
@@ -116,7 +138,7 @@ def probe(sock: socket.socket, listener: tuple[str, int], duration_s: float, tic
 
     def read_replies() -> None:
         for data, arrived in reader.read_stamped(time.time_ns):
-            reply = read_reply(data)
+            reply = read_reply(data, key)
             if reply is None:
                 counts["refused"] += 1
                 continue
@@ -133,7 +155,7 @@ def probe(sock: socket.socket, listener: tuple[str, int], duration_s: float, tic
         t1[k] = time.time_ns()
         PROBE_HEAD.pack_into(buf, 0, MAGIC, PROBE, k, t1[k])
         try:
-            sock.sendto(buf, listener)
+            sock.sendto(seal(buf, key), listener)
         except OSError:
             counts["send_errors"] += 1
         read_replies()
@@ -233,6 +255,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--from-irtt", type=Path, metavar="FILE", help="make the files from irtt's JSON instead")
     p.add_argument("--out", type=Path, metavar="DIR", help="where the files go (a new or empty directory)")
     p.add_argument("--force", action="store_true", help="replace the files of an earlier probe in --out")
+    p.add_argument("--key-file", type=Path, default=None, metavar="PATH",
+                   help=f"authenticate every probe and reply with this shared secret (or set ${auth.KEY_ENV})")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -243,11 +267,15 @@ def main(args: argparse.Namespace) -> int:
     from telemu.config import load_config
 
     config = load_config(args.config)
+    try:
+        key = auth.derive(auth.read_key(args.key_file), "probe")
+    except ValueError as e:
+        raise StartupError("--key-file", str(e)) from None
     if args.listen is not None:
         if args.peer is None:
             raise StartupError("--peer", "a listener answers one peer only: give the prober's HOST:PORT")
         counts = listen(udp_socket(args.listen, "--listen"), resolve(args.peer, "--peer"),
-                        max(args.duration, 1.0) + 600.0, lambda line: say("telemu probe", line))
+                        max(args.duration, 1.0) + 600.0, lambda line: say("telemu probe", line), key)
         say("telemu probe", f"answered {counts['answered']} probes; refused {counts['refused']}, "
                             f"foreign {counts['foreign']}")
         return 0
@@ -275,7 +303,8 @@ def main(args: argparse.Namespace) -> int:
     rundir.prepare(args.out, args.force)
     if m is None:
         sock = udp_socket(args.bind, "--bind")
-        t1, replies, counts = probe(sock, resolve(args.listener, "HOST:PORT"), args.duration, config.T, args.linger)
+        t1, replies, counts = probe(sock, resolve(args.listener, "HOST:PORT"), args.duration, config.T, args.linger,
+                                    key)
         if not replies:
             say("telemu probe", f"no reply from {args.listener[0]}:{args.listener[1]} (is telemu probe --listen "
                                 "running there, with this host as its --peer?)")

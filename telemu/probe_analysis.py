@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from telemu.common import clock_offset
+from telemu.common.endpoint import FLOOR_LIMIT_NS
 
 WINDOW_BITS = 64
 """A reply says which of the 64 probes up to the one it answers the listener has received."""
@@ -124,8 +125,12 @@ def _first_of(replies: list[Reply], number: Callable[[Reply], int]) -> tuple[dic
 
 
 def analyse(t1: np.ndarray, replies: list[Reply], tick_s: float) -> Measurement:
-    """The measurement from the probes' send times t1 (ns, by number) and the replies as they came."""
+    """The measurement from the probes' send times t1 (ns, by number) and the replies as they came.
+    A reply whose delays either way lie beyond +-60 s (no clock or network telemu runs on gives
+    them) is left out, so no timestamp can move the estimates without bound."""
     sent = len(t1)
+    replies = [r for r in replies if not 0 <= r.echo < sent or (abs(r.t2 - int(t1[r.echo])) <= FLOOR_LIMIT_NS
+                                                                 and abs(r.t4 - r.t3) <= FLOOR_LIMIT_NS)]
     # The reverse direction: every reply once, by number; arrival order for reordering.
     first, reverse_reordered, reverse_duplicates = _first_of(replies, lambda r: r.reply_seq)
     by_number = [first[n] for n in sorted(first)]

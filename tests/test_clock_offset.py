@@ -87,6 +87,13 @@ def test_a_receiver_keeps_each_seconds_floor_as_it_accepts(p1_config):
             assert "floor_ms" not in floor_telemetry(slave.inbox.session.scalars[0])  # no second complete yet
     assert [a.status for a in sent] == ["ok"] * 5
     assert floor_telemetry(slave.inbox.session.scalars[0]) == {"delay_ms": 110.0, "floor_second": 0, "floor_ms": 120.0}
+    # A timestamp no clock gives (a sender an hour ahead): accepted as ever, but no floor of it.
+    from telemu.common.endpoint import accepted
+
+    accepted(slave.inbox.session, 2_100_000_000, -3600 * 10**9)
+    accepted(slave.inbox.session, 2_200_000_000, 105 * 10**6)
+    accepted(slave.inbox.session, 3_000_000_000, 130 * 10**6)
+    assert floor_telemetry(slave.inbox.session.scalars[0])["floor_ms"] == 105.0
 
 
 @pytest.mark.realtime

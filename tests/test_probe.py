@@ -96,6 +96,33 @@ def test_irtts_json_gives_its_one_way_delays_and_losses_by_direction():
             from_irtt(bad)
 
 
+def test_with_a_key_only_a_probe_or_reply_sealed_with_it_is_read():
+    from telemu.common import auth
+    from telemu.probe import REPLY, REPLY_HEAD, seal
+
+    key, other = auth.derive(b"k" * 32, "probe"), auth.derive(b"j" * 32, "probe")
+    probe = bytearray(FORWARD_BYTES)
+    PROBE_HEAD.pack_into(probe, 0, MAGIC, PROBE, 3, 99)
+    sealed = seal(probe, key)
+    assert len(sealed) == FORWARD_BYTES and read_probe(sealed, key) == (3, 99)
+    assert read_probe(sealed, other) is None and read_probe(bytes(probe), key) is None
+    reply = bytearray(REVERSE_BYTES)
+    REPLY_HEAD.pack_into(reply, 0, MAGIC, REPLY, 0, 1_000, 3, 900, 1)
+    assert read_reply(seal(reply, key), key) == (0, 1_000, 3, 900, 1)
+    REPLY_HEAD.pack_into(reply, 0, MAGIC, REPLY, 0, 800, 3, 900, 1)  # sent before its probe came
+    assert read_reply(seal(reply, key), key) is None
+
+
+def test_a_reply_with_timestamps_no_clock_gives_is_left_out():
+    t1 = np.arange(2000, dtype=np.int64) * 1_000_000
+    replies = [Reply(k, k, int(t1[k]) + 10_000_000, int(t1[k]) + 10_000_000, int(t1[k]) + 20_000_000, 1)
+               for k in range(2000)]
+    forged = [Reply(2000 + i, 5, 10**15, 10**15, 10**15 + 1, 1) for i in range(10)]  # hours ahead
+    m = analyse(t1, replies + forged, 0.001)
+    assert m.offset is not None and abs(m.offset.offset_ms) < 1e-9
+    assert m.forward.delays_ms.max() == pytest.approx(10.0) and m.forward.duplicates == 0
+
+
 def test_anything_but_a_probe_or_a_reply_is_refused():
     good = bytearray(FORWARD_BYTES)
     PROBE_HEAD.pack_into(good, 0, MAGIC, PROBE, 7, 123)
