@@ -11,10 +11,16 @@ calls, so a cache in numba's default place could outlive a change to a
 callee. telemu's cache therefore lives in a directory named by a digest of
 all of its own source files (`cache_dir`): any change to telemu's code starts
 a fresh cache. $NUMBA_CACHE_DIR, if set, is left as it is.
+
+Inside that directory numba finds telemu's functions by their place in the
+package, not by their path on disk, and takes the digest as every file's
+stamp (`PackageLocator`): the same code installed twice (a checkout and a
+`pip install .` of it, a second venv) compiles once.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 from pathlib import Path
@@ -29,15 +35,29 @@ ROOMS = ("common", "master", "slave", "netem", "telemu")
 F = TypeVar("F")
 
 
-def source_digest() -> str:
-    """A digest of every Python file of telemu's package (its rooms' real files, once each)."""
-    package = Path(__file__).resolve().parent.parent
-    h = hashlib.sha256()
+PACKAGE = Path(__file__).parent.parent
+"""telemu's package directory, as imported (a checkout's common/ is a link inside it: not resolved)."""
+LOCATOR_ENV = "NUMBA_CACHE_LOCATOR_CLASSES"
+NUMBA_LOCATORS = "UserProvidedCacheLocator,InTreeCacheLocator,UserWideCacheLocator,IPythonCacheLocator,ZipCacheLocator"
+"""numba's own locators, by name (numba/core/caching.py), after telemu's for everything else."""
+
+
+def source_files() -> list[tuple[str, Path]]:
+    """Every Python file of telemu's package, as (room/name, its real file), once each."""
+    out = []
     for room in ROOMS:
-        folder = (package / room).resolve() if room != "telemu" else package
-        for path in sorted(folder.glob("*.py")):
-            h.update(f"{room}/{path.name}\0".encode())
-            h.update(path.read_bytes())
+        folder = (PACKAGE / room).resolve() if room != "telemu" else PACKAGE
+        out += [(f"{room}/{path.name}", path) for path in sorted(folder.glob("*.py"))]
+    return out
+
+
+@functools.cache
+def source_digest() -> str:
+    """A digest of every Python file of telemu's package: the name of its cache directory."""
+    h = hashlib.sha256()
+    for name, path in source_files():
+        h.update(f"{name}\0".encode())
+        h.update(path.read_bytes())
     return h.hexdigest()[:16]
 
 
@@ -49,6 +69,7 @@ def cache_dir() -> Path:
 def _configure() -> None:
     if "NUMBA_CACHE_DIR" in os.environ:
         return
+    os.environ.setdefault(LOCATOR_ENV, f"{__name__}.PackageLocator,{NUMBA_LOCATORS}")
     here = cache_dir()
     try:
         here.mkdir(parents=True, exist_ok=True)
@@ -80,6 +101,38 @@ _configure()
 import numba  # noqa: E402  (after the cache directory is chosen: numba reads it at import)
 
 numba.config.reload_config()  # and again, in case something imported numba first
+
+from numba.core import caching  # noqa: E402
+
+
+def _numba_cache_dir() -> str:
+    return str(getattr(numba.config, "CACHE_DIR", ""))
+
+
+def package_place(py_file: str) -> tuple[str, ...] | None:
+    """The folders of a telemu source file within the package ("common", ...), None for another file."""
+    try:
+        return Path(py_file).relative_to(PACKAGE).parts[:-1]
+    except ValueError:
+        return None
+
+
+class PackageLocator(caching.UserProvidedCacheLocator):
+    """numba's cache of telemu's own functions, in telemu's cache directory: by each file's place in
+    the package, stamped with the digest of all of telemu's files (which names the directory)."""
+
+    def __init__(self, py_func: Any, py_file: str):
+        super().__init__(py_func, py_file)
+        self._cache_path = os.path.join(_numba_cache_dir(), "telemu", *(package_place(py_file) or ()))
+
+    def get_source_stamp(self) -> str:
+        return source_digest()
+
+    @classmethod
+    def from_function(cls, py_func: Any, py_file: str) -> PackageLocator | None:
+        if package_place(py_file) is None or str(cache_dir()) != _numba_cache_dir():
+            return None  # another file, or a cache directory the user chose: numba's own rules
+        return super().from_function(py_func, py_file)
 
 
 def jit(function: F) -> F:

@@ -94,7 +94,7 @@ def _marker(config: Config, keyed: bool) -> Path:
     from telemu.common import jit
 
     kind = f"{'keyed' if keyed else 'open'}-{config.regulator.mode}-{config.master.configuration}"
-    # numba keys its cache by each source file's path too: the same code installed elsewhere (a
-    # second checkout, another venv) shares the directory and not the loops.
+    # The same code installed elsewhere shares the loops (common/jit.py's PackageLocator); the
+    # install's path is in the name still, so that each install warms its own Python loop once.
     where = hashlib.sha256(str(Path(__file__).resolve().parent).encode()).hexdigest()[:12]
     return jit.cache_dir() / f"prepared-{kind}-{where}-numba{numba.__version__}"

@@ -139,3 +139,21 @@ def test_the_process_packages_never_import_one_another(package):
 def test_only_the_front_end_imports_every_process_package():
     telemu = set().union(*(imports(p) for n, p in ALL.items() if n.startswith("telemu")))
     assert {i.split(".")[0] for i in telemu} >= set(PROCESSES)
+
+
+def test_numbas_cache_is_named_by_every_source_file_and_finds_telemus_by_place_not_path():
+    """The digest covers telemu/*.py as well as the rooms linked into the package (a checkout once
+    digested only the rooms, so an edit to telemu/compiled_kernel.py's callees could load stale
+    code); within the directory it names, numba finds telemu's functions by their place in the
+    package, so a second install of the same code loads what the first compiled."""
+    from telemu.common import jit
+    from telemu.common.plant import model_step
+
+    names = {name for name, _ in jit.source_files()}
+    assert {"telemu/compiled_kernel.py", "telemu/design.py", "common/jit.py", "netem/models.py"} <= names
+    assert all(path.is_file() and path.suffix == ".py" for _, path in jit.source_files())
+    locator = jit.PackageLocator.from_function(model_step.py_func, model_step.py_func.__code__.co_filename)
+    assert locator is not None and locator.get_source_stamp() == jit.source_digest()
+    assert Path(locator.get_cache_path()) == jit.cache_dir() / "telemu" / "common"
+    elsewhere = ROOT / "scripts" / "goldens.py"
+    assert jit.PackageLocator.from_function(model_step.py_func, str(elsewhere)) is None
