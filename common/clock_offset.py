@@ -37,7 +37,8 @@ MIN_SECONDS = 2
 """An estimate needs both directions' floors for at least this many seconds of its window."""
 MARGIN_FRACTION = 0.25
 """An offset is warned of once, beyond its uncertainty, it exceeds this fraction of the playout
-margin of the direction it shortens (L T minus that direction's largest delay)."""
+margin of the direction it shortens (L T minus that direction's largest delay), and this fraction
+of a tick: a sample is played at a tick, so an offset of a small part of one moves few of them."""
 
 
 @dataclass(frozen=True)
@@ -127,11 +128,12 @@ def margins(e: Estimate, control_max_ms: float, feedback_max_ms: float, control_
             Margin("slave_to_master", feedback_budget_ms - (feedback_max_ms + theta), max(-theta, 0.0))]
 
 
-def warning(e: Estimate, found: list[Margin]) -> str | None:
-    """One line if the offset, beyond its uncertainty, takes more than MARGIN_FRACTION of a margin."""
+def warning(e: Estimate, found: list[Margin], tick_ms: float) -> str | None:
+    """One line if the offset, beyond its uncertainty, takes more than MARGIN_FRACTION of a margin
+    (and of a tick)."""
     for m in found:
         beyond = m.taken_ms - e.uncertainty_ms
-        if beyond > 0 and beyond > MARGIN_FRACTION * max(m.margin_ms, 0.0):
+        if beyond > MARGIN_FRACTION * max(m.margin_ms, tick_ms, 0.0):
             return (f"the clocks differ by {e.offset_ms:+.2f} +- {e.uncertainty_ms:.2f} ms (slave minus master): "
                     f"that takes {m.taken_ms:.2f} ms from {m.direction}'s playout margin of "
                     f"{max(m.margin_ms, 0.0):.2f} ms, so its datagrams that come within {m.taken_ms:.2f} ms "

@@ -134,7 +134,7 @@ class Board:
             return None
         L = (self.live_L["slave"] or self.control_ticks, self.live_L["master"] or self.feedback_ticks)
         return clock_offset.warning(e, clock_offset.margins(e, largest[0], largest[1], L[0] * self.tick_ms,
-                                                            L[1] * self.tick_ms))
+                                                            L[1] * self.tick_ms), self.tick_ms)
 
     def _master(self, m: dict[str, Any], t: Any) -> None:
         k = m.get("k")

@@ -46,7 +46,7 @@ def analyse(master_dir: Path, slave_dir: Path, tick_s: float, control_budget_ms:
         "control_floor_ms": whole.control_floor_ms, "feedback_floor_ms": whole.feedback_floor_ms,
         "seconds": len(set(control) & set(feedback)), "window_s": clock_offset.WINDOW_S,
         "margins_ms": {m.direction: {"margin": m.margin_ms, "taken": m.taken_ms} for m in found},
-        "warning": clock_offset.warning(whole, found),
+        "warning": clock_offset.warning(whole, found, tick_s * 1e3),
         "netem": netem,
     }
 

@@ -64,13 +64,19 @@ def test_floors_from_an_arrival_log_take_the_least_delivered_delay_of_each_secon
 def test_a_margin_taken_beyond_a_quarter_is_warned_of():
     e = clock_offset.Estimate(10, 5.0, 0.1, 100.0, 105.0, 95.0)
     wide = clock_offset.margins(e, 355.0, 345.0, 400.0, 400.0)  # control margin 50 ms: 5 ms is 10 %
-    assert [m.taken_ms for m in wide] == [5.0, 0.0] and clock_offset.warning(e, wide) is None
+    assert [m.taken_ms for m in wide] == [5.0, 0.0] and clock_offset.warning(e, wide, 1.0) is None
     tight = clock_offset.margins(e, 395.0, 385.0, 400.0, 400.0)  # 10 ms: 5 ms is half
-    assert "master_to_slave" in clock_offset.warning(e, tight)
+    assert "master_to_slave" in clock_offset.warning(e, tight, 1.0)
     behind = clock_offset.Estimate(10, -5.0, 0.1, 100.0, 95.0, 105.0)
-    assert "slave_to_master" in clock_offset.warning(behind, clock_offset.margins(behind, 385.0, 395.0, 400.0, 400.0))
+    behind_margins = clock_offset.margins(behind, 385.0, 395.0, 400.0, 400.0)
+    assert "slave_to_master" in clock_offset.warning(behind, behind_margins, 1.0)
     unsure = clock_offset.Estimate(10, 0.05, 0.1, 100.0, 100.1, 100.0)  # within its uncertainty of 0
-    assert clock_offset.warning(unsure, clock_offset.margins(unsure, 400.0, 400.0, 400.0, 400.0)) is None
+    assert clock_offset.warning(unsure, clock_offset.margins(unsure, 400.0, 400.0, 400.0, 400.0), 1.0) is None
+    # With no margin at all (the paper's delays), a part of a tick is not worth a warning; a tick is.
+    slight = clock_offset.Estimate(10, -0.01, 0.002, 100.0, 99.99, 100.01)
+    assert clock_offset.warning(slight, clock_offset.margins(slight, 400.0, 400.0, 400.0, 400.0), 1.0) is None
+    tick = clock_offset.Estimate(10, 1.0, 0.01, 100.0, 101.0, 99.0)
+    assert clock_offset.warning(tick, clock_offset.margins(tick, 400.0, 400.0, 400.0, 400.0), 1.0) is not None
 
 
 def test_a_receiver_keeps_each_seconds_floor_as_it_accepts(p1_config):
