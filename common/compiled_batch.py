@@ -32,7 +32,7 @@ BATCH_END, SIDE, PYTHON = 0, 1, 2
 or (netem only) a datagram needs the pair's rules."""
 ARRIVAL, RELEASE = 0, 1
 """netem's events: a datagram read, a release time (netem/compiled_loop.py)."""
-ROW_FLOATS = 9
+ROW_FLOATS = 11
 """The most floats a row has (the slave's)."""
 # Counts, one int64 array per batch: what the loop read or logged since the driver last took them.
 C_FOREIGN, C_SEND_ERRORS, C_RECV_ERRORS, C_ARRIVALS, C_SIZE = 0, 1, 2, 3, 4
@@ -66,7 +66,8 @@ class Batch:
         self.tick_meta = np.zeros((ticks, 3), np.int64)
         """Per tick of the batch: lateness (ns), the tick's time (ns since the epoch), the sent length."""
         self.rows = np.zeros((ticks, ROW_FLOATS))
-        """Per tick: its row's floats, in its record's order (MasterRow's t..u, omega_fb; SlaveRow's t..load, u_arm)."""
+        """Per tick: its row's floats, in its record's order (MasterRow's t..u, omega_fb; SlaveRow's
+        t..load, u_arm, contact_Nm, penetration_rad)."""
         self.row_ints = np.zeros((ticks, 4), np.int64)
         """Per tick: its row's state (0 RUNNING, 1 DEGRADED, 2 SAFE_HOLD), the seq played, occupancy, underruns."""
         self.counts = np.zeros(C_SIZE, np.int64)

@@ -1,8 +1,9 @@
 """The single-link arm (paper eq. 1-2, Table 1) and its nominal linear model.
 
     theta' = omega
-    omega' = (Kt u - B omega - T_L(t, theta)) / J
+    omega' = (Kt u - B omega - T_L(t, theta) - T_w(theta, omega)) / J
 
+with T_w the wall's torque when the slave has one (common/contact.py).
 The actual arm is integrated by RK4 with the current held over the tick
 (zero-order hold). The nominal models (slave model, master predictors,
 observer) are linear, so they use the exact ZOH discretisation.
@@ -21,6 +22,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from telemu.common.contact import NO_WALL, WallNumbers, contact_torque, penetration
 from telemu.common.jit import jit
 from telemu.common.loads import Load, LoadNumbers, load_torque
 
@@ -103,15 +105,16 @@ def model_propagate(z, d_theta, d_omega, ticks):
 
 
 @jit
-def arm_step(p, load, h, substeps, s, u, t):
-    """Advance the actual arm `s` from time t (s) to t + T = t + substeps h with u (A) held: RK4."""
+def arm_step(p, load, wall, h, substeps, s, u, t):
+    """Advance the actual arm `s` from time t (s) to t + T = t + substeps h with u (A) held: RK4,
+    against the load and the wall (common/contact.py), both evaluated at every stage."""
     torque = p.Kt * u
     inv_j = 1.0 / p.J
     B = p.B
     half = 0.5 * h
     th, om = s.theta, s.omega
-    if load.kind == 0:
-        # The same RK4 with T_L = 0, without 4 calls per substep.
+    if load.kind == 0 and not wall.on:
+        # The same RK4 with T_L = T_w = 0, without 8 calls per substep.
         for _ in range(substeps):
             k1w = (torque - B * om) * inv_j
             k2t = om + half * k1w
@@ -126,13 +129,16 @@ def arm_step(p, load, h, substeps, s, u, t):
         for i in range(substeps):
             t0 = t + i * h
             k1t = om
-            k1w = (torque - B * om - load_torque(load, t0, th)) * inv_j
+            k1w = (torque - B * om - load_torque(load, t0, th) - contact_torque(wall, th, om)) * inv_j
             k2t = om + half * k1w
-            k2w = (torque - B * k2t - load_torque(load, t0 + half, th + half * k1t)) * inv_j
+            th2 = th + half * k1t
+            k2w = (torque - B * k2t - load_torque(load, t0 + half, th2) - contact_torque(wall, th2, k2t)) * inv_j
             k3t = om + half * k2w
-            k3w = (torque - B * k3t - load_torque(load, t0 + half, th + half * k2t)) * inv_j
+            th3 = th + half * k2t
+            k3w = (torque - B * k3t - load_torque(load, t0 + half, th3) - contact_torque(wall, th3, k3t)) * inv_j
             k4t = om + h * k3w
-            k4w = (torque - B * k4t - load_torque(load, t0 + h, th + h * k3t)) * inv_j
+            th4 = th + h * k3t
+            k4w = (torque - B * k4t - load_torque(load, t0 + h, th4) - contact_torque(wall, th4, k4t)) * inv_j
             th += h / 6.0 * (k1t + 2.0 * k2t + 2.0 * k3t + k4t)
             om += h / 6.0 * (k1w + 2.0 * k2w + 2.0 * k3w + k4w)
     s.theta, s.omega = th, om
@@ -184,12 +190,13 @@ class LinearModel(StateView):
 
 
 class Arm(StateView):
-    """The actual arm: RK4 with `substeps` per tick, current held over the tick."""
+    """The actual arm: RK4 with `substeps` per tick, current held over the tick, against its load
+    and, if it has one, its wall."""
 
-    __slots__ = ("T", "_h", "_load", "_params", "_state", "load", "params", "substeps")
+    __slots__ = ("T", "_h", "_load", "_params", "_state", "load", "params", "substeps", "wall")
 
     def __init__(self, params: ArmParams, load: Load, T: float, substeps: int = 4,
-                 theta: float = 0.0, omega: float = 0.0):
+                 theta: float = 0.0, omega: float = 0.0, wall: WallNumbers = NO_WALL):
         self._state = model_record(theta, omega)
         super().__init__(self._state[0])
         self.params = params
@@ -199,7 +206,13 @@ class Arm(StateView):
         self._h = T / substeps
         self._params = ArmNumbers(params.Kt, params.J, params.B)
         self._load: LoadNumbers = load.numbers()
+        self.wall = wall
 
     def step(self, u: float, t: float) -> None:
         """Advance from time t (s) to t + T with u (A) held."""
-        arm_step(self._params, self._load, self._h, self.substeps, self._m, u, t)
+        arm_step(self._params, self._load, self.wall, self._h, self.substeps, self._m, u, t)
+
+    def contact(self) -> tuple[float, float]:
+        """The wall's torque on the arm now (N m) and the penetration (rad); zeros without a wall."""
+        theta, omega = self.theta, self.omega
+        return float(contact_torque(self.wall, theta, omega)), float(penetration(self.wall, theta))

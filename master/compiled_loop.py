@@ -94,7 +94,7 @@ class CompiledMaster(CompiledEndpoint):
 
     def rows(self, ticks: range, floats: list, ints: list, lateness_us: list) -> list[tuple]:
         rows = [(k, t, r, y_fb, theta_hat, u, STATES[state], omega_fb, seq, occupancy, underruns, late)
-                for k, (t, r, y_fb, theta_hat, u, omega_fb, _, _, _), (state, seq, occupancy, underruns), late
+                for k, (t, r, y_fb, theta_hat, u, omega_fb, *_), (state, seq, occupancy, underruns), late
                 in zip(ticks, floats, ints, lateness_us, strict=True)]
         if rows:
             self.core.last = MasterRow(*rows[-1][:-1])  # the operator's hold takes r from it

@@ -16,6 +16,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from telemu.common.contact import WallNumbers, contact_torque, penetration, wall_numbers
 from telemu.common.jit import jit
 from telemu.common.loads import LoadNumbers, load_torque
 from telemu.common.plant import ArmNumbers, Zoh, arm_step, model_record, model_step, model_zoh, saturate
@@ -36,6 +37,7 @@ class SlaveParams(NamedTuple):
     """The largest plausible control sample: i_max, or with wave variables the largest wave."""
     actual: ArmNumbers
     load: LoadNumbers
+    wall: WallNumbers
     substeps: int
     theta0: float
     i_max: float
@@ -52,7 +54,8 @@ def slave_params(setup, session: int) -> SlaveParams:
     bound = wave_bound(s.wave.b, plant) if s.wave is not None else plant.i_max_A
     wave = wave_gains(s.wave or WaveConfig(), nominal, T, plant.i_max_A, bound)
     return SlaveParams(model_zoh(nominal, T), mtc_gains(nominal, s.mtc.k, T, s.mtc.law), wave, s.wave is not None,
-                       np.array([bound]), ArmNumbers(actual.Kt, actual.J, actual.B), s.load.numbers(), s.rk4_substeps,
+                       np.array([bound]), ArmNumbers(actual.Kt, actual.J, actual.B), s.load.numbers(),
+                       wall_numbers(s.wall), s.rk4_substeps,
                        s.theta0_rad,
                        plant.i_max_A, plant.max_angle_rad, plant.max_speed_rad_s, s.feedback == "actual", session)
 
@@ -68,7 +71,8 @@ def new_state(sl) -> tuple:
 def slave_tick(k, T, sl, state, rx, wd, row, sample):
     """Tick k: check the model and arm, play u (rx, the receiver's RegulatorState), run the MTC and
     the arm; returns the played seq. row = SlaveRow's floats [t, u_slv, theta_model, omega_model,
-    theta_act, omega_act, u_aux, load, u_arm]; sample = the feedback sample to send."""
+    theta_act, omega_act, u_aux, load, u_arm, contact_Nm, penetration_rad]; sample = the feedback
+    sample to send."""
     ints, mtc_state, model_state, arm_state, wave_state = state
     mtc, model_s, arm, port = mtc_state[0], model_state[0], arm_state[0], wave_state[0]
     lim, spd = sl.max_angle, sl.max_speed
@@ -104,6 +108,8 @@ def slave_tick(k, T, sl, state, rx, wd, row, sample):
     u_arm = saturate(u_slv + u_aux, sl.i_max)
     mtc_advance(sl.mtc, mtc, e, u_arm != u_slv + u_aux)
     load_now = load_torque(sl.load, t, theta_a)
+    contact_now = contact_torque(sl.wall, theta_a, omega_a)
+    depth = penetration(sl.wall, theta_a)
     if sl.send_actual:
         sample[0], sample[1] = theta_a, omega_a
     else:
@@ -111,7 +117,7 @@ def slave_tick(k, T, sl, state, rx, wd, row, sample):
     if sl.has_wave:
         sample[1] = v_s
     model_step(sl.zoh, model_s, u_slv)
-    arm_step(sl.actual, sl.load, T / sl.substeps, sl.substeps, arm, u_arm, t)
-    row[0], row[1], row[2], row[3], row[4], row[5], row[6], row[7], row[8] = \
-        t, u_slv, theta_m, omega_m, theta_a, omega_a, u_aux, load_now, u_arm
+    arm_step(sl.actual, sl.load, sl.wall, T / sl.substeps, sl.substeps, arm, u_arm, t)
+    row[0], row[1], row[2], row[3], row[4], row[5], row[6], row[7], row[8], row[9], row[10] = \
+        t, u_slv, theta_m, omega_m, theta_a, omega_a, u_aux, load_now, u_arm, contact_now, depth
     return played

@@ -51,15 +51,16 @@ class CompiledSlave(CompiledEndpoint):
 
     def rows(self, ticks: range, floats: list, ints: list, lateness_us: list) -> list[tuple]:
         return [(k, t, u_slv, theta_m, omega_m, theta_a, omega_a, u_aux, load, STATES[state], u_arm, seq,
-                 occupancy, underruns, late)
-                for k, (t, u_slv, theta_m, omega_m, theta_a, omega_a, u_aux, load, u_arm),
+                 occupancy, underruns, contact, depth, int(depth > 0.0), late)
+                for k, (t, u_slv, theta_m, omega_m, theta_a, omega_a, u_aux, load, u_arm, contact, depth),
                 (state, seq, occupancy, underruns), late in zip(ticks, floats, ints, lateness_us, strict=True)]
 
     def side_telemetry(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
         if self.last_row is not None:
-            _, _, u_slv, theta_model, _, theta_act, _, u_aux, load, *_ = self.last_row
-            out.update(u_slv=u_slv, theta_model=theta_model, theta_act=theta_act, u_aux=u_aux, load=load)
+            _, _, u_slv, theta_model, _, theta_act, _, u_aux, load, *_, contact, _, _, _ = self.last_row
+            out.update(u_slv=u_slv, theta_model=theta_model, theta_act=theta_act, u_aux=u_aux, load=load,
+                       contact_Nm=contact)
         out["invalid_ticks"] = int(self._ints[3])
         return out
 

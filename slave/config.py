@@ -7,6 +7,7 @@ from typing import Any, Literal
 
 from telemu.common.config import LoopTiming, PlantConfig, RegulatorConfig, RunConfig, loop_timing
 from telemu.common.config_files import section
+from telemu.common.contact import Wall
 from telemu.common.loads import Load, NoLoad
 from telemu.common.plant import ArmParams
 from telemu.common.schema import ConfigError, build, require, require_in
@@ -55,6 +56,8 @@ class SlaveConfig:
     wave: WaveConfig | None = None
     """Set with master.configuration = "wave": the slave is a wave port (slave/wave.py) whose
     control samples are waves, and its feedback carries (theta, v)."""
+    wall: Wall | None = None
+    """A wall the arm presses on (common/contact.py, docs/contact.md); none by default."""
 
     def check(self) -> None:
         require(0 < self.watchdog_ms <= 60_000, "watchdog_ms", "must be in (0, 60000] ms")
@@ -95,6 +98,8 @@ def slave_setup(run: RunConfig, plant: PlantConfig, regulator: RegulatorConfig,
     if slave.rk4_substeps < needed:
         raise ConfigError("slave.rk4_substeps", f"the arm's friction pole B/J = {a:.4g} 1/s needs at "
                                                 f"least {needed} sub-steps per {run.tick_ms:g} ms tick")
+    if slave.wall is not None:
+        slave.wall.check_step(actual.J, actual.B, setup.T, slave.rk4_substeps)
     return setup
 
 

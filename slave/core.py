@@ -21,6 +21,7 @@ from typing import Any, NamedTuple
 from telemu.common.adaptive import NONE, furthest_switch
 from telemu.common.codec import Kind
 from telemu.common.config import LoopTiming
+from telemu.common.contact import wall_numbers
 from telemu.common.endpoint import EndpointCore, watchdog_ticks
 from telemu.common.plant import Arm, LinearModel, saturate
 from telemu.common.states import SLAVE_TRANSITIONS, State
@@ -47,6 +48,11 @@ class SlaveRow(NamedTuple):
     u_seq: int
     occupancy: int
     underruns: int
+    contact_Nm: float
+    """The wall's torque on the arm at the tick's start (0 without a wall: common/contact.py)."""
+    penetration_rad: float
+    in_contact: int
+    """1 while the arm is into the wall (penetration > 0)."""
 
 
 class ScheduleFollower:
@@ -116,7 +122,7 @@ class SlaveCore(EndpointCore):
         self.max_speed = plant.max_speed_rad_s
         self.model = LinearModel(nominal, self.T)
         self.arm = Arm(setup.actual_params, slave.load, self.T, slave.rk4_substeps,
-                       theta=slave.theta0_rad)
+                       theta=slave.theta0_rad, wall=wall_numbers(slave.wall))
         self.mtc = ModelTrackingControl(nominal, slave.mtc.k, self.T, slave.mtc.law)
         self.send_actual = slave.feedback == "actual"
         self.follower: ScheduleFollower | None = None
@@ -161,6 +167,7 @@ class SlaveCore(EndpointCore):
         u_arm = saturate(u_slv + u_aux, self.i_max)
         self.mtc.advance(e, u_arm != u_slv + u_aux)
         load = arm.load.torque(t, theta_a)
+        contact, depth = arm.contact()
         sample = (theta_a, omega_a) if self.send_actual else (theta_m, omega_m)
         if wave is not None:
             sample = (sample[0], v_s)
@@ -170,7 +177,8 @@ class SlaveCore(EndpointCore):
         arm.step(u_arm, t)
         reg = self.regulator
         row = self.last = SlaveRow(k, t, u_slv, theta_m, omega_m, theta_a, omega_a, u_aux, load,
-                                   state.value, u_arm, played.seq, reg.occupancy, reg.underruns)
+                                   state.value, u_arm, played.seq, reg.occupancy, reg.underruns,
+                                   contact, depth, int(depth > 0.0))
         return datagram, row
 
     def stats(self) -> dict[str, Any]:
@@ -181,6 +189,6 @@ class SlaveCore(EndpointCore):
         out = super().telemetry()
         if row is not None:
             out.update(u_slv=row.u_slv, theta_model=row.theta_model, theta_act=row.theta_act,
-                       u_aux=row.u_aux, load=row.load)
+                       u_aux=row.u_aux, load=row.load, contact_Nm=row.contact_Nm)
         out["invalid_ticks"] = self.invalid_ticks
         return out

@@ -35,6 +35,11 @@ from telemu.summary import summarize
 from telemu.virtual_driver import MemorySink, RecordsByName, sessions_for
 
 
+def in_contact(slave_f: np.ndarray) -> np.ndarray:
+    """SlaveRow's in_contact from the slave's row floats: 1 where the penetration is > 0."""
+    return (slave_f[:, 10] > 0.0).astype(np.int64)
+
+
 def supports(config: Config) -> str | None:
     """None if the kernel runs `config` exactly as the cores would; else the reason it cannot."""
     from telemu.master.compiled import CONFIGURATIONS
@@ -140,7 +145,8 @@ class CompiledRun(RecordsByName):
             "master": [ticks, *(out_as(mf[j]) for j in range(5)), out_as(states[mi[0]]), out_as(mf[5]),
                        *(out_as(mi[j]) for j in (1, 2, 3))],
             "slave": [ticks, *(out_as(sf[j]) for j in range(8)), out_as(states[si[0]]), out_as(sf[8]),
-                      *(out_as(si[j]) for j in (1, 2, 3))],
+                      *(out_as(si[j]) for j in (1, 2, 3)), out_as(sf[9]), out_as(sf[10]),
+                      out_as(in_contact(a["slave_f"]))],
         }
         outcomes = np.array(OUTCOMES, dtype=object)
         for direction in DIRECTIONS:
@@ -160,13 +166,17 @@ class CompiledRun(RecordsByName):
         from telemu.compiled_csv import FLOAT, INT, TEXT, UINT, Table
 
         a, n = self.arrays, self.ticks
-        floats = [(FLOAT, j) for j in range(9)]
-        ints = [(INT, j) for j in range(5)]
+        floats = [(FLOAT, j) for j in range(11)]
+        ints = [(INT, j) for j in range(6)]
         out = {}
         for name, nf in (("master", 5), ("slave", 8)):
             f, i = a[f"{name}_f"], a[f"{name}_i"]
-            layout = [ints[0], *floats[:nf], (TEXT, 1), floats[nf], *ints[2:]]  # k, .., state, .., counts
-            out[name] = [Table(layout, f, np.column_stack([np.arange(n), i]), STATES)]
+            layout = [ints[0], *floats[:nf], (TEXT, 1), floats[nf], *ints[2:5]]  # k, .., state, .., counts
+            stacked = [np.arange(n), i]
+            if name == "slave":  # then contact_Nm, penetration_rad, in_contact
+                layout += [floats[9], floats[10], ints[5]]
+                stacked.append(in_contact(f))
+            out[name] = [Table(layout, f, np.column_stack(stacked), STATES)]
         for direction in DIRECTIONS:
             f = a[f"fates:{direction}"]
             names = (*OUTCOMES, direction)
@@ -195,11 +205,14 @@ class CompiledRun(RecordsByName):
         record = MasterRow if name == "master" else SlaveRow
         f, i = self.arrays[f"{name}_f"], self.arrays[f"{name}_i"]
         floats = ("t", "r", "y_fb", "theta_hat", "u", "omega_fb") if name == "master" else (
-            "t", "u_slv", "theta_model", "omega_model", "theta_act", "omega_act", "u_aux", "load", "u_arm")
+            "t", "u_slv", "theta_model", "omega_model", "theta_act", "omega_act", "u_aux", "load", "u_arm",
+            "contact_Nm", "penetration_rad")
         ints = ("state", "fb_seq" if name == "master" else "u_seq", "occupancy", "underruns")
         out: dict[str, np.ndarray] = {"k": np.arange(self.ticks, dtype=float)}
         for j, column in enumerate(floats):
             out[column] = f[:, j]
+        if name == "slave":
+            out["in_contact"] = in_contact(f).astype(float)
         for j, column in enumerate(ints):
             out[column] = np.array(STATES, dtype=object)[i[:, j]] if column == "state" else i[:, j].astype(float)
         return {c: out[c] for c in record._fields}
@@ -248,7 +261,7 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
 
     reg = (inbound.fresh_ns, watchdog_ticks(config.slave.watchdog_ms, timing.tick_ms),
            watchdog_ticks(config.master.degraded_ms, timing.tick_ms), MAX_IN_FLIGHT)
-    out = (np.zeros((n, 6)), np.zeros((n, 4), np.int64), np.zeros((n, 9)), np.zeros((n, 4), np.int64),
+    out = (np.zeros((n, 6)), np.zeros((n, 4), np.int64), np.zeros((n, 11)), np.zeros((n, 4), np.int64),
            np.zeros((2 * n + 2, 5), np.int64), np.zeros((2 * n + 2, 5), np.int64),
            np.zeros((2, len(STATUSES)), np.int64), np.zeros(6, np.int64))
     # Each direction queues at most the copies of every packet, and keeps every fate of the run.

@@ -46,7 +46,7 @@ from telemu.common.readiness import START_MARGIN_NS, StartGate, go_message
 from telemu.config import Config
 from telemu.dashboard import Board, plain_line, render
 from telemu.keyboard import Keyboard
-from telemu.metrics import MASTER_COLUMNS, SLAVE_COLUMNS
+from telemu.metrics import MASTER_COLUMNS, slave_columns
 from telemu.report import StdoutConsole
 from telemu.rundir import meta, write_config
 from telemu.summary import summarize
@@ -531,11 +531,11 @@ def realtime_summary(config: Config, run_dir: Path, exit_codes: dict[str, int]) 
     warnings = []
     try:
         master = rec.read_columns(rec.run_file(run_dir, rec.MASTER), MASTER_COLUMNS)
-        slave = rec.read_columns(rec.run_file(run_dir, rec.SLAVE), SLAVE_COLUMNS)
+        slave = rec.read_columns(rec.run_file(run_dir, rec.SLAVE), slave_columns(config))
     except rec.BadRunFile as e:  # e.g. a process died before writing its header
         warnings.append(f"no trajectory metrics: {e}")
         master = {"r": np.zeros(0), "state": np.zeros(0, dtype=object)}
-        slave = {"theta_act": np.zeros(0), "theta_model": np.zeros(0), "state": np.zeros(0, dtype=object)}
+        slave = {c: np.zeros(0, dtype=object if c == "state" else float) for c in slave_columns(config)}
     ticks = {n: stats[n]["ticks"] if n in stats else _rows(run_dir / f"{n}.csv") for n in ("master", "slave")}
     summary = summarize(config, master, slave, stats, netem.get("links") if netem else None, ticks["slave"])
     for d in DIRECTIONS:

@@ -25,6 +25,13 @@ ERRORS = ("transparency", "tracking", "mtc")
 MASTER_COLUMNS = ("r", "state")
 SLAVE_COLUMNS = ("theta_act", "theta_model", "state")
 """The columns the metrics read: all that `report` and `summary` need from the CSVs."""
+CONTACT_COLUMNS = ("t", "omega_act", "contact_Nm", "penetration_rad", "in_contact")
+"""What the contact metrics read besides, when the slave has a wall."""
+
+
+def slave_columns(config: Config) -> tuple[str, ...]:
+    """The slave's columns the metrics of `config`'s run read."""
+    return SLAVE_COLUMNS + (CONTACT_COLUMNS if config.slave.wall is not None else ())
 
 
 def control_delays(config: Config, adaptive: Mapping[str, Any] | None, n: int) -> np.ndarray | None:
@@ -121,4 +128,32 @@ def trajectory_metrics(config: Config, master: Mapping[str, np.ndarray],
         del e
     out["slave_safe_hold_ticks"] = int(np.sum(slave["state"] == "SAFE_HOLD"))
     out["master_degraded_ticks"] = int(np.sum(master["state"] == "DEGRADED"))
+    if config.slave.wall is not None:
+        out["contact"] = contact_metrics(config, slave, n)
     return out
+
+
+def contact_metrics(config: Config, slave: Mapping[str, np.ndarray], n: int) -> dict[str, Any]:
+    """What the arm did to its wall (docs/contact.md), over the whole run, from the tick-start
+    values of slave.csv: peak and RMS torque (RMS over the ticks in contact), deepest
+    penetration, contacts and bounces (a bounce: the arm leaves the wall and touches it again),
+    when it first touched and from when it stayed on the wall to the end (null if it did not end
+    on it), and the work it did on the wall, sum of T_w omega T (J, from tick-start values: the
+    rectangle rule at the tick)."""
+    torque = slave["contact_Nm"][:n]
+    touching = slave["in_contact"][:n] > 0
+    onsets = np.flatnonzero(touching & ~np.concatenate(([False], touching[:-1])))
+    contacts = len(onsets)
+    t = slave["t"][:n]
+    pressed = torque[touching]
+    return {
+        "peak_Nm": max_abs(torque) if contacts else 0.0,
+        "rms_in_contact_Nm": rms(pressed) if contacts else None,
+        "max_penetration_rad": float(np.max(slave["penetration_rad"][:n])) if n else 0.0,
+        "contacts": contacts,
+        "bounces": max(0, contacts - 1),
+        "ticks_in_contact": int(np.sum(touching)),
+        "first_contact_s": float(t[onsets[0]]) if contacts else None,
+        "on_wall_from_s": float(t[onsets[-1]]) if contacts and touching[-1] else None,
+        "energy_J": float(np.sum(torque * slave["omega_act"][:n]) * config.T),
+    }

@@ -12,7 +12,7 @@ from rich.table import Table
 from telemu.common import recording as rec
 from telemu.common.directions import LABEL
 from telemu.config import load_config
-from telemu.metrics import MASTER_COLUMNS, SLAVE_COLUMNS, control_delays, trajectory_metrics
+from telemu.metrics import MASTER_COLUMNS, control_delays, slave_columns, trajectory_metrics
 
 
 class StdoutConsole(Console):
@@ -35,7 +35,7 @@ def load_summary(run_dir: Path) -> dict[str, Any]:
     except rec.BadRunFile:
         summary = {}  # recomputed below from the CSVs, as for a run cut short
     master = rec.read_columns(rec.run_file(run_dir, rec.MASTER), MASTER_COLUMNS)
-    slave = rec.read_columns(rec.run_file(run_dir, rec.SLAVE), SLAVE_COLUMNS)
+    slave = rec.read_columns(rec.run_file(run_dir, rec.SLAVE), slave_columns(config))
     n = min(len(master["r"]), len(slave["theta_act"]))
     summary.update(trajectory_metrics(config, master, slave,
                                       delays=control_delays(config, summary.get("adaptive"), n)))

@@ -11,7 +11,7 @@ import sys
 from array import array
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 
@@ -25,6 +25,7 @@ from telemu.common.process import StartupError, check_writable, say
 from telemu.common.states import State
 from telemu.config import Config
 from telemu.master.core import MasterRow
+from telemu.metrics import MASTER_COLUMNS, slave_columns
 from telemu.netem.link import Fate
 from telemu.slave.core import SlaveRow
 from telemu.virtual_driver import simulate
@@ -171,11 +172,9 @@ class RunDirSink:
     other, as a whole: the second goes to a side file until `close`.
     """
 
-    METRICS: ClassVar[dict[str, tuple[str, ...]]] = {"master": ("r", "state"),
-                                                     "slave": ("theta_act", "theta_model", "state")}
-
-    def __init__(self, run_dir: Path, file_format: str = "csv"):
+    def __init__(self, run_dir: Path, config: Config):
         self.run_dir = run_dir
+        file_format = config.run.file_format
         self._file_format = file_format
         self._logs = {name: rec.open_log(run_dir, name, record, file_format)
                       for name, record in (("master", MasterRow), ("slave", SlaveRow))}
@@ -185,7 +184,7 @@ class RunDirSink:
                        DIRECTIONS[1]: rec.open_log(run_dir, f"{rec.NETEM}.part", Fate, file_format)}
         self._kept: dict[str, dict[str, Any]] = {
             name: {c: array("b" if c == "state" else "d") for c in columns}
-            for name, columns in self.METRICS.items()}
+            for name, columns in (("master", MASTER_COLUMNS), ("slave", slave_columns(config)))}
 
     def rows(self, name: str, rows: list) -> None:
         self._logs[name].write_many(rows)
@@ -258,7 +257,7 @@ def simulate_into(run_dir: Path, config: Config, mode: str = "sim", run=None, en
             result = compiled_driver.simulate(config, **kwargs)
             write_columns_into(run_dir, result, config.run.file_format)
     else:
-        sink = RunDirSink(run_dir, config.run.file_format)
+        sink = RunDirSink(run_dir, config)
         try:
             result = (run or simulate)(config, sink=sink, **kwargs)
         finally:
