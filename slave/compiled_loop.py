@@ -70,6 +70,8 @@ def compiled_slave(core: SlaveCore, setup: SlaveSetup, key: bytes | None, **io) 
     why = unsupported(key, setup.timing.regulator.mode, io["sock"])
     if why is not None:
         return why
+    if setup.slave.mujoco:
+        return "slave.plant.kind = 'mujoco' steps MuJoCo from Python"
     sl = slave_params(setup, core.outbox.session)
     timing = setup.timing
     inbound = timing.inbound(timing.control_ticks)

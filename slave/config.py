@@ -42,6 +42,25 @@ class MtcConfig:
 
 
 @dataclass(frozen=True)
+class ArmModel:
+    """The [slave.plant] table: what integrates the actual arm (docs/contact.md). Absent, or kind
+    "link": telemu's own RK4 (common/plant.py); "mujoco": MuJoCo (slave/mujoco_arm.py, the
+    `contact` extra), on the Python paths."""
+
+    kind: Literal["link", "mujoco"] = "link"
+    model: str = ""
+    """mujoco: an MJCF file with a hinge "hinge" and a motor "motor" on it; empty: telemu's own.
+    telemu writes the config's J, B, K_t and wall into it."""
+    integrator: Literal["RK4", "Euler", "implicit", "implicitfast"] = "RK4"
+    """mujoco: MuJoCo's integrator, at slave.rk4_substeps steps a tick."""
+
+    def check(self) -> None:
+        require(self.kind == "mujoco" or (not self.model and self.integrator == "RK4"), "model",
+                "is for kind = 'mujoco' only")
+        require(len(self.model) <= 4096 and "\0" not in self.model, "model", "must be a file's path")
+
+
+@dataclass(frozen=True)
 class SlaveConfig:
     feedback: Literal["model", "actual"] = "model"
     """Which state the slave sends back: its model's (the paper) or the arm's (ablation)."""
@@ -58,6 +77,12 @@ class SlaveConfig:
     control samples are waves, and its feedback carries (theta, v)."""
     wall: Wall | None = None
     """A wall the arm presses on (common/contact.py, docs/contact.md); none by default."""
+    plant: ArmModel | None = None
+    """What integrates the actual arm; none: telemu's own RK4."""
+
+    @property
+    def mujoco(self) -> bool:
+        return self.plant is not None and self.plant.kind == "mujoco"
 
     def check(self) -> None:
         require(0 < self.watchdog_ms <= 60_000, "watchdog_ms", "must be in (0, 60000] ms")
@@ -100,6 +125,10 @@ def slave_setup(run: RunConfig, plant: PlantConfig, regulator: RegulatorConfig,
                                                 f"least {needed} sub-steps per {run.tick_ms:g} ms tick")
     if slave.wall is not None:
         slave.wall.check_step(actual.J, actual.B, setup.T, slave.rk4_substeps)
+    if slave.plant is not None and slave.plant.kind == "mujoco":
+        from telemu.slave.mujoco_arm import load_model
+
+        load_model(slave.plant.model)  # a bad file is refused now, naming slave.plant.model
     return setup
 
 

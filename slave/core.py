@@ -16,7 +16,7 @@ at rest where the arm is (docs/security.md).
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 from telemu.common.adaptive import NONE, furthest_switch
 from telemu.common.codec import Kind
@@ -29,6 +29,9 @@ from telemu.common.wave import wave_bound
 from telemu.slave.config import SlaveSetup
 from telemu.slave.mtc import ModelTrackingControl
 from telemu.slave.wave import WavePort
+
+if TYPE_CHECKING:
+    from telemu.slave.mujoco_arm import MujocoArm
 
 
 class SlaveRow(NamedTuple):
@@ -100,6 +103,18 @@ class ScheduleFollower:
         return last.at, self._need, last.applied - last.at
 
 
+def make_arm(setup: SlaveSetup) -> Arm | MujocoArm:
+    """The actual arm slave.plant asks for: telemu's RK4 link, or the same link in MuJoCo."""
+    slave, plant = setup.slave, setup.slave.plant
+    if plant is not None and plant.kind == "mujoco":
+        from telemu.slave.mujoco_arm import MujocoArm
+
+        return MujocoArm(setup.actual_params, slave.load, setup.T, slave.rk4_substeps, theta=slave.theta0_rad,
+                         wall=wall_numbers(slave.wall), model_path=plant.model, integrator=plant.integrator)
+    return Arm(setup.actual_params, slave.load, setup.T, slave.rk4_substeps, theta=slave.theta0_rad,
+               wall=wall_numbers(slave.wall))
+
+
 class SlaveCore(EndpointCore):
     name = "slave"
     Row = SlaveRow
@@ -121,8 +136,7 @@ class SlaveCore(EndpointCore):
         self.max_angle = plant.max_angle_rad
         self.max_speed = plant.max_speed_rad_s
         self.model = LinearModel(nominal, self.T)
-        self.arm = Arm(setup.actual_params, slave.load, self.T, slave.rk4_substeps,
-                       theta=slave.theta0_rad, wall=wall_numbers(slave.wall))
+        self.arm = make_arm(setup)
         self.mtc = ModelTrackingControl(nominal, slave.mtc.k, self.T, slave.mtc.law)
         self.send_actual = slave.feedback == "actual"
         self.follower: ScheduleFollower | None = None

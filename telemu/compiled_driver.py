@@ -49,6 +49,8 @@ def supports(config: Config) -> str | None:
         return f"master.configuration = {config.master.configuration!r} runs only on the cores"
     if config.regulator.mode == "adaptive":
         return f"regulator.mode = {config.regulator.mode!r} runs only on the cores"
+    if config.slave.mujoco:
+        return "slave.plant.kind = 'mujoco' steps MuJoCo from Python: it runs only on the cores"
     for direction in DIRECTIONS:
         what = not_compiled(direction, getattr(config.netem, direction))
         if what is not None:

@@ -34,7 +34,7 @@ RUN_FILES = frozenset(
     {f"{stem}{suffix}" for stem in _STEMS for suffix in rec.FILE_FORMATS.values()}
     | {rec.CONFIG_TOML, rec.META_JSON, rec.SUMMARY_JSON, "processes.json", "dashboard.txt", "clock_offset.csv"}
     | {f"{name}{end}" for name in (rec.MASTER, rec.SLAVE, rec.NETEM) for end in (".log", "_stats.json")}
-    | {"tracking.png", "errors.png", "network.png", "lateness.png"}
+    | {"tracking.png", "errors.png", "network.png", "lateness.png", "contact.png"}
     | set(PROBE_FILES))
 """Every name telemu writes into a run directory (netem.part.* only until the run closes)."""
 _LEFTOVER = re.compile(r"\.(?P<name>[\w.]+)\.\d+\.tmp|\.telemu-probe-\d+")

@@ -4,7 +4,8 @@
   estimate x̂; (b) a zoom;
 - errors.png: transparency, tracking and MTC errors;
 - network.png: per-packet delay of both directions, and the regulators' occupancy;
-- lateness.png (real-time runs): master and slave tick lateness, and netem's release lateness.
+- lateness.png (real-time runs): master and slave tick lateness, and netem's release lateness;
+- contact.png (a slave with a wall): the arm at the wall, the wall's torque, the penetration.
 
 Lines that coincide (under P1 the slave model, the arm and the delayed ideal loop agree to
 1e-13 rad) are drawn in distinct dashes, and their legend entries say how close they are.
@@ -216,6 +217,8 @@ def plot_run(run_dir: Path, zoom: tuple[float, float] | None = None) -> list[Pat
     out.append(_save(fig, run_dir / "network.png"))
     if "lateness_us" in slave:
         out.append(_lateness_figure(run_dir, master, slave, fates, title))
+    if config.slave.wall is not None:
+        out.append(_contact_figure(run_dir, config, master, title))
     # Every figure drawn before any is written: a run file that fails to read, or to draw,
     # leaves the run directory as it was.
     for path, png in out:
@@ -257,6 +260,31 @@ def _lateness_figure(run_dir: Path, master, slave, fates, title: str) -> tuple[P
         ax.legend(fontsize=8, markerscale=5, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     fig.suptitle(title, fontsize=10)
     return _save(fig, run_dir / "lateness.png")
+
+
+def _contact_figure(run_dir: Path, config, master, title: str) -> tuple[Path, bytes]:
+    """The arm at its wall: the angle against the reference and the wall, the wall's torque, the
+    penetration (docs/contact.md)."""
+    slave = rec.read_some(rec.run_file(run_dir, rec.SLAVE), ("t", "theta_act", "contact_Nm", "penetration_rad"))
+    wall = config.slave.wall
+    t = slave["t"]
+    fig, axes = plt.subplots(3, 1, figsize=(10, 7.5), sharex=True)
+    axes[0].plot(*thin(master["t"], master["r"]), lw=0.8, color="0.5", label="r (master)")
+    axes[0].plot(*thin(t, slave["theta_act"]), lw=0.9, label="θ_act")
+    axes[0].axhline(wall.position_rad, color="k", lw=0.8, ls="--", label=f"wall, {wall.position_rad:g} rad")
+    axes[0].set_ylabel("rad")
+    axes[1].plot(*thin(t, slave["contact_Nm"]), lw=0.8, color="tab:red")
+    axes[1].set_ylabel("wall torque (N m)")
+    axes[2].plot(*thin(t, slave["penetration_rad"] * 1e3), lw=0.8, color="tab:purple")
+    axes[2].set_ylabel("penetration (mrad)")
+    for ax, what in zip(axes, ("the arm and its wall", "the wall's torque on the arm", "penetration"),
+                        strict=True):
+        ax.set_title(what, fontsize=10, loc="left")
+        ax.set_xlabel("time (s)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8, loc="upper right")
+    fig.suptitle(title, fontsize=10)
+    return _save(fig, run_dir / "contact.png")
 
 
 def _save(fig, path: Path, layout: bool = True) -> tuple[Path, bytes]:

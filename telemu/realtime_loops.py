@@ -93,7 +93,8 @@ def _marker(config: Config, keyed: bool) -> Path:
 
     from telemu.common import jit
 
-    kind = f"{'keyed' if keyed else 'open'}-{config.regulator.mode}-{config.master.configuration}"
+    arm = "-mujoco" if config.slave.mujoco else ""  # its slave loads no compiled loop: not one for the rest
+    kind = f"{'keyed' if keyed else 'open'}-{config.regulator.mode}-{config.master.configuration}{arm}"
     # The same code installed elsewhere shares the loops (common/jit.py's PackageLocator); the
     # install's path is in the name still, so that each install warms its own Python loop once.
     where = hashlib.sha256(str(Path(__file__).resolve().parent).encode()).hexdigest()[:12]

@@ -116,7 +116,21 @@ def print_summary(summary: dict[str, Any], title: str = "", console: Console | N
                        f"{clocks['netem']['uncertainty_ms']:.3f} ms")
         if clocks.get("warning"):
             states += f"\nWARNING: {escape(clocks['warning'])}"
+    contact = summary.get("contact")
+    if contact:
+        states += "\n" + contact_line(contact)
     console.print(states)
+
+
+def contact_line(c: dict[str, Any]) -> str:
+    """The contact metrics in one line (docs/contact.md)."""
+    if not c.get("contacts"):
+        return "contact: the arm never touched the wall"
+    on_wall = f"on the wall from {c['on_wall_from_s']:.3f} s" if c.get("on_wall_from_s") is not None \
+        else "off the wall at the end"
+    return (f"contact: {c['contacts']} touch(es), {c['bounces']} bounce(s), first at {c['first_contact_s']:.3f} s, "
+            f"{on_wall}; torque peak {c['peak_Nm']:.2f} N m, RMS in contact {c['rms_in_contact_Nm']:.2f} N m; "
+            f"deepest {c['max_penetration_rad'] * 1e3:.2f} mrad; work on the wall {c['energy_J']:.4f} J")
 
 
 def loop_of(loop: dict[str, Any]) -> str:

@@ -35,7 +35,8 @@ SHELLS = {"common.process", "common.realtime_driver", "common.ticker", "common.r
 IO_MODULES = {"asyncio", "socket", "select", "time", "signal", "subprocess", "threading", "uvloop",
               "selectors"}
 CORES = [
-    "common.adaptive", "common.auth", "common.clock_offset", "common.codec", "common.compiled_codes", "common.jit",
+    "common.adaptive", "common.auth", "common.clock_offset", "common.codec", "common.compiled_codes", "common.contact",
+    "common.jit",
     "common.compiled_wire",
     "common.config", "common.config_files", "common.directions",
     "common.endpoint", "common.histogram", "common.loads", "common.parquet_log", "common.plant",
@@ -44,7 +45,7 @@ CORES = [
     "master.adaptive", "master.compiled", "master.config", "master.controllers",
     "master.core", "master.ideal", "master.operator",
     "master.pid", "master.plugins", "master.references", "master.example_plugin", "master.schemes",
-    "slave.compiled", "slave.config", "slave.core", "slave.mtc", "slave.wave",
+    "slave.compiled", "slave.config", "slave.core", "slave.mtc", "slave.mujoco_arm", "slave.wave",
     "netem.link_path", "netem.config", "netem.control", "netem.dist_tables", "netem.link", "netem.models", "netem.pair",
     "netem.tc", "netem.tc_link", "netem.tc_models", "netem.tc_random",
 ]
