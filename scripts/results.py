@@ -77,6 +77,11 @@ ABLATIONS = [
     ("ablation-delay-beyond-l", "every delay beyond L: U[420, 700] ms against L = 400 ms"),
     ("ablation-long-bursts", "loss bursts of 50 packets on average, beyond the 31 of history"),
 ]
+WALL = ["slave.wall={position_rad=0.8, side='above', stiffness_Nm_per_rad=500.0, damping_Nms_per_rad=1.0}"]
+"""configs/contact-asp-wall.toml's wall, put in front of every scheme (docs/contact.md)."""
+CONTACT = (("contact.peak_Nm", "peak torque (N m)"), ("contact.rms_in_contact_Nm", "RMS in contact (N m)"),
+           ("contact.max_penetration_rad", "deepest (rad)"), ("contact.bounces", "bounces"),
+           ("contact.energy_J", "work on the wall (J)"), ("tracking_rms_rad", "tracking RMS (rad)"))
 DRIFT_S = 80.0
 """The drift presets' length: the drift up, its hold and its return (configs/drift-fixed.toml)."""
 FIGURES = ["paper-asp-noload", "paper-smo-gravity", "tuned-smo-gravity", "drift-adaptive"]
@@ -165,6 +170,45 @@ def figures(out_dir: Path) -> list[str]:
     return made
 
 
+def wall_section(results: dict[str, list[dict[str, Any]]], args: argparse.Namespace) -> list[str]:
+    """Every scheme driven into the same wall, on the same traces (docs/contact.md), and what that shows."""
+    wall, bare = results["wall"], results["wall-no-mtc"]
+    lines = ["## At a wall", "",
+             "Each scheme's preset with the wall of `contact-asp-wall` (0.8 rad, K = 500 N m/rad, "
+             f"D = 1 N m s/rad) in front of the trapezoid's 1 rad, {args.seeds} seeds of the same traces, "
+             f"{args.duration:g} s, no load; `asp, MTC off` is `paper-asp-noload` with `slave.mtc.law = 'off'`. "
+             "Over the whole run (docs/contact.md):", "",
+             "| scheme | " + " | ".join(label for _, label in CONTACT) + " |",
+             "|---|" + "---:|" * len(CONTACT)]
+    rows = [(label, by_config(wall, preset)) for preset, label in SCHEMES] + [("asp, MTC off", bare)]
+    for label, these in rows:
+        lines.append(f"| {label} | " + " | ".join(cell(these, metric) for metric, _ in CONTACT) + " |")
+
+    def peak(these: list[dict[str, Any]]) -> float:
+        return stats(these, "contact.peak_Nm")[0]
+
+    asp, wave = by_config(wall, "paper-asp-noload"), by_config(wall, "baseline-wave")
+    harder = peak(asp) / peak(bare)
+    wave_unstable = stats(wave, "contact.peak_Nm")[2]
+    bounces = {label: stats(these, "contact.bounces")[0] for label, these in rows}
+    lines += ["", "What the table shows, and what it does not:", "",
+              f"- **Does the MTC make contact worse?** {'Yes' if harder > 1.5 else 'No'}, here: with it the "
+              f"asp arm's peak torque on the wall is {harder:.1f} times what it is without "
+              f"({g(peak(asp))} against {g(peak(bare))} N m). The push is the MTC's disturbance observer, which "
+              "takes the wall for a load to reject and integrates the gap between the free-space model and "
+              "the arm held at the wall (docs/contact.md); its stiffness k alone would hold a fixed push.",
+              f"- **Wave variables at the wall**: stable in {len(wave) - wave_unstable} of {len(wave)} seeds, "
+              f"{g(bounces['wave'])} bounces on average against asp's {g(bounces['asp (paper gains)'])}, "
+              f"peak {g(peak(wave))} N m. Passivity is a claim about the energy the channel can create; "
+              "telemu measures the work the arm does on the wall and whether the loop stays bounded, not "
+              "the energy that flows through the channel, so these runs neither prove nor refute it. The "
+              "wave slave here has the MTC too, which pushes on the wall as it does for asp.",
+              "- One wall, one reference, one delay law: a softer or stiffer wall, an approach speed of "
+              "the operator's choosing, or a load change these numbers, and the cross-scheme ordering "
+              "at a wall is not a ranking of the schemes in general."]
+    return lines
+
+
 def write(args: argparse.Namespace) -> str:
     start = time.perf_counter()
     sweep = Sweep()
@@ -176,6 +220,9 @@ def write(args: argparse.Namespace) -> str:
         sweep.add(f"cond{i}", [p for p, _ in SCHEMES], args.seeds, [f"run.duration_s={args.duration}", *overrides])
     sweep.add("ablations", [p for p, _ in ABLATIONS], args.seeds, [f"run.duration_s={args.duration}"])
     sweep.add("drift", ["drift-fixed", "drift-adaptive"], args.seeds, [f"run.duration_s={args.drift_duration}"])
+    sweep.add("wall", [p for p, _ in SCHEMES], args.seeds, [f"run.duration_s={args.duration}", *WALL])
+    sweep.add("wall-no-mtc", ["paper-asp-noload"], args.seeds,
+              [f"run.duration_s={args.duration}", *WALL, "slave.mtc.law='off'"])
     results, done = sweep.run()
     made = figures(ROOT / "docs" / "figures") if args.figures else []
     elapsed = time.perf_counter() - start
@@ -355,7 +402,7 @@ def write(args: argparse.Namespace) -> str:
               "(tests/test_regulator.py).",
               f"- The paper-gain ASP in P2 across seeds: {g(paper_asp_p2[0])} rad tracking, "
               f"{paper_asp_p2[2]}/{paper_asp_p2[3]} unstable.",
-              "", "## Figures", "",
+              "", *wall_section(results, args), "", "## Figures", "",
               "`telemu sim PRESET --out runs/x && telemu plot runs/x` writes `tracking.png`, `errors.png` "
               "and `network.png`; these, 20 s each (the drift 80 s), are regenerated by this script:", "",
               "| preset | tracking | errors | network |", "|---|---|---|---|"]

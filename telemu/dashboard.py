@@ -329,7 +329,7 @@ def render(board: Board, width: int = 80, now: float | None = None) -> Group:
     for key, label in (("transparency", "transp."), ("tracking", "tracking"), ("mtc", "MTC")):
         errors.add_row(label, _num(board.errors.get(key), "+.1e"), _num(board.rms(key), ".1e"))
     errors.add_row("u, u_aux A", _num(m.get("u"), "+.2f"), _num(s.get("u_aux"), "+.2f"))
-    errors.add_row("load N m", _num(s.get("load"), "+.2f"), "")
+    errors.add_row("T_L,T_w Nm", _num(s.get("load"), "+.2f"), _num(s.get("contact_Nm"), "+.2f"))
 
     middle = Table.grid(expand=True)
     middle.add_column(ratio=3)

@@ -60,6 +60,7 @@ FIELDS: dict[str, Callable[[Any], bool]] = {
     "r": _float, "y_fb": _float, "theta_hat": _float, "u": _float,
     "theta_ideal": _float, "operator": lambda v: v is None or _float(v),
     "u_slv": _float, "theta_model": _float, "theta_act": _float, "u_aux": _float, "load": _float,
+    "contact_Nm": _float,
     "mtc_rms": _float, "release_p99_us": _float, "early": _int, "foreign": _int, "control": _int,
     "links": _links, "what": _line, "loop": _line, "note": _line,
 }

@@ -144,7 +144,7 @@ def test_dashboard_frame_fits_80x24_with_every_panel_and_live_numbers(p1_run):
     for needed in ("processes", "angles (rad), one scale", "errors (rad), drive", "network",
                    "seeds", "master", "slave", "netem", "tick Hz", "late p99 µs", "overruns",
                    "RUNNING", "healthy", "L_c 400 ms", "L_f 400 ms", "r(k−L_c)", "x̂", "θ_model",
-                   "θ_act", "transp.", "tracking", "MTC", "RMS≈", "u, u_aux A", "load N m",
+                   "θ_act", "transp.", "tracking", "MTC", "RMS≈", "u, u_aux A", "T_L,T_w Nm",
                    "m→s", "s→m", "loss %", "dup", "reord %", "ms now/min/mean/max", "occ",
                    "under", "late", f"ctl 127.0.0.1:{ports['netem_control']}"):
         assert needed in text, needed

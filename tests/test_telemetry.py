@@ -22,6 +22,21 @@ def test_what_the_processes_send_is_accepted():
     assert decode(packed(message)) == message
 
 
+@pytest.mark.parametrize("preset", ["paper-asp-noload", "contact-asp-wall"])
+def test_every_field_the_cores_report_is_one_the_launcher_accepts(preset):
+    """A field missing from FIELDS would have the whole message refused, and the dashboard blank."""
+    from telemu.config import load_config
+    from telemu.master.core import MasterCore
+    from telemu.slave.core import SlaveCore
+
+    config = load_config(preset)
+    for core in (MasterCore(config.master_setup, 1), SlaveCore(config.slave_setup, 2)):
+        for k in range(3):
+            core.tick(k, k * 1_000_000)
+        message = {"p": core.name, **core.telemetry()}
+        assert decode(packed(message)) == message, sorted(set(message) - set(FIELDS))
+
+
 @pytest.mark.parametrize("message", [
     {"p": "slave", "k": 1, "underruns": 1.5},
     {"p": "slave", "theta_act": math.nan},
