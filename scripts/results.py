@@ -25,6 +25,7 @@ sys.path.insert(0, str(ROOT))
 from telemu import batch  # noqa: E402
 from telemu import experiment as ex  # noqa: E402
 from telemu import experiment_report as report  # noqa: E402
+from telemu.config import load_config  # noqa: E402
 
 GRAVITY = ["slave.load={kind='gravity', amplitude_Nm=10.0}", "slave.mismatch={J=1.3, B=0.7}"]
 LOSS_90 = ["netem.master_to_slave.loss.p=0.9", "netem.slave_to_master.loss.p=0.9"]
@@ -188,10 +189,22 @@ def wall_section(results: dict[str, list[dict[str, Any]]], args: argparse.Namesp
         return stats(these, "contact.peak_Nm")[0]
 
     asp, wave = by_config(wall, "paper-asp-noload"), by_config(wall, "baseline-wave")
+    plant = load_config("baseline-wave").plant
+    limit = plant.Kt * plant.i_max_A
     harder = peak(asp) / peak(bare)
     wave_unstable = stats(wave, "contact.peak_Nm")[2]
     bounces = {label: stats(these, "contact.bounces")[0] for label, these in rows}
+    predictors = [by_config(wall, p) for p in ("paper-asp-noload", "paper-smo-noload", "baseline-sp")]
+    same = all(len({r[m] for r in seed}) == 1 for seed in zip(*predictors, strict=True) for m, _ in CONTACT)
+    seeds_agree = all(len({r[m] for r in these}) == 1 for _, these in rows[:4] for m, _ in CONTACT)
     lines += ["", "What the table shows, and what it does not:", "",
+              f"- **The master never feels the wall.** asp, smo and sp "
+              f"{'write the same contact, seed for seed' if same else 'differ at the wall'}, and "
+              f"{'every seed the same' if seeds_agree else 'the seeds differ'}: with the slave model fed "
+              "back and nothing lost, the regulator makes every delay L and each predictor acts on the "
+              "delay-free model alone (as in P1): the wall, which only the slave's arm and its MTC meet, "
+              "never reaches the master, and the network's trace never reaches the trajectory. What "
+              "differs between schemes at the wall is what they send, not what they learn of it.",
               f"- **Does the MTC make contact worse?** {'Yes' if harder > 1.5 else 'No'}, here: with it the "
               f"asp arm's peak torque on the wall is {harder:.1f} times what it is without "
               f"({g(peak(asp))} against {g(peak(bare))} N m). The push is the MTC's disturbance observer, which "
@@ -203,9 +216,12 @@ def wall_section(results: dict[str, list[dict[str, Any]]], args: argparse.Namesp
               "telemu measures the work the arm does on the wall and whether the loop stays bounded, not "
               "the energy that flows through the channel, so these runs neither prove nor refute it. The "
               "wave slave here has the MTC too, which pushes on the wall as it does for asp.",
-              "- One wall, one reference, one delay law: a softer or stiffer wall, an approach speed of "
-              "the operator's choosing, or a load change these numbers, and the cross-scheme ordering "
-              "at a wall is not a ranking of the schemes in general."]
+              f"- The wave arm's peak, {peak(wave):.4g} N m, is "
+              + (f"at the current limit's K_t i_max = {g(limit)} N m: saturation bounds its push, not the scheme."
+                 if abs(peak(wave) / limit - 1) < 0.02 else f"away from the current limit's {g(limit)} N m."),
+              "- One wall, one reference, one delay law, no loss: a softer or stiffer wall, another "
+              "approach speed, a load or lost packets would change these numbers, and the order of the "
+              "schemes at this wall is not a ranking of the schemes in general."]
     return lines
 
 

@@ -183,7 +183,7 @@ def test_the_results_script_writes_every_section_from_its_own_runs(tmp_path):
     assert done.returncode == 0, done.stderr
     text = out.read_text()
     for heading in ("## The paper's properties", "## The MTC gain", "## Every scheme under the same networks",
-                    "## Ablations", "## Beyond 400 ms: the adaptive regulator",
+                    "## Ablations", "## Beyond 400 ms: the adaptive regulator", "## At a wall",
                     "## Which of the paper's claims the numbers support"):
         assert heading in text
     assert "--seeds 1 --duration 3" in text and "| wave (`baseline-wave`) |" in text
