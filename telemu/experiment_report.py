@@ -18,6 +18,15 @@ from telemu.experiment import Axis
 
 METRICS = ("transparency_rms_rad", "tracking_rms_rad", "mtc_rms_rad", "underruns")
 """What the tables and figures show; `underruns` is both directions' together."""
+CONTACT_METRICS = ("contact.peak_Nm", "contact.rms_in_contact_Nm", "contact.max_penetration_rad", "contact.bounces",
+                   "contact.energy_J")
+"""What the tables add for runs at a wall (docs/contact.md)."""
+
+
+def shown(rows: Sequence[dict[str, Any]]) -> tuple[str, ...]:
+    """The metrics of these rows' tables: the contact ones too where a run had a wall."""
+    at_wall = any(row.get("contact.peak_Nm") not in (None, "") for row in rows)
+    return METRICS + (CONTACT_METRICS if at_wall else ())
 T_975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
          2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
          2.052, 2.048, 2.045, 2.042)
@@ -73,7 +82,7 @@ def markdown(rows: Sequence[dict[str, Any]], axes: Sequence[Axis], configuration
     for row in rows:
         by_cell.setdefault((row["config"], *(row[a.key] for a in axes)), []).append(row)
     head = [a.key for a in axes] or ["cell"]
-    for name in ("unstable", *METRICS):
+    for name in ("unstable", *shown(rows)):
         lines += [f"## {name}", "", "| " + " | ".join(head + list(configurations)) + " |",
                   "|" + "---|" * (len(head) + len(configurations))]
         for cell in cells(rows, axes):

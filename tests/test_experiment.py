@@ -74,6 +74,19 @@ def test_compare_puts_every_scheme_side_by_side(tmp_path):
     assert {row["config"] for row in rows(out)} == set(schemes)
     assert "| cell | " + " | ".join(schemes) + " |" in (out / "results.md").read_text()
     assert len({row["trace_sha256"] for row in rows(out)}) == 1
+    assert "## contact.peak_Nm" not in (out / "results.md").read_text()  # no wall, no contact tables
+
+
+def test_compare_at_a_wall_tables_the_contact_on_one_trace(tmp_path):
+    out = tmp_path / "wall"
+    telemu("compare", "paper-asp-noload", "baseline-wave", "--set", "slave.wall={position_rad=0.8}",
+           "--duration", "3", "--out", str(out))
+    found = rows(out)
+    assert len({row["trace_sha256"] for row in found}) == 1
+    assert all(float(row["contact.peak_Nm"]) > 0 and int(row["contact.contacts"]) >= 1 for row in found)
+    md = (out / "results.md").read_text()
+    for table in ("## contact.peak_Nm", "## contact.bounces", "## contact.energy_J"):
+        assert table in md
 
 
 def test_compare_refuses_configurations_on_different_networks():
