@@ -18,7 +18,7 @@ from typing import Literal
 from telemu.common.plant import ArmParams
 from telemu.common.schema import ConfigError, require
 
-SECTIONS = ("description", "run", "plant", "master", "slave", "regulator", "netem")
+SECTIONS = ("description", "run", "plant", "master", "slave", "regulator", "netem", "operator")
 """The top-level keys of a run's config file."""
 
 MAX_DURATION_S = 86_400.0

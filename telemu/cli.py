@@ -116,6 +116,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise StartupError("--key-file", str(e)) from None
     offsets = clock_offsets(args.clock_offset_ms)
+    device = launcher.open_device(config)  # before the run directory: a bad device leaves nothing
     out = args.out or rundir.default_out(str(args.config or DEFAULT_PRESET), "run")
     made = not out.exists()
     rundir.prepare(out, args.force)
@@ -123,7 +124,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     interactive = not args.headless and sys.stdout.isatty()
     realtime_loops.prepare(config, keyed=secret is not None, spinner=interactive)
     try:
-        summary = launcher.run(config, out, args.headless, sys.argv, args.key_file, offsets)
+        summary = launcher.run(config, out, args.headless, sys.argv, args.key_file, offsets, device)
     except launcher.StartFailed as e:
         rundir.remove_new(out, before, made)  # no run was made: nothing may look like one
         print(f"telemu: the run did not start: {e}", file=sys.stderr)

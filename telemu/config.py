@@ -19,6 +19,7 @@ from telemu.common.config_files import load_table
 from telemu.common.schema import build, require, to_table
 from telemu.master.config import MasterConfig, MasterSetup, master_setup
 from telemu.netem.config import NetemConfig, NetemSetup, netem_setup
+from telemu.operator_device import OperatorDevice
 from telemu.slave.config import SlaveConfig, SlaveSetup, slave_setup
 
 
@@ -31,6 +32,8 @@ class Config:
     slave: SlaveConfig = SlaveConfig()
     regulator: RegulatorConfig = RegulatorConfig()
     netem: NetemConfig = NetemConfig()
+    operator: OperatorDevice | None = None
+    """The operator's input device for `telemu run` (telemu/operator_device.py); none: the keyboard only."""
 
     def check(self) -> None:
         require(len(self.description) <= 1000, "description", "at most 1000 characters")

@@ -75,7 +75,9 @@ class Board:
     _squares: dict[str, list[float]] = field(default_factory=lambda: {
         e: [0.0, 0] for e in ("transparency", "tracking", "mtc")})
     operator: float | None = None
-    """r set at the keyboard, or None while the preset's reference runs."""
+    """r set at the keyboard or by the device, or None while the preset's reference runs."""
+    source: str = "preset"
+    """What drives r: the preset, the keyboard, the device, or the device's last value once it is gone."""
     keys: str = ""
     """The key help line, when keys are read."""
     control: str = ""
@@ -235,6 +237,9 @@ def warnings(board: Board, now: float | None = None) -> list[tuple[str, str]]:
     clocks = board.clock_warning()
     if clocks:
         out.append(("yellow", clocks))
+    if board.source == "device lost, held":
+        out.append(("yellow", f"the operator's device is gone: r held at {board.operator:+.3f} rad"
+                              if board.operator is not None else "the operator's device is gone: r held"))
     return out
 
 
@@ -355,7 +360,7 @@ def render(board: Board, width: int = 80, now: float | None = None) -> Group:
     clocks = (f"; clocks {offset.offset_ms:+.2f}+-{offset.uncertainty_ms:.2f} ms" if offset is not None else "")
     net_title = f"network: loss and reord % last 1 s/all; netem seeds {seeds}{clocks}"
 
-    mode = "r: preset" if board.operator is None else f"r: KEYBOARD {board.operator:+.2f} rad"
+    mode = "r: preset" if board.operator is None else f"r: {board.source.upper()} {board.operator:+.2f} rad"
     foot = Text(f" ctl {board.control or DASH}   {mode}   {board.keys}", no_wrap=True,
                 overflow="ellipsis", style="dim")
     return Group(head, status, Panel(procs, title="processes", padding=(0, 1)), middle,

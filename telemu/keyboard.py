@@ -8,10 +8,12 @@ import os
 import socket
 import sys
 import termios
+import time
 import tty
 from collections.abc import Callable
 
 from telemu.dashboard import Board
+from telemu.device_input import DeviceInput
 from telemu.master import operator
 
 
@@ -28,14 +30,16 @@ class Keyboard:
     STEP_RAD = 0.1
 
     def __init__(self, board: Board, sock: socket.socket, master_operator: tuple[str, int],
-                 stop: Callable[[str], None], key: bytes | None = None):
+                 stop: Callable[[str], None], key: bytes | None = None, device: DeviceInput | None = None):
         self.board = board
+        self.device = device
+        """The operator's input device (telemu/device_input.py): it drives r unless k has taken over."""
         self.address = master_operator
         self.stop = stop
         self.key = key
         self.r: float | str | None = None
         """What the master should hold: None, "hold" (until it reports a value), or rad."""
-        self._used = False
+        self._used = device is not None
         self._sent = 0
         self._sock = sock
         self._sock.setblocking(False)
@@ -67,6 +71,10 @@ class Keyboard:
             self.stop("keyboard")
         elif key == "k":
             self._used = True
+            if self.r is not None and self.device is not None:  # back to the device, from where r is
+                held = self._held()
+                if isinstance(held, float):
+                    self.device.axis.resume(held, time.monotonic())
             self.r = None if self.r is not None else "hold"
         elif key in "+-":
             held = self._held()
@@ -86,9 +94,15 @@ class Keyboard:
         if not self._used:
             return
         self.r = self._held()
-        self.board.operator = self.r if isinstance(self.r, float) else None
+        command = self.r
+        if command is None and self.device is not None:
+            command = self.device.r()
+            self.board.source = "device lost, held" if self.device.lost else "device"
+        else:
+            self.board.source = "preset" if command is None else "keyboard"
+        self.board.operator = command if isinstance(command, float) else None
         self._sent += 1
         try:
-            self._sock.sendto(operator.encode(self._sent, self.r, self.key), self.address)
+            self._sock.sendto(operator.encode(self._sent, command, self.key), self.address)
         except OSError:
             pass

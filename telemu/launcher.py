@@ -19,6 +19,7 @@ and also checks for it itself, so no process outlives a run.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import io
 import os
 import secrets
@@ -53,6 +54,8 @@ from telemu.summary import summarize
 from telemu.telemetry import decode as decode_telemetry
 
 STOP_GRACE_S = 5.0
+DEVICE_PERIOD_S = 0.01
+"""How often the operator's device's r goes to the master."""
 GO_CONFIRM_NS = 1_000_000_000
 """A child that has not confirmed the go this long after the epoch failed to start."""
 PROCESSES = ("netem", "slave", "master")
@@ -239,6 +242,8 @@ class Launch:
     def __init__(self, config: Config, run_dir: Path, key_file: Path | None,
                  clock_offsets: dict[str, float] | None = None):
         self.config = config
+        self.device: Any = None
+        """The operator's input device (telemu/device_input.py), if the config names one."""
         self.run_dir = run_dir
         self.key_file = key_file
         self.clock_offsets = clock_offsets or {}
@@ -371,6 +376,9 @@ class Launch:
         summary["start"] = {"ready_after_s": self.gate.ready_after_s(),
                             "loops": {n: p.loop for n, p in self.gate.progress.items()},
                             "notes": {n: p.note for n, p in self.gate.progress.items() if p.note}}
+        if self.device is not None:
+            summary["operator_device"] = {"name": self.device.name, "lost": self.device.lost,
+                                          **self.device.axis.counts()}
         try:
             # The frame as of the last telemetry heard, not of now: the children have stopped
             # sending by the time this is written, which is the end of the run, not a silence.
@@ -452,17 +460,26 @@ class View:
 
 
 async def launch(config: Config, run_dir: Path, headless: bool, argv: list[str],
-                 key_file: Path | None = None, clock_offsets: dict[str, float] | None = None) -> dict[str, Any]:
+                 key_file: Path | None = None, clock_offsets: dict[str, float] | None = None,
+                 device: Any = None) -> dict[str, Any]:
     """Run the three processes: start them, wait until all are ready, fix the epoch, show the
-    run, stop them and write the summary. Raises StartFailed if the run could not start."""
+    run, stop them and write the summary. Raises StartFailed if the run could not start.
+    `device`: the operator's input device, opened (`open_device`), which drives r."""
     write_config(run_dir, config)
     run = Launch(config, run_dir, key_file, clock_offsets)
+    run.device = device
     await run.listen()
     run.spawn()
     view = View(run, interactive=not headless and sys.stdout.isatty())
     keyboard = Keyboard(run.board, run.sockets.keyboard, ("127.0.0.1", run.sockets.port["operator"]),
-                        run.request_stop, run.local_key)
+                        run.request_stop, run.local_key, device)
     epoch = None
+
+    async def drive() -> None:
+        """The device's r to the master at 100 Hz (the keyboard's own resends are a few a second)."""
+        while True:
+            keyboard.resend()
+            await asyncio.sleep(DEVICE_PERIOD_S)
 
     async def until_done() -> None:
         nonlocal epoch
@@ -471,9 +488,13 @@ async def launch(config: Config, run_dir: Path, headless: bool, argv: list[str],
             view.tick()
             await asyncio.sleep(0.1)
 
+    loop = asyncio.get_running_loop()
+    devices = contextlib.ExitStack()
+    if device is not None:
+        devices.enter_context(device.attached(loop))
+        devices.callback(asyncio.ensure_future(drive()).cancel)
     try:
         if view.interactive:
-            loop = asyncio.get_running_loop()
             with Live(view.frame(), console=view.console, refresh_per_second=4, transient=False) as live, \
                     keyboard.attached(loop):
                 task = asyncio.ensure_future(until_done())
@@ -487,6 +508,7 @@ async def launch(config: Config, run_dir: Path, headless: bool, argv: list[str],
         else:
             await until_done()
     finally:
+        devices.close()
         await run.end(started=epoch is not None)
     for words in run.last_words():
         print(f"telemu: {words}", file=sys.stderr)
@@ -577,7 +599,18 @@ def _killed(code: int | None) -> str:
 
 
 def run(config: Config, run_dir: Path, headless: bool, argv: list[str],
-        key_file: Path | None = None, clock_offsets: dict[str, float] | None = None) -> dict[str, Any]:
+        key_file: Path | None = None, clock_offsets: dict[str, float] | None = None,
+        device: Any = None) -> dict[str, Any]:
     import uvloop
 
-    return uvloop.run(launch(config, run_dir, headless, argv, key_file, clock_offsets))
+    return uvloop.run(launch(config, run_dir, headless, argv, key_file, clock_offsets, device))
+
+
+def open_device(config: Config) -> Any:
+    """The operator's input device the config names, opened (StartupError naming the key if it
+    cannot be), or None."""
+    if config.operator is None:
+        return None
+    from telemu.device_input import DeviceInput
+
+    return DeviceInput(config.operator, lambda text: print(f"telemu: {text}", file=sys.stderr, flush=True))
