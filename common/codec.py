@@ -17,7 +17,11 @@ A control sample is one float (u in A); a feedback sample is two
 (theta in rad, omega in rad/s).
 
 `decode` never raises: bad input comes back as a `Rejection` with a reason,
-so the receive path can count it and drop it.
+so the receive path can count it and drop it. Every rule of a datagram's
+shape is `frame_verdict`, compiled: `decode` calls it from Python and the
+compiled real-time loops call it on their receive path
+(common/compiled_wire.py), so both refuse the same bytes for the same
+reason because they run the same code.
 """
 
 from __future__ import annotations
@@ -25,12 +29,15 @@ from __future__ import annotations
 import enum
 import hashlib
 import hmac
-import math
 import struct
 import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
+
+import numpy as np
+
+from telemu.common.jit import jit
 
 VERSION = 2
 MAX_SAMPLES = 32
@@ -72,6 +79,15 @@ class Reason(enum.Enum):
     BAD_TAG = "bad_tag"
     MISSING_TAG = "missing_tag"
     NON_FINITE = "non_finite"
+
+
+REASONS = tuple(Reason)
+"""Each Reason by its code: the number `frame_verdict` returns."""
+(_OVERSIZE, _TRUNCATED, _BAD_VERSION, _BAD_KIND, _BAD_FLAGS, _BAD_COUNT, _BAD_LENGTH,
+ _BAD_CRC) = (REASONS.index(r) for r in (Reason.OVERSIZE, Reason.TRUNCATED, Reason.BAD_VERSION, Reason.BAD_KIND,
+                                         Reason.BAD_FLAGS, Reason.BAD_COUNT, Reason.BAD_LENGTH, Reason.BAD_CRC))
+WIDTH = (0, SAMPLE_WIDTH[Kind.CONTROL], SAMPLE_WIDTH[Kind.FEEDBACK])
+"""Floats per sample, by kind's number (0 is no kind)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -132,60 +148,85 @@ def decode(data: bytes, key: bytes | None = None) -> Datagram | Rejection:
     With `key`, a datagram must carry a valid tag; without it, a tagged
     datagram is accepted on its CRC alone (the tag is not checked).
     """
-    size = len(data)
-    if size > MAX_DATAGRAM_BYTES:
-        return Rejection(Reason.OVERSIZE)
-    if size < HEADER.size + CRC.size:
-        return Rejection(Reason.TRUNCATED)
-    version, kind, flags, count, session, seq, send_time_ns = HEADER.unpack_from(data)
-    layout = _LAYOUTS.get((version, kind, flags, count))
-    if layout is None:
-        return Rejection(_header_fault(version, kind, flags, count))
-    kind, values, crc_at, expected = layout
-    if size != expected:
-        return Rejection(Reason.BAD_LENGTH)
-    if CRC.unpack_from(data, crc_at)[0] != zlib.crc32(memoryview(data)[:crc_at]):
-        return Rejection(Reason.BAD_CRC)
+    fault, crc_at, finite = frame_verdict(np.frombuffer(data, np.uint8), len(data))
+    if fault >= 0:
+        return Rejection(REASONS[fault])
+    _, kind, flags, count, session, seq, send_time_ns = HEADER.unpack_from(data)
     if key:
         if not flags & FLAG_TAG:
             return Rejection(Reason.MISSING_TAG)
         signed = crc_at + CRC.size
         if not hmac.compare_digest(data[signed:], _tag(key, data[:signed])):
             return Rejection(Reason.BAD_TAG)
-    samples = values.unpack_from(data, HEADER.size)
-    if not _all_finite(samples):
+    if not finite:
         return Rejection(Reason.NON_FINITE)
+    samples = _SAMPLE_STRUCTS[count * WIDTH[kind]].unpack_from(data, HEADER.size)
     if flags & FLAG_SCHEDULE:
-        return Datagram(kind, session, seq, send_time_ns, samples,
+        return Datagram(_KINDS[kind], session, seq, send_time_ns, samples,
                         SCHEDULE.unpack_from(data, crc_at - SCHEDULE.size))
-    return Datagram(kind, session, seq, send_time_ns, samples)
+    return Datagram(_KINDS[kind], session, seq, send_time_ns, samples)
 
 
-def _make_layouts() -> dict[tuple[int, int, int, int], tuple]:
-    """Every valid (version, kind, flags, count): what follows the header, and where."""
-    layouts = {}
-    for kind in Kind:
-        for flags in (0, FLAG_TAG, FLAG_SCHEDULE, FLAG_TAG | FLAG_SCHEDULE):
-            for count in range(1, MAX_SAMPLES + 1):
-                n_values = count * SAMPLE_WIDTH[kind]
-                crc_at = HEADER.size + 8 * n_values + (SCHEDULE.size if flags & FLAG_SCHEDULE else 0)
-                size = crc_at + CRC.size + (TAG_BYTES if flags & FLAG_TAG else 0)
-                layouts[(VERSION, int(kind), flags, count)] = (
-                    kind, _SAMPLE_STRUCTS[n_values], crc_at, size)
-    return layouts
-
-
-def _header_fault(version: int, kind: int, flags: int, count: int) -> Reason:
+@jit
+def frame_verdict(u8, n):
+    """The rules of a datagram's shape, in their order, on the n bytes of u8 (any bytes at all):
+    (the code in REASONS of the first it breaks, or -1; where its CRC sits; whether every sample is
+    finite). The tag, which needs a key, is `decode`'s alone: it is checked after the CRC and
+    before the samples' finiteness."""
+    if n > MAX_DATAGRAM_BYTES:
+        return _OVERSIZE, 0, False
+    if n < HEADER_BYTES + CRC_BYTES:
+        return _TRUNCATED, 0, False
+    version, kind, flags, count = np.int64(u8[0]), np.int64(u8[1]), np.int64(u8[2]), np.int64(u8[3])
     if version != VERSION:
-        return Reason.BAD_VERSION
-    if kind not in _KINDS:
-        return Reason.BAD_KIND
+        return _BAD_VERSION, 0, False
+    if kind < 1 or kind > 2:
+        return _BAD_KIND, 0, False
     if flags & ~KNOWN_FLAGS:
-        return Reason.BAD_FLAGS
-    return Reason.BAD_COUNT
+        return _BAD_FLAGS, 0, False
+    if count < 1 or count > MAX_SAMPLES:
+        return _BAD_COUNT, 0, False
+    n_values = count * WIDTH[kind]
+    crc_at = HEADER_BYTES + 8 * n_values + (SCHEDULE_BYTES if flags & FLAG_SCHEDULE else 0)
+    if n != crc_at + CRC_BYTES + (TAG_BYTES if flags & FLAG_TAG else 0):
+        return _BAD_LENGTH, 0, False
+    if _u32_at(u8, crc_at) != crc32(u8, crc_at):
+        return _BAD_CRC, 0, False
+    for i in range(n_values):
+        at = HEADER_BYTES + 8 * i
+        # IEEE 754: a double is infinite or NaN exactly when its 11 exponent bits are all set
+        # (the top 7 bits of its last byte, little-endian, and the top 4 of the one before).
+        if u8[at + 7] & 0x7F == 0x7F and u8[at + 6] & 0xF0 == 0xF0:
+            return -1, crc_at, False
+    return -1, crc_at, True
 
 
-_LAYOUTS = _make_layouts()
+def _crc_table() -> np.ndarray:
+    table = np.zeros(256, np.int64)
+    for i in range(256):
+        c = i
+        for _ in range(8):
+            c = (c >> 1) ^ 0xEDB88320 if c & 1 else c >> 1
+        table[i] = c
+    return table
+
+
+CRC_TABLE = _crc_table()
+"""CRC-32 (ISO-HDLC, reflected 0xEDB88320): zlib.crc32's, byte at a time."""
+
+
+@jit
+def crc32(u8, n):
+    """zlib.crc32 of the first n bytes of u8 (`encode` uses zlib's own, and a test holds the two equal)."""
+    crc = np.int64(0xFFFFFFFF)
+    for i in range(n):
+        crc = CRC_TABLE[(crc ^ u8[i]) & 0xFF] ^ (crc >> 8)
+    return crc ^ 0xFFFFFFFF
+
+
+@jit
+def _u32_at(u8, i):
+    return np.int64(u8[i]) | (np.int64(u8[i + 1]) << 8) | (np.int64(u8[i + 2]) << 16) | (np.int64(u8[i + 3]) << 24)
 
 
 def peek_seq(data: bytes) -> int:
@@ -196,15 +237,6 @@ def peek_seq(data: bytes) -> int:
     if len(data) < HEADER.size:
         return -1
     return HEADER.unpack_from(data)[5]
-
-
-def _all_finite(values: tuple[float, ...]) -> bool:
-    # A finite sum means every term is finite (inf and NaN propagate); only an
-    # overflowing sum of finite terms needs the term-by-term check.
-    total = sum(values)
-    if total - total == 0.0:
-        return True
-    return all(math.isfinite(v) for v in values)
 
 
 def _tag(key: bytes, signed: bytes) -> bytes:

@@ -1,76 +1,48 @@
 """The wire's common path, compiled by numba: encode a datagram, and decide what an arriving one does.
 
-This is common/codec.py's decoding for what a compiled real-time loop runs
-(docs/realtime.md: no key, any regulator but the adaptive one), in front of
-the Inbox's own checks (`admit`, common/endpoint.py). A datagram lives in one 8-byte aligned buffer seen
-four ways (u8, u32, i64, f64), so each header field is one indexed load:
-version, kind, flags and count are bytes 0-3, the session u32[1], seq
-i64[1], send_time_ns i64[2], the samples f64[3:], and the CRC the u32
-after them (docs/protocol.md).
+This is what a compiled real-time loop runs (docs/realtime.md: no key, any
+regulator but the adaptive one) in front of the Inbox's own checks (`admit`,
+common/endpoint.py). A datagram lives in one 8-byte aligned buffer seen four
+ways (u8, u32, i64, f64), so each header field is one indexed load: version,
+kind, flags and count are bytes 0-3, the session u32[1], seq i64[1],
+send_time_ns i64[2], the samples f64[3:], and the CRC the u32 after them
+(docs/protocol.md).
 
 `accept` decides as Inbox.receive does, check for check and in the same
-order: the codec's reason, the kind and the sequence id, then `admit`
+order: the codec's verdict (codec.frame_verdict, the same function
+codec.decode calls), the kind and the sequence id, then `admit`
 (plausibility, the sessions' rules, the samples stored when it is "ok" or
-"dup"); and it writes the Arrival the core would log. The decoding is the
-part still written twice (docs/design.md, "One implementation"):
-tests/test_compiled_loop.py holds it to the codec on every kind of datagram
-an attacker or a network could produce.
+"dup"); and it writes the Arrival the core would log.
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 
 from telemu.common.codec import (
     FLAG_SCHEDULE,
-    FLAG_TAG,
     HEADER_BYTES,
-    KNOWN_FLAGS,
-    MAX_DATAGRAM_BYTES,
     MAX_SAMPLES,
-    SAMPLE_WIDTH,
+    REASONS,
     SCHEDULE_BYTES,
-    TAG_BYTES,
     VERSION,
+    WIDTH,
     Kind,
     Reason,
+    crc32,
+    frame_verdict,
 )
 from telemu.common.compiled_codes import A_DELAY, A_SEQ, A_SESSION, A_STATUS, STATUSES
 from telemu.common.endpoint import Status, admit
 from telemu.common.jit import inline, jit
 
 CONTROL, FEEDBACK = int(Kind.CONTROL), int(Kind.FEEDBACK)
-WIDTH = (0, SAMPLE_WIDTH[Kind.CONTROL], SAMPLE_WIDTH[Kind.FEEDBACK])
-"""Floats per sample, by kind's number."""
 assert HEADER_BYTES == 24 and SCHEDULE_BYTES == 16  # the buffer's views below index the header by these
 OK, DUP, IMPLAUSIBLE, WRONG_KIND = (STATUSES.index(s.value) for s in (Status.OK, Status.DUPLICATE,
                                                                       Status.IMPLAUSIBLE, Status.WRONG_KIND))
-OVERSIZE, TRUNCATED, BAD_VERSION, BAD_KIND, BAD_FLAGS, BAD_COUNT, BAD_LENGTH, BAD_CRC, NON_FINITE = (
-    STATUSES.index(r.value) for r in (Reason.OVERSIZE, Reason.TRUNCATED, Reason.BAD_VERSION, Reason.BAD_KIND,
-                                      Reason.BAD_FLAGS, Reason.BAD_COUNT, Reason.BAD_LENGTH, Reason.BAD_CRC,
-                                      Reason.NON_FINITE))
-def _crc_table() -> np.ndarray:
-    table = np.zeros(256, np.int64)
-    for i in range(256):
-        c = i
-        for _ in range(8):
-            c = (c >> 1) ^ 0xEDB88320 if c & 1 else c >> 1
-        table[i] = c
-    return table
-
-
-CRC_TABLE = _crc_table()
-"""CRC-32 (ISO-HDLC, reflected 0xEDB88320): zlib.crc32's, byte at a time."""
-
-
-@jit
-def crc32(u8, n):
-    crc = np.int64(0xFFFFFFFF)
-    for i in range(n):
-        crc = CRC_TABLE[(crc ^ u8[i]) & 0xFF] ^ (crc >> 8)
-    return crc ^ 0xFFFFFFFF
+NON_FINITE = STATUSES.index(Reason.NON_FINITE.value)
+STATUS_OF_REASON = np.array([STATUSES.index(r.value) for r in REASONS], dtype=np.int64)
+"""The STATUSES number of each Reason, by its code in codec.REASONS."""
 
 
 @jit
@@ -93,32 +65,13 @@ def encode(buf, kind, session, seq, send_time_ns, history, k):
 
 
 @jit
-def decode_reason(u8, u32, f64, n):
-    """codec.decode's verdict on the n-byte datagram in (u8, u32, f64) without a key: its Reason's
-    STATUSES index, or -1 if it decodes."""
-    if n > MAX_DATAGRAM_BYTES:
-        return OVERSIZE
-    if n < HEADER_BYTES + 4:
-        return TRUNCATED
-    version, kind, flags, count = np.int64(u8[0]), np.int64(u8[1]), np.int64(u8[2]), np.int64(u8[3])
-    if version != VERSION:
-        return BAD_VERSION
-    if kind < 1 or kind > 2:
-        return BAD_KIND
-    if flags & ~KNOWN_FLAGS:
-        return BAD_FLAGS
-    if count < 1 or count > MAX_SAMPLES:
-        return BAD_COUNT
-    n_values = count * WIDTH[kind]
-    crc_at = HEADER_BYTES + 8 * n_values + (SCHEDULE_BYTES if flags & FLAG_SCHEDULE else 0)
-    if n != crc_at + 4 + (TAG_BYTES if flags & FLAG_TAG else 0):
-        return BAD_LENGTH
-    if u32[crc_at // 4] != crc32(u8, crc_at):
-        return BAD_CRC  # without a key a tag is not checked, as codec.decode does
-    for i in range(n_values):
-        if not math.isfinite(f64[3 + i]):
-            return NON_FINITE
-    return -1
+def decode_reason(u8, n):
+    """codec.decode's verdict, without a key, on the n-byte datagram in u8: its Reason's STATUSES
+    index, or -1 if it decodes (codec.frame_verdict decides; without a key a tag is not checked)."""
+    fault, _, finite = frame_verdict(u8, n)
+    if fault >= 0:
+        return STATUS_OF_REASON[fault]
+    return -1 if finite else NON_FINITE
 
 
 @jit
@@ -128,7 +81,7 @@ def accept(buf, n, now_ns, tick, kind, limits, fresh_ns, takeover_ns, session, r
     receiver tick `tick`). The
     Arrival's status, seq, session and delay go into `record` (a row of Batch.arrival_meta)."""
     u8, u32, i64, f64 = buf
-    status = decode_reason(u8, u32, f64, n)
+    status = decode_reason(u8, n)
     if status >= 0:
         record[A_SEQ] = i64[1] if n >= HEADER_BYTES else -1  # codec.peek_seq
         record[A_SESSION] = -1

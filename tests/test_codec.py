@@ -92,6 +92,16 @@ def test_finite_values_whose_sum_overflows_are_accepted():
     assert codec.decode(data).samples == (1e308, 1e308)
 
 
+@settings(max_examples=2000)
+@given(st.integers(0, 2**64 - 1))
+def test_a_sample_is_refused_as_non_finite_exactly_when_math_says_it_is(bits):
+    """frame_verdict reads finiteness off a double's exponent bits; every bit pattern, NaN payloads
+    and subnormals included, is judged as math.isfinite judges its value."""
+    value = struct.unpack("<d", struct.pack("<Q", bits))[0]
+    data = codec.encode(Kind.CONTROL, 1, 1, 1, [0.5, value])
+    assert (codec.decode(data) == Rejection(Reason.NON_FINITE)) == (not math.isfinite(value))
+
+
 def test_authentication_tag():
     key = GOLDEN_KEY
     data = codec.encode(**golden_fields(), key=key)

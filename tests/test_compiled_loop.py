@@ -25,10 +25,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from telemu.common import codec
-from telemu.common.codec import Kind
+from telemu.common.codec import Kind, crc32
 from telemu.common.compiled_batch import views
 from telemu.common.compiled_codes import A_DELAY, A_SEQ, A_SESSION, A_SIZE, A_STATUS, STATUSES
-from telemu.common.compiled_wire import accept, crc32, encode
+from telemu.common.compiled_wire import accept, encode
 from telemu.common.endpoint import session_state
 from telemu.common.recording import read_columns
 from telemu.common.regulator import STATS_FIELDS, play, regulator_state
