@@ -238,22 +238,25 @@ class Terminal:
 
     def __init__(self, run: Path, *args: str):
         self.session = f"telemu-test-{os.getpid()}-{run.parent.name}"
+        # A tmux server of its own (-L): on the shared default one, a session started while the
+        # last test's server was shutting down failed with "server exited unexpectedly".
+        self.tmux = ["tmux", "-L", self.session]
         command = f"{sys.executable} -m telemu.cli run {' '.join(args)} --out {run}"
-        subprocess.run(["tmux", "new-session", "-d", "-s", self.session, "-x", "80", "-y", "24",
+        subprocess.run([*self.tmux, "new-session", "-d", "-s", self.session, "-x", "80", "-y", "24",
                         f"cd {os.getcwd()} && {command}; sleep 30"], check=True)
 
     def __enter__(self) -> Terminal:
         return self
 
     def __exit__(self, *exc) -> None:
-        subprocess.run(["tmux", "kill-session", "-t", self.session], check=False)
+        subprocess.run([*self.tmux, "kill-server"], check=False)
 
     def screen(self) -> str:
-        return subprocess.run(["tmux", "capture-pane", "-p", "-t", self.session], check=True,
+        return subprocess.run([*self.tmux, "capture-pane", "-p", "-t", self.session], check=True,
                               capture_output=True, text=True).stdout
 
     def keys(self, *keys: str) -> None:
-        subprocess.run(["tmux", "send-keys", "-t", self.session, *keys], check=True)
+        subprocess.run([*self.tmux, "send-keys", "-t", self.session, *keys], check=True)
 
     def wait_for(self, *texts: str, timeout_s: float = 20.0) -> str:
         """The first screen showing every one of `texts`: a capture can catch the dashboard halfway
