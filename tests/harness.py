@@ -13,6 +13,8 @@ same config bit for bit (`unattacked`).
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 import select
@@ -24,6 +26,7 @@ import threading
 import time
 from collections import Counter
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -37,6 +40,23 @@ from telemu.virtual_driver import simulate
 # The relay adds a hop: keep the drawn delays clear of the 400 ms regulated delay.
 P1_MARGIN = ["netem.master_to_slave.delay.max_ms=350.0", "netem.slave_to_master.delay.max_ms=350.0"]
 
+
+
+def telemu_here(*args: str) -> SimpleNamespace:
+    """`telemu ARGS` through its own entry point, in this process: its exit status and what it
+    printed, as a process would give them. A command that ends when it is done costs about 2 s of
+    CPU less this way (no imports, numba's functions already loaded), which the suite's 2 cores
+    spend on its real-time tests instead. The processes of a run (master, slave, netem) are
+    started as processes."""
+    from telemu import cli
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            status = cli.main(list(args))
+        except SystemExit as stop:  # argparse: --help, --version, a usage error
+            status = stop.code if isinstance(stop.code, int) else int(stop.code is not None)
+    return SimpleNamespace(returncode=status, stdout=out.getvalue(), stderr=err.getvalue())
 
 def free_socket() -> socket.socket:
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

@@ -8,10 +8,19 @@ from pathlib import Path
 
 import pytest
 
+from tests.harness import telemu_here
+
 
 def telemu(*args, cwd=None):
+    """`telemu ARGS`: in this process (tests/harness.py), except a run's own processes and a
+    command that must start elsewhere, which run as processes."""
+    if cwd is None and args[0] not in PROCESSES:
+        return telemu_here(*args)
     return subprocess.run([sys.executable, "-m", "telemu.cli", *args], capture_output=True,
                           text=True, cwd=cwd, timeout=120)
+
+
+PROCESSES = ("master", "slave", "netem")
 
 
 @pytest.fixture(scope="module")

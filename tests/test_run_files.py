@@ -3,36 +3,23 @@ only new files, never through a planted link, and can tell a run's files are the
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import os
 import subprocess
 import sys
 from pathlib import Path
-from types import SimpleNamespace
 
 import pytest
 
 from telemu import manifest, rundir
 from telemu.common.process import StartupError
 from tests.conftest import preset
+from tests.harness import telemu_here
 
 
 def telemu(*args: str) -> subprocess.CompletedProcess:
     """`telemu ARGS` as a real process."""
     return subprocess.run([sys.executable, "-m", "telemu.cli", *args], capture_output=True, text=True, timeout=180)
-
-
-def command(*args: str) -> SimpleNamespace:
-    """`telemu ARGS` through its own entry point, in this process (a second each less than a
-    process): its exit status and what it printed."""
-    from telemu import cli
-
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        status = cli.main(list(args))
-    return SimpleNamespace(returncode=status, stdout=out.getvalue(), stderr=err.getvalue())
 
 
 def user_files(where: Path) -> dict[Path, bytes]:
@@ -63,20 +50,20 @@ def test_a_directory_of_a_users_files_is_refused_with_or_without_force(tmp_path)
 
 def test_force_replaces_a_run_and_keeps_what_a_user_added(tmp_path):
     out = tmp_path / "run"
-    assert command("sim", "--duration", "1", "--out", str(out)).returncode == 0
+    assert telemu_here("sim", "--duration", "1", "--out", str(out)).returncode == 0
     held = manifest.read(out)
     assert held is not None and held.closed
     assert set(os.listdir(out)) == set(held.files) | {manifest.MANIFEST_JSON}
-    done = command("sim", "--duration", "1", "--out", str(out))
+    done = telemu_here("sim", "--duration", "1", "--out", str(out))
     assert done.returncode == 2 and "already holds a telemu run" in done.stderr and "--force" in done.stderr
     files = user_files(out)
-    done = command("sim", "--duration", "1", "--out", str(out), "--force")
+    done = telemu_here("sim", "--duration", "1", "--out", str(out), "--force")
     assert done.returncode == 2 and "files telemu did not write (holiday.png, my_measurements.csv, notes.log" \
         in done.stderr
     assert intact(files) and manifest.changes(out, held) == [f"{p.name}: not written by telemu" for p in sorted(files)]
     for path in files:
         path.unlink()
-    assert command("sim", "--duration", "1", "--out", str(out), "--force").returncode == 0
+    assert telemu_here("sim", "--duration", "1", "--out", str(out), "--force").returncode == 0
     assert manifest.changes(out, manifest.read(out)) == []
 
 
@@ -125,22 +112,22 @@ def test_as_root_an_out_resolving_into_a_system_directory_is_refused(tmp_path):
 
 def test_verify_tells_a_run_as_written_from_one_changed(tmp_path):
     out = tmp_path / "run"
-    assert command("sim", "--duration", "1", "--out", str(out)).returncode == 0
-    done = command("report", str(out), "--verify")
+    assert telemu_here("sim", "--duration", "1", "--out", str(out)).returncode == 0
+    done = telemu_here("report", str(out), "--verify")
     assert done.returncode == 0 and "are the ones telemu wrote" in done.stdout, done.stdout + done.stderr
     data = bytearray((out / "slave.csv").read_bytes())
     data[len(data) // 2] ^= 0x01  # one bit, the size unchanged
     (out / "slave.csv").write_bytes(bytes(data))
     (out / "meta.json").unlink()
-    done = command("report", str(out), "--verify")
+    done = telemu_here("report", str(out), "--verify")
     assert done.returncode == 1
     assert done.stdout.strip() == f"{out}: meta.json: missing; slave.csv: changed since written (its SHA-256 differs)"
     (out / "meta.json").write_text("{}")
-    replay = command("sim", "--replay", str(out), "--out", str(tmp_path / "replay"))
+    replay = telemu_here("sim", "--replay", str(out), "--out", str(tmp_path / "replay"))
     assert f"telemu: note: {out}/slave.csv: changed since written" in replay.stderr
-    done = command("sim", "--replay", str(out), "--out", str(out), "--force")
+    done = telemu_here("sim", "--replay", str(out), "--out", str(out), "--force")
     assert done.returncode == 2 and "is the run being replayed" in done.stderr and (out / "slave.csv").exists()
-    done = command("report", str(tmp_path), "--verify")
+    done = telemu_here("report", str(tmp_path), "--verify")
     assert done.returncode == 2 and "has no manifest telemu wrote" in done.stderr
 
 
