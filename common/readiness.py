@@ -93,15 +93,8 @@ def wait_for_go(sock: socket.socket, starter: tuple[str, int], send: Callable[[d
         while (now := clock()) < min(next_send, give_up):
             if not poller.poll(max(1, math.ceil((min(next_send, give_up) - now) / 1e6))):
                 continue
-            try:
-                data, addr = sock.recvfrom(MAX_GO_BYTES + 1)
-            except (BlockingIOError, InterruptedError):
-                continue
-            except OSError:
-                counts["refused"] += 1
-                continue
-            if addr != starter:
-                counts["foreign"] += 1
+            data = receive_from(sock, starter, MAX_GO_BYTES, counts)
+            if data is None:
                 continue
             epoch = read_go(data, key, run_id)
             if epoch is None or epoch - clock() > MAX_AHEAD_NS:
@@ -204,3 +197,20 @@ class StartGate:
             else:
                 parts.append(f"{name} {p.doing}")
         return f"{(now_ns - self.launched_ns) / 1e9:4.1f} s: " + ", ".join(parts)
+
+
+def receive_from(sock: socket.socket, peer: Any, limit: int, counts: dict[str, int]) -> bytes | None:
+    """The waiting datagram, if `peer` sent it, read as at most limit + 1 bytes (so that its reader
+    refuses a longer one); None if none was waiting, the socket failed ("refused" counted) or a
+    stranger sent it ("foreign" counted)."""
+    try:
+        data, addr = sock.recvfrom(limit + 1)
+    except (BlockingIOError, InterruptedError):
+        return None
+    except OSError:
+        counts["refused"] += 1
+        return None
+    if addr != peer:
+        counts["foreign"] += 1
+        return None
+    return data

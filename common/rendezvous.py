@@ -36,6 +36,7 @@ from typing import Any
 import msgpack
 
 from telemu.common import auth
+from telemu.common.readiness import receive_from
 
 MAGIC = b"TMH1"
 """A hello's first bytes: never a run datagram's (whose first byte is the protocol version, 2), so a
@@ -219,15 +220,8 @@ def meet(name: str, links: list[tuple[str, socket.socket, tuple[str, int]]], key
                     if state.epoch_ns is not None else give_up)
         for fd, _ in poller.poll(max(1, math.ceil((until - clock()) / 1e6))):
             sock, peer, link = by_fd[fd]
-            try:
-                data, addr = sock.recvfrom(MAX_HELLO_BYTES + 1)
-            except (BlockingIOError, InterruptedError):
-                continue
-            except OSError:
-                counts["refused"] += 1
-                continue
-            if addr != peer:
-                counts["foreign"] += 1
+            data = receive_from(sock, peer, MAX_HELLO_BYTES, counts)
+            if data is None:
                 continue
             message = read_hello(data, key, run_id)
             if message is None or not state.heard(link, message, clock()):
