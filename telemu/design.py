@@ -15,6 +15,7 @@ The ASP's M gains of eq. 11 are given for a chosen N_s (eq. 12-13).
 
 from __future__ import annotations
 
+import importlib
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -270,52 +271,35 @@ def _analysable_round_trip(config: Config) -> None:
 
 
 def loops(config: Config) -> list[Margins]:
-    """Every loop of `config` that has a linear model, analysed."""
-    T = config.T
-    nominal = config.plant.params
+    """Every loop of `config` that has a linear model, analysed: its scheme's (master/schemes.py
+    names what is analysed of each), then the slave's MTC on the actual arm."""
     _analysable_round_trip(config)
-    N = config.round_trip_ticks
-    m = config.master
-    P = plant(nominal, T)
-    C = pid(m.pid.kp, m.pid.ki, m.pid.kd, T)
-    out = []
-    kind = m.configuration
-    model = config.master_setup.model_delay_ticks
-    if kind == "sp" and model != N:
-        out.append(Margins("set-point", f"C P_n (1 + z^-{N} - z^-{model}): the PID on the predictor's "
-                                        f"estimate, its model {model} ticks against a real {N}",
-                           *series(C, P, mismatch_bracket(model, N - model)), T))
-    elif kind == "smo" and model != N:
-        out.append(Margins("set-point", f"C (P_n + W (z^-{N} - z^-{model})): the PID on the SMO's estimate, "
-                                        f"its model {model} ticks against a real {N}",
-                           ONE, ONE, T, closed_loop=smo_closed_loop(config, N - model),
-                           loop_at=smo_loop_at(config, N - model)))
-    elif kind in ("asp", "sp", "smo"):
-        out.append(Margins("set-point", "C P_n: the PID on the delay-free model (the predictor "
-                                        "takes the delay out of this loop; its DM is delay inside "
-                                        "the master, not the network's: see the mismatch range)",
-                           *series(C, P), T))
-    if kind == "asp":
-        M = pd(m.asp.kpm, m.asp.kdm, T)
-        out.append(Margins("disturbance", f"M P_n z^-{N}: the ASP's M (kPM {m.asp.kpm:g}, kDM "
-                                          f"{m.asp.kdm:g}) around the round trip", *series(M, P, delay(N)), T))
-    if kind == "cdob":
-        a = math.exp(-m.cdob.g * T)
-        # theta_hat = (F + (1 - F) z^-N) P u, F = (1 - a) z / (z - a): over (z - a) z^N.
-        bracket_num = np.polyadd(np.concatenate([[1 - a], np.zeros(N + 1)]), a * np.array([1.0, -1.0]))
-        bracket_den = np.polymul([1.0, -a], delay(N)[1])
-        out.append(Margins("cdob", f"C P_n (F + (1 - F) z^-{N}): the PID on the CDOB's estimate "
-                                   f"(g {m.cdob.g:g} rad/s)", *series(C, P, (bracket_num, bracket_den)), T))
-    if kind == "pid":
-        out.append(Margins("delayed", f"C P_n z^-{N}: the PID on feedback {N} ticks old",
-                           *series(C, P, delay(N)), T))
+    design = scheme_design(config.master.configuration)
+    out = design.loops(config) if design is not None else []
     s = config.slave
     if s.mtc.law != "off":
         actual = config.slave_setup.actual_params
-        Cm = mtc(nominal, s.mtc.k, s.mtc.law, T)
+        Cm = mtc(config.plant.params, s.mtc.k, s.mtc.law, config.T)
         out.append(Margins("mtc", f"the slave's MTC ({s.mtc.law}, k {s.mtc.k:g}) on the actual arm "
-                                  f"(J {actual.J:g}, B {actual.B:g})", *series(Cm, plant(actual, T)), T))
+                                  f"(J {actual.J:g}, B {actual.B:g})", *series(Cm, plant(actual, config.T)),
+                           config.T))
     return [analyse(loop) for loop in out]
+
+
+def _model(config: Config) -> tuple[Poly, Poly]:
+    """P_n: the arm's nominal ZOH model at the tick."""
+    return plant(config.plant.params, config.T)
+
+
+def _pid(config: Config) -> tuple[Poly, Poly]:
+    """C: the master's PID."""
+    return pid(config.master.pid.kp, config.master.pid.ki, config.master.pid.kd, config.T)
+
+
+def _set_point(config: Config) -> Margins:
+    return Margins("set-point", "C P_n: the PID on the delay-free model (the predictor takes the delay out of this "
+                                "loop; its DM is delay inside the master, not the network's: see the mismatch range)",
+                   *series(_pid(config), _model(config)), config.T)
 
 
 def mismatch_bracket(model: int, delta: int) -> tuple[Poly, Poly]:
@@ -379,36 +363,16 @@ def _edge(stable_at, limit: int) -> tuple[int, bool]:
 
 
 def mismatch(config: Config) -> Mismatch | None:
-    """sp, asp and smo, stable with no mismatch: the range of delta over which the loop stays stable
+    """A predictor stable with no mismatch: the range of delta over which the loop stays stable
     when the real round trip is the model's plus delta ticks (docs/design-analysis.md), and where
-    the config's own round trip lies in it."""
-    kind, T, N = config.master.configuration, config.T, config.master_setup.model_delay_ticks
-    P = plant(config.plant.params, T)
-    C = pid(config.master.pid.kp, config.master.pid.ki, config.master.pid.kd, T)
-    M = pd(config.master.asp.kpm, config.master.asp.kdm, T)
-    if kind == "sp":
-
-        def loop(delta: int) -> Margins:
-            return Margins("", "", *series(C, P, mismatch_bracket(N, delta)), T)
-
-        how = "C P_n (1 + z^-(N+delta) - z^-N): the set-point loop, the closed loop's poles at each delta"
-    elif kind == "asp":
-
-        def loop(delta: int) -> Margins:
-            return Margins("", "", *series(M, P, delay(N + delta)), T)
-
-        how = ("M P_n z^-(N+delta): the disturbance loop (the set-point loop runs on the model alone); "
-               "above 0 the delay margin of the loop at delta = 0, below it the poles at each delta")
-    elif kind == "smo":
-
-        def loop(delta: int) -> Margins:
-            return Margins("", "", ONE, ONE, T, closed_loop=smo_closed_loop(config, delta),
-                           loop_at=smo_loop_at(config, delta))
-
-        how = ("C (P_n + W (z^-(N+delta) - z^-N)): the set-point loop through the observer, which no longer "
-               "matches the feedback; the poles at each delta are the eigenvalues of its state-space closed loop")
-    else:
+    the config's own round trip lies in it. None for a scheme without a model delay."""
+    design = scheme_design(config.master.configuration)
+    if design is None or design.mismatch is None:
         return None
+    T, N, at = config.T, config.master_setup.model_delay_ticks, design.mismatch
+
+    def loop(delta: int) -> Margins:
+        return at(config, delta)
 
     def largest_pole(delta: int) -> float:
         return float(np.max(np.abs(closed_loop_poles(loop(delta)))))
@@ -419,7 +383,7 @@ def mismatch(config: Config) -> Mismatch | None:
     if not stable_at(0):
         return None
     up_limit = MAX_ROUND_TRIP_TICKS - N
-    if kind == "asp":  # extra pure delay: stable exactly while below the delay margin (Nyquist)
+    if design.mismatch_is_delay:  # extra pure delay: stable exactly while below the delay margin (Nyquist)
         dm = analyse(loop(0)).delay_margin_s
         high, high_bounded = (up_limit, True) if not math.isfinite(dm) else (math.ceil(dm / T - 1e-9) - 1, False)
     else:
@@ -429,8 +393,8 @@ def mismatch(config: Config) -> Mismatch | None:
     # One tick past each edge found, where that loop is still one this analysis takes on.
     edges = [-low - 1] * (not low_bounded and low < N) + [high + 1] * (not high_bounded)
     beyond = {delta: math.log(largest_pole(delta)) / T for delta in edges if N + delta <= MAX_ROUND_TRIP_TICKS}
-    name = {"sp": "sp set-point", "asp": "asp disturbance", "smo": "smo set-point"}[kind]
-    return Mismatch(name, -low, high, low_bounded, high_bounded, how, peaks, config.round_trip_ticks - N, beyond)
+    return Mismatch(design.mismatch_loop, -low, high, low_bounded, high_bounded, design.mismatch_how, peaks,
+                    config.round_trip_ticks - N, beyond)
 
 
 @dataclass
@@ -448,19 +412,26 @@ class AdaptiveChoices:
 
 
 def adaptive_choices(config: Config, mm: Mismatch | None) -> AdaptiveChoices | None:
-    """L_c and L_f each from the configured one up to max_ms, in steps. A switch moves the model's
-    delay with the real one, so the SP's set-point loop is the same at every choice; the ASP's
-    disturbance loop sees the new round trip, and is stable over its mismatch range."""
-    if config.regulator.mode != "adaptive" or config.master.configuration not in ("sp", "asp"):
+    """L_c and L_f each from the configured one up to max_ms, in steps: which of those round trips
+    the scheme's loops survive (a switch moves the model's delay with the real one)."""
+    design = scheme_design(config.master.configuration)
+    if config.regulator.mode != "adaptive" or design is None or design.adaptive is None:
         return None
     N = config.round_trip_ticks
-    longest = 2 * int(config.regulator.tuning.max_ms / config.run.tick_ms)
-    if config.master.configuration == "sp":
-        return AdaptiveChoices(N, longest, "every choice: the set-point loop does not depend on the round trip")
+    return design.adaptive(N, 2 * int(config.regulator.tuning.max_ms / config.run.tick_ms), mm)
+
+
+def _every_choice(shortest: int, longest: int, mm: Mismatch | None) -> AdaptiveChoices:
+    """The SP: its set-point loop does not depend on the round trip."""
+    return AdaptiveChoices(shortest, longest, "every choice: the set-point loop does not depend on the round trip")
+
+
+def _choices_within_the_mismatch(shortest: int, longest: int, mm: Mismatch | None) -> AdaptiveChoices:
+    """The ASP: its disturbance loop sees the new round trip, and is stable over its mismatch range."""
     if mm is None:
-        return AdaptiveChoices(N, longest, "none: the disturbance loop is unstable at the configured round trip")
-    top = N + mm.high
-    return AdaptiveChoices(N, longest, "every choice" if longest <= top else
+        return AdaptiveChoices(shortest, longest, "none: the disturbance loop is unstable at the configured round trip")
+    top = shortest + mm.high
+    return AdaptiveChoices(shortest, longest, "every choice" if longest <= top else
                            f"choices up to {top} ticks; longer ones are unstable", top)
 
 
@@ -616,30 +587,142 @@ def smo_loop_at(config: Config, delta: int) -> Callable[[np.ndarray], np.ndarray
 
 
 def dynamics(config: Config, settle_s: float | None = None) -> list[Dynamics]:
-    """Each scheme's dynamics outside its loops: the SP's internal model, the SMO's observer error;
+    """The scheme's dynamics outside its loops (the SP's internal model, the SMO's observer error);
     a mode slower than settle_s (default: the run's length) is flagged."""
-    T, kind = config.T, config.master.configuration
+    design = scheme_design(config.master.configuration)
     duration = config.run.duration_s if settle_s is None else settle_s
-    nominal = config.plant.params
-    out = []
-    if kind == "sp":
-        out.append(Dynamics("model", "the Smith predictor's internal model P_n: its poles (the arm's integrator "
-                                     "at z = 1) cancel out of the set-point loop but stay in the response to a "
-                                     "disturbance at the model's or the arm's input, which they integrate: a "
-                                     "constant one makes the model's angle ramp", np.roots(plant(nominal, T)[1]),
-                            T, duration))
-    if kind == "smo":
-        out.append(Dynamics("observer", f"the SMO's observer error (c {config.master.smo.c:g}, d "
-                                        f"{config.master.smo.d:g}): how fast x_hat forgets an initial error",
-                            np.linalg.eigvals(smo_observer_error(config)), T, duration))
-    return out
+    return [make(config, duration) for make in design.dynamics] if design is not None else []
 
 
-NOT_ANALYSED = {
-    "wave": "wave variables are passive at any constant delay; their loop is not a linear one this "
-            "analysis covers (docs/controllers.md)",
-    "plugin": "a plugin's own loop is not analysed",
-}
+def _sp_loops(config: Config) -> list[Margins]:
+    N, model = config.round_trip_ticks, config.master_setup.model_delay_ticks
+    if model == N:
+        return [_set_point(config)]
+    return [Margins("set-point", f"C P_n (1 + z^-{N} - z^-{model}): the PID on the predictor's estimate, its model "
+                                 f"{model} ticks against a real {N}",
+                    *series(_pid(config), _model(config), mismatch_bracket(model, N - model)), config.T)]
+
+
+def _sp_at(config: Config, delta: int) -> Margins:
+    """The SP's set-point loop with the real round trip delta ticks longer than its model's."""
+    model = config.master_setup.model_delay_ticks
+    return Margins("", "", *series(_pid(config), _model(config), mismatch_bracket(model, delta)), config.T)
+
+
+def _sp_model(config: Config, settle_s: float) -> Dynamics:
+    return Dynamics("model", "the Smith predictor's internal model P_n: its poles (the arm's integrator at z = 1) "
+                             "cancel out of the set-point loop but stay in the response to a disturbance at the "
+                             "model's or the arm's input, which they integrate: a constant one makes the model's "
+                             "angle ramp", np.roots(_model(config)[1]), config.T, settle_s)
+
+
+def _asp_loops(config: Config) -> list[Margins]:
+    m, N = config.master, config.round_trip_ticks
+    return [_set_point(config),
+            Margins("disturbance", f"M P_n z^-{N}: the ASP's M (kPM {m.asp.kpm:g}, kDM {m.asp.kdm:g}) around the "
+                                   "round trip", *series(_m(config), _model(config), delay(N)), config.T)]
+
+
+def _m(config: Config) -> tuple[Poly, Poly]:
+    """M: the ASP's PD on the model's error."""
+    return pd(config.master.asp.kpm, config.master.asp.kdm, config.T)
+
+
+def _asp_at(config: Config, delta: int) -> Margins:
+    """The ASP's disturbance loop with the real round trip delta ticks longer than its model's."""
+    N = config.master_setup.model_delay_ticks
+    return Margins("", "", *series(_m(config), _model(config), delay(N + delta)), config.T)
+
+
+def _smo_loops(config: Config) -> list[Margins]:
+    N, model = config.round_trip_ticks, config.master_setup.model_delay_ticks
+    if model == N:
+        return [_set_point(config)]
+    at = _smo_at(config, N - model)
+    return [Margins("set-point", f"C (P_n + W (z^-{N} - z^-{model})): the PID on the SMO's estimate, its model "
+                                 f"{model} ticks against a real {N}", ONE, ONE, config.T,
+                    closed_loop=at.closed_loop, loop_at=at.loop_at)]
+
+
+def _smo_at(config: Config, delta: int) -> Margins:
+    """The SMO's set-point loop through an observer whose model delay is delta ticks short."""
+    return Margins("", "", ONE, ONE, config.T, closed_loop=smo_closed_loop(config, delta),
+                   loop_at=smo_loop_at(config, delta))
+
+
+def _smo_observer(config: Config, settle_s: float) -> Dynamics:
+    smo = config.master.smo
+    return Dynamics("observer", f"the SMO's observer error (c {smo.c:g}, d {smo.d:g}): how fast x_hat forgets an "
+                                "initial error", np.linalg.eigvals(smo_observer_error(config)), config.T, settle_s)
+
+
+def _cdob_loops(config: Config) -> list[Margins]:
+    T, N, g = config.T, config.round_trip_ticks, config.master.cdob.g
+    a = math.exp(-g * T)
+    # theta_hat = (F + (1 - F) z^-N) P u, F = (1 - a) z / (z - a): over (z - a) z^N.
+    bracket_num = np.polyadd(np.concatenate([[1 - a], np.zeros(N + 1)]), a * np.array([1.0, -1.0]))
+    bracket_den = np.polymul([1.0, -a], delay(N)[1])
+    return [Margins("cdob", f"C P_n (F + (1 - F) z^-{N}): the PID on the CDOB's estimate (g {g:g} rad/s)",
+                    *series(_pid(config), _model(config), (bracket_num, bracket_den)), T)]
+
+
+def _pid_loops(config: Config) -> list[Margins]:
+    N = config.round_trip_ticks
+    return [Margins("delayed", f"C P_n z^-{N}: the PID on feedback {N} ticks old",
+                    *series(_pid(config), _model(config), delay(N)), config.T)]
+
+
+@dataclass(frozen=True)
+class SchemeDesign:
+    """What `telemu design` analyses of one scheme; master/schemes.py's entry for the scheme names it
+    (`Scheme.design`), so a scheme says in one place what it is and how it is analysed."""
+
+    loops: Callable[[Config], list[Margins]]
+    """Its loops around the delay, built as it runs (the slave's MTC is every scheme's: added to them)."""
+    mismatch: Callable[[Config, int], Margins] | None = None
+    """The loop a model delay delta ticks short of the real round trip changes, at delta; None for a
+    scheme with no model delay."""
+    mismatch_loop: str = ""
+    mismatch_how: str = ""
+    mismatch_is_delay: bool = False
+    """The mismatch only adds pure delay to that loop: above 0 its range is the loop's delay margin."""
+    dynamics: tuple[Callable[[Config, float], Dynamics], ...] = ()
+    """Its parts that are no loop around the delay but can fail to settle."""
+    adaptive: Callable[[int, int, Mismatch | None], AdaptiveChoices] | None = None
+    """What each round trip the adaptive regulator can choose does to its loops."""
+    not_analysed: str = ""
+
+
+SP = SchemeDesign(_sp_loops, _sp_at, "sp set-point",
+                  "C P_n (1 + z^-(N+delta) - z^-N): the set-point loop, the closed loop's poles at each delta",
+                  dynamics=(_sp_model,), adaptive=_every_choice)
+ASP = SchemeDesign(_asp_loops, _asp_at, "asp disturbance",
+                   "M P_n z^-(N+delta): the disturbance loop (the set-point loop runs on the model alone); above 0 "
+                   "the delay margin of the loop at delta = 0, below it the poles at each delta",
+                   mismatch_is_delay=True, adaptive=_choices_within_the_mismatch)
+SMO = SchemeDesign(_smo_loops, _smo_at, "smo set-point",
+                   "C (P_n + W (z^-(N+delta) - z^-N)): the set-point loop through the observer, which no longer "
+                   "matches the feedback; the poles at each delta are the eigenvalues of its state-space closed loop",
+                   dynamics=(_smo_observer,))
+CDOB = SchemeDesign(_cdob_loops)
+PID = SchemeDesign(_pid_loops)
+WAVE = SchemeDesign(lambda config: [], not_analysed=(
+    "wave variables are passive at any constant delay; their loop is not a linear one this analysis covers "
+    "(docs/controllers.md)"))
+PLUGIN_NOT_ANALYSED = "a plugin's own loop is not analysed"
+
+
+def scheme_design(configuration: str) -> SchemeDesign | None:
+    """The SchemeDesign master/schemes.py names for a built-in scheme; None for a plugin."""
+    from telemu.master.schemes import SCHEMES
+
+    scheme = SCHEMES.get(configuration)
+    if scheme is None:
+        return None
+    module, _, name = scheme.design.partition(":")
+    design = getattr(importlib.import_module(module), name)
+    assert isinstance(design, SchemeDesign), scheme.design
+    return design
 
 
 @dataclass
@@ -682,8 +765,9 @@ def report(config: Config, name: str, ns: float, settle_s: float | None = None) 
     round_trip = config.round_trip_ticks
     mm = mismatch(config)
     settle = f"the run's {config.run.duration_s:g} s" if settle_s is None else f"--settle {settle_s:g} s"
+    design = scheme_design(config.master.configuration)
     return Report(name, config.T, round_trip, ns, loops(config), dynamics(config, settle_s), mm,
-                  adaptive_choices(config, mm), NOT_ANALYSED.get(config.master.configuration, ""),
+                  adaptive_choices(config, mm), design.not_analysed if design is not None else PLUGIN_NOT_ANALYSED,
                   eq11_gains(config.plant.params, round_trip * config.T, ns), settle)
 
 

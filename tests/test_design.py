@@ -291,3 +291,24 @@ def test_the_adaptive_regulators_choices_are_judged_by_the_loops_they_make():
     assert drift.adaptive.stable_up_to == drift.round_trip_ticks + drift.mismatch.high
     paper = design.adaptive_choices(preset("paper-asp-noload", "regulator.mode='adaptive'"), None)
     assert paper is not None and paper.stable.startswith("none")
+
+
+def test_every_scheme_names_what_design_analyses_of_it():
+    """master/schemes.py's entry says what `telemu design` analyses of each scheme: a SchemeDesign
+    that loads, whose loops are the ones the report shows; a scheme without linear loops says why."""
+    from telemu.master.schemes import SCHEMES
+
+    shown = {"asp": ["set-point", "disturbance"], "sp": ["set-point"], "smo": ["set-point"], "pid": ["delayed"],
+             "cdob": ["cdob"], "wave": []}
+    presets = {"asp": "paper-asp-noload", "sp": "baseline-sp", "smo": "paper-smo-noload", "pid": "baseline-pid",
+               "cdob": "baseline-cdob", "wave": "baseline-wave"}
+    assert set(shown) == set(SCHEMES)
+    for name in SCHEMES:
+        scheme_design = design.scheme_design(name)
+        assert isinstance(scheme_design, design.SchemeDesign), name
+        config = preset(presets[name], "slave.mtc.law='off'")
+        assert config.master.configuration == name
+        assert [m.name for m in design.loops(config)] == shown[name], name
+        assert (scheme_design.mismatch is not None) == SCHEMES[name].predicts or name == "smo", name
+        assert bool(scheme_design.not_analysed) == (not shown[name]), name
+    assert design.scheme_design("plugin") is None
