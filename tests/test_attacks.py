@@ -27,7 +27,7 @@ from telemu.common import codec
 from telemu.common.codec import Kind
 from telemu.common.recording import read_columns
 from telemu.master.operator import encode as operator_command
-from tests.harness import P1_MARGIN, Session, control, pause, unattacked, write_config
+from tests.harness import P1_MARGIN, Session, control, pause, telemu_here, unattacked, write_config
 
 pytestmark = pytest.mark.realtime  # every test here starts real processes
 
@@ -287,7 +287,7 @@ def test_a_stalled_master_is_replayed_exactly(tmp_path):
             proc.kill()
     feedback = read_columns(run / "master_arrivals.csv", ("tick", "seq"))
     assert (feedback["seq"] >= feedback["tick"]).sum() > 500  # it caught up on a backlog
-    done = telemu("sim", "--replay", str(run), "--out", str(tmp_path / "replay"))
+    done = telemu_here("sim", "--replay", str(run), "--out", str(tmp_path / "replay"))
     assert done.returncode == 0, done.stdout + done.stderr
     assert "= 0.000e+00 rad" in done.stdout and "met another fate" not in done.stdout
 

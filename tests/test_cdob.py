@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import csv
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -16,6 +14,7 @@ from telemu import batch, design
 from telemu.master.controllers import Controller
 from telemu.virtual_driver import simulate
 from tests.conftest import preset
+from tests.harness import telemu_here
 
 T = 0.001
 PAPER_PID = ("master.pid.kp=0.92", "master.pid.ki=0.1", "master.pid.kd=2.0", "plant.i_max_A=7.5")
@@ -71,9 +70,8 @@ def test_the_designs_boundary_for_g_agrees_with_virtual_time():
 def test_cdob_stands_in_compare_beside_the_papers_schemes(tmp_path):
     out = tmp_path / "cmp"
     names = ["paper-asp-noload", "paper-smo-noload", "baseline-sp", "baseline-pid", "baseline-cdob"]
-    done = subprocess.run([sys.executable, "-m", "telemu.cli", "compare", *names, "--duration", "3",
-                           "--vary", "netem.master_to_slave.loss.p=0,0.5", "--out", str(out)],
-                          capture_output=True, text=True, timeout=300)
+    done = telemu_here("compare", *names, "--duration", "3", "--vary", "netem.master_to_slave.loss.p=0,0.5",
+                       "--out", str(out))
     assert done.returncode == 0, done.stderr
     assert "| netem.master_to_slave.loss.p | " + " | ".join(names) + " |" in (out / "results.md").read_text()
     with open(out / "results.csv", newline="") as f:

@@ -36,7 +36,7 @@ from telemu.ctl import ask
 from telemu.master.core import MasterCore
 from telemu.slave.core import SlaveCore
 from tests.conftest import preset
-from tests.harness import P1_MARGIN, Session, check_netem_records, unattacked, write_config
+from tests.harness import P1_MARGIN, Session, check_netem_records, telemu_here, unattacked, write_config
 
 
 def buffer(data: bytes = b"") -> tuple:
@@ -294,7 +294,7 @@ def test_telemu_run_runs_all_three_compiled_and_replays_exactly(tmp_path, loop):
     checked = ", checked by the core" if loop == "checked" else ""
     said = " ".join(stdout.split())  # the console wraps long lines
     assert f"loops: master compiled{checked}, slave compiled{checked}, netem compiled{checked}" in said
-    replayed = telemu("sim", "--replay", str(run), "--out", str(tmp_path / "replay"))
+    replayed = telemu_here("sim", "--replay", str(run), "--out", str(tmp_path / "replay"))
     assert replayed.returncode == 0 and "= 0.000e+00 rad" in replayed.stdout, replayed.stdout + replayed.stderr
 
 

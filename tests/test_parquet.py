@@ -17,15 +17,20 @@ from telemu.common.endpoint import Arrival
 from telemu.common.parquet_log import ROW_GROUP, ParquetLog, column_types
 from telemu.common.schema import ConfigError
 from tests.conftest import preset
+from tests.harness import telemu_here
 
 pytest.importorskip("pyarrow")
 
 STEMS = (rec.MASTER, rec.SLAVE, rec.NETEM, *rec.ARRIVALS.values())
 
 
-def telemu(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    done = subprocess.run([sys.executable, "-m", "telemu.cli", *args], capture_output=True, text=True,
-                          timeout=timeout)
+def telemu(*args: str, timeout: float = 120):
+    """`telemu ARGS`, which must succeed: a real-time run as processes, the rest in this process."""
+    if args[0] == "run":
+        done = subprocess.run([sys.executable, "-m", "telemu.cli", *args], capture_output=True, text=True,
+                              timeout=timeout)
+    else:
+        done = telemu_here(*args)
     assert done.returncode == 0, done.stderr + done.stdout
     return done
 

@@ -24,7 +24,7 @@ from telemu import manifest
 from telemu.common.recording import read_columns
 from telemu.config import load_config
 from telemu.master.ideal import ideal_trajectory
-from tests.harness import check_netem_records, control
+from tests.harness import check_netem_records, control, telemu_here
 
 pytestmark = pytest.mark.realtime  # every test here starts real processes
 
@@ -93,9 +93,7 @@ def test_real_time_trajectory_is_the_delayed_ideal_loop(p1_run):
 
 def test_replay_reproduces_the_real_time_run(p1_run, tmp_path):
     run, _ = p1_run
-    done = subprocess.run([sys.executable, "-m", "telemu.cli", "sim", "--replay", str(run),
-                           "--out", str(tmp_path / "replay")], capture_output=True, text=True,
-                          timeout=60)
+    done = telemu_here("sim", "--replay", str(run), "--out", str(tmp_path / "replay"))
     assert done.returncode == 0, done.stderr
     gap = float(done.stdout.split("recorded| = ")[1].split()[0])
     assert gap < 1e-9
@@ -327,9 +325,7 @@ def test_the_operator_at_the_keyboard_drives_r_and_the_run_still_replays(tmp_pat
     assert held[0] - taken_over == pytest.approx(0.5, abs=1e-9)
     stats = json.loads((run / "master_stats.json").read_text())
     assert stats["operator_commands"] >= 6 and stats["operator_rejected"] == 0
-    done = subprocess.run([sys.executable, "-m", "telemu.cli", "sim", "--replay", str(run),
-                           "--out", str(tmp_path / "replay")], capture_output=True, text=True,
-                          timeout=60)
+    done = telemu_here("sim", "--replay", str(run), "--out", str(tmp_path / "replay"))
     assert float(done.stdout.split("recorded| = ")[1].split()[0]) < 1e-9
 
 
@@ -392,15 +388,13 @@ def test_the_adaptive_regulator_switches_both_sides_at_the_agreed_tick_in_real_t
     assert [s["at"] for s in master_stats["switches"]] == [s["at"] for s in slave_stats["switches"]]
     m, s = columns(run)
     assert np.array_equal(s["u_slv"], played_through(m["u"][:len(s["u_slv"])], switches, 200))
-    done = subprocess.run([sys.executable, "-m", "telemu.cli", "sim", "--replay", str(run),
-                           "--out", str(tmp_path / "replay")], capture_output=True, text=True, timeout=120)
+    done = telemu_here("sim", "--replay", str(run), "--out", str(tmp_path / "replay"))
     assert done.returncode == 0 and "= 0.000e+00 rad" in done.stdout, done.stdout + done.stderr
 
 
 def test_plot_of_a_real_time_run_adds_the_lateness_figure(p1_run):
     run, _ = p1_run
-    done = subprocess.run([sys.executable, "-m", "telemu.cli", "plot", str(run)],
-                          capture_output=True, text=True, timeout=120)
+    done = telemu_here("plot", str(run))
     assert done.returncode == 0, done.stderr
     for name in ("tracking.png", "errors.png", "network.png", "lateness.png"):
         assert (run / name).read_bytes()[:4] == b"\x89PNG"
@@ -496,7 +490,6 @@ def test_a_killed_master_leaves_the_slave_holding_and_a_restarted_one_is_followe
     assert stats["resyncs"] == 1 and stats["ticks"] == 8000  # a new master session, followed
     assert master.returncode == 0
     # The new master's rows are in another directory: replay says so, and prints no difference.
-    done = subprocess.run([sys.executable, "-m", "telemu.cli", "sim", "--replay", str(run)],
-                          capture_output=True, text=True, timeout=60)
+    done = telemu_here("sim", "--replay", str(run))
     assert done.returncode == 1 and "the master restarted during the run" in done.stderr
     assert "recorded|" not in done.stdout

@@ -24,6 +24,7 @@ from telemu.netem.tc import format_line, show_line
 from telemu.netem.tc_models import TcDelay, TcGemodelLoss, TcStateLoss
 from telemu.netem.tc_random import NETEM_DIST_SCALE, CRandom, tabledist
 from tests.conftest import preset
+from tests.harness import telemu_here
 from tests.test_netem_control import ask, pair
 
 SYSTEM = Path("/usr/lib/x86_64-linux-gnu/tc")
@@ -536,7 +537,6 @@ def test_a_real_time_run_given_only_tc_lines_runs_and_replays_exactly(tmp_path):
     assert done.returncode == 0, done.stderr + done.stdout
     stats = json.loads((run / "netem_stats.json").read_text())["links"]
     assert stats["slave_to_master"]["lost"] > 0 and stats["master_to_slave"]["delivered"] > 4000
-    replayed = subprocess.run([sys.executable, "-m", "telemu.cli", "sim", "--replay", str(run),
-                               "--out", str(tmp_path / "replay")], capture_output=True, text=True, timeout=120)
+    replayed = telemu_here("sim", "--replay", str(run), "--out", str(tmp_path / "replay"))
     assert replayed.returncode == 0, replayed.stderr
     assert "max |theta_act - recorded| = 0.000e+00 rad" in replayed.stdout
