@@ -41,7 +41,6 @@ from telemu.virtual_driver import simulate
 P1_MARGIN = ["netem.master_to_slave.delay.max_ms=350.0", "netem.slave_to_master.delay.max_ms=350.0"]
 
 
-
 def telemu_here(*args: str) -> SimpleNamespace:
     """`telemu ARGS` through its own entry point, in this process: its exit status and what it
     printed, as a process would give them. A command that ends when it is done costs about 2 s of
@@ -57,6 +56,7 @@ def telemu_here(*args: str) -> SimpleNamespace:
         except SystemExit as stop:  # argparse: --help, --version, a usage error
             status = stop.code if isinstance(stop.code, int) else int(stop.code is not None)
     return SimpleNamespace(returncode=status, stdout=out.getvalue(), stderr=err.getvalue())
+
 
 def free_socket() -> socket.socket:
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
