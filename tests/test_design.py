@@ -309,6 +309,7 @@ def test_every_scheme_names_what_design_analyses_of_it():
         config = preset(presets[name], "slave.mtc.law='off'")
         assert config.master.configuration == name
         assert [m.name for m in design.loops(config)] == shown[name], name
-        assert (scheme_design.mismatch is not None) == SCHEMES[name].predicts or name == "smo", name
         assert bool(scheme_design.not_analysed) == (not shown[name]), name
+    # A mismatch range for each scheme with a model of the round trip: the predictors and the SMO's observer.
+    assert {name for name in SCHEMES if design.scheme_design(name).mismatch is not None} == {"asp", "sp", "smo"}
     assert design.scheme_design("plugin") is None
