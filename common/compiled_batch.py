@@ -10,10 +10,9 @@ from __future__ import annotations
 
 import socket
 import struct
+from typing import NamedTuple
 
 import numpy as np
-
-from telemu.common.compiled_codes import A_SIZE
 
 CLOCKS = {"monotonic": 1, "wall": 0}
 """CLOCK_MONOTONIC (time.monotonic_ns) and CLOCK_REALTIME (time.time_ns)."""
@@ -22,9 +21,9 @@ MAX_DATAGRAM = 2048
 DRAIN_LIMIT = 256
 """Datagrams read per tick at most, as common/process.py's DatagramReader."""
 BATCH_TICKS = 16
-"""Ticks per return to the driver at a 1 ms tick (proportionally fewer at a shorter one). The
-driver then writes the batch's records (and in run.loop = "checked" hands it to the core, about
-0.6 ms): short enough to fit before the next deadline, long enough to amortise the return."""
+"""Ticks per return to the driver at a 1 ms tick (proportionally fewer at a shorter one), where
+the driver writes the batch's records: short enough to fit before the next deadline, long
+enough to amortise the return."""
 BATCH_DATAGRAMS = 1024
 """Datagrams a batch holds; a loop returns early when fewer than a drain's worth remain free."""
 BATCH_END, SIDE, PYTHON = 0, 1, 2
@@ -34,10 +33,49 @@ ARRIVAL, RELEASE = 0, 1
 """netem's events: a datagram read, a release time (netem/compiled_loop.py)."""
 ROW_FLOATS = 11
 """The most floats a row has (the slave's)."""
-# Counts, one int64 array per batch: what the loop read or logged since the driver last took them.
-C_FOREIGN, C_SEND_ERRORS, C_RECV_ERRORS, C_ARRIVALS, C_SIZE = 0, 1, 2, 3, 4
-C_EVENTS = C_ARRIVALS
-"""netem's batch counts its events (arrivals and releases) where an endpoint's counts datagrams."""
+
+_I64 = np.int64
+ARRIVAL_META = np.dtype([("tick", _I64), ("at_ns", _I64), ("length", _I64), ("status", _I64), ("seq", _I64),
+                         ("session", _I64), ("delay_ns", _I64)])
+"""Per datagram read: the tick it came before, when it was read (ns since the epoch), its length, and
+its Arrival's status (a STATUSES number), seq (a u64's bits), session and delay (common/endpoint.py)."""
+TICK_META = np.dtype([("lateness_ns", _I64), ("at_ns", _I64), ("sent_bytes", _I64)])
+"""Per tick of a batch: how late it began, its time (ns since the epoch), the length of the datagram it sent."""
+ROW_INTS = np.dtype([("state", _I64), ("played", _I64), ("occupancy", _I64), ("underruns", _I64)])
+"""Per tick: its row's state (0 RUNNING, 1 DEGRADED, 2 SAFE_HOLD), the seq played (-1 if held), and the
+regulator's occupancy and underruns."""
+COUNTS = np.dtype([("foreign", _I64), ("send_errors", _I64), ("recv_errors", _I64), ("arrivals", _I64)])
+"""What an endpoint's loop counted since the driver last took them: datagrams from strangers, failed
+sends and reads, and the datagrams in the batch."""
+
+
+class LoopIo(NamedTuple):
+    """What an endpoint's loop talks through and keeps time by."""
+
+    fd: int
+    peer: np.ndarray
+    """The struct sockaddr_in it sends to and hears from (`sockaddr`)."""
+    side_fd: int
+    """A side input's socket (the operator's), or -1."""
+    clock: int
+    """CLOCKS' number of the run's clock."""
+    t0: int
+    """The epoch, ns on that clock."""
+    period_ns: int
+
+
+class BatchArrays(NamedTuple):
+    """A batch as its loop takes it (`Batch.arrays`)."""
+
+    arrivals: tuple
+    meta: np.ndarray
+    sent: tuple
+    ticks: np.ndarray
+    counts: np.ndarray
+    scratch: np.ndarray
+    address: np.ndarray
+    rows: np.ndarray
+    row_ints: np.ndarray
 
 
 def views(base: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -59,23 +97,33 @@ class Batch:
 
     def __init__(self, capacity: int = BATCH_DATAGRAMS, ticks: int = BATCH_TICKS):
         self.capacity = capacity
-        self.arrivals = views(np.zeros((capacity, MAX_DATAGRAM // 8)))
-        self.arrival_meta = np.zeros((capacity, A_SIZE), np.int64)
-        """Per datagram: the columns A_TICK .. A_DELAY of common/compiled_codes.py."""
-        self.sent = views(np.zeros((ticks, 1408 // 8)))
-        self.tick_meta = np.zeros((ticks, 3), np.int64)
-        """Per tick of the batch: lateness (ns), the tick's time (ns since the epoch), the sent length."""
-        self.rows = np.zeros((ticks, ROW_FLOATS))
-        """Per tick: its row's floats, in its record's order (MasterRow's t..u, omega_fb; SlaveRow's
-        t..load, u_arm, contact_Nm, penetration_rad)."""
-        self.row_ints = np.zeros((ticks, 4), np.int64)
-        """Per tick: its row's state (0 RUNNING, 1 DEGRADED, 2 SAFE_HOLD), the seq played, occupancy, underruns."""
-        self.counts = np.zeros(C_SIZE, np.int64)
-        self.scratch = np.zeros(8, np.int64)
-        """Two timespecs, a socklen_t and a peeked byte."""
-        self.address = np.zeros(16, np.uint8)
-        """The sockaddr a datagram came from."""
+        self.arrays = BatchArrays(
+            arrivals=views(np.zeros((capacity, MAX_DATAGRAM // 8))),
+            meta=np.zeros(capacity, ARRIVAL_META),
+            sent=views(np.zeros((ticks, 1408 // 8))),
+            ticks=np.zeros(ticks, TICK_META),
+            counts=np.zeros(1, COUNTS),
+            scratch=np.zeros(8, np.int64),  # two timespecs, a socklen_t and a peeked byte
+            address=np.zeros(16, np.uint8),  # the sockaddr a datagram came from
+            # a row's floats in its record's order (MasterRow's t..u, omega_fb; SlaveRow's t..load,
+            # u_arm, contact_Nm, penetration_rad), and its ints
+            rows=np.zeros((ticks, ROW_FLOATS)),
+            row_ints=np.zeros(ticks, ROW_INTS),
+        )
 
-    def as_tuple(self) -> tuple:
-        return (self.arrivals, self.arrival_meta, self.sent, self.tick_meta, self.counts, self.scratch,
-                self.address, self.rows, self.row_ints)
+    @property
+    def arrivals_held(self) -> int:
+        return int(self.arrays.counts[0]["arrivals"])
+
+    def take_counts(self, into: dict[str, int]) -> None:
+        """The batch's counts into `into` (`take_counts`); the next batch starts with no arrival."""
+        take_counts(self.arrays.counts, into)
+        self.arrays.counts[0]["arrivals"] = 0
+
+
+def take_counts(counts: np.ndarray, into: dict[str, int]) -> None:
+    """Add a loop's counts (COUNTS, or netem's) of foreign datagrams and failed sends and reads to
+    `into`, and start them again from 0."""
+    for key in ("foreign", "send_errors", "recv_errors"):
+        into[key] += int(counts[0][key])
+        counts[0][key] = 0

@@ -12,7 +12,3 @@ from telemu.common.states import STATES as STATE_ENUMS
 
 STATES = tuple(s.value for s in STATE_ENUMS)
 """common/states.py's State values, by their codes (the index: RUNNING, DEGRADED, SAFE_HOLD)."""
-A_TICK, A_AT, A_LENGTH, A_STATUS, A_SEQ, A_SESSION, A_DELAY, A_SIZE = range(8)
-"""The columns of a real-time batch's arrival_meta (common/compiled_batch.py): the tick a datagram
-came before, when it was read (ns since the epoch), its length, and its Arrival's status (a
-STATUSES number), seq (a u64's bits), session and delay."""

@@ -18,17 +18,7 @@ import numba
 import numpy as np
 from numba import types
 
-from telemu.common.compiled_batch import (
-    BATCH_END,
-    C_ARRIVALS,
-    C_FOREIGN,
-    C_RECV_ERRORS,
-    C_SEND_ERRORS,
-    DRAIN_LIMIT,
-    MAX_DATAGRAM,
-    SIDE,
-)
-from telemu.common.compiled_codes import A_AT, A_LENGTH, A_TICK
+from telemu.common.compiled_batch import BATCH_END, DRAIN_LIMIT, MAX_DATAGRAM, SIDE
 from telemu.common.compiled_wire import CONTROL, FEEDBACK, accept, encode
 from telemu.common.jit import jit
 
@@ -94,10 +84,10 @@ def drain(fd, peer, clock, t0, tick, batch, wire, rx):
     """Read what waits on fd from `peer` (at most DRAIN_LIMIT, and what the batch holds), each
     into the batch and through `accept`."""
     kind, limits, fresh_ns, takeover_ns, session, _ = wire
-    arrivals, meta, counts, scratch, addr = batch[0], batch[1], batch[4], batch[5], batch[6]
-    u8, u32, i64, f64 = arrivals
+    meta, counts, scratch, addr = batch.meta, batch.counts[0], batch.scratch, batch.address
+    u8, u32, i64, f64 = batch.arrivals
     for _ in range(DRAIN_LIMIT):
-        i = counts[C_ARRIVALS]
+        i = counts.arrivals
         if i == len(meta):
             return
         scratch[6] = 16
@@ -106,21 +96,23 @@ def drain(fd, peer, clock, t0, tick, batch, wire, rx):
             count_read_error(counts)
             return
         if not same_peer(addr, peer):
-            counts[C_FOREIGN] += 1
+            counts.foreign += 1
             continue
         at = now_ns(clock, scratch) - t0
-        meta[i, A_TICK], meta[i, A_AT], meta[i, A_LENGTH] = tick, at, n
-        counts[C_ARRIVALS] = i + 1
+        record = meta[i]
+        record.tick, record.at_ns, record.length = tick, at, n
+        counts.arrivals = i + 1
         accept((u8[i], u32[i], i64[i], f64[i]), n, at, tick, kind, limits, fresh_ns, takeover_ns, session, rx,
-               meta[i])
+               record)
 
 
 @jit
 def count_read_error(counts):
-    """A read that failed: counted unless it only found nothing (EAGAIN) or met a signal."""
+    """A read that failed: counted (in a COUNTS record, or netem's) unless it only found nothing
+    (EAGAIN) or met a signal."""
     error = _errno_location()[0]
     if error != EAGAIN and error != EINTR:
-        counts[C_RECV_ERRORS] += 1
+        counts.recv_errors += 1
 
 
 @jit
@@ -135,12 +127,12 @@ def same_peer(address, peer):
 @jit
 def begin_tick(k, phase, late, io, batch, wire, rx):
     """Wait for tick k and read what waits, unless `phase` is 1 (done already, `late` ns late);
-    (its lateness, SIDE if the loop must return first, else BATCH_END)."""
-    fd, peer, side_fd, clock, t0, period = io
+    (its lateness, SIDE if the loop must return first, else BATCH_END). `io` is a LoopIo, `batch`
+    BatchArrays (common/compiled_batch.py)."""
     if phase == 0:
-        late = wait_until(clock, t0 + k * period, batch[5])
-        drain(fd, peer, clock, t0, k, batch, wire, rx)
-        if side_fd >= 0 and readable(side_fd, batch[5]):
+        late = wait_until(io.clock, io.t0 + k * io.period_ns, batch.scratch)
+        drain(io.fd, io.peer, io.clock, io.t0, k, batch, wire, rx)
+        if io.side_fd >= 0 and readable(io.side_fd, batch.scratch):
             return late, SIDE
     return late, BATCH_END
 
@@ -149,29 +141,29 @@ def begin_tick(k, phase, late, io, batch, wire, rx):
 def end_tick(k, j, late, now, io, batch, wire, history):
     """Send tick k's datagram (batch tick j, sent at `now`), encoded from `history`, and note it;
     True if the batch must end, for the next tick's datagrams might not fit."""
-    fd, peer = io[0], io[1]
     kind, own_session = wire[0], wire[5]
-    sent, tick_meta, counts = batch[2], batch[3], batch[4]
+    sent = batch.sent
     outgoing = CONTROL if kind == FEEDBACK else FEEDBACK  # the master hears feedback and sends control
     n = encode((sent[0][j], sent[1][j], sent[2][j], sent[3][j]), outgoing, own_session, k, now, history, k)
-    send(fd, peer, batch, j, n)
-    tick_meta[j, 0], tick_meta[j, 1], tick_meta[j, 2] = late, now, n
-    return counts[C_ARRIVALS] + DRAIN_LIMIT > len(batch[1])
+    send(io.fd, io.peer, batch, j, n)
+    meta = batch.ticks[j]
+    meta.lateness_ns, meta.at_ns, meta.sent_bytes = late, now, n
+    return batch.counts[0].arrivals + DRAIN_LIMIT > len(batch.meta)
 
 
 @jit
 def note_row(row_ints, state, played, rx):
-    """A row's integers: the state, the seq played (-1 if held), the regulator's occupancy and underruns."""
+    """A row's integers (a ROW_INTS record): the state, the seq played (-1 if held), the regulator's
+    occupancy and underruns."""
     r = rx.scalars[0]
-    row_ints[0], row_ints[1], row_ints[2], row_ints[3] = state, played, r.occupancy, r.underruns
+    row_ints.state, row_ints.played, row_ints.occupancy, row_ints.underruns = state, played, r.occupancy, r.underruns
 
 
 @jit
 def send(fd, peer, batch, j, n):
     """Send the batch's datagram of tick j (n bytes) to peer; a failure is counted, as the shell does."""
-    sent, counts = batch[2], batch[4]
-    if _sendto(fd, sent[0][j].ctypes.data, n, 0, peer.ctypes.data, 16) < 0:
-        counts[C_SEND_ERRORS] += 1
+    if _sendto(fd, batch.sent[0][j].ctypes.data, n, 0, peer.ctypes.data, 16) < 0:
+        batch.counts[0].send_errors += 1
 
 
 def compiled_entry(function, arguments: tuple):

@@ -6,7 +6,7 @@ and fills a batch (common/compiled_batch.py). `CompiledEndpoint` turns those
 into what the core would give the driver (common/realtime_driver.py): the
 Arrival records, the rows, the telemetry and the stats, value for value, so
 that a run directory is the cores' byte for byte (tests/test_compiled_loop.py
-runs the same loops "checked", with the cores beside them, and compares).
+replays a compiled run through the cores and compares every file).
 """
 
 from __future__ import annotations
@@ -14,14 +14,14 @@ from __future__ import annotations
 from typing import Any
 
 from telemu.common.codec import HEADER_BYTES
-from telemu.common.compiled_batch import C_ARRIVALS
-from telemu.common.compiled_codes import A_SIZE, STATES, STATUSES
+from telemu.common.compiled_batch import ARRIVAL_META
+from telemu.common.compiled_codes import STATES, STATUSES
 from telemu.common.compiled_side import CompiledSide
 from telemu.common.endpoint import DELIVERED, DUP, OK, floor_telemetry
 from telemu.common.regulator import STATS_FIELDS
 
 U64 = 1 << 64
-assert A_SIZE == 7  # arrival_records unpacks the columns A_TICK .. A_DELAY in order
+assert ARRIVAL_META.names == ("tick", "at_ns", "length", "status", "seq", "session", "delay_ns")  # arrival_records
 
 
 class CompiledEndpoint(CompiledSide):
@@ -42,16 +42,16 @@ class CompiledEndpoint(CompiledSide):
 
     def arrival_records(self) -> list[tuple]:
         """The batch's Arrivals (common/endpoint.py), as the core's receive returns them."""
-        meta = self.batch.arrival_meta[:int(self.batch.counts[C_ARRIVALS])].tolist()
+        meta = self.batch.arrays.meta[:self.batch.arrivals_held].tolist()
         return [(tick, -1 if length < HEADER_BYTES else seq % U64, session, STATUSES[status], delay)
                 for tick, _, length, status, seq, session, delay in meta]  # seq: a u64's bits; -1 as peek_seq
 
     def row_records(self, start: int, reached: int) -> list[tuple]:
         """Rows start..reached-1 with their lateness (µs) last, as the driver writes the core's."""
         n = reached - start
-        batch = self.batch
-        rows = self.rows(range(start, reached), batch.rows[:n].tolist(), batch.row_ints[:n].tolist(),
-                         (batch.tick_meta[:n, 0] / 1e3).tolist())
+        arrays = self.batch.arrays
+        rows = self.rows(range(start, reached), arrays.rows[:n].tolist(), arrays.row_ints[:n].tolist(),
+                         (arrays.ticks["lateness_ns"][:n] / 1e3).tolist())
         if rows:
             self.last_row = rows[-1]
         return rows

@@ -15,7 +15,7 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
-from telemu.common.compiled_batch import CLOCKS, Batch, sockaddr
+from telemu.common.compiled_batch import CLOCKS, Batch, LoopIo, sockaddr
 
 
 def unsupported(key: bytes | None, mode: str, *socks: socket.socket) -> str | None:
@@ -38,8 +38,8 @@ class CompiledSide:
                  side: socket.socket | None, clock: str, t0: int, period_ns: int, arguments: tuple):
         self.batch = Batch()
         self._run_ticks = run_ticks
-        self._io = (sock.fileno(), sockaddr(peer), side.fileno() if side is not None else -1, CLOCKS[clock],
-                    t0, period_ns)
+        self._io = LoopIo(sock.fileno(), sockaddr(peer), side.fileno() if side is not None else -1, CLOCKS[clock],
+                          t0, period_ns)
         self._arguments = arguments
         self.ticks = 0
         """Ticks run compiled so far."""
@@ -48,12 +48,12 @@ class CompiledSide:
         """Load the loop from numba's cache (or compile it) with a call that runs no tick."""
         from telemu.common.compiled_io import compiled_entry
 
-        self._run_ticks = compiled_entry(self._run_ticks, (0, 0, 0, 0, self._io, self.batch.as_tuple(),
+        self._run_ticks = compiled_entry(self._run_ticks, (0, 0, 0, 0, self._io, self.batch.arrays,
                                                            *self._arguments))
 
     def set_epoch(self, t0: int) -> None:
         """The run's epoch, once the go has fixed it (common/readiness.py)."""
-        self._io = (*self._io[:4], t0, self._io[5])
+        self._io = self._io._replace(t0=t0)
 
     def run(self, k: int, k_end: int, phase: int, late: int) -> tuple[int, int, int]:
         """Ticks k..k_end-1 at their deadlines: (next tick, why it returned, that tick's lateness)."""
@@ -62,7 +62,7 @@ class CompiledSide:
         return reached, why, late
 
     def _call(self, k: int, k_end: int, phase: int, late: int) -> Any:
-        return self._run_ticks(k, k_end, phase, late, self._io, self.batch.as_tuple(), *self._arguments)
+        return self._run_ticks(k, k_end, phase, late, self._io, self.batch.arrays, *self._arguments)
 
 
 def load_compiled(make: Callable[[], Any]) -> Any:
@@ -90,8 +90,6 @@ class LoopReport:
         """Why the Python loop runs (or took over)."""
         self.fallback: int | float | None = None
         """Where the Python loop took over (a tick, or seconds into the run)."""
-        self.mismatches = 0
-        """Batches the core decided differently from the loop (0 unless telemu has a bug)."""
 
     def fall_back(self, at: int | float, reason: str) -> None:
         self.compiled = False
@@ -100,4 +98,4 @@ class LoopReport:
     def stats(self, progress: tuple[str, int], fallback: str) -> dict[str, Any]:
         """The entry, with how far the compiled loop came and the key its fallback is named by."""
         return {"compiled": self.started, progress[0]: progress[1], fallback: self.fallback,
-                "mismatches": self.mismatches, "python_because": self.reason}
+                "python_because": self.reason}

@@ -32,7 +32,7 @@ from telemu.common.codec import (
     crc32,
     frame_verdict,
 )
-from telemu.common.compiled_codes import A_DELAY, A_SEQ, A_SESSION, A_STATUS, STATUSES
+from telemu.common.compiled_codes import STATUSES
 from telemu.common.endpoint import Status, admit
 from telemu.common.jit import inline, jit
 
@@ -79,19 +79,19 @@ def accept(buf, n, now_ns, tick, kind, limits, fresh_ns, takeover_ns, session, r
     """Inbox.receive of the n-byte datagram in buf, arriving at now_ns: its status (a STATUSES
     index), counted in the SessionState `session`; "ok" and "dup" store the samples into the regulator rx (before
     receiver tick `tick`). The
-    Arrival's status, seq, session and delay go into `record` (a row of Batch.arrival_meta)."""
+    Arrival's status, seq, session and delay go into `record` (an ARRIVAL_META record)."""
     u8, u32, i64, f64 = buf
     status = decode_reason(u8, n)
     if status >= 0:
-        record[A_SEQ] = i64[1] if n >= HEADER_BYTES else -1  # codec.peek_seq
-        record[A_SESSION] = -1
+        record.seq = i64[1] if n >= HEADER_BYTES else -1  # codec.peek_seq
+        record.session = -1
     else:
         sender, seq = np.int64(u32[1]), i64[1]
-        record[A_SEQ], record[A_SESSION] = seq, sender
+        record.seq, record.session = seq, sender
         status = _judge(u8, f64, sender, seq, i64[2], now_ns, tick, kind, limits, fresh_ns, takeover_ns, session,
                         rx)
-    record[A_STATUS] = status
-    record[A_DELAY] = now_ns - i64[2] if status == OK or status == DUP else 0
+    record.status = status
+    record.delay_ns = now_ns - i64[2] if status == OK or status == DUP else 0
     session.counts[status] += 1
     return status
 

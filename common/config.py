@@ -45,11 +45,11 @@ class RunConfig:
     file_format: Literal["csv", "parquet"] = "csv"
     """The per-tick and per-packet run files: "csv", or "parquet" (compressed and typed; needs the
     parquet extra; docs/recording.md)."""
-    loop: Literal["auto", "checked", "python"] = "auto"
+    loop: Literal["auto", "python"] = "auto"
     """Real time: "auto" runs each process on its compiled loop where it can (numba, no key, a
-    built-in controller; docs/realtime.md), writing its own records; "checked" also hands every
-    batch to the cores, which must write the same rows and fates and send the same datagrams (for
-    tests and doubts: it costs the cores' CPU); "python" always runs the cores' Python loop."""
+    built-in controller; docs/realtime.md), writing its own records; "python" always runs the
+    cores' Python loop. Either way `telemu replay` reruns the cores on what arrived and must
+    rewrite the rows byte for byte."""
 
     ready_timeout_s: float = 120.0
     """Real time: how long `telemu run` waits for its processes to be ready (imports, sockets,

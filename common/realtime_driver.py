@@ -18,14 +18,13 @@ import gc
 import secrets
 import socket
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, cast
 
 from telemu.common import recording as rec
-from telemu.common.compiled_batch import BATCH_TICKS, C_ARRIVALS, C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, SIDE
-from telemu.common.compiled_codes import A_LENGTH
+from telemu.common.compiled_batch import BATCH_TICKS, SIDE
 from telemu.common.compiled_side import LoopReport, load_compiled
 from telemu.common.config import LoopTiming
 from telemu.common.endpoint import Arrival, Endpoint
@@ -95,8 +94,7 @@ class Wiring:
 
 
 async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
-                telemetry_phase: Callable[[], int] = lambda: 0, fast: FastLoop | str | None = None,
-                checked: bool = False) -> int:
+                telemetry_phase: Callable[[], int] = lambda: 0, fast: FastLoop | str | None = None) -> int:
     """Tick `core` in real time until the duration ends or a signal arrives; the exit status.
 
     Telemetry goes out on ticks k with (k - telemetry_phase()) % every == 0, so the
@@ -105,10 +103,7 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
 
     With `fast`, a compiled loop (common/compiled_records.py), the ticks run compiled in
     batches, and the loop writes its own rows and arrivals, telemetry and stats, as the core
-    would have (docs/realtime.md). `checked` also hands each batch to the core, datagram by
-    datagram and tick by tick, as the Python loop would: the core writes every row, and its rows,
-    arrivals and datagrams must equal the loop's; if not, the run goes on in the Python loop.
-    A string instead of a loop says why the Python loop runs.
+    would have (docs/realtime.md). A string instead of a loop says why the Python loop runs.
     """
     name = core.name
     # The compiled loop's methods run only while loop.compiled (LoopReport), which only a FastLoop sets.
@@ -154,7 +149,7 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
         arrivals.maybe_flush(now_s)
         telemetry.send({"p": name, "k": k, "t": now_s, "late_p99_us": lateness.recent_p99_us(),
                         "overruns": lateness.overruns,
-                        **(compiled if loop.compiled and not checked else core).telemetry()})
+                        **(compiled if loop.compiled else core).telemetry()})
 
     def python_tick(k: int, late: int) -> None:
         """Tick k in Python, once it has waited and its datagrams are in."""
@@ -173,44 +168,6 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
         rows.write_many(compiled.row_records(start, reached))
         after_batch(start, reached)
 
-    def hand_over(start: int, reached: int) -> bool:
-        """run.loop = "checked": give the core the compiled loop's batch of ticks start..reached-1
-        (and the datagrams read before tick `reached`); False if the core logged an arrival, wrote
-        a row, sent a datagram or has telemetry other than the loop's."""
-        batch = compiled.batch
-        held = int(batch.counts[C_ARRIVALS])
-        read = batch.arrival_meta[:held, :A_LENGTH + 1].tolist()  # the tick each came before, when, length
-        received = batch.arrivals[0][:held].tobytes()
-        ticks = batch.tick_meta[:reached - start].tolist()  # [lateness, when, sent length]
-        sent = batch.sent[0][:reached - start].tobytes()
-        receive, tick = core.receive, core.tick
-        read_width, sent_width = batch.arrivals[0].shape[1], batch.sent[0].shape[1]
-        arrived, done = [], []
-        i, same = 0, True
-        for k in range(start, reached + 1):
-            while i < held and read[i][0] == k:
-                _, at, size = read[i]
-                offset = i * read_width
-                arrived.append(receive(received[offset:offset + size], at))
-                i += 1
-            if k == reached:
-                break
-            j = k - start
-            late, now, size = ticks[j]
-            datagram, row = tick(k, now)
-            same = same and datagram == sent[j * sent_width:j * sent_width + size]
-            done.append(row + (late / 1e3,))
-        same = (same and identical(arrived, compiled.arrival_records())
-                and identical(done, compiled.row_records(start, reached)))
-        if same and reached > start and (reached - 1 - telemetry_phase()) % every == 0:
-            same = compiled.telemetry() == core.telemetry()
-        if not same:
-            loop.mismatches += 1  # one a batch: the loop ends with it
-        arrivals.write_many(arrived)
-        rows.write_many(done)
-        after_batch(start, reached)
-        return same
-
     def after_batch(start: int, reached: int) -> None:
         """What `finish` does tick by tick, done once a batch with the same result: the lateness
         added in order, and the telemetry of the batch's last tick, the only one that can be due
@@ -219,16 +176,14 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
         if started_wall is None:
             started_wall, started_cpu = time.monotonic(), time.process_time()
         batch = compiled.batch
-        lateness.add_many(batch.tick_meta[:reached - start, 0].tolist())
+        lateness.add_many(batch.arrays.ticks["lateness_ns"][:reached - start].tolist())
         if reached > start:
             last = reached - 1
             if (last - telemetry_phase()) % every == 0:
                 send_telemetry(last)
             if last // 1000 != (start - 1) // 1000:  # a multiple of 1000 in the batch, as `finish` checks
                 shutdown.check_parent()
-        for key, index in (("foreign", C_FOREIGN), ("send_errors", C_SEND_ERRORS), ("recv_errors", C_RECV_ERRORS)):
-            counts[key] += int(batch.counts[index])
-        batch.counts[:] = 0
+        batch.take_counts(counts)
 
     k = phase = late = 0
     gc.freeze()  # what start-up made lives for the run: the collector need not scan it each pass
@@ -241,10 +196,7 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
                 start = k
                 k, why, late = compiled.run(k, k_end, phase, late)
                 phase = 0
-                if not checked:
-                    take_records(start, k)
-                elif not hand_over(start, k):
-                    loop.fall_back(k, "the core logged, wrote or sent something other than the compiled loop")
+                take_records(start, k)
                 if why == SIDE:  # tick k has waited and read
                     if loop.compiled:
                         for side in wire.side:
@@ -276,15 +228,12 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
         side_counts: dict[str, int] = {}
         for side in wire.side:
             side_counts.update(side.stats())
-        if checked and loop.compiled and compiled.stats() != core.stats():
-            loop.mismatches += 1
         stats = {
-            **(core if checked or not loop.started else compiled).stats(), "name": name, "ticks": k, "rows": rows.rows,
+            **(compiled if loop.started else core).stats(), "name": name, "ticks": k, "rows": rows.rows,
             "stopped_by": "failure" if failure else shutdown.reason or "duration", "failure": failure,
             "epoch_ns": t0, "clock": wire.clock_name, "lateness_us": lateness.summary_us(),
             "overruns": lateness.overruns, "cpu_s": cpu, "wall_s": wall, **counts, **side_counts,
-            "loop": {**loop.stats(("compiled_ticks", compiled.ticks if loop.started else 0), "fallback_tick"),
-                     "checked": checked},
+            "loop": loop.stats(("compiled_ticks", compiled.ticks if loop.started else 0), "fallback_tick"),
             "refused_before_go": wire.refused_before_go,
         }
         try:
@@ -299,12 +248,6 @@ async def drive(core: Endpoint, wire: Wiring, n_ticks: int, period_ns: int,
         for side in wire.side:
             side.sock.close()
     return EXIT_FAILED if failure else EXIT_OK
-
-
-def identical(ours: Sequence[tuple], theirs: Sequence[tuple]) -> bool:
-    """Equal records that a run file writes alike: 0 and 0.0 are equal, but not in a CSV."""
-    return ours == theirs and all([type(v) is float for v in a] == [type(v) is float for v in b]
-                                  for a, b in zip(ours, theirs, strict=True))
 
 
 class FastLoop(Protocol):
@@ -376,8 +319,7 @@ def launch_endpoint(name: str, prog: str, args: argparse.Namespace, make_core: M
         fast.set_epoch(t0)
     wiring = Wiring(prog, sock, peer, started.clock, args.clock, t0, args.out, started.telemetry,
                     args.parent_pid, rows, arrivals, side, started.refused_before_go)
-    return run(drive(core, wiring, timing.ticks, timing.T_ns, lambda: telemetry_phase(core), fast,
-                     checked=started.loop == "checked"))
+    return run(drive(core, wiring, timing.ticks, timing.T_ns, lambda: telemetry_phase(core), fast))
 
 
 WARM_UP_TICKS = 3

@@ -3,8 +3,7 @@
 `run_ticks` runs ticks k..k_end-1 of the master at their deadlines with
 libc's calls (common/compiled_io.py) and master/compiled.py's tick, and
 returns to the driver (common/realtime_driver.py), which writes the batch's
-records as `CompiledMaster` gives them (common/compiled_records.py), and in
-run.loop = "checked" also hands the batch to the MasterCore and compares.
+records as `CompiledMaster` gives them (common/compiled_records.py).
 `compiled_master` builds it.
 """
 
@@ -46,9 +45,9 @@ def run_ticks(k, k_end, phase, late, io, batch, wire, rx, ctl, state, timing, r_
             return k, why, late
         phase = 0
         j = k - start
-        now = now_ns(io[3], batch[5]) - io[4]
-        played, u = master_tick(k, T, ctl, state, rx, wd, r_batch[j], batch[7][j])
-        note_row(batch[8][j], state[0][0], played, rx)
+        now = now_ns(io.clock, batch.scratch) - io.t0
+        played, u = master_tick(k, T, ctl, state, rx, wd, r_batch[j], batch.rows[j])
+        note_row(batch.row_ints[j], state[0][0], played, rx)
         history[k % 32, 0] = u
         ideal_pid, ideal_model, theta_ideal = ideal
         theta_ideal[j] = ideal_step(ideal_pid[0], ctl.gains.zoh, ideal_model[0], r_batch[j])

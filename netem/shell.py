@@ -23,7 +23,7 @@ from typing import Any
 
 from telemu.common import codec
 from telemu.common import recording as rec
-from telemu.common.compiled_batch import C_FOREIGN, C_RECV_ERRORS, C_SEND_ERRORS, PYTHON, SIDE
+from telemu.common.compiled_batch import PYTHON, SIDE, take_counts
 from telemu.common.compiled_side import LoopReport, load_compiled, unsupported
 from telemu.common.directions import DIRECTIONS
 from telemu.common.process import (
@@ -111,7 +111,7 @@ class Wires:
 
 async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wires,
                 control: ControlEndpoint, telemetry: Telemetry, t0: int, T_ns: int,
-                fates: Any, fast: Any, loop_mode: str = "auto",
+                fates: Any, fast: Any,
                 refused_before_go: dict[str, int] | None = None) -> int:
     """Serve both directions from the epoch t0 until the duration or a signal; the exit status.
     `fates` is the open fate log, `fast` the compiled loop (or why the Python loop runs)."""
@@ -203,26 +203,16 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
                             "early": counts["early"], "foreign": counts["foreign"],
                             "control": counts["control_requests"], "links": pair.stats()})
 
-    def hand_over(why: int) -> bool:
-        """Write the compiled loop's batch of fates; False if, checked, the pair decided one otherwise."""
-        if checked:
-            decided = fast.replay(pair, why)
-            same = decided == fast.fates_in_order()
-        else:
-            decided, same = fast.fates_in_order(), True
-            if why == PYTHON:  # the pair goes on from here, with the arrival the loop left to it
-                fast.hand_to(pair, last_arrival=True)
-        record_fates(decided)
-        buffers = fast.buffers
-        for key, index in (("foreign", C_FOREIGN), ("send_errors", C_SEND_ERRORS), ("recv_errors", C_RECV_ERRORS)):
-            counts[key] += int(buffers.counts[index])
-            buffers.counts[index] = 0
+    def hand_over(why: int) -> None:
+        """Write the compiled loop's batch of fates (and give the pair what it needs if it goes on)."""
+        if why == PYTHON:  # the pair goes on from here, with the arrival the loop left to it
+            fast.hand_to(pair, last_arrival=True)
+        record_fates(fast.fates_in_order())
+        take_counts(fast.buffers.counts, counts)
         fast.clear()
-        return same
 
     watch = Watch()
     plan()
-    checked = loop_mode == "checked"
     loop = LoopReport(fast)
     batches = 0
     try:
@@ -236,10 +226,8 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
                 why = fast.run(soft, hard, watch.ahead_ns, IDLE_WAIT_NS)
                 batches += 1
                 now_s = (clock() - t0) / 1e9
-                if not hand_over(why):
-                    loop.mismatches += 1
-                    loop.fall_back(now_s, "the pair decided a fate differently from the compiled loop")
-                elif why == PYTHON:
+                hand_over(why)
+                if why == PYTHON:
                     loop.fall_back(now_s, "the compiled loop's pool of queued copies is full")
                 elif why == SIDE:
                     configs = [link.config for link in pair.links.values()]
@@ -247,8 +235,7 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
                         serve_control(wires.control)
                     plan()
                     if [link.config for link in pair.links.values()] != configs:
-                        if not checked:
-                            fast.hand_to(pair)  # the change applies as it would have in Python
+                        fast.hand_to(pair)  # the change applies as it would have in Python
                         loop.fall_back(now_s, "a live control request changed a link")
                 after_wake()
                 await asyncio.sleep(0)  # signals and the event loop's own callbacks
@@ -274,7 +261,7 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
         say(prog, failure)
         raise
     finally:
-        if loop.compiled and not checked:
+        if loop.compiled:
             fast.hand_to(pair)  # the queues, to be logged as undelivered, and the counts
         pair.abandon_queued()
         try:
@@ -289,7 +276,7 @@ async def serve(prog: str, args: argparse.Namespace, pair: NetemPair, wires: Wir
             "cpu_s": time.process_time() - started_cpu if started_cpu is not None else 0.0,
             "wall_s": time.monotonic() - started_wall if started_wall is not None else 0.0,
             "control": control.counts, **counts,
-            "loop": {**loop.stats(("compiled_batches", batches), "fallback_s"), "checked": checked},
+            "loop": loop.stats(("compiled_batches", batches), "fallback_s"),
             "refused_before_go": refused_before_go or {}}
         try:
             rec.write_json(out / "netem_stats.json", stats)
@@ -319,14 +306,13 @@ def main(argv: list[str] | None = None, prog: str = "python -m telemu.netem") ->
     except (ConfigError, StartupError) as e:
         return refuse(prog, e, args)
     control = ControlEndpoint(pair, started.key("control", per_run=False))
-    checked = started.loop == "checked"
     started.doing("netem", "warming up its Python loop")
     warm_up()
     if started.loop == "python":
         fast: Any = 'run.loop = "python"'
     else:
         started.doing("netem", "loading its compiled loop")
-        fast = load_compiled(lambda: compiled_netem(pair, wires, args.clock, 0, checked))
+        fast = load_compiled(lambda: compiled_netem(pair, wires, args.clock, 0))
     prepare_event_loop()
     try:
         t0 = go(started, args, "netem", "Python: " + fast if isinstance(fast, str) else "compiled",
@@ -338,7 +324,7 @@ def main(argv: list[str] | None = None, prog: str = "python -m telemu.netem") ->
     if not isinstance(fast, str):
         fast.set_epoch(t0)
     return run(serve(prog, args, pair, wires, control, started.telemetry, t0, setup.T_ns, fates, fast,
-                     started.loop, started.refused_before_go))
+                     started.refused_before_go))
 
 
 WARM_UP_LINKS = (
@@ -372,11 +358,11 @@ def open_fates(out: Path, file_format: str) -> Any:
         raise StartupError("--out", f"cannot write to {out}: {e.strerror or e}") from None
 
 
-def compiled_netem(pair: NetemPair, wires: Wires, clock: str, t0: int, checked: bool) -> Any:
+def compiled_netem(pair: NetemPair, wires: Wires, clock: str, t0: int) -> Any:
     """netem's compiled loop (netem/compiled_loop.py), or why not; numba loads only when it may run."""
     why = unsupported(None, "fixed", wires.master_side, wires.slave_side)
     if why is not None:
         return why
     from telemu.netem.compiled_loop import compiled_netem as build
 
-    return build(pair, wires, clock, t0, checked)
+    return build(pair, wires, clock, t0)

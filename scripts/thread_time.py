@@ -3,7 +3,7 @@
 Runs a headless `telemu run` with a sitecustomize (on PYTHONPATH, so every
 process gets it) that wraps a few methods in `time.thread_time_ns` and, at
 exit, writes each process's totals: the compiled loop's calls, the core's
-receive and tick (run.loop = "checked" or "python"), the records, the
+receive and tick (run.loop = "python"), the records, the
 lateness, the telemetry, netem's pair. Then prints them beside each
 process's CPU from its stats file. The wrapping costs about a microsecond a
 call, so the figures are a little high; compare them within one run.

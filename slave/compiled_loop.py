@@ -34,9 +34,9 @@ def run_ticks(k, k_end, phase, late, io, batch, wire, rx, sl, state, timing, his
             return k, why, late
         phase = 0
         j = k - start
-        now = now_ns(io[3], batch[5]) - io[4]
-        played = slave_tick(k, T, sl, state, rx, wd, batch[7][j], sample)
-        note_row(batch[8][j], state[0][0], played, rx)
+        now = now_ns(io.clock, batch.scratch) - io.t0
+        played = slave_tick(k, T, sl, state, rx, wd, batch.rows[j], sample)
+        note_row(batch.row_ints[j], state[0][0], played, rx)
         history[k % 32, 0], history[k % 32, 1] = sample[0], sample[1]
         if end_tick(k, j, late, now, io, batch, wire, history):
             return k + 1, BATCH_END, 0

@@ -137,6 +137,7 @@ def loop_of(loop: dict[str, Any]) -> str:
     """A process's tick loop in a few words (docs/realtime.md): compiled, or Python and why."""
     if not loop.get("compiled"):
         return f"Python ({loop.get('python_because', '')})"
+    # A run recorded when run.loop could be "checked" (the cores beside the loops) says so.
     compiled = "compiled, checked by the core" if loop.get("checked") else "compiled"
     if loop.get("python_because"):
         return f"{compiled}, then Python ({loop['python_because']})"

@@ -2,11 +2,9 @@
 
 The loop's codec and receive path are held to the cores' on every kind of
 datagram an attacker or a network could produce, and on senders replacing
-each other; real processes show that the loops run, that in run.loop =
-"checked" the cores write, byte for byte, the rows and arrivals the loops
-write and send the datagrams they send (the driver compares every batch),
-that replay stays exact, and that an attack the loop refuses changes
-nothing, as the cores would refuse it.
+each other; real processes show that the loops run, that the cores replaying
+what the loops read write the rows the loops wrote, byte for byte, and that
+an attack the loop refuses changes nothing, as the cores would refuse it.
 """
 
 from __future__ import annotations
@@ -26,8 +24,8 @@ from hypothesis import strategies as st
 
 from telemu.common import codec
 from telemu.common.codec import Kind, crc32
-from telemu.common.compiled_batch import views
-from telemu.common.compiled_codes import A_DELAY, A_SEQ, A_SESSION, A_SIZE, A_STATUS, STATUSES
+from telemu.common.compiled_batch import ARRIVAL_META, views
+from telemu.common.compiled_codes import STATUSES
 from telemu.common.compiled_wire import accept, encode
 from telemu.common.endpoint import session_state
 from telemu.common.recording import read_columns
@@ -158,16 +156,16 @@ class receiver_pair:
         self.limits = np.array([plant.i_max_A] if kind == Kind.CONTROL else [plant.max_angle_rad,
                                                                               plant.max_speed_rad_s])
         self.session = session_state()
-        self.record = np.zeros(A_SIZE, np.int64)
+        self.record = np.zeros(1, ARRIVAL_META)[0]
 
     def __call__(self, data: bytes, now: int) -> tuple[tuple, tuple]:
         core, inbound, record = self.core, self.inbound, self.record
         arrival = core.inbox.receive(data, core.next_tick, now)
         status = accept(buffer(data), len(data), now, core.next_tick, int(self.kind), self.limits, inbound.fresh_ns,
                         inbound.takeover_ns, self.session, self.rx, record)
-        seq = int(np.uint64(np.int64(record[A_SEQ]))) if len(data) >= 24 else -1
-        ours = (seq, int(record[A_SESSION]), STATUSES[status], int(record[A_DELAY]))
-        assert STATUSES[int(record[A_STATUS])] == ours[2]
+        seq = int(np.uint64(np.int64(record["seq"]))) if len(data) >= 24 else -1
+        ours = (seq, int(record["session"]), STATUSES[status], int(record["delay_ns"]))
+        assert STATUSES[int(record["status"])] == ours[2]
         stats, inbox = core.regulator.stats, core.inbox
         assert {f: int(self.rx.scalars[0][f]) for f in STATS_FIELDS} == {f: getattr(stats, f) for f in STATS_FIELDS}
         assert {s: int(n) for s, n in zip(STATUSES, self.session.counts, strict=True) if n} == dict(inbox.counts)
@@ -238,15 +236,6 @@ def test_only_the_last_16_replaced_sessions_are_remembered_as_the_core_remembers
     assert send(1, 8, 20_010) == "live_session" and send(10, 8, 20_011) == "old_session"
 
 
-def test_checked_records_must_be_written_alike_not_only_equal():
-    """run.loop = "checked" compares records as a CSV would show them: 0 == 0.0, but not there."""
-    from telemu.common.realtime_driver import identical
-
-    assert identical([(1, 0.5, "ok")], [(1, 0.5, "ok")])
-    assert not identical([(1, 0.0, "ok")], [(1, 0, "ok")])  # "0.0" against "0" in the file
-    assert not identical([(1, 0.5, "ok")], [(1, 0.25, "ok")]) and not identical([(1,)], [(1,), (2,)])
-
-
 def telemu(*args: str, timeout: float = 120):
     return subprocess.run([sys.executable, "-m", "telemu.cli", *args], capture_output=True, text=True,
                           timeout=timeout)
@@ -257,15 +246,13 @@ def loop_stats(run, name: str) -> dict:
 
 
 @pytest.mark.realtime
-@pytest.mark.parametrize("loop", ["auto", "checked"])
-def test_telemu_run_runs_all_three_compiled_and_replays_exactly(tmp_path, loop):
+def test_telemu_run_runs_all_three_compiled_and_the_cores_replay_its_rows_byte_for_byte(tmp_path):
     """Every impairment at once, and netem asked for its stats twice while it runs: the three
-    loops run compiled to the end and the run replays exactly; "checked", the cores agree with
-    every row, arrival, datagram and telemetry message, the stats, and every fate."""
+    loops run compiled to the end, and the cores, handed what each endpoint read at the tick it
+    read it, write the master's and the slave's rows exactly as the loops wrote them."""
     run = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "telemu.cli", "run", "example-harsh-network", "--headless",
-                             "--duration", "5", "--set", "run.late_tick_limit=1.0", "--set", f"run.loop='{loop}'",
-                             "--out", str(run)],
+                             "--duration", "5", "--set", "run.late_tick_limit=1.0", "--out", str(run)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         wait_for_ticks(run, 2000)
@@ -281,21 +268,24 @@ def test_telemu_run_runs_all_three_compiled_and_replays_exactly(tmp_path, loop):
     for name in ("master", "slave"):
         stats = loop_stats(run, name)
         assert stats["loop"] == {"compiled": True, "compiled_ticks": 5000, "fallback_tick": None,
-                                 "mismatches": 0, "python_because": "", "checked": loop == "checked"}, name
+                                 "python_because": ""}, name
         assert stats["rows"] == 5000 and stats["received"] > 3000, stats
     assert sum(loop_stats(run, "slave")["rejected"].values()) > 0  # netem corrupts what goes to the slave
     netem = loop_stats(run, "netem")
     assert netem["loop"]["compiled"] and netem["loop"]["fallback_s"] is None, netem["loop"]
-    assert netem["loop"]["checked"] == (loop == "checked") and netem["loop"]["mismatches"] == 0
     assert netem["control_requests"] == 2 and netem["early"] == 0
     links = netem["links"]["master_to_slave"]
     assert links["lost"] and links["duplicated"] and links["corrupted"]  # the impairments happened
     check_netem_records(run)
-    checked = ", checked by the core" if loop == "checked" else ""
     said = " ".join(stdout.split())  # the console wraps long lines
-    assert f"loops: master compiled{checked}, slave compiled{checked}, netem compiled{checked}" in said
+    assert "loops: master compiled, slave compiled, netem compiled" in said
     replayed = telemu_here("sim", "--replay", str(run), "--out", str(tmp_path / "replay"))
     assert replayed.returncode == 0 and "= 0.000e+00 rad" in replayed.stdout, replayed.stdout + replayed.stderr
+    for rows in ("master.csv", "slave.csv"):
+        written = (run / rows).read_text().splitlines()
+        assert written[0].endswith(",lateness_us") and len(written) == 5001, rows
+        without_lateness = [line.rsplit(",", 1)[0] for line in written]
+        assert (tmp_path / "replay" / rows).read_text().splitlines() == without_lateness, rows
 
 
 def wait_for_ticks(run, ticks: int, timeout_s: float = 40.0) -> None:

@@ -4,7 +4,7 @@ The loop runs the pair's own records with the same compiled path the Link
 calls (netem/link_path.py), writes the fates itself, and leaves the pair
 where the Python loop takes over. Here a live stream goes through the loop
 for real, and after every batch a second pair is handed the same events by
-the Python driver: the fates the loop wrote must be that pair's, in its
+the test: the fates the loop wrote must be that pair's, in its
 order, and the records the same. The first pair then goes on exactly as the
 second, also after a live control request changes a link.
 """
@@ -23,11 +23,11 @@ from types import SimpleNamespace
 import pytest
 
 from telemu.common import codec
-from telemu.common.compiled_batch import PYTHON
+from telemu.common.compiled_batch import ARRIVAL, PYTHON
 from telemu.common.config import RunConfig
 from telemu.common.directions import DIRECTIONS
 from telemu.common.process import SO_TIMESTAMPNS
-from telemu.netem.compiled_loop import compiled_netem
+from telemu.netem.compiled_loop import SENDERS, compiled_netem
 from telemu.netem.config import LinkConfig, NetemConfig, netem_setup
 from telemu.netem.models import BernoulliLoss, GilbertElliottLoss, NormalDelay, ParetoDelay, TraceDelay, UniformDelay
 from telemu.netem.pair import NetemPair
@@ -107,6 +107,19 @@ def snapshot(pair: NetemPair) -> list:
     return out
 
 
+def replay(fast, pair: NetemPair) -> list:
+    """The batch's events handed to a pair of the test's own, in order (each arrival submitted, at
+    each release its fates taken): the fates that pair decides, in the order it takes them."""
+    decided = []
+    for i, (kind, sender, at) in enumerate(fast.buffers.events[:fast.buffers.logged].tolist()):
+        if kind == ARRIVAL:
+            pair.submit(SENDERS[sender], fast.buffers.arrival(i), at)
+        else:
+            pair.release_due(at)
+            decided.extend(pair.take_fates())
+    return decided
+
+
 def go_on(pair: NetemPair, start_ns: int) -> list:
     """The same datagrams and releases for a pair in Python: its fates."""
     for i in range(300):
@@ -132,7 +145,7 @@ def test_the_loop_writes_the_pairs_fates_and_the_pair_goes_on_from_where_it_left
     fast = compiled_netem(served, stream.wires, "monotonic", t0)
     assert not isinstance(fast, str), fast
     fast.prepare()
-    reference = NetemPair(setup)  # handed every event, as run.loop = "checked" does
+    reference = NetemPair(setup)  # handed every event the loop logged
     queued, outcomes, short = 0, [], 0
     try:
         for _ in range(250):
@@ -140,7 +153,7 @@ def test_the_loop_writes_the_pairs_fates_and_the_pair_goes_on_from_where_it_left
             now = time.monotonic_ns()
             why = fast.run(now + 2_000_000, now + 4_000_000, 0, 1_000_000)
             assert why != PYTHON
-            decided = fast.replay(reference, why)
+            decided = replay(fast, reference)
             assert fast.fates_in_order() == decided
             assert snapshot(served) == snapshot(reference)
             outcomes += [f.outcome for f in decided]
@@ -184,7 +197,7 @@ def test_an_arrival_with_no_room_left_is_the_pairs_first(tmp_path):
             stream.send()
             now = time.monotonic_ns()
             why = fast.run(now + 2_000_000, now + 4_000_000, 0, 1_000_000)
-            decided = fast.replay(reference, why)
+            decided = replay(fast, reference)
             assert fast.fates_in_order() == decided
             if why == PYTHON:
                 break
@@ -201,7 +214,7 @@ def test_an_arrival_with_no_room_left_is_the_pairs_first(tmp_path):
 HAND_OVER_SCRIPT = """
 import time
 from telemu.common.config import RunConfig
-from telemu.netem.compiled_loop import compiled_netem
+from telemu.netem.compiled_loop import SENDERS, compiled_netem
 from telemu.netem.config import LinkConfig, NetemConfig, netem_setup
 from telemu.netem.models import ConstantDelay
 from telemu.netem.pair import NetemPair
