@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import socket
 import struct
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -62,6 +62,22 @@ class LoopIo(NamedTuple):
     t0: int
     """The epoch, ns on that clock."""
     period_ns: int
+
+
+class Wire(NamedTuple):
+    """What an endpoint's loop receives by and sends as (common/compiled_wire.py's `accept`)."""
+
+    kind: int
+    """The Kind it receives (a FEEDBACK master sends CONTROL, and so on)."""
+    limits: np.ndarray
+    """The largest plausible sample's components."""
+    fresh_ns: int
+    takeover_ns: int
+    """The Inbox's freshness and takeover times (common/endpoint.py)."""
+    session: Any
+    """The receiver's SessionState."""
+    own_session: int
+    """The session it sends as."""
 
 
 class BatchArrays(NamedTuple):

@@ -83,7 +83,6 @@ def readable(fd, scratch):
 def drain(fd, peer, clock, t0, tick, batch, wire, rx):
     """Read what waits on fd from `peer` (at most DRAIN_LIMIT, and what the batch holds), each
     into the batch and through `accept`."""
-    kind, limits, fresh_ns, takeover_ns, session, _ = wire
     meta, counts, scratch, addr = batch.meta, batch.counts[0], batch.scratch, batch.address
     u8, u32, i64, f64 = batch.arrivals
     for _ in range(DRAIN_LIMIT):
@@ -102,8 +101,8 @@ def drain(fd, peer, clock, t0, tick, batch, wire, rx):
         record = meta[i]
         record.tick, record.at_ns, record.length = tick, at, n
         counts.arrivals = i + 1
-        accept((u8[i], u32[i], i64[i], f64[i]), n, at, tick, kind, limits, fresh_ns, takeover_ns, session, rx,
-               record)
+        accept((u8[i], u32[i], i64[i], f64[i]), n, at, tick, wire.kind, wire.limits, wire.fresh_ns,
+               wire.takeover_ns, wire.session, rx, record)
 
 
 @jit
@@ -141,10 +140,9 @@ def begin_tick(k, phase, late, io, batch, wire, rx):
 def end_tick(k, j, late, now, io, batch, wire, history):
     """Send tick k's datagram (batch tick j, sent at `now`), encoded from `history`, and note it;
     True if the batch must end, for the next tick's datagrams might not fit."""
-    kind, own_session = wire[0], wire[5]
     sent = batch.sent
-    outgoing = CONTROL if kind == FEEDBACK else FEEDBACK  # the master hears feedback and sends control
-    n = encode((sent[0][j], sent[1][j], sent[2][j], sent[3][j]), outgoing, own_session, k, now, history, k)
+    outgoing = CONTROL if wire.kind == FEEDBACK else FEEDBACK  # the master hears feedback and sends control
+    n = encode((sent[0][j], sent[1][j], sent[2][j], sent[3][j]), outgoing, wire.own_session, k, now, history, k)
     send(io.fd, io.peer, batch, j, n)
     meta = batch.ticks[j]
     meta.lateness_ns, meta.at_ns, meta.sent_bytes = late, now, n

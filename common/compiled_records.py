@@ -26,18 +26,18 @@ assert ARRIVAL_META.names == ("tick", "at_ns", "length", "status", "seq", "sessi
 
 class CompiledEndpoint(CompiledSide):
     """A master's or slave's compiled loop, with what its core would say. Its arguments start
-    (wire, rx, params, state, ...): wire[4] is the receiver's SessionState, wire[5] its own session,
-    rx its RegulatorState, state[0] its ints [state, missing, state_changes, the side's count]."""
+    (wire, rx, params, state, ...): wire its Wire (common/compiled_batch.py), rx its RegulatorState,
+    state[0] its state machine's record, with the side's own count."""
 
     side_count = ""
-    """The side's own count in its stats and telemetry, state[0][3]."""
+    """The side's own count in its stats and telemetry, a field of its machine's record."""
 
     def __init__(self, *args: Any, delay_ticks: int, **kwargs: Any):
         super().__init__(*args, **kwargs)
         self.delay_ticks = delay_ticks
         wire, rx, _, state = self._arguments[:4]
-        self._counts_by_code, self._session = wire[4].counts, wire[4].scalars[0]
-        self._own_session, self._reg, self._ints = wire[5], rx.scalars[0], state[0]
+        self._counts_by_code, self._session = wire.session.counts, wire.session.scalars[0]
+        self._own_session, self._reg, self._machine = wire.own_session, rx.scalars[0], state[0][0]
         self.last_row: tuple | None = None
 
     def arrival_records(self) -> list[tuple]:
@@ -71,7 +71,7 @@ class CompiledEndpoint(CompiledSide):
         reg = self._reg
         by_status, delivered, duplicates = self._counts()
         return {
-            "state": STATES[int(self._ints[0])], "L_ticks": self.delay_ticks,
+            "state": STATES[int(self._machine["state"])], "L_ticks": self.delay_ticks,
             "occupancy": int(reg["occupancy"]), "underruns": int(reg["underruns"]), "late": int(reg["late"]),
             "rescued": int(reg["rescued"]), "received": delivered, "duplicates": duplicates,
             "rejected": sum(by_status.values()) - delivered, **floor_telemetry(self._session),
@@ -90,6 +90,6 @@ class CompiledEndpoint(CompiledSide):
             "session": self._own_session, "peer_session": int(session["peer"]) if session["adopted"] else None,
             "sent": self.ticks, "received": delivered, "duplicates": duplicates,
             "rejected": {s: n for s, n in sorted(by_status.items()) if s not in DELIVERED},
-            "resyncs": int(session["resyncs"]), "state_changes": int(self._ints[2]),
-            "regulator": {f: int(reg[f]) for f in STATS_FIELDS}, self.side_count: int(self._ints[3]),
+            "resyncs": int(session["resyncs"]), "state_changes": int(self._machine["transitions"]),
+            "regulator": {f: int(reg[f]) for f in STATS_FIELDS}, self.side_count: int(self._machine[self.side_count]),
         }

@@ -33,7 +33,7 @@ from telemu.common.codec import Kind, Reason, Rejection
 from telemu.common.config import Inbound
 from telemu.common.jit import RecordView, inline
 from telemu.common.regulator import DelayRegulator, Playout, reset, store
-from telemu.common.states import Event, State, StateMachine, Watchdog
+from telemu.common.states import State, StateMachine
 
 
 class Status(enum.StrEnum):
@@ -392,8 +392,7 @@ class EndpointCore:
         self.inbox = Inbox(inbound_kind, self.regulator, inbound, limits, key)
         outbound = Kind.FEEDBACK if inbound_kind == Kind.CONTROL else Kind.CONTROL
         self.outbox = Outbox(outbound, session, key)
-        self.machine = StateMachine(transitions)
-        self.watchdog = Watchdog(watchdog)
+        self.machine = StateMachine(transitions, watchdog_ticks=watchdog)
         self.next_tick = 0
         self.last: Any = None
         """The last row, for telemetry."""
@@ -419,8 +418,7 @@ class EndpointCore:
             raise ValueError(f"tick {k} out of order; expected {self.next_tick}")
         self.next_tick = k + 1
         played = self.regulator.play(k)
-        event = self.watchdog.observe(not played.underrun)
-        return played, self.machine.fire(event if valid else Event.STATE_INVALID)
+        return played, self.machine.tick(not played.underrun, valid)
 
     def stats(self) -> dict[str, Any]:
         reg = self.regulator.stats

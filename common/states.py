@@ -4,11 +4,12 @@ Slave:  RUNNING --watchdog expired, or state invalid--> SAFE_HOLD --fresh sample
 Master: RUNNING --feedback lost--> DEGRADED --fresh feedback--> RUNNING
 
 The tables below are what runs, in every engine: `table_array` turns one into
-the array `fire` reads, and `fire` and `observe` are the compiled functions
-that the cores' `StateMachine` and `Watchdog` call and the compiled loops
-call directly. An event with no entry in the table for the current state is
-a bug in the caller: `fire` says so (ILLEGAL), and `StateMachine.fire`
-raises and leaves the state unchanged.
+the array `fire` reads. A machine is a record (MACHINE_FIELDS: the state, the
+watchdog's count of samples missing in a row, the state changes so far), and
+`take` and `step` are the compiled functions over it that the cores'
+`StateMachine` calls and the compiled ticks call directly. An event with no
+entry in the table for the current state is a bug in the caller: `fire`
+says so (ILLEGAL), and `StateMachine` raises and leaves the state unchanged.
 """
 
 from __future__ import annotations
@@ -88,6 +89,19 @@ SLAVE_TABLE = table_array(SLAVE_TRANSITIONS)
 MASTER_TABLE = table_array(MASTER_TRANSITIONS)
 
 
+MACHINE_FIELDS = [("state", np.int64), ("missing", np.int64), ("transitions", np.int64)]
+"""A state machine's record: its state's code, the samples missing in a row (the watchdog's count),
+and how many times the state has changed. The compiled ticks keep one with their side's own count
+(master/compiled.py, slave/compiled.py); `StateMachine` is the cores' object over one."""
+
+
+def machine_record(fields: list = MACHINE_FIELDS, initial: State = State.RUNNING) -> np.ndarray:
+    """A one-element array of a machine's record (with `fields`), in `initial`."""
+    out = np.zeros(1, np.dtype(fields))
+    out[0]["state"] = STATES.index(initial)
+    return out
+
+
 @jit
 def fire(table, state, event):
     """The state after `event` in `state` (codes), by the table; ILLEGAL if it has no entry."""
@@ -104,42 +118,61 @@ def observe(fresh, missing, limit):
     return (EXPIRED if missing >= limit else MISSING), missing
 
 
+@jit
+def take(table, machine, event):
+    """`event` (a code) in the machine (a one-element record array): the state after it, counted
+    if it changed; ILLEGAL, and nothing changed, if the table has no entry."""
+    m = machine[0]
+    new = fire(table, m.state, event)
+    if new != ILLEGAL and new != m.state:
+        m.transitions += 1
+        m.state = new
+    return new
+
+
+@jit
+def step(table, machine, fresh, limit, valid):
+    """A tick's playout in the machine: the watchdog's event (`observe`, `limit` missing in a row
+    expire), or INVALID if the tick is not `valid`, taken; the state after it (`take`)."""
+    m = machine[0]
+    event, m.missing = observe(fresh, m.missing, limit)
+    return take(table, machine, event if valid else INVALID)
+
+
 class IllegalTransition(RuntimeError):
     pass
 
 
 class StateMachine:
-    __slots__ = ("_code", "_table", "transitions")
+    """The cores' object over a machine's record: its table, its watchdog's limit."""
 
-    def __init__(self, table: dict[State, dict[Event, State]], initial: State = State.RUNNING):
+    __slots__ = ("_limit", "_table", "machine")
+
+    def __init__(self, table: dict[State, dict[Event, State]], initial: State = State.RUNNING,
+                 watchdog_ticks: int = 1):
         self._table = table_array(table)
-        self._code = STATES.index(initial)
-        self.transitions = 0
-        """How many times the state has changed."""
+        self._limit = watchdog_ticks
+        self.machine = machine_record(initial=initial)
 
     @property
     def state(self) -> State:
-        return STATES[self._code]
+        return STATES[int(self.machine[0]["state"])]
+
+    @property
+    def transitions(self) -> int:
+        """How many times the state has changed."""
+        return int(self.machine[0]["transitions"])
 
     def fire(self, event: Event) -> State:
-        new = int(fire(self._table, self._code, EVENTS.index(event)))
+        """Take `event`; IllegalTransition if the table has no entry for it here."""
+        return self._checked(int(take(self._table, self.machine, EVENTS.index(event))), event.name)
+
+    def tick(self, fresh: bool, valid: bool = True) -> State:
+        """A tick's playout (`step`): fresh or missing, judged by the watchdog, or the state invalid."""
+        new = int(step(self._table, self.machine, fresh, self._limit, valid))
+        return self._checked(new, ("a fresh" if fresh else "a missing") + " sample" + ("" if valid else ", invalid"))
+
+    def _checked(self, new: int, what: str) -> State:
         if new == ILLEGAL:
-            raise IllegalTransition(f"{event.name} is not allowed in {self.state.name}")
-        if new != self._code:
-            self.transitions += 1
-            self._code = new
+            raise IllegalTransition(f"{what} is not allowed in {self.state.name}")
         return STATES[new]
-
-
-class Watchdog:
-    """Turns a stream of playouts into events: expired after `limit_ticks` misses in a row."""
-
-    __slots__ = ("limit_ticks", "missing")
-
-    def __init__(self, limit_ticks: int):
-        self.limit_ticks = limit_ticks
-        self.missing = 0
-
-    def observe(self, fresh: bool) -> Event:
-        event, self.missing = observe(fresh, self.missing, self.limit_ticks)
-        return EVENTS[event]

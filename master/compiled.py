@@ -2,8 +2,8 @@
 (master/core.py): the regulator's playout, the states, and every built-in scheme's `control`
 (master/controllers.py), on any regulator but the adaptive one (docs/performance-log.md).
 
-The state is `new_state(ctl)`: ints [state, missing, state_changes, nonfinite_u], the scheme's
-CONTROL record, and its delay rings.
+The state is `new_state(ctl)`: the state machine's record (MASTER_MACHINE), the scheme's CONTROL
+record, and its delay rings.
 """
 
 from __future__ import annotations
@@ -15,12 +15,14 @@ import numpy as np
 
 from telemu.common.jit import jit
 from telemu.common.regulator import play
-from telemu.common.states import MASTER_TABLE, RUNNING, fire, observe
+from telemu.common.states import MACHINE_FIELDS, MASTER_TABLE, machine_record, step
 from telemu.master.config import MasterSetup
 from telemu.master.controllers import ControlGains, control, control_gains, control_record, rings
 from telemu.master.core import feedback_limits
 from telemu.master.schemes import SCHEMES
 
+MASTER_MACHINE = [*MACHINE_FIELDS, ("nonfinite_u", np.int64)]
+"""The master's state machine, with the ticks whose u was not finite (sent as 0 A)."""
 CONFIGURATIONS = frozenset(SCHEMES)
 """master.configuration values the compiled engines run: every built-in scheme (not a plugin)."""
 
@@ -44,27 +46,22 @@ def controller_params(setup: MasterSetup, session: int) -> MasterParams:
 
 def new_state(ctl: MasterParams) -> tuple:
     """The master's state at tick 0 for the params `ctl` (telemu/compiled_driver.py)."""
-    ints = np.zeros(4, np.int64)
-    ints[0] = RUNNING
-    return ints, ctl.start.copy(), rings(ctl.gains.round_trip)
+    return machine_record(MASTER_MACHINE), ctl.start.copy(), rings(ctl.gains.round_trip)
 
 
 @jit
 def master_tick(k, T, ctl, state, rx, wd, r_k, row):
     """Tick k: play the feedback (rx, the receiver's RegulatorState), run the scheme on r_k; returns
     (played seq, u). row = [t, r, y_fb, theta_hat, u, omega_fb] (MasterRow's floats)."""
-    ints, control_state, delay_rings = state
+    machine, control_state, delay_rings = state
     s = control_state[0]
     played, underrun = play(rx, k)
-    event, ints[1] = observe(not underrun, ints[1], wd)
-    new = fire(MASTER_TABLE, ints[0], event)
-    if new != ints[0]:
-        ints[2] += 1
-        ints[0] = new
+    step(MASTER_TABLE, machine, not underrun, wd, True)
     theta_fb, second = rx.held[0], rx.held[1]
     u = control(ctl.gains, s, delay_rings, k, r_k, theta_fb, second, 0.0, False)
     if not math.isfinite(u):
-        ints[3] += 1
+        m = machine[0]
+        m.nonfinite_u += 1
         u = 0.0
     row[0], row[1], row[2], row[3], row[4], row[5] = k * T, r_k, theta_fb, s.theta_hat, u, second
     return played, u

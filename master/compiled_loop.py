@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from telemu.common.codec import Kind
-from telemu.common.compiled_batch import BATCH_END, BATCH_TICKS
+from telemu.common.compiled_batch import BATCH_END, BATCH_TICKS, Wire
 from telemu.common.compiled_codes import STATES
 from telemu.common.compiled_io import begin_tick, end_tick, note_row, now_ns
 from telemu.common.compiled_records import CompiledEndpoint
@@ -47,7 +47,7 @@ def run_ticks(k, k_end, phase, late, io, batch, wire, rx, ctl, state, timing, r_
         j = k - start
         now = now_ns(io.clock, batch.scratch) - io.t0
         played, u = master_tick(k, T, ctl, state, rx, wd, r_batch[j], batch.rows[j])
-        note_row(batch.row_ints[j], state[0][0], played, rx)
+        note_row(batch.row_ints[j], state[0][0].state, played, rx)
         history[k % 32, 0] = u
         ideal_pid, ideal_model, theta_ideal = ideal
         theta_ideal[j] = ideal_step(ideal_pid[0], ctl.gains.zoh, ideal_model[0], r_batch[j])
@@ -73,8 +73,8 @@ class CompiledMaster(CompiledEndpoint):
         self._theta_ideal = np.zeros(BATCH_TICKS)
         """The delay-free loop's angle at each tick of the batch, as the loop computes it."""
         ctl = controller_params(setup, core.outbox.session)
-        wire = (Kind.FEEDBACK.value, np.array(core.inbox.limits), inbound.fresh_ns,
-                inbound.takeover_ns, session_state(), core.outbox.session)
+        wire = Wire(Kind.FEEDBACK.value, np.array(core.inbox.limits), inbound.fresh_ns, inbound.takeover_ns,
+                    session_state(), core.outbox.session)
         loop_timing = (watchdog_ticks(setup.master.degraded_ms, timing.tick_ms), timing.T)
         rx = regulator_state(inbound.delay_ticks, 2, inbound.cells, inbound.mode)
         super().__init__(run_ticks, sock, peer, side, clock, t0, period_ns,

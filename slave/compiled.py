@@ -6,8 +6,8 @@ calls (common/plant.py, common/loads.py, slave/mtc.py, slave/wave.py), so the ar
 the model and the feedback come out bit for bit as the core's
 (tests/test_compiled.py, tests/test_compiled_loop.py).
 
-The state is `new_state(sl)`: ints [state, missing, state_changes,
-invalid_ticks], the MTC's record, the model's, the arm's and the wave port's.
+The state is `new_state(sl)`: the state machine's record (SLAVE_MACHINE),
+the MTC's record, the model's, the arm's and the wave port's.
 """
 
 from __future__ import annotations
@@ -21,10 +21,13 @@ from telemu.common.jit import jit
 from telemu.common.loads import LoadNumbers, load_torque
 from telemu.common.plant import ArmNumbers, Zoh, arm_step, model_record, model_step, model_zoh, saturate
 from telemu.common.regulator import play
-from telemu.common.states import INVALID, RUNNING, SAFE_HOLD, SLAVE_TABLE, fire, observe
+from telemu.common.states import MACHINE_FIELDS, SAFE_HOLD, SLAVE_TABLE, machine_record, step
 from telemu.common.wave import WaveConfig, wave_bound
 from telemu.slave.mtc import MTC_STATE, MtcGains, mtc_advance, mtc_gains, mtc_output
 from telemu.slave.wave import WAVE_PORT, WaveGains, wave_gains, wave_hold, wave_step
+
+SLAVE_MACHINE = [*MACHINE_FIELDS, ("invalid_ticks", np.int64)]
+"""The slave's state machine, with the ticks its model or arm left the plausible range."""
 
 
 class SlaveParams(NamedTuple):
@@ -62,9 +65,8 @@ def slave_params(setup, session: int) -> SlaveParams:
 
 def new_state(sl) -> tuple:
     """The slave's state at tick 0 for the slave params `sl` (telemu/compiled_driver.py)."""
-    ints = np.zeros(4, np.int64)
-    ints[0] = RUNNING
-    return ints, np.zeros(1, MTC_STATE), model_record(), model_record(sl.theta0), np.zeros(1, WAVE_PORT)
+    return (machine_record(SLAVE_MACHINE), np.zeros(1, MTC_STATE), model_record(), model_record(sl.theta0),
+            np.zeros(1, WAVE_PORT))
 
 
 @jit
@@ -73,27 +75,22 @@ def slave_tick(k, T, sl, state, rx, wd, row, sample):
     the arm; returns the played seq. row = SlaveRow's floats [t, u_slv, theta_model, omega_model,
     theta_act, omega_act, u_aux, load, u_arm, contact_Nm, penetration_rad]; sample = the feedback
     sample to send."""
-    ints, mtc_state, model_state, arm_state, wave_state = state
+    machine, mtc_state, model_state, arm_state, wave_state = state
+    m = machine[0]
     mtc, model_s, arm, port = mtc_state[0], model_state[0], arm_state[0], wave_state[0]
     lim, spd = sl.max_angle, sl.max_speed
     valid = (abs(model_s.theta) <= lim and abs(model_s.omega) <= spd and abs(arm.theta) <= lim
              and abs(arm.omega) <= spd)
     if not valid:
-        ints[3] += 1
+        m.invalid_ticks += 1
         if not (abs(model_s.theta) <= lim and abs(model_s.omega) <= spd):
             model_s.theta = arm.theta if abs(arm.theta) <= lim else 0.0
             model_s.omega = 0.0
             mtc.z, mtc.z_dot = 0.0, 0.0
     played, underrun = play(rx, k)
-    event, ints[1] = observe(not underrun, ints[1], wd)
-    if not valid:
-        event = INVALID
-    new = fire(SLAVE_TABLE, ints[0], event)
-    if new != ints[0]:
-        ints[2] += 1
-        ints[0] = new
+    step(SLAVE_TABLE, machine, not underrun, wd, valid)
     t = k * T
-    holding = ints[0] == SAFE_HOLD
+    holding = m.state == SAFE_HOLD
     u_slv = 0.0 if holding else rx.held[0]
     theta_m, omega_m = model_s.theta, model_s.omega
     v_s = 0.0

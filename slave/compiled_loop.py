@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from telemu.common.codec import Kind
-from telemu.common.compiled_batch import BATCH_END
+from telemu.common.compiled_batch import BATCH_END, Wire
 from telemu.common.compiled_codes import STATES
 from telemu.common.compiled_io import begin_tick, end_tick, note_row, now_ns
 from telemu.common.compiled_records import CompiledEndpoint
@@ -36,7 +36,7 @@ def run_ticks(k, k_end, phase, late, io, batch, wire, rx, sl, state, timing, his
         j = k - start
         now = now_ns(io.clock, batch.scratch) - io.t0
         played = slave_tick(k, T, sl, state, rx, wd, batch.rows[j], sample)
-        note_row(batch.row_ints[j], state[0][0], played, rx)
+        note_row(batch.row_ints[j], state[0][0].state, played, rx)
         history[k % 32, 0], history[k % 32, 1] = sample[0], sample[1]
         if end_tick(k, j, late, now, io, batch, wire, history):
             return k + 1, BATCH_END, 0
@@ -61,7 +61,7 @@ class CompiledSlave(CompiledEndpoint):
             _, _, u_slv, theta_model, _, theta_act, _, u_aux, load, *_, contact, _, _, _ = self.last_row
             out.update(u_slv=u_slv, theta_model=theta_model, theta_act=theta_act, u_aux=u_aux, load=load,
                        contact_Nm=contact)
-        out["invalid_ticks"] = int(self._ints[3])
+        out["invalid_ticks"] = int(self._machine["invalid_ticks"])
         return out
 
 
@@ -75,8 +75,8 @@ def compiled_slave(core: SlaveCore, setup: SlaveSetup, key: bytes | None, **io) 
     sl = slave_params(setup, core.outbox.session)
     timing = setup.timing
     inbound = timing.inbound(timing.control_ticks)
-    wire = (Kind.CONTROL.value, sl.limits, inbound.fresh_ns, inbound.takeover_ns,
-            session_state(), core.outbox.session)
+    wire = Wire(Kind.CONTROL.value, sl.limits, inbound.fresh_ns, inbound.takeover_ns, session_state(),
+                core.outbox.session)
     loop_timing = (watchdog_ticks(setup.slave.watchdog_ms, timing.tick_ms), timing.T)
     rx = regulator_state(inbound.delay_ticks, 1, inbound.cells, inbound.mode)
     return CompiledSlave(run_ticks, **io,

@@ -261,11 +261,11 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
     inbound = timing.inbound(0)
     from telemu.common.endpoint import watchdog_ticks
 
-    reg = (inbound.fresh_ns, watchdog_ticks(config.slave.watchdog_ms, timing.tick_ms),
-           watchdog_ticks(config.master.degraded_ms, timing.tick_ms), MAX_IN_FLIGHT)
-    out = (np.zeros((n, 6)), np.zeros((n, 4), np.int64), np.zeros((n, 11)), np.zeros((n, 4), np.int64),
-           np.zeros((2 * n + 2, 5), np.int64), np.zeros((2 * n + 2, 5), np.int64),
-           np.zeros((2, len(STATUSES)), np.int64), np.zeros(6, np.int64))
+    reg = kernel.Rules(inbound.fresh_ns, watchdog_ticks(config.slave.watchdog_ms, timing.tick_ms),
+                       watchdog_ticks(config.master.degraded_ms, timing.tick_ms), MAX_IN_FLIGHT)
+    out = kernel.Output(np.zeros((n, 6)), np.zeros((n, 4), np.int64), np.zeros((n, 11)), np.zeros((n, 4), np.int64),
+                        np.zeros((2 * n + 2, 5), np.int64), np.zeros((2 * n + 2, 5), np.int64),
+                        np.zeros((2, len(STATUSES)), np.int64), np.zeros(2, np.int64))
     # Each direction queues at most the copies of every packet, and keeps every fate of the run.
     paths = [link_record(links[d], min(2 * n + 2, MAX_IN_FLIGHT), 2 * n + 2) for d in DIRECTIONS]
     cells, mode = timing.regulator.cells, timing.regulator.mode
@@ -273,21 +273,25 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
                  regulator_state(timing.feedback_ticks, 2, cells, mode))
     session_states = (session_state(), session_state())
     rngs = [np.random.default_rng(seeds[d]) for d in DIRECTIONS]
+    machines = {"master": master_state(ctl), "slave": slave_state(sl)}
     kernel.run(n, T, T_ns, reference, paths[0], paths[1], rngs[0], rngs[1], reg, *receivers, *session_states, ctl,
-               sl, master_state(ctl), slave_state(sl), _CORRUPTION, out)
+               sl, machines["master"], machines["slave"], _CORRUPTION, out)
     ideal = ideal_values(reference, ctl.pid.copy(), ctl.gains.zoh)
-    master_f, master_i, slave_f, slave_i, arr_slave, arr_master, statuses, tallies = out
     fates = {f"fates:{d}": path.fates[:path.scalars[0]["fates"], :6]  # short is 0: every datagram has a seq
              for d, path in zip(DIRECTIONS, paths, strict=True)}
-    arrays = {"master_f": master_f, "master_i": master_i, "slave_f": slave_f, "slave_i": slave_i, **fates,
-              "arrivals:slave": arr_slave[:tallies[4]], "arrivals:master": arr_master[:tallies[5]],
-              "ideal": ideal}
-    endpoint_stats = _endpoint_stats(tallies, statuses, receivers, session_states, sessions, n)
+    logged = out.arrivals_logged
+    arrays = {"master_f": out.master_f, "master_i": out.master_i, "slave_f": out.slave_f, "slave_i": out.slave_i,
+              **fates, "arrivals:slave": out.arrivals_slave[:logged[0]],
+              "arrivals:master": out.arrivals_master[:logged[1]], "ideal": ideal}
+    endpoint_stats = _endpoint_stats({name: state[0][0] for name, state in machines.items()}, out.statuses,
+                                     receivers, session_states, sessions, n)
     link_stats = {d: {"seed": seeds[d], **stats_of(path).as_dict()} for d, path in zip(DIRECTIONS, paths, strict=True)}
     return CompiledRun(config, sessions, dict(seeds), n, endpoint_stats, link_stats, arrays)
 
 
-def _endpoint_stats(tallies, statuses, receivers, session_states, sessions, n) -> dict[str, dict[str, Any]]:
+def _endpoint_stats(machines, statuses, receivers, session_states, sessions, n) -> dict[str, dict[str, Any]]:
+    """What the cores' stats() would say of the endpoints, from their machines' records (with each
+    side's own count), the receivers' statuses, regulators and sessions."""
     out = {}
     for r, (name, peer) in enumerate((("slave", "master"), ("master", "slave"))):
         reg = receivers[r].scalars[0]
@@ -300,11 +304,9 @@ def _endpoint_stats(tallies, statuses, receivers, session_states, sessions, n) -
             "sent": n, "received": sum(counts.get(s, 0) for s in delivered),
             "duplicates": counts.get(Status.DUPLICATE.value, 0),
             "rejected": {s: c for s, c in sorted(counts.items()) if s not in delivered},
-            "resyncs": 0, "state_changes": int(tallies[0 if name == "slave" else 2]), "regulator": regulator,
+            "resyncs": 0, "state_changes": int(machines[name]["transitions"]), "regulator": regulator,
         }
-        if name == "master":
-            stats["nonfinite_u"] = int(tallies[3])
-        else:
-            stats["invalid_ticks"] = int(tallies[1])
+        side_count = "nonfinite_u" if name == "master" else "invalid_ticks"
+        stats[side_count] = int(machines[name][side_count])
         out[name] = stats
     return out

@@ -19,6 +19,8 @@ real codec made (CORRUPTION).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from telemu.common.codec import CRC_BYTES, HEADER_BYTES, MAX_SAMPLES
@@ -32,6 +34,34 @@ SENDER = 0
 """The sender's session as the receivers' rules see it: in virtual time there is one per side."""
 UNTAGGED_BYTES = HEADER_BYTES + CRC_BYTES
 """A datagram's size without its samples (no key, no schedule block: docs/protocol.md)."""
+
+class Rules(NamedTuple):
+    """The receivers' and netem's numbers for a run."""
+
+    fresh_ns: int
+    """How old a datagram may be when it arrives (common/endpoint.py)."""
+    watchdog_slave: int
+    """Ticks of missing samples after which the slave holds."""
+    watchdog_master: int
+    """...and the master is DEGRADED."""
+    max_in_flight: int
+    """Copies a direction may hold queued (netem/link.py)."""
+
+
+class Output(NamedTuple):
+    """What a run fills in: every row's floats and ints (the drivers' column order), every arrival,
+    each receiver's datagrams by status, and how many arrivals each receiver logged."""
+
+    master_f: np.ndarray
+    master_i: np.ndarray
+    slave_f: np.ndarray
+    slave_i: np.ndarray
+    arrivals_slave: np.ndarray
+    arrivals_master: np.ndarray
+    statuses: np.ndarray
+    arrivals_logged: np.ndarray
+    """[the slave's, the master's]."""
+
 
 # --- a receiver (common/endpoint.py) ---------------------------------------------------------
 
@@ -52,18 +82,19 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, rx_slave, 
     """Both endpoints and both directions for n_ticks; every record into the arrays of `out`.
 
     `m2s` and `s2m` are the directions' LinkRecords (netem/link_path.py), whose fates hold the
-    run's; `reg` = (fresh_ns, watchdog_c, watchdog_f, max_in_flight); `rx_slave` and `rx_master` the
+    run's; `reg` the Rules; `rx_slave` and `rx_master` the
     receivers' RegulatorStates (common/regulator.py) and `session_slave`, `session_master` their
     SessionStates (common/endpoint.py), left as the run ends them;
     `ctl` = the master's controller (kind, PID, gains, ZOH, L_rt, smo offset, limit);
     `sl` = the slave (nominal ZOH, MTC, actual arm, load, limits); `master` and `slave` their
-    states at tick 0 (master/compiled.py, slave/compiled.py).
+    states at tick 0 (master/compiled.py, slave/compiled.py), left as the run ends them; `out` the Output.
     """
     fresh_ns, wd_c, wd_f, max_in_flight = reg
     sessions = (session_slave, session_master)
-    master_f, master_i, slave_f, slave_i, arrivals_slave, arrivals_master, statuses, tallies = out
+    master_f, master_i, slave_f, slave_i = out.master_f, out.master_i, out.slave_f, out.slave_i
+    arrivals_slave, arrivals_master, statuses, n_arrivals = (out.arrivals_slave, out.arrivals_master, out.statuses,
+                                                             out.arrivals_logged)
     links = (m2s, s2m)
-    n_arrivals = np.zeros(2, np.int64)
     # histories: what each sender sent, by seq (the master's u; the slave's feedback sample)
     u_history = np.zeros((n_ticks, 1))
     fb_history = np.zeros((n_ticks, 2))
@@ -100,17 +131,15 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, rx_slave, 
         # the slave's tick (slave/core.py), then the master's (master/core.py)
         played = slave_tick(k, T, sl, slave, rx_slave, wd_c, slave_f[k], fb_history[k])
         r = rx_slave.scalars[0]
-        slave_i[k, 0], slave_i[k, 1], slave_i[k, 2], slave_i[k, 3] = slave[0][0], played, r.occupancy, r.underruns
+        slave_i[k, 0], slave_i[k, 1], slave_i[k, 2], slave_i[k, 3] = slave[0][0].state, played, r.occupancy, r.underruns
         submit(rng_s2m, s2m, k, 0, UNTAGGED_BYTES + 16 * min(k + 1, MAX_SAMPLES), now, max_in_flight)
         played, u = master_tick(k, T, ctl, master, rx_master, wd_f, reference[k], master_f[k])
         u_history[k, 0] = u
         r = rx_master.scalars[0]
-        master_i[k, 0], master_i[k, 1], master_i[k, 2], master_i[k, 3] = master[0][0], played, r.occupancy, r.underruns
+        master_i[k, 0], master_i[k, 1], master_i[k, 2], master_i[k, 3] = (master[0][0].state, played, r.occupancy,
+                                                                           r.underruns)
         submit(rng_m2s, m2s, k, 0, UNTAGGED_BYTES + 8 * min(k + 1, MAX_SAMPLES), now, max_in_flight)
 
-    # What the cores' stats() would say of the endpoints (the regulators' are in rx, the links' in theirs).
-    tallies[0], tallies[1], tallies[2], tallies[3] = slave[0][2], slave[0][3], master[0][2], master[0][3]
-    tallies[4], tallies[5] = n_arrivals[0], n_arrivals[1]
 
 
 @inline

@@ -9,7 +9,6 @@ from telemu.common.states import (
     IllegalTransition,
     State,
     StateMachine,
-    Watchdog,
 )
 
 
@@ -37,9 +36,16 @@ def test_an_illegal_transition_raises_and_leaves_the_state():
     assert machine.state is State.DEGRADED
 
 
-def test_watchdog_expires_after_its_limit_of_consecutive_misses():
-    dog = Watchdog(3)
-    assert [dog.observe(False) for _ in range(4)] == [
-        Event.SAMPLE_MISSING, Event.SAMPLE_MISSING, Event.WATCHDOG_EXPIRED, Event.WATCHDOG_EXPIRED]
-    assert dog.observe(True) is Event.SAMPLE_FRESH
-    assert dog.observe(False) is Event.SAMPLE_MISSING
+def test_the_watchdog_expires_after_its_limit_of_consecutive_misses():
+    machine = StateMachine(SLAVE_TRANSITIONS, watchdog_ticks=3)
+    assert [machine.tick(False) for _ in range(4)] == [State.RUNNING, State.RUNNING, State.SAFE_HOLD, State.SAFE_HOLD]
+    assert machine.tick(True) is State.RUNNING and machine.transitions == 2
+    assert [machine.tick(False) for _ in range(2)] == [State.RUNNING, State.RUNNING]  # the count began again
+    assert machine.tick(True, valid=False) is State.SAFE_HOLD  # an invalid state holds, fresh or not
+
+
+def test_a_tick_with_no_entry_in_the_table_raises():
+    machine = StateMachine(MASTER_TRANSITIONS)
+    with pytest.raises(IllegalTransition, match="a fresh sample, invalid is not allowed in RUNNING"):
+        machine.tick(True, valid=False)  # the master's table has no STATE_INVALID
+    assert machine.state is State.RUNNING and machine.transitions == 0
