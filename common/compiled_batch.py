@@ -31,9 +31,6 @@ BATCH_END, SIDE, PYTHON = 0, 1, 2
 or (netem only) a datagram needs the pair's rules."""
 ARRIVAL, RELEASE = 0, 1
 """netem's events: a datagram read, a release time (netem/compiled_loop.py)."""
-ROW_FLOATS = 11
-"""The most floats a row has (the slave's)."""
-
 _I64 = np.int64
 ARRIVAL_META = np.dtype([("tick", _I64), ("at_ns", _I64), ("length", _I64), ("status", _I64), ("seq", _I64),
                          ("session", _I64), ("delay_ns", _I64)])
@@ -111,7 +108,9 @@ def sockaddr(address: tuple[str, int]) -> np.ndarray:
 class Batch:
     """The buffers a loop fills between two returns to the driver."""
 
-    def __init__(self, capacity: int = BATCH_DATAGRAMS, ticks: int = BATCH_TICKS):
+    def __init__(self, row_floats: np.dtype, capacity: int = BATCH_DATAGRAMS, ticks: int = BATCH_TICKS):
+        """`row_floats`: the side's row floats, a record of float64 fields (master/compiled.py's
+        MASTER_FLOATS, slave/compiled.py's SLAVE_FLOATS)."""
         self.capacity = capacity
         self.arrays = BatchArrays(
             arrivals=views(np.zeros((capacity, MAX_DATAGRAM // 8))),
@@ -121,9 +120,7 @@ class Batch:
             counts=np.zeros(1, COUNTS),
             scratch=np.zeros(8, np.int64),  # two timespecs, a socklen_t and a peeked byte
             address=np.zeros(16, np.uint8),  # the sockaddr a datagram came from
-            # a row's floats in its record's order (MasterRow's t..u, omega_fb; SlaveRow's t..load,
-            # u_arm, contact_Nm, penetration_rad), and its ints
-            rows=np.zeros((ticks, ROW_FLOATS)),
+            rows=np.zeros(ticks, row_floats),
             row_ints=np.zeros(ticks, ROW_INTS),
         )
 

@@ -150,14 +150,6 @@ def end_tick(k, j, late, now, io, batch, wire, history):
 
 
 @jit
-def note_row(row_ints, state, played, rx):
-    """A row's integers (a ROW_INTS record): the state, the seq played (-1 if held), the regulator's
-    occupancy and underruns."""
-    r = rx.scalars[0]
-    row_ints.state, row_ints.played, row_ints.occupancy, row_ints.underruns = state, played, r.occupancy, r.underruns
-
-
-@jit
 def send(fd, peer, batch, j, n):
     """Send the batch's datagram of tick j (n bytes) to peer; a failure is counted, as the shell does."""
     if _sendto(fd, batch.sent[0][j].ctypes.data, n, 0, peer.ctypes.data, 16) < 0:

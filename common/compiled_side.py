@@ -15,6 +15,8 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+
 from telemu.common.compiled_batch import CLOCKS, Batch, LoopIo, sockaddr
 
 
@@ -34,9 +36,12 @@ def unsupported(key: bytes | None, mode: str, *socks: socket.socket) -> str | No
 class CompiledSide:
     """One endpoint's compiled loop: its I/O, its batch, and its kernel's arguments."""
 
+    row_floats: np.dtype
+    """The side's row floats (common/compiled_batch.py's Batch)."""
+
     def __init__(self, run_ticks: Callable, sock: socket.socket, peer: tuple[str, int],
                  side: socket.socket | None, clock: str, t0: int, period_ns: int, arguments: tuple):
-        self.batch = Batch()
+        self.batch = Batch(self.row_floats)
         self._run_ticks = run_ticks
         self._io = LoopIo(sock.fileno(), sockaddr(peer), side.fileno() if side is not None else -1, CLOCKS[clock],
                           t0, period_ns)

@@ -399,3 +399,11 @@ class DelayRegulator:
         held = self.state.held
         value = float(held[0]) if self.width == 1 else tuple(held.tolist())
         return Playout(value, int(seq), bool(underrun))
+
+
+@jit
+def note_row(row_ints, state, played, rx):
+    """A row's integers (common/compiled_batch.py's ROW_INTS record), for the compiled engines: the
+    state's code, the seq played (-1 if held), and the regulator rx's occupancy and underruns."""
+    r = rx.scalars[0]
+    row_ints.state, row_ints.played, row_ints.occupancy, row_ints.underruns = state, played, r.occupancy, r.underruns

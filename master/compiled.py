@@ -21,6 +21,8 @@ from telemu.master.controllers import ControlGains, control, control_gains, cont
 from telemu.master.core import feedback_limits
 from telemu.master.schemes import SCHEMES
 
+MASTER_FLOATS = np.dtype([(name, np.float64) for name in ("t", "r", "y_fb", "theta_hat", "u", "omega_fb")])
+"""A master row's floats (MasterRow's, master/core.py), as `master_tick` writes them."""
 MASTER_MACHINE = [*MACHINE_FIELDS, ("nonfinite_u", np.int64)]
 """The master's state machine, with the ticks whose u was not finite (sent as 0 A)."""
 CONFIGURATIONS = frozenset(SCHEMES)
@@ -52,7 +54,7 @@ def new_state(ctl: MasterParams) -> tuple:
 @jit
 def master_tick(k, T, ctl, state, rx, wd, r_k, row):
     """Tick k: play the feedback (rx, the receiver's RegulatorState), run the scheme on r_k; returns
-    (played seq, u). row = [t, r, y_fb, theta_hat, u, omega_fb] (MasterRow's floats)."""
+    (played seq, u). `row` is the tick's MASTER_FLOATS record."""
     machine, control_state, delay_rings = state
     s = control_state[0]
     played, underrun = play(rx, k)
@@ -63,5 +65,5 @@ def master_tick(k, T, ctl, state, rx, wd, r_k, row):
         m = machine[0]
         m.nonfinite_u += 1
         u = 0.0
-    row[0], row[1], row[2], row[3], row[4], row[5] = k * T, r_k, theta_fb, s.theta_hat, u, second
+    row.t, row.r, row.y_fb, row.theta_hat, row.u, row.omega_fb = k * T, r_k, theta_fb, s.theta_hat, u, second
     return played, u

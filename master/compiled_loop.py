@@ -17,14 +17,14 @@ import numpy as np
 from telemu.common.codec import Kind
 from telemu.common.compiled_batch import BATCH_END, BATCH_TICKS, Wire
 from telemu.common.compiled_codes import STATES
-from telemu.common.compiled_io import begin_tick, end_tick, note_row, now_ns
+from telemu.common.compiled_io import begin_tick, end_tick, now_ns
 from telemu.common.compiled_records import CompiledEndpoint
 from telemu.common.compiled_side import unsupported
 from telemu.common.endpoint import session_state, watchdog_ticks
 from telemu.common.jit import jit
 from telemu.common.plant import model_record
-from telemu.common.regulator import regulator_state
-from telemu.master.compiled import CONFIGURATIONS, controller_params, master_tick, new_state
+from telemu.common.regulator import note_row, regulator_state
+from telemu.master.compiled import CONFIGURATIONS, MASTER_FLOATS, controller_params, master_tick, new_state
 from telemu.master.config import MasterSetup
 from telemu.master.core import MasterCore, MasterRow
 from telemu.master.ideal import ideal_step
@@ -61,6 +61,7 @@ class CompiledMaster(CompiledEndpoint):
     """The master's loop; r for each tick of a batch comes from the core, as MasterCore.tick takes it."""
 
     side_count = "nonfinite_u"
+    row_floats = MASTER_FLOATS
 
     def __init__(self, core: MasterCore, setup: MasterSetup, sock: socket.socket, peer, side, clock: str,
                  t0: int, period_ns: int):
@@ -93,7 +94,7 @@ class CompiledMaster(CompiledEndpoint):
 
     def rows(self, ticks: range, floats: list, ints: list, lateness_us: list) -> list[tuple]:
         rows = [(k, t, r, y_fb, theta_hat, u, STATES[state], omega_fb, seq, occupancy, underruns, late)
-                for k, (t, r, y_fb, theta_hat, u, omega_fb, *_), (state, seq, occupancy, underruns), late
+                for k, (t, r, y_fb, theta_hat, u, omega_fb), (state, seq, occupancy, underruns), late
                 in zip(ticks, floats, ints, lateness_us, strict=True)]
         if rows:
             self.core.last = MasterRow(*rows[-1][:-1])  # the operator's hold takes r from it

@@ -26,6 +26,10 @@ from telemu.common.wave import WaveConfig, wave_bound
 from telemu.slave.mtc import MTC_STATE, MtcGains, mtc_advance, mtc_gains, mtc_output
 from telemu.slave.wave import WAVE_PORT, WaveGains, wave_gains, wave_hold, wave_step
 
+SLAVE_FLOATS = np.dtype([(name, np.float64) for name in (
+    "t", "u_slv", "theta_model", "omega_model", "theta_act", "omega_act", "u_aux", "load", "u_arm", "contact_Nm",
+    "penetration_rad")])
+"""A slave row's floats (SlaveRow's, slave/core.py), as `slave_tick` writes them."""
 SLAVE_MACHINE = [*MACHINE_FIELDS, ("invalid_ticks", np.int64)]
 """The slave's state machine, with the ticks its model or arm left the plausible range."""
 
@@ -72,8 +76,7 @@ def new_state(sl) -> tuple:
 @jit
 def slave_tick(k, T, sl, state, rx, wd, row, sample):
     """Tick k: check the model and arm, play u (rx, the receiver's RegulatorState), run the MTC and
-    the arm; returns the played seq. row = SlaveRow's floats [t, u_slv, theta_model, omega_model,
-    theta_act, omega_act, u_aux, load, u_arm, contact_Nm, penetration_rad]; sample = the feedback
+    the arm; returns the played seq. `row` is the tick's SLAVE_FLOATS record; sample = the feedback
     sample to send."""
     machine, mtc_state, model_state, arm_state, wave_state = state
     m = machine[0]
@@ -115,6 +118,7 @@ def slave_tick(k, T, sl, state, rx, wd, row, sample):
         sample[1] = v_s
     model_step(sl.zoh, model_s, u_slv)
     arm_step(sl.actual, sl.load, sl.wall, T / sl.substeps, sl.substeps, arm, u_arm, t)
-    row[0], row[1], row[2], row[3], row[4], row[5], row[6], row[7], row[8], row[9], row[10] = \
-        t, u_slv, theta_m, omega_m, theta_a, omega_a, u_aux, load_now, u_arm, contact_now, depth
+    row.t, row.u_slv, row.theta_model, row.omega_model, row.theta_act, row.omega_act = \
+        t, u_slv, theta_m, omega_m, theta_a, omega_a
+    row.u_aux, row.load, row.u_arm, row.contact_Nm, row.penetration_rad = u_aux, load_now, u_arm, contact_now, depth
     return played

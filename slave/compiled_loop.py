@@ -10,13 +10,13 @@ import numpy as np
 from telemu.common.codec import Kind
 from telemu.common.compiled_batch import BATCH_END, Wire
 from telemu.common.compiled_codes import STATES
-from telemu.common.compiled_io import begin_tick, end_tick, note_row, now_ns
+from telemu.common.compiled_io import begin_tick, end_tick, now_ns
 from telemu.common.compiled_records import CompiledEndpoint
 from telemu.common.compiled_side import unsupported
 from telemu.common.endpoint import session_state, watchdog_ticks
 from telemu.common.jit import jit
-from telemu.common.regulator import regulator_state
-from telemu.slave.compiled import new_state, slave_params, slave_tick
+from telemu.common.regulator import note_row, regulator_state
+from telemu.slave.compiled import SLAVE_FLOATS, new_state, slave_params, slave_tick
 from telemu.slave.config import SlaveSetup
 from telemu.slave.core import SlaveCore
 
@@ -48,6 +48,7 @@ class CompiledSlave(CompiledEndpoint):
     """The slave's loop."""
 
     side_count = "invalid_ticks"
+    row_floats = SLAVE_FLOATS
 
     def rows(self, ticks: range, floats: list, ints: list, lateness_us: list) -> list[tuple]:
         return [(k, t, u_slv, theta_m, omega_m, theta_a, omega_a, u_aux, load, STATES[state], u_arm, seq,

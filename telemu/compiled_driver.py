@@ -20,6 +20,7 @@ import numpy as np
 
 from telemu.common import codec
 from telemu.common.codec import Kind, Rejection
+from telemu.common.compiled_batch import ROW_INTS
 from telemu.common.compiled_codes import STATES, STATUSES
 from telemu.common.directions import DIRECTIONS
 from telemu.common.endpoint import Arrival, Status, session_state
@@ -37,7 +38,20 @@ from telemu.virtual_driver import MemorySink, RecordsByName, sessions_for
 
 def in_contact(slave_f: np.ndarray) -> np.ndarray:
     """SlaveRow's in_contact from the slave's row floats: 1 where the penetration is > 0."""
-    return (slave_f[:, 10] > 0.0).astype(np.int64)
+    return (slave_f["penetration_rad"] > 0.0).astype(np.int64)
+
+
+ROW_COLUMNS = {"master": MasterRow._fields, "slave": SlaveRow._fields}
+INT_COLUMNS = {"state": "state", "fb_seq": "played", "u_seq": "played", "occupancy": "occupancy",
+               "underruns": "underruns"}
+"""A row's columns that come from its ROW_INTS record (common/compiled_batch.py), and that record's
+names for them; `k` is the tick, in_contact comes from the penetration, and every other column is
+a field of the side's row floats (master/compiled.py's MASTER_FLOATS, slave/compiled.py's SLAVE_FLOATS)."""
+
+
+def _matrix(records: np.ndarray) -> np.ndarray:
+    """Records whose fields are all of one 8-byte type, as a matrix, a field a column."""
+    return records.view(records.dtype[0]).reshape(len(records), -1)
 
 
 def supports(config: Config) -> str | None:
@@ -141,15 +155,10 @@ class CompiledRun(RecordsByName):
         n = self.ticks
         out_as = (lambda x: x.tolist()) if lists else (lambda x: x)
         ticks = out_as(np.arange(n))
-        states = np.array(STATES, dtype=object)
-        mf, mi, sf, si = a["master_f"].T, a["master_i"].T, a["slave_f"].T, a["slave_i"].T
-        out = {
-            "master": [ticks, *(out_as(mf[j]) for j in range(5)), out_as(states[mi[0]]), out_as(mf[5]),
-                       *(out_as(mi[j]) for j in (1, 2, 3))],
-            "slave": [ticks, *(out_as(sf[j]) for j in range(8)), out_as(states[si[0]]), out_as(sf[8]),
-                      *(out_as(si[j]) for j in (1, 2, 3)), out_as(sf[9]), out_as(sf[10]),
-                      out_as(in_contact(a["slave_f"]))],
-        }
+        out = {}
+        for name in ("master", "slave"):
+            columns = self.columns(name, as_floats=False)
+            out[name] = [ticks, *(out_as(columns[c]) for c in ROW_COLUMNS[name][1:])]
         outcomes = np.array(OUTCOMES, dtype=object)
         for direction in DIRECTIONS:
             f = a[f"fates:{direction}"].T
@@ -168,23 +177,27 @@ class CompiledRun(RecordsByName):
         from telemu.compiled_csv import FLOAT, INT, TEXT, UINT, Table
 
         a, n = self.arrays, self.ticks
-        floats = [(FLOAT, j) for j in range(11)]
-        ints = [(INT, j) for j in range(6)]
         out = {}
-        for name, nf in (("master", 5), ("slave", 8)):
+        int_names = ("k", *(ROW_INTS.names or ()), "in_contact")  # the int matrix's columns
+        for name in ("master", "slave"):
             f, i = a[f"{name}_f"], a[f"{name}_i"]
-            layout = [ints[0], *floats[:nf], (TEXT, 1), floats[nf], *ints[2:5]]  # k, .., state, .., counts
-            stacked = [np.arange(n), i]
-            if name == "slave":  # then contact_Nm, penetration_rad, in_contact
-                layout += [floats[9], floats[10], ints[5]]
-                stacked.append(in_contact(f))
-            out[name] = [Table(layout, f, np.column_stack(stacked), STATES)]
+            float_names = list(f.dtype.names or ())
+            layout = []
+            for column in ROW_COLUMNS[name]:
+                if column in INT_COLUMNS:
+                    layout.append((TEXT if column == "state" else INT, int_names.index(INT_COLUMNS[column])))
+                elif column in ("k", "in_contact"):
+                    layout.append((INT, int_names.index(column)))
+                else:
+                    layout.append((FLOAT, float_names.index(column)))
+            contact = in_contact(f) if name == "slave" else np.zeros(n, np.int64)
+            out[name] = [Table(layout, _matrix(f), np.column_stack([np.arange(n), _matrix(i), contact]), STATES)]
         for direction in DIRECTIONS:
             f = a[f"fates:{direction}"]
             names = (*OUTCOMES, direction)
             layout = [(TEXT, 0), *((INT, j) for j in range(1, 6)), (TEXT, 6)]
-            column = np.full((len(f), 1), len(OUTCOMES), np.int64)
-            out[direction] = [Table(layout, np.zeros((len(f), 0)), np.column_stack([column, f]), names)]
+            direction_code = np.full((len(f), 1), len(OUTCOMES), np.int64)  # names[-1], the direction
+            out[direction] = [Table(layout, np.zeros((len(f), 0)), np.column_stack([direction_code, f]), names)]
         for receiver in ("slave", "master"):
             r = a[f"arrivals:{receiver}"]
             layout = [(INT, 0), (UINT, 1), (INT, 2), (TEXT, 3), (INT, 4)]
@@ -202,22 +215,24 @@ class CompiledRun(RecordsByName):
         for receiver in ("slave", "master"):
             sink.arrivals(receiver, [Arrival(*row) for row in zip(*cols[f"arrivals:{receiver}"], strict=True)])
 
-    def columns(self, name: str) -> dict[str, np.ndarray]:
-        """An endpoint's columns as numpy arrays (text as object arrays)."""
-        record = MasterRow if name == "master" else SlaveRow
+    def columns(self, name: str, as_floats: bool = True) -> dict[str, np.ndarray]:
+        """An endpoint's columns as numpy arrays (text as object arrays), in its record's order:
+        with `as_floats` every number as a float, as the metrics read them, else as its record has it."""
         f, i = self.arrays[f"{name}_f"], self.arrays[f"{name}_i"]
-        floats = ("t", "r", "y_fb", "theta_hat", "u", "omega_fb") if name == "master" else (
-            "t", "u_slv", "theta_model", "omega_model", "theta_act", "omega_act", "u_aux", "load", "u_arm",
-            "contact_Nm", "penetration_rad")
-        ints = ("state", "fb_seq" if name == "master" else "u_seq", "occupancy", "underruns")
-        out: dict[str, np.ndarray] = {"k": np.arange(self.ticks, dtype=float)}
-        for j, column in enumerate(floats):
-            out[column] = f[:, j]
-        if name == "slave":
-            out["in_contact"] = in_contact(f).astype(float)
-        for j, column in enumerate(ints):
-            out[column] = np.array(STATES, dtype=object)[i[:, j]] if column == "state" else i[:, j].astype(float)
-        return {c: out[c] for c in record._fields}
+        number = (lambda x: x.astype(float)) if as_floats else (lambda x: x)
+        out: dict[str, np.ndarray] = {}
+        for column in ROW_COLUMNS[name]:
+            if column == "k":
+                out[column] = number(np.arange(self.ticks))
+            elif column == "in_contact":
+                out[column] = number(in_contact(f))
+            elif column == "state":
+                out[column] = np.array(STATES, dtype=object)[i["state"]]
+            elif column in INT_COLUMNS:
+                out[column] = number(i[INT_COLUMNS[column]])
+            else:
+                out[column] = f[column]
+        return out
 
     def summary(self) -> dict[str, Any]:
         return summarize(self.config, self.columns("master"), self.columns("slave"), self.endpoint_stats,
@@ -239,10 +254,10 @@ def warm_up() -> None:
 def simulate(config: Config, sessions: dict[str, int] | None = None) -> CompiledRun:
     """Run `config` in virtual time on the kernel."""
     from telemu import compiled_kernel as kernel
-    from telemu.master.compiled import controller_params
+    from telemu.master.compiled import MASTER_FLOATS, controller_params
     from telemu.master.compiled import new_state as master_state
+    from telemu.slave.compiled import SLAVE_FLOATS, slave_params
     from telemu.slave.compiled import new_state as slave_state
-    from telemu.slave.compiled import slave_params
 
     global _CORRUPTION
     why = supports(config)
@@ -263,8 +278,8 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
 
     reg = kernel.Rules(inbound.fresh_ns, watchdog_ticks(config.slave.watchdog_ms, timing.tick_ms),
                        watchdog_ticks(config.master.degraded_ms, timing.tick_ms), MAX_IN_FLIGHT)
-    out = kernel.Output(np.zeros((n, 6)), np.zeros((n, 4), np.int64), np.zeros((n, 11)), np.zeros((n, 4), np.int64),
-                        np.zeros((2 * n + 2, 5), np.int64), np.zeros((2 * n + 2, 5), np.int64),
+    out = kernel.Output(np.zeros(n, MASTER_FLOATS), np.zeros(n, ROW_INTS), np.zeros(n, SLAVE_FLOATS),
+                        np.zeros(n, ROW_INTS), np.zeros((2 * n + 2, 5), np.int64), np.zeros((2 * n + 2, 5), np.int64),
                         np.zeros((2, len(STATUSES)), np.int64), np.zeros(2, np.int64))
     # Each direction queues at most the copies of every packet, and keeps every fate of the run.
     paths = [link_record(links[d], min(2 * n + 2, MAX_IN_FLIGHT), 2 * n + 2) for d in DIRECTIONS]

@@ -26,6 +26,7 @@ import numpy as np
 from telemu.common.codec import CRC_BYTES, HEADER_BYTES, MAX_SAMPLES
 from telemu.common.endpoint import DUP, admit
 from telemu.common.jit import inline, jit
+from telemu.common.regulator import note_row
 from telemu.master.compiled import master_tick
 from telemu.netem.link_path import COPY_BIT, COPY_SEQ, release_due, submit
 from telemu.slave.compiled import slave_tick
@@ -49,12 +50,15 @@ class Rules(NamedTuple):
 
 
 class Output(NamedTuple):
-    """What a run fills in: every row's floats and ints (the drivers' column order), every arrival,
+    """What a run fills in: every row's floats and ints (records, a tick each), every arrival,
     each receiver's datagrams by status, and how many arrivals each receiver logged."""
 
     master_f: np.ndarray
+    """MASTER_FLOATS (master/compiled.py)."""
     master_i: np.ndarray
+    """ROW_INTS (common/compiled_batch.py)."""
     slave_f: np.ndarray
+    """SLAVE_FLOATS (slave/compiled.py)."""
     slave_i: np.ndarray
     arrivals_slave: np.ndarray
     arrivals_master: np.ndarray
@@ -130,14 +134,11 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, rx_slave, 
 
         # the slave's tick (slave/core.py), then the master's (master/core.py)
         played = slave_tick(k, T, sl, slave, rx_slave, wd_c, slave_f[k], fb_history[k])
-        r = rx_slave.scalars[0]
-        slave_i[k, 0], slave_i[k, 1], slave_i[k, 2], slave_i[k, 3] = slave[0][0].state, played, r.occupancy, r.underruns
+        note_row(slave_i[k], slave[0][0].state, played, rx_slave)
         submit(rng_s2m, s2m, k, 0, UNTAGGED_BYTES + 16 * min(k + 1, MAX_SAMPLES), now, max_in_flight)
         played, u = master_tick(k, T, ctl, master, rx_master, wd_f, reference[k], master_f[k])
         u_history[k, 0] = u
-        r = rx_master.scalars[0]
-        master_i[k, 0], master_i[k, 1], master_i[k, 2], master_i[k, 3] = (master[0][0].state, played, r.occupancy,
-                                                                           r.underruns)
+        note_row(master_i[k], master[0][0].state, played, rx_master)
         submit(rng_m2s, m2s, k, 0, UNTAGGED_BYTES + 8 * min(k + 1, MAX_SAMPLES), now, max_in_flight)
 
 
