@@ -229,55 +229,115 @@ class AvailabilityWindow:
         return None if d < 0 else d
 
 
-# --- the master's rule --------------------------------------------------------------------------
+# --- the schedule: the master's rule, and what each side's block says ---------------------------
 
-class AdaptivePolicy:
-    """The master's rule: raise L as soon as the need exceeds it, lower it after a calm spell.
+class ScheduleNumbers(NamedTuple):
+    """The adaptive regulator's numbers in ticks (common/config.py's AdaptiveConfig), for both sides."""
 
-    A need is the window's quantile plus the margin, rounded up to a whole
-    step; L stays within [the configured L, max_ms]. One switch is in flight
-    at a time: the next is decided only after the slave has acknowledged it.
-    """
+    quantile: float
+    """The share of a stream's samples that must be available in time: its window's quantile is its need."""
+    margin: int
+    """Added to a need before it is rounded up to a step."""
+    step: int
+    most: int
+    """The largest L either way."""
+    lead: int
+    """A switch takes effect this long after the larger L_c could deliver its announcement."""
+    every: int
+    """Decide (and measure the slave's need) every this many ticks."""
+    lower_after: int
+    """Decisions in a row with a lower need before L is lowered."""
+    base_control: int
+    base_feedback: int
+    """The configured L_c and L_f: L never goes below them."""
+    furthest: int
+    """The furthest ahead of its receiver a switch's K may lie: the largest L_c plus the lead."""
+    cells: int
+    """The regulator's cells, the bound of a plausible need."""
 
-    def __init__(self, config: AdaptiveConfig, tick_ms: float, base_control: int, base_feedback: int):
-        self.quantile = config.quantile
-        self.margin = math.ceil(config.margin_ms / tick_ms)
-        self.step = max(1, round(config.step_ms / tick_ms))
-        self.max = int(config.max_ms / tick_ms)
-        self.lead = math.ceil(config.lead_ms / tick_ms)
-        self.every = max(1, round(config.decide_every_ms / tick_ms))
-        self.lower_after = max(1, round(config.lower_after_ms / config.decide_every_ms))
-        self.base = (base_control, base_feedback)
-        self._calm = [0, 0]
 
-    def target(self, need: int | None, base: int, current: int) -> int:
-        if need is None:
-            return current
-        wanted = self.step * math.ceil((need + self.margin) / self.step)
-        return min(max(base, wanted), self.max)
-
-    def decide(self, k: int, needs: tuple[int | None, int | None],
-               current: tuple[int, int]) -> tuple[int, int, int] | None:
-        """At tick k (one of every `every`), with the needs and the current (L_c, L_f):
-        (K, L_c, L_f) to announce, or None."""
-        new = list(current)
-        for i in (0, 1):
-            t = self.target(needs[i], self.base[i], current[i])
-            if t > current[i]:
-                new[i], self._calm[i] = t, 0
-            elif t < current[i]:
-                self._calm[i] += 1
-                if self._calm[i] >= self.lower_after:
-                    new[i], self._calm[i] = t, 0
-            else:
-                self._calm[i] = 0
-        if tuple(new) == tuple(current):
-            return None
-        # The announcement travels on the control path: it must arrive before K even if the
-        # control delay is already at the larger of the two L_c's.
-        return k + max(current[0], new[0]) + self.lead, new[0], new[1]
+def schedule_numbers(config: AdaptiveConfig, tick_ms: float, base_control: int, base_feedback: int,
+                     cells: int) -> ScheduleNumbers:
+    most = int(config.max_ms / tick_ms)
+    lead = math.ceil(config.lead_ms / tick_ms)
+    return ScheduleNumbers(
+        quantile=config.quantile, margin=math.ceil(config.margin_ms / tick_ms),
+        step=max(1, round(config.step_ms / tick_ms)), most=most, lead=lead,
+        every=max(1, round(config.decide_every_ms / tick_ms)),
+        lower_after=max(1, round(config.lower_after_ms / config.decide_every_ms)),
+        base_control=base_control, base_feedback=base_feedback, furthest=most + lead, cells=cells)
 
 
 def furthest_switch(config: AdaptiveConfig, tick_ms: float) -> int:
     """The furthest ahead of its receiver a switch's K may lie: the largest L_c plus the lead."""
     return int(config.max_ms / tick_ms) + math.ceil(config.lead_ms / tick_ms)
+
+
+LEADER_FIELDS = [
+    ("control", np.int64), ("feedback", np.int64), ("announced_at", np.int64), ("announced_control", np.int64),
+    ("announced_feedback", np.int64), ("acknowledged", np.int64), ("slave_need", np.int64),
+    ("late_switches", np.int64), ("calm_control", np.int64), ("calm_feedback", np.int64), ("decisions", np.int64),
+]
+"""The master's side of the schedule: (L_c, L_f) now; the block every control datagram carries, (K,
+L_c, L_f) of the newest switch (K = NONE before the first); the newest K the slave acknowledged; the
+slave's need for L_c (-1 while unknown); switches the slave took after K; each direction's decisions
+in a row with a lower need; the switches decided. With an array of the first MAX_DECISIONS_KEPT
+decisions ((decided, K, L_c, L_f) rows), a record with these fields is a leader (master/adaptive.py)."""
+MAX_DECISIONS_KEPT = 1000
+
+
+def leader_record(control_ticks: int, feedback_ticks: int) -> np.ndarray:
+    """A leader at the configured (L_c, L_f), with nothing announced, acknowledged or measured yet."""
+    out = np.zeros(1, np.dtype(LEADER_FIELDS))
+    r = out[0]
+    r["control"], r["announced_control"] = control_ticks, control_ticks
+    r["feedback"], r["announced_feedback"] = feedback_ticks, feedback_ticks
+    r["announced_at"], r["acknowledged"], r["slave_need"] = NONE, NONE, -1
+    return out
+
+FOLLOWER_FIELDS = [("taken", np.int64), ("need", np.int64)]
+"""The slave's side: the newest K received (a switch pending or applied), and its need for L_c as
+its blocks report it (the quantile + 1; 0 while unknown)."""
+
+
+@inline
+def target(n, need, base, current):
+    """The L a need asks for (need < 0: unknown, keep `current`): the need plus the margin, rounded
+    up to a whole step, within [base, most]."""
+    if need < 0:
+        return current
+    wanted = n.step * math.ceil((need + n.margin) / n.step)
+    return min(max(base, wanted), n.most)
+
+
+@inline
+def _moved(n, wanted, current, calm):
+    """(L, calm) after a decision: raised at once, lowered after lower_after calm decisions."""
+    if wanted > current:
+        return wanted, 0
+    if wanted < current:
+        calm += 1
+        if calm >= n.lower_after:
+            return wanted, 0
+        return current, calm
+    return current, 0
+
+
+@jit
+def decide(n, leader, k, need_control, need_feedback):
+    """The master's rule at tick k, one of every `every`, with each direction's need (-1 unknown):
+    raise L as soon as the need exceeds it, lower it after a calm spell. A switch decided is
+    announced (K, L_c, L_f) and becomes the current (L_c, L_f); True if one was."""
+    m = leader[0]
+    control, m.calm_control = _moved(n, target(n, need_control, n.base_control, m.control), m.control,
+                                     m.calm_control)
+    feedback, m.calm_feedback = _moved(n, target(n, need_feedback, n.base_feedback, m.feedback), m.feedback,
+                                       m.calm_feedback)
+    if control == m.control and feedback == m.feedback:
+        return False
+    # The announcement travels on the control path: it must arrive before K even if the
+    # control delay is already at the larger of the two L_c's.
+    m.announced_at = k + max(m.control, control) + n.lead
+    m.announced_control, m.announced_feedback = control, feedback
+    m.control, m.feedback = control, feedback
+    return True

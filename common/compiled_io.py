@@ -14,13 +14,12 @@ from __future__ import annotations
 
 import errno
 
-import numba
 import numpy as np
 from numba import types
 
 from telemu.common.compiled_batch import BATCH_END, DRAIN_LIMIT, MAX_DATAGRAM, SIDE
 from telemu.common.compiled_wire import CONTROL, FEEDBACK, accept, encode
-from telemu.common.jit import jit
+from telemu.common.jit import entry_point, jit
 
 # libc's symbols, resolved by name when numba links (so the loops can be cached); pointers are
 # passed as intp, as the C ABI passes them.
@@ -161,4 +160,4 @@ def compiled_entry(function, arguments: tuple):
     entry point for their types: calling that skips numba's dispatch, which types every argument
     on every call (for a namedtuple in a tuple, in Python: 230 µs for netem's against 11 µs)."""
     function(*arguments)
-    return function.overloads[tuple(numba.typeof(a) for a in arguments)].entry_point
+    return entry_point(function, arguments)

@@ -149,6 +149,35 @@ def inline(function: F) -> F:
     return compiled
 
 
+def entry_point(function: Any, arguments: tuple) -> Any:
+    """The machine code `function` (compiled, with an overload for these arguments' types) runs
+    for `arguments`: calling it skips numba's dispatch, which types every argument on every call."""
+    return function.overloads[tuple(numba.typeof(a) for a in arguments)].entry_point
+
+
+class FastCall:
+    """A compiled function, called after its first call through that call's entry point.
+
+    numba's dispatcher types every argument on every call: for a NamedTuple of arrays, several µs
+    (docs/performance-log.md). For what the cores call each tick with arguments of the same
+    types, the first call loads or compiles it as usual and later calls go straight to its
+    machine code. Every call must pass arguments of the first call's types."""
+
+    __slots__ = ("_entry", "function")
+
+    def __init__(self, function: Any):
+        self.function = function
+        self._entry: Any = None
+
+    def __call__(self, *arguments: Any) -> Any:
+        entry = self._entry
+        if entry is not None:
+            return entry(*arguments)
+        out = self.function(*arguments)
+        self._entry = entry_point(self.function, arguments)
+        return out
+
+
 class RecordView:
     """A Python object's view of the one-element record array it keeps at `path` ("record",
     "state.scalars"): the element itself, looked up at each use, so that the object's

@@ -21,9 +21,24 @@ disturbance.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
-from telemu.common.adaptive import NONE, AdaptivePolicy, Playhead
+import numpy as np
+
+from telemu.common.adaptive import (
+    MAX_DECISIONS_KEPT,
+    NONE,
+    PLAYHEAD,
+    Playhead,
+    decide,
+    leader_record,
+    playhead_due,
+    playhead_schedule,
+    schedule_numbers,
+    switch_rows,
+    window_quantile,
+)
+from telemu.common.jit import FastCall, RecordView, jit
 from telemu.common.regulator import DelayRegulator
 from telemu.master.config import MasterSetup
 from telemu.master.schemes import SCHEMES
@@ -32,104 +47,187 @@ KEPT_TICKS = 4096
 """Model outputs kept: more than the largest L_rt (cells <= 1024 each way) plus an outage's hold."""
 
 
+# --- the predictor's model delay ---------------------------------------------------------------
+
+DELAYED_FIELDS = [("next", np.int64), ("played", np.int64), ("feedback_seq", np.int64)]
+"""The next master tick; the sample the slave played last on its schedule (negative before its
+first); the slave tick of the feedback value the master plays now (NONE before any)."""
+
+
+class DelayedModel(NamedTuple):
+    """y_m on the slave's schedule: the playhead of the slave's L_c as the master announced it, y_m(j)
+    by master tick j, and c(s), the inputs the slave model had taken before slave tick s."""
+
+    head: np.ndarray
+    switches: np.ndarray
+    y: np.ndarray
+    taken: np.ndarray
+    scalars: np.ndarray
+
+
+def delayed_model(control_ticks: int) -> DelayedModel:
+    head = np.zeros(1, PLAYHEAD)
+    head[0]["delay"] = control_ticks
+    taken = np.zeros(KEPT_TICKS, np.int64)
+    taken[0] = -control_ticks
+    scalars = np.zeros(1, np.dtype(DELAYED_FIELDS))
+    scalars[0]["played"], scalars[0]["feedback_seq"] = -1 - control_ticks, NONE
+    return DelayedModel(head, switch_rows(), np.zeros(KEPT_TICKS), taken, scalars)
+
+
+@jit
+def delayed_push(d, y, feedback_seq):
+    """y = y_m(k) at master tick k, whose played feedback is the slave's sample of tick
+    `feedback_seq`; returns y_m(c(feedback_seq))."""
+    s = d.scalars[0]
+    s.feedback_seq = feedback_seq
+    k = s.next
+    d.y[k % KEPT_TICKS] = y
+    holding, due = playhead_due(d.head[0], d.switches, k)  # what the slave plays at its tick k
+    if not holding:
+        s.played = due
+    d.taken[(k + 1) % KEPT_TICKS] = s.played + 1
+    s.next = k + 1
+    return delayed_output(d, s.feedback_seq)
+
+
+@jit
+def delayed_output(d, seq):
+    """y_m(c(seq)): 0 (the model's initial angle) before the first input, and within the kept range."""
+    if seq < 0:
+        return 0.0
+    now = d.scalars[0].next
+    seq = min(max(seq, now - KEPT_TICKS + 1), now)
+    taken = d.taken[seq % KEPT_TICKS]
+    if taken < 0:
+        return 0.0
+    return d.y[max(taken, now - KEPT_TICKS) % KEPT_TICKS]
+
+
 class ScheduledDelay:
-    """y_m at the inputs the played feedback's slave tick had taken; a `_Delayed` in adaptive mode."""
+    """y_m at the inputs the played feedback's slave tick had taken; a `_Delayed` in adaptive mode:
+    the cores' object over a DelayedModel."""
 
     def __init__(self, control_ticks: int):
-        self.playhead = Playhead(control_ticks)
+        self.model = delayed_model(control_ticks)
+        self.playhead = Playhead(0, self.model.head, self.model.switches)
         """The slave's L_c schedule, as the master announced it."""
-        self._y = [0.0] * KEPT_TICKS
-        """y_m(j) by master tick j."""
-        self._taken = [0] * KEPT_TICKS
-        """c(s): the inputs the slave model had taken before slave tick s (negative: none yet)."""
-        self._taken[0] = -control_ticks
-        self._next = 0
-        self._played = -1 - control_ticks
-        """The sample the slave played last (negative before its first)."""
         self.feedback_seq = NONE
         """The slave tick of the feedback value the master plays now (set by the core each tick)."""
 
     def push(self, y: float) -> float:
-        """y = y_m(k) at master tick k; returns y_m(c(s)) for the played feedback's tick s."""
-        k = self._next
-        self._y[k % KEPT_TICKS] = y
-        due = self.playhead.due(k)  # what the slave plays at its tick k
-        if due is not None:
-            self._played = due
-        self._taken[(k + 1) % KEPT_TICKS] = self._played + 1
-        self._next = k + 1
-        return self.model_output(self.feedback_seq)
+        """y = y_m(k) at the next master tick; returns y_m(c(s)) for the played feedback's tick s."""
+        return float(_push(self.model, y, self.feedback_seq))
 
-    def model_output(self, seq: int) -> float:
-        """y_m(c(seq)): 0 (the model's initial angle) before the first input, and within the kept range."""
-        if seq < 0:
-            return 0.0
-        seq = min(max(seq, self._next - KEPT_TICKS + 1), self._next)
-        taken = self._taken[seq % KEPT_TICKS]
-        if taken < 0:
-            return 0.0
-        return self._y[max(taken, self._next - KEPT_TICKS) % KEPT_TICKS]
+
+# --- the leader ------------------------------------------------------------------------------
+
+@jit
+def leader_before_tick(n, leader, decisions, rx, delayed, k):
+    """Decide at tick k (one of every `every`), a new switch only once the last one is
+    acknowledged; a switch decided is taken by the master's feedback regulator `rx` and by the
+    predictor's model delay `delayed` (a DelayedModel; one with no head for a scheme without).
+    True if one was."""
+    m = leader[0]
+    if k % n.every or (m.announced_at != NONE and m.acknowledged < m.announced_at):
+        return False
+    own = window_quantile(rx.scalars[0], rx.window, n.quantile)
+    if not decide(n, leader, k, m.slave_need, own):
+        return False
+    playhead_schedule(rx.scalars[0], m.announced_at, m.announced_feedback)
+    if len(delayed.head):
+        playhead_schedule(delayed.head[0], m.announced_at, m.announced_control)
+    if m.decisions < MAX_DECISIONS_KEPT:
+        row = decisions[m.decisions]
+        row[0], row[1], row[2], row[3] = k, m.announced_at, m.announced_control, m.announced_feedback
+    m.decisions += 1
+    return True
+
+
+@jit
+def leader_valid(n, leader, acked, need, late_by):
+    """Whether a feedback datagram's block (the K acknowledged, the need + 1, how late) is in range."""
+    m = leader[0]
+    return (acked == NONE or 0 <= acked <= m.announced_at) and need <= n.cells + 1 and late_by <= 4 * n.cells
+
+
+@jit
+def leader_take(leader, acked, need, late_by):
+    """A valid feedback block: the slave's need, and the newest K it acknowledged (late or not)."""
+    m = leader[0]
+    m.slave_need = need - 1 if need else -1
+    if acked > m.acknowledged:
+        m.acknowledged = acked
+        if late_by:
+            m.late_switches += 1
+
+
+_push, _before_tick, _valid, _take = (FastCall(f) for f in (delayed_push, leader_before_tick, leader_valid,
+                                                              leader_take))
+"""What the cores call each tick or datagram, past numba's dispatch (common/jit.py)."""
+NO_DELAYED = DelayedModel(np.zeros(0, PLAYHEAD), switch_rows(), np.zeros(1), np.zeros(1, np.int64),
+                          np.zeros(1, np.dtype(DELAYED_FIELDS)))
+"""What `leader_before_tick` is given for a scheme that does not predict."""
 
 
 class ScheduleLeader:
-    """Decides, announces and takes the switches; the slave follows (slave/core.py)."""
+    """Decides, announces and takes the switches; the slave follows (slave/adaptive.py). The
+    cores' object over a leader's record (common/adaptive.py's LEADER_FIELDS)."""
 
     def __init__(self, setup: MasterSetup, regulator: DelayRegulator, delayed: ScheduledDelay | None):
         timing = setup.timing
-        adaptive = timing.regulator.tuning
-        self.policy = AdaptivePolicy(adaptive, timing.tick_ms, timing.control_ticks, timing.feedback_ticks)
-        self.quantile = adaptive.quantile
         if regulator.window is None or regulator.playhead is None:
             raise ValueError("the schedule leader needs an adaptive regulator (its window and playhead)")
+        self.numbers = schedule_numbers(timing.regulator.tuning, timing.tick_ms, timing.control_ticks,
+                                        timing.feedback_ticks, timing.regulator.cells)
         self.regulator = regulator
-        self.window, self.playhead = regulator.window, regulator.playhead
         self.delayed = delayed
-        self.current = (timing.control_ticks, timing.feedback_ticks)
-        self.announced = (NONE, *self.current)
+        self.record = leader_record(timing.control_ticks, timing.feedback_ticks)
+        self.announced = (NONE, timing.control_ticks, timing.feedback_ticks)
         """The schedule block every control datagram carries: (K, L_c, L_f) of the newest switch."""
-        self.acknowledged = NONE
-        self.slave_need: int | None = None
-        self._cells = timing.regulator.cells
-        self.late_switches = 0
+        self.decisions = np.zeros((MAX_DECISIONS_KEPT, 4), np.int64)
+        self._delayed_model = delayed.model if delayed is not None else NO_DELAYED
+
+    _r = RecordView("record")
+
+    @property
+    def current(self) -> tuple[int, int]:
+        return int(self._r["control"]), int(self._r["feedback"])
+
+    @property
+    def acknowledged(self) -> int:
+        return int(self._r["acknowledged"])
+
+    @property
+    def slave_need(self) -> int | None:
+        need = int(self._r["slave_need"])
+        return None if need < 0 else need
+
+    @property
+    def late_switches(self) -> int:
         """Switches the slave took after K (its announcement came late): the model delay was off meanwhile."""
-        self.decided: list[dict[str, int]] = []
+        return int(self._r["late_switches"])
 
     def valid(self, block: tuple[int, int, int], tick: int) -> bool:
-        acked, need, late_by = block
-        return (acked == NONE or 0 <= acked <= self.announced[0]) and need <= self._cells + 1 \
-            and late_by <= 4 * self._cells
+        return bool(_valid(self.numbers, self.record, *block))
 
     def quiet_block(self) -> tuple[int, int, int]:
         return NONE, 0, 0
 
     def take(self, block: tuple[int, int, int], tick: int) -> None:
-        acked, need, late_by = block
-        self.slave_need = need - 1 if need else None
-        if acked > self.acknowledged:
-            self.acknowledged = acked
-            if late_by:
-                self.late_switches += 1
+        _take(self.record, *block)
 
     def before_tick(self, k: int) -> None:
         """Decide at tick k; a new switch only once the last one is acknowledged."""
-        if k % self.policy.every or (self.announced[0] != NONE and self.acknowledged < self.announced[0]):
-            return
-        own = self.window.quantile(self.quantile)
-        decision = self.policy.decide(k, (self.slave_need, own), self.current)
-        if decision is None:
-            return
-        at, control, feedback = decision
-        self.announced = decision
-        self.current = (control, feedback)
-        self.playhead.schedule(at, feedback)
-        if self.delayed is not None:
-            self.delayed.playhead.schedule(at, control)
-        if len(self.decided) < 1000:
-            self.decided.append({"decided": k, "at": at, "control_ticks": control, "feedback_ticks": feedback})
+        if _before_tick(self.numbers, self.record, self.decisions, self.regulator.state, self._delayed_model, k):
+            r = self._r
+            self.announced = (int(r["announced_at"]), int(r["announced_control"]), int(r["announced_feedback"]))
 
     def stats(self) -> dict[str, Any]:
-        return {"decided_switches": self.decided, "late_switches": self.late_switches,
-                "slave_need_ticks": self.slave_need}
+        kept = min(int(self._r["decisions"]), MAX_DECISIONS_KEPT)
+        decided = [{"decided": k, "at": at, "control_ticks": control, "feedback_ticks": feedback}
+                   for k, at, control, feedback in self.decisions[:kept].tolist()]
+        return {"decided_switches": decided, "late_switches": self.late_switches, "slave_need_ticks": self.slave_need}
 
 
 def scheduled_delay_for(setup: MasterSetup) -> ScheduledDelay | None:

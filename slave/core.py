@@ -18,14 +18,13 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any, NamedTuple
 
-from telemu.common.adaptive import NONE, furthest_switch
 from telemu.common.codec import Kind
-from telemu.common.config import LoopTiming
 from telemu.common.contact import wall_numbers
 from telemu.common.endpoint import EndpointCore, watchdog_ticks
 from telemu.common.plant import Arm, LinearModel, saturate
 from telemu.common.states import SLAVE_TRANSITIONS, State
 from telemu.common.wave import wave_bound
+from telemu.slave.adaptive import ScheduleFollower
 from telemu.slave.config import SlaveSetup
 from telemu.slave.mtc import ModelTrackingControl
 from telemu.slave.wave import WavePort
@@ -56,51 +55,6 @@ class SlaveRow(NamedTuple):
     penetration_rad: float
     in_contact: int
     """1 while the arm is into the wall (penetration > 0)."""
-
-
-class ScheduleFollower:
-    """The slave's side of the adaptive regulator (docs/adaptive.md): it takes the master's
-    switches of L_c and reports its own measured need, and which switch it applied, when."""
-
-    def __init__(self, timing: LoopTiming, regulator):
-        adaptive = timing.regulator.tuning
-        self.regulator = regulator
-        self.quantile = adaptive.quantile
-        self.base = (timing.control_ticks, timing.feedback_ticks)
-        self.most = int(adaptive.max_ms / timing.tick_ms)
-        self.furthest = furthest_switch(adaptive, timing.tick_ms)
-        self.every = max(1, round(adaptive.decide_every_ms / timing.tick_ms))
-        self.taken = NONE
-        """The newest K received (a switch pending or applied)."""
-        self._need = 0
-
-    def valid(self, block: tuple[int, int, int], tick: int) -> bool:
-        at, control, feedback = block
-        if not (self.base[0] <= control <= self.most and self.base[1] <= feedback <= self.most):
-            return False
-        return at == NONE or 0 <= at <= tick + self.furthest
-
-    def quiet_block(self) -> tuple[int, int, int]:
-        return NONE, *self.base
-
-    def take(self, block: tuple[int, int, int], tick: int) -> None:
-        at, control, _ = block
-        if at > self.taken:  # a newer switch; repeats and reordered older ones change nothing
-            self.taken = at
-            self.regulator.playhead.schedule(at, control)
-
-    def report(self, k: int) -> tuple[int, int, int]:
-        """The feedback's schedule block: the K of the newest switch applied, the need for L_c
-        (+1, 0 unknown), and how late it was applied. The need is measured as often as the
-        master decides. Acknowledging only what has been applied keeps the master from
-        announcing the next switch while this one is still pending."""
-        if k % self.every == 0:
-            need = self.regulator.window.quantile(self.quantile)
-            self._need = 0 if need is None else need + 1
-        last = self.regulator.playhead.last_switch
-        if last is None:
-            return NONE, self._need, 0
-        return last.at, self._need, last.applied - last.at
 
 
 def make_arm(setup: SlaveSetup) -> Arm | MujocoArm:

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from telemu.common import codec
-from telemu.common.adaptive import NONE, AdaptivePolicy, AvailabilityWindow, Playhead
+from telemu.common.adaptive import NONE, AvailabilityWindow, Playhead, decide, leader_record, schedule_numbers
 from telemu.common.codec import Kind
 from telemu.common.config import AdaptiveConfig
 from telemu.common.schema import ConfigError
@@ -72,11 +72,20 @@ def test_availability_window_says_nothing_until_a_quarter_full_and_clips_to_its_
 
 
 def test_policy_raises_at_once_lowers_after_a_calm_spell_never_below_the_base():
-    policy = AdaptivePolicy(AdaptiveConfig(margin_ms=50, step_ms=50, lower_after_ms=1000,
-                                           decide_every_ms=100, lead_ms=100), 1.0, 400, 400)
-    assert policy.decide(0, (300, 200), (400, 400)) is None  # needs within the base
-    assert policy.decide(100, (610, 300), (400, 400)) == (100 + 700 + 100, 700, 400)
-    calm = [policy.decide(200 + 100 * i, (100, 100), (700, 400)) for i in range(10)]
+    numbers = schedule_numbers(AdaptiveConfig(margin_ms=50, step_ms=50, lower_after_ms=1000, decide_every_ms=100,
+                                              lead_ms=100), 1.0, 400, 400, 1024)
+    leader = leader_record(400, 400)
+
+    def decided(k: int, need_control: int, need_feedback: int) -> tuple[int, int, int] | None:
+        if not decide(numbers, leader, k, need_control, need_feedback):
+            return None
+        r = leader[0]
+        return int(r["announced_at"]), int(r["announced_control"]), int(r["announced_feedback"])
+
+    assert decided(0, 300, 200) is None  # needs within the base
+    assert decided(50, -1, -1) is None  # needs unknown: L stays
+    assert decided(100, 610, 300) == (100 + 700 + 100, 700, 400)
+    calm = [decided(200 + 100 * i, 100, 100) for i in range(10)]
     assert calm[:9] == [None] * 9
     assert calm[9] == (1100 + 700 + 100, 400, 400)  # down to the base, not to the need
 
