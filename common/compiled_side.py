@@ -27,7 +27,8 @@ def unsupported(key: bytes | None, mode: str, *socks: socket.socket) -> str | No
     if key is not None:
         return "keyed datagrams are checked by the cores' codec only"
     if mode == "adaptive":
-        return f"regulator.mode = {mode!r} runs only on the cores"
+        return (f"regulator.mode = {mode!r} runs on the Python loop in real time (the compiled loops carry no "
+                "schedule block yet; `telemu sim` runs it compiled)")
     if any(sock.family != socket.AF_INET for sock in socks):
         return "the compiled loop reads IPv4 sockets only"
     return None

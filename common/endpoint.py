@@ -32,7 +32,7 @@ from telemu.common.auth import ReplayWindow
 from telemu.common.codec import Kind, Reason, Rejection
 from telemu.common.config import Inbound
 from telemu.common.jit import RecordView, inline
-from telemu.common.regulator import DelayRegulator, Playout, reset, store
+from telemu.common.regulator import DelayRegulator, Playout, reset, store, switch_stats
 from telemu.common.states import State, StateMachine
 
 
@@ -309,12 +309,14 @@ class Inbox:
         values = np.asarray(d.samples, np.float64).reshape(-1, self.width)
         if d.seq > MAX_SEQ or not self._schedule_valid(d.schedule, tick):
             return self._refuse(Arrival(tick, d.seq, d.session, Status.IMPLAUSIBLE, 0))
-        if self.key is None and self.schedule is None:  # the common path, in one compiled call
+        if self.key is None:  # unkeyed: one compiled call, as the compiled engines make it
             code = admit(self.session, self.regulator.state, values, self._limits, d.session, d.seq, d.send_time_ns,
                          now_ns, self._fresh_ns, self._takeover_ns, tick)
             status = STATUSES[code]
             self.counts[status] += 1
             delivered = code in (OK, DUP)
+            if delivered and d.schedule is not None and self.schedule is not None:  # _schedule_valid: both
+                self.schedule.take(d.schedule, tick)
             return Arrival(tick, d.seq, d.session, status, now_ns - d.send_time_ns if delivered else 0)
         if not plausible(values, self._limits):
             return self._refuse(Arrival(tick, d.seq, d.session, Status.IMPLAUSIBLE, 0))
@@ -434,13 +436,9 @@ class EndpointCore:
 
     def _switch_stats(self) -> dict[str, Any]:
         """Adaptive mode: the switches this receiver took (docs/adaptive.md); nothing otherwise."""
-        head = self.regulator.playhead
-        if head is None:
+        if self.regulator.playhead is None:
             return {}
-        reg = self.regulator
-        return {"switch_count": head.switch_count, "delay_ticks": head.delay,
-                "held_for_switch": reg.held_for_switch, "skipped_for_switch": reg.skipped_for_switch,
-                "switches": [s._asdict() for s in head.switches]}
+        return switch_stats(self.regulator.state)
 
     def telemetry(self) -> dict[str, Any]:
         reg = self.regulator.stats

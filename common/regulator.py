@@ -339,6 +339,15 @@ class Playout:
     underrun: bool
 
 
+def switch_stats(reg: RegulatorState) -> dict[str, Any]:
+    """Adaptive mode: the switches a receiver's regulator took (docs/adaptive.md), as its stats say them."""
+    head = Playhead(0, reg.scalars, reg.switches)
+    r = reg.scalars[0]
+    return {"switch_count": head.switch_count, "delay_ticks": head.delay,
+            "held_for_switch": int(r["held_for_switch"]), "skipped_for_switch": int(r["skipped_for_switch"]),
+            "switches": [s._asdict() for s in head.switches]}
+
+
 class DelayRegulator:
     """The regulator as the cores hold it: a RegulatorState, stepped by `store` and `play`.
 

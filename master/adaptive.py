@@ -224,10 +224,19 @@ class ScheduleLeader:
             self.announced = (int(r["announced_at"]), int(r["announced_control"]), int(r["announced_feedback"]))
 
     def stats(self) -> dict[str, Any]:
-        kept = min(int(self._r["decisions"]), MAX_DECISIONS_KEPT)
-        decided = [{"decided": k, "at": at, "control_ticks": control, "feedback_ticks": feedback}
-                   for k, at, control, feedback in self.decisions[:kept].tolist()]
-        return {"decided_switches": decided, "late_switches": self.late_switches, "slave_need_ticks": self.slave_need}
+        return leader_stats(self.record, self.decisions)
+
+
+def leader_stats(leader: np.ndarray, decisions: np.ndarray) -> dict[str, Any]:
+    """What the master's stats say of its leader: the switches decided (the first
+    MAX_DECISIONS_KEPT), those the slave took late, and the slave's last need (None unknown)."""
+    r = leader[0]
+    kept = min(int(r["decisions"]), MAX_DECISIONS_KEPT)
+    decided = [{"decided": k, "at": at, "control_ticks": control, "feedback_ticks": feedback}
+               for k, at, control, feedback in decisions[:kept].tolist()]
+    need = int(r["slave_need"])
+    return {"decided_switches": decided, "late_switches": int(r["late_switches"]),
+            "slave_need_ticks": None if need < 0 else need}
 
 
 def scheduled_delay_for(setup: MasterSetup) -> ScheduledDelay | None:

@@ -24,6 +24,7 @@ from telemu.common.endpoint import session_state, watchdog_ticks
 from telemu.common.jit import jit
 from telemu.common.plant import model_record
 from telemu.common.regulator import note_row, regulator_state
+from telemu.master.adaptive import NO_DELAYED
 from telemu.master.compiled import CONFIGURATIONS, MASTER_FLOATS, controller_params, master_tick, new_state
 from telemu.master.config import MasterSetup
 from telemu.master.core import MasterCore, MasterRow
@@ -46,7 +47,7 @@ def run_ticks(k, k_end, phase, late, io, batch, wire, rx, ctl, state, timing, r_
         phase = 0
         j = k - start
         now = now_ns(io.clock, batch.scratch) - io.t0
-        played, u = master_tick(k, T, ctl, state, rx, wd, r_batch[j], batch.rows[j])
+        played, u = master_tick(k, T, ctl, state, rx, wd, r_batch[j], batch.rows[j], NO_DELAYED, False)
         note_row(batch.row_ints[j], state[0][0].state, played, rx)
         history[k % 32, 0] = u
         ideal_pid, ideal_model, theta_ideal = ideal

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from telemu.common import codec
+from telemu.common.adaptive import NONE
 from telemu.common.codec import Kind, Rejection
 from telemu.common.compiled_batch import ROW_INTS
 from telemu.common.compiled_codes import STATES, STATUSES
@@ -61,8 +62,6 @@ def supports(config: Config) -> str | None:
 
     if config.master.configuration not in CONFIGURATIONS:
         return f"master.configuration = {config.master.configuration!r} runs only on the cores"
-    if config.regulator.mode == "adaptive":
-        return f"regulator.mode = {config.regulator.mode!r} runs only on the cores"
     if config.slave.mujoco:
         return "slave.plant.kind = 'mujoco' steps MuJoCo from Python: it runs only on the cores"
     for direction in DIRECTIONS:
@@ -96,15 +95,17 @@ def compile_notice(say: Callable[[str], None], notice: str = COMPILING):
         yield
 
 
-def corruption_table() -> np.ndarray:
+def corruption_table(schedule: bool) -> np.ndarray:
     """What the codec says of a datagram with one of its first 32 bits flipped, by receiver
     (0: the slave, control; 1: the master, feedback), sample count and bit; [r, 0, 0] is the
-    reason for any later bit (the CRC). Made by decoding stand-ins with the real codec."""
+    reason for any later bit (the CRC). Made by decoding stand-ins with the real codec, with a
+    schedule block if `schedule` (the adaptive regulator's datagrams carry one)."""
     table = np.zeros((2, 33, 32), dtype=np.int64)
+    block = (NONE, 0, 0) if schedule else None
     for r, kind in enumerate((Kind.CONTROL, Kind.FEEDBACK)):
         width = codec.SAMPLE_WIDTH[kind]
         for count in range(1, 33):
-            standin = bytearray(codec.encode(kind, 1, count - 1, 0, [0.0] * (count * width)))
+            standin = bytearray(codec.encode(kind, 1, count - 1, 0, [0.0] * (count * width), None, block))
             for bit in range(32):
                 flipped = bytearray(standin)
                 flipped[bit // 8] ^= 1 << (bit % 8)
@@ -119,7 +120,8 @@ def corruption_table() -> np.ndarray:
     return table
 
 
-_CORRUPTION: np.ndarray | None = None
+_CORRUPTION: dict[bool, np.ndarray] = {}
+"""corruption_table's, made once a process, without and with a schedule block."""
 
 
 @dataclass
@@ -259,12 +261,12 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
     from telemu.slave.compiled import SLAVE_FLOATS, slave_params
     from telemu.slave.compiled import new_state as slave_state
 
-    global _CORRUPTION
     why = supports(config)
     if why:
         raise ValueError(f"the compiled kernel cannot run this config: {why}")
-    if _CORRUPTION is None:
-        _CORRUPTION = corruption_table()
+    adaptive = config.regulator.mode == "adaptive"
+    if adaptive not in _CORRUPTION:
+        _CORRUPTION[adaptive] = corruption_table(adaptive)
     sessions = sessions or sessions_for(config.run.seed)
     timing = config.timing
     n, T, T_ns = timing.ticks, timing.T, timing.T_ns
@@ -284,13 +286,15 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
     # Each direction queues at most the copies of every packet, and keeps every fate of the run.
     paths = [link_record(links[d], min(2 * n + 2, MAX_IN_FLIGHT), 2 * n + 2) for d in DIRECTIONS]
     cells, mode = timing.regulator.cells, timing.regulator.mode
-    receivers = (regulator_state(timing.control_ticks, 1, cells, mode),  # the slave's, then the master's
-                 regulator_state(timing.feedback_ticks, 2, cells, mode))
+    window = inbound.window_ticks
+    receivers = (regulator_state(timing.control_ticks, 1, cells, mode, window),  # the slave's, then the master's
+                 regulator_state(timing.feedback_ticks, 2, cells, mode, window))
+    sched = schedule_for(config, kernel.Schedule)
     session_states = (session_state(), session_state())
     rngs = [np.random.default_rng(seeds[d]) for d in DIRECTIONS]
     machines = {"master": master_state(ctl), "slave": slave_state(sl)}
     kernel.run(n, T, T_ns, reference, paths[0], paths[1], rngs[0], rngs[1], reg, *receivers, *session_states, ctl,
-               sl, machines["master"], machines["slave"], _CORRUPTION, out)
+               sl, machines["master"], machines["slave"], _CORRUPTION[adaptive], sched, out)
     ideal = ideal_values(reference, ctl.pid.copy(), ctl.gains.zoh)
     fates = {f"fates:{d}": path.fates[:path.scalars[0]["fates"], :6]  # short is 0: every datagram has a seq
              for d, path in zip(DIRECTIONS, paths, strict=True)}
@@ -299,14 +303,37 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
               **fates, "arrivals:slave": out.arrivals_slave[:logged[0]],
               "arrivals:master": out.arrivals_master[:logged[1]], "ideal": ideal}
     endpoint_stats = _endpoint_stats({name: state[0][0] for name, state in machines.items()}, out.statuses,
-                                     receivers, session_states, sessions, n)
+                                     receivers, session_states, sessions, n, sched)
     link_stats = {d: {"seed": seeds[d], **stats_of(path).as_dict()} for d, path in zip(DIRECTIONS, paths, strict=True)}
     return CompiledRun(config, sessions, dict(seeds), n, endpoint_stats, link_stats, arrays)
 
 
-def _endpoint_stats(machines, statuses, receivers, session_states, sessions, n) -> dict[str, dict[str, Any]]:
+def schedule_for(config: Config, make: Callable[..., Any]) -> Any:
+    """The kernel's Schedule for `config` (`make`, telemu/compiled_kernel.py's): the adaptive
+    regulator's records, as the cores' objects start them, or fixed mode's, never read."""
+    from telemu.common.adaptive import FOLLOWER_FIELDS, MAX_DECISIONS_KEPT, leader_record, schedule_numbers
+    from telemu.master.adaptive import NO_DELAYED, delayed_model
+    from telemu.master.schemes import SCHEMES
+
+    timing = config.timing
+    on = config.regulator.mode == "adaptive"
+    predicts = on and SCHEMES[config.master.configuration].predicts
+    follower = np.zeros(1, np.dtype(FOLLOWER_FIELDS))
+    follower[0]["taken"] = NONE
+    ticks = timing.ticks if on else 1
+    return make(on, schedule_numbers(timing.regulator.tuning, timing.tick_ms, timing.control_ticks,
+                                     timing.feedback_ticks, timing.regulator.cells),
+                leader_record(timing.control_ticks, timing.feedback_ticks), np.zeros((MAX_DECISIONS_KEPT, 4), np.int64),
+                delayed_model(timing.control_ticks) if predicts else NO_DELAYED, predicts, follower,
+                np.zeros((ticks, 3), np.int64), np.zeros((ticks, 3), np.int64))
+
+
+def _endpoint_stats(machines, statuses, receivers, session_states, sessions, n, sched) -> dict[str, dict[str, Any]]:
     """What the cores' stats() would say of the endpoints, from their machines' records (with each
-    side's own count), the receivers' statuses, regulators and sessions."""
+    side's own count), the receivers' statuses, regulators and sessions, and the Schedule."""
+    from telemu.common.regulator import switch_stats
+    from telemu.master.adaptive import leader_stats
+
     out = {}
     for r, (name, peer) in enumerate((("slave", "master"), ("master", "slave"))):
         reg = receivers[r].scalars[0]
@@ -321,7 +348,11 @@ def _endpoint_stats(machines, statuses, receivers, session_states, sessions, n) 
             "rejected": {s: c for s, c in sorted(counts.items()) if s not in delivered},
             "resyncs": 0, "state_changes": int(machines[name]["transitions"]), "regulator": regulator,
         }
+        if sched.on:
+            stats.update(switch_stats(receivers[r]))
         side_count = "nonfinite_u" if name == "master" else "invalid_ticks"
         stats[side_count] = int(machines[name][side_count])
+        if sched.on and name == "master":
+            stats.update(leader_stats(sched.leader, sched.decisions))
         out[name] = stats
     return out

@@ -23,12 +23,14 @@ from typing import NamedTuple
 
 import numpy as np
 
-from telemu.common.codec import CRC_BYTES, HEADER_BYTES, MAX_SAMPLES
-from telemu.common.endpoint import DUP, admit
+from telemu.common.codec import CRC_BYTES, HEADER_BYTES, MAX_SAMPLES, SCHEDULE_BYTES
+from telemu.common.endpoint import DUP, IMPLAUSIBLE, admit
 from telemu.common.jit import inline, jit
 from telemu.common.regulator import note_row
+from telemu.master.adaptive import leader_before_tick, leader_take, leader_valid
 from telemu.master.compiled import master_tick
 from telemu.netem.link_path import COPY_BIT, COPY_SEQ, release_due, submit
+from telemu.slave.adaptive import follower_report, follower_take, follower_valid
 from telemu.slave.compiled import slave_tick
 
 SENDER = 0
@@ -67,7 +69,49 @@ class Output(NamedTuple):
     """[the slave's, the master's]."""
 
 
+class Schedule(NamedTuple):
+    """The adaptive regulator's parts (docs/adaptive.md), and the schedule block each sender put in
+    each datagram, by seq; `on` False in fixed mode, where the rest is never read."""
+
+    on: bool
+    numbers: tuple
+    """ScheduleNumbers (common/adaptive.py)."""
+    leader: np.ndarray
+    decisions: np.ndarray
+    """The master's leader record and its decisions (master/adaptive.py)."""
+    delayed: tuple
+    """The predictor's DelayedModel (master/adaptive.py); its NO_DELAYED for a scheme that does not predict."""
+    predicts: bool
+    follower: np.ndarray
+    """The slave's follower record (slave/adaptive.py)."""
+    control_blocks: np.ndarray
+    feedback_blocks: np.ndarray
+    """(K, L_c, L_f) the master sent; (K acknowledged, need + 1, late by) the slave sent."""
+
+
 # --- a receiver (common/endpoint.py) ---------------------------------------------------------
+
+@inline
+def block_valid(sched, r, seq, tick):
+    """Whether the block datagram `seq` carried is in range for receiver r (0 the slave, 1 the master)."""
+    if r == 0:
+        b = sched.control_blocks[seq]
+        return follower_valid(sched.numbers, b[0], b[1], b[2], tick)
+    b = sched.feedback_blocks[seq]
+    return leader_valid(sched.numbers, sched.leader, b[0], b[1], b[2])
+
+
+@inline
+def take_block(sched, r, seq, rx):
+    """The block of an accepted datagram, taken by the follower (r = 0) or the leader."""
+    if r == 0:
+        b = sched.control_blocks[seq]
+        follower_take(sched.follower, rx, b[0], b[1])
+    else:
+        b = sched.feedback_blocks[seq]
+        leader_take(sched.leader, b[0], b[1], b[2])
+
+
 
 @inline
 def receive(rx, session, history, limits, seq, now, T_ns, fresh_ns, tick):
@@ -82,7 +126,7 @@ def receive(rx, session, history, limits, seq, now, T_ns, fresh_ns, tick):
 
 @jit
 def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, rx_slave, rx_master, session_slave,
-        session_master, ctl, sl, master, slave, corruption, out):
+        session_master, ctl, sl, master, slave, corruption, sched, out):
     """Both endpoints and both directions for n_ticks; every record into the arrays of `out`.
 
     `m2s` and `s2m` are the directions' LinkRecords (netem/link_path.py), whose fates hold the
@@ -91,7 +135,8 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, rx_slave, 
     SessionStates (common/endpoint.py), left as the run ends them;
     `ctl` = the master's controller (kind, PID, gains, ZOH, L_rt, smo offset, limit);
     `sl` = the slave (nominal ZOH, MTC, actual arm, load, limits); `master` and `slave` their
-    states at tick 0 (master/compiled.py, slave/compiled.py), left as the run ends them; `out` the Output.
+    states at tick 0 (master/compiled.py, slave/compiled.py), left as the run ends them; `sched` the
+    Schedule; `out` the Output.
     """
     fresh_ns, wd_c, wd_f, max_in_flight = reg
     sessions = (session_slave, session_master)
@@ -104,6 +149,7 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, rx_slave, 
     fb_history = np.zeros((n_ticks, 2))
     limits_c = sl.limits
     limits_f = ctl.limits
+    block_bytes = SCHEDULE_BYTES if sched.on else 0
     for k in range(n_ticks):
         now = k * T_ns
         # netem releases what is due into the receivers: master_to_slave first, as NetemPair does.
@@ -127,7 +173,12 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, rx_slave, 
                     arrivals[a, 1], arrivals[a, 2], arrivals[a, 3], arrivals[a, 4] = logged_seq, -1, reason, 0
                     statuses[r, reason] += 1
                     continue
-                status = receive(rx, sessions[r], history, limits, seq, now, T_ns, fresh_ns, k)
+                if sched.on and not block_valid(sched, r, seq, k):
+                    status = IMPLAUSIBLE
+                else:
+                    status = receive(rx, sessions[r], history, limits, seq, now, T_ns, fresh_ns, k)
+                    if sched.on and status <= DUP:
+                        take_block(sched, r, seq, rx)
                 statuses[r, status] += 1
                 delay = now - seq * T_ns if status <= DUP else 0
                 arrivals[a, 1], arrivals[a, 2], arrivals[a, 3], arrivals[a, 4] = seq, sender_session, status, delay
@@ -135,11 +186,20 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, rx_slave, 
         # the slave's tick (slave/core.py), then the master's (master/core.py)
         played = slave_tick(k, T, sl, slave, rx_slave, wd_c, slave_f[k], fb_history[k])
         note_row(slave_i[k], slave[0][0].state, played, rx_slave)
-        submit(rng_s2m, s2m, k, 0, UNTAGGED_BYTES + 16 * min(k + 1, MAX_SAMPLES), now, max_in_flight)
-        played, u = master_tick(k, T, ctl, master, rx_master, wd_f, reference[k], master_f[k])
+        if sched.on:
+            b = sched.feedback_blocks[k]
+            b[0], b[1], b[2] = follower_report(sched.numbers, sched.follower, rx_slave, k)
+        submit(rng_s2m, s2m, k, 0, UNTAGGED_BYTES + block_bytes + 16 * min(k + 1, MAX_SAMPLES), now, max_in_flight)
+        if sched.on:
+            leader_before_tick(sched.numbers, sched.leader, sched.decisions, rx_master, sched.delayed, k)
+            m = sched.leader[0]
+            b = sched.control_blocks[k]
+            b[0], b[1], b[2] = m.announced_at, m.announced_control, m.announced_feedback
+        played, u = master_tick(k, T, ctl, master, rx_master, wd_f, reference[k], master_f[k], sched.delayed,
+                                sched.on and sched.predicts)
         u_history[k, 0] = u
         note_row(master_i[k], master[0][0].state, played, rx_master)
-        submit(rng_m2s, m2s, k, 0, UNTAGGED_BYTES + 8 * min(k + 1, MAX_SAMPLES), now, max_in_flight)
+        submit(rng_m2s, m2s, k, 0, UNTAGGED_BYTES + block_bytes + 8 * min(k + 1, MAX_SAMPLES), now, max_in_flight)
 
 
 

@@ -10,10 +10,12 @@ import filecmp
 import json
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from telemu import compiled_driver, virtual_driver
+from telemu.config import load_config
+from telemu.master.schemes import SCHEMES
 from telemu.rundir import simulate_into
 from tests.conftest import preset
 
@@ -53,6 +55,38 @@ def test_the_compiled_run_directory_is_the_cores_byte_for_byte(tmp_path, name, o
         assert filecmp.cmp(tmp_path / "cores" / f, tmp_path / "compiled" / f, shallow=False), f
 
 
+DRIFTING = ("regulator.mode='adaptive'", "regulator.control_delay_ms=200.0", "regulator.feedback_delay_ms=200.0",
+            "regulator.adaptive={margin_ms=100.0, lower_after_ms=1500.0, window_ms=1500.0}",
+            *(f"netem.{d}.{key}" for d in ("master_to_slave", "slave_to_master")
+              for key in ("delay={kind='uniform', min_ms=80.0, max_ms=140.0}",
+                          "delay_drift=[[1.5, 0.0], [3.0, 250.0], [5.0, 250.0], [6.0, 0.0]]")),
+            "netem.master_to_slave.corrupt=0.05", "netem.slave_to_master.corrupt=0.05",
+            "netem.slave_to_master.duplicate=0.1")
+"""The adaptive regulator raising L as the delay drifts up by 250 ms and lowering it once it is
+back, with corrupted and duplicated datagrams carrying schedule blocks."""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["baseline-sp", "tuned-asp-noload", "baseline-pid", "baseline-cdob"])
+def test_the_adaptive_regulator_runs_the_same_on_both_engines_through_its_switches(tmp_path, name):
+    """Predicting schemes (their model delay on the slave's schedule) and the others: every file
+    and every stat the cores'; the switches raised and lowered L on both sides."""
+    config = preset(name, "run.duration_s=9.0", *DRIFTING)
+    assert compiled_driver.supports(config) is None
+    cores, compiled = virtual_driver.simulate(config), compiled_driver.simulate(config)
+    assert compiled.endpoint_stats == {"master": cores.master.stats(), "slave": cores.slave.stats()}
+    master = compiled.endpoint_stats["master"]
+    delays = [s["delay"] for s in master["switches"]]
+    assert max(delays) > 200 and delays[-1] < max(delays), delays  # raised, then lowered
+    assert compiled.endpoint_stats["slave"]["switch_count"] > 1 and master["decided_switches"]
+    assert compiled.endpoint_stats["slave"]["rejected"].get("bad_crc", 0) > 0  # corrupted blocks refused
+    for engine in ("cores", "compiled"):
+        (tmp_path / engine).mkdir()
+        simulate_into(tmp_path / engine, config, engine=engine)
+    for f in FILES:
+        assert filecmp.cmp(tmp_path / "cores" / f, tmp_path / "compiled" / f, shallow=False), f
+
+
 def test_the_records_and_stats_are_the_cores(tmp_path):
     config = preset("example-harsh-network", "run.duration_s=4.0")
     cores, compiled = virtual_driver.simulate(config), compiled_driver.simulate(config)
@@ -84,8 +118,9 @@ links = st.fixed_dictionaries({
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(name=st.sampled_from(["paper-asp-gravity", "paper-smo-noload", "baseline-sp", "tuned-asp-noload"]),
        m2s=links, s2m=links, seed=st.integers(0, 2**31), k=st.sampled_from([200.0, 1000.0]),
-       mode=st.sampled_from(["fixed", "threshold"]), delay=st.sampled_from([200.0, 400.0]))
+       mode=st.sampled_from(["fixed", "threshold", "adaptive"]), delay=st.sampled_from([200.0, 400.0]))
 def test_random_configs_run_identically_on_both_engines(name, m2s, s2m, seed, k, mode, delay):
+    assume(mode != "adaptive" or SCHEMES[load_config(name).master.configuration].adaptive)
     overrides = [f"run.seed={seed}", "run.duration_s=2.0", f"slave.mtc.k={k}", f"regulator.mode='{mode}'",
                  f"regulator.control_delay_ms={delay}"]
     for direction, link in (("master_to_slave", m2s), ("slave_to_master", s2m)):
