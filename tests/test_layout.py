@@ -45,7 +45,7 @@ CORES = [
     "master.adaptive", "master.compiled", "master.config", "master.controllers",
     "master.core", "master.ideal", "master.operator",
     "master.pid", "master.plugins", "master.references", "master.example_plugin", "master.schemes",
-    "slave.compiled", "slave.config", "slave.core", "slave.mtc", "slave.mujoco_arm", "slave.wave",
+    "slave.adaptive", "slave.compiled", "slave.config", "slave.core", "slave.mtc", "slave.mujoco_arm", "slave.wave",
     "netem.link_path", "netem.config", "netem.control", "netem.dist_tables", "netem.link", "netem.models", "netem.pair",
     "netem.tc", "netem.tc_link", "netem.tc_models", "netem.tc_random",
 ]
