@@ -17,6 +17,11 @@ a switch it is still the loop's real delay, and what a switch does to the
 slave (the value held while L grows, the inputs skipped when it shrinks)
 shows in the correction term, which the loop then removes like any other
 disturbance.
+
+Both are written once in the subset numba compiles, over records (`leader_*`
+over common/adaptive.py's LEADER_FIELDS, `delayed_push` over a DelayedModel):
+the objects here call them from the cores, telemu/compiled_kernel.py from
+its loop.
 """
 
 from __future__ import annotations

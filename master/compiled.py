@@ -1,6 +1,7 @@
 """The master core's tick for the compiled engines: the same functions MasterCore.tick calls
 (master/core.py): the regulator's playout, the states, and every built-in scheme's `control`
-(master/controllers.py), on any regulator but the adaptive one (docs/performance-log.md).
+(master/controllers.py), and with the adaptive regulator the predictor's model delay on the
+slave's schedule (master/adaptive.py); the kernel steps the leader before it.
 
 The state is `new_state(ctl)`: the state machine's record (MASTER_MACHINE), the scheme's CONTROL
 record, and its delay rings.

@@ -1,10 +1,11 @@
 """The slave core's tick, compiled by numba: what both compiled engines run (docs/performance-log.md).
 
-`slave_tick` is SlaveCore.tick (slave/core.py) on any regulator but the
-adaptive one: the same model, arm, load, MTC and wave port functions the core
-calls (common/plant.py, common/loads.py, slave/mtc.py, slave/wave.py), so the arm,
-the model and the feedback come out bit for bit as the core's
-(tests/test_compiled.py, tests/test_compiled_loop.py).
+`slave_tick` is SlaveCore.tick (slave/core.py), on every regulator (the
+kernel takes the adaptive follower's report after it): the same model, arm,
+load, MTC and wave port functions the core calls (common/plant.py,
+common/loads.py, slave/mtc.py, slave/wave.py), so the arm, the model and the
+feedback come out bit for bit as the core's (tests/test_compiled.py,
+tests/test_compiled_loop.py).
 
 The state is `new_state(sl)`: the state machine's record (SLAVE_MACHINE),
 the MTC's record, the model's, the arm's and the wave port's.

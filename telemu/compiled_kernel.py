@@ -1,20 +1,19 @@
-"""The compiled virtual-time kernel: the cores' equations, compiled by numba (docs/performance.md).
+"""The compiled virtual-time kernel: one loop over both endpoints and both directions, calling the
+cores' own compiled functions (docs/design.md, "One implementation").
 
-This mirrors, function for function, what the sans-I/O cores do in virtual
-time (telemu/virtual_driver.py driving master/core.py, slave/core.py,
-common/regulator.py, common/endpoint.py and netem/link.py), with state in
-arrays instead of objects. It is an accelerator, not a second truth: every
-float operation is written in the cores' order, numba calls the same libm
-and draws from the same numpy Generator, and tests/test_compiled.py holds
-it to byte-identical run directories against the cores for every
-configuration it accepts. telemu/compiled_driver.py says which those are,
-prepares the arrays and turns the results back into records.
+Every behaviour it runs is the cores': the regulator's store and play, the receive rules
+(`admit`), the state machines, each scheme's `control`, the slave's tick, netem's `submit` and
+`release_due`, the adaptive regulator's leader and follower. What is written here is only the
+order the virtual-time driver (telemu/virtual_driver.py) calls them in, with the state in records
+and arrays instead of objects. tests/test_compiled.py and scripts/goldens.py hold its run
+directories to the cores' byte for byte for every configuration it accepts;
+telemu/compiled_driver.py says which those are, prepares the records and turns the results back
+into the cores' records.
 
-What virtual time lets it skip: one session per sender and no key, so the
-session rules reduce to freshness before the first datagram; datagrams are
-never encoded, since a receiver can read a sender's samples from its
-history, and a corrupted datagram's rejection is looked up in a table the
-real codec made (CORRUPTION).
+What virtual time lets it skip: one session per sender and no key, so the session rules reduce
+to freshness before the first datagram; datagrams are never encoded, since a receiver can read a
+sender's samples and schedule block from its history, and a corrupted datagram's rejection is
+looked up in a table the real codec made (telemu/compiled_driver.py's `corruption_table`).
 """
 
 from __future__ import annotations
