@@ -26,7 +26,7 @@ and `AvailabilityWindow` are the cores' objects over the same state.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -341,3 +341,118 @@ def decide(n, leader, k, need_control, need_feedback):
     m.announced_control, m.announced_feedback = control, feedback
     m.control, m.feedback = control, feedback
     return True
+
+
+# --- what each side's schedule block says ---------------------------------------------------------
+# The master's control datagrams carry (K, L_c, L_f), the slave's feedback (K acknowledged, need + 1,
+# how late it was applied); each receiver judges a block before the samples and takes it after them
+# (common/endpoint.py's Inbox, the compiled wire and the kernel alike).
+
+@jit
+def leader_valid(n, leader, acked, need, late_by):
+    """Whether a feedback datagram's block (the K acknowledged, the need + 1, how late) is in range."""
+    m = leader[0]
+    return (acked == NONE or 0 <= acked <= m.announced_at) and need <= n.cells + 1 and late_by <= 4 * n.cells
+
+
+@jit
+def leader_take(leader, acked, need, late_by):
+    """A valid feedback block: the slave's need, and the newest K it acknowledged (late or not)."""
+    m = leader[0]
+    m.slave_need = need - 1 if need else -1
+    if acked > m.acknowledged:
+        m.acknowledged = acked
+        if late_by:
+            m.late_switches += 1
+
+
+@jit
+def follower_valid(n, at, control, feedback, tick):
+    """Whether a control datagram's block (K, L_c, L_f) is in range before slave tick `tick`."""
+    if not (n.base_control <= control <= n.most and n.base_feedback <= feedback <= n.most):
+        return False
+    return at == NONE or 0 <= at <= tick + n.furthest
+
+
+@jit
+def follower_take(follower, rx, at, control):
+    """A valid block: a newer switch is scheduled; repeats and reordered older ones change nothing."""
+    f = follower[0]
+    if at > f.taken:
+        f.taken = at
+        playhead_schedule(rx.scalars[0], at, control)
+
+
+@jit
+def follower_report(n, follower, rx, k):
+    """The feedback's schedule block at tick k: the K of the newest switch applied, the need for L_c
+    (+1, 0 unknown), and how late it was applied. The need is measured as often as the master
+    decides. Acknowledging only what has been applied keeps the master from announcing the next
+    switch while this one is still pending."""
+    f = follower[0]
+    r = rx.scalars[0]
+    if k % n.every == 0:
+        need = window_quantile(r, rx.window, n.quantile)
+        f.need = 0 if need < 0 else need + 1
+    if r.switch_count == 0:
+        return NONE, f.need, 0
+    last = rx.switches[(r.switch_count - 1) % MAX_SWITCHES_KEPT]
+    return last[0], f.need, last[1] - last[0]
+
+
+class Schedule(NamedTuple):
+    """The adaptive regulator as a compiled engine runs it (docs/adaptive.md): its numbers, the
+    master's leader (with its decisions and the predictor's model delay, master/adaptive.py), the
+    slave's follower, and, in virtual time, the block each sender put in each datagram, by seq.
+    `on` False in fixed mode, where nothing else is read."""
+
+    on: bool
+    numbers: tuple
+    """ScheduleNumbers."""
+    leader: np.ndarray
+    decisions: np.ndarray
+    delayed: tuple
+    """The predictor's DelayedModel (master/adaptive.py); NO_DELAYED for a scheme that does not predict."""
+    predicts: bool
+    follower: np.ndarray
+    control_blocks: np.ndarray
+    feedback_blocks: np.ndarray
+    """(K, L_c, L_f) the master sent; (K acknowledged, need + 1, late by) the slave sent (the kernel's)."""
+
+
+def schedule(timing: Any, delayed: tuple = (), predicts: bool = False, blocks: int = 1) -> Schedule:
+    """A compiled engine's Schedule for `timing` (common/config.py's LoopTiming): the adaptive
+    regulator's records as the cores' objects start them, or, in fixed mode, ones never read.
+    `delayed` is the master's model delay (master/adaptive.py) when its scheme `predicts`;
+    `blocks` the ticks whose blocks the kernel keeps."""
+    on = timing.regulator.mode == "adaptive"
+    rows = blocks if on else 1
+    return Schedule(on, schedule_numbers(timing.regulator.tuning, timing.tick_ms, timing.control_ticks,
+                                         timing.feedback_ticks, timing.regulator.cells),
+                    leader_record(timing.control_ticks, timing.feedback_ticks),
+                    np.zeros((MAX_DECISIONS_KEPT, 4), np.int64), delayed, on and predicts, follower_record(),
+                    np.zeros((rows, 3), np.int64), np.zeros((rows, 3), np.int64))
+
+
+def follower_record() -> np.ndarray:
+    """A follower that has taken no switch yet."""
+    out = np.zeros(1, np.dtype(FOLLOWER_FIELDS))
+    out[0]["taken"] = NONE
+    return out
+
+
+@inline
+def block_valid(sched, receives_control, a, b, c, tick):
+    """Whether a block is in range for its receiver: the slave (`receives_control`) or the master."""
+    if receives_control:
+        return follower_valid(sched.numbers, a, b, c, tick)
+    return leader_valid(sched.numbers, sched.leader, a, b, c)
+
+
+@inline
+def take_block(sched, receives_control, a, b, c, rx):
+    """An accepted datagram's block, taken by the slave's follower (its regulator rx) or the master's leader."""
+    if receives_control:
+        follower_take(sched.follower, rx, a, b)
+    else:
+        leader_take(sched.leader, a, b, c)

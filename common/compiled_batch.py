@@ -75,6 +75,8 @@ class Wire(NamedTuple):
     """The receiver's SessionState."""
     own_session: int
     """The session it sends as."""
+    schedule: Any
+    """The adaptive regulator's parts (common/adaptive.py's Schedule), `on` False in fixed mode."""
 
 
 class BatchArrays(NamedTuple):

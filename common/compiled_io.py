@@ -17,6 +17,7 @@ import errno
 import numpy as np
 from numba import types
 
+from telemu.common.adaptive import NONE, follower_report
 from telemu.common.compiled_batch import BATCH_END, DRAIN_LIMIT, MAX_DATAGRAM, SIDE
 from telemu.common.compiled_wire import CONTROL, FEEDBACK, accept, encode
 from telemu.common.jit import entry_point, jit
@@ -101,7 +102,7 @@ def drain(fd, peer, clock, t0, tick, batch, wire, rx):
         record.tick, record.at_ns, record.length = tick, at, n
         counts.arrivals = i + 1
         accept((u8[i], u32[i], i64[i], f64[i]), n, at, tick, wire.kind, wire.limits, wire.fresh_ns,
-               wire.takeover_ns, wire.session, rx, record)
+               wire.takeover_ns, wire.session, rx, wire.schedule, record)
 
 
 @jit
@@ -136,12 +137,22 @@ def begin_tick(k, phase, late, io, batch, wire, rx):
 
 
 @jit
-def end_tick(k, j, late, now, io, batch, wire, history):
+def end_tick(k, j, late, now, io, batch, wire, rx, history):
     """Send tick k's datagram (batch tick j, sent at `now`), encoded from `history`, and note it;
-    True if the batch must end, for the next tick's datagrams might not fit."""
+    True if the batch must end, for the next tick's datagrams might not fit. With the adaptive
+    regulator it carries the side's schedule block: the master's announcement, the slave's
+    report (`follower_report`, on its regulator rx)."""
     sent = batch.sent
     outgoing = CONTROL if wire.kind == FEEDBACK else FEEDBACK  # the master hears feedback and sends control
-    n = encode((sent[0][j], sent[1][j], sent[2][j], sent[3][j]), outgoing, wire.own_session, k, now, history, k)
+    sched = wire.schedule
+    a, b, c = NONE, 0, 0
+    if sched.on and outgoing == CONTROL:
+        m = sched.leader[0]
+        a, b, c = m.announced_at, m.announced_control, m.announced_feedback
+    elif sched.on:
+        a, b, c = follower_report(sched.numbers, sched.follower, rx, k)
+    n = encode((sent[0][j], sent[1][j], sent[2][j], sent[3][j]), outgoing, wire.own_session, k, now, history, k,
+               (sched.on, a, b, c))
     send(io.fd, io.peer, batch, j, n)
     meta = batch.ticks[j]
     meta.lateness_ns, meta.at_ns, meta.sent_bytes = late, now, n

@@ -18,7 +18,7 @@ from telemu.common.compiled_batch import ARRIVAL_META
 from telemu.common.compiled_codes import STATES, STATUSES
 from telemu.common.compiled_side import CompiledSide
 from telemu.common.endpoint import DELIVERED, DUP, OK, floor_telemetry
-from telemu.common.regulator import STATS_FIELDS
+from telemu.common.regulator import STATS_FIELDS, switch_stats
 
 U64 = 1 << 64
 assert ARRIVAL_META.names == ("tick", "at_ns", "length", "status", "seq", "session", "delay_ns")  # arrival_records
@@ -32,10 +32,10 @@ class CompiledEndpoint(CompiledSide):
     side_count = ""
     """The side's own count in its stats and telemetry, a field of its machine's record."""
 
-    def __init__(self, *args: Any, delay_ticks: int, **kwargs: Any):
+    def __init__(self, *args: Any, **kwargs: Any):
         super().__init__(*args, **kwargs)
-        self.delay_ticks = delay_ticks
         wire, rx, _, state = self._arguments[:4]
+        self._rx, self._schedule = rx, wire.schedule
         self._counts_by_code, self._session = wire.session.counts, wire.session.scalars[0]
         self._own_session, self._reg, self._machine = wire.own_session, rx.scalars[0], state[0][0]
         self.last_row: tuple | None = None
@@ -82,14 +82,23 @@ class CompiledEndpoint(CompiledSide):
         """What the side's core adds to the telemetry."""
         raise NotImplementedError
 
+    @property
+    def delay_ticks(self) -> int:
+        """L now (it moves with the adaptive regulator's switches), as the regulator's record has it."""
+        return int(self._reg["delay"])
+
     def stats(self) -> dict[str, Any]:
         """EndpointCore.stats and the side's count, at the end of the run."""
         session, reg = self._session, self._reg
         by_status, delivered, duplicates = self._counts()
-        return {
+        out = {
             "session": self._own_session, "peer_session": int(session["peer"]) if session["adopted"] else None,
             "sent": self.ticks, "received": delivered, "duplicates": duplicates,
             "rejected": {s: n for s, n in sorted(by_status.items()) if s not in DELIVERED},
             "resyncs": int(session["resyncs"]), "state_changes": int(self._machine["transitions"]),
-            "regulator": {f: int(reg[f]) for f in STATS_FIELDS}, self.side_count: int(self._machine[self.side_count]),
+            "regulator": {f: int(reg[f]) for f in STATS_FIELDS},
         }
+        if self._schedule.on:
+            out.update(switch_stats(self._rx))
+        out[self.side_count] = int(self._machine[self.side_count])
+        return out

@@ -20,15 +20,12 @@ import numpy as np
 from telemu.common.compiled_batch import CLOCKS, Batch, LoopIo, sockaddr
 
 
-def unsupported(key: bytes | None, mode: str, *socks: socket.socket) -> str | None:
+def unsupported(key: bytes | None, *socks: socket.socket) -> str | None:
     """Why no compiled loop can run here, or None: what every side needs."""
     if not sys.platform.startswith("linux") or sys.byteorder != "little":
         return "the compiled loop runs on little-endian Linux only"
     if key is not None:
         return "keyed datagrams are checked by the cores' codec only"
-    if mode == "adaptive":
-        return (f"regulator.mode = {mode!r} runs on the Python loop in real time (the compiled loops carry no "
-                "schedule block yet; `telemu sim` runs it compiled)")
     if any(sock.family != socket.AF_INET for sock in socks):
         return "the compiled loop reads IPv4 sockets only"
     return None

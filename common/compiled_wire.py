@@ -1,24 +1,26 @@
 """The wire's common path, compiled by numba: encode a datagram, and decide what an arriving one does.
 
-This is what a compiled real-time loop runs (docs/realtime.md: no key, any
-regulator but the adaptive one) in front of the Inbox's own checks (`admit`,
-common/endpoint.py). A datagram lives in one 8-byte aligned buffer seen four
-ways (u8, u32, i64, f64), so each header field is one indexed load: version,
-kind, flags and count are bytes 0-3, the session u32[1], seq i64[1],
-send_time_ns i64[2], the samples f64[3:], and the CRC the u32 after them
-(docs/protocol.md).
+This is what a compiled real-time loop runs (docs/realtime.md: no key, every
+regulator) in front of the Inbox's own checks (`admit`, common/endpoint.py).
+A datagram lives in one 8-byte aligned buffer seen four ways (u8, u32, i64,
+f64), so each header field is one indexed load: version, kind, flags and
+count are bytes 0-3, the session u32[1], seq i64[1], send_time_ns i64[2],
+the samples f64[3:], then the schedule block if the flags say so (an i64
+and two u32), and the CRC the u32 after them (docs/protocol.md).
 
 `accept` decides as Inbox.receive does, check for check and in the same
 order: the codec's verdict (codec.frame_verdict, the same function
-codec.decode calls), the kind and the sequence id, then `admit`
-(plausibility, the sessions' rules, the samples stored when it is "ok" or
-"dup"); and it writes the Arrival the core would log.
+codec.decode calls), the kind, the sequence id and the schedule block, then
+`admit` (plausibility, the sessions' rules, the samples stored when it is
+"ok" or "dup"), then the block taken; and it writes the Arrival the core
+would log.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from telemu.common.adaptive import block_valid, take_block
 from telemu.common.codec import (
     FLAG_SCHEDULE,
     HEADER_BYTES,
@@ -46,13 +48,15 @@ STATUS_OF_REASON = np.array([STATUSES.index(r.value) for r in REASONS], dtype=np
 
 
 @jit
-def encode(buf, kind, session, seq, send_time_ns, history, k):
+def encode(buf, kind, session, seq, send_time_ns, history, k, block):
     """codec.encode of the sample of tick k and the 31 before it (history[j % 32] is tick j's),
-    without key or schedule, into buf = (u8, u32, i64, f64); returns its length."""
+    without key, into buf = (u8, u32, i64, f64); returns its length. `block` is (with_block, a, b, c):
+    with a schedule block (a: i64, b, c: u32) after the samples if with_block (the adaptive regulator)."""
     u8, u32, i64, f64 = buf
     width = WIDTH[kind]
     count = min(k + 1, MAX_SAMPLES)
-    u8[0], u8[1], u8[2], u8[3] = VERSION, kind, 0, count
+    with_block, a, b, c = block
+    u8[0], u8[1], u8[2], u8[3] = VERSION, kind, FLAG_SCHEDULE if with_block else 0, count
     u32[1] = session
     i64[1] = seq
     i64[2] = send_time_ns
@@ -60,6 +64,10 @@ def encode(buf, kind, session, seq, send_time_ns, history, k):
         for j in range(width):
             f64[3 + i * width + j] = history[(k - i) % MAX_SAMPLES, j]
     crc_at = HEADER_BYTES + 8 * count * width
+    if with_block:
+        at = crc_at // 8
+        i64[at], u32[2 * at + 2], u32[2 * at + 3] = a, b, c
+        crc_at += SCHEDULE_BYTES
     u32[crc_at // 4] = crc32(u8, crc_at)
     return crc_at + 4
 
@@ -75,12 +83,13 @@ def decode_reason(u8, n):
 
 
 @jit
-def accept(buf, n, now_ns, tick, kind, limits, fresh_ns, takeover_ns, session, rx, record):
+def accept(buf, n, now_ns, tick, kind, limits, fresh_ns, takeover_ns, session, rx, sched, record):
     """Inbox.receive of the n-byte datagram in buf, arriving at now_ns: its status (a STATUSES
-    index), counted in the SessionState `session`; "ok" and "dup" store the samples into the regulator rx (before
-    receiver tick `tick`). The
-    Arrival's status, seq, session and delay go into `record` (an ARRIVAL_META record)."""
-    u8, u32, i64, f64 = buf
+    index), counted in the SessionState `session`; "ok" and "dup" store the samples into the
+    regulator rx (before receiver tick `tick`), and with the adaptive regulator (`sched`, a
+    common/adaptive.py Schedule) its block is judged before and taken after. The Arrival's
+    status, seq, session and delay go into `record` (an ARRIVAL_META record)."""
+    u8, u32, i64, _ = buf
     status = decode_reason(u8, n)
     if status >= 0:
         record.seq = i64[1] if n >= HEADER_BYTES else -1  # codec.peek_seq
@@ -88,8 +97,8 @@ def accept(buf, n, now_ns, tick, kind, limits, fresh_ns, takeover_ns, session, r
     else:
         sender, seq = np.int64(u32[1]), i64[1]
         record.seq, record.session = seq, sender
-        status = _judge(u8, f64, sender, seq, i64[2], now_ns, tick, kind, limits, fresh_ns, takeover_ns, session,
-                        rx)
+        status = _judge(buf, sender, seq, i64[2], now_ns, tick, kind, limits, fresh_ns, takeover_ns, session, rx,
+                        sched)
     record.status = status
     record.delay_ns = now_ns - i64[2] if status == OK or status == DUP else 0
     session.counts[status] += 1
@@ -97,14 +106,25 @@ def accept(buf, n, now_ns, tick, kind, limits, fresh_ns, takeover_ns, session, r
 
 
 @inline
-def _judge(u8, f64, sender, seq, sent_at, now_ns, tick, kind, limits, fresh_ns, takeover_ns, session, rx):
-    """The Inbox's checks of a datagram the codec decoded: the kind and the sequence id, then
-    `admit`'s (plausibility, the session, the samples stored)."""
+def _judge(buf, sender, seq, sent_at, now_ns, tick, kind, limits, fresh_ns, takeover_ns, session, rx, sched):
+    """The Inbox's checks of a datagram the codec decoded: the kind, the sequence id and the
+    schedule block (one exactly when the regulator is adaptive, and in range), then `admit`'s
+    (plausibility, the session, the samples stored), then the block taken."""
+    u8, u32, i64, f64 = buf
     got, count = np.int64(u8[1]), np.int64(u8[3])
     if got != kind:
         return WRONG_KIND
-    if seq < 0 or np.int64(u8[2]) & FLAG_SCHEDULE:  # beyond MAX_SEQ; a schedule block where none belongs
+    with_block = (np.int64(u8[2]) & FLAG_SCHEDULE) != 0
+    if seq < 0 or with_block != sched.on:  # beyond MAX_SEQ; a block where none belongs, or none where one must be
         return IMPLAUSIBLE
     width = WIDTH[kind]
-    return admit(session, rx, f64[3:3 + count * width].reshape((count, width)), limits, sender, seq, sent_at,
-                 now_ns, fresh_ns, takeover_ns, tick)
+    at = 3 + count * width  # the block's i64 index, after the samples
+    a, b, c = i64[at], np.int64(u32[2 * at + 2]), np.int64(u32[2 * at + 3])
+    receives_control = kind == CONTROL
+    if with_block and not block_valid(sched, receives_control, a, b, c, tick):
+        return IMPLAUSIBLE
+    status = admit(session, rx, f64[3:3 + count * width].reshape((count, width)), limits, sender, seq, sent_at,
+                   now_ns, fresh_ns, takeover_ns, tick)
+    if with_block and (status == OK or status == DUP):
+        take_block(sched, receives_control, a, b, c, rx)
+    return status

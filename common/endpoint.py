@@ -403,6 +403,11 @@ class EndpointCore:
     def state(self) -> State:
         return self.machine.state
 
+    @property
+    def delay_ticks(self) -> int:
+        """L now (the adaptive regulator moves it); a compiled loop says the same of its own."""
+        return self.regulator.delay_ticks
+
     def receive(self, data: bytes, now_ns: int) -> Arrival:
         return self.inbox.receive(data, self.next_tick, now_ns)
 

@@ -282,7 +282,7 @@ def endpoint_arguments(prog: str, description: str) -> argparse.ArgumentParser:
 
 def launch_endpoint(name: str, prog: str, args: argparse.Namespace, make_core: MakeCore,
                     make_side: MakeSide | None = None,
-                    telemetry_phase: Callable[[Any], int] = lambda core: 0,
+                    telemetry_phase: Callable[[Any], int] = lambda side: 0,
                     make_fast: MakeFast | None = None) -> int:
     """Everything an endpoint process does: check what it was given, prepare everything the run
     needs (its core, sockets, files and loop), wait for the go (common/readiness.py), then drive
@@ -319,7 +319,8 @@ def launch_endpoint(name: str, prog: str, args: argparse.Namespace, make_core: M
         fast.set_epoch(t0)
     wiring = Wiring(prog, sock, peer, started.clock, args.clock, t0, args.out, started.telemetry,
                     args.parent_pid, rows, arrivals, side, started.refused_before_go)
-    return run(drive(core, wiring, timing.ticks, timing.T_ns, lambda: telemetry_phase(core), fast))
+    ticking = core if isinstance(fast, str) else fast  # what steps the regulator: the core, or its compiled loop
+    return run(drive(core, wiring, timing.ticks, timing.T_ns, lambda: telemetry_phase(ticking), fast))
 
 
 WARM_UP_TICKS = 3

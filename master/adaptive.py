@@ -37,6 +37,8 @@ from telemu.common.adaptive import (
     Playhead,
     decide,
     leader_record,
+    leader_take,
+    leader_valid,
     playhead_due,
     playhead_schedule,
     schedule_numbers,
@@ -147,24 +149,6 @@ def leader_before_tick(n, leader, decisions, rx, delayed, k):
         row[0], row[1], row[2], row[3] = k, m.announced_at, m.announced_control, m.announced_feedback
     m.decisions += 1
     return True
-
-
-@jit
-def leader_valid(n, leader, acked, need, late_by):
-    """Whether a feedback datagram's block (the K acknowledged, the need + 1, how late) is in range."""
-    m = leader[0]
-    return (acked == NONE or 0 <= acked <= m.announced_at) and need <= n.cells + 1 and late_by <= 4 * n.cells
-
-
-@jit
-def leader_take(leader, acked, need, late_by):
-    """A valid feedback block: the slave's need, and the newest K it acknowledged (late or not)."""
-    m = leader[0]
-    m.slave_need = need - 1 if need else -1
-    if acked > m.acknowledged:
-        m.acknowledged = acked
-        if late_by:
-            m.late_switches += 1
 
 
 _push, _before_tick, _valid, _take = (FastCall(f) for f in (delayed_push, leader_before_tick, leader_valid,

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from telemu.common.adaptive import schedule
 from telemu.common.codec import Kind
 from telemu.common.compiled_batch import BATCH_END, BATCH_TICKS, Wire
 from telemu.common.compiled_codes import STATES
@@ -24,11 +25,12 @@ from telemu.common.endpoint import session_state, watchdog_ticks
 from telemu.common.jit import jit
 from telemu.common.plant import model_record
 from telemu.common.regulator import note_row, regulator_state
-from telemu.master.adaptive import NO_DELAYED
+from telemu.master.adaptive import NO_DELAYED, delayed_model, leader_before_tick, leader_stats
 from telemu.master.compiled import CONFIGURATIONS, MASTER_FLOATS, controller_params, master_tick, new_state
 from telemu.master.config import MasterSetup
 from telemu.master.core import MasterCore, MasterRow
 from telemu.master.ideal import ideal_step
+from telemu.master.schemes import SCHEMES
 
 
 @jit
@@ -47,12 +49,15 @@ def run_ticks(k, k_end, phase, late, io, batch, wire, rx, ctl, state, timing, r_
         phase = 0
         j = k - start
         now = now_ns(io.clock, batch.scratch) - io.t0
-        played, u = master_tick(k, T, ctl, state, rx, wd, r_batch[j], batch.rows[j], NO_DELAYED, False)
+        sched = wire.schedule
+        if sched.on:  # the leader decides before the tick, as MasterCore.tick
+            leader_before_tick(sched.numbers, sched.leader, sched.decisions, rx, sched.delayed, k)
+        played, u = master_tick(k, T, ctl, state, rx, wd, r_batch[j], batch.rows[j], sched.delayed, sched.predicts)
         note_row(batch.row_ints[j], state[0][0].state, played, rx)
         history[k % 32, 0] = u
         ideal_pid, ideal_model, theta_ideal = ideal
         theta_ideal[j] = ideal_step(ideal_pid[0], ctl.gains.zoh, ideal_model[0], r_batch[j])
-        if end_tick(k, j, late, now, io, batch, wire, history):
+        if end_tick(k, j, late, now, io, batch, wire, rx, history):
             return k + 1, BATCH_END, 0
         k += 1
     return k, BATCH_END, 0
@@ -75,13 +80,15 @@ class CompiledMaster(CompiledEndpoint):
         self._theta_ideal = np.zeros(BATCH_TICKS)
         """The delay-free loop's angle at each tick of the batch, as the loop computes it."""
         ctl = controller_params(setup, core.outbox.session)
+        predicts = SCHEMES[setup.master.configuration].predicts
+        self.schedule = schedule(timing, delayed_model(timing.control_ticks) if predicts else NO_DELAYED, predicts)
         wire = Wire(Kind.FEEDBACK.value, np.array(core.inbox.limits), inbound.fresh_ns, inbound.takeover_ns,
-                    session_state(), core.outbox.session)
+                    session_state(), core.outbox.session, self.schedule)
         loop_timing = (watchdog_ticks(setup.master.degraded_ms, timing.tick_ms), timing.T)
-        rx = regulator_state(inbound.delay_ticks, 2, inbound.cells, inbound.mode)
+        rx = regulator_state(inbound.delay_ticks, 2, inbound.cells, inbound.mode, inbound.window_ticks)
         super().__init__(run_ticks, sock, peer, side, clock, t0, period_ns,
                          (wire, rx, ctl, new_state(ctl), loop_timing, self.r, np.zeros((32, 1)),
-                          (ctl.pid.copy(), model_record(), self._theta_ideal)), delay_ticks=inbound.delay_ticks)
+                          (ctl.pid.copy(), model_record(), self._theta_ideal)))
 
     def run(self, k: int, k_end: int, phase: int, late: int) -> tuple[int, int, int]:
         core, r = self.core, self.r
@@ -101,6 +108,14 @@ class CompiledMaster(CompiledEndpoint):
             self.core.last = MasterRow(*rows[-1][:-1])  # the operator's hold takes r from it
         return rows
 
+    def stats(self) -> dict[str, Any]:
+        """MasterCore.stats: the endpoint's, and the leader's with the adaptive regulator."""
+        out = super().stats()
+        sched = self.schedule
+        if sched.on:
+            out.update(leader_stats(sched.leader, sched.decisions))
+        return out
+
     def side_telemetry(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
         if self.last_row is not None:
@@ -114,7 +129,7 @@ class CompiledMaster(CompiledEndpoint):
 
 def compiled_master(core: MasterCore, setup: MasterSetup, key: bytes | None, **io) -> CompiledMaster | str:
     """The master's compiled loop for this setup, or why the cores' Python loop runs instead."""
-    why = unsupported(key, setup.timing.regulator.mode, io["sock"])
+    why = unsupported(key, io["sock"])
     if why is None and setup.master.configuration not in CONFIGURATIONS:
         why = f"master.configuration = {setup.master.configuration!r} runs only on the cores"
     return why or CompiledMaster(core, setup, **io)

@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None, prog: str = "python -m telemu.master") -
         return core, setups[0].timing
 
     def make_fast(core: Any, key: bytes | None, io: dict[str, Any]):
-        why = unsupported(key, setups[0].timing.regulator.mode, io["sock"])
+        why = unsupported(key, io["sock"])
         if why is not None:
             return why
         from telemu.master.compiled_loop import compiled_master  # numba loads only when it may run

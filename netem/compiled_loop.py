@@ -361,7 +361,7 @@ def compiled_netem(pair, wires, clock: str, t0: int) -> CompiledNetem | str:
     """netem's compiled loop for a pair that has seen no packet yet, or why the Python loop runs."""
     from telemu.common.compiled_side import unsupported
 
-    why = unsupported(None, "fixed", wires.master_side, wires.slave_side)  # numba, Linux, IPv4
+    why = unsupported(None, wires.master_side, wires.slave_side)  # numba, Linux, IPv4
     if why is not None:
         return why
     for direction in DIRECTIONS:

@@ -360,7 +360,7 @@ def open_fates(out: Path, file_format: str) -> Any:
 
 def compiled_netem(pair: NetemPair, wires: Wires, clock: str, t0: int) -> Any:
     """netem's compiled loop (netem/compiled_loop.py), or why not; numba loads only when it may run."""
-    why = unsupported(None, "fixed", wires.master_side, wires.slave_side)
+    why = unsupported(None, wires.master_side, wires.slave_side)
     if why is not None:
         return why
     from telemu.netem.compiled_loop import compiled_netem as build

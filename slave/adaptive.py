@@ -1,60 +1,23 @@
 """The slave's side of the adaptive regulator (docs/adaptive.md): it takes the master's switches
 of L_c and reports its own measured need, and which switch it applied, when.
 
-Written once, compiled (common/jit.py), over a follower's record (common/adaptive.py's
-FOLLOWER_FIELDS) and the slave's own RegulatorState; `ScheduleFollower` is the cores' object
-over them.
+The follower's rules are written once, compiled, over its record and the slave's own
+RegulatorState (common/adaptive.py's `follower_valid`, `follower_take`, `follower_report`: the
+compiled wire calls them too); `ScheduleFollower` is the cores' object over them.
 """
 
 from __future__ import annotations
 
-import numpy as np
-
 from telemu.common.adaptive import (
-    FOLLOWER_FIELDS,
-    MAX_SWITCHES_KEPT,
     NONE,
-    playhead_schedule,
+    follower_record,
+    follower_report,
+    follower_take,
+    follower_valid,
     schedule_numbers,
-    window_quantile,
 )
 from telemu.common.config import LoopTiming
-from telemu.common.jit import FastCall, RecordView, jit
-
-
-@jit
-def follower_valid(n, at, control, feedback, tick):
-    """Whether a control datagram's block (K, L_c, L_f) is in range before slave tick `tick`."""
-    if not (n.base_control <= control <= n.most and n.base_feedback <= feedback <= n.most):
-        return False
-    return at == NONE or 0 <= at <= tick + n.furthest
-
-
-@jit
-def follower_take(follower, rx, at, control):
-    """A valid block: a newer switch is scheduled; repeats and reordered older ones change nothing."""
-    f = follower[0]
-    if at > f.taken:
-        f.taken = at
-        playhead_schedule(rx.scalars[0], at, control)
-
-
-@jit
-def follower_report(n, follower, rx, k):
-    """The feedback's schedule block at tick k: the K of the newest switch applied, the need for L_c
-    (+1, 0 unknown), and how late it was applied. The need is measured as often as the master
-    decides. Acknowledging only what has been applied keeps the master from announcing the next
-    switch while this one is still pending."""
-    f = follower[0]
-    r = rx.scalars[0]
-    if k % n.every == 0:
-        need = window_quantile(r, rx.window, n.quantile)
-        f.need = 0 if need < 0 else need + 1
-    if r.switch_count == 0:
-        return NONE, f.need, 0
-    last = rx.switches[(r.switch_count - 1) % MAX_SWITCHES_KEPT]
-    return last[0], f.need, last[1] - last[0]
-
+from telemu.common.jit import FastCall, RecordView
 
 _valid, _take, _report = (FastCall(f) for f in (follower_valid, follower_take, follower_report))
 """What the cores call each tick or datagram, past numba's dispatch (common/jit.py)."""
@@ -67,8 +30,7 @@ class ScheduleFollower:
         self.numbers = schedule_numbers(timing.regulator.tuning, timing.tick_ms, timing.control_ticks,
                                         timing.feedback_ticks, timing.regulator.cells)
         self.regulator = regulator
-        self.record = np.zeros(1, np.dtype(FOLLOWER_FIELDS))
-        self.record[0]["taken"] = NONE
+        self.record = follower_record()
 
     _r = RecordView("record")
 

@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from telemu.common.adaptive import schedule
 from telemu.common.codec import Kind
 from telemu.common.compiled_batch import BATCH_END, Wire
 from telemu.common.compiled_codes import STATES
@@ -38,7 +39,7 @@ def run_ticks(k, k_end, phase, late, io, batch, wire, rx, sl, state, timing, his
         played = slave_tick(k, T, sl, state, rx, wd, batch.rows[j], sample)
         note_row(batch.row_ints[j], state[0][0].state, played, rx)
         history[k % 32, 0], history[k % 32, 1] = sample[0], sample[1]
-        if end_tick(k, j, late, now, io, batch, wire, history):
+        if end_tick(k, j, late, now, io, batch, wire, rx, history):
             return k + 1, BATCH_END, 0
         k += 1
     return k, BATCH_END, 0
@@ -68,7 +69,7 @@ class CompiledSlave(CompiledEndpoint):
 
 def compiled_slave(core: SlaveCore, setup: SlaveSetup, key: bytes | None, **io) -> CompiledSlave | str:
     """The slave's compiled loop for this setup, or why the cores' Python loop runs instead."""
-    why = unsupported(key, setup.timing.regulator.mode, io["sock"])
+    why = unsupported(key, io["sock"])
     if why is not None:
         return why
     if setup.slave.mujoco:
@@ -77,9 +78,7 @@ def compiled_slave(core: SlaveCore, setup: SlaveSetup, key: bytes | None, **io) 
     timing = setup.timing
     inbound = timing.inbound(timing.control_ticks)
     wire = Wire(Kind.CONTROL.value, sl.limits, inbound.fresh_ns, inbound.takeover_ns, session_state(),
-                core.outbox.session)
+                core.outbox.session, schedule(timing))
     loop_timing = (watchdog_ticks(setup.slave.watchdog_ms, timing.tick_ms), timing.T)
-    rx = regulator_state(inbound.delay_ticks, 1, inbound.cells, inbound.mode)
-    return CompiledSlave(run_ticks, **io,
-                         arguments=(wire, rx, sl, new_state(sl), loop_timing, np.zeros((32, 2))),
-                         delay_ticks=inbound.delay_ticks)
+    rx = regulator_state(inbound.delay_ticks, 1, inbound.cells, inbound.mode, inbound.window_ticks)
+    return CompiledSlave(run_ticks, **io, arguments=(wire, rx, sl, new_state(sl), loop_timing, np.zeros((32, 2))))

@@ -28,12 +28,12 @@ def main(argv: list[str] | None = None, prog: str = "python -m telemu.slave") ->
         return SlaveCore(setups[0], session, key), setups[0].timing
 
     def make_fast(core: Any, key: bytes | None, io: dict[str, Any]):
-        why = unsupported(key, setups[0].timing.regulator.mode, io["sock"])
+        why = unsupported(key, io["sock"])
         if why is not None:
             return why
         from telemu.slave.compiled_loop import compiled_slave  # numba loads only when it may run
 
         return compiled_slave(core, setups[0], key, **io)
 
-    return launch_endpoint("slave", prog, args, make_core, telemetry_phase=lambda core: core.regulator.delay_ticks,
+    return launch_endpoint("slave", prog, args, make_core, telemetry_phase=lambda side: side.delay_ticks,
                            make_fast=make_fast)

@@ -289,7 +289,7 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
     window = inbound.window_ticks
     receivers = (regulator_state(timing.control_ticks, 1, cells, mode, window),  # the slave's, then the master's
                  regulator_state(timing.feedback_ticks, 2, cells, mode, window))
-    sched = schedule_for(config, kernel.Schedule)
+    sched = schedule_for(config)
     session_states = (session_state(), session_state())
     rngs = [np.random.default_rng(seeds[d]) for d in DIRECTIONS]
     machines = {"master": master_state(ctl), "slave": slave_state(sl)}
@@ -308,24 +308,15 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
     return CompiledRun(config, sessions, dict(seeds), n, endpoint_stats, link_stats, arrays)
 
 
-def schedule_for(config: Config, make: Callable[..., Any]) -> Any:
-    """The kernel's Schedule for `config` (`make`, telemu/compiled_kernel.py's): the adaptive
-    regulator's records, as the cores' objects start them, or fixed mode's, never read."""
-    from telemu.common.adaptive import FOLLOWER_FIELDS, MAX_DECISIONS_KEPT, leader_record, schedule_numbers
+def schedule_for(config: Config) -> Any:
+    """The kernel's Schedule for `config` (common/adaptive.py): its blocks kept for every tick."""
+    from telemu.common.adaptive import schedule
     from telemu.master.adaptive import NO_DELAYED, delayed_model
     from telemu.master.schemes import SCHEMES
 
     timing = config.timing
-    on = config.regulator.mode == "adaptive"
-    predicts = on and SCHEMES[config.master.configuration].predicts
-    follower = np.zeros(1, np.dtype(FOLLOWER_FIELDS))
-    follower[0]["taken"] = NONE
-    ticks = timing.ticks if on else 1
-    return make(on, schedule_numbers(timing.regulator.tuning, timing.tick_ms, timing.control_ticks,
-                                     timing.feedback_ticks, timing.regulator.cells),
-                leader_record(timing.control_ticks, timing.feedback_ticks), np.zeros((MAX_DECISIONS_KEPT, 4), np.int64),
-                delayed_model(timing.control_ticks) if predicts else NO_DELAYED, predicts, follower,
-                np.zeros((ticks, 3), np.int64), np.zeros((ticks, 3), np.int64))
+    predicts = SCHEMES[config.master.configuration].predicts
+    return schedule(timing, delayed_model(timing.control_ticks) if predicts else NO_DELAYED, predicts, timing.ticks)
 
 
 def _endpoint_stats(machines, statuses, receivers, session_states, sessions, n, sched) -> dict[str, dict[str, Any]]:

@@ -22,14 +22,14 @@ from typing import NamedTuple
 
 import numpy as np
 
+from telemu.common.adaptive import block_valid, follower_report, take_block
 from telemu.common.codec import CRC_BYTES, HEADER_BYTES, MAX_SAMPLES, SCHEDULE_BYTES
 from telemu.common.endpoint import DUP, IMPLAUSIBLE, admit
 from telemu.common.jit import inline, jit
 from telemu.common.regulator import note_row
-from telemu.master.adaptive import leader_before_tick, leader_take, leader_valid
+from telemu.master.adaptive import leader_before_tick
 from telemu.master.compiled import master_tick
 from telemu.netem.link_path import COPY_BIT, COPY_SEQ, release_due, submit
-from telemu.slave.adaptive import follower_report, follower_take, follower_valid
 from telemu.slave.compiled import slave_tick
 
 SENDER = 0
@@ -68,49 +68,7 @@ class Output(NamedTuple):
     """[the slave's, the master's]."""
 
 
-class Schedule(NamedTuple):
-    """The adaptive regulator's parts (docs/adaptive.md), and the schedule block each sender put in
-    each datagram, by seq; `on` False in fixed mode, where the rest is never read."""
-
-    on: bool
-    numbers: tuple
-    """ScheduleNumbers (common/adaptive.py)."""
-    leader: np.ndarray
-    decisions: np.ndarray
-    """The master's leader record and its decisions (master/adaptive.py)."""
-    delayed: tuple
-    """The predictor's DelayedModel (master/adaptive.py); its NO_DELAYED for a scheme that does not predict."""
-    predicts: bool
-    follower: np.ndarray
-    """The slave's follower record (slave/adaptive.py)."""
-    control_blocks: np.ndarray
-    feedback_blocks: np.ndarray
-    """(K, L_c, L_f) the master sent; (K acknowledged, need + 1, late by) the slave sent."""
-
-
 # --- a receiver (common/endpoint.py) ---------------------------------------------------------
-
-@inline
-def block_valid(sched, r, seq, tick):
-    """Whether the block datagram `seq` carried is in range for receiver r (0 the slave, 1 the master)."""
-    if r == 0:
-        b = sched.control_blocks[seq]
-        return follower_valid(sched.numbers, b[0], b[1], b[2], tick)
-    b = sched.feedback_blocks[seq]
-    return leader_valid(sched.numbers, sched.leader, b[0], b[1], b[2])
-
-
-@inline
-def take_block(sched, r, seq, rx):
-    """The block of an accepted datagram, taken by the follower (r = 0) or the leader."""
-    if r == 0:
-        b = sched.control_blocks[seq]
-        follower_take(sched.follower, rx, b[0], b[1])
-    else:
-        b = sched.feedback_blocks[seq]
-        leader_take(sched.leader, b[0], b[1], b[2])
-
-
 
 @inline
 def receive(rx, session, history, limits, seq, now, T_ns, fresh_ns, tick):
@@ -149,6 +107,7 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, rx_slave, 
     limits_c = sl.limits
     limits_f = ctl.limits
     block_bytes = SCHEDULE_BYTES if sched.on else 0
+    blocks = (sched.control_blocks, sched.feedback_blocks)  # what the slave receives, then the master
     for k in range(n_ticks):
         now = k * T_ns
         # netem releases what is due into the receivers: master_to_slave first, as NetemPair does.
@@ -172,12 +131,13 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, rx_slave, 
                     arrivals[a, 1], arrivals[a, 2], arrivals[a, 3], arrivals[a, 4] = logged_seq, -1, reason, 0
                     statuses[r, reason] += 1
                     continue
-                if sched.on and not block_valid(sched, r, seq, k):
+                block = blocks[r][seq] if sched.on else blocks[r][0]
+                if sched.on and not block_valid(sched, r == 0, block[0], block[1], block[2], k):
                     status = IMPLAUSIBLE
                 else:
                     status = receive(rx, sessions[r], history, limits, seq, now, T_ns, fresh_ns, k)
                     if sched.on and status <= DUP:
-                        take_block(sched, r, seq, rx)
+                        take_block(sched, r == 0, block[0], block[1], block[2], rx)
                 statuses[r, status] += 1
                 delay = now - seq * T_ns if status <= DUP else 0
                 arrivals[a, 1], arrivals[a, 2], arrivals[a, 3], arrivals[a, 4] = seq, sender_session, status, delay

@@ -36,7 +36,7 @@ def prepare(config: Config, keyed: bool, spinner: bool = False) -> str | None:
 
     if config.run.loop == "python":
         return 'run.loop = "python"'
-    why = unsupported(None, "fixed")  # numba, and little-endian Linux
+    why = unsupported(None)  # numba, and little-endian Linux
     if why is not None:
         return why
     from telemu.common.realtime_driver import warm_up_core
@@ -49,7 +49,7 @@ def prepare(config: Config, keyed: bool, spinner: bool = False) -> str | None:
     from telemu.slave.compiled_loop import compiled_slave
     from telemu.slave.core import SlaveCore
 
-    endpoints = unsupported(b"key" if keyed else None, config.regulator.mode)  # netem runs compiled keyed too
+    endpoints = unsupported(b"key" if keyed else None)  # netem runs compiled keyed too
     marker = _marker(config, keyed)
     if marker.is_file():  # loaded and warmed once since this code was installed: in the cache
         return marker.read_text() or None

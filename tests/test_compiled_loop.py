@@ -23,6 +23,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from telemu.common import codec
+from telemu.common.adaptive import schedule
 from telemu.common.codec import Kind, crc32
 from telemu.common.compiled_batch import ARRIVAL_META, views
 from telemu.common.compiled_codes import STATUSES
@@ -52,14 +53,16 @@ def test_the_crc_is_zlibs(data):
 
 @settings(max_examples=200, deadline=None)
 @given(st.sampled_from([Kind.CONTROL, Kind.FEEDBACK]), st.integers(0, 2**32 - 1), st.integers(0, 10**6),
-       st.integers(-2**63, 2**63 - 1), st.lists(st.floats(allow_nan=False), min_size=64, max_size=64))
-def test_an_encoded_datagram_is_the_codecs_byte_for_byte(kind, session, k, send_time, values):
+       st.integers(-2**63, 2**63 - 1), st.lists(st.floats(allow_nan=False), min_size=64, max_size=64),
+       st.none() | st.tuples(st.integers(-2**63, 2**63 - 1), st.integers(0, 2**32 - 1), st.integers(0, 2**32 - 1)))
+def test_an_encoded_datagram_is_the_codecs_byte_for_byte(kind, session, k, send_time, values, block):
+    """With and without a schedule block (the adaptive regulator's)."""
     width = codec.SAMPLE_WIDTH[kind]
     history = np.array(values).reshape(32, 2)[:, :width].copy()
     newest_first = [v for i in range(min(k + 1, 32)) for v in history[(k - i) % 32]]
     buf = buffer()
-    n = encode(buf, int(kind), session, k, send_time, history, k)
-    assert buf[0][:n].tobytes() == codec.encode(kind, session, k, send_time, newest_first)
+    n = encode(buf, int(kind), session, k, send_time, history, k, (block is not None, *(block or (0, 0, 0))))
+    assert buf[0][:n].tobytes() == codec.encode(kind, session, k, send_time, newest_first, None, block)
 
 
 def genuine(kind: Kind, session: int, seq: int, sent_at: int, value: float, **extra) -> bytes:
@@ -127,7 +130,7 @@ def test_the_loops_receive_path_decides_as_the_core_and_plays_the_same(kind, see
     config = preset("paper-asp-noload")
     core = SlaveCore(config.slave_setup, 7) if kind == Kind.CONTROL else MasterCore(config.master_setup, 7)
     inbound = config.timing.inbound(config.control_ticks if kind == Kind.CONTROL else config.feedback_ticks)
-    receive = receiver_pair(core, inbound, kind, config.plant)
+    receive = receiver_pair(core, inbound, kind, config)
     T_ns = config.timing.T_ns
     width = codec.SAMPLE_WIDTH[kind]
     for tick, what, data in arrivals(kind, seed, loss, strange, T_ns):
@@ -150,19 +153,21 @@ class receiver_pair:
     calling it returns each one's Arrival and what `accept` recorded, after checking that both
     regulators and session states agree."""
 
-    def __init__(self, core, inbound, kind: Kind, plant):
+    def __init__(self, core, inbound, kind: Kind, config):
+        plant = config.plant
         self.core, self.inbound, self.kind = core, inbound, kind
         self.rx = regulator_state(inbound.delay_ticks, codec.SAMPLE_WIDTH[kind], inbound.cells, inbound.mode)
         self.limits = np.array([plant.i_max_A] if kind == Kind.CONTROL else [plant.max_angle_rad,
                                                                               plant.max_speed_rad_s])
         self.session = session_state()
         self.record = np.zeros(1, ARRIVAL_META)[0]
+        self.schedule = schedule(config.timing)
 
     def __call__(self, data: bytes, now: int) -> tuple[tuple, tuple]:
         core, inbound, record = self.core, self.inbound, self.record
         arrival = core.inbox.receive(data, core.next_tick, now)
         status = accept(buffer(data), len(data), now, core.next_tick, int(self.kind), self.limits, inbound.fresh_ns,
-                        inbound.takeover_ns, self.session, self.rx, record)
+                        inbound.takeover_ns, self.session, self.rx, self.schedule, record)
         seq = int(np.uint64(np.int64(record["seq"]))) if len(data) >= 24 else -1
         ours = (seq, int(record["session"]), STATUSES[status], int(record["delay_ns"]))
         assert STATUSES[int(record["status"])] == ours[2]
@@ -185,7 +190,7 @@ def test_senders_replacing_each_other_are_judged_as_the_cores_judge_them(events)
     config = preset("paper-asp-noload")
     core = SlaveCore(config.slave_setup, 7)
     inbound = config.timing.inbound(config.control_ticks)
-    receive = receiver_pair(core, inbound, Kind.CONTROL, config.plant)
+    receive = receiver_pair(core, inbound, Kind.CONTROL, config)
     now_ms, seqs = 0, {1: 0, 2: 0, 3: 0}
     for gap_ms, sender, step, stale_ms in events:
         now_ms += gap_ms
@@ -201,7 +206,7 @@ def test_a_takeover_and_its_straggler_go_as_the_cores_rules_say():
     sender must be fresh (fresh_ms 2000)."""
     config = preset("paper-asp-noload")
     core = SlaveCore(config.slave_setup, 7)
-    receive = receiver_pair(core, config.timing.inbound(config.control_ticks), Kind.CONTROL, config.plant)
+    receive = receiver_pair(core, config.timing.inbound(config.control_ticks), Kind.CONTROL, config)
 
     def send(sender: int, seq: int, at_ms: int, sent_ms: int | None = None) -> str:
         sent_ms = at_ms if sent_ms is None else sent_ms
@@ -222,7 +227,7 @@ def test_only_the_last_16_replaced_sessions_are_remembered_as_the_core_remembers
     live session refuses it), one from the 10th still is; each verdict is the core's."""
     config = preset("paper-asp-noload")
     core = SlaveCore(config.slave_setup, 7)
-    receive = receiver_pair(core, config.timing.inbound(config.control_ticks), Kind.CONTROL, config.plant)
+    receive = receiver_pair(core, config.timing.inbound(config.control_ticks), Kind.CONTROL, config)
 
     def send(sender: int, seq: int, at_ms: int) -> str:
         theirs, ours = receive(genuine(Kind.CONTROL, sender, seq, at_ms * 1_000_000, 0.1), at_ms * 1_000_000)
@@ -295,6 +300,38 @@ def wait_for_ticks(run, ticks: int, timeout_s: float = 40.0) -> None:
             return
         time.sleep(0.05)
     raise AssertionError(f"{run} never reached {ticks} ticks")
+
+
+DRIFTING = ["regulator.mode='adaptive'", "regulator.control_delay_ms=200.0", "regulator.feedback_delay_ms=200.0",
+            "regulator.adaptive={margin_ms=100.0, lower_after_ms=1500.0, window_ms=1500.0}",
+            *(f"netem.{d}.{key}" for d in ("master_to_slave", "slave_to_master")
+              for key in ("delay={kind='uniform', min_ms=80.0, max_ms=140.0}",
+                          "delay_drift=[[1.5, 0.0], [3.0, 250.0], [5.0, 250.0], [6.0, 0.0]]")),
+            "netem.master_to_slave.corrupt=0.02", "run.late_tick_limit=1.0"]
+"""The delay drifting up by 250 ms and back within 6 s: the adaptive regulator raises L and lowers it."""
+
+
+@pytest.mark.realtime
+def test_the_adaptive_regulator_runs_compiled_in_real_time_and_the_cores_replay_its_rows(tmp_path):
+    """Master and slave on their compiled loops, schedule blocks on the wire both ways: L raised
+    with the drift on both sides, and the cores, handed what each endpoint read, write the master's
+    and the slave's rows exactly as the loops wrote them."""
+    config = write_config(tmp_path / "in", "baseline-sp", [*DRIFTING, "run.duration_s=8.0"])
+    run = tmp_path / "run"
+    done = telemu("run", str(config), "--headless", "--out", str(run), timeout=180)
+    assert done.returncode == 0, done.stdout + done.stderr
+    said = " ".join(done.stdout.split())
+    assert "loops: master compiled, slave compiled, netem compiled" in said, said
+    master, slave = loop_stats(run, "master"), loop_stats(run, "slave")
+    for stats in (master, slave):
+        assert stats["loop"]["compiled_ticks"] == 8000 and stats["switch_count"] >= 2, stats["loop"]
+    assert max(s["delay"] for s in slave["switches"]) >= 400, slave["switches"]  # raised with the drift
+    assert master["decided_switches"] and master["late_switches"] == 0
+    replayed = telemu_here("sim", "--replay", str(run), "--out", str(tmp_path / "replay"))
+    assert replayed.returncode == 0 and "= 0.000e+00 rad" in replayed.stdout, replayed.stdout + replayed.stderr
+    for rows in ("master.csv", "slave.csv"):
+        without_lateness = [line.rsplit(",", 1)[0] for line in (run / rows).read_text().splitlines()]
+        assert (tmp_path / "replay" / rows).read_text().splitlines() == without_lateness, rows
 
 
 @pytest.mark.realtime
