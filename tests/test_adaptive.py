@@ -94,9 +94,11 @@ def test_policy_raises_at_once_lowers_after_a_calm_spell_never_below_the_base():
 def test_within_L_the_adaptive_run_is_the_fixed_run_row_for_row():
     # 12 s: the whole 10 s reference, past the regulator's first window (5 s) and the time after
     # which it may lower L (10 s), so each of its decisions has been taken at least once.
-    fixed = simulate(preset("paper-asp-noload", "run.duration_s=12.0"))
-    adaptive = simulate(preset("paper-asp-noload", "run.duration_s=12.0", "regulator.mode='adaptive'"))
-    assert adaptive.master.regulator.playhead.switch_count == 0
+    from telemu import compiled_driver  # the cores' bytes (tests/test_compiled.py)
+
+    fixed = compiled_driver.simulate(preset("paper-asp-noload", "run.duration_s=12.0"))
+    adaptive = compiled_driver.simulate(preset("paper-asp-noload", "run.duration_s=12.0", "regulator.mode='adaptive'"))
+    assert adaptive.endpoint_stats["master"]["switch_count"] == 0
     assert adaptive.master_rows == fixed.master_rows
     assert adaptive.slave_rows == fixed.slave_rows
 
@@ -202,15 +204,16 @@ def test_on_the_drifting_delay_adaptive_beats_fixed_L_in_underruns_and_transpare
     faster = ["run.duration_s=40.0"] + [
         f"netem.{d}.delay_drift=[[5.0, 0.0, 1.0], [15.0, 500.0, 0.666667], [20.0, 500.0, 0.666667], [30.0, 0.0, 1.0]]"
         for d in ("master_to_slave", "slave_to_master")]
-    fixed = compiled_driver.simulate(preset("drift-fixed", *faster))  # the cores' bytes (scripts/goldens.py)
-    adaptive = simulate(preset("drift-adaptive", *faster))
+    # Both on the compiled kernel: the cores' bytes (scripts/goldens.py, tests/test_compiled.py).
+    fixed = compiled_driver.simulate(preset("drift-fixed", *faster))
+    adaptive = compiled_driver.simulate(preset("drift-adaptive", *faster))
+    stats = adaptive.endpoint_stats
     for side in ("master", "slave"):
-        got = getattr(adaptive, side).regulator.stats.underruns
-        assert got < fixed.endpoint_stats[side]["regulator"]["underruns"] / 10
-    assert adaptive.slave.regulator.playhead.delay == 400  # back down once the delays are
-    assert max(s.delay for s in adaptive.slave.regulator.playhead.switches) >= 650
+        assert stats[side]["regulator"]["underruns"] < fixed.endpoint_stats[side]["regulator"]["underruns"] / 10
+    assert stats["slave"]["delay_ticks"] == 400  # back down once the delays are
+    assert max(s["delay"] for s in stats["slave"]["switches"]) >= 650
     assert adaptive.summary()["transparency_rms_rad"] < fixed.summary()["transparency_rms_rad"] / 10
-    record = adaptive_record({"master": adaptive.master.stats(), "slave": adaptive.slave.stats()})
+    record = adaptive_record(stats)
     assert record["slave"]["switch_count"] == len(record["slave"]["switches"]) > 2
     delays = control_delays(adaptive.config, record, adaptive.ticks)
     assert delays.min() == 400 and delays.max() >= 650
@@ -261,8 +264,8 @@ def test_the_stability_verdict_measures_against_r_as_delayed_at_each_tick():
     from telemu.verdict import verdict
 
     config = preset("drift-adaptive", "run.duration_s=40.0")
-    result = run_one(config, engine="cores", trajectories=True)
-    assert result.unstable == ""
+    result = run_one(config, trajectories=True)  # compiled: the cores' bytes (tests/test_compiled.py)
+    assert result.engine == "compiled" and result.unstable == ""
     # Against r delayed by the configured 400 ms instead, the growing L looks like a growing error.
     r = config.master.reference.values(len(result.theta_act), config.timing.T)  # the master's r column
     assert verdict(result.theta_act, r, 400).startswith("tracking error growing")

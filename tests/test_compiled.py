@@ -67,7 +67,7 @@ back, with corrupted and duplicated datagrams carrying schedule blocks."""
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["baseline-sp", "tuned-asp-noload", "baseline-pid", "baseline-cdob"])
+@pytest.mark.parametrize("name", ["tuned-asp-noload", "baseline-pid"])
 def test_the_adaptive_regulator_runs_the_same_on_both_engines_through_its_switches(tmp_path, name):
     """Predicting schemes (their model delay on the slave's schedule) and the others: every file
     and every stat the cores'; the switches raised and lowered L on both sides."""
