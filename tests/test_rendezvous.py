@@ -244,7 +244,8 @@ def test_three_hosts_in_namespaces_meet_and_the_slaves_clock_offset_is_found(tmp
                            capture_output=True, text=True)
     estimate = json.loads(found.stdout)
     assert abs(estimate["offset_ms"] - 3.0) < 1.0, estimate
-    # 3 ms of the control direction's margin of about 50 ms (L T 400 ms, delays up to 350): no warning
+    # 3 ms of the control direction's margin of about 50 ms (L T 400 ms, delays up to 350, less the
+    # host's own latency, which a loaded 2-core machine has seen reach 13 ms): no warning
     margin = estimate["margins_ms"]["master_to_slave"]
-    assert margin["margin"] > 40 and margin["taken"] == pytest.approx(3.0, abs=1.0)
+    assert margin["margin"] > 20 and margin["taken"] == pytest.approx(3.0, abs=1.0)
     assert found.returncode == 0 and estimate["warning"] is None
