@@ -268,11 +268,6 @@ def schedule_numbers(config: AdaptiveConfig, tick_ms: float, base_control: int, 
         base_control=base_control, base_feedback=base_feedback, furthest=most + lead, cells=cells)
 
 
-def furthest_switch(config: AdaptiveConfig, tick_ms: float) -> int:
-    """The furthest ahead of its receiver a switch's K may lie: the largest L_c plus the lead."""
-    return int(config.max_ms / tick_ms) + math.ceil(config.lead_ms / tick_ms)
-
-
 LEADER_FIELDS = [
     ("control", np.int64), ("feedback", np.int64), ("announced_at", np.int64), ("announced_control", np.int64),
     ("announced_feedback", np.int64), ("acknowledged", np.int64), ("slave_need", np.int64),

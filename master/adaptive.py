@@ -180,19 +180,6 @@ class ScheduleLeader:
     _r = RecordView("record")
 
     @property
-    def current(self) -> tuple[int, int]:
-        return int(self._r["control"]), int(self._r["feedback"])
-
-    @property
-    def acknowledged(self) -> int:
-        return int(self._r["acknowledged"])
-
-    @property
-    def slave_need(self) -> int | None:
-        need = int(self._r["slave_need"])
-        return None if need < 0 else need
-
-    @property
     def late_switches(self) -> int:
         """Switches the slave took after K (its announcement came late): the model delay was off meanwhile."""
         return int(self._r["late_switches"])

@@ -17,7 +17,7 @@ from telemu.common.adaptive import (
     schedule_numbers,
 )
 from telemu.common.config import LoopTiming
-from telemu.common.jit import FastCall, RecordView
+from telemu.common.jit import FastCall
 
 _valid, _take, _report = (FastCall(f) for f in (follower_valid, follower_take, follower_report))
 """What the cores call each tick or datagram, past numba's dispatch (common/jit.py)."""
@@ -31,13 +31,6 @@ class ScheduleFollower:
                                         timing.feedback_ticks, timing.regulator.cells)
         self.regulator = regulator
         self.record = follower_record()
-
-    _r = RecordView("record")
-
-    @property
-    def taken(self) -> int:
-        """The newest K received (a switch pending or applied)."""
-        return int(self._r["taken"])
 
     def valid(self, block: tuple[int, int, int], tick: int) -> bool:
         return bool(_valid(self.numbers, *block, tick))
