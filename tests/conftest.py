@@ -60,7 +60,8 @@ def compiled_loops_loaded():
 def _realtime_loops_ready(request):
     """Only the tests that start real processes wait for the real-time loops: on a fresh clone the
     worker running them compiles them while the other computes."""
-    if request.node.get_closest_marker("realtime") is not None:
+    node = request.node
+    if node.get_closest_marker("realtime") is not None and node.get_closest_marker("own_cache") is None:
         request.getfixturevalue("compiled_loops_loaded")
 
 
@@ -69,13 +70,19 @@ REALTIME_APART = frozenset({"test_attacks.py", "test_readiness.py", "test_tc.py"
 real-time tests' time each."""
 
 
+REALTIME_GROUPS = ("realtime-a", "realtime-b")
+
+
 def pytest_collection_modifyitems(items):
     """The tests that start real processes fall in two xdist groups, each run one test at a time on
-    its worker (pyproject.toml's addopts): at most two real-time runs at once, beside whatever
-    computes. With one group the real-time tests, run one after another, were the suite's length;
-    a real-time run uses a fraction of a core once started, and its tests judge behaviour, not
-    lateness, so two side by side on 2 cores hold as one does beside a busy process."""
+    its worker: at most two real-time runs at once, beside whatever computes. With one group the
+    real-time tests, run one after another, were the suite's length; a real-time run uses a
+    fraction of a core once started, and its tests judge behaviour, not lateness, so two side by
+    side hold as one does beside a busy process. A test with a numba cache of its own (`own_cache`)
+    compiles for minutes before its runs: it is a group of its own, on any worker."""
     for item in items:
-        if item.get_closest_marker("realtime") is not None:
+        if item.get_closest_marker("own_cache") is not None:
+            item.add_marker(pytest.mark.xdist_group(item.nodeid))
+        elif item.get_closest_marker("realtime") is not None:
             apart = item.path.name in REALTIME_APART
-            item.add_marker(pytest.mark.xdist_group("realtime-a" if apart else "realtime-b"))
+            item.add_marker(pytest.mark.xdist_group(REALTIME_GROUPS[0] if apart else REALTIME_GROUPS[1]))

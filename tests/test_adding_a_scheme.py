@@ -107,6 +107,7 @@ def telemu_in(copy: Path, cache: Path, *args: str, timeout_s: float = 600) -> su
 
 @pytest.mark.slow
 @pytest.mark.realtime
+@pytest.mark.own_cache
 def test_a_scheme_added_as_the_docs_say_runs_on_every_engine_and_in_telemu_design(tmp_path):
     """One test, so that the copy compiles once (its sources differ from telemu's: a cache of its own)."""
     copy, cache = copy_with_toy(tmp_path / "src"), tmp_path / "cache"
