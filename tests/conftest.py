@@ -70,19 +70,17 @@ REALTIME_APART = frozenset({"test_attacks.py", "test_readiness.py", "test_tc.py"
 real-time tests' time each."""
 
 
-REALTIME_GROUPS = ("realtime-a", "realtime-b")
-
-
 def pytest_collection_modifyitems(items):
     """The tests that start real processes fall in two xdist groups, each run one test at a time on
     its worker: at most two real-time runs at once, beside whatever computes. With one group the
     real-time tests, run one after another, were the suite's length; a real-time run uses a
     fraction of a core once started, and its tests judge behaviour, not lateness, so two side by
     side hold as one does beside a busy process. A test with a numba cache of its own (`own_cache`)
-    compiles for minutes before its runs: it is a group of its own, on any worker."""
+    compiles for minutes before its two short runs, which judge no lateness: it is a group of its
+    own, on any worker, rather than minutes of a real-time group's turn."""
     for item in items:
         if item.get_closest_marker("own_cache") is not None:
             item.add_marker(pytest.mark.xdist_group(item.nodeid))
         elif item.get_closest_marker("realtime") is not None:
             apart = item.path.name in REALTIME_APART
-            item.add_marker(pytest.mark.xdist_group(REALTIME_GROUPS[0] if apart else REALTIME_GROUPS[1]))
+            item.add_marker(pytest.mark.xdist_group("realtime-a" if apart else "realtime-b"))
