@@ -169,6 +169,9 @@ class FastCall:
         self.function = function
         self._entry: Any = None
 
+    def __deepcopy__(self, memo: dict[int, Any]) -> FastCall:
+        return self  # the same machine code serves a copy of its owner
+
     def __call__(self, *arguments: Any) -> Any:
         entry = self._entry
         if entry is not None:

@@ -18,7 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 from telemu.common.codec import peek_seq
-from telemu.common.jit import RecordView
+from telemu.common.jit import FastCall, RecordView
 from telemu.netem.config import LinkConfig
 from telemu.netem.link_path import (
     COPY_BIT,
@@ -145,6 +145,9 @@ class Link:
         """tc-netem's models, which draw in Python (netem/tc_models.py); None for telemu's own."""
         self._tc = TcPath(self) if config.semantics == "tc" else None
         """The tc-netem packet path (netem/tc_link.py), when the config asks for its semantics."""
+        self._submit, self._release_due = FastCall(submit), FastCall(release_due)
+        """The packet path's two calls, past numba's dispatcher: it typed the generator and the
+        record on every packet, 33 of a packet's 49 µs (docs/performance-log.md)."""
 
     _scalars = RecordView("record.scalars")
 
@@ -180,7 +183,7 @@ class Link:
             s["received"] += 1
             self._tc.submit(self, datagram, now_ns, n, seq, short)
             return
-        first, second = submit(self.rng, self.record, seq, short, len(datagram), now_ns, MAX_IN_FLIGHT)
+        first, second = self._submit(self.rng, self.record, seq, short, len(datagram), now_ns, MAX_IN_FLIGHT)
         if first >= 0:
             self._data[first] = datagram
         if second >= 0:
@@ -229,7 +232,7 @@ class Link:
         """Every packet due by now_ns, in release order."""
         if self._tc is not None and self._tc.slots is not None:
             return self._release_slotted(now_ns, self._tc.slots)
-        out = [self._send(slot) for slot in self.record.due[:release_due(self.record, now_ns)].tolist()]
+        out = [self._send(slot) for slot in self.record.due[:self._release_due(self.record, now_ns)].tolist()]
         if self.record.scalars[0]["fates"] >= DRAIN_AT:
             self._drain()
         return out
