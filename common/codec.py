@@ -37,7 +37,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from telemu.common.jit import jit
+from telemu.common.jit import FastCall, jit
 
 VERSION = 2
 MAX_SAMPLES = 32
@@ -148,7 +148,7 @@ def decode(data: bytes, key: bytes | None = None) -> Datagram | Rejection:
     With `key`, a datagram must carry a valid tag; without it, a tagged
     datagram is accepted on its CRC alone (the tag is not checked).
     """
-    fault, crc_at, finite = frame_verdict(np.frombuffer(data, np.uint8), len(data))
+    fault, crc_at, finite = _frame_verdict(np.frombuffer(data, np.uint8), len(data))
     if fault >= 0:
         return Rejection(REASONS[fault])
     _, kind, flags, count, session, seq, send_time_ns = HEADER.unpack_from(data)
@@ -199,6 +199,11 @@ def frame_verdict(u8, n):
         if u8[at + 7] & 0x7F == 0x7F and u8[at + 6] & 0xF0 == 0xF0:
             return -1, crc_at, False
     return -1, crc_at, True
+
+
+_frame_verdict = FastCall(frame_verdict)
+"""Every datagram's call, past numba's dispatch (common/jit.py). One for the module: its argument is
+always a datagram's bytes as a one-dimensional uint8 array, whatever the datagram."""
 
 
 def _crc_table() -> np.ndarray:

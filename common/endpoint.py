@@ -31,7 +31,7 @@ from telemu.common import codec
 from telemu.common.auth import ReplayWindow
 from telemu.common.codec import Kind, Reason, Rejection
 from telemu.common.config import Inbound
-from telemu.common.jit import RecordView, inline
+from telemu.common.jit import FastCall, RecordView, inline
 from telemu.common.regulator import DelayRegulator, Playout, reset, store, switch_stats
 from telemu.common.states import State, StateMachine
 
@@ -296,6 +296,9 @@ class Inbox:
         """Datagrams by status (and by codec rejection reason)."""
         self.schedule: ScheduleHandler | None = None
         """Adaptive mode: every datagram must carry a schedule block, and this takes it."""
+        self._admit, self._plausible, self._judge_session, self._accepted = (
+            FastCall(f) for f in (admit, plausible, judge_session, accepted))
+        """Each datagram's calls, past numba's dispatch (common/jit.py)."""
 
     _session = RecordView("session.scalars")
 
@@ -310,18 +313,18 @@ class Inbox:
         if d.seq > MAX_SEQ or not self._schedule_valid(d.schedule, tick):
             return self._refuse(Arrival(tick, d.seq, d.session, Status.IMPLAUSIBLE, 0))
         if self.key is None:  # unkeyed: one compiled call, as the compiled engines make it
-            code = admit(self.session, self.regulator.state, values, self._limits, d.session, d.seq, d.send_time_ns,
-                         now_ns, self._fresh_ns, self._takeover_ns, tick)
+            code = self._admit(self.session, self.regulator.state, values, self._limits, d.session, d.seq,
+                               d.send_time_ns, now_ns, self._fresh_ns, self._takeover_ns, tick)
             status = STATUSES[code]
             self.counts[status] += 1
             delivered = code in (OK, DUP)
             if delivered and d.schedule is not None and self.schedule is not None:  # _schedule_valid: both
                 self.schedule.take(d.schedule, tick)
             return Arrival(tick, d.seq, d.session, status, now_ns - d.send_time_ns if delivered else 0)
-        if not plausible(values, self._limits):
+        if not self._plausible(values, self._limits):
             return self._refuse(Arrival(tick, d.seq, d.session, Status.IMPLAUSIBLE, 0))
         if d.session != self.peer_session:
-            verdict = judge_session(self.session, d.session, d.seq, d.send_time_ns, now_ns, self._fresh_ns,
+            verdict = self._judge_session(self.session, d.session, d.seq, d.send_time_ns, now_ns, self._fresh_ns,
                                     self._takeover_ns, self.key is not None, self.regulator.state)
             if verdict != ADOPTED:
                 return self._refuse(Arrival(tick, d.seq, d.session, STATUSES[verdict], 0))
@@ -335,7 +338,7 @@ class Inbox:
         if d.schedule is not None and self.schedule is not None:  # _schedule_valid: both or neither
             self.schedule.take(d.schedule, tick)
         delay_ns = now_ns - d.send_time_ns
-        accepted(self.session, now_ns, delay_ns)
+        self._accepted(self.session, now_ns, delay_ns)
         status = Status.DUPLICATE if duplicate else Status.OK
         self.counts[status] += 1
         return Arrival(tick, d.seq, d.session, status, delay_ns)

@@ -20,6 +20,7 @@ stamp (`PackageLocator`): the same code installed twice (a checkout and a
 
 from __future__ import annotations
 
+import copy
 import functools
 import hashlib
 import os
@@ -102,7 +103,9 @@ import numba  # noqa: E402  (after the cache directory is chosen: numba reads it
 
 numba.config.reload_config()  # and again, in case something imported numba first
 
-from numba.core import caching  # noqa: E402
+import numpy as np  # noqa: E402
+from numba.core import caching, types  # noqa: E402
+from numba.experimental import structref  # noqa: E402
 
 
 def _numba_cache_dir() -> str:
@@ -156,28 +159,36 @@ def entry_point(function: Any, arguments: tuple) -> Any:
 
 
 class FastCall:
-    """A compiled function, called after its first call through that call's entry point.
+    """A compiled function called from Python past numba's dispatcher, which types every argument
+    on every call (for a NamedTuple of arrays, several µs; docs/performance-log.md).
 
-    numba's dispatcher types every argument on every call: for a NamedTuple of arrays, several µs
-    (docs/performance-log.md). For what the cores call each tick with arguments of the same
-    types, the first call loads or compiles it as usual and later calls go straight to its
-    machine code. Every call must pass arguments of the first call's types."""
+    The first call with a combination of the arguments' Python types goes through the
+    dispatcher, which loads or compiles the function as usual; later calls with the same Python
+    types go straight to that overload's machine code. The Python types tell numba's types
+    apart for scalars (an int never runs code compiled for a float, nor the other way), not for
+    containers: an array must keep its dtype, dimensions and layout from call to call, and a
+    record or NamedTuple its field types. So each object owns the FastCalls its own arrays and
+    tables go through (one per owner, made in its __init__), rather than a module sharing one
+    between owners made from different configs."""
 
-    __slots__ = ("_entry", "function")
+    __slots__ = ("_entries", "function")
 
     def __init__(self, function: Any):
         self.function = function
-        self._entry: Any = None
+        self._entries: dict[tuple[type, ...], Any] = {}
 
     def __deepcopy__(self, memo: dict[int, Any]) -> FastCall:
-        return self  # the same machine code serves a copy of its owner
+        return self  # a copy of its owner has arrays of the same types: the same machine code serves it
+
+    def __reduce__(self) -> tuple[Any, tuple[Any]]:
+        return FastCall, (self.function,)  # machine code is not pickled: a copy elsewhere finds its own
 
     def __call__(self, *arguments: Any) -> Any:
-        entry = self._entry
+        entry = self._entries.get(tuple(map(type, arguments)))
         if entry is not None:
             return entry(*arguments)
         out = self.function(*arguments)
-        self._entry = entry_point(self.function, arguments)
+        self._entries[tuple(map(type, arguments))] = entry_point(self.function, arguments)
         return out
 
 
@@ -198,3 +209,37 @@ class RecordView:
             array = getattr(array, name)
         return array[0]
 
+
+
+@structref.register
+class HeldGeneratorType(types.StructRef):
+    """numba's type of a HeldGenerator: a structure whose one field, `rng`, is the generator."""
+
+    def preprocess_fields(self, fields: Any) -> tuple:
+        return tuple((name, types.unliteral(t)) for name, t in fields)
+
+
+class HeldGenerator(structref.StructRefProxy):
+    """A numpy Generator as compiled code takes it from Python on every call: `held.rng` there is
+    the generator itself (the same state, the same stream as Python's draws from `generator`).
+
+    numba takes a Generator from Python by reading its bit generator's ctypes interface and
+    calling ctypes.cast three times: about 6 µs a call, more than a packet's work in netem. It
+    takes this holder, made once, in about 0.3 µs (docs/performance-log.md)."""
+
+    generator: np.random.Generator
+    """The generator held, as Python draws from it."""
+
+    def __new__(cls, generator: np.random.Generator) -> HeldGenerator:
+        held = structref.StructRefProxy.__new__(cls, generator)
+        held.generator = generator
+        return held
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> HeldGenerator:
+        return HeldGenerator(copy.deepcopy(self.generator, memo))  # the copy's owner's generator, if copied first
+
+    def __reduce__(self) -> tuple[Any, tuple[Any]]:
+        return HeldGenerator, (self.generator,)
+
+
+structref.define_proxy(HeldGenerator, HeldGeneratorType, ["rng"])

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from functools import cached_property
 from typing import ClassVar
 
-from telemu.common.jit import jit
+from telemu.common.jit import FastCall, jit
 from telemu.common.schema import Tagged, require_in
 from telemu.common.tables import NO_TABLE, KindNumbers, check_points, interpolate, table_of
 
@@ -52,9 +52,14 @@ class Load(Tagged):
     def _numbers(self) -> LoadNumbers:
         return self.numbers()
 
+    @cached_property
+    def _torque(self) -> FastCall:
+        """`load_torque` on this load's numbers, past numba's dispatch (common/jit.py)."""
+        return FastCall(load_torque)
+
     def torque(self, t: float, theta: float) -> float:
         """Load torque (N m) at time t (s) and angle theta (rad)."""
-        return float(load_torque(self._numbers, t, theta))
+        return float(self._torque(self._numbers, t, theta))
 
 
 @dataclass(frozen=True)

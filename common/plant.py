@@ -23,7 +23,7 @@ from typing import NamedTuple
 import numpy as np
 
 from telemu.common.contact import NO_WALL, WallNumbers, contact_torque, penetration
-from telemu.common.jit import jit
+from telemu.common.jit import FastCall, jit
 from telemu.common.loads import Load, LoadNumbers, load_torque
 
 MODEL = np.dtype([("theta", np.float64), ("omega", np.float64)])
@@ -144,45 +144,66 @@ def arm_step(p, load, wall, h, substeps, s, u, t):
     s.theta, s.omega = th, om
 
 
+@jit
+def model_step_at(z, states, u):
+    """`model_step` on `states[0]`: how Python steps a model it keeps as a one-element array.
+    numba takes an array from Python in about 0.1 µs and a record (np.void) in about 2, since it
+    formats the record's dtype on every call (docs/performance-log.md)."""
+    model_step(z, states[0], u)
+
+
+@jit
+def arm_step_at(p, load, wall, h, substeps, states, u, t):
+    """`arm_step` on `states[0]`, as `model_step_at`."""
+    arm_step(p, load, wall, h, substeps, states[0], u, t)
+
+
 class StateView:
-    """A MODEL record seen from Python: theta and omega read and write it."""
+    """A MODEL record seen from Python: theta and omega read and write it. It keeps the record's
+    one-element array (and the record's field there, for a model inside a larger record), not the
+    record: it reads what compiled code writes into the array, also in a copy of its owner."""
 
-    __slots__ = ("_m",)
+    __slots__ = ("_array", "_field")
 
-    def __init__(self, record: np.void):
-        self._m = record
+    def __init__(self, array: np.ndarray, field: str = ""):
+        self._array = array
+        self._field = field
+
+    def _record(self) -> np.void:
+        record = self._array[0]
+        return record[self._field] if self._field else record
 
     @property
     def theta(self) -> float:
-        return float(self._m["theta"])
+        return float(self._record()["theta"])
 
     @theta.setter
     def theta(self, value: float) -> None:
-        self._m["theta"] = value
+        self._record()["theta"] = value
 
     @property
     def omega(self) -> float:
-        return float(self._m["omega"])
+        return float(self._record()["omega"])
 
     @omega.setter
     def omega(self, value: float) -> None:
-        self._m["omega"] = value
+        self._record()["omega"] = value
 
 
 class LinearModel(StateView):
     """A nominal arm model, theta' = omega, omega' = (Kt u - B omega)/J, stepped exactly."""
 
-    __slots__ = ("T", "_state", "a", "zoh")
+    __slots__ = ("T", "_step", "a", "zoh")
 
     def __init__(self, params: ArmParams, T: float, theta: float = 0.0, omega: float = 0.0):
-        self._state = model_record(theta, omega)
-        super().__init__(self._state[0])
+        super().__init__(model_record(theta, omega))
         self.zoh = model_zoh(params, T)
         self.a, self.T = self.zoh.a, T
+        self._step = FastCall(model_step_at)
 
     def step(self, u: float) -> None:
         """Advance one tick with u (A) held."""
-        model_step(self.zoh, self._m, u)
+        self._step(self.zoh, self._array, u)
 
     def propagate(self, d_theta: float, d_omega: float, ticks: int) -> tuple[float, float]:
         """Phi^ticks applied to a state difference (the free response over `ticks`)."""
@@ -193,12 +214,12 @@ class Arm(StateView):
     """The actual arm: RK4 with `substeps` per tick, current held over the tick, against its load
     and, if it has one, its wall."""
 
-    __slots__ = ("T", "_h", "_load", "_params", "_state", "load", "params", "substeps", "wall")
+    __slots__ = ("T", "_contact_torque", "_h", "_load", "_params", "_penetration", "_step", "load", "params",
+                 "substeps", "wall")
 
     def __init__(self, params: ArmParams, load: Load, T: float, substeps: int = 4,
                  theta: float = 0.0, omega: float = 0.0, wall: WallNumbers = NO_WALL):
-        self._state = model_record(theta, omega)
-        super().__init__(self._state[0])
+        super().__init__(model_record(theta, omega))
         self.params = params
         self.load = load
         self.T = T
@@ -207,12 +228,15 @@ class Arm(StateView):
         self._params = ArmNumbers(params.Kt, params.J, params.B)
         self._load: LoadNumbers = load.numbers()
         self.wall = wall
+        self._step, self._contact_torque, self._penetration = (FastCall(f) for f in (arm_step_at, contact_torque,
+                                                                                     penetration))
+        """Each tick's calls, past numba's dispatch (common/jit.py)."""
 
     def step(self, u: float, t: float) -> None:
         """Advance from time t (s) to t + T with u (A) held."""
-        arm_step(self._params, self._load, self.wall, self._h, self.substeps, self._m, u, t)
+        self._step(self._params, self._load, self.wall, self._h, self.substeps, self._array, u, t)
 
     def contact(self) -> tuple[float, float]:
         """The wall's torque on the arm now (N m) and the penetration (rad); zeros without a wall."""
         theta, omega = self.theta, self.omega
-        return float(contact_torque(self.wall, theta, omega)), float(penetration(self.wall, theta))
+        return float(self._contact_torque(self.wall, theta, omega)), float(self._penetration(self.wall, theta))

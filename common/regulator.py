@@ -46,7 +46,7 @@ from telemu.common.adaptive import (
     window_add,
     window_array,
 )
-from telemu.common.jit import RecordView, inline, jit
+from telemu.common.jit import FastCall, RecordView, inline, jit
 
 EMPTY = -1
 MODES = ("fixed", "threshold", "latest", "adaptive")
@@ -363,6 +363,8 @@ class DelayRegulator:
         scalars = self.state.scalars
         self.playhead = Playhead(0, scalars, self.state.switches) if adaptive else None
         self.window = AvailabilityWindow(0, 0, scalars, self.state.window) if adaptive and window_ticks else None
+        self._store, self._play = FastCall(store), FastCall(play)
+        """Each datagram's and tick's calls, past numba's dispatch (common/jit.py)."""
 
     _scalars = RecordView("state.scalars")
 
@@ -399,12 +401,13 @@ class DelayRegulator:
         """Store a packet carrying the samples of seq, seq-1, ... newest first (`width` floats
         each, flat, or one row each); `tick` is the receiver's next tick. Returns whether it was a
         duplicate."""
-        values = np.asarray(flat, dtype=np.float64).reshape(-1, self.width)
-        return bool(store(self.state, values, seq, tick))
+        # C-ordered whatever the caller gave: the FastCall runs the machine code of that layout.
+        values = np.ascontiguousarray(flat, dtype=np.float64).reshape(-1, self.width)
+        return bool(self._store(self.state, values, seq, tick))
 
     def play(self, tick: int) -> Playout:
         """Play the sample due at receiver tick `tick`."""
-        seq, underrun = play(self.state, tick)
+        seq, underrun = self._play(self.state, tick)
         held = self.state.held
         value = float(held[0]) if self.width == 1 else tuple(held.tolist())
         return Playout(value, int(seq), bool(underrun))

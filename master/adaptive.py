@@ -121,10 +121,12 @@ class ScheduledDelay:
         """The slave's L_c schedule, as the master announced it."""
         self.feedback_seq = NONE
         """The slave tick of the feedback value the master plays now (set by the core each tick)."""
+        self._push = FastCall(delayed_push)
+        """Each tick's call, past numba's dispatch (common/jit.py)."""
 
     def push(self, y: float) -> float:
         """y = y_m(k) at the next master tick; returns y_m(c(s)) for the played feedback's tick s."""
-        return float(_push(self.model, y, self.feedback_seq))
+        return float(self._push(self.model, y, self.feedback_seq))
 
 
 # --- the leader ------------------------------------------------------------------------------
@@ -151,9 +153,6 @@ def leader_before_tick(n, leader, decisions, rx, delayed, k):
     return True
 
 
-_push, _before_tick, _valid, _take = (FastCall(f) for f in (delayed_push, leader_before_tick, leader_valid,
-                                                              leader_take))
-"""What the cores call each tick or datagram, past numba's dispatch (common/jit.py)."""
 NO_DELAYED = DelayedModel(np.zeros(0, PLAYHEAD), switch_rows(), np.zeros(1), np.zeros(1, np.int64),
                           np.zeros(1, np.dtype(DELAYED_FIELDS)))
 """What `leader_before_tick` is given for a scheme that does not predict."""
@@ -176,6 +175,9 @@ class ScheduleLeader:
         """The schedule block every control datagram carries: (K, L_c, L_f) of the newest switch."""
         self.decisions = np.zeros((MAX_DECISIONS_KEPT, 4), np.int64)
         self._delayed_model = delayed.model if delayed is not None else NO_DELAYED
+        self._valid, self._take, self._before_tick = (FastCall(f) for f in (leader_valid, leader_take,
+                                                                             leader_before_tick))
+        """What each tick or datagram calls, past numba's dispatch (common/jit.py)."""
 
     _r = RecordView("record")
 
@@ -185,17 +187,17 @@ class ScheduleLeader:
         return int(self._r["late_switches"])
 
     def valid(self, block: tuple[int, int, int], tick: int) -> bool:
-        return bool(_valid(self.numbers, self.record, *block))
+        return bool(self._valid(self.numbers, self.record, *block))
 
     def quiet_block(self) -> tuple[int, int, int]:
         return NONE, 0, 0
 
     def take(self, block: tuple[int, int, int], tick: int) -> None:
-        _take(self.record, *block)
+        self._take(self.record, *block)
 
     def before_tick(self, k: int) -> None:
         """Decide at tick k; a new switch only once the last one is acknowledged."""
-        if _before_tick(self.numbers, self.record, self.decisions, self.regulator.state, self._delayed_model, k):
+        if self._before_tick(self.numbers, self.record, self.decisions, self.regulator.state, self._delayed_model, k):
             r = self._r
             self.announced = (int(r["announced_at"]), int(r["announced_control"]), int(r["announced_feedback"]))
 

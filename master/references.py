@@ -17,7 +17,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from telemu.common.jit import jit
+from telemu.common.jit import FastCall, jit
 from telemu.common.schema import Tagged, require, require_in
 from telemu.common.tables import NO_TABLE, KindNumbers, check_points, interpolate, read_numbers_for, table_of
 
@@ -79,9 +79,14 @@ class Reference(Tagged):
     def _numbers(self) -> ReferenceNumbers:
         return self.numbers()
 
+    @cached_property
+    def _value(self) -> FastCall:
+        """`reference_value` on this reference's numbers, past numba's dispatch (common/jit.py)."""
+        return FastCall(reference_value)
+
     def value(self, t: float) -> float:
         """Reference angle (rad) at time t (s) since the epoch."""
-        return float(reference_value(self._numbers, t))
+        return float(self._value(self._numbers, t))
 
     def values(self, n: int, T: float) -> np.ndarray:
         """r(k T) for k < n."""

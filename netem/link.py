@@ -18,7 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 from telemu.common.codec import peek_seq
-from telemu.common.jit import FastCall, RecordView
+from telemu.common.jit import FastCall, HeldGenerator, RecordView
 from telemu.netem.config import LinkConfig
 from telemu.netem.link_path import (
     COPY_BIT,
@@ -27,8 +27,9 @@ from telemu.netem.link_path import (
     RELEASED,
     LinkRecord,
     Outcome,
-    draw_delay_s,
-    draw_lost,
+    corrupt_bit_held,
+    draw_delay_s_held,
+    draw_lost_held,
     enqueue,
     grown,
     link_params,
@@ -36,7 +37,7 @@ from telemu.netem.link_path import (
     py_round,
     release_due,
     release_one,
-    submit,
+    submit_held,
 )
 from telemu.netem.models import IN_PYTHON
 from telemu.netem.tc_link import TcPath
@@ -145,9 +146,14 @@ class Link:
         """tc-netem's models, which draw in Python (netem/tc_models.py); None for telemu's own."""
         self._tc = TcPath(self) if config.semantics == "tc" else None
         """The tc-netem packet path (netem/tc_link.py), when the config asks for its semantics."""
-        self._submit, self._release_due = FastCall(submit), FastCall(release_due)
+        self._held = HeldGenerator(self.rng)
+        """The generator as the compiled packet path takes it from Python (common/jit.py)."""
+        self._submit, self._release_due = FastCall(submit_held), FastCall(release_due)
         """The packet path's two calls, past numba's dispatcher: it typed the generator and the
-        record on every packet, 33 of a packet's 49 µs (docs/performance-log.md)."""
+        record on every packet (docs/performance-log.md)."""
+        self._enqueue, self._release_one, self._lost, self._delay_s, self._corrupt_bit = (
+            FastCall(f) for f in (enqueue, release_one, draw_lost_held, draw_delay_s_held, corrupt_bit_held))
+        """tc's path's calls, likewise."""
 
     _scalars = RecordView("record.scalars")
 
@@ -183,7 +189,7 @@ class Link:
             s["received"] += 1
             self._tc.submit(self, datagram, now_ns, n, seq, short)
             return
-        first, second = self._submit(self.rng, self.record, seq, short, len(datagram), now_ns, MAX_IN_FLIGHT)
+        first, second = self._submit(self._held, self.record, seq, short, len(datagram), now_ns, MAX_IN_FLIGHT)
         if first >= 0:
             self._data[first] = datagram
         if second >= 0:
@@ -194,7 +200,7 @@ class Link:
     def enqueue(self, release: int, n: int, seq: int, short: int, now_ns: int, data: bytes, outcome: int,
                 bit: int) -> None:
         """tc's path: queue `data` for release at `release` (with `bit` flipped then, unless -1)."""
-        self._data[enqueue(self.record, release, n, seq, short, now_ns, outcome, bit)] = data
+        self._data[self._enqueue(self.record, release, n, seq, short, now_ns, outcome, bit)] = data
 
     def fate(self, n: int, seq: int, short: int, now_ns: int, outcome: Outcome) -> None:
         """tc's path: a packet not queued (after the fates the record holds: in decision order)."""
@@ -204,13 +210,17 @@ class Link:
         """tc's path: the loss model's decision for one copy."""
         if self._loss is not None:
             return self._loss.lost(self.rng)
-        return bool(draw_lost(self.rng, self.record.params.loss, self.record.scalars[0]))
+        return bool(self._lost(self._held, self.record))
 
     def delay_ns(self) -> int:
         """tc's path: one delay drawn from the model alone, ns (tc's models draw in whole ns)."""
         if self._delay is not None:
             return self._delay.sample_ns(self.rng)
-        return py_round(draw_delay_s(self.rng, self.record.params.delay, self.record.scalars[0]) * 1e9)
+        return py_round(self._delay_s(self._held, self.record) * 1e9)
+
+    def corrupt_bit(self, size: int) -> int:
+        """tc's path: the bit a corrupted copy of `size` bytes has flipped."""
+        return int(self._corrupt_bit(self._held, size))
 
     def next_release_ns(self) -> int | None:
         if not self._scalars["queued"]:
@@ -245,7 +255,7 @@ class Link:
             release = slots.gate(int(heap[0, 0]), self.rng)
             if release > now_ns:
                 break
-            data = self._send(int(release_one(self.record, now_ns, release)))
+            data = self._send(int(self._release_one(self.record, now_ns, release)))
             slots.sent(len(data), now_ns, self.rng)
             out.append(data)
         self._drain()

@@ -26,7 +26,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from telemu.common.jit import inline
+from telemu.common.jit import inline, jit
 from telemu.netem.config import LinkConfig
 from telemu.netem.models import MAX_DELAY_NS, DelayNumbers, LossNumbers, draw_delay_s, draw_lost
 
@@ -351,6 +351,30 @@ def submit(rng, link, seq, short, size, now, max_in_flight):
         else:
             second = slot
     return first, second
+
+
+@jit
+def submit_held(held, link, seq, short, size, now, max_in_flight):
+    """`submit`, drawing from a HeldGenerator: how Python calls it for each packet (common/jit.py)."""
+    return submit(held.rng, link, seq, short, size, now, max_in_flight)
+
+
+@jit
+def draw_lost_held(held, link):
+    """tc's path: the loss model's decision for one copy (`draw_lost`), from Python."""
+    return draw_lost(held.rng, link.params.loss, link.scalars[0])
+
+
+@jit
+def draw_delay_s_held(held, link):
+    """tc's path: one delay from the model alone (`draw_delay_s`), from Python."""
+    return draw_delay_s(held.rng, link.params.delay, link.scalars[0])
+
+
+@jit
+def corrupt_bit_held(held, size):
+    """tc's path: the bit a corrupted copy has flipped (`corrupt_bit`), from Python."""
+    return corrupt_bit(held.rng, size)
 
 
 @inline

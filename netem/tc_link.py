@@ -29,7 +29,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from telemu.netem.link_path import CORRUPTED, DELIVERED, EXTRA_COPY, Outcome, corrupt_bit
+from telemu.netem.link_path import CORRUPTED, DELIVERED, EXTRA_COPY, Outcome
 from telemu.netem.models import MAX_DELAY_NS
 from telemu.netem.tc_models import TcDelay
 from telemu.netem.tc_random import CRandom, draw_u32, happens, percent_u32, tabledist
@@ -79,7 +79,7 @@ class TcPath:
         rng, cfg = link.rng, link.config
         bit = -1
         if self.corrupt and happens(self.corrupt, self.corrupt_source, rng):
-            bit = int(corrupt_bit(rng, len(data)))
+            bit = link.corrupt_bit(len(data))
             outcome = CORRUPTED
             link.count("corrupted")
         if link.queued >= cfg.queue_limit:

@@ -2,9 +2,11 @@
 
 Starts a headless `telemu run` and, on the same epoch and for the same time,
 reference tickers in their own processes (scripts/tickers.py): the blocking
-time.sleep floor, asyncio's call_at, uvloop's call_at, and a pair of bare I/O
+time.sleep floor, asyncio's call_at, uvloop's call_at, a pair of bare I/O
 loops (telemu's wait, read what waits, send a full datagram to each other, and
-nothing else: the CPU an endpoint costs before it does any work). Prints
+nothing else: the CPU an endpoint costs before it does any work), and the bare
+relay they send through (read each datagram, send it on 250 ms later, and
+nothing else: the CPU netem costs before it does any work). Prints
 for master and slave the tick lateness p50/p99/p99.9/max and overruns, CPU
 per process, netem's release lateness and early releases, each beside the
 references, with ratios.
@@ -25,8 +27,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-REFERENCES = ("floor", "naive", "uvloop", "io-a", "io-b")
-"""io-a and io-b are one pair of the `io` ticker, sending to each other: an endpoint's bare I/O."""
+REFERENCES = ("floor", "naive", "uvloop", "io-a", "io-b", "relay")
+"""io-a and io-b are one pair of the `io` ticker, sending to each other through the `relay`: an
+endpoint's bare I/O, and netem's."""
 CPU_TARGETS = {"master": 0.08, "slave": 0.08, "netem": 0.10}
 """Of one core, at 1 kHz and 2000 datagrams/s (docs/performance.md)."""
 REFERENCE_LAG_NS = 1_000_000_000
@@ -71,8 +74,12 @@ def measure(preset: str, duration: float, overrides: tuple[str, ...] = (),
                                      "--headless", "--duration", str(duration), "--out", str(run)],
                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=ROOT)
         epoch = run_epoch(run, launcher)
-        ports = dict(zip(("io-a", "io-b"), free_ports(2), strict=True))
-        peers = {"io-a": ports["io-b"], "io-b": ports["io-a"]}
+        ports = dict(zip(("io-a", "io-b", "relay-a", "relay-b"), free_ports(4), strict=True))
+        # io-a -> the relay's a side -> io-b, and io-b -> its b side -> io-a.
+        wiring = {"io-a": ["--port", ports["io-a"], "--peer-port", ports["relay-a"]],
+                  "io-b": ["--port", ports["io-b"], "--peer-port", ports["relay-b"]],
+                  "relay": ["--port", ports["relay-a"], "--peer-port", ports["io-a"],
+                            "--port-b", ports["relay-b"], "--peer-port-b", ports["io-b"]]}
         # The references tick beside the run from 1 s after its epoch (time for their own
         # interpreters to start) to 1 s before its end.
         refs = {kind: subprocess.Popen([sys.executable, str(ROOT / "scripts" / "tickers.py"), kind.split("-")[0],
@@ -80,8 +87,7 @@ def measure(preset: str, duration: float, overrides: tuple[str, ...] = (),
                                         "--duration", str(duration - 2 * REFERENCE_LAG_NS / 1e9),
                                         "--period-ns", str(period_ns),
                                         "--json", str(Path(tmp) / f"{kind}.json"),
-                                        *(["--port", str(ports[kind]), "--peer-port", str(peers[kind])]
-                                          if kind in ports else [])])
+                                        *map(str, wiring.get(kind, ()))])
                 for kind in references}
         launcher.wait()
         for proc in refs.values():
@@ -112,7 +118,8 @@ def main() -> int:
     for mode, reports in runs.items():
         medians[mode] = m = {key: statistics.median(r[key] for r in reports) for key in reports[0]}
         print(f"  run.loop = {mode!r}: CPU master {100 * m['master_cpu']:.1f}%, slave {100 * m['slave_cpu']:.1f}%, "
-              f"netem {100 * m['netem_cpu']:.1f}% (the I/O floor {100 * m['io_floor_cpu']:.1f}%); "
+              f"netem {100 * m['netem_cpu']:.1f}% (the I/O floor {100 * m['io_floor_cpu']:.1f}%, "
+              f"netem's {100 * m['relay_floor_cpu']:.1f}%); "
               f"lateness p50/p99 vs the floor: master {m['master_p50_ratio']:.2f}x/{m['master_p99_ratio']:.2f}x, "
               f"slave {m['slave_p50_ratio']:.2f}x/{m['slave_p99_ratio']:.2f}x, "
               f"netem {m['netem_p50_ratio']:.2f}x/{m['netem_p99_ratio']:.2f}x")
@@ -148,7 +155,7 @@ def report_one(args: argparse.Namespace, summary: dict, ref: dict) -> dict:
             "naive_p50_vs_ours": naive["p50"] / f["p50"]}
     for kind, label in (("floor", "floor: time.sleep"), ("naive", "naive: asyncio call_at"),
                         ("uvloop", "uvloop call_at"), ("io-a", "I/O floor: wait+recv+send"),
-                        ("io-b", "I/O floor, its peer")):
+                        ("io-b", "I/O floor, its peer"), ("relay", "netem's I/O floor: relay")):
         line(label, ref[kind], None, ref[kind]["cpu_fraction"])
     io_cpu = (ref["io-a"]["cpu_fraction"] + ref["io-b"]["cpu_fraction"]) / 2
 
@@ -167,9 +174,9 @@ def report_one(args: argparse.Namespace, summary: dict, ref: dict) -> dict:
     print("\ntargets")
     for name, target in CPU_TARGETS.items():
         cpu = summary["cpu_fraction"][name]
-        # netem wakes once a release, twice as often as an endpoint ticks: twice the I/O floor.
-        beside = (f"   (the I/O floor alone {100 * io_cpu:.1f}%)" if name != "netem"
-                  else f"   (twice the I/O floor, its wake-ups alone: {200 * io_cpu:.1f}%)")
+        floor_cpu = io_cpu if name != "netem" else ref["relay"]["cpu_fraction"]
+        whose = "the" if name != "netem" else "its"
+        beside = f"   ({whose} I/O floor alone {100 * floor_cpu:.1f}%, {cpu / floor_cpu:.2f}x)"
         print(f"  {name:7s} CPU {100 * cpu:5.1f}%   target <= {100 * target:.0f}%   "
               f"{'met' if cpu <= target else 'NOT MET'}{beside}")
     for name, r in report["ratios"].items():
@@ -181,7 +188,7 @@ def report_one(args: argparse.Namespace, summary: dict, ref: dict) -> dict:
     d = summary["directions"]
     print(f"\nunderruns m→s {d['master_to_slave']['underruns']}, s→m {d['slave_to_master']['underruns']}; "
           f"transparency max {summary['transparency_max_rad']:.2e} rad\n")
-    out = {"io_floor_cpu": io_cpu, "early": early}
+    out = {"io_floor_cpu": io_cpu, "relay_floor_cpu": ref["relay"]["cpu_fraction"], "early": early}
     for name in ("master", "slave", "netem"):
         out[f"{name}_cpu"] = report["project"][name]["cpu_fraction"]
         out[f"{name}_p50_ratio"] = report["ratios"][name]["p50_vs_floor"]

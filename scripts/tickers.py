@@ -6,9 +6,13 @@
     io      the floor of an endpoint's I/O: telemu's wait (select to 40 us before the deadline,
             then spin), every waiting datagram read (poll, recvfrom) and one full-size datagram
             sent to --peer-port each tick, and nothing else. Run as a pair, one per endpoint.
+    relay   the floor of netem's I/O: two sockets (--port, --port-b), each datagram read from
+            one sent out of the other (to --peer-port-b, --peer-port) RELAY_DELAY_NS after it
+            came, waking for each arrival and each release as netem does (select to the next
+            release, no spin), and nothing else. The io pair sends through it.
 
-    python scripts/tickers.py floor|naive|uvloop|io --epoch-ns N --duration S --json FILE
-        [--port P --peer-port Q]
+    python scripts/tickers.py floor|naive|uvloop|io|relay --epoch-ns N --duration S --json FILE
+        [--port P --peer-port Q] [--port-b P2 --peer-port-b Q2]
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import asyncio
 import json
 import sys
 import time
+from collections import deque
 
 import numpy as np
 
@@ -86,6 +91,50 @@ def io_loop(t0: int, period: int, n: int, port: int, peer_port: int) -> list[int
     return out
 
 
+RELAY_DELAY_NS = 250_000_000
+"""The relay's one delay: the middle of the presets' U[100, 400] ms, so that it holds as many
+datagrams as netem does (a fixed delay keeps them in order: a queue, not a heap)."""
+
+
+def relay_loop(t0: int, duration_ns: int, ports: tuple[int, int], peer_ports: tuple[int, int]) -> list[int]:
+    """Forward each datagram from one socket out of the other, RELAY_DELAY_NS after it came:
+    the release lateness of each."""
+    import select
+    import socket
+
+    socks = []
+    for port in ports:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", port))
+        sock.setblocking(False)
+        socks.append(sock)
+    # What comes in on the first socket leaves by the second, to the second peer, and back.
+    out_of = {socks[0]: (socks[1], ("127.0.0.1", peer_ports[1])),
+              socks[1]: (socks[0], ("127.0.0.1", peer_ports[0]))}
+    queue: deque[tuple[int, socket.socket, tuple[str, int], bytes]] = deque()
+    lateness = []
+    end = t0 + duration_ns
+    while True:
+        now = time.monotonic_ns()
+        if now >= end:
+            return lateness
+        target = min(queue[0][0], end) if queue else end
+        readable, _, _ = select.select(socks, (), (), max(0, target - now) / 1e9)
+        for sock in readable:
+            while True:
+                try:
+                    data = sock.recv(2048)
+                except BlockingIOError:
+                    break
+                via, to = out_of[sock]
+                queue.append((time.monotonic_ns() + RELAY_DELAY_NS, via, to, data))
+        now = time.monotonic_ns()
+        while queue and queue[0][0] <= now:
+            due, via, to, data = queue.popleft()
+            via.sendto(data, to)
+            lateness.append(now - due)
+
+
 async def run_call_at(t0: int, period: int, n: int) -> list[int]:
     done, out = call_at_ticker(t0, period, n)
     await done
@@ -94,13 +143,15 @@ async def run_call_at(t0: int, period: int, n: int) -> list[int]:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("kind", choices=("floor", "naive", "uvloop", "io"))
+    p.add_argument("kind", choices=("floor", "naive", "uvloop", "io", "relay"))
     p.add_argument("--epoch-ns", type=int, required=True)
     p.add_argument("--duration", type=float, required=True)
     p.add_argument("--period-ns", type=int, default=1_000_000)
     p.add_argument("--json", required=True)
     p.add_argument("--port", type=int, default=0)
     p.add_argument("--peer-port", type=int, default=0)
+    p.add_argument("--port-b", type=int, default=0)
+    p.add_argument("--peer-port-b", type=int, default=0)
     args = p.parse_args()
     n = round(args.duration * 1e9 / args.period_ns)
     while time.monotonic_ns() < args.epoch_ns - 50_000_000:
@@ -110,6 +161,9 @@ def main() -> int:
         lateness = floor(args.epoch_ns, args.period_ns, n)
     elif args.kind == "io":
         lateness = io_loop(args.epoch_ns, args.period_ns, n, args.port, args.peer_port)
+    elif args.kind == "relay":
+        lateness = relay_loop(args.epoch_ns, round(args.duration * 1e9), (args.port, args.port_b),
+                              (args.peer_port, args.peer_port_b))
     elif args.kind == "naive":
         lateness = asyncio.run(run_call_at(args.epoch_ns, args.period_ns, n))
     else:

@@ -19,9 +19,6 @@ from telemu.common.adaptive import (
 from telemu.common.config import LoopTiming
 from telemu.common.jit import FastCall
 
-_valid, _take, _report = (FastCall(f) for f in (follower_valid, follower_take, follower_report))
-"""What the cores call each tick or datagram, past numba's dispatch (common/jit.py)."""
-
 
 class ScheduleFollower:
     """The slave's follower: its numbers, its record, and the slave's regulator."""
@@ -31,17 +28,19 @@ class ScheduleFollower:
                                         timing.feedback_ticks, timing.regulator.cells)
         self.regulator = regulator
         self.record = follower_record()
+        self._valid, self._take, self._report = (FastCall(f) for f in (follower_valid, follower_take, follower_report))
+        """What each tick or datagram calls, past numba's dispatch (common/jit.py)."""
 
     def valid(self, block: tuple[int, int, int], tick: int) -> bool:
-        return bool(_valid(self.numbers, *block, tick))
+        return bool(self._valid(self.numbers, *block, tick))
 
     def quiet_block(self) -> tuple[int, int, int]:
         n = self.numbers
         return NONE, n.base_control, n.base_feedback
 
     def take(self, block: tuple[int, int, int], tick: int) -> None:
-        _take(self.record, self.regulator.state, block[0], block[1])
+        self._take(self.record, self.regulator.state, block[0], block[1])
 
     def report(self, k: int) -> tuple[int, int, int]:
-        at, need, late_by = _report(self.numbers, self.record, self.regulator.state, k)
+        at, need, late_by = self._report(self.numbers, self.record, self.regulator.state, k)
         return int(at), int(need), int(late_by)

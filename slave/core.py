@@ -99,12 +99,10 @@ class SlaveCore(EndpointCore):
         self.invalid_ticks = 0
         """Ticks that began with the model or the arm outside the plausible range."""
 
-    def _valid(self) -> bool:
+    def _valid(self, theta_m: float, omega_m: float, theta_a: float, omega_a: float) -> bool:
         """Model and arm finite and plausible (a NaN fails every comparison)."""
-        m, a = self.model, self.arm
         lim, spd = self.max_angle, self.max_speed
-        return (abs(m.theta) <= lim and abs(m.omega) <= spd
-                and abs(a.theta) <= lim and abs(a.omega) <= spd)
+        return abs(theta_m) <= lim and abs(omega_m) <= spd and abs(theta_a) <= lim and abs(omega_a) <= spd
 
     def _recover(self) -> None:
         """Put an invalid model back at rest where the arm is (or at 0), and restart the MTC."""
@@ -117,19 +115,19 @@ class SlaveCore(EndpointCore):
 
     def tick(self, k: int, now_ns: int) -> tuple[bytes, SlaveRow]:
         """Run tick k; returns the feedback datagram to send and the row."""
-        valid = self._valid()
+        model, arm = self.model, self.arm
+        theta_m, omega_m, theta_a, omega_a = model.theta, model.omega, arm.theta, arm.omega
+        valid = self._valid(theta_m, omega_m, theta_a, omega_a)
         if not valid:
             self._recover()
+            theta_m, omega_m = model.theta, model.omega
         played, state = self._play(k, valid)
         t = k * self.T
         u_slv = 0.0 if state is State.SAFE_HOLD else played.value
-        model, arm = self.model, self.arm
-        theta_m, omega_m = model.theta, model.omega
         wave = self.wave
         if wave is not None:
             u_slv, v_s = (wave.step(u_slv, theta_m, omega_m) if state is not State.SAFE_HOLD
                           else (0.0, wave.hold(theta_m)))
-        theta_a, omega_a = arm.theta, arm.omega
         e = theta_a - theta_m
         u_aux = self.mtc.output(e)
         u_arm = saturate(u_slv + u_aux, self.i_max)
