@@ -33,7 +33,7 @@ from telemu.common.codec import Kind, Reason, Rejection
 from telemu.common.config import Inbound
 from telemu.common.jit import FastCall, RecordView, inline
 from telemu.common.regulator import DelayRegulator, Playout, reset, store, switch_stats
-from telemu.common.states import State, StateMachine
+from telemu.common.states import MACHINE_FIELDS, State, StateMachine
 
 
 class Status(enum.StrEnum):
@@ -391,13 +391,14 @@ class EndpointCore:
     name = "endpoint"
 
     def __init__(self, inbound_kind: Kind, inbound: Inbound, limits: Sequence[float],
-                 transitions: dict, watchdog: int, session: int, key: bytes | None):
+                 transitions: dict, watchdog: int, session: int, key: bytes | None,
+                 machine_fields: list = MACHINE_FIELDS):
         width = codec.SAMPLE_WIDTH[inbound_kind]
         self.regulator = DelayRegulator(inbound.delay_ticks, width, inbound.cells, inbound.mode, inbound.window_ticks)
         self.inbox = Inbox(inbound_kind, self.regulator, inbound, limits, key)
         outbound = Kind.FEEDBACK if inbound_kind == Kind.CONTROL else Kind.CONTROL
         self.outbox = Outbox(outbound, session, key)
-        self.machine = StateMachine(transitions, watchdog_ticks=watchdog)
+        self.machine = StateMachine(transitions, watchdog_ticks=watchdog, fields=machine_fields)
         self.next_tick = 0
         self.last: Any = None
         """The last row, for telemetry."""
@@ -422,11 +423,15 @@ class EndpointCore:
         count = min(seq + 1, codec.MAX_SAMPLES)
         return codec.encode(inbox.kind, 1, seq, now_ns, [0.0] * (count * inbox.width), inbox.key, block)
 
-    def _play(self, k: int, valid: bool = True) -> tuple[Playout, State]:
-        """Start tick k: play the regulator, and let the watchdog (or an invalid state) judge."""
+    def _start(self, k: int) -> None:
+        """Tick k begins: ticks run in order."""
         if k != self.next_tick:
             raise ValueError(f"tick {k} out of order; expected {self.next_tick}")
         self.next_tick = k + 1
+
+    def _play(self, k: int, valid: bool = True) -> tuple[Playout, State]:
+        """Start tick k: play the regulator, and let the watchdog (or an invalid state) judge."""
+        self._start(k)
         played = self.regulator.play(k)
         return played, self.machine.tick(not played.underrun, valid)
 

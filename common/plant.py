@@ -163,14 +163,15 @@ class StateView:
     one-element array (and the record's field there, for a model inside a larger record), not the
     record: it reads what compiled code writes into the array, also in a copy of its owner."""
 
-    __slots__ = ("_array", "_field")
+    __slots__ = ("_field", "array")
 
     def __init__(self, array: np.ndarray, field: str = ""):
-        self._array = array
+        self.array = array
+        """The record's one-element array, which compiled code steps (with `field`, a larger record's)."""
         self._field = field
 
     def _record(self) -> np.void:
-        record = self._array[0]
+        record = self.array[0]
         return record[self._field] if self._field else record
 
     @property
@@ -203,7 +204,7 @@ class LinearModel(StateView):
 
     def step(self, u: float) -> None:
         """Advance one tick with u (A) held."""
-        self._step(self.zoh, self._array, u)
+        self._step(self.zoh, self.array, u)
 
     def propagate(self, d_theta: float, d_omega: float, ticks: int) -> tuple[float, float]:
         """Phi^ticks applied to a state difference (the free response over `ticks`)."""
@@ -234,7 +235,7 @@ class Arm(StateView):
 
     def step(self, u: float, t: float) -> None:
         """Advance from time t (s) to t + T with u (A) held."""
-        self._step(self._params, self._load, self.wall, self._h, self.substeps, self._array, u, t)
+        self._step(self._params, self._load, self.wall, self._h, self.substeps, self.array, u, t)
 
     def contact(self) -> tuple[float, float]:
         """The wall's torque on the arm now (N m) and the penetration (rad); zeros without a wall."""

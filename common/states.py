@@ -149,10 +149,11 @@ class StateMachine:
     __slots__ = ("_limit", "_step", "_table", "_take", "machine")
 
     def __init__(self, table: dict[State, dict[Event, State]], initial: State = State.RUNNING,
-                 watchdog_ticks: int = 1):
+                 watchdog_ticks: int = 1, fields: list = MACHINE_FIELDS):
         self._table = table_array(table)
         self._limit = watchdog_ticks
-        self.machine = machine_record(initial=initial)
+        self.machine = machine_record(fields, initial)
+        """Its record: MACHINE_FIELDS, and a side's own counts after them (`fields`)."""
         self._take, self._step = FastCall(take), FastCall(step)
         """Past numba's dispatch (common/jit.py): `step` runs every tick."""
 

@@ -120,7 +120,8 @@ class ScheduledDelay:
         self.playhead = Playhead(0, self.model.head, self.model.switches)
         """The slave's L_c schedule, as the master announced it."""
         self.feedback_seq = NONE
-        """The slave tick of the feedback value the master plays now (set by the core each tick)."""
+        """The slave tick of the feedback value played now, for `push` (Controller.update's callers set
+        it; the master core's compiled tick passes its own to `delayed_push`)."""
         self._push = FastCall(delayed_push)
         """Each tick's call, past numba's dispatch (common/jit.py)."""
 

@@ -53,7 +53,7 @@ def run_ticks(k, k_end, phase, late, io, batch, wire, rx, ctl, state, timing, r_
         if sched.on:  # the leader decides before the tick, as MasterCore.tick
             leader_before_tick(sched.numbers, sched.leader, sched.decisions, rx, sched.delayed, k)
         played, u = master_tick(k, T, ctl, state, rx, wd, r_batch[j], batch.rows[j], sched.delayed, sched.predicts)
-        note_row(batch.row_ints[j], state[0][0].state, played, rx)
+        note_row(batch.row_ints[j], state.machine[0].state, played, rx)
         history[k % 32, 0] = u
         ideal_pid, ideal_model, theta_ideal = ideal
         theta_ideal[j] = ideal_step(ideal_pid[0], ctl.gains.zoh, ideal_model[0], r_batch[j])

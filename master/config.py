@@ -8,7 +8,7 @@ from typing import Any
 from telemu.common.config import LoopTiming, PlantConfig, RegulatorConfig, RunConfig, loop_timing
 from telemu.common.config_files import section
 from telemu.common.schema import ConfigError, build, require
-from telemu.common.wave import WaveConfig
+from telemu.common.wave import WaveConfig, wave_bound
 from telemu.master.references import Reference, Trapezoid
 from telemu.master.schemes import CONFIGURATIONS, SCHEMES
 
@@ -158,6 +158,15 @@ ADAPTIVE_CONFIGURATIONS = tuple(name for name, s in SCHEMES.items() if s.adaptiv
 """The configurations whose delayed model can follow a changing L (master/adaptive.py)."""
 SECTIONS = ("run", "plant", "regulator", "master")
 """The tables the master process reads from a run's config."""
+
+
+def feedback_limits(setup: MasterSetup) -> tuple[float, float]:
+    """The largest plausible |theta| and |second component| of a feedback sample: with wave
+    variables the second is the returning wave, not omega."""
+    plant = setup.plant
+    second = (wave_bound(setup.master.wave_gains.b, plant) if setup.master.configuration == "wave"
+              else plant.max_speed_rad_s)
+    return plant.max_angle_rad, second
 
 
 def master_setup(run: RunConfig, plant: PlantConfig, regulator: RegulatorConfig,

@@ -3,7 +3,8 @@
 Each tick k: the feedback regulator plays the slave's sample of k - L_f,
 the configuration computes u(k) from r(k) and that feedback, and u goes
 out with the 31 before it. While feedback is missing for `degraded_ms` the
-master is DEGRADED and keeps running on its model.
+master is DEGRADED and keeps running on its model. For a built-in scheme the
+tick is one call of `master_tick` (master/compiled.py), the compiled engines' own.
 """
 
 from __future__ import annotations
@@ -11,13 +12,16 @@ from __future__ import annotations
 import math
 from typing import Any, NamedTuple
 
+import numpy as np
+
 from telemu.common.codec import Kind
 from telemu.common.endpoint import EndpointCore, watchdog_ticks
-from telemu.common.states import MASTER_TRANSITIONS
-from telemu.common.wave import wave_bound
-from telemu.master.adaptive import ScheduleLeader, scheduled_delay_for
-from telemu.master.config import MasterSetup
-from telemu.master.controllers import make_controller
+from telemu.common.jit import FastCall
+from telemu.common.states import MASTER_TRANSITIONS, State
+from telemu.master.adaptive import NO_DELAYED, ScheduleLeader, scheduled_delay_for
+from telemu.master.compiled import MASTER_FLOATS, MASTER_MACHINE, MasterState, controller_params, master_tick_at
+from telemu.master.config import MasterSetup, feedback_limits
+from telemu.master.controllers import Controller, make_controller
 from telemu.master.ideal import IdealLoop
 
 
@@ -37,15 +41,6 @@ class MasterRow(NamedTuple):
     underruns: int
 
 
-def feedback_limits(setup: MasterSetup) -> tuple[float, float]:
-    """The largest plausible |theta| and |second component| of a feedback sample: with wave
-    variables the second is the returning wave, not omega."""
-    plant = setup.plant
-    second = (wave_bound(setup.master.wave_gains.b, plant) if setup.master.configuration == "wave"
-              else plant.max_speed_rad_s)
-    return plant.max_angle_rad, second
-
-
 class MasterCore(EndpointCore):
     name = "master"
     Row = MasterRow
@@ -54,7 +49,8 @@ class MasterCore(EndpointCore):
         timing = setup.timing
         super().__init__(Kind.FEEDBACK, timing.inbound(timing.feedback_ticks), feedback_limits(setup),
                          MASTER_TRANSITIONS,
-                         watchdog_ticks(setup.master.degraded_ms, timing.tick_ms), session, key)
+                         watchdog_ticks(setup.master.degraded_ms, timing.tick_ms), session, key, MASTER_MACHINE)
+        self.machine.machine[0]["value_seq"] = -1
         self.T = setup.T
         self.reference = setup.master.reference
         self.delayed = scheduled_delay_for(setup)
@@ -64,13 +60,20 @@ class MasterCore(EndpointCore):
         """Adaptive mode: decides the switches of L (master/adaptive.py)."""
         if self.regulator.playhead is not None:
             self.leader = self.inbox.schedule = ScheduleLeader(setup, self.regulator, self.delayed)
-        self._value_seq = -1
-        """The slave tick of the feedback value played now (held values keep theirs)."""
         self.operator_override: float | None = None
         """r (rad) set by the operator at the keyboard; replaces the reference while not None."""
-        self.nonfinite = 0
-        """Ticks whose u was not finite (a plugin's bug), sent as 0 A instead."""
         self._setup = setup
+        self._tick: FastCall | None = None
+        """A built-in scheme's tick: the compiled engines' own (master/compiled.py), over the
+        machine's, the controller's and the model delay's records. None for a plugin, whose
+        update is Python's."""
+        if isinstance(self.controller, Controller):
+            self._tick = FastCall(master_tick_at)
+            self._params = controller_params(setup, session)
+            self._state = MasterState(self.machine.machine, self.controller.record, self.controller.rings)
+            self._watchdog = watchdog_ticks(setup.master.degraded_ms, timing.tick_ms)
+            self._delayed_model = self.delayed.model if self.delayed is not None else NO_DELAYED
+            self._row = np.zeros(1, MASTER_FLOATS)
         self._ideal: IdealLoop | None = None
         self.theta_ideal: float | None = None
         """The delay-free loop's angle at this tick, when tracked (for the live dashboard)."""
@@ -92,30 +95,47 @@ class MasterCore(EndpointCore):
         """The keyboard operator takes r over where it is now, without a jump."""
         self.operator_override = self.last.r if self.last is not None else 0.0
 
+    @property
+    def nonfinite(self) -> int:
+        """Ticks whose u was not finite (a plugin's bug), sent as 0 A instead."""
+        return int(self.machine.machine[0]["nonfinite_u"])
+
     def tick(self, k: int, now_ns: int) -> tuple[bytes, MasterRow]:
         """Run tick k; returns the control datagram to send and the row."""
         leader = self.leader
         if leader is not None:
             leader.before_tick(k)
-        played, state = self._play(k)
-        theta_fb, omega_fb = played.value
-        if played.seq >= 0:
-            self._value_seq = played.seq
-        if self.delayed is not None:
-            self.delayed.feedback_seq = self._value_seq
         r = self.reference.value(k * self.T) if self.operator_override is None else self.operator_override
-        c = self.controller
         if self._ideal is not None:
             self.theta_ideal = self._ideal.step(r)
-        u = c.update(r, theta_fb, omega_fb)
-        if not math.isfinite(u):
-            self.nonfinite += 1
-            u = 0.0
+        if self._tick is not None:
+            self._start(k)
+            seq, _ = self._tick(k, self.T, self._params, self._state, self.regulator.state, self._watchdog, r,
+                                self._row, self._delayed_model, self.delayed is not None)
+            t, r, theta_fb, theta_hat, u, omega_fb = self._row[0].item()
+            played_seq, state = int(seq), self.machine.state
+        else:
+            t, played_seq, state, theta_fb, theta_hat, u, omega_fb = self._plugin_tick(k, r)
         datagram = self.outbox.datagram(k, now_ns, (u,), leader.announced if leader is not None else None)
         reg = self.regulator
-        row = self.last = MasterRow(k, k * self.T, r, theta_fb, c.theta_hat, u, state.value,
-                                    omega_fb, played.seq, reg.occupancy, reg.underruns)
+        row = self.last = MasterRow(k, t, r, theta_fb, theta_hat, u, state.value,
+                                    omega_fb, played_seq, reg.occupancy, reg.underruns)
         return datagram, row
+
+    def _plugin_tick(self, k: int, r: float) -> tuple[float, int, State, float, float, float, float]:
+        """A plugin's tick, `master_tick`'s steps with the plugin's update in place of `control`:
+        (t, the played seq, the state, theta_fb, theta_hat, u, the feedback's second component)."""
+        played, state = self._play(k)
+        theta_fb, omega_fb = played.value
+        m = self.machine.machine[0]
+        if played.seq >= 0:
+            m["value_seq"] = played.seq
+        c = self.controller
+        u = c.update(r, theta_fb, omega_fb)
+        if not math.isfinite(u):
+            m["nonfinite_u"] += 1
+            u = 0.0
+        return k * self.T, played.seq, state, theta_fb, c.theta_hat, u, omega_fb
 
     def stats(self) -> dict[str, Any]:
         out = {**super().stats(), "nonfinite_u": self.nonfinite}

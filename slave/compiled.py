@@ -1,14 +1,13 @@
-"""The slave core's tick, compiled by numba: what both compiled engines run (docs/performance-log.md).
+"""The slave's tick, compiled by numba: what SlaveCore.tick calls (slave/core.py) and both
+compiled engines run.
 
-`slave_tick` is SlaveCore.tick (slave/core.py), on every regulator (the
-kernel takes the adaptive follower's report after it): the same model, arm,
-load, MTC and wave port functions the core calls (common/plant.py,
-common/loads.py, slave/mtc.py, slave/wave.py), so the arm, the model and the
-feedback come out bit for bit as the core's (tests/test_compiled.py,
-tests/test_compiled_loop.py).
+`slave_tick` checks the model and arm, plays u, runs the wave port, the MTC, the model and the
+arm (common/plant.py, common/loads.py, slave/mtc.py, slave/wave.py), on every regulator (the
+kernel takes the adaptive follower's report after it). A MuJoCo arm is stepped by MuJoCo in
+Python: its core calls `slave_control`, the same tick without the arm's step.
 
-The state is `new_state(sl)`: the state machine's record (SLAVE_MACHINE),
-the MTC's record, the model's, the arm's and the wave port's.
+The state is a SlaveState: the state machine's record (SLAVE_MACHINE), the MTC's record, the
+model's, the arm's and the wave port's; the core's objects own the same arrays.
 """
 
 from __future__ import annotations
@@ -18,7 +17,7 @@ from typing import NamedTuple
 import numpy as np
 
 from telemu.common.contact import WallNumbers, contact_torque, penetration, wall_numbers
-from telemu.common.jit import jit
+from telemu.common.jit import inline, jit
 from telemu.common.loads import LoadNumbers, load_torque
 from telemu.common.plant import ArmNumbers, Zoh, arm_step, model_record, model_step, model_zoh, saturate
 from telemu.common.regulator import play
@@ -68,20 +67,32 @@ def slave_params(setup, session: int) -> SlaveParams:
                        plant.i_max_A, plant.max_angle_rad, plant.max_speed_rad_s, s.feedback == "actual", session)
 
 
-def new_state(sl) -> tuple:
+class SlaveState(NamedTuple):
+    """The slave's records, each a one-element array: what `slave_tick` steps."""
+
+    machine: np.ndarray
+    """The state machine's (SLAVE_MACHINE)."""
+    mtc: np.ndarray
+    model: np.ndarray
+    arm: np.ndarray
+    """The actual arm's (MODEL); a MuJoCo arm's state is copied into it before each tick."""
+    wave: np.ndarray
+    """The wave port's (WAVE_PORT), stepped only with wave variables."""
+
+
+def new_state(sl) -> SlaveState:
     """The slave's state at tick 0 for the slave params `sl` (telemu/compiled_driver.py)."""
-    return (machine_record(SLAVE_MACHINE), np.zeros(1, MTC_STATE), model_record(), model_record(sl.theta0),
-            np.zeros(1, WAVE_PORT))
+    return SlaveState(machine_record(SLAVE_MACHINE), np.zeros(1, MTC_STATE), model_record(), model_record(sl.theta0),
+                      np.zeros(1, WAVE_PORT))
 
 
-@jit
-def slave_tick(k, T, sl, state, rx, wd, row, sample):
-    """Tick k: check the model and arm, play u (rx, the receiver's RegulatorState), run the MTC and
-    the arm; returns the played seq. `row` is the tick's SLAVE_FLOATS record; sample = the feedback
-    sample to send."""
-    machine, mtc_state, model_state, arm_state, wave_state = state
-    m = machine[0]
-    mtc, model_s, arm, port = mtc_state[0], model_state[0], arm_state[0], wave_state[0]
+@inline
+def slave_control(k, T, sl, state, rx, wd, row, sample):
+    """Tick k but the arm's step: check the model and arm, play u (rx, the receiver's
+    RegulatorState), run the wave port, the MTC and the model; returns (the played seq, the arm's
+    current). `row` is the tick's SLAVE_FLOATS record; sample = the feedback sample to send."""
+    m = state.machine[0]
+    mtc, model_s, arm, port = state.mtc[0], state.model[0], state.arm[0], state.wave[0]
     lim, spd = sl.max_angle, sl.max_speed
     valid = (abs(model_s.theta) <= lim and abs(model_s.omega) <= spd and abs(arm.theta) <= lim
              and abs(arm.omega) <= spd)
@@ -92,7 +103,7 @@ def slave_tick(k, T, sl, state, rx, wd, row, sample):
             model_s.omega = 0.0
             mtc.z, mtc.z_dot = 0.0, 0.0
     played, underrun = play(rx, k)
-    step(SLAVE_TABLE, machine, not underrun, wd, valid)
+    step(SLAVE_TABLE, state.machine, not underrun, wd, valid)
     t = k * T
     holding = m.state == SAFE_HOLD
     u_slv = 0.0 if holding else rx.held[0]
@@ -118,8 +129,29 @@ def slave_tick(k, T, sl, state, rx, wd, row, sample):
     if sl.has_wave:
         sample[1] = v_s
     model_step(sl.zoh, model_s, u_slv)
-    arm_step(sl.actual, sl.load, sl.wall, T / sl.substeps, sl.substeps, arm, u_arm, t)
     row.t, row.u_slv, row.theta_model, row.omega_model, row.theta_act, row.omega_act = \
         t, u_slv, theta_m, omega_m, theta_a, omega_a
     row.u_aux, row.load, row.u_arm, row.contact_Nm, row.penetration_rad = u_aux, load_now, u_arm, contact_now, depth
+    return played, u_arm
+
+
+@jit
+def slave_tick(k, T, sl, state, rx, wd, row, sample):
+    """Tick k: `slave_control`, then the arm's RK4 over the tick with its current held. Returns
+    the played seq. What SlaveCore.tick runs for telemu's arm, and both compiled engines."""
+    played, u_arm = slave_control(k, T, sl, state, rx, wd, row, sample)
+    arm_step(sl.actual, sl.load, sl.wall, T / sl.substeps, sl.substeps, state.arm[0], u_arm, k * T)
     return played
+
+
+@jit
+def slave_control_at(k, T, sl, state, rx, wd, rows, sample):
+    """`slave_control` on `rows[0]`: a MuJoCo arm's tick, whose step is MuJoCo's, in Python
+    (common/plant.py's `model_step_at`)."""
+    return slave_control(k, T, sl, state, rx, wd, rows[0], sample)
+
+
+@jit
+def slave_tick_at(k, T, sl, state, rx, wd, rows, sample):
+    """`slave_tick` on `rows[0]`, as SlaveCore.tick calls it."""
+    return slave_tick(k, T, sl, state, rx, wd, rows[0], sample)

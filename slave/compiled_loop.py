@@ -37,7 +37,7 @@ def run_ticks(k, k_end, phase, late, io, batch, wire, rx, sl, state, timing, his
         j = k - start
         now = now_ns(io.clock, batch.scratch) - io.t0
         played = slave_tick(k, T, sl, state, rx, wd, batch.rows[j], sample)
-        note_row(batch.row_ints[j], state[0][0].state, played, rx)
+        note_row(batch.row_ints[j], state.machine[0].state, played, rx)
         history[k % 32, 0], history[k % 32, 1] = sample[0], sample[1]
         if end_tick(k, j, late, now, io, batch, wire, rx, history):
             return k + 1, BATCH_END, 0

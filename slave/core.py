@@ -11,23 +11,36 @@ After `watchdog_ms` of missing samples the slave is in SAFE_HOLD: u_slv = 0,
 the model comes to rest and the MTC holds the arm on it. It is also in
 SAFE_HOLD while its model or arm is outside the finite, plausible range
 (plant.max_angle_rad, plant.max_speed_rad_s); an invalid model is put back
-at rest where the arm is (docs/security.md).
+at rest where the arm is (docs/security.md). The tick is one call of
+`slave_tick` (slave/compiled.py), the compiled engines' own; with a MuJoCo arm, of
+`slave_control`, and MuJoCo steps the arm.
 """
 
 from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any, NamedTuple
 
+import numpy as np
+
 from telemu.common.codec import Kind
 from telemu.common.contact import wall_numbers
 from telemu.common.endpoint import EndpointCore, watchdog_ticks
-from telemu.common.plant import Arm, LinearModel, saturate
-from telemu.common.states import SLAVE_TRANSITIONS, State
+from telemu.common.jit import FastCall
+from telemu.common.plant import Arm, LinearModel, model_record
+from telemu.common.states import SLAVE_TRANSITIONS
 from telemu.common.wave import wave_bound
 from telemu.slave.adaptive import ScheduleFollower
+from telemu.slave.compiled import (
+    SLAVE_FLOATS,
+    SLAVE_MACHINE,
+    SlaveState,
+    slave_control_at,
+    slave_params,
+    slave_tick_at,
+)
 from telemu.slave.config import SlaveSetup
 from telemu.slave.mtc import ModelTrackingControl
-from telemu.slave.wave import WavePort
+from telemu.slave.wave import WAVE_PORT, WavePort
 
 if TYPE_CHECKING:
     from telemu.slave.mujoco_arm import MujocoArm
@@ -83,7 +96,7 @@ class SlaveCore(EndpointCore):
             self.wave = WavePort(slave.wave, plant.params, setup.T, plant.i_max_A, limit)
         super().__init__(Kind.CONTROL, timing.inbound(timing.control_ticks), (limit,),
                          SLAVE_TRANSITIONS, watchdog_ticks(slave.watchdog_ms, timing.tick_ms),
-                         session, key)
+                         session, key, SLAVE_MACHINE)
         self.T = setup.T
         nominal = plant.params
         self.i_max = plant.i_max_A
@@ -96,54 +109,42 @@ class SlaveCore(EndpointCore):
         self.follower: ScheduleFollower | None = None
         if self.regulator.playhead is not None:
             self.follower = self.inbox.schedule = ScheduleFollower(timing, self.regulator)
-        self.invalid_ticks = 0
+        # The tick is the compiled engines' own (slave/compiled.py), over these objects' records.
+        self._params = slave_params(setup, session)
+        self._stepped_here = isinstance(self.arm, Arm)
+        """telemu's arm is stepped by the compiled tick; a MuJoCo arm, by MuJoCo after it."""
+        self._state = SlaveState(self.machine.machine, self.mtc.record, self.model.array,
+                                 self.arm.array if isinstance(self.arm, Arm) else model_record(),
+                                 self.wave.record if self.wave is not None else np.zeros(1, WAVE_PORT))
+        self._watchdog = watchdog_ticks(slave.watchdog_ms, timing.tick_ms)
+        self._row = np.zeros(1, SLAVE_FLOATS)
+        self._sample = np.zeros(2)
+        self._tick = FastCall(slave_tick_at if self._stepped_here else slave_control_at)
+        """Each tick's one call, past numba's dispatch (common/jit.py)."""
+
+    @property
+    def invalid_ticks(self) -> int:
         """Ticks that began with the model or the arm outside the plausible range."""
-
-    def _valid(self, theta_m: float, omega_m: float, theta_a: float, omega_a: float) -> bool:
-        """Model and arm finite and plausible (a NaN fails every comparison)."""
-        lim, spd = self.max_angle, self.max_speed
-        return abs(theta_m) <= lim and abs(omega_m) <= spd and abs(theta_a) <= lim and abs(omega_a) <= spd
-
-    def _recover(self) -> None:
-        """Put an invalid model back at rest where the arm is (or at 0), and restart the MTC."""
-        self.invalid_ticks += 1
-        m, a = self.model, self.arm
-        if not (abs(m.theta) <= self.max_angle and abs(m.omega) <= self.max_speed):
-            m.theta = a.theta if abs(a.theta) <= self.max_angle else 0.0
-            m.omega = 0.0
-            self.mtc.reset()
+        return int(self.machine.machine[0]["invalid_ticks"])
 
     def tick(self, k: int, now_ns: int) -> tuple[bytes, SlaveRow]:
         """Run tick k; returns the feedback datagram to send and the row."""
-        model, arm = self.model, self.arm
-        theta_m, omega_m, theta_a, omega_a = model.theta, model.omega, arm.theta, arm.omega
-        valid = self._valid(theta_m, omega_m, theta_a, omega_a)
-        if not valid:
-            self._recover()
-            theta_m, omega_m = model.theta, model.omega
-        played, state = self._play(k, valid)
-        t = k * self.T
-        u_slv = 0.0 if state is State.SAFE_HOLD else played.value
-        wave = self.wave
-        if wave is not None:
-            u_slv, v_s = (wave.step(u_slv, theta_m, omega_m) if state is not State.SAFE_HOLD
-                          else (0.0, wave.hold(theta_m)))
-        e = theta_a - theta_m
-        u_aux = self.mtc.output(e)
-        u_arm = saturate(u_slv + u_aux, self.i_max)
-        self.mtc.advance(e, u_arm != u_slv + u_aux)
-        load = arm.load.torque(t, theta_a)
-        contact, depth = arm.contact()
-        sample = (theta_a, omega_a) if self.send_actual else (theta_m, omega_m)
-        if wave is not None:
-            sample = (sample[0], v_s)
-        datagram = self.outbox.datagram(k, now_ns, sample,
+        self._start(k)
+        arm = self.arm
+        if not self._stepped_here:
+            self._state.arm[0] = (arm.theta, arm.omega)
+        played = self._tick(k, self.T, self._params, self._state, self.regulator.state, self._watchdog,
+                            self._row, self._sample)
+        if not self._stepped_here:
+            played, u_arm = played
+            self._row[0]["contact_Nm"] = arm.contact()[0]  # MuJoCo's own contact force, before its step
+            arm.step(float(u_arm), float(self._row[0]["t"]))
+        datagram = self.outbox.datagram(k, now_ns, tuple(self._sample.tolist()),
                                         self.follower.report(k) if self.follower is not None else None)
-        model.step(u_slv)
-        arm.step(u_arm, t)
+        t, u_slv, theta_m, omega_m, theta_a, omega_a, u_aux, load, u_arm, contact, depth = self._row[0].item()
         reg = self.regulator
         row = self.last = SlaveRow(k, t, u_slv, theta_m, omega_m, theta_a, omega_a, u_aux, load,
-                                   state.value, u_arm, played.seq, reg.occupancy, reg.underruns,
+                                   self.machine.state.value, u_arm, int(played), reg.occupancy, reg.underruns,
                                    contact, depth, int(depth > 0.0))
         return datagram, row
 

@@ -292,7 +292,7 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
     sched = schedule_for(config)
     session_states = (session_state(), session_state())
     rngs = [np.random.default_rng(seeds[d]) for d in DIRECTIONS]
-    machines = {"master": master_state(ctl), "slave": slave_state(sl)}
+    machines: dict[str, Any] = {"master": master_state(ctl), "slave": slave_state(sl)}
     kernel.run(n, T, T_ns, reference, paths[0], paths[1], rngs[0], rngs[1], reg, *receivers, *session_states, ctl,
                sl, machines["master"], machines["slave"], _CORRUPTION[adaptive], sched, out)
     ideal = ideal_values(reference, ctl.pid.copy(), ctl.gains.zoh)
@@ -302,7 +302,7 @@ def simulate(config: Config, sessions: dict[str, int] | None = None) -> Compiled
     arrays = {"master_f": out.master_f, "master_i": out.master_i, "slave_f": out.slave_f, "slave_i": out.slave_i,
               **fates, "arrivals:slave": out.arrivals_slave[:logged[0]],
               "arrivals:master": out.arrivals_master[:logged[1]], "ideal": ideal}
-    endpoint_stats = _endpoint_stats({name: state[0][0] for name, state in machines.items()}, out.statuses,
+    endpoint_stats = _endpoint_stats({name: state.machine[0] for name, state in machines.items()}, out.statuses,
                                      receivers, session_states, sessions, n, sched)
     link_stats = {d: {"seed": seeds[d], **stats_of(path).as_dict()} for d, path in zip(DIRECTIONS, paths, strict=True)}
     return CompiledRun(config, sessions, dict(seeds), n, endpoint_stats, link_stats, arrays)

@@ -144,7 +144,7 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, rx_slave, 
 
         # the slave's tick (slave/core.py), then the master's (master/core.py)
         played = slave_tick(k, T, sl, slave, rx_slave, wd_c, slave_f[k], fb_history[k])
-        note_row(slave_i[k], slave[0][0].state, played, rx_slave)
+        note_row(slave_i[k], slave.machine[0].state, played, rx_slave)
         if sched.on:
             b = sched.feedback_blocks[k]
             b[0], b[1], b[2] = follower_report(sched.numbers, sched.follower, rx_slave, k)
@@ -157,7 +157,7 @@ def run(n_ticks, T, T_ns, reference, m2s, s2m, rng_m2s, rng_s2m, reg, rx_slave, 
         played, u = master_tick(k, T, ctl, master, rx_master, wd_f, reference[k], master_f[k], sched.delayed,
                                 sched.on and sched.predicts)
         u_history[k, 0] = u
-        note_row(master_i[k], master[0][0].state, played, rx_master)
+        note_row(master_i[k], master.machine[0].state, played, rx_master)
         submit(rng_m2s, m2s, k, 0, UNTAGGED_BYTES + block_bytes + 8 * min(k + 1, MAX_SAMPLES), now, max_in_flight)
 
 
