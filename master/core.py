@@ -47,9 +47,9 @@ class MasterCore(EndpointCore):
 
     def __init__(self, setup: MasterSetup, session: int, key: bytes | None = None):
         timing = setup.timing
+        self._watchdog = watchdog_ticks(setup.master.degraded_ms, timing.tick_ms)
         super().__init__(Kind.FEEDBACK, timing.inbound(timing.feedback_ticks), feedback_limits(setup),
-                         MASTER_TRANSITIONS,
-                         watchdog_ticks(setup.master.degraded_ms, timing.tick_ms), session, key, MASTER_MACHINE)
+                         MASTER_TRANSITIONS, self._watchdog, session, key, MASTER_MACHINE)
         self.machine.machine[0]["value_seq"] = -1
         self.T = setup.T
         self.reference = setup.master.reference
@@ -71,7 +71,6 @@ class MasterCore(EndpointCore):
             self._tick = FastCall(master_tick_at)
             self._params = controller_params(setup, session)
             self._state = MasterState(self.machine.machine, self.controller.record, self.controller.rings)
-            self._watchdog = watchdog_ticks(setup.master.degraded_ms, timing.tick_ms)
             self._delayed_model = self.delayed.model if self.delayed is not None else NO_DELAYED
             self._row = np.zeros(1, MASTER_FLOATS)
         self._ideal: IdealLoop | None = None

@@ -94,18 +94,14 @@ class SlaveCore(EndpointCore):
         if slave.wave is not None:
             limit = wave_bound(slave.wave.b, plant)
             self.wave = WavePort(slave.wave, plant.params, setup.T, plant.i_max_A, limit)
+        self._watchdog = watchdog_ticks(slave.watchdog_ms, timing.tick_ms)
         super().__init__(Kind.CONTROL, timing.inbound(timing.control_ticks), (limit,),
-                         SLAVE_TRANSITIONS, watchdog_ticks(slave.watchdog_ms, timing.tick_ms),
-                         session, key, SLAVE_MACHINE)
+                         SLAVE_TRANSITIONS, self._watchdog, session, key, SLAVE_MACHINE)
         self.T = setup.T
         nominal = plant.params
-        self.i_max = plant.i_max_A
-        self.max_angle = plant.max_angle_rad
-        self.max_speed = plant.max_speed_rad_s
         self.model = LinearModel(nominal, self.T)
         self.arm = make_arm(setup)
         self.mtc = ModelTrackingControl(nominal, slave.mtc.k, self.T, slave.mtc.law)
-        self.send_actual = slave.feedback == "actual"
         self.follower: ScheduleFollower | None = None
         if self.regulator.playhead is not None:
             self.follower = self.inbox.schedule = ScheduleFollower(timing, self.regulator)
@@ -114,9 +110,8 @@ class SlaveCore(EndpointCore):
         self._stepped_here = isinstance(self.arm, Arm)
         """telemu's arm is stepped by the compiled tick; a MuJoCo arm, by MuJoCo after it."""
         self._state = SlaveState(self.machine.machine, self.mtc.record, self.model.array,
-                                 self.arm.array if isinstance(self.arm, Arm) else model_record(),
+                                 self.arm.array if self._stepped_here else model_record(),
                                  self.wave.record if self.wave is not None else np.zeros(1, WAVE_PORT))
-        self._watchdog = watchdog_ticks(slave.watchdog_ms, timing.tick_ms)
         self._row = np.zeros(1, SLAVE_FLOATS)
         self._sample = np.zeros(2)
         self._tick = FastCall(slave_tick_at if self._stepped_here else slave_control_at)
