@@ -110,7 +110,7 @@ class SlaveCore(EndpointCore):
         self._stepped_here = isinstance(self.arm, Arm)
         """telemu's arm is stepped by the compiled tick; a MuJoCo arm, by MuJoCo after it."""
         self._state = SlaveState(self.machine.machine, self.mtc.record, self.model.array,
-                                 self.arm.array if self._stepped_here else model_record(),
+                                 self.arm.array if isinstance(self.arm, Arm) else model_record(),
                                  self.wave.record if self.wave is not None else np.zeros(1, WAVE_PORT))
         self._row = np.zeros(1, SLAVE_FLOATS)
         self._sample = np.zeros(2)
