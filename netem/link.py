@@ -148,12 +148,15 @@ class Link:
         """The tc-netem packet path (netem/tc_link.py), when the config asks for its semantics."""
         self._held = HeldGenerator(self.rng)
         """The generator as the compiled packet path takes it from Python (common/jit.py)."""
+        self._make_calls()
+
+    def _make_calls(self) -> None:
+        """The packet path's calls, past numba's dispatcher, which typed the generator and the
+        record on every packet (docs/performance-log.md); tc's path's likewise. Made again when
+        the record's params are replaced: a FastCall serves arguments of the types it first saw."""
         self._submit, self._release_due = FastCall(submit_held), FastCall(release_due)
-        """The packet path's two calls, past numba's dispatcher: it typed the generator and the
-        record on every packet (docs/performance-log.md)."""
         self._enqueue, self._release_one, self._lost, self._delay_s, self._corrupt_bit = (
             FastCall(f) for f in (enqueue, release_one, draw_lost_held, draw_delay_s_held, corrupt_bit_held))
-        """tc's path's calls, likewise."""
 
     _scalars = RecordView("record.scalars")
 
@@ -327,6 +330,7 @@ class Link:
         changed = config != self.config
         self.config = config
         self.record = self.record._replace(params=link_params(config))
+        self._make_calls()
         if config.semantics != "tc":
             self._tc = None
         elif changed or self._tc is None:  # its probabilities, sources, rate and slots, anew
