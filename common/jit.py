@@ -168,8 +168,8 @@ class FastCall:
     apart for scalars (an int never runs code compiled for a float, nor the other way), not for
     containers: an array must keep its dtype, dimensions and layout from call to call, and a
     record or NamedTuple its field types. So each object owns the FastCalls its own arrays and
-    tables go through (one per owner, made in its __init__), rather than a module sharing one
-    between owners made from different configs."""
+    tables go through (one per owner, made with it, and made again if it replaces them by others
+    of other types), rather than a module sharing one between owners made from different configs."""
 
     __slots__ = ("_entries", "function")
 
@@ -208,7 +208,6 @@ class RecordView:
         for name in self._path:
             array = getattr(array, name)
         return array[0]
-
 
 
 @structref.register
