@@ -32,7 +32,7 @@ from telemu.common.auth import ReplayWindow
 from telemu.common.codec import Kind, Reason, Rejection
 from telemu.common.config import Inbound
 from telemu.common.jit import FastCall, RecordView, inline
-from telemu.common.regulator import DelayRegulator, Playout, reset, store, switch_stats
+from telemu.common.regulator import DelayRegulator, reset, store, switch_stats
 from telemu.common.states import MACHINE_FIELDS, State, StateMachine
 
 
@@ -325,7 +325,7 @@ class Inbox:
             return self._refuse(Arrival(tick, d.seq, d.session, Status.IMPLAUSIBLE, 0))
         if d.session != self.peer_session:
             verdict = self._judge_session(self.session, d.session, d.seq, d.send_time_ns, now_ns, self._fresh_ns,
-                                    self._takeover_ns, self.key is not None, self.regulator.state)
+                                          self._takeover_ns, self.key is not None, self.regulator.state)
             if verdict != ADOPTED:
                 return self._refuse(Arrival(tick, d.seq, d.session, STATUSES[verdict], 0))
             self._window = ReplayWindow(self._window_size) if self.key is not None else None
@@ -384,7 +384,7 @@ def watchdog_ticks(ms: float, tick_ms: float) -> int:
 class EndpointCore:
     """The shared half of a master or slave core: a regulated stream in, a stream out, a state.
 
-    A subclass's `tick(k, now_ns)` starts with `self._play(k)` and returns the
+    A subclass's `tick(k, now_ns)` starts with `self._start(k)` and returns the
     datagram to send and its row.
     """
 
@@ -428,12 +428,6 @@ class EndpointCore:
         if k != self.next_tick:
             raise ValueError(f"tick {k} out of order; expected {self.next_tick}")
         self.next_tick = k + 1
-
-    def _play(self, k: int, valid: bool = True) -> tuple[Playout, State]:
-        """Start tick k: play the regulator, and let the watchdog (or an invalid state) judge."""
-        self._start(k)
-        played = self.regulator.play(k)
-        return played, self.machine.tick(not played.underrun, valid)
 
     def stats(self) -> dict[str, Any]:
         reg = self.regulator.stats

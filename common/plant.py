@@ -152,12 +152,6 @@ def model_step_at(z, states, u):
     model_step(z, states[0], u)
 
 
-@jit
-def arm_step_at(p, load, wall, h, substeps, states, u, t):
-    """`arm_step` on `states[0]`, as `model_step_at`."""
-    arm_step(p, load, wall, h, substeps, states[0], u, t)
-
-
 class StateView:
     """A MODEL record seen from Python: theta and omega read and write it. It keeps the record's
     one-element array (and the record's field there, for a model inside a larger record), not the
@@ -215,8 +209,7 @@ class Arm(StateView):
     """The actual arm: RK4 with `substeps` per tick, current held over the tick, against its load
     and, if it has one, its wall."""
 
-    __slots__ = ("T", "_contact_torque", "_h", "_load", "_params", "_penetration", "_step", "load", "params",
-                 "substeps", "wall")
+    __slots__ = ("T", "_h", "_load", "_params", "load", "params", "substeps", "wall")
 
     def __init__(self, params: ArmParams, load: Load, T: float, substeps: int = 4,
                  theta: float = 0.0, omega: float = 0.0, wall: WallNumbers = NO_WALL):
@@ -229,15 +222,12 @@ class Arm(StateView):
         self._params = ArmNumbers(params.Kt, params.J, params.B)
         self._load: LoadNumbers = load.numbers()
         self.wall = wall
-        self._step, self._contact_torque, self._penetration = (FastCall(f) for f in (arm_step_at, contact_torque,
-                                                                                     penetration))
-        """Each tick's calls, past numba's dispatch (common/jit.py)."""
 
     def step(self, u: float, t: float) -> None:
         """Advance from time t (s) to t + T with u (A) held."""
-        self._step(self._params, self._load, self.wall, self._h, self.substeps, self.array, u, t)
+        arm_step(self._params, self._load, self.wall, self._h, self.substeps, self.array[0], u, t)
 
     def contact(self) -> tuple[float, float]:
         """The wall's torque on the arm now (N m) and the penetration (rad); zeros without a wall."""
         theta, omega = self.theta, self.omega
-        return float(self._contact_torque(self.wall, theta, omega)), float(self._penetration(self.wall, theta))
+        return float(contact_torque(self.wall, theta, omega)), float(penetration(self.wall, theta))

@@ -363,8 +363,8 @@ class DelayRegulator:
         scalars = self.state.scalars
         self.playhead = Playhead(0, scalars, self.state.switches) if adaptive else None
         self.window = AvailabilityWindow(0, 0, scalars, self.state.window) if adaptive and window_ticks else None
-        self._store, self._play = FastCall(store), FastCall(play)
-        """Each datagram's and tick's calls, past numba's dispatch (common/jit.py)."""
+        self._store = FastCall(store)
+        """A keyed receiver's call for each datagram, past numba's dispatch (common/jit.py)."""
 
     _scalars = RecordView("state.scalars")
 
@@ -407,7 +407,7 @@ class DelayRegulator:
 
     def play(self, tick: int) -> Playout:
         """Play the sample due at receiver tick `tick`."""
-        seq, underrun = self._play(self.state, tick)
+        seq, underrun = play(self.state, tick)
         held = self.state.held
         value = float(held[0]) if self.width == 1 else tuple(held.tolist())
         return Playout(value, int(seq), bool(underrun))

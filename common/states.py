@@ -18,7 +18,7 @@ import enum
 
 import numpy as np
 
-from telemu.common.jit import FastCall, jit
+from telemu.common.jit import jit
 
 
 class State(enum.Enum):
@@ -146,7 +146,7 @@ class IllegalTransition(RuntimeError):
 class StateMachine:
     """The cores' object over a machine's record: its table, its watchdog's limit."""
 
-    __slots__ = ("_limit", "_step", "_table", "_take", "machine")
+    __slots__ = ("_limit", "_table", "machine")
 
     def __init__(self, table: dict[State, dict[Event, State]], initial: State = State.RUNNING,
                  watchdog_ticks: int = 1, fields: list = MACHINE_FIELDS):
@@ -154,8 +154,6 @@ class StateMachine:
         self._limit = watchdog_ticks
         self.machine = machine_record(fields, initial)
         """Its record: MACHINE_FIELDS, and a side's own counts after them (`fields`)."""
-        self._take, self._step = FastCall(take), FastCall(step)
-        """Past numba's dispatch (common/jit.py): `step` runs every tick."""
 
     @property
     def state(self) -> State:
@@ -168,11 +166,11 @@ class StateMachine:
 
     def fire(self, event: Event) -> State:
         """Take `event`; IllegalTransition if the table has no entry for it here."""
-        return self._checked(int(self._take(self._table, self.machine, EVENTS.index(event))), event.name)
+        return self._checked(int(take(self._table, self.machine, EVENTS.index(event))), event.name)
 
     def tick(self, fresh: bool, valid: bool = True) -> State:
         """A tick's playout (`step`): fresh or missing, judged by the watchdog, or the state invalid."""
-        new = int(self._step(self._table, self.machine, fresh, self._limit, valid))
+        new = int(step(self._table, self.machine, fresh, self._limit, valid))
         return self._checked(new, ("a fresh" if fresh else "a missing") + " sample" + ("" if valid else ", invalid"))
 
     def _checked(self, new: int, what: str) -> State:

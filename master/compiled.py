@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from telemu.common.jit import jit
+from telemu.common.jit import inline, jit
 from telemu.common.regulator import play
 from telemu.common.states import MACHINE_FIELDS, MASTER_TABLE, machine_record, step
 from telemu.master.adaptive import delayed_push
@@ -71,25 +71,38 @@ def new_state(ctl: MasterParams) -> MasterState:
     return MasterState(master_machine(), ctl.start.copy(), rings(ctl.gains.round_trip))
 
 
+@inline
+def master_play(k, machine, rx, wd):
+    """Tick k's feedback: play it (rx, the receiver's RegulatorState), let the watchdog judge, and
+    keep the played value's seq; returns (the played seq, theta_fb, its second component)."""
+    played, underrun = play(rx, k)
+    step(MASTER_TABLE, machine, not underrun, wd, True)
+    if played >= 0:
+        machine[0].value_seq = played
+    return played, rx.held[0], rx.held[1]
+
+
+@inline
+def master_record(k, T, machine, row, r_k, theta_fb, second, theta_hat, u):
+    """u as it goes out (a non-finite one counted and sent as 0 A) and the tick's MASTER_FLOATS
+    `row`; returns that u."""
+    if not math.isfinite(u):
+        machine[0].nonfinite_u += 1
+        u = 0.0
+    row.t, row.r, row.y_fb, row.theta_hat, row.u, row.omega_fb = k * T, r_k, theta_fb, theta_hat, u, second
+    return u
+
+
 @jit
 def master_tick(k, T, ctl, state, rx, wd, r_k, row, delayed, scheduled):
-    """Tick k: play the feedback (rx, the receiver's RegulatorState), run the scheme on r_k; returns
-    (played seq, u). `row` is the tick's MASTER_FLOATS record. `scheduled`: the adaptive
-    regulator moves the predictor's model delay, `delayed` (master/adaptive.py)."""
+    """Tick k: play the feedback, run the scheme on r_k; returns (played seq, u). `row` is the
+    tick's MASTER_FLOATS record. `scheduled`: the adaptive regulator moves the predictor's model
+    delay, `delayed` (master/adaptive.py)."""
+    played, theta_fb, second = master_play(k, state.machine, rx, wd)
     s = state.control[0]
-    m = state.machine[0]
-    played, underrun = play(rx, k)
-    step(MASTER_TABLE, state.machine, not underrun, wd, True)
-    if played >= 0:
-        m.value_seq = played
-    theta_fb, second = rx.held[0], rx.held[1]
-    y_then = delayed_push(delayed, s.model.theta, m.value_seq) if scheduled else 0.0
+    y_then = delayed_push(delayed, s.model.theta, state.machine[0].value_seq) if scheduled else 0.0
     u = control(ctl.gains, s, state.rings, k, r_k, theta_fb, second, y_then, scheduled)
-    if not math.isfinite(u):
-        m.nonfinite_u += 1
-        u = 0.0
-    row.t, row.r, row.y_fb, row.theta_hat, row.u, row.omega_fb = k * T, r_k, theta_fb, s.theta_hat, u, second
-    return played, u
+    return played, master_record(k, T, state.machine, row, r_k, theta_fb, second, s.theta_hat, u)
 
 
 @jit
@@ -97,3 +110,15 @@ def master_tick_at(k, T, ctl, state, rx, wd, r_k, rows, delayed, scheduled):
     """`master_tick` on `rows[0]`, as MasterCore.tick calls it for a built-in scheme (common/plant.py's
     `model_step_at`)."""
     return master_tick(k, T, ctl, state, rx, wd, r_k, rows[0], delayed, scheduled)
+
+
+@jit
+def master_play_at(k, machine, rx, wd):
+    """`master_play` from Python: a plugin's tick, whose update is Python's, before it."""
+    return master_play(k, machine, rx, wd)
+
+
+@jit
+def master_record_at(k, T, machine, rows, r_k, theta_fb, second, theta_hat, u):
+    """`master_record` on `rows[0]`: a plugin's tick, after its update."""
+    return master_record(k, T, machine, rows[0], r_k, theta_fb, second, theta_hat, u)

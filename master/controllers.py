@@ -20,7 +20,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from telemu.common.jit import FastCall, RecordView, jit
+from telemu.common.jit import RecordView, jit
 from telemu.common.plant import MODEL, StateView, Zoh, model_propagate, model_step, model_zoh, saturate
 from telemu.common.wave import clamp, wave_bound
 from telemu.master.config import MasterSetup
@@ -181,14 +181,6 @@ def control(g, s, rings, k, r, theta_fb, second, y_then, scheduled):
     return clamp(g.wave_root * xdot - second, g.wave_bound)
 
 
-@jit
-def control_at(g, states, rings, k, r, theta_fb, second, y_then, scheduled):
-    """`control` on `states[0]`: how Python calls it on the CONTROL record it keeps as a one-element
-    array (an array crosses from Python in about 0.1 µs, a record in about 2; common/plant.py's
-    `model_step_at`)."""
-    return control(g, states[0], rings, k, r, theta_fb, second, y_then, scheduled)
-
-
 class Controller:
     """A built-in scheme as the master core runs it: its record and rings, stepped by `control`.
     With the adaptive regulator a predictor's model delay is `delayed` (master/adaptive.py)."""
@@ -200,8 +192,6 @@ class Controller:
         self.rings = rings(setup.model_delay_ticks)
         self._delayed = delayed if self.scheme.predicts else None
         self._k = 0
-        self._control = FastCall(control_at)
-        """Each tick's call, past numba's dispatch (common/jit.py)."""
 
     _s = RecordView("record")
 
@@ -232,8 +222,7 @@ class Controller:
     def update(self, r: float, theta_fb: float, second: float) -> float:
         delayed = self._delayed
         y_then = delayed.push(float(self._s["model"]["theta"])) if delayed is not None else 0.0
-        u = self._control(self.gains, self.record, self.rings, self._k, r, theta_fb, second, y_then,
-                          delayed is not None)
+        u = control(self.gains, self._s, self.rings, self._k, r, theta_fb, second, y_then, delayed is not None)
         self._k += 1
         return float(u)
 

@@ -9,7 +9,6 @@ tick is one call of `master_tick` (master/compiled.py), the compiled engines' ow
 
 from __future__ import annotations
 
-import math
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -17,9 +16,17 @@ import numpy as np
 from telemu.common.codec import Kind
 from telemu.common.endpoint import EndpointCore, watchdog_ticks
 from telemu.common.jit import FastCall
-from telemu.common.states import MASTER_TRANSITIONS, State
+from telemu.common.states import MASTER_TRANSITIONS
 from telemu.master.adaptive import NO_DELAYED, ScheduleLeader, scheduled_delay_for
-from telemu.master.compiled import MASTER_FLOATS, MASTER_MACHINE, MasterState, controller_params, master_tick_at
+from telemu.master.compiled import (
+    MASTER_FLOATS,
+    MASTER_MACHINE,
+    MasterState,
+    controller_params,
+    master_play_at,
+    master_record_at,
+    master_tick_at,
+)
 from telemu.master.config import MasterSetup, feedback_limits
 from telemu.master.controllers import Controller, make_controller
 from telemu.master.ideal import IdealLoop
@@ -63,16 +70,18 @@ class MasterCore(EndpointCore):
         self.operator_override: float | None = None
         """r (rad) set by the operator at the keyboard; replaces the reference while not None."""
         self._setup = setup
+        self._row = np.zeros(1, MASTER_FLOATS)
         self._tick: FastCall | None = None
         """A built-in scheme's tick: the compiled engines' own (master/compiled.py), over the
         machine's, the controller's and the model delay's records. None for a plugin, whose
-        update is Python's."""
+        update is Python's between the same tick's two halves (`_plugin_tick`)."""
         if isinstance(self.controller, Controller):
             self._tick = FastCall(master_tick_at)
             self._params = controller_params(setup, session)
             self._state = MasterState(self.machine.machine, self.controller.record, self.controller.rings)
             self._delayed_model = self.delayed.model if self.delayed is not None else NO_DELAYED
-            self._row = np.zeros(1, MASTER_FLOATS)
+        else:
+            self._play_feedback, self._record = FastCall(master_play_at), FastCall(master_record_at)
         self._ideal: IdealLoop | None = None
         self.theta_ideal: float | None = None
         """The delay-free loop's angle at this tick, when tracked (for the live dashboard)."""
@@ -107,34 +116,28 @@ class MasterCore(EndpointCore):
         r = self.reference.value(k * self.T) if self.operator_override is None else self.operator_override
         if self._ideal is not None:
             self.theta_ideal = self._ideal.step(r)
+        self._start(k)
         if self._tick is not None:
-            self._start(k)
             seq, _ = self._tick(k, self.T, self._params, self._state, self.regulator.state, self._watchdog, r,
                                 self._row, self._delayed_model, self.delayed is not None)
-            t, r, theta_fb, theta_hat, u, omega_fb = self._row[0].item()
-            played_seq, state = int(seq), self.machine.state
         else:
-            t, played_seq, state, theta_fb, theta_hat, u, omega_fb = self._plugin_tick(k, r)
+            seq = self._plugin_tick(k, r)
+        t, r, theta_fb, theta_hat, u, omega_fb = self._row[0].item()
         datagram = self.outbox.datagram(k, now_ns, (u,), leader.announced if leader is not None else None)
         reg = self.regulator
-        row = self.last = MasterRow(k, t, r, theta_fb, theta_hat, u, state.value,
-                                    omega_fb, played_seq, reg.occupancy, reg.underruns)
+        row = self.last = MasterRow(k, t, r, theta_fb, theta_hat, u, self.machine.state.value,
+                                    omega_fb, int(seq), reg.occupancy, reg.underruns)
         return datagram, row
 
-    def _plugin_tick(self, k: int, r: float) -> tuple[float, int, State, float, float, float, float]:
-        """A plugin's tick, `master_tick`'s steps with the plugin's update in place of `control`:
-        (t, the played seq, the state, theta_fb, theta_hat, u, the feedback's second component)."""
-        played, state = self._play(k)
-        theta_fb, omega_fb = played.value
-        m = self.machine.machine[0]
-        if played.seq >= 0:
-            m["value_seq"] = played.seq
+    def _plugin_tick(self, k: int, r: float) -> int:
+        """A plugin's tick: `master_tick`'s two halves, compiled, with the plugin's update in place
+        of `control` between them; returns the played seq (the row is in `_row`)."""
+        machine = self.machine.machine
+        seq, theta_fb, second = self._play_feedback(k, machine, self.regulator.state, self._watchdog)
         c = self.controller
-        u = c.update(r, theta_fb, omega_fb)
-        if not math.isfinite(u):
-            m["nonfinite_u"] += 1
-            u = 0.0
-        return k * self.T, played.seq, state, theta_fb, c.theta_hat, u, omega_fb
+        u = float(c.update(r, float(theta_fb), float(second)))
+        self._record(k, self.T, machine, self._row, r, float(theta_fb), float(second), float(c.theta_hat), u)
+        return int(seq)
 
     def stats(self) -> dict[str, Any]:
         out = {**super().stats(), "nonfinite_u": self.nonfinite}

@@ -24,7 +24,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from telemu.common.jit import FastCall, RecordView, jit
+from telemu.common.jit import RecordView, jit
 from telemu.common.plant import ArmParams, zoh
 
 LAWS = ("corrected", "paper-eq57", "off")
@@ -74,18 +74,6 @@ def mtc_advance(g, s, e, saturated):
     s.z, s.z_dot = z + g.p12 * z_dot + g.g1 * e, g.p22 * z_dot + g.g2 * e
 
 
-@jit
-def mtc_output_at(g, states, e):
-    """`mtc_output` on `states[0]`, the MTC_STATE array Python keeps (common/plant.py's `model_step_at`)."""
-    return mtc_output(g, states[0], e)
-
-
-@jit
-def mtc_advance_at(g, states, e, saturated):
-    """`mtc_advance` on `states[0]`, as `mtc_output_at`."""
-    mtc_advance(g, states[0], e, saturated)
-
-
 class ModelTrackingControl:
     """Discrete MTC: F(s) is stepped by its exact ZOH discretisation, e held over the tick."""
 
@@ -97,8 +85,6 @@ class ModelTrackingControl:
         self.k = k_mtc
         self.gain = self.gains.gain
         self.record = np.zeros(1, MTC_STATE)
-        self._output, self._advance = FastCall(mtc_output_at), FastCall(mtc_advance_at)
-        """Each tick's calls, past numba's dispatch (common/jit.py)."""
 
     _s = RecordView("record")
 
@@ -107,8 +93,8 @@ class ModelTrackingControl:
 
     def output(self, e: float) -> float:
         """u_aux (A) for tracking error e (rad) at this tick."""
-        return float(self._output(self.gains, self.record, e))
+        return float(mtc_output(self.gains, self._s, e))
 
     def advance(self, e: float, saturated: bool) -> None:
         """Step F(s) over the tick with e held, unless the arm's current is `saturated`."""
-        self._advance(self.gains, self.record, e, saturated)
+        mtc_advance(self.gains, self._s, e, saturated)

@@ -23,7 +23,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from telemu.common.jit import FastCall, RecordView, jit
+from telemu.common.jit import RecordView, jit
 from telemu.common.plant import ArmParams, saturate
 from telemu.common.wave import WaveConfig, clamp
 
@@ -64,20 +64,12 @@ def wave_hold(s, theta):
     return 0.0
 
 
-@jit
-def wave_step_at(w, states, u_s, theta, omega):
-    """`wave_step` on `states[0]`, the WAVE_PORT array Python keeps (common/plant.py's `model_step_at`)."""
-    return wave_step(w, states[0], u_s, theta, omega)
-
-
 class WavePort:
     """The slave's wave port as the core holds it: a WAVE_PORT record, stepped by `wave_step`."""
 
     def __init__(self, config: WaveConfig, nominal: ArmParams, T: float, i_max: float, bound: float):
         self.gains = wave_gains(config, nominal, T, i_max, bound)
         self.record = np.zeros(1, WAVE_PORT)
-        self._step = FastCall(wave_step_at)
-        """Each tick's call, past numba's dispatch (common/jit.py)."""
 
     _s = RecordView("record")
 
@@ -87,7 +79,7 @@ class WavePort:
 
     def step(self, u_s: float, theta: float, omega: float) -> tuple[float, float]:
         """One tick: (the current for the model, A; the returning wave v_s)."""
-        current, wave = self._step(self.gains, self.record, u_s, theta, omega)
+        current, wave = wave_step(self.gains, self._s, u_s, theta, omega)
         return float(current), float(wave)
 
     def hold(self, theta: float) -> float:
