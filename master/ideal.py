@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterable
 
 import numpy as np
 
-from telemu.common.jit import jit
+from telemu.common.jit import FastCall, jit
 from telemu.common.plant import MODEL, LinearModel, model_step, model_zoh
 from telemu.master.config import MasterSetup
 from telemu.master.controllers import PluginController, make_pid
@@ -54,24 +54,31 @@ def ideal_step(pid, zoh, model, r):
     return theta
 
 
+@jit
+def ideal_step_at(pid_states, zoh, model_states, r):
+    """`ideal_step` on the PID's and the model's one-element arrays, as IdealLoop calls it
+    (common/plant.py's `model_step_at`)."""
+    return ideal_step(pid_states[0], zoh, model_states[0], r)
+
+
 class IdealLoop:
-    """The delay-free nominal loop, one tick at a time."""
+    """The delay-free nominal loop, one tick at a time: under C, `ideal_step` (what the compiled
+    master's loop runs); under a plugin, its update in Python."""
 
     def __init__(self, setup: MasterSetup):
         self.model = LinearModel(setup.plant.params, setup.T)
-        self._update = _ideal_controller(setup)
+        self._plugin: Callable[[float, float, float], float] | None = None
+        if setup.master.configuration == "plugin":
+            self._plugin = PluginController(build_plugin(setup.undelayed()), setup.plant.i_max_A).update
+        else:
+            self._pid = make_pid(setup)
+            self._step = FastCall(ideal_step_at)
 
     def step(self, r: float) -> float:
         """theta_ideal at this tick (before r acts on it), then advance one tick."""
         model = self.model
+        if self._plugin is None:
+            return float(self._step(self._pid.record, model.zoh, model.array, r))
         theta = model.theta
-        model.step(self._update(r, theta, model.omega))
+        model.step(self._plugin(r, theta, model.omega))
         return theta
-
-
-def _ideal_controller(setup: MasterSetup) -> Callable[[float, float, float], float]:
-    if setup.master.configuration == "plugin":
-        undelayed = setup.undelayed()
-        return PluginController(build_plugin(undelayed), setup.plant.i_max_A).update
-    pid = make_pid(setup)
-    return lambda r, theta, omega: pid.update(r - theta)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from telemu.common.jit import FastCall, RecordView, jit
+from telemu.common.jit import RecordView, jit
 from telemu.common.plant import saturate
 
 PID_STATE = np.dtype([
@@ -55,21 +55,13 @@ def pid_update(pid, e):
     return saturate(u, limit)
 
 
-@jit
-def pid_update_at(states, e):
-    """`pid_update` on `states[0]`, the PID_STATE array Python keeps (common/plant.py's `model_step_at`)."""
-    return pid_update(states[0], e)
-
-
 class PID:
     """The PID as the cores hold it: a PID_STATE record, stepped by `pid_update`."""
 
-    __slots__ = ("_update", "record")
+    __slots__ = ("record",)
 
     def __init__(self, kp: float, ki: float, kd: float, T: float, limit: float):
         self.record = pid_record(kp, ki, kd, T, limit)
-        self._update = FastCall(pid_update_at)
-        """Each tick's call, past numba's dispatch (common/jit.py)."""
 
     _pid = RecordView("record")
 
@@ -92,4 +84,4 @@ class PID:
 
     def update(self, e: float) -> float:
         """One tick with error e (rad); returns the saturated output (A)."""
-        return float(self._update(self.record, e))
+        return float(pid_update(self._pid, e))

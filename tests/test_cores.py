@@ -118,3 +118,15 @@ def test_with_a_key_only_authenticated_datagrams_move_the_arm():
     for k in range(L + 50, L + 70):
         slave.tick(k, k * T_NS)
     assert slave.regulator.stats.packets == 1 and slave.arm.theta != 0.0
+
+
+def test_the_delay_free_loop_tick_by_tick_is_the_compiled_whole_run():
+    """IdealLoop (the master core's, for the dashboard) steps `ideal_step`; `ideal_trajectory` (the
+    metrics') runs the same loop compiled whole: the same angles, bit for bit."""
+    from telemu.master.ideal import IdealLoop, ideal_trajectory
+
+    setup = preset("paper-asp-gravity").master_setup
+    r = [setup.master.reference.value(k * setup.T) for k in range(3000)]
+    loop = IdealLoop(setup)
+    stepped = np.array([loop.step(value) for value in r])
+    assert np.ptp(stepped) > 0.5 and np.array_equal(stepped, ideal_trajectory(setup, r))
