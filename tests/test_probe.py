@@ -173,10 +173,12 @@ def test_a_listener_answers_its_peer_only(tmp_path):
 @pytest.mark.realtime
 def test_probing_through_netem_recovers_its_laws_and_the_trace_replays_them(tmp_path):
     """netem between prober and listener: out U[50, 250] ms with 5 % loss, back U[50, 150] ms with
-    2 % (one floor both ways, as the offset estimate assumes). 3 s of probes at 1 kHz: each
-    direction's delays pass a KS test against its law, and each loss count its binomial test.
-    Then emulate.toml in virtual time: netem's delays drawn from the trace pass a two-sample KS
-    test against the probe's."""
+    2 % (one floor both ways, as the offset estimate assumes). 3 s of probes at 1 kHz. The delays
+    netem drew (its own record) pass a KS test against each law; the probe's delays are what netem
+    did to the packets, quantile by quantile, to within the hand-over's few ms on a busy host (a
+    KS test of the probe's 3 000 delays against the law would also judge how late this host ran);
+    each loss count passes its binomial test. Then emulate.toml in virtual time: netem's delays
+    drawn from the trace pass a two-sample KS test against the probe's."""
     config = tmp_path / "link.toml"
     config.write_text('base = "paper-asp-noload"\n'
                       '[netem.master_to_slave]\ndelay = { kind = "uniform", min_ms = 50.0, max_ms = 250.0 }\n'
@@ -212,8 +214,17 @@ def test_probing_through_netem_recovers_its_laws_and_the_trace_replays_them(tmp_
     report = json.loads((out / "probe.json").read_text())
     forward = read_columns(out / "forward.csv")["delay_ms"]
     reverse = read_columns(out / "reverse.csv")["delay_ms"]
-    assert stats.kstest(forward, stats.uniform(50, 200).cdf).pvalue > 1e-3
-    assert stats.kstest(reverse, stats.uniform(50, 100).cdf).pvalue > 1e-3
+    did = read_columns(tmp_path / "netem" / "netem.csv", ["direction", "arrival_ns", "scheduled_ns", "released_ns",
+                                                           "outcome"])
+    quantiles = np.linspace(0.05, 0.95, 19)
+    for direction, measured, law in (("master_to_slave", forward, stats.uniform(50, 200)),
+                                     ("slave_to_master", reverse, stats.uniform(50, 100))):
+        kept = (did["direction"] == direction) & (did["outcome"] == "delivered")
+        drawn = (did["scheduled_ns"][kept] - did["arrival_ns"][kept]) / 1e6
+        assert stats.kstest(drawn, law.cdf).pvalue > 1e-3, direction
+        held = (did["released_ns"][kept] - did["arrival_ns"][kept]) / 1e6
+        gap = np.abs(np.quantile(measured, quantiles) - np.quantile(held, quantiles))
+        assert gap.max() < 5.0, (direction, gap.round(2).tolist())
     for d, p in (("forward", 0.05), ("reverse", 0.02)):
         r = report[d]
         assert stats.binomtest(r["lost"], r["sent"] - r["unknown"], p).pvalue > 1e-3, r
