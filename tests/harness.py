@@ -30,6 +30,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from telemu.common import codec
 from telemu.common.config import RunConfig
 from telemu.common.realtime_os import apply
 from telemu.common.recording import read_columns
@@ -170,6 +171,10 @@ class Session:
 
     def start(self) -> Session:
         """Start the three and return once each is ready and has its go (telemu/starter.py)."""
+        # The codec's verdict is compiled: its first call in this process loads numba (0.35 s and
+        # more, holding the GIL). Made mid-run, by a test reading the datagrams, it stalled the
+        # relay's thread until its socket's buffer overflowed and it lost feedback.
+        codec.decode(codec.encode(codec.Kind.CONTROL, 1, 0, 0, [0.0]))
         self.relay.start()
         for name in ("netem", "slave", "master"):
             self.procs[name] = subprocess.Popen(
