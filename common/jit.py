@@ -13,17 +13,25 @@ all of its own source files (`cache_dir`): any change to telemu's code starts
 a fresh cache. $NUMBA_CACHE_DIR, if set, is left as it is.
 
 Inside that directory numba finds telemu's functions by their place in the
-package, not by their path on disk, and takes the digest as every file's
-stamp (`PackageLocator`): the same code installed twice (a checkout and a
-`pip install .` of it, a second venv) compiles once.
+package, not by their path on disk (`PackageLocator`): the same code
+installed twice (a checkout and a `pip install .` of it, a second venv)
+compiles once. Each file's functions are stamped with a digest of that file
+and of every telemu file it imports, directly or not (`file_stamp`), and a
+new cache directory starts as a copy of the one used last (`_seed`): after an
+edit or an upgrade numba loads every function whose files did not change and
+compiles again only what imports a changed one (an edit to the master's
+controllers compiles the master's loop and the virtual-time kernel, not
+netem's or the slave's loop).
 """
 
 from __future__ import annotations
 
+import ast
 import copy
 import functools
 import hashlib
 import os
+import shutil
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -62,6 +70,64 @@ def source_digest() -> str:
     return h.hexdigest()[:16]
 
 
+def _file_of(module: str) -> str | None:
+    """The source file (as `source_files` names it) of a telemu module: "telemu.common.codec" is
+    "common/codec.py", "telemu.common" "common/__init__.py", "telemu.cli" "telemu/cli.py"; None for
+    another package's."""
+    parts = module.split(".")
+    if parts[0] != "telemu":
+        return None
+    room, rest = (parts[1], parts[2:]) if len(parts) > 1 and parts[1] in ROOMS[:-1] else ("telemu", parts[1:])
+    return f"{room}/{rest[0] if rest else '__init__'}.py"
+
+
+@functools.cache
+def _imports() -> dict[str, frozenset[str]]:
+    """Each source file's telemu files that it imports, read from its every import statement (at
+    any depth: a function's own imports too). Importing a room as a package ("import
+    telemu.common", "from telemu import common") counts as importing all of the room's files, whose
+    modules its attributes can reach."""
+    files = dict(source_files())
+    rooms = {room: {name for name in files if name.startswith(f"{room}/")} for room in ROOMS}
+    out = {}
+    for name, path in files.items():
+        found: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_bytes())):
+            modules = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                       [node.module, *(f"{node.module}.{a.name}" for a in node.names)]
+                       if isinstance(node, ast.ImportFrom) and node.module and not node.level else [])
+            for module in modules:
+                file = _file_of(module)
+                if file is None or file not in files:
+                    continue
+                found.add(file)
+                room = file.split("/")[0]
+                if file.endswith("/__init__.py") and room != "telemu" and module.count(".") == 1:
+                    found |= rooms[room]
+        out[name] = frozenset(found - {name})
+    return out
+
+
+@functools.cache
+def file_stamp(name: str) -> str:
+    """numba's stamp for the functions of the source file `name`: a digest of it and of every telemu
+    file it imports, directly or through others. Their machine code is made from nothing else of
+    telemu's (a compiled function reaches other code only through its module's globals), so a
+    cache entry made by another version of telemu's code, with the same stamp, is this code's."""
+    files = dict(source_files())
+    reached, todo = set(), [name]
+    while todo:
+        file = todo.pop()
+        if file not in reached:
+            reached.add(file)
+            todo += _imports()[file]
+    h = hashlib.sha256()
+    for file in sorted(reached):
+        h.update(f"{file}\0".encode())
+        h.update(files[file].read_bytes())
+    return h.hexdigest()[:16]
+
+
 def cache_dir() -> Path:
     root = os.environ.get(CACHE_ROOT_ENV) or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "telemu"
     return Path(root) / "numba" / source_digest()
@@ -73,6 +139,8 @@ def _configure() -> None:
     os.environ.setdefault(LOCATOR_ENV, f"{__name__}.PackageLocator,{NUMBA_LOCATORS}")
     here = cache_dir()
     try:
+        if not here.is_dir():
+            _seed(here)
         here.mkdir(parents=True, exist_ok=True)
         os.utime(here)
     except OSError:  # an unwritable home: numba then caches where it can, or not at all
@@ -85,6 +153,29 @@ def _configure() -> None:
                 _remove_tree(other)
         except OSError:  # in use, or not ours after all: left alone
             pass
+
+
+def _seed(here: Path) -> None:
+    """A new cache directory starts with the compiled functions of the one used last (another
+    version of telemu's code): numba loads each whose stamp (`file_stamp`) still holds and compiles
+    the rest, so that an edit or an upgrade compiles again only what imports a changed file. Made
+    aside and renamed into place: a process starting at the same moment finds it whole or not at
+    all (its own rename fails on the full directory, and it uses the one in place)."""
+    others = [d for d in here.parent.iterdir() if d != here and (d / "telemu").is_dir()] if here.parent.is_dir() else []
+    if not others:
+        return
+    last = max(others, key=lambda d: d.stat().st_mtime)
+    aside = here.parent / f".{here.name}-{os.getpid()}"
+    try:
+        for source in (last / "telemu").rglob("*.nb[ic]"):
+            target = aside / source.relative_to(last)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(source, target)
+        aside.rename(here)
+    except OSError:  # a file removed while copied, or another process's seed in place first
+        pass
+    if aside.is_dir():
+        _remove_tree(aside)
 
 
 def _remove_tree(path: Path) -> None:
@@ -126,10 +217,12 @@ class PackageLocator(caching.UserProvidedCacheLocator):
 
     def __init__(self, py_func: Any, py_file: str):
         super().__init__(py_func, py_file)
-        self._cache_path = os.path.join(_numba_cache_dir(), "telemu", *(package_place(py_file) or ()))
+        place = package_place(py_file) or ()
+        self._cache_path = os.path.join(_numba_cache_dir(), "telemu", *place)
+        self._source_name = f"{place[-1] if place else 'telemu'}/{Path(py_file).name}"
 
     def get_source_stamp(self) -> str:
-        return source_digest()
+        return file_stamp(self._source_name)
 
     @classmethod
     def from_function(cls, py_func: Any, py_file: str) -> PackageLocator | None:

@@ -17,6 +17,7 @@ regulated round trip, which `telemu design` says and the run shows.
 
 from __future__ import annotations
 
+import contextlib
 import filecmp
 import json
 import os
@@ -98,6 +99,30 @@ def copy_with_toy(to: Path) -> Path:
     return to
 
 
+def cache_root_with_this_telemus(root: Path) -> Path:
+    """A cache root (TELEMU_CACHE_DIR) holding a copy of this telemu's numba cache, as a user's
+    holds the version before an upgrade: the copy's own cache starts from it (common/jit.py's
+    seed) and compiles only what the edits reach."""
+    from telemu.common import jit
+
+    ours = jit.cache_dir()
+    for source in (ours / "telemu").rglob("*.nb[ic]"):
+        target = root / "numba" / ours.name / source.relative_to(ours)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with contextlib.suppress(FileNotFoundError):  # being replaced by a test compiling now
+            shutil.copyfile(source, target)
+    return root
+
+
+def index_files(cache_root: Path, room: str) -> dict[str, int]:
+    """The numba index files of one room of the copy's cache, with their inodes (a file numba
+    writes again is a new one: it replaces it)."""
+    from telemu.common import jit
+
+    (theirs,) = [d for d in (cache_root / "numba").iterdir() if d.name != jit.source_digest()]
+    return {f.name: f.stat().st_ino for f in (theirs / "telemu" / room).glob("*.nbi")}
+
+
 def telemu_in(copy: Path, cache: Path, *args: str, timeout_s: float = 600) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(copy), "TELEMU_CACHE_DIR": str(cache)}
     env.pop("NUMBA_CACHE_DIR", None)
@@ -108,13 +133,17 @@ def telemu_in(copy: Path, cache: Path, *args: str, timeout_s: float = 600) -> su
 @pytest.mark.slow
 @pytest.mark.realtime
 @pytest.mark.own_cache
-def test_a_scheme_added_as_the_docs_say_runs_on_every_engine_and_in_telemu_design(tmp_path):
-    """One test, so that the copy compiles once (its sources differ from telemu's: a cache of its own)."""
-    copy, cache = copy_with_toy(tmp_path / "src"), tmp_path / "cache"
+def test_a_scheme_added_as_the_docs_say_runs_on_every_engine_and_in_telemu_design(tmp_path, compiled_loops_loaded):
+    """One test, so that the copy compiles once (its sources differ from telemu's: a cache of its
+    own). It starts from this telemu's, once the real-time loops are in it, and what the toy's
+    edits do not reach (netem, the slave) is loaded from there, never compiled again."""
+    copy, cache = copy_with_toy(tmp_path / "src"), cache_root_with_this_telemus(tmp_path / "cache")
     for engine in ("cores", "compiled"):
         done = telemu_in(copy, cache, "sim", "toy", "--duration", "6", "--engine", engine, "--out",
                          str(tmp_path / engine))
         assert done.returncode == 0, done.stderr
+        if engine == "cores":
+            seeded = {room: index_files(cache, room) for room in ("netem", "slave", "master")}
     for f in ("master.csv", "slave.csv", "netem.csv", "master_arrivals.csv", "slave_arrivals.csv", "summary.json",
               "config.toml"):
         assert filecmp.cmp(tmp_path / "cores" / f, tmp_path / "compiled" / f, shallow=False), f
@@ -158,3 +187,11 @@ def test_a_scheme_added_as_the_docs_say_runs_on_every_engine_and_in_telemu_desig
         assert all(said == "compiled" if loop_kind == "auto" else said.startswith("Python") for said in loops.values())
         m = read_columns(run / "master.csv")
         assert len(m["u"]) > 2000 and np.max(np.abs(m["u"] - 0.1 * (m["r"] - m["y_fb"]))) < 1e-12
+
+    # netem's and the slave's compiled loops ran (said "compiled" above) from the files of the
+    # seed, never written again; the master's loop, which the edits reach, was compiled anew.
+    for room in ("netem", "slave"):
+        assert any(name.startswith("compiled_loop.") for name in seeded[room]), seeded[room]
+        assert index_files(cache, room) == seeded[room], room
+    loop = {n for n in seeded["master"] if n.startswith("compiled_loop.")}
+    assert loop and all(index_files(cache, "master")[n] != seeded["master"][n] for n in loop)

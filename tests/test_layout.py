@@ -16,6 +16,11 @@ Modules are named here by their room: "common.codec" is telemu.common.codec
 from __future__ import annotations
 
 import ast
+import json
+import os
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -154,7 +159,61 @@ def test_numbas_cache_is_named_by_every_source_file_and_finds_telemus_by_place_n
     assert {"telemu/compiled_kernel.py", "telemu/design.py", "common/jit.py", "netem/models.py"} <= names
     assert all(path.is_file() and path.suffix == ".py" for _, path in jit.source_files())
     locator = jit.PackageLocator.from_function(model_step.py_func, model_step.py_func.__code__.co_filename)
-    assert locator is not None and locator.get_source_stamp() == jit.source_digest()
+    assert locator is not None and locator.get_source_stamp() == jit.file_stamp("common/plant.py")
     assert Path(locator.get_cache_path()) == jit.cache_dir() / "telemu" / "common"
     elsewhere = ROOT / "scripts" / "goldens.py"
     assert jit.PackageLocator.from_function(model_step.py_func, str(elsewhere)) is None
+
+
+STAMPS = ("import json; from telemu.common import jit; "
+          "print(json.dumps({n: jit.file_stamp(n) for n, _ in jit.source_files()}))")
+
+
+def stamps_of(package_parent: Path, cache: Path) -> dict[str, str]:
+    """numba's stamp of every source file (common/jit.py) of the telemu package under package_parent."""
+    env = {**os.environ, "PYTHONPATH": str(package_parent), "NUMBA_CACHE_DIR": str(cache)}
+    done = subprocess.run([sys.executable, "-c", STAMPS], env=env, cwd=package_parent, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout)
+
+
+def test_an_edit_changes_the_stamps_of_what_imports_the_file_and_of_nothing_else(tmp_path):
+    """An edit to master/controllers.py, in a copy of the package: numba compiles again the functions
+    of every file that reaches it by imports (the master's loop, the virtual-time kernel), and
+    loads the rest (netem's and the slave's loops, the codec, the master's PID) from a cache made
+    before the edit."""
+    import telemu
+
+    shutil.copytree(Path(telemu.__file__).parent, tmp_path / "telemu", symlinks=False,
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    edited = tmp_path / "telemu" / "master" / "controllers.py"
+    edited.write_text(edited.read_text() + "\n# an edit\n")
+    before = stamps_of(Path(telemu.__file__).parent.parent, tmp_path / "cache")
+    after = stamps_of(tmp_path, tmp_path / "cache")
+    changed = {name for name in before if before[name] != after[name]}
+    assert {"master/controllers.py", "master/compiled_loop.py", "master/core.py",
+            "telemu/compiled_kernel.py"} <= changed
+    assert not changed & {"netem/compiled_loop.py", "slave/compiled_loop.py", "common/codec.py", "master/pid.py"}
+
+
+def test_a_new_cache_starts_from_the_last_ones_compiled_functions_and_only_those(tmp_path):
+    """Another version's cache in the root: a new version's first processes, four at once, make one
+    directory holding its numba files (not its markers), and leave nothing half made."""
+    from telemu.common import jit
+
+    old = tmp_path / "numba" / "0123456789abcdef"
+    (old / "telemu" / "netem").mkdir(parents=True)
+    (old / "telemu" / "netem" / "compiled_loop.run_until-229.py311.nbi").write_bytes(b"index")
+    (old / "telemu" / "netem" / "compiled_loop.run_until-229.py311.1.nbc").write_bytes(b"code")
+    (old / "prepared-open-fixed-asp-0123").write_text("")
+    env = {**os.environ, "TELEMU_CACHE_DIR": str(tmp_path)}
+    env.pop("NUMBA_CACHE_DIR", None)
+    starts = [subprocess.Popen([sys.executable, "-c", "import telemu.common.jit"], env=env) for _ in range(4)]
+    assert [p.wait(timeout=120) for p in starts] == [0] * 4
+    new = tmp_path / "numba" / jit.source_digest()
+    assert sorted(p.name for p in (tmp_path / "numba").iterdir()) == sorted([old.name, new.name])
+    assert sorted(str(p.relative_to(new)) for p in new.rglob("*") if p.is_file()) == [
+        "telemu/netem/compiled_loop.run_until-229.py311.1.nbc", "telemu/netem/compiled_loop.run_until-229.py311.nbi"]
+    assert (new / "telemu" / "netem" / "compiled_loop.run_until-229.py311.nbi").read_bytes() == b"index"
+    assert (old / "prepared-open-fixed-asp-0123").is_file()
