@@ -287,7 +287,7 @@ def cmd_design(args: argparse.Namespace) -> int:
     design_view.show(console, report)
     out = args.out or Path("runs") / f"design-{Path(args.config or DEFAULT_PRESET).stem}"
     out.mkdir(parents=True, exist_ok=True)
-    design.nyquist(config, out / "nyquist.png", args.ns)
+    design.nyquist(config, out / "nyquist.png", args.ns, report.loops)
     console.print(f"Nyquist figure: {out / 'nyquist.png'}")
     design_view.warn_unstable(console, report)
     return 1 if report.unstable else 0

@@ -15,6 +15,7 @@ The ASP's M gains of eq. 11 are given for a chosen N_s (eq. 12-13).
 
 from __future__ import annotations
 
+import functools
 import importlib
 import math
 from collections.abc import Callable
@@ -374,6 +375,7 @@ def mismatch(config: Config) -> Mismatch | None:
     def loop(delta: int) -> Margins:
         return at(config, delta)
 
+    @functools.cache  # the edges' searches and the growth beyond them ask for some deltas twice
     def largest_pole(delta: int) -> float:
         return float(np.max(np.abs(closed_loop_poles(loop(delta)))))
 
@@ -771,17 +773,19 @@ def report(config: Config, name: str, ns: float, settle_s: float | None = None) 
                   eq11_gains(config.plant.params, round_trip * config.T, ns), settle)
 
 
-def nyquist(config: Config, path, ns: float = 1.5) -> None:
+def nyquist(config: Config, path, ns: float = 1.5, analysed: list[Margins] | None = None) -> None:
     """The paper's figure 4: the loop around the delay (the ASP's M P e^-jwL, or the PID's C P e^-jwL)
     in the complex plane, with -1, the unit circle and the N_s circle of radius 1/N_s around -1;
-    for the ASP with the config's gains and with eq. 11's for N_s."""
+    for the ASP with the config's gains and with eq. 11's for N_s. `analysed`: `loops(config)`,
+    if already computed."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     w = np.logspace(-2, math.log10(math.pi / config.T * 0.999), 60_000)
-    curves = [(m.name, m) for m in loops(config) if m.name in ("disturbance", "delayed")]
+    analysed = loops(config) if analysed is None else analysed
+    curves = [(m.name, m) for m in analysed if m.name in ("disturbance", "delayed")]
     if config.master.configuration == "asp":
         kpm, kdm = eq11_gains(config.plant.params, config.round_trip_ticks * config.T, ns)
         M = pd(kpm, kdm, config.T)
