@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
-from pathlib import Path
 
 # One BLAS thread per process: the suite runs a worker per core (pytest-xdist), and each worker's
 # OpenBLAS would otherwise start a thread per core and spin them, so two workers' eigenvalue
@@ -29,74 +26,34 @@ def p1_config():
     return preset("paper-asp-noload", "run.duration_s=20.0")
 
 
-def _loops_lock() -> Path:
+@pytest.fixture(scope="session")
+def compiled_loops_loaded():
+    """Compile the real-time loops into numba's cache once, before a test starts a master or a
+    slave by hand (`telemu run` does this step itself): each process then loads them rather than
+    compile them itself. The workers take turns (a lock in the cache's directory): on a fresh
+    clone one compiles and the others load what it wrote, instead of all compiling the same."""
+    import fcntl
+
+    from telemu import realtime_loops
     from telemu.common import jit
 
     lock = jit.cache_dir() / "prepare.lock"
     lock.parent.mkdir(parents=True, exist_ok=True)
-    return lock
+    with open(lock, "a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            # Another worker compiles the loops: compile what this one needs next meanwhile (the
+            # virtual-time kernel, which the first `telemu sim` of a fresh clone would compile
+            # after the loops), rather than wait idle.
+            from telemu import compiled_driver
 
-
-def prepare_loops() -> None:
-    """Compile (or load) the real-time loops into numba's cache, one process at a time (a lock in
-    the cache's directory): on a fresh clone one compiles and the others load what it wrote."""
-    import fcntl
-
-    from telemu import realtime_loops
-
-    with open(_loops_lock(), "a") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
+            compiled_driver.simulate(preset("paper-asp-noload", "run.duration_s=0.1"))
+            fcntl.flock(f, fcntl.LOCK_EX)
         try:
             realtime_loops.prepare(preset("paper-asp-noload"), keyed=False)
         finally:
             fcntl.flock(f, fcntl.LOCK_UN)
-
-
-COMPILE_AHEAD = {
-    "loops": "import tests.conftest as c; c.prepare_loops()",
-    "kernel": "import tests.conftest as c, telemu.compiled_driver as d; "
-              "d.simulate(c.preset('paper-asp-noload', 'run.duration_s=0.1'))",
-}
-"""What a fresh clone's suite compiles before it can start a real-time run or a `telemu sim`, each
-in a process of its own started with the suite (`_compile_ahead`)."""
-_ahead: list[subprocess.Popen] = []
-
-
-def _compile_ahead(items) -> None:
-    """On a fresh clone (the loops not yet in numba's cache), one worker starts compiling the
-    real-time loops and the virtual-time kernel in two processes of their own, while the workers
-    run the tests that need neither (the real-time tests come last): about two minutes of a core
-    that the workers once spent waiting for each other."""
-    from telemu import realtime_loops
-
-    if not any(item.get_closest_marker("realtime") for item in items):
-        return
-    if realtime_loops._marker(preset("paper-asp-noload"), keyed=False).is_file():
-        return
-    run = os.environ.get("PYTEST_XDIST_TESTRUNUID", str(os.getpid()))
-    try:  # the first worker to get here, of this run
-        os.close(os.open(_loops_lock().with_name(f"ahead-{run}"), os.O_CREAT | os.O_EXCL | os.O_WRONLY))
-    except FileExistsError:
-        return
-    root = Path(__file__).resolve().parent.parent
-    _ahead.extend(subprocess.Popen([sys.executable, "-c", code], cwd=root) for code in COMPILE_AHEAD.values())
-
-
-def pytest_sessionfinish(session):
-    for process in _ahead:  # a run of a few tests may end before they do: numba writes whole files
-        process.terminate()
-        process.wait(timeout=60)
-    if _ahead:
-        _loops_lock().with_name(f"ahead-{os.environ.get('PYTEST_XDIST_TESTRUNUID', os.getpid())}").unlink(
-            missing_ok=True)
-
-
-@pytest.fixture(scope="session")
-def compiled_loops_loaded():
-    """The real-time loops in numba's cache, before a test starts a master or a slave by hand
-    (`telemu run` does this step itself): each process then loads them rather than compile them
-    itself."""
-    prepare_loops()
 
 
 @pytest.fixture(autouse=True)
@@ -127,8 +84,3 @@ def pytest_collection_modifyitems(items):
         elif item.get_closest_marker("realtime") is not None:
             apart = item.path.name in REALTIME_APART
             item.add_marker(pytest.mark.xdist_group("realtime-a" if apart else "realtime-b"))
-    # The tests that need neither the loops nor a process first, then the toy-scheme copy's (the
-    # longest), then the real-time groups: the workers compute while _compile_ahead compiles.
-    items.sort(key=lambda item: 0 if item.get_closest_marker("realtime") is None else
-               1 if item.get_closest_marker("own_cache") is not None else 2)
-    _compile_ahead(items)
