@@ -161,7 +161,8 @@ def _seed(here: Path) -> None:
     the rest, so that an edit or an upgrade compiles again only what imports a changed file. Made
     aside and renamed into place: a process starting at the same moment finds it whole or not at
     all (its own rename fails on the full directory, and it uses the one in place)."""
-    others = [d for d in here.parent.iterdir() if d != here and (d / "telemu").is_dir()] if here.parent.is_dir() else []
+    others = ([d for d in here.parent.iterdir() if d != here and not d.name.startswith(".") and (d / "telemu").is_dir()]
+              if here.parent.is_dir() else [])  # not another process's seed, being made
     if not others:
         return
     last = max(others, key=lambda d: d.stat().st_mtime)
