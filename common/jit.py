@@ -10,7 +10,8 @@ function it loads from its cache, not the files of what that function
 calls, so a cache in numba's default place could outlive a change to a
 callee. telemu's cache therefore lives in a directory named by a digest of
 all of its own source files (`cache_dir`): any change to telemu's code starts
-a fresh cache. $NUMBA_CACHE_DIR, if set, is left as it is.
+a new directory, and stamps numba checks per file (below) decide what in it
+still holds. $NUMBA_CACHE_DIR, if set, is left as it is.
 
 Inside that directory numba finds telemu's functions by their place in the
 package, not by their path on disk (`PackageLocator`): the same code
