@@ -224,6 +224,8 @@ class PackageLocator(caching.UserProvidedCacheLocator):
         self._source_name = f"{place[-1] if place else 'telemu'}/{Path(py_file).name}"
 
     def get_source_stamp(self) -> str:
+        if self._source_name not in _imports():  # a file in a folder of its own: the whole digest
+            return source_digest()
         return file_stamp(self._source_name)
 
     @classmethod
